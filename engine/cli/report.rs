@@ -1,0 +1,97 @@
+//! What `seqrun` prints: diagnostics and the end-of-run summary table.
+
+use std::fmt::Write;
+
+use comfy_table::{ContentArrangement, Table, presets};
+use miette::{GraphicalReportHandler, GraphicalTheme};
+
+use crate::compile::TaskGraph;
+use crate::spec::TaskFileErrors;
+use crate::trace::Summary;
+
+/// Every diagnostic of a file as miette renders it: `[path:line:column]`, snippet, underline,
+/// help. Without color the output is stable, which the diagnostics snapshots rely on.
+pub fn render_diagnostics(errs: &TaskFileErrors, color: bool) -> String {
+    let theme = if color {
+        GraphicalTheme::unicode()
+    } else {
+        GraphicalTheme::unicode_nocolor()
+    };
+    let handler = GraphicalReportHandler::new_themed(theme)
+        .with_width(100)
+        .with_links(false);
+    let mut out = String::new();
+    for report in errs.reports() {
+        if handler.render_report(&mut out, report.as_ref()).is_err() {
+            // Rendering into a String cannot fail short of a bug in the renderer; fall back.
+            let _ = writeln!(out, "{report}");
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// The table printed at the end of a run.
+pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
+    let mut t = Table::new();
+    t.load_preset(presets::UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(vec!["#", "stage", "prompt", "attempts", "inferences", "time (s)", "transition", "truly done"]);
+    for st in graph.stage_list() {
+        let row = s.stages.iter().find(|r| r.stage == st.id);
+        let cells: Vec<String> = match row {
+            Some(r) => vec![
+                (st.index + 1).to_string(),
+                st.id.clone(),
+                st.prompt.clone(),
+                r.attempts.to_string(),
+                r.inferences.to_string(),
+                format!("{:.2}", r.duration_ms / 1000.0),
+                r.reason.clone().unwrap_or_else(|| "(run ended)".into()),
+                match r.truly_done {
+                    Some(true) => "yes".into(),
+                    Some(false) => "NO".into(),
+                    None => "-".into(),
+                },
+            ],
+            None => vec![
+                (st.index + 1).to_string(),
+                st.id.clone(),
+                st.prompt.clone(),
+                "0".into(),
+                "-".into(),
+                "-".into(),
+                "(not reached)".into(),
+                "-".into(),
+            ],
+        };
+        t.add_row(cells);
+    }
+    let mut out = format!("{t}\n");
+    let outcome = s.outcome.map_or("unknown", |o| o.as_str());
+    let done = s.completed().len();
+    let _ = write!(
+        out,
+        "outcome: {outcome} — {done}/{} stages completed, {} inferences, {:.2} s",
+        graph.stages.len(),
+        s.inferences,
+        s.t_ms / 1000.0
+    );
+    if let Some(r) = &s.reason {
+        let _ = write!(out, " ({r})");
+    }
+    out.push('\n');
+    if !s.packed.is_empty() || !s.left_undone.is_empty() {
+        let _ = writeln!(out, "ground truth: done in order: {}", s.packed.join(", "));
+        let errors = if s.sequence_errors.is_empty() {
+            "none".to_owned()
+        } else {
+            s.sequence_errors.join(", ")
+        };
+        let _ = writeln!(out, "ground truth: sequence errors (left by completion before done): {errors}");
+        if !s.left_undone.is_empty() {
+            let _ = writeln!(out, "ground truth: left undone: {}", s.left_undone.join(", "));
+        }
+    }
+    out
+}

@@ -1,0 +1,528 @@
+//! The executor: walks the stage graph, asking the VLA and commanding the robot.
+//!
+//! Per inference: observe → infer with the stage's prompt → the completion [`Gate`] decides:
+//! *complete* (stop, home, follow the graph's edge), *hold* (a low `p` not yet confirmed by
+//! debounce: the chunk is not executed), or *continue* (execute the chunk's first N actions).
+//! A stage past its timeout, or whose VLA or robot reports an error, ends with that outcome and
+//! the graph's guards decide what follows (retry, skip, or no edge: abort).
+//!
+//! Invariants: the executor is generic over [`Vla`], [`Robot`] and [`Clock`] and does no I/O of
+//! its own; every step is a trace event; a chunk that came with a low `p` or with a fault is
+//! never executed; on every way out (success, abort, interrupt, trace failure) the robot has
+//! been sent `stop` and, when it is safe, `home`, and `run_finished` is the last event.
+
+pub mod gate;
+
+use std::future::Future;
+use std::time::Duration;
+
+use bytes::Bytes;
+use tokio::sync::watch;
+
+pub use gate::Gate;
+
+use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
+use crate::trace::{self, Event, GateDecision, RunOutcome, TraceError, Tracer, ms};
+
+/// One camera image as the robot sent it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub name: String,
+    /// Such as `[3, 224, 224]` (CHW) or `[480, 640, 3]` (HWC).
+    pub shape: Vec<usize>,
+    pub data: Bytes,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    pub state: Vec<f32>,
+    pub images: Vec<Image>,
+}
+
+/// An action chunk: `horizon` rows of `dof` values, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Actions {
+    pub horizon: usize,
+    pub dof: usize,
+    pub data: Vec<f32>,
+}
+
+impl Actions {
+    /// The first `n` rows.
+    pub fn first(&self, n: usize) -> &[f32] {
+        &self.data[..n.min(self.horizon) * self.dof]
+    }
+}
+
+/// What the VLA answered.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reply {
+    pub actions: Actions,
+    /// Probability that the subtask is still in progress.
+    pub p: f64,
+    /// Any other fields of the reply, kept for the trace.
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// A fault reported by the VLA adapter or found in its reply.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{kind}: {message}")]
+pub struct VlaError {
+    /// Short machine-readable kind: `no_reply`, `timeout`, `malformed`, `disconnected`.
+    pub kind: String,
+    /// The reply field at fault, when there is one.
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl VlaError {
+    pub fn new(kind: &str, message: impl Into<String>) -> Self {
+        VlaError {
+            kind: kind.into(),
+            field: None,
+            message: message.into(),
+        }
+    }
+
+    pub fn malformed(field: &str, message: impl Into<String>) -> Self {
+        VlaError {
+            kind: "malformed".into(),
+            field: Some(field.into()),
+            message: message.into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{kind}: {message}")]
+pub struct RobotError {
+    pub kind: String,
+    pub message: String,
+}
+
+impl RobotError {
+    pub fn new(kind: &str, message: impl Into<String>) -> Self {
+        RobotError {
+            kind: kind.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// The model: one inference per call.
+pub trait Vla {
+    fn infer(
+        &mut self,
+        obs: &Observation,
+        prompt: &str,
+    ) -> impl Future<Output = Result<Reply, VlaError>> + Send;
+}
+
+/// The robot: observe, execute actions at its control rate, stop, go home.
+pub trait Robot {
+    fn observe(&mut self) -> impl Future<Output = Result<Observation, RobotError>> + Send;
+    /// Executes rows of `dof` values, returning when they were carried out.
+    fn execute(
+        &mut self,
+        actions: &[f32],
+        dof: usize,
+    ) -> impl Future<Output = Result<(), RobotError>> + Send;
+    /// Stops at once, holding the current position.
+    fn stop(&mut self) -> impl Future<Output = Result<(), RobotError>> + Send;
+    fn home(&mut self, pose: &[f32]) -> impl Future<Output = Result<(), RobotError>> + Send;
+}
+
+/// Time since the run started: virtual on the simulator, the wall clock on a robot.
+pub trait Clock {
+    fn now(&self) -> Duration;
+}
+
+/// The wall clock.
+#[derive(Debug, Clone)]
+pub struct WallClock(tokio::time::Instant);
+
+impl Default for WallClock {
+    fn default() -> Self {
+        WallClock(tokio::time::Instant::now())
+    }
+}
+
+impl Clock for WallClock {
+    fn now(&self) -> Duration {
+        self.0.elapsed()
+    }
+}
+
+/// Why a run should stop early, sent by whoever owns the process (Ctrl-C, e-stop).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StopRequest {
+    /// Stop, go home, finish as `interrupted`.
+    Interrupt(String),
+}
+
+/// What the trace's `run_started` says about the run besides the task.
+#[derive(Debug, Clone, Default)]
+pub struct RunInfo {
+    pub file: String,
+    pub file_hash: String,
+    pub vla: String,
+    pub robot: String,
+    pub seed: Option<u64>,
+    pub sim: Option<serde_json::Value>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExecError {
+    /// The trace could not be written: the run was stopped, since it would go unrecorded.
+    #[error(transparent)]
+    Trace(#[from] TraceError),
+}
+
+/// The result of a run that produced a complete trace.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunResult {
+    pub outcome: RunOutcome,
+    pub reason: Option<String>,
+    pub completed: usize,
+    pub inferences: u64,
+}
+
+pub struct Executor<'g, V, R, C> {
+    graph: &'g TaskGraph,
+    vla: V,
+    robot: R,
+    clock: C,
+    tracer: Tracer,
+    stop: Option<watch::Receiver<Option<StopRequest>>>,
+    inferences: u64,
+}
+
+/// How one stage attempt ended.
+enum StageEnd {
+    Done {
+        outcome: Outcome,
+        inferences: u32,
+        last_p: Option<f64>,
+        elapsed: Duration,
+    },
+    Stopped(StopRequest),
+}
+
+impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
+    pub fn new(graph: &'g TaskGraph, vla: V, robot: R, clock: C, tracer: Tracer) -> Self {
+        Executor {
+            graph,
+            vla,
+            robot,
+            clock,
+            tracer,
+            stop: None,
+            inferences: 0,
+        }
+    }
+
+    /// Lets a [`StopRequest`] sent on this channel end the run.
+    pub fn with_stop(mut self, stop: watch::Receiver<Option<StopRequest>>) -> Self {
+        self.stop = Some(stop);
+        self
+    }
+
+    pub fn into_parts(self) -> (V, R) {
+        (self.vla, self.robot)
+    }
+
+    fn t(&self) -> f64 {
+        ms(self.clock.now())
+    }
+
+    fn emit(&self, e: Event) -> Result<(), TraceError> {
+        self.tracer.emit(e)
+    }
+
+    /// Runs the task to its end. `Err` only when the trace itself failed; the robot has then
+    /// been stopped and sent home.
+    pub async fn run(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
+        let result = self.run_inner(info).await;
+        if result.is_err() {
+            // The trace is gone: make the robot safe without recording it.
+            let _ = self.robot.stop().await;
+            let _ = self.robot.home(&self.graph.robot.home).await;
+        }
+        result
+    }
+
+    async fn run_inner(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
+        let g = self.graph;
+        self.emit(Event::RunStarted {
+            format: trace::FORMAT,
+            seqrun: env!("CARGO_PKG_VERSION").into(),
+            task: g.task.clone(),
+            file: info.file,
+            file_hash: info.file_hash,
+            stages: g.stage_list().map(|s| s.id.clone()).collect(),
+            vla: info.vla,
+            robot: info.robot,
+            seed: info.seed,
+            sim: info.sim,
+        })?;
+        let mut node = g.entry();
+        let mut attempt = 1;
+        let mut completed = 0;
+        let (outcome, reason) = loop {
+            let stage = match &g.graph[node] {
+                Node::Stage(s) => s,
+                Node::End => break (RunOutcome::Success, None),
+                Node::Start => unreachable!("no edge leads back to the start"),
+            };
+            self.emit(Event::StageStarted {
+                t_ms: self.t(),
+                stage: stage.id.clone(),
+                index: stage.index + 1,
+                of: g.stages.len(),
+                prompt: stage.prompt.clone(),
+                arm: stage.arm.clone(),
+                threshold: stage.threshold,
+                attempt,
+            })?;
+            let (outcome, inferences, last_p, elapsed) = match self.run_stage(stage).await? {
+                StageEnd::Stopped(StopRequest::Interrupt(why)) => {
+                    self.go_home(stage).await?;
+                    break (RunOutcome::Interrupted, Some(why));
+                }
+                StageEnd::Done {
+                    outcome,
+                    inferences,
+                    last_p,
+                    elapsed,
+                } => (outcome, inferences, last_p, elapsed),
+            };
+            if !self.go_home(stage).await? {
+                break (
+                    RunOutcome::Aborted,
+                    Some(format!("robot could not go home after {}", stage.id)),
+                );
+            }
+            let ctx = GuardContext {
+                stage,
+                outcome,
+                attempt,
+                inferences,
+                last_p,
+                elapsed,
+            };
+            let Some((to, edge)) = g.next(node, &ctx) else {
+                break (
+                    RunOutcome::Aborted,
+                    Some(format!("{} in {}", outcome.as_str(), stage.id)),
+                );
+            };
+            if outcome == Outcome::Completed {
+                completed += 1;
+            }
+            self.emit(Event::Transition {
+                t_ms: self.t(),
+                from: stage.id.clone(),
+                to: g.stage(to).map_or_else(|| "end".into(), |s| s.id.clone()),
+                reason: edge.guard.reason().to_owned(),
+                inferences,
+                duration_ms: ms(elapsed),
+            })?;
+            attempt = if to == node { attempt + 1 } else { 1 };
+            node = to;
+        };
+        self.emit(Event::RunFinished {
+            t_ms: self.t(),
+            outcome,
+            reason: reason.clone(),
+            completed,
+            of: g.stages.len(),
+            inferences: self.inferences,
+        })?;
+        Ok(RunResult {
+            outcome,
+            reason,
+            completed,
+            inferences: self.inferences,
+        })
+    }
+
+    fn stop_requested(&self) -> Option<StopRequest> {
+        self.stop.as_ref().and_then(|rx| rx.borrow().clone())
+    }
+
+    async fn stop_robot(&mut self, stage: &Stage, reason: &str) -> Result<(), TraceError> {
+        if let Err(e) = self.robot.stop().await {
+            self.fault_robot(stage, &e)?;
+        }
+        self.emit(Event::Stop {
+            t_ms: self.t(),
+            stage: stage.id.clone(),
+            reason: reason.into(),
+        })
+    }
+
+    /// Sends the robot home; `false` if it could not.
+    async fn go_home(&mut self, stage: &Stage) -> Result<bool, TraceError> {
+        let t0 = self.clock.now();
+        match self.robot.home(&self.graph.robot.home).await {
+            Ok(()) => {
+                let now = self.clock.now();
+                self.emit(Event::Home {
+                    t_ms: ms(now),
+                    stage: stage.id.clone(),
+                    duration_ms: ms(now.saturating_sub(t0)),
+                })?;
+                Ok(true)
+            }
+            Err(e) => {
+                self.fault_robot(stage, &e)?;
+                Ok(false)
+            }
+        }
+    }
+
+    fn fault_robot(&self, stage: &Stage, e: &RobotError) -> Result<(), TraceError> {
+        self.emit(Event::Fault {
+            t_ms: self.t(),
+            stage: stage.id.clone(),
+            source: "robot".into(),
+            kind: e.kind.clone(),
+            field: None,
+            message: e.message.clone(),
+        })
+    }
+
+    async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
+        let t0 = self.clock.now();
+        let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
+        let mut n = 0u32;
+        let mut last_p = None;
+        let dof = self.graph.robot.dof;
+        let end = |outcome, n, last_p, elapsed| {
+            Ok(StageEnd::Done {
+                outcome,
+                inferences: n,
+                last_p,
+                elapsed,
+            })
+        };
+        loop {
+            if self.stop.is_some() {
+                // Lets the process's signal handlers run even when every future below is ready
+                // at once, as on the simulator.
+                tokio::task::yield_now().await;
+            }
+            if let Some(req) = self.stop_requested() {
+                self.stop_robot(stage, "interrupt").await?;
+                return Ok(StageEnd::Stopped(req));
+            }
+            let elapsed = self.clock.now().saturating_sub(t0);
+            if elapsed >= stage.timeout {
+                self.stop_robot(stage, "timeout").await?;
+                return end(Outcome::TimedOut, n, last_p, elapsed);
+            }
+            let obs = match self.robot.observe().await {
+                Ok(o) => o,
+                Err(e) => {
+                    self.fault_robot(stage, &e)?;
+                    self.stop_robot(stage, "fault").await?;
+                    return end(Outcome::Failed, n, last_p, elapsed);
+                }
+            };
+            let t_req = self.clock.now();
+            let reply = self
+                .vla
+                .infer(&obs, &stage.prompt)
+                .await
+                .and_then(|r| check_reply(r, dof));
+            let now = self.clock.now();
+            let elapsed = now.saturating_sub(t0);
+            let reply = match reply {
+                Ok(r) => r,
+                Err(e) => {
+                    self.emit(Event::Fault {
+                        t_ms: ms(now),
+                        stage: stage.id.clone(),
+                        source: "vla".into(),
+                        kind: e.kind,
+                        field: e.field,
+                        message: e.message,
+                    })?;
+                    self.stop_robot(stage, "fault").await?;
+                    return end(Outcome::Failed, n, last_p, elapsed);
+                }
+            };
+            n += 1;
+            self.inferences += 1;
+            last_p = Some(reply.p);
+            let decision = gate.observe(reply.p, elapsed);
+            self.emit(Event::Inference {
+                t_ms: ms(now),
+                stage: stage.id.clone(),
+                n,
+                p: reply.p,
+                latency_ms: ms(now.saturating_sub(t_req)),
+                chunk: reply.actions.horizon,
+                gate: decision,
+                reply: reply.extra,
+            })?;
+            match decision {
+                GateDecision::Complete => {
+                    self.stop_robot(stage, "completion").await?;
+                    return end(Outcome::Completed, n, last_p, elapsed);
+                }
+                GateDecision::Hold => {}
+                GateDecision::Continue => {
+                    let steps = stage.actions_per_chunk.min(reply.actions.horizon);
+                    if let Err(e) = self
+                        .robot
+                        .execute(reply.actions.first(steps), dof)
+                        .await
+                    {
+                        self.fault_robot(stage, &e)?;
+                        self.stop_robot(stage, "fault").await?;
+                        let elapsed = self.clock.now().saturating_sub(t0);
+                        return end(Outcome::Failed, n, last_p, elapsed);
+                    }
+                    self.emit(Event::Actions {
+                        t_ms: self.t(),
+                        stage: stage.id.clone(),
+                        steps,
+                    })?;
+                }
+            }
+        }
+    }
+}
+
+/// Rejects replies that must never reach the robot, naming the field.
+pub fn check_reply(r: Reply, dof: usize) -> Result<Reply, VlaError> {
+    if !r.p.is_finite() || !(0.0..=1.0).contains(&r.p) {
+        return Err(VlaError::malformed(
+            "p",
+            format!("p must be a number in [0, 1], got {}", r.p),
+        ));
+    }
+    let a = &r.actions;
+    if a.horizon == 0 || a.dof != dof || a.data.len() != a.horizon * a.dof {
+        return Err(VlaError::malformed(
+            "actions",
+            format!(
+                "actions must have shape [H, {dof}] with H ≥ 1, got [{}, {}]",
+                a.horizon, a.dof
+            ),
+        ));
+    }
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        return Err(VlaError::malformed(
+            "actions",
+            format!(
+                "actions[{}][{}] is not finite ({})",
+                i / dof,
+                i % dof,
+                a.data[i]
+            ),
+        ));
+    }
+    Ok(r)
+}

@@ -1,0 +1,501 @@
+//! The built-in simulator: a seeded, deterministic robot and VLA on virtual time.
+//!
+//! A [`World`] holds one *item* per stage (the gummies, each kinder, ...) with hidden progress.
+//! The [`SimVla`] picks the item its prompt is about (the first one of that prompt not yet done),
+//! and answers with a chunk of actions and a `p` that stays near 1 while the item is in
+//! progress and falls near 0 once it is done, with configurable noise, spurious dips and
+//! faults. The [`SimRobot`] advances the active item's progress by one step per executed
+//! action at the control rate; a stalled item stops progressing. Inference, actions and homing
+//! advance the [`SimClock`], never the wall clock.
+//!
+//! Invariants: the same [`SimConfig`] (seed included) and the same calls give the same replies
+//! and the same virtual times, bit for bit. The simulator records ground truth as `truth`
+//! events (an item done; an item left undone) and in each reply's `sim` field, but it never
+//! looks at the executor's thresholds: it only knows what a real robot and model would.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use bytes::Bytes;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+
+use crate::compile::TaskGraph;
+use crate::exec::{Actions, Clock, Image, Observation, Reply, Robot, RobotError, Vla, VlaError};
+use crate::trace::{Event, Tracer, ms};
+
+/// The three ALOHA cameras, in openpi's names.
+pub const CAMERAS: [&str; 3] = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageLayout {
+    /// `[3, H, W]`, openpi's ALOHA layout.
+    Chw,
+    /// `[H, W, 3]`, as cameras deliver.
+    Hwc,
+}
+
+/// A stage that never completes (on its first `attempts` attempts, or always).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Stall {
+    pub stage: String,
+    /// Progress at which it sticks, in [0, 1).
+    pub at: f64,
+    /// Attempts that stall; `None`: every attempt.
+    pub attempts: Option<u32>,
+}
+
+impl std::str::FromStr for Stall {
+    type Err = String;
+    /// `STAGE` (always stalls) or `STAGE:N` (the first N attempts stall).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (stage, attempts) = match s.rsplit_once(':') {
+            Some((st, n)) => (
+                st,
+                Some(n.parse::<u32>().map_err(|_| {
+                    format!("`{s}`: expected STAGE or STAGE:ATTEMPTS, ATTEMPTS a number")
+                })?),
+            ),
+            None => (s, None),
+        };
+        Ok(Stall {
+            stage: stage.into(),
+            at: 0.6,
+            attempts,
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SimConfig {
+    pub seed: u64,
+    /// Standard deviation of the Gaussian noise on `p`.
+    pub noise: f64,
+    /// Probability per inference of a spurious dip: `p` near `dip_p` while the work is not done.
+    pub dip_rate: f64,
+    pub dip_p: f64,
+    /// Probability per inference that the VLA gives no reply.
+    pub fault_rate: f64,
+    pub stalls: Vec<Stall>,
+    /// Control steps an item needs, drawn uniformly per item.
+    pub steps_min: u32,
+    pub steps_max: u32,
+    pub control_hz: f64,
+    /// Virtual time one inference takes.
+    pub inference_ms: f64,
+    /// Virtual time going home takes.
+    pub home_ms: f64,
+    /// Actions per chunk the VLA returns.
+    pub horizon: usize,
+    pub image_height: usize,
+    pub image_width: usize,
+    pub image_layout: ImageLayout,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            seed: 0,
+            noise: 0.03,
+            dip_rate: 0.0,
+            dip_p: 0.08,
+            fault_rate: 0.0,
+            stalls: Vec::new(),
+            steps_min: 150,
+            steps_max: 300,
+            control_hz: 50.0,
+            inference_ms: 86.0,
+            home_ms: 1500.0,
+            horizon: 50,
+            image_height: 224,
+            image_width: 224,
+            image_layout: ImageLayout::Chw,
+        }
+    }
+}
+
+/// Virtual time shared by the simulated VLA and robot.
+#[derive(Debug, Clone, Default)]
+pub struct SimClock(Arc<AtomicU64>);
+
+impl SimClock {
+    fn advance(&self, d: Duration) {
+        self.0.fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
+    }
+}
+
+impl Clock for SimClock {
+    fn now(&self) -> Duration {
+        Duration::from_nanos(self.0.load(Ordering::Relaxed))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Item {
+    stage: String,
+    prompt: String,
+    steps_needed: u32,
+    steps_done: u32,
+    done: bool,
+    stall: Option<Stall>,
+    /// Attempts that ended (the robot went home) while this item was active and not done.
+    attempts: u32,
+}
+
+impl Item {
+    fn progress(&self) -> f64 {
+        f64::from(self.steps_done) / f64::from(self.steps_needed)
+    }
+
+    fn stalled(&self) -> bool {
+        self.stall.as_ref().is_some_and(|s| {
+            s.attempts.is_none_or(|k| self.attempts < k) && self.progress() >= s.at
+        })
+    }
+}
+
+/// Ground truth at the end of a run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Truth {
+    /// Stages whose work was done, in the order it was.
+    pub packed: Vec<String>,
+    /// Stages whose prompt was left before the work was done.
+    pub left_undone: Vec<String>,
+}
+
+struct WorldState {
+    cfg: SimConfig,
+    rng: ChaCha8Rng,
+    normal: Normal<f64>,
+    items: Vec<Item>,
+    by_prompt: HashMap<String, Vec<usize>>,
+    active: Option<usize>,
+    /// The robot went home after the active item was done: the next inference picks a new one.
+    released: bool,
+    pose: Vec<f32>,
+    truth: Truth,
+    tracer: Option<Tracer>,
+    clock: SimClock,
+    images: Vec<(u8, Bytes)>,
+}
+
+/// The simulated world the VLA and the robot share.
+#[derive(Clone)]
+pub struct World(Arc<Mutex<WorldState>>);
+
+impl World {
+    pub fn new(graph: &TaskGraph, cfg: SimConfig, clock: SimClock, tracer: Option<Tracer>) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut by_prompt: HashMap<String, Vec<usize>> = HashMap::new();
+        let items = graph
+            .stage_list()
+            .enumerate()
+            .map(|(i, s)| {
+                by_prompt.entry(s.prompt.clone()).or_default().push(i);
+                Item {
+                    stage: s.id.clone(),
+                    prompt: s.prompt.clone(),
+                    steps_needed: rng.random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min)).max(1),
+                    steps_done: 0,
+                    done: false,
+                    stall: cfg.stalls.iter().find(|st| st.stage == s.id).cloned(),
+                    attempts: 0,
+                }
+            })
+            .collect();
+        let normal = Normal::new(0.0, cfg.noise.max(0.0)).expect("a non-negative deviation");
+        World(Arc::new(Mutex::new(WorldState {
+            rng,
+            normal,
+            items,
+            by_prompt,
+            active: None,
+            released: false,
+            pose: graph.robot.home.clone(),
+            truth: Truth::default(),
+            tracer,
+            clock,
+            images: Vec::new(),
+            cfg,
+        })))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, WorldState> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn truth(&self) -> Truth {
+        self.lock().truth.clone()
+    }
+}
+
+impl WorldState {
+    fn truth_event(&self, i: usize, what: &str) {
+        if let Some(t) = &self.tracer {
+            let item = &self.items[i];
+            // Ground truth is best effort: a failing trace is reported by the executor.
+            let _ = t.emit(Event::Truth {
+                t_ms: ms(self.clock.now()),
+                stage: item.stage.clone(),
+                what: what.into(),
+                progress: round6(item.progress()),
+            });
+        }
+    }
+
+    /// Makes the item the prompt is about the active one, noting an item left undone. The
+    /// active item stays while the prompt does and the robot has not gone home after it was
+    /// done: a repeated prompt (`kinder#1`, `kinder#2`) moves on to the next item only then.
+    fn select(&mut self, prompt: &str) -> Option<usize> {
+        if let Some(a) = self.active {
+            if self.items[a].prompt == prompt && !self.released {
+                return Some(a);
+            }
+        }
+        self.released = false;
+        let next = self.by_prompt.get(prompt).map(|candidates| {
+            candidates
+                .iter()
+                .copied()
+                .find(|&i| !self.items[i].done)
+                .unwrap_or(*candidates.last().expect("non-empty"))
+        });
+        if let Some(prev) = self.active {
+            if next != Some(prev) && !self.items[prev].done {
+                self.truth.left_undone.push(self.items[prev].stage.clone());
+                self.truth_event(prev, "left_undone");
+            }
+        }
+        self.active = next;
+        next
+    }
+
+    fn p_for(&mut self, i: Option<usize>) -> f64 {
+        let noise = self.normal.sample(&mut self.rng);
+        let dip = self.rng.random_bool(self.cfg.dip_rate.clamp(0.0, 1.0));
+        let Some(i) = i else {
+            // A prompt about nothing in the scene: the model keeps trying.
+            return (0.9 + noise).clamp(0.0, 1.0);
+        };
+        let item = &self.items[i];
+        let base = if item.done {
+            0.03
+        } else if dip {
+            self.cfg.dip_p
+        } else {
+            // Confident while working, less so near the end, but above 0.35 until done.
+            let x = item.progress();
+            if x < 0.85 {
+                0.97
+            } else {
+                0.97 - (x - 0.85) / 0.15 * 0.6
+            }
+        };
+        (base + noise).clamp(0.0, 1.0)
+    }
+
+    fn chunk(&self, i: Option<usize>) -> Actions {
+        let dof = self.pose.len();
+        let horizon = self.cfg.horizon.max(1);
+        let phase = i.map_or(0.0, |i| self.items[i].progress()) as f32;
+        let mut data = Vec::with_capacity(horizon * dof);
+        for step in 0..horizon {
+            for (d, &q) in self.pose.iter().enumerate() {
+                // Small, smooth motions around the current pose.
+                let w = (phase * 6.0 + step as f32 * 0.05 + d as f32).sin();
+                data.push(q + 0.002 * w);
+            }
+        }
+        Actions {
+            horizon,
+            dof,
+            data,
+        }
+    }
+
+    fn image(&mut self, cam: usize, level: u8) -> Bytes {
+        let (h, w) = (self.cfg.image_height, self.cfg.image_width);
+        let value = level ^ (cam as u8 * 40);
+        if self.images.len() <= cam {
+            self.images.resize(cam + 1, (0, Bytes::new()));
+        }
+        let cached = &self.images[cam];
+        if cached.0 == value && cached.1.len() == 3 * h * w {
+            return cached.1.clone();
+        }
+        let data = Bytes::from(vec![value; 3 * h * w]);
+        self.images[cam] = (value, data.clone());
+        data
+    }
+}
+
+fn round6(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+/// The simulated VLA.
+#[derive(Clone)]
+pub struct SimVla(pub World);
+
+impl Vla for SimVla {
+    async fn infer(&mut self, _obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        w.clock
+            .advance(Duration::from_secs_f64(w.cfg.inference_ms / 1000.0));
+        let fault = w.rng.random_bool(w.cfg.fault_rate.clamp(0.0, 1.0));
+        let i = w.select(prompt);
+        let p = w.p_for(i);
+        if fault {
+            return Err(VlaError::new("no_reply", "the simulated VLA did not answer"));
+        }
+        let actions = w.chunk(i);
+        let mut extra = serde_json::Map::new();
+        if let Some(i) = i {
+            let item = &w.items[i];
+            extra.insert(
+                "sim".into(),
+                serde_json::json!({
+                    "stage": item.stage,
+                    "progress": round6(item.progress()),
+                    "done": item.done,
+                }),
+            );
+        }
+        Ok(Reply {
+            actions,
+            p: round6(p),
+            extra,
+        })
+    }
+}
+
+/// The simulated robot.
+#[derive(Clone)]
+pub struct SimRobot(pub World);
+
+impl Robot for SimRobot {
+    async fn observe(&mut self) -> Result<Observation, RobotError> {
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        let level = w.active.map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
+        let (h, wd) = (w.cfg.image_height, w.cfg.image_width);
+        let shape = match w.cfg.image_layout {
+            ImageLayout::Chw => vec![3, h, wd],
+            ImageLayout::Hwc => vec![h, wd, 3],
+        };
+        let images = (0..CAMERAS.len())
+            .map(|c| Image {
+                name: CAMERAS[c].into(),
+                shape: shape.clone(),
+                data: w.image(c, level),
+            })
+            .collect();
+        Ok(Observation {
+            state: w.pose.clone(),
+            images,
+        })
+    }
+
+    async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        if dof != w.pose.len() {
+            return Err(RobotError::new(
+                "bad_command",
+                format!("expected {} values per action, got {dof}", w.pose.len()),
+            ));
+        }
+        let step = Duration::from_secs_f64(1.0 / w.cfg.control_hz);
+        for row in actions.chunks_exact(dof) {
+            w.clock.advance(step);
+            w.pose.copy_from_slice(row);
+            let Some(i) = w.active else { continue };
+            let item = &mut w.items[i];
+            if item.done || item.stalled() {
+                continue;
+            }
+            item.steps_done += 1;
+            if item.steps_done >= item.steps_needed {
+                item.done = true;
+                let stage = item.stage.clone();
+                w.truth.packed.push(stage);
+                w.truth_event(i, "complete");
+            }
+        }
+        Ok(())
+    }
+
+    async fn stop(&mut self) -> Result<(), RobotError> {
+        Ok(())
+    }
+
+    async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        w.clock
+            .advance(Duration::from_secs_f64(w.cfg.home_ms / 1000.0));
+        w.pose.clear();
+        w.pose.extend_from_slice(pose);
+        if let Some(i) = w.active {
+            if w.items[i].done {
+                w.released = true;
+            } else {
+                w.items[i].attempts += 1;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A simulated VLA, robot and clock over one world.
+pub struct Sim {
+    pub world: World,
+    pub vla: SimVla,
+    pub robot: SimRobot,
+    pub clock: SimClock,
+}
+
+impl Sim {
+    pub fn new(graph: &TaskGraph, cfg: SimConfig, tracer: Option<Tracer>) -> Self {
+        let clock = SimClock::default();
+        let world = World::new(graph, cfg, clock.clone(), tracer);
+        Sim {
+            vla: SimVla(world.clone()),
+            robot: SimRobot(world.clone()),
+            world,
+            clock,
+        }
+    }
+}
+
+/// Runs a task on the simulator: the same executor as on a robot, with the simulated VLA,
+/// robot and clock. `info.sim` and `info.seed` are filled in from `cfg`.
+pub async fn run(
+    graph: &TaskGraph,
+    cfg: SimConfig,
+    tracer: Tracer,
+    mut info: crate::exec::RunInfo,
+    stop: Option<tokio::sync::watch::Receiver<Option<crate::exec::StopRequest>>>,
+) -> Result<(crate::exec::RunResult, Truth), crate::exec::ExecError> {
+    info.seed = Some(cfg.seed);
+    info.sim = Some(serde_json::to_value(&cfg).expect("the config is JSON"));
+    if info.vla.is_empty() {
+        info.vla = "sim".into();
+    }
+    if info.robot.is_empty() {
+        info.robot = "sim".into();
+    }
+    let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+    let mut ex = crate::exec::Executor::new(graph, sim.vla, sim.robot, sim.clock, tracer);
+    if let Some(stop) = stop {
+        ex = ex.with_stop(stop);
+    }
+    let result = ex.run(info).await?;
+    Ok((result, sim.world.truth()))
+}

@@ -1,0 +1,802 @@
+//! From the spanned YAML tree to a checked [`TaskFile`], collecting every error on the way.
+//!
+//! Each reader returns `None` after recording a diagnostic, and the caller carries on with the
+//! next field, so one pass reports all problems of a file. Checks that span several fields
+//! (arm geometry, home pose against limits, duplicate ids, unknown arms) run once the fields
+//! they need were read without error, so a typo is not reported twice.
+
+use std::collections::{BTreeMap, HashMap};
+
+use super::diag::{Diagnostic, did_you_mean, line_col};
+use super::yaml::{self, Node, NodeKind, Value};
+use super::{
+    ArmSpec, BOTH, Defaults, FinalPolicy, FORMAT_VERSION, Policy, RetryPolicy, RobotSpec, Subtask,
+    TaskFile, fields,
+};
+
+/// Converts task-file text. Returns the task only when there is no diagnostic.
+pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>) {
+    let root = match yaml::parse(text) {
+        Err(d) => return (None, vec![d]),
+        Ok(None) => {
+            let d = Diagnostic::new(
+                "empty-file",
+                "the task file is empty".into(),
+                super::Span::new(0, 0),
+                "nothing here",
+            )
+            .with_help("a task file needs at least `task`, `robot` and `subtasks`");
+            return (None, vec![d]);
+        }
+        Ok(Some(root)) => root,
+    };
+    let mut cx = Cx {
+        text,
+        diags: Vec::new(),
+    };
+    let task = cx.task(&root);
+    if cx.diags.is_empty() {
+        (task, cx.diags)
+    } else {
+        (None, cx.diags)
+    }
+}
+
+struct Cx<'t> {
+    text: &'t str,
+    diags: Vec<Diagnostic>,
+}
+
+/// The entries of a mapping whose keys were checked against the allowed field names.
+struct Fields<'a> {
+    node: &'a Node,
+    what: &'static str,
+    entries: Vec<(&'a str, &'a Node)>,
+}
+
+impl<'a> Fields<'a> {
+    fn get(&self, name: &str) -> Option<&'a Node> {
+        self.entries.iter().find(|(k, _)| *k == name).map(|(_, v)| *v)
+    }
+
+    fn require(&self, cx: &mut Cx<'_>, name: &str) -> Option<&'a Node> {
+        let found = self.get(name);
+        if found.is_none() {
+            cx.diags.push(
+                Diagnostic::new(
+                    "missing-field",
+                    format!("{} is missing the required field `{name}`", self.what),
+                    self.node.head_span(),
+                    &format!("this {} has no `{name}`", short_what(self.what)),
+                )
+                .with_help(format!("add `{name}: ...` to it")),
+            );
+        }
+        found
+    }
+}
+
+fn short_what(what: &str) -> &str {
+    what.rsplit(' ').next().unwrap_or(what)
+}
+
+impl Cx<'_> {
+    fn err(&mut self, code: &'static str, message: String, node: &Node, label: &str) {
+        self.diags
+            .push(Diagnostic::new(code, message, node.span, label));
+    }
+
+    fn err_help(
+        &mut self,
+        code: &'static str,
+        message: String,
+        node: &Node,
+        label: &str,
+        help: String,
+    ) {
+        self.diags
+            .push(Diagnostic::new(code, message, node.span, label).with_help(help));
+    }
+
+    fn wrong_type(&mut self, node: &Node, field: &str, expected: &str) {
+        self.err(
+            "wrong-type",
+            format!("`{field}` must be {expected}, found {}", node.type_name()),
+            node,
+            &format!("expected {expected}"),
+        );
+    }
+
+    fn fields<'a>(
+        &mut self,
+        node: &'a Node,
+        what: &'static str,
+        allowed: &[&str],
+    ) -> Option<Fields<'a>> {
+        let NodeKind::Map(entries) = &node.kind else {
+            self.err(
+                "wrong-type",
+                format!("{what} must be a mapping, found {}", node.type_name()),
+                node,
+                "expected a mapping of fields",
+            );
+            return None;
+        };
+        let mut out = Fields {
+            node,
+            what,
+            entries: Vec::new(),
+        };
+        let mut seen: HashMap<&str, &Node> = HashMap::new();
+        for (k, v) in entries {
+            let NodeKind::Scalar(s) = &k.kind else {
+                self.err(
+                    "wrong-type",
+                    format!("keys of {what} must be field names"),
+                    k,
+                    "not a field name",
+                );
+                continue;
+            };
+            let name = s.text.as_str();
+            if !allowed.contains(&name) {
+                let mut d = Diagnostic::new(
+                    "unknown-field",
+                    format!("unknown field `{name}` in {what}"),
+                    k.span,
+                    "unknown field",
+                );
+                d = match did_you_mean(name, allowed) {
+                    Some(s) => d.with_help(format!("did you mean `{s}`?")),
+                    None => d.with_help(format!("the fields of {what} are: {}", allowed.join(", "))),
+                };
+                self.diags.push(d);
+                continue;
+            }
+            if seen.contains_key(name) {
+                self.err(
+                    "duplicate-field",
+                    format!("field `{name}` appears twice in {what}"),
+                    k,
+                    "second occurrence",
+                );
+                continue;
+            }
+            seen.insert(name, k);
+            out.entries.push((name, v));
+        }
+        Some(out)
+    }
+
+    fn string(&mut self, node: &Node, field: &str) -> Option<String> {
+        match &node.kind {
+            NodeKind::Scalar(s) => match s.resolve() {
+                Value::Str(t) if t.trim().is_empty() => {
+                    self.err(
+                        "empty-string",
+                        format!("`{field}` must not be empty"),
+                        node,
+                        "empty",
+                    );
+                    None
+                }
+                Value::Str(t) => Some(t.to_owned()),
+                _ => {
+                    self.err_help(
+                        "wrong-type",
+                        format!("`{field}` must be a string, found {}", node.type_name()),
+                        node,
+                        "expected a string",
+                        "put it in quotes to make it a string".into(),
+                    );
+                    None
+                }
+            },
+            _ => {
+                self.wrong_type(node, field, "a string");
+                None
+            }
+        }
+    }
+
+    fn number(&mut self, node: &Node, field: &str) -> Option<f64> {
+        if let NodeKind::Scalar(s) = &node.kind {
+            match s.resolve() {
+                Value::Int(i) => return Some(i as f64),
+                Value::Float(f) if f.is_finite() => return Some(f),
+                Value::Float(_) => {
+                    self.err(
+                        "out-of-range",
+                        format!("`{field}` must be a finite number"),
+                        node,
+                        "not finite",
+                    );
+                    return None;
+                }
+                _ => {}
+            }
+        }
+        self.wrong_type(node, field, "a number");
+        None
+    }
+
+    fn number_in(&mut self, node: &Node, field: &str, min: f64, max: Option<f64>) -> Option<f64> {
+        let v = self.number(node, field)?;
+        let ok = v >= min && max.is_none_or(|m| v <= m);
+        if !ok {
+            let range = match max {
+                Some(m) => format!("between {min} and {m}"),
+                None => format!("at least {min}"),
+            };
+            self.err(
+                "out-of-range",
+                format!("`{field}` must be {range}, found {v}"),
+                node,
+                &format!("must be {range}"),
+            );
+            return None;
+        }
+        Some(v)
+    }
+
+    fn integer_in(&mut self, node: &Node, field: &str, min: i64, max: i64) -> Option<u32> {
+        let i = match &node.kind {
+            NodeKind::Scalar(s) => match s.resolve() {
+                Value::Int(i) => Some(i),
+                _ => None,
+            },
+            _ => None,
+        };
+        let Some(i) = i else {
+            self.wrong_type(node, field, "a whole number");
+            return None;
+        };
+        if i < min || i > max {
+            self.err(
+                "out-of-range",
+                format!("`{field}` must be between {min} and {max}, found {i}"),
+                node,
+                &format!("must be between {min} and {max}"),
+            );
+            return None;
+        }
+        u32::try_from(i).ok()
+    }
+
+    fn seq<'a>(&mut self, node: &'a Node, field: &str) -> Option<&'a [Node]> {
+        match &node.kind {
+            NodeKind::Seq(items) => Some(items),
+            _ => {
+                self.wrong_type(node, field, "a list");
+                None
+            }
+        }
+    }
+
+    fn stage_id(&mut self, node: &Node, field: &str) -> Option<String> {
+        let id = self.string(node, field)?;
+        let mut chars = id.chars();
+        let valid = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+            && chars.all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        if !valid {
+            self.err_help(
+                "invalid-id",
+                format!("`{id}` is not a valid {field}"),
+                node,
+                "invalid id",
+                "ids start with a letter and hold only letters, digits, `_` and `-` \
+                 (`#` is reserved for repeats: `kinder` with `repeat: 2` becomes `kinder#1`, `kinder#2`)"
+                    .into(),
+            );
+            return None;
+        }
+        Some(id)
+    }
+
+    fn policy(&mut self, node: &Node, field: &str) -> Option<Policy> {
+        if let NodeKind::Scalar(s) = &node.kind {
+            return match s.resolve() {
+                Value::Str("abort") => Some(Policy::Final(FinalPolicy::Abort)),
+                Value::Str("skip") => Some(Policy::Final(FinalPolicy::Skip)),
+                Value::Str("retry") => {
+                    self.err_help(
+                        "wrong-type",
+                        format!("`{field}: retry` needs a count"),
+                        node,
+                        "how many retries?",
+                        format!("write `{field}: {{retry: 2}}` or `{field}: {{retry: 2, then: skip}}`"),
+                    );
+                    None
+                }
+                _ => {
+                    let found = s.text.as_str();
+                    let mut d = Diagnostic::new(
+                        "unknown-policy",
+                        format!("`{field}` must be `abort`, `skip` or `{{retry: N}}`, found `{found}`"),
+                        node.span,
+                        "unknown policy",
+                    );
+                    if let Some(s) = did_you_mean(found, &["abort", "skip"]) {
+                        d = d.with_help(format!("did you mean `{s}`?"));
+                    }
+                    self.diags.push(d);
+                    None
+                }
+            };
+        }
+        let f = self.fields(node, "a retry policy", fields::RETRY)?;
+        let retry = f
+            .require(self, "retry")
+            .and_then(|n| self.integer_in(n, "retry", 1, 100));
+        let then = match f.get("then") {
+            None => Some(FinalPolicy::Abort),
+            Some(n) => match self.policy(n, "then")? {
+                Policy::Final(p) => Some(p),
+                Policy::Retry(_) => {
+                    self.err(
+                        "wrong-type",
+                        "`then` must be `abort` or `skip`".into(),
+                        n,
+                        "expected abort or skip",
+                    );
+                    None
+                }
+            },
+        };
+        Some(Policy::Retry(RetryPolicy {
+            retry: retry?,
+            then: then?,
+        }))
+    }
+
+    fn task(&mut self, root: &Node) -> Option<TaskFile> {
+        let f = self.fields(root, "the task file", fields::TASK)?;
+        let version = match f.get("version") {
+            None => Some(FORMAT_VERSION),
+            Some(n) => {
+                let v = self.integer_in(n, "version", 0, i64::from(u32::MAX));
+                match v {
+                    Some(v) if v != FORMAT_VERSION => {
+                        self.err_help(
+                            "unsupported-version",
+                            format!("task-file version {v} is not supported"),
+                            n,
+                            "unsupported version",
+                            format!("this seqrun reads version {FORMAT_VERSION}"),
+                        );
+                        None
+                    }
+                    v => v,
+                }
+            }
+        };
+        let name = f.require(self, "task").and_then(|n| self.string(n, "task"));
+        let description = f.get("description").map(|n| self.string(n, "description"));
+        let defaults = match f.get("defaults") {
+            None => Some(Defaults::default()),
+            Some(n) => self.defaults(n),
+        };
+        let robot = f.require(self, "robot").and_then(|n| self.robot(n));
+        let subtasks = f
+            .require(self, "subtasks")
+            .and_then(|n| self.subtasks(n, robot.as_ref()));
+        Some(TaskFile {
+            version: version?,
+            task: name?,
+            description: match description {
+                None => None,
+                Some(d) => Some(d?),
+            },
+            defaults: defaults?,
+            robot: robot?,
+            subtasks: subtasks?,
+        })
+    }
+
+    fn defaults(&mut self, node: &Node) -> Option<Defaults> {
+        let f = self.fields(node, "`defaults`", fields::DEFAULTS)?;
+        let d = Defaults::default();
+        let o = self.overrides(&f);
+        Some(Defaults {
+            threshold: o.threshold?.unwrap_or(d.threshold),
+            debounce: o.debounce?.unwrap_or(d.debounce),
+            min_stage_time_s: o.min_stage_time_s?.unwrap_or(d.min_stage_time_s),
+            timeout_s: o.timeout_s?.unwrap_or(d.timeout_s),
+            actions_per_chunk: o.actions_per_chunk?.unwrap_or(d.actions_per_chunk),
+            on_timeout: o.on_timeout?.unwrap_or(d.on_timeout),
+            on_failure: o.on_failure?.unwrap_or(d.on_failure),
+        })
+    }
+
+    /// The stage settings shared by `defaults` and subtasks. Outer `None`: invalid.
+    fn overrides(&mut self, f: &Fields<'_>) -> Overrides {
+        fn opt<T>(v: Option<&Node>, read: impl FnOnce(&Node) -> Option<T>) -> Option<Option<T>> {
+            match v {
+                None => Some(None),
+                Some(n) => read(n).map(Some),
+            }
+        }
+        Overrides {
+            threshold: opt(f.get("threshold"), |n| {
+                self.number_in(n, "threshold", 0.0, Some(1.0))
+            }),
+            debounce: opt(f.get("debounce"), |n| self.integer_in(n, "debounce", 1, 100)),
+            min_stage_time_s: opt(f.get("min_stage_time_s"), |n| {
+                self.number_in(n, "min_stage_time_s", 0.0, None)
+            }),
+            timeout_s: opt(f.get("timeout_s"), |n| {
+                self.number_in(n, "timeout_s", 0.001, None)
+            }),
+            actions_per_chunk: opt(f.get("actions_per_chunk"), |n| {
+                self.integer_in(n, "actions_per_chunk", 1, 10_000)
+            }),
+            on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
+            on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
+        }
+    }
+
+    fn robot(&mut self, node: &Node) -> Option<RobotSpec> {
+        let f = self.fields(node, "`robot`", fields::ROBOT)?;
+        let name = match f.get("name") {
+            None => Some(None),
+            Some(n) => self.string(n, "name").map(Some),
+        };
+        let dof = f
+            .require(self, "dof")
+            .and_then(|n| self.integer_in(n, "dof", 1, 1024));
+        let arms_node = f.require(self, "arms");
+        let arms = arms_node.and_then(|n| self.arms(n, dof));
+        let home_node = f.require(self, "home");
+        let home = home_node.and_then(|n| self.home(n, dof, arms.as_ref()));
+        Some(RobotSpec {
+            name: name?,
+            dof: dof?,
+            arms: arms?,
+            home: home?,
+        })
+    }
+
+    fn arms(&mut self, node: &Node, dof: Option<u32>) -> Option<BTreeMap<String, ArmSpec>> {
+        let NodeKind::Map(entries) = &node.kind else {
+            self.wrong_type(node, "arms", "a mapping from arm names to arms");
+            return None;
+        };
+        if entries.is_empty() {
+            self.err(
+                "empty-list",
+                "`arms` must define at least one arm".into(),
+                node,
+                "no arms",
+            );
+            return None;
+        }
+        let mut arms = BTreeMap::new();
+        let mut owner: HashMap<u32, String> = HashMap::new();
+        let mut ok = true;
+        for (k, v) in entries {
+            let Some(name) = self.stage_id(k, "arm name") else {
+                ok = false;
+                continue;
+            };
+            if name == BOTH {
+                self.err_help(
+                    "reserved-name",
+                    "`both` is built in and cannot be defined".into(),
+                    k,
+                    "reserved",
+                    "`arm: both` already means every arm the file defines".into(),
+                );
+                ok = false;
+                continue;
+            }
+            if arms.contains_key(&name) {
+                self.err(
+                    "duplicate-id",
+                    format!("arm `{name}` is defined twice"),
+                    k,
+                    "second definition",
+                );
+                ok = false;
+                continue;
+            }
+            let Some(arm) = self.arm(v, &name, dof) else {
+                ok = false;
+                continue;
+            };
+            for j in &arm.joints {
+                if let Some(other) = owner.insert(*j, name.clone()) {
+                    self.err(
+                        "overlapping-arms",
+                        format!("dimension {j} is owned by both `{other}` and `{name}`"),
+                        v,
+                        "overlaps another arm",
+                    );
+                    ok = false;
+                }
+            }
+            arms.insert(name, arm);
+        }
+        ok.then_some(arms)
+    }
+
+    fn arm(&mut self, node: &Node, name: &str, dof: Option<u32>) -> Option<ArmSpec> {
+        let f = self.fields(node, "an arm", fields::ARM)?;
+        let joints_node = f.require(self, "joints");
+        let joints = joints_node.and_then(|n| {
+            let items = self.seq(n, "joints")?;
+            if items.is_empty() {
+                self.err(
+                    "empty-list",
+                    format!("arm `{name}` owns no joints"),
+                    n,
+                    "empty",
+                );
+                return None;
+            }
+            let max = dof.map_or(1023, |d| i64::from(d) - 1);
+            let mut out = Vec::new();
+            let mut ok = true;
+            for item in items {
+                match self.integer_in(item, "joint index", 0, max) {
+                    Some(j) if out.contains(&j) => {
+                        self.err(
+                            "duplicate-id",
+                            format!("joint {j} is listed twice"),
+                            item,
+                            "duplicate",
+                        );
+                        ok = false;
+                    }
+                    Some(j) => out.push(j),
+                    None => ok = false,
+                }
+            }
+            ok.then_some(out)
+        });
+        let gripper = match f.get("gripper") {
+            None => Some(None),
+            Some(n) => {
+                let g = self.integer_in(n, "gripper", 0, 1023);
+                match (g, &joints) {
+                    (Some(g), Some(j)) if !j.contains(&g) => {
+                        self.err(
+                            "bad-reference",
+                            format!("gripper {g} is not one of the joints of arm `{name}`"),
+                            n,
+                            "not among `joints`",
+                        );
+                        None
+                    }
+                    (g, _) => g.map(Some),
+                }
+            }
+        };
+        let limits_node = f.require(self, "limits");
+        let limits = limits_node.and_then(|n| {
+            let items = self.seq(n, "limits")?;
+            let mut out = Vec::new();
+            let mut ok = true;
+            for item in items {
+                match self.limit(item) {
+                    Some(l) => out.push(l),
+                    None => ok = false,
+                }
+            }
+            if let (true, Some(j)) = (ok, &joints) {
+                if out.len() != j.len() {
+                    self.err(
+                        "length-mismatch",
+                        format!(
+                            "arm `{name}` has {} joints but {} limits",
+                            j.len(),
+                            out.len()
+                        ),
+                        n,
+                        "one `[lower, upper]` per joint",
+                    );
+                    ok = false;
+                }
+            }
+            ok.then_some(out)
+        });
+        Some(ArmSpec {
+            joints: joints?,
+            gripper: gripper?,
+            limits: limits?,
+        })
+    }
+
+    fn limit(&mut self, node: &Node) -> Option<[f64; 2]> {
+        let items = self.seq(node, "limits entry")?;
+        if items.len() != 2 {
+            self.wrong_type(node, "limits entry", "a pair `[lower, upper]`");
+            return None;
+        }
+        let lo = self.number(&items[0], "lower limit");
+        let hi = self.number(&items[1], "upper limit");
+        let (lo, hi) = (lo?, hi?);
+        if lo >= hi {
+            self.err(
+                "out-of-range",
+                format!("lower limit {lo} is not below upper limit {hi}"),
+                node,
+                "empty range",
+            );
+            return None;
+        }
+        Some([lo, hi])
+    }
+
+    fn home(
+        &mut self,
+        node: &Node,
+        dof: Option<u32>,
+        arms: Option<&BTreeMap<String, ArmSpec>>,
+    ) -> Option<Vec<f64>> {
+        let items = self.seq(node, "home")?;
+        let mut values = Vec::with_capacity(items.len());
+        let mut ok = true;
+        for item in items {
+            match self.number(item, "home") {
+                Some(v) => values.push(v),
+                None => ok = false,
+            }
+        }
+        if let Some(d) = dof {
+            if items.len() != d as usize {
+                self.err(
+                    "length-mismatch",
+                    format!("`home` has {} values but the robot has {d} dimensions", items.len()),
+                    node,
+                    &format!("expected {d} values"),
+                );
+                return None;
+            }
+        }
+        if !ok {
+            return None;
+        }
+        if let Some(arms) = arms {
+            for (name, arm) in arms {
+                for (j, [lo, hi]) in arm.joints.iter().zip(&arm.limits) {
+                    let v = values[*j as usize];
+                    if v < *lo || v > *hi {
+                        self.err(
+                            "out-of-range",
+                            format!(
+                                "home value {v} of dimension {j} is outside arm `{name}`'s limits [{lo}, {hi}]"
+                            ),
+                            &items[*j as usize],
+                            "outside the joint limits",
+                        );
+                        ok = false;
+                    }
+                }
+            }
+        }
+        ok.then_some(values)
+    }
+
+    fn subtasks(&mut self, node: &Node, robot: Option<&RobotSpec>) -> Option<Vec<Subtask>> {
+        let items = self.seq(node, "subtasks")?;
+        if items.is_empty() {
+            self.err_help(
+                "empty-list",
+                "`subtasks` is empty: a task needs at least one subtask".into(),
+                node,
+                "no subtasks",
+                "add `- {id: ..., prompt: ..., arm: ...}` entries".into(),
+            );
+            return None;
+        }
+        let mut out = Vec::new();
+        let mut ok = true;
+        let mut ids: HashMap<String, (usize, usize)> = HashMap::new();
+        let mut stages = 0u64;
+        for item in items {
+            let Some(s) = self.subtask(item, robot) else {
+                ok = false;
+                continue;
+            };
+            if let Some((line, col)) = ids.get(&s.id) {
+                let id_node = id_node(item);
+                self.err_help(
+                    "duplicate-id",
+                    format!("subtask id `{}` is used twice", s.id),
+                    id_node,
+                    "second use",
+                    format!(
+                        "the first is at line {line}, column {col}; to do a subtask several times in a row use `repeat: N`"
+                    ),
+                );
+                ok = false;
+                continue;
+            }
+            let first = line_col(self.text, id_node(item).span.start);
+            ids.insert(s.id.clone(), first);
+            stages += u64::from(s.repeat);
+            out.push(s);
+        }
+        if stages > MAX_STAGES {
+            self.err(
+                "too-large",
+                format!("the task expands to {stages} stages, more than {MAX_STAGES}"),
+                node,
+                "too many stages",
+            );
+            ok = false;
+        }
+        ok.then_some(out)
+    }
+
+    fn subtask(&mut self, node: &Node, robot: Option<&RobotSpec>) -> Option<Subtask> {
+        let f = self.fields(node, "a subtask", fields::SUBTASK)?;
+        let id = f.require(self, "id").and_then(|n| self.stage_id(n, "id"));
+        let prompt = f
+            .require(self, "prompt")
+            .and_then(|n| self.string(n, "prompt"));
+        let arm = f.require(self, "arm").and_then(|n| {
+            let arm = self.string(n, "arm")?;
+            let robot = robot?;
+            if arm == BOTH || robot.arms.contains_key(&arm) {
+                return Some(arm);
+            }
+            let mut known: Vec<&str> = robot.arms.keys().map(String::as_str).collect();
+            known.push(BOTH);
+            let help = match did_you_mean(&arm, &known) {
+                Some(s) => format!("did you mean `{s}`?"),
+                None => format!("the arms are: {}", known.join(", ")),
+            };
+            self.err_help(
+                "unknown-arm",
+                format!("unknown arm `{arm}`"),
+                n,
+                "not an arm of this robot",
+                help,
+            );
+            None
+        });
+        let repeat = match f.get("repeat") {
+            None => Some(1),
+            Some(n) => self.integer_in(n, "repeat", 1, 1000),
+        };
+        let o = self.overrides(&f);
+        Some(Subtask {
+            id: id?,
+            prompt: prompt?,
+            arm: arm?,
+            repeat: repeat?,
+            threshold: o.threshold?,
+            debounce: o.debounce?,
+            min_stage_time_s: o.min_stage_time_s?,
+            timeout_s: o.timeout_s?,
+            actions_per_chunk: o.actions_per_chunk?,
+            on_timeout: o.on_timeout?,
+            on_failure: o.on_failure?,
+        })
+    }
+}
+
+/// Most stages a task may expand to.
+pub const MAX_STAGES: u64 = 100_000;
+
+struct Overrides {
+    threshold: Option<Option<f64>>,
+    debounce: Option<Option<u32>>,
+    min_stage_time_s: Option<Option<f64>>,
+    timeout_s: Option<Option<f64>>,
+    actions_per_chunk: Option<Option<u32>>,
+    on_timeout: Option<Option<Policy>>,
+    on_failure: Option<Option<Policy>>,
+}
+
+fn id_node(subtask: &Node) -> &Node {
+    if let NodeKind::Map(entries) = &subtask.kind {
+        for (k, v) in entries {
+            if matches!(&k.kind, NodeKind::Scalar(s) if s.text == "id") {
+                return v;
+            }
+        }
+    }
+    subtask
+}

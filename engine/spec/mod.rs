@@ -1,0 +1,344 @@
+//! Task files: their types, their JSON Schema and their located diagnostics.
+//!
+//! Layout: [`yaml`] turns text into a spanned tree, [`convert`] turns the tree into a
+//! [`TaskFile`] while collecting every error it can find, [`diag`] holds the diagnostics.
+//!
+//! Invariants: [`load`] never panics and never hangs on any input; a `TaskFile` it returns has
+//! passed every check (ranges, references, arm geometry), so the compiler only has to check the
+//! graph. The types here derive `JsonSchema` and `Deserialize` so that the schema in `schema/`
+//! describes exactly these types; a test checks that serde and the converter agree.
+
+pub mod convert;
+pub mod diag;
+pub mod yaml;
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+pub use diag::{Diagnostic, Span, TaskFileErrors};
+
+/// The task-file format this build reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// A long-horizon manipulation task: an ordered list of subtasks run by a VLA.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+#[schemars(title = "seqrun task file")]
+pub struct TaskFile {
+    /// Task-file format version; 1 is the only one so far.
+    #[serde(default = "default_version")]
+    #[schemars(range(min = 1, max = 1))]
+    pub version: u32,
+    /// Name of the task, used in traces and run file names.
+    #[schemars(length(min = 1))]
+    pub task: String,
+    /// Free text for people reading the file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+    /// Settings every subtask inherits unless it overrides them.
+    #[serde(default)]
+    pub defaults: Defaults,
+    /// The robot: which action dimensions each arm owns, joint limits, home pose.
+    pub robot: RobotSpec,
+    /// The subtasks, in execution order.
+    #[schemars(length(min = 1))]
+    pub subtasks: Vec<Subtask>,
+}
+
+fn default_version() -> u32 {
+    FORMAT_VERSION
+}
+
+/// Stage settings. Each can be overridden per subtask.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Defaults {
+    /// Completion threshold τ: the stage is complete when the VLA's `p` falls below it.
+    #[serde(default = "default_threshold")]
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub threshold: f64,
+    /// Inferences in a row with `p < threshold` needed to complete a stage (1: the first one).
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = 100))]
+    pub debounce: u32,
+    /// Seconds a stage runs before the completion gate may fire.
+    #[serde(default)]
+    #[schemars(range(min = 0.0))]
+    pub min_stage_time_s: f64,
+    /// Seconds after which a stage times out.
+    #[serde(default = "default_timeout")]
+    #[schemars(range(min = 0.001))]
+    pub timeout_s: f64,
+    /// Actions of each returned chunk that are executed before the next inference.
+    #[serde(default = "default_actions")]
+    #[schemars(range(min = 1, max = 10000))]
+    pub actions_per_chunk: u32,
+    /// What to do when a stage times out.
+    #[serde(default)]
+    pub on_timeout: Policy,
+    /// What to do when a stage fails (the VLA or the robot reports an error).
+    #[serde(default)]
+    pub on_failure: Policy,
+}
+
+fn default_threshold() -> f64 {
+    0.2
+}
+fn one() -> u32 {
+    1
+}
+fn default_timeout() -> f64 {
+    60.0
+}
+fn default_actions() -> u32 {
+    25
+}
+
+impl Default for Defaults {
+    fn default() -> Self {
+        Defaults {
+            threshold: default_threshold(),
+            debounce: 1,
+            min_stage_time_s: 0.0,
+            timeout_s: default_timeout(),
+            actions_per_chunk: default_actions(),
+            on_timeout: Policy::default(),
+            on_failure: Policy::default(),
+        }
+    }
+}
+
+/// What happens when a stage times out or fails: `abort`, `skip`, or `{retry: N, then: abort|skip}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Policy {
+    /// `abort` ends the run (robot stopped and sent home); `skip` goes on with the next stage.
+    Final(FinalPolicy),
+    /// Run the stage again from home, up to `retry` more times; then apply `then`.
+    Retry(RetryPolicy),
+}
+
+impl Default for Policy {
+    fn default() -> Self {
+        Policy::Final(FinalPolicy::Abort)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FinalPolicy {
+    #[default]
+    Abort,
+    Skip,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RetryPolicy {
+    /// How many more attempts after the first.
+    #[schemars(range(min = 1, max = 100))]
+    pub retry: u32,
+    /// What to do when the retries are used up.
+    #[serde(default)]
+    pub then: FinalPolicy,
+}
+
+/// The robot the task runs on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RobotSpec {
+    /// Name of the embodiment, for people and traces (such as `aloha`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// Number of action (and state) dimensions; 14 for bimanual ALOHA.
+    #[schemars(range(min = 1, max = 1024))]
+    pub dof: u32,
+    /// Arms by name, each owning some of the action dimensions. `both` is built in: all arms.
+    pub arms: BTreeMap<String, ArmSpec>,
+    /// Home pose, one value per dimension; the robot returns here between stages.
+    pub home: Vec<f64>,
+}
+
+/// One arm: the action dimensions it owns and their limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSpec {
+    /// Action dimensions (0-based) this arm owns, gripper included.
+    #[schemars(length(min = 1))]
+    pub joints: Vec<u32>,
+    /// The dimension among `joints` that drives the gripper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gripper: Option<u32>,
+    /// `[lower, upper]` per entry of `joints`, in the robot's units (radians; gripper normalised).
+    pub limits: Vec<[f64; 2]>,
+}
+
+/// One subtask. With `repeat: N` it becomes N stages `id#1` … `id#N`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Subtask {
+    /// Stage id: letters, digits, `_` and `-`, starting with a letter.
+    #[schemars(regex(pattern = r"^[A-Za-z][A-Za-z0-9_-]*$"))]
+    pub id: String,
+    /// Language prompt sent to the VLA, such as "Pick up the kinder".
+    #[schemars(length(min = 1))]
+    pub prompt: String,
+    /// Arm that performs it: `left`, `right`, `both`, or any arm the file defines.
+    pub arm: String,
+    /// How many times the subtask is done in a row.
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = 1000))]
+    pub repeat: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub threshold: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 100))]
+    pub debounce: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub min_stage_time_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.001))]
+    pub timeout_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 10000))]
+    pub actions_per_chunk: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_timeout: Option<Policy>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_failure: Option<Policy>,
+}
+
+/// Field names the converter accepts, per object; a test checks them against the schema.
+pub mod fields {
+    pub const TASK: &[&str] = &[
+        "version",
+        "task",
+        "description",
+        "defaults",
+        "robot",
+        "subtasks",
+    ];
+    pub const DEFAULTS: &[&str] = &[
+        "threshold",
+        "debounce",
+        "min_stage_time_s",
+        "timeout_s",
+        "actions_per_chunk",
+        "on_timeout",
+        "on_failure",
+    ];
+    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home"];
+    pub const ARM: &[&str] = &["joints", "gripper", "limits"];
+    pub const SUBTASK: &[&str] = &[
+        "id",
+        "prompt",
+        "arm",
+        "repeat",
+        "threshold",
+        "debounce",
+        "min_stage_time_s",
+        "timeout_s",
+        "actions_per_chunk",
+        "on_timeout",
+        "on_failure",
+    ];
+    pub const RETRY: &[&str] = &["retry", "then"];
+}
+
+/// The name of the built-in arm that means "all arms".
+pub const BOTH: &str = "both";
+
+/// A task file that has been read and checked.
+#[derive(Debug, Clone)]
+pub struct LoadedTask {
+    pub path: String,
+    pub text: Arc<str>,
+    /// SHA-256 of the file's bytes, hex; recorded in traces.
+    pub hash: String,
+    pub task: TaskFile,
+}
+
+/// Why a task file could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("cannot read task file {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Invalid(#[from] Box<TaskFileErrors>),
+}
+
+/// Reads and checks a task file.
+pub fn load_path(path: &std::path::Path) -> Result<LoadedTask, LoadError> {
+    let bytes = std::fs::read(path).map_err(|source| LoadError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    load_bytes(&path.display().to_string(), &bytes).map_err(LoadError::Invalid)
+}
+
+/// Checks a task file's bytes; `path` is only used in diagnostics.
+pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileErrors>> {
+    let hash = sha256_hex(bytes);
+    let (text, diagnostics, task) = match std::str::from_utf8(bytes) {
+        Ok(text) => {
+            let (task, diags) = convert::convert(text);
+            (Arc::<str>::from(text), diags, task)
+        }
+        Err(e) => {
+            let at = e.valid_up_to();
+            let text: Arc<str> = String::from_utf8_lossy(bytes).into();
+            let d = Diagnostic::new(
+                "not-utf8",
+                "the task file is not valid UTF-8".into(),
+                Span::new(at, at + 1),
+                "invalid byte here",
+            )
+            .with_help("task files are UTF-8 text; was a binary file passed by mistake?");
+            (text, vec![d], None)
+        }
+    };
+    match task {
+        Some(task) if diagnostics.is_empty() => Ok(LoadedTask {
+            path: path.to_owned(),
+            text,
+            hash,
+            task,
+        }),
+        _ => Err(Box::new(TaskFileErrors {
+            path: path.to_owned(),
+            text,
+            diagnostics,
+        })),
+    }
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The JSON Schema of task files (draft 2020-12), as checked in under `schema/`.
+pub fn json_schema() -> serde_json::Value {
+    let schema = schemars::generate::SchemaSettings::draft2020_12()
+        .for_deserialize()
+        .into_generator()
+        .into_root_schema_for::<TaskFile>();
+    serde_json::to_value(schema).expect("a schema is JSON")
+}
+
+/// The schema as the checked-in file holds it: pretty JSON with a final newline.
+pub fn json_schema_text() -> String {
+    let mut s = serde_json::to_string_pretty(&json_schema()).expect("a schema is JSON");
+    s.push('\n');
+    s
+}

@@ -1,0 +1,474 @@
+//! A spanned YAML tree built from saphyr-parser's event stream.
+//!
+//! We build our own tree (instead of deserialising with serde) so that every node keeps its
+//! byte span and the converter can report *all* errors of a file, not just the first.
+//!
+//! Invariants: building never recurses (an explicit stack), never exceeds [`MAX_DEPTH`] levels
+//! of nesting and never creates more than [`MAX_NODES`] nodes, aliases included. Alias bombs,
+//! deep nesting and huge inputs therefore end in a located error, not in a hang or a crash.
+
+use std::collections::HashMap;
+
+use saphyr_parser::{Event, Parser, ScalarStyle};
+
+use super::diag::{Diagnostic, Span};
+
+/// Deepest nesting a task file may have. Real task files are 5 levels deep.
+pub const MAX_DEPTH: usize = 64;
+/// Most nodes a task file may expand to, aliases included (a 10,000-stage file is ~60,000).
+pub const MAX_NODES: usize = 1_000_000;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Node {
+    pub kind: NodeKind,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum NodeKind {
+    Scalar(Scalar),
+    Seq(Vec<Node>),
+    Map(Vec<(Node, Node)>),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scalar {
+    pub text: String,
+    /// Plain (unquoted, not a block scalar): only plain scalars resolve to numbers, booleans, null.
+    pub plain: bool,
+}
+
+/// What a scalar means under the YAML 1.2 core schema.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value<'a> {
+    Null,
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Str(&'a str),
+}
+
+impl Scalar {
+    pub fn resolve(&self) -> Value<'_> {
+        if !self.plain {
+            return Value::Str(&self.text);
+        }
+        let t = self.text.as_str();
+        match t {
+            "" | "~" | "null" | "Null" | "NULL" => return Value::Null,
+            "true" | "True" | "TRUE" => return Value::Bool(true),
+            "false" | "False" | "FALSE" => return Value::Bool(false),
+            ".inf" | ".Inf" | ".INF" | "+.inf" | "+.Inf" | "+.INF" => {
+                return Value::Float(f64::INFINITY);
+            }
+            "-.inf" | "-.Inf" | "-.INF" => return Value::Float(f64::NEG_INFINITY),
+            ".nan" | ".NaN" | ".NAN" => return Value::Float(f64::NAN),
+            _ => {}
+        }
+        if let Some(hex) = t.strip_prefix("0x") {
+            if let Ok(v) = i64::from_str_radix(hex, 16) {
+                return Value::Int(v);
+            }
+        } else if let Some(oct) = t.strip_prefix("0o") {
+            if let Ok(v) = i64::from_str_radix(oct, 8) {
+                return Value::Int(v);
+            }
+        }
+        let numeric = t
+            .trim_start_matches(['-', '+'])
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_digit() || c == '.');
+        if numeric {
+            if let Ok(v) = t.parse::<i64>() {
+                return Value::Int(v);
+            }
+            if t.chars().all(|c| c.is_ascii_digit() || "+-.eE".contains(c)) {
+                if let Ok(v) = t.parse::<f64>() {
+                    return Value::Float(v);
+                }
+            }
+        }
+        Value::Str(t)
+    }
+}
+
+impl Node {
+    /// A short description of the node's type, for "expected X, found Y" messages.
+    pub fn type_name(&self) -> String {
+        match &self.kind {
+            NodeKind::Seq(_) => "a list".into(),
+            NodeKind::Map(_) => "a mapping".into(),
+            NodeKind::Scalar(s) => match s.resolve() {
+                Value::Null => "null".into(),
+                Value::Bool(b) => format!("the boolean `{b}`"),
+                Value::Int(i) => format!("the integer `{i}`"),
+                Value::Float(f) => format!("the number `{f}`"),
+                Value::Str(_) => "a string".into(),
+            },
+        }
+    }
+
+    /// The span to underline when the whole node is meant: for a mapping or a list, its first
+    /// line (the whole block would drown the message).
+    pub fn head_span(&self) -> Span {
+        match &self.kind {
+            NodeKind::Map(entries) if !entries.is_empty() => {
+                let (k, v) = &entries[0];
+                if v.span.start >= k.span.end && matches!(v.kind, NodeKind::Scalar(_)) {
+                    Span::new(k.span.start, v.span.end)
+                } else {
+                    k.span
+                }
+            }
+            NodeKind::Seq(items) if !items.is_empty() => items[0].head_span(),
+            _ => self.span,
+        }
+    }
+
+    /// The node as JSON, resolved with the YAML 1.2 core schema (used to validate task files
+    /// against the JSON Schema).
+    pub fn to_json(&self) -> serde_json::Value {
+        use serde_json::Value as J;
+        match &self.kind {
+            NodeKind::Scalar(s) => match s.resolve() {
+                Value::Null => J::Null,
+                Value::Bool(b) => J::Bool(b),
+                Value::Int(i) => J::from(i),
+                Value::Float(f) => serde_json::Number::from_f64(f).map_or(J::Null, J::Number),
+                Value::Str(t) => J::String(t.to_owned()),
+            },
+            NodeKind::Seq(items) => J::Array(items.iter().map(Node::to_json).collect()),
+            NodeKind::Map(entries) => J::Object(
+                entries
+                    .iter()
+                    .map(|(k, v)| (key_text(k), v.to_json()))
+                    .collect(),
+            ),
+        }
+    }
+}
+
+fn key_text(k: &Node) -> String {
+    match &k.kind {
+        NodeKind::Scalar(s) => s.text.clone(),
+        _ => String::from("<complex key>"),
+    }
+}
+
+/// Maps saphyr's (line, column) markers to byte offsets; its `index` counts characters in
+/// some paths and bytes in others, line and column are reliable.
+struct LineIndex<'a> {
+    text: &'a str,
+    starts: Vec<usize>,
+}
+
+impl<'a> LineIndex<'a> {
+    fn new(text: &'a str) -> Self {
+        let mut starts = vec![0];
+        starts.extend(text.match_indices('\n').map(|(i, _)| i + 1));
+        LineIndex { text, starts }
+    }
+
+    /// `line` is 1-based, `col` 0-based in characters.
+    fn offset(&self, line: usize, col: usize) -> usize {
+        let Some(&start) = self.starts.get(line.saturating_sub(1)) else {
+            return self.text.len();
+        };
+        let rest = &self.text[start..];
+        rest.char_indices()
+            .nth(col)
+            .map_or(self.text.len(), |(i, _)| start + i)
+            .min(self.text.len())
+    }
+
+    fn span(&self, s: &saphyr_parser::Span) -> Span {
+        let a = self.offset(s.start.line(), s.start.col());
+        let b = self.offset(s.end.line(), s.end.col()).max(a);
+        Span::new(a, b)
+    }
+}
+
+enum Frame {
+    Seq {
+        items: Vec<Node>,
+        start: usize,
+        anchor: usize,
+    },
+    Map {
+        entries: Vec<(Node, Node)>,
+        key: Option<Node>,
+        start: usize,
+        anchor: usize,
+    },
+}
+
+struct Anchored {
+    node: Node,
+    count: usize,
+    height: usize,
+}
+
+/// Parses one YAML document. `Ok(None)` for a stream with no document (an empty file).
+pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
+    let index = LineIndex::new(text);
+    let mut parser = Parser::new_from_str(text);
+    let mut stack: Vec<Frame> = Vec::new();
+    let mut anchors: HashMap<usize, Anchored> = HashMap::new();
+    let mut root: Option<Node> = None;
+    let mut documents = 0usize;
+    let mut nodes = 0usize;
+    // Height of the finished subtree most recently completed at each stack level, so that an
+    // anchored collection knows how deep it is when an alias copies it.
+    let mut heights: Vec<usize> = vec![0];
+    let mut counts: Vec<usize> = vec![0];
+
+    loop {
+        let (event, span) = match parser.next_event() {
+            None => break,
+            Some(Ok(ev)) => ev,
+            Some(Err(e)) => {
+                let m = e.marker();
+                let at = index.offset(m.line(), m.col());
+                return Err(Diagnostic::new(
+                    "yaml-syntax",
+                    format!("YAML syntax error: {}", e.info()),
+                    Span::new(at, at),
+                    "here",
+                ));
+            }
+        };
+        let span = index.span(&span);
+        // A finished node and the stats needed if it is anchored.
+        let finished: Option<(Node, usize, usize, usize)> = match event {
+            Event::StreamStart | Event::StreamEnd | Event::Nothing | Event::DocumentEnd => None,
+            Event::DocumentStart(_) => {
+                documents += 1;
+                if documents > 1 {
+                    return Err(Diagnostic::new(
+                        "multiple-documents",
+                        "a task file holds exactly one YAML document".into(),
+                        span,
+                        "second document starts here",
+                    )
+                    .with_help("remove the `---` separator and everything after it"));
+                }
+                None
+            }
+            Event::Alias(id) => {
+                let Some(a) = anchors.get(&id) else {
+                    return Err(Diagnostic::new(
+                        "yaml-alias",
+                        "alias to an unknown anchor".into(),
+                        span,
+                        "unknown anchor",
+                    ));
+                };
+                nodes += a.count;
+                if nodes > MAX_NODES {
+                    return Err(too_large(span));
+                }
+                if stack.len() + a.height > MAX_DEPTH {
+                    return Err(too_deep(span));
+                }
+                let mut node = a.node.clone();
+                // The copy is reported where the alias stands.
+                node.span = span;
+                Some((node, 0, a.count, a.height))
+            }
+            Event::Scalar(text, style, anchor, _tag) => {
+                nodes += 1;
+                if nodes > MAX_NODES {
+                    return Err(too_large(span));
+                }
+                let node = Node {
+                    kind: NodeKind::Scalar(Scalar {
+                        text: text.into_owned(),
+                        plain: style == ScalarStyle::Plain,
+                    }),
+                    span,
+                };
+                Some((node, anchor, 1, 1))
+            }
+            Event::SequenceStart(anchor, _) | Event::MappingStart(anchor, _) => {
+                nodes += 1;
+                if nodes > MAX_NODES {
+                    return Err(too_large(span));
+                }
+                if stack.len() >= MAX_DEPTH {
+                    return Err(too_deep(span));
+                }
+                stack.push(if matches!(event, Event::SequenceStart(..)) {
+                    Frame::Seq {
+                        items: Vec::new(),
+                        start: span.start,
+                        anchor,
+                    }
+                } else {
+                    Frame::Map {
+                        entries: Vec::new(),
+                        key: None,
+                        start: span.start,
+                        anchor,
+                    }
+                });
+                heights.push(0);
+                counts.push(1);
+                None
+            }
+            Event::SequenceEnd | Event::MappingEnd => {
+                let frame = stack.pop().expect("parser balances collections");
+                let height = heights.pop().unwrap_or(0) + 1;
+                let count = counts.pop().unwrap_or(1);
+                match frame {
+                    Frame::Seq {
+                        items,
+                        start,
+                        anchor,
+                    } => {
+                        let end = items.last().map_or(span.end, |n| n.span.end.max(span.end));
+                        let node = Node {
+                            kind: NodeKind::Seq(items),
+                            span: Span::new(start, end.max(start)),
+                        };
+                        Some((node, anchor, count, height))
+                    }
+                    Frame::Map {
+                        entries,
+                        start,
+                        anchor,
+                        ..
+                    } => {
+                        let end = entries
+                            .last()
+                            .map_or(span.end, |(_, v)| v.span.end.max(span.end));
+                        let node = Node {
+                            kind: NodeKind::Map(entries),
+                            span: Span::new(start, end.max(start)),
+                        };
+                        Some((node, anchor, count, height))
+                    }
+                }
+            }
+        };
+        let Some((node, anchor, count, height)) = finished else {
+            continue;
+        };
+        if anchor != 0 {
+            anchors.insert(
+                anchor,
+                Anchored {
+                    node: node.clone(),
+                    count,
+                    height,
+                },
+            );
+        }
+        if let Some(h) = heights.last_mut() {
+            *h = (*h).max(height);
+        }
+        if let Some(c) = counts.last_mut() {
+            *c += count;
+        }
+        match stack.last_mut() {
+            None => root = Some(node),
+            Some(Frame::Seq { items, .. }) => items.push(node),
+            Some(Frame::Map { entries, key, .. }) => match key.take() {
+                None => *key = Some(node),
+                Some(k) => entries.push((k, node)),
+            },
+        }
+    }
+    Ok(root)
+}
+
+fn too_large(span: Span) -> Diagnostic {
+    Diagnostic::new(
+        "too-large",
+        format!("the task file expands to more than {MAX_NODES} YAML nodes"),
+        span,
+        "limit reached here",
+    )
+    .with_help("this is usually an alias bomb: anchors referenced many times inside each other")
+}
+
+fn too_deep(span: Span) -> Diagnostic {
+    Diagnostic::new(
+        "too-deep",
+        format!("the task file nests deeper than {MAX_DEPTH} levels"),
+        span,
+        "limit reached here",
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scalar(t: &str, plain: bool) -> Value<'static> {
+        let s = Scalar {
+            text: t.into(),
+            plain,
+        };
+        match s.resolve() {
+            Value::Str(x) => Value::Str(Box::leak(x.to_owned().into_boxed_str())),
+            Value::Null => Value::Null,
+            Value::Bool(b) => Value::Bool(b),
+            Value::Int(i) => Value::Int(i),
+            Value::Float(f) => Value::Float(f),
+        }
+    }
+
+    #[test]
+    fn core_schema_resolution() {
+        assert_eq!(scalar("0.2", true), Value::Float(0.2));
+        assert_eq!(scalar("0.2", false), Value::Str("0.2"));
+        assert_eq!(scalar("12", true), Value::Int(12));
+        assert_eq!(scalar("-3", true), Value::Int(-3));
+        assert_eq!(scalar("1e3", true), Value::Float(1000.0));
+        assert_eq!(scalar("~", true), Value::Null);
+        assert_eq!(scalar("true", true), Value::Bool(true));
+        assert_eq!(scalar("yes", true), Value::Str("yes"));
+        assert_eq!(scalar("1.2.3", true), Value::Str("1.2.3"));
+        assert_eq!(scalar("Pick up the kinder", true), Value::Str("Pick up the kinder"));
+    }
+
+    #[test]
+    fn spans_are_byte_offsets_even_after_multibyte_text() {
+        let text = "a: \"héllo wörld\"\nb: 12\n";
+        let root = parse(text).unwrap().unwrap();
+        let NodeKind::Map(entries) = root.kind else {
+            panic!("map")
+        };
+        let (k, v) = &entries[1];
+        assert_eq!(&text[k.span.start..k.span.end], "b");
+        assert_eq!(&text[v.span.start..v.span.end], "12");
+    }
+
+    #[test]
+    fn aliases_expand_and_bombs_are_stopped() {
+        let ok = parse("a: &x [1, 2]\nb: *x\n").unwrap().unwrap();
+        assert_eq!(ok.to_json(), serde_json::json!({"a": [1, 2], "b": [1, 2]}));
+        let mut bomb = String::from("a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n");
+        for i in 1..12 {
+            let refs = vec![format!("*a{}", i - 1); 10].join(", ");
+            bomb.push_str(&format!("a{i}: &a{i} [{refs}]\n"));
+        }
+        let err = parse(&bomb).unwrap_err();
+        assert_eq!(err.code, "too-large");
+    }
+
+    #[test]
+    fn deep_nesting_is_an_error_not_a_crash() {
+        let deep = "[".repeat(20_000) + &"]".repeat(20_000);
+        assert_eq!(parse(&deep).unwrap_err().code, "too-deep");
+        let deep_map = "{k: ".repeat(20_000) + &"}".repeat(20_000);
+        assert_eq!(parse(&deep_map).unwrap_err().code, "too-deep");
+    }
+
+    #[test]
+    fn empty_stream_has_no_document() {
+        assert_eq!(parse("").unwrap(), None);
+        assert_eq!(parse("# only a comment\n").unwrap(), None);
+    }
+}

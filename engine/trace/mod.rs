@@ -1,0 +1,275 @@
+//! Execution traces: the events of a run, written as JSON Lines.
+//!
+//! The executor and the simulator emit [`Event`]s through a [`Tracer`], a cheap cloneable handle
+//! that serialises each event once and hands the line to every sink: the JSONL file, the
+//! progress display, an in-memory collector for tests. [`JsonlFile`] writes each line with a
+//! single `write` and flushes it, so a killed run leaves a file of whole lines.
+//!
+//! Invariants: field names and meanings of a published [`FORMAT`] never change; new fields
+//! may be added. Time fields end in `_ms`; on the simulator they are virtual, so a seed fixes
+//! the trace byte for byte. Sinks never see a partially serialised event.
+
+pub mod summary;
+
+use std::fs::File;
+use std::io::{self, Write};
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+pub use summary::Summary;
+
+/// Trace format version, recorded in `run_started`.
+pub const FORMAT: u32 = 1;
+
+/// Milliseconds with microsecond resolution, as traces record times.
+pub fn ms(d: Duration) -> f64 {
+    (d.as_nanos() as f64 / 1_000.0).round() / 1_000.0
+}
+
+/// What the completion gate decided for one inference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateDecision {
+    /// `p` at or above the threshold (or too early in the stage): execute the chunk.
+    Continue,
+    /// `p` below the threshold but not yet for `debounce` inferences in a row: do not execute,
+    /// ask again.
+    Hold,
+    /// The stage is complete: stop, go home, move on.
+    Complete,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    RunStarted {
+        format: u32,
+        seqrun: String,
+        task: String,
+        file: String,
+        file_hash: String,
+        stages: Vec<String>,
+        vla: String,
+        robot: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        seed: Option<u64>,
+        /// Simulator settings, when the simulator is in use.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        sim: Option<serde_json::Value>,
+    },
+    StageStarted {
+        t_ms: f64,
+        stage: String,
+        /// 1-based position in the task.
+        index: usize,
+        of: usize,
+        prompt: String,
+        arm: String,
+        threshold: f64,
+        attempt: u32,
+    },
+    Inference {
+        t_ms: f64,
+        stage: String,
+        /// 1-based count within the stage attempt.
+        n: u32,
+        p: f64,
+        latency_ms: f64,
+        /// Actions in the returned chunk.
+        chunk: usize,
+        gate: GateDecision,
+        /// Fields of the reply beyond `actions` and `p`, kept as sent.
+        #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
+        reply: serde_json::Map<String, serde_json::Value>,
+    },
+    Actions {
+        t_ms: f64,
+        stage: String,
+        steps: usize,
+    },
+    Stop {
+        t_ms: f64,
+        stage: String,
+        reason: String,
+    },
+    Home {
+        t_ms: f64,
+        stage: String,
+        duration_ms: f64,
+    },
+    Transition {
+        t_ms: f64,
+        from: String,
+        to: String,
+        reason: String,
+        /// Inferences and time spent in the stage attempt that ended.
+        inferences: u32,
+        duration_ms: f64,
+    },
+    Fault {
+        t_ms: f64,
+        stage: String,
+        /// `vla`, `robot` or `trace`.
+        source: String,
+        kind: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        field: Option<String>,
+        message: String,
+    },
+    /// Ground truth the simulator knows (never emitted with real peers).
+    Truth {
+        t_ms: f64,
+        stage: String,
+        /// `complete`: the stage's work is truly done; `left_undone`: the run moved on before.
+        what: String,
+        progress: f64,
+    },
+    RunFinished {
+        t_ms: f64,
+        outcome: RunOutcome,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        reason: Option<String>,
+        completed: usize,
+        of: usize,
+        inferences: u64,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunOutcome {
+    Success,
+    Aborted,
+    Failed,
+    Interrupted,
+}
+
+impl RunOutcome {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunOutcome::Success => "success",
+            RunOutcome::Aborted => "aborted",
+            RunOutcome::Failed => "failed",
+            RunOutcome::Interrupted => "interrupted",
+        }
+    }
+}
+
+/// Receives every event with its serialised line (no trailing newline).
+pub trait TraceSink: Send {
+    fn record(&mut self, event: &Event, line: &str) -> io::Result<()>;
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot write the trace: {0}")]
+pub struct TraceError(#[from] pub io::Error);
+
+/// Shared handle to the run's sinks.
+#[derive(Clone, Default)]
+pub struct Tracer {
+    sinks: Arc<Mutex<Vec<Box<dyn TraceSink>>>>,
+}
+
+impl Tracer {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn with(self, sink: impl TraceSink + 'static) -> Self {
+        self.lock().push(Box::new(sink));
+        self
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<Box<dyn TraceSink>>> {
+        // A sink that panicked cannot corrupt the list itself; keep tracing.
+        self.sinks.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Sends the event to every sink; the first error is returned after all sinks had it.
+    pub fn emit(&self, event: Event) -> Result<(), TraceError> {
+        let line = serde_json::to_string(&event).map_err(io::Error::other)?;
+        let mut first = None;
+        for sink in self.lock().iter_mut() {
+            if let Err(e) = sink.record(&event, &line) {
+                first.get_or_insert(e);
+            }
+        }
+        first.map_or(Ok(()), |e| Err(TraceError(e)))
+    }
+}
+
+/// The trace file: one `write` and flush per line.
+pub struct JsonlFile {
+    file: File,
+    buf: Vec<u8>,
+}
+
+impl JsonlFile {
+    pub fn create(path: &Path) -> io::Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        Ok(JsonlFile {
+            file: File::create(path)?,
+            buf: Vec::with_capacity(512),
+        })
+    }
+}
+
+impl TraceSink for JsonlFile {
+    fn record(&mut self, _: &Event, line: &str) -> io::Result<()> {
+        self.buf.clear();
+        self.buf.extend_from_slice(line.as_bytes());
+        self.buf.push(b'\n');
+        // One write of the whole line, so a kill leaves no torn line behind.
+        self.file.write_all(&self.buf)?;
+        self.file.flush()
+    }
+}
+
+/// Keeps events in memory (tests, summaries).
+#[derive(Clone, Default)]
+pub struct Memory {
+    pub events: Arc<Mutex<Vec<Event>>>,
+    pub lines: Arc<Mutex<Vec<String>>>,
+}
+
+impl Memory {
+    pub fn events(&self) -> Vec<Event> {
+        self.events.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// The trace as a JSONL file would hold it.
+    pub fn jsonl(&self) -> String {
+        let lines = self.lines.lock().unwrap_or_else(|p| p.into_inner());
+        let mut s = lines.join("\n");
+        s.push('\n');
+        s
+    }
+}
+
+impl TraceSink for Memory {
+    fn record(&mut self, event: &Event, line: &str) -> io::Result<()> {
+        self.events
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(event.clone());
+        self.lines
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(line.to_owned());
+        Ok(())
+    }
+}
+
+/// Reads a JSONL trace; errors name the line.
+pub fn read_jsonl(text: &str) -> Result<Vec<Event>, String> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| format!("line {}: {e}", i + 1)))
+        .collect()
+}
