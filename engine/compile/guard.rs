@@ -54,8 +54,8 @@ pub trait Guard: fmt::Debug + Send + Sync {
     fn label(&self) -> String {
         self.reason().to_owned()
     }
-    /// Most times this edge can fire in a row; edges on a cycle must have one, so that every
-    /// run terminates.
+    /// Most times this edge may be taken in one run; the executor enforces it. Every cycle of
+    /// the graph must contain an edge with a bound, so that every run terminates.
     fn bound(&self) -> Option<u32> {
         None
     }

@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use petgraph::Direction;
 use petgraph::graph::{DiGraph, EdgeIndex, NodeIndex};
-use petgraph::visit::{Dfs, EdgeRef, Reversed};
+use petgraph::visit::{Dfs, EdgeRef, IntoEdgeReferences, Reversed};
 
 pub use guard::{Guard, GuardContext, OnOutcome, Outcome, Retry};
 
@@ -258,12 +258,17 @@ impl TaskGraph {
         edges
     }
 
-    /// The edge to follow after a stage ended, if any fires.
-    pub fn next(&self, n: NodeIndex, ctx: &GuardContext<'_>) -> Option<(NodeIndex, &Edge)> {
-        self.edges_in_order(n)
-            .into_iter()
-            .find(|(_, _, e)| e.guard.fires(ctx))
-            .map(|(_, to, e)| (to, e))
+    /// The edge to follow after a stage ended, if any fires. `taken` counts how often each
+    /// edge was taken so far in the run: a bounded edge whose bound is used up does not fire.
+    pub fn next(
+        &self,
+        n: NodeIndex,
+        ctx: &GuardContext<'_>,
+        taken: &dyn Fn(EdgeIndex) -> u32,
+    ) -> Option<(EdgeIndex, NodeIndex, &Edge)> {
+        self.edges_in_order(n).into_iter().find(|(id, _, e)| {
+            e.guard.bound().is_none_or(|b| taken(*id) < b) && e.guard.fires(ctx)
+        })
     }
 
     /// Adds a conditional edge between two stages (or to the end with `to = "end"`), then
@@ -326,20 +331,31 @@ impl TaskGraph {
         if let Some(&n) = self.stages.iter().find(|n| !back[n.index()]) {
             return Err(CompileError::NoWayOut(self.name(n)));
         }
-        for scc in petgraph::algo::tarjan_scc(&self.graph) {
-            let inside = |n: NodeIndex| scc.contains(&n);
-            for &n in &scc {
-                for e in self.graph.edges_directed(n, Direction::Outgoing) {
-                    let cyclic = inside(e.target()) && (scc.len() > 1 || e.target() == n);
-                    if cyclic && e.weight().guard.bound().is_none() {
-                        let mut names: Vec<String> = scc.iter().map(|&m| self.name(m)).collect();
-                        names.sort();
-                        return Err(CompileError::UnboundedCycle(
-                            names,
-                            e.weight().guard.label(),
-                        ));
-                    }
-                }
+        // Every cycle must contain a bounded edge, i.e. the unbounded edges form a DAG. The
+        // executor takes a bounded edge at most `bound` times per run, so every run ends.
+        let mut unbounded: DiGraph<(), EdgeIndex> = DiGraph::with_capacity(
+            self.graph.node_count(),
+            self.graph.edge_count(),
+        );
+        for _ in self.graph.node_indices() {
+            unbounded.add_node(());
+        }
+        for e in self.graph.edge_references() {
+            if e.weight().guard.bound().is_none() {
+                unbounded.add_edge(e.source(), e.target(), e.id());
+            }
+        }
+        for scc in petgraph::algo::tarjan_scc(&unbounded) {
+            let self_loop = scc.len() == 1 && unbounded.contains_edge(scc[0], scc[0]);
+            if scc.len() > 1 || self_loop {
+                let mut names: Vec<String> = scc.iter().map(|&m| self.name(m)).collect();
+                names.sort();
+                let label = unbounded
+                    .edges(scc[0])
+                    .find(|e| scc.contains(&e.target()))
+                    .map(|e| self.graph[*e.weight()].guard.label())
+                    .unwrap_or_default();
+                return Err(CompileError::UnboundedCycle(names, label));
             }
         }
         Ok(())
@@ -396,7 +412,7 @@ mod tests {
             last_p: Some(0.5),
             elapsed: Duration::from_secs(1),
         };
-        g.next(n, &ctx).map(|(to, _)| g.name(to))
+        g.next(n, &ctx, &|_| 0).map(|(_, to, _)| g.name(to))
     }
 
     #[test]
@@ -424,6 +440,18 @@ mod tests {
         assert!(g.validate().is_ok());
         let bounded = g.add_edge("b", "a", Arc::new(Retry { on: Outcome::TimedOut, max: 1 }), 5);
         assert_eq!(bounded, Ok(()));
+        // A bounded edge stops firing once its bound is used up.
+        let b = g.node_by_id("b").unwrap();
+        let ctx = GuardContext {
+            stage: g.stage(b).unwrap(),
+            outcome: Outcome::TimedOut,
+            attempt: 1,
+            inferences: 1,
+            last_p: None,
+            elapsed: Duration::ZERO,
+        };
+        assert!(g.next(b, &ctx, &|_| 0).is_some());
+        assert!(g.next(b, &ctx, &|_| 1).is_none());
         assert_eq!(
             g.add_edge("a", "zzz", Arc::new(guard::Always), 0),
             Err(CompileError::UnknownStage("zzz".into()))

@@ -13,10 +13,12 @@
 
 pub mod gate;
 
+use std::collections::HashMap;
 use std::future::Future;
 use std::time::Duration;
 
 use bytes::Bytes;
+use petgraph::graph::EdgeIndex;
 use tokio::sync::watch;
 
 pub use gate::Gate;
@@ -268,6 +270,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let mut node = g.entry();
         let mut attempt = 1;
         let mut completed = 0;
+        let mut taken: HashMap<EdgeIndex, u32> = HashMap::new();
         let (outcome, reason) = loop {
             let stage = match &g.graph[node] {
                 Node::Stage(s) => s,
@@ -310,7 +313,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 last_p,
                 elapsed,
             };
-            let Some((to, edge)) = g.next(node, &ctx) else {
+            let taken_so_far = |e: EdgeIndex| taken.get(&e).copied().unwrap_or(0);
+            let Some((edge_id, to, edge)) = g.next(node, &ctx, &taken_so_far) else {
                 break (
                     RunOutcome::Aborted,
                     Some(format!("{} in {}", outcome.as_str(), stage.id)),
@@ -327,6 +331,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 inferences,
                 duration_ms: ms(elapsed),
             })?;
+            *taken.entry(edge_id).or_insert(0) += 1;
             attempt = if to == node { attempt + 1 } else { 1 };
             node = to;
         };

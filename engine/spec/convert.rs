@@ -35,6 +35,7 @@ pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>) {
         diags: Vec::new(),
     };
     let task = cx.task(&root);
+    cx.diags.sort_by_key(|d| d.span.start);
     if cx.diags.is_empty() {
         (task, cx.diags)
     } else {
@@ -52,6 +53,8 @@ struct Fields<'a> {
     node: &'a Node,
     what: &'static str,
     entries: Vec<(&'a str, &'a Node)>,
+    /// Field names suggested for misspelt keys: not reported again as missing.
+    suggested: Vec<&'static str>,
 }
 
 impl<'a> Fields<'a> {
@@ -61,7 +64,7 @@ impl<'a> Fields<'a> {
 
     fn require(&self, cx: &mut Cx<'_>, name: &str) -> Option<&'a Node> {
         let found = self.get(name);
-        if found.is_none() {
+        if found.is_none() && !self.suggested.contains(&name) {
             cx.diags.push(
                 Diagnostic::new(
                     "missing-field",
@@ -111,7 +114,7 @@ impl Cx<'_> {
         &mut self,
         node: &'a Node,
         what: &'static str,
-        allowed: &[&str],
+        allowed: &[&'static str],
     ) -> Option<Fields<'a>> {
         let NodeKind::Map(entries) = &node.kind else {
             self.err(
@@ -126,6 +129,7 @@ impl Cx<'_> {
             node,
             what,
             entries: Vec::new(),
+            suggested: Vec::new(),
         };
         let mut seen: HashMap<&str, &Node> = HashMap::new();
         for (k, v) in entries {
@@ -147,7 +151,10 @@ impl Cx<'_> {
                     "unknown field",
                 );
                 d = match did_you_mean(name, allowed) {
-                    Some(s) => d.with_help(format!("did you mean `{s}`?")),
+                    Some(s) => {
+                        out.suggested.push(s);
+                        d.with_help(format!("did you mean `{s}`?"))
+                    }
                     None => d.with_help(format!("the fields of {what} are: {}", allowed.join(", "))),
                 };
                 self.diags.push(d);
@@ -330,23 +337,33 @@ impl Cx<'_> {
             .and_then(|n| self.integer_in(n, "retry", 1, 100));
         let then = match f.get("then") {
             None => Some(FinalPolicy::Abort),
-            Some(n) => match self.policy(n, "then")? {
-                Policy::Final(p) => Some(p),
-                Policy::Retry(_) => {
-                    self.err(
-                        "wrong-type",
-                        "`then` must be `abort` or `skip`".into(),
-                        n,
-                        "expected abort or skip",
-                    );
-                    None
-                }
-            },
+            Some(n) => self.final_policy(n),
         };
         Some(Policy::Retry(RetryPolicy {
             retry: retry?,
             then: then?,
         }))
+    }
+
+    fn final_policy(&mut self, node: &Node) -> Option<FinalPolicy> {
+        let text = match &node.kind {
+            NodeKind::Scalar(s) => Some(s.text.as_str()),
+            _ => None,
+        };
+        match text {
+            Some("abort") => Some(FinalPolicy::Abort),
+            Some("skip") => Some(FinalPolicy::Skip),
+            _ => {
+                self.err_help(
+                    "unknown-policy",
+                    format!("`then` must be `abort` or `skip`, found {}", node.type_name()),
+                    node,
+                    "expected abort or skip",
+                    "`then` says what happens once the retries are used up".into(),
+                );
+                None
+            }
+        }
     }
 
     fn task(&mut self, root: &Node) -> Option<TaskFile> {
@@ -376,10 +393,13 @@ impl Cx<'_> {
             None => Some(Defaults::default()),
             Some(n) => self.defaults(n),
         };
-        let robot = f.require(self, "robot").and_then(|n| self.robot(n));
+        let robot_node = f.require(self, "robot");
+        let robot = robot_node.and_then(|n| self.robot(n));
+        // Subtasks are checked against the arm names even when the robot has other errors.
+        let arms = robot_node.and_then(arm_names);
         let subtasks = f
             .require(self, "subtasks")
-            .and_then(|n| self.subtasks(n, robot.as_ref()));
+            .and_then(|n| self.subtasks(n, arms.as_deref()));
         Some(TaskFile {
             version: version?,
             task: name?,
@@ -677,7 +697,7 @@ impl Cx<'_> {
         ok.then_some(values)
     }
 
-    fn subtasks(&mut self, node: &Node, robot: Option<&RobotSpec>) -> Option<Vec<Subtask>> {
+    fn subtasks(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Vec<Subtask>> {
         let items = self.seq(node, "subtasks")?;
         if items.is_empty() {
             self.err_help(
@@ -694,26 +714,29 @@ impl Cx<'_> {
         let mut ids: HashMap<String, (usize, usize)> = HashMap::new();
         let mut stages = 0u64;
         for item in items {
-            let Some(s) = self.subtask(item, robot) else {
+            // Duplicate ids are checked on the id alone, so they are found even when the rest
+            // of the subtask has errors of its own.
+            let id = id_text(item);
+            if let Some(id) = &id {
+                if let Some((line, col)) = ids.get(id) {
+                    self.err_help(
+                        "duplicate-id",
+                        format!("subtask id `{id}` is used twice"),
+                        id_node(item),
+                        "second use",
+                        format!(
+                            "the first is at line {line}, column {col}; to do a subtask several times in a row use `repeat: N`"
+                        ),
+                    );
+                    ok = false;
+                } else {
+                    ids.insert(id.clone(), line_col(self.text, id_node(item).span.start));
+                }
+            }
+            let Some(s) = self.subtask(item, arms) else {
                 ok = false;
                 continue;
             };
-            if let Some((line, col)) = ids.get(&s.id) {
-                let id_node = id_node(item);
-                self.err_help(
-                    "duplicate-id",
-                    format!("subtask id `{}` is used twice", s.id),
-                    id_node,
-                    "second use",
-                    format!(
-                        "the first is at line {line}, column {col}; to do a subtask several times in a row use `repeat: N`"
-                    ),
-                );
-                ok = false;
-                continue;
-            }
-            let first = line_col(self.text, id_node(item).span.start);
-            ids.insert(s.id.clone(), first);
             stages += u64::from(s.repeat);
             out.push(s);
         }
@@ -729,7 +752,7 @@ impl Cx<'_> {
         ok.then_some(out)
     }
 
-    fn subtask(&mut self, node: &Node, robot: Option<&RobotSpec>) -> Option<Subtask> {
+    fn subtask(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Subtask> {
         let f = self.fields(node, "a subtask", fields::SUBTASK)?;
         let id = f.require(self, "id").and_then(|n| self.stage_id(n, "id"));
         let prompt = f
@@ -737,11 +760,11 @@ impl Cx<'_> {
             .and_then(|n| self.string(n, "prompt"));
         let arm = f.require(self, "arm").and_then(|n| {
             let arm = self.string(n, "arm")?;
-            let robot = robot?;
-            if arm == BOTH || robot.arms.contains_key(&arm) {
+            let arms = arms?;
+            if arm == BOTH || arms.contains(&arm) {
                 return Some(arm);
             }
-            let mut known: Vec<&str> = robot.arms.keys().map(String::as_str).collect();
+            let mut known: Vec<&str> = arms.iter().map(String::as_str).collect();
             known.push(BOTH);
             let help = match did_you_mean(&arm, &known) {
                 Some(s) => format!("did you mean `{s}`?"),
@@ -788,6 +811,34 @@ struct Overrides {
     actions_per_chunk: Option<Option<u32>>,
     on_timeout: Option<Option<Policy>>,
     on_failure: Option<Option<Policy>>,
+}
+
+/// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.
+fn arm_names(robot: &Node) -> Option<Vec<String>> {
+    let NodeKind::Map(entries) = &robot.kind else {
+        return None;
+    };
+    let (_, arms) = entries
+        .iter()
+        .find(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if s.text == "arms"))?;
+    let NodeKind::Map(arms) = &arms.kind else {
+        return None;
+    };
+    Some(
+        arms.iter()
+            .filter_map(|(k, _)| match &k.kind {
+                NodeKind::Scalar(s) => Some(s.text.clone()),
+                _ => None,
+            })
+            .collect(),
+    )
+}
+
+fn id_text(subtask: &Node) -> Option<String> {
+    match &id_node(subtask).kind {
+        NodeKind::Scalar(s) if !std::ptr::eq(id_node(subtask), subtask) => Some(s.text.clone()),
+        _ => None,
+    }
 }
 
 fn id_node(subtask: &Node) -> &Node {

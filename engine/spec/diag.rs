@@ -131,6 +131,18 @@ fn floor_char_boundary(text: &str, mut i: usize) -> usize {
     i
 }
 
+/// The text with control characters (but tab and line breaks) replaced by `?`, byte for
+/// byte, so that spans still point at the same places.
+pub fn printable(text: &str) -> String {
+    text.chars()
+        .flat_map(|c| {
+            let bad = c.is_control() && !matches!(c, '\t' | '\n' | '\r');
+            let n = if bad { c.len_utf8() } else { 1 };
+            std::iter::repeat_n(if bad { '?' } else { c }, n)
+        })
+        .collect()
+}
+
 /// Closest candidate for a misspelt name, if it is close enough to be a likely typo.
 pub fn did_you_mean<'a>(found: &str, candidates: &[&'a str]) -> Option<&'a str> {
     candidates
@@ -152,6 +164,14 @@ mod tests {
         assert_eq!(line_col(t, 3), (2, 1));
         assert_eq!(line_col(t, 5), (2, 2));
         assert_eq!(line_col(t, 7), (3, 1));
+    }
+
+    #[test]
+    fn printable_keeps_offsets() {
+        let t = "a\u{1b}[31mb\u{85}c\n";
+        let p = printable(t);
+        assert_eq!(p, "a?[31mb??c\n");
+        assert_eq!(p.len(), t.len());
     }
 
     #[test]

@@ -315,7 +315,8 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
         }),
         _ => Err(Box::new(TaskFileErrors {
             path: path.to_owned(),
-            text,
+            // Snippets of a binary file must not send its control bytes to the terminal.
+            text: diag::printable(&text).into(),
             diagnostics,
         })),
     }

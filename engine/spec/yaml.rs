@@ -104,7 +104,8 @@ impl Node {
                 Value::Bool(b) => format!("the boolean `{b}`"),
                 Value::Int(i) => format!("the integer `{i}`"),
                 Value::Float(f) => format!("the number `{f}`"),
-                Value::Str(_) => "a string".into(),
+                Value::Str(t) if t.chars().count() > 40 => "a string".into(),
+                Value::Str(t) => format!("the string `{t}`"),
             },
         }
     }
@@ -211,6 +212,20 @@ struct Anchored {
 
 /// Parses one YAML document. `Ok(None)` for a stream with no document (an empty file).
 pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
+    // YAML allows no control characters besides tab and line breaks; the parser would read a
+    // NUL as the end of the stream, so binary input is caught here with a clear message.
+    if let Some((at, c)) = text
+        .char_indices()
+        .find(|&(_, c)| c.is_control() && !matches!(c, '\t' | '\n' | '\r' | '\u{85}'))
+    {
+        return Err(Diagnostic::new(
+            "control-character",
+            format!("the task file contains the control character U+{:04X}", c as u32),
+            Span::new(at, at + c.len_utf8()),
+            "not allowed in YAML",
+        )
+        .with_help("task files are YAML text; was a binary file passed by mistake?"));
+    }
     let index = LineIndex::new(text);
     let mut parser = Parser::new_from_str(text);
     let mut stack: Vec<Frame> = Vec::new();
@@ -460,10 +475,13 @@ mod tests {
 
     #[test]
     fn deep_nesting_is_an_error_not_a_crash() {
+        // The parser's own recursion limit catches the deepest inputs, ours the moderately deep.
         let deep = "[".repeat(20_000) + &"]".repeat(20_000);
-        assert_eq!(parse(&deep).unwrap_err().code, "too-deep");
+        assert!(parse(&deep).is_err());
         let deep_map = "{k: ".repeat(20_000) + &"}".repeat(20_000);
-        assert_eq!(parse(&deep_map).unwrap_err().code, "too-deep");
+        assert!(parse(&deep_map).is_err());
+        let nested = "[".repeat(100) + &"]".repeat(100);
+        assert_eq!(parse(&nested).unwrap_err().code, "too-deep");
     }
 
     #[test]

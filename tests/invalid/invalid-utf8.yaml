@@ -1,0 +1,2 @@
+task: demo
+prompt: café au lait

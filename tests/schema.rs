@@ -1,0 +1,94 @@
+//! The task-file JSON Schema: generated from the Rust types, checked in, accepted by a standard
+//! validator for the shipped tasks, and in agreement with the converter.
+
+use std::collections::BTreeSet;
+
+use seqrun::spec::{self, TaskFile, fields, yaml};
+
+fn task_json(path: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap();
+    yaml::parse(&text).unwrap().unwrap().to_json()
+}
+
+const SHIPPED: [&str; 2] = ["tasks/candy.yaml", "tasks/salad.yaml"];
+
+#[test]
+fn checked_in_schema_is_current() {
+    let on_disk = std::fs::read_to_string("schema/task.schema.json").unwrap();
+    assert!(
+        on_disk == spec::json_schema_text(),
+        "schema/task.schema.json is stale: run `cargo run -- schema > schema/task.schema.json`"
+    );
+}
+
+#[test]
+fn shipped_tasks_validate_against_the_schema() {
+    let schema = spec::json_schema();
+    let validator = jsonschema::validator_for(&schema).unwrap();
+    for path in SHIPPED {
+        let errors: Vec<String> = validator
+            .iter_errors(&task_json(path))
+            .map(|e| format!("{} at {}", e, e.instance_path))
+            .collect();
+        assert!(errors.is_empty(), "{path}: {errors:?}");
+    }
+}
+
+#[test]
+fn schema_rejects_what_the_converter_rejects() {
+    let validator = jsonschema::validator_for(&spec::json_schema()).unwrap();
+    for file in [
+        "threshold-out-of-range",
+        "repeat-zero",
+        "unknown-field-subtask",
+        "empty-subtasks",
+        "missing-prompt",
+        "unknown-policy",
+        "invalid-id-with-hash",
+    ] {
+        let json = task_json(&format!("tests/invalid/{file}.yaml"));
+        assert!(!validator.is_valid(&json), "the schema accepts {file}");
+    }
+}
+
+#[test]
+fn shipped_tasks_carry_the_schema_modeline() {
+    for path in SHIPPED {
+        let text = std::fs::read_to_string(path).unwrap();
+        assert!(
+            text.starts_with("# yaml-language-server: $schema=../schema/task.schema.json\n"),
+            "{path}"
+        );
+    }
+}
+
+#[test]
+fn serde_and_the_converter_read_the_same_task() {
+    for path in SHIPPED {
+        let loaded = spec::load_path(path.as_ref()).unwrap();
+        let via_serde: TaskFile = serde_json::from_value(task_json(path)).unwrap();
+        assert_eq!(via_serde, loaded.task, "{path}");
+    }
+}
+
+fn props(schema: &serde_json::Value) -> BTreeSet<String> {
+    schema["properties"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect()
+}
+
+#[test]
+fn converter_field_lists_match_the_schema() {
+    let s = spec::json_schema();
+    let defs = &s["$defs"];
+    let set = |f: &[&str]| f.iter().map(|s| s.to_string()).collect::<BTreeSet<_>>();
+    assert_eq!(props(&s), set(fields::TASK));
+    assert_eq!(props(&defs["Defaults"]), set(fields::DEFAULTS));
+    assert_eq!(props(&defs["RobotSpec"]), set(fields::ROBOT));
+    assert_eq!(props(&defs["ArmSpec"]), set(fields::ARM));
+    assert_eq!(props(&defs["Subtask"]), set(fields::SUBTASK));
+    assert_eq!(props(&defs["RetryPolicy"]), set(fields::RETRY));
+}
