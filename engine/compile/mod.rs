@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use petgraph::Direction;
 use petgraph::graph::{DiGraph, EdgeIndex, NodeIndex};
-use petgraph::visit::{Dfs, EdgeRef, IntoEdgeReferences, Reversed};
+use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
 pub use guard::{Guard, GuardContext, OnOutcome, Outcome, Retry};
 

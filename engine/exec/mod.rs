@@ -271,10 +271,18 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let mut attempt = 1;
         let mut completed = 0;
         let mut taken: HashMap<EdgeIndex, u32> = HashMap::new();
+        // Stages left by a skip: the run reaches the end but does not succeed.
+        let mut skipped: Vec<String> = Vec::new();
         let (outcome, reason) = loop {
             let stage = match &g.graph[node] {
                 Node::Stage(s) => s,
-                Node::End => break (RunOutcome::Success, None),
+                Node::End if skipped.is_empty() => break (RunOutcome::Success, None),
+                Node::End => {
+                    break (
+                        RunOutcome::Failed,
+                        Some(format!("stages skipped: {}", skipped.join(", "))),
+                    );
+                }
                 Node::Start => unreachable!("no edge leads back to the start"),
             };
             self.emit(Event::StageStarted {
@@ -322,6 +330,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             };
             if outcome == Outcome::Completed {
                 completed += 1;
+            } else if to != node {
+                skipped.push(format!("{} ({})", stage.id, outcome.as_str()));
             }
             self.emit(Event::Transition {
                 t_ms: self.t(),

@@ -1,0 +1,227 @@
+//! Full execution traces on the simulator: snapshot-tested for the shipped tasks and for
+//! stressed runs, byte-identical for a seed, and correct over many seeds.
+
+use seqrun::compile::compile;
+use seqrun::exec::{RunInfo, RunResult};
+use seqrun::sim::{self, SimConfig, Stall, Truth};
+use seqrun::spec::load_path;
+use seqrun::trace::{Event, GateDecision, Memory, RunOutcome, Summary, Tracer};
+
+struct Run {
+    jsonl: String,
+    events: Vec<Event>,
+    result: RunResult,
+    truth: Truth,
+    summary: Summary,
+}
+
+fn run(task: &str, cfg: SimConfig) -> Run {
+    let loaded = load_path(task.as_ref()).unwrap();
+    let graph = compile(&loaded.task).unwrap();
+    let memory = Memory::default();
+    let tracer = Tracer::new().with(memory.clone());
+    let info = RunInfo {
+        file: task.into(),
+        file_hash: loaded.hash.clone(),
+        ..RunInfo::default()
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let (result, truth) = rt
+        .block_on(sim::run(&graph, cfg, tracer, info, None))
+        .unwrap();
+    let events = memory.events();
+    Run {
+        jsonl: memory.jsonl(),
+        summary: Summary::from_events(&events),
+        events,
+        result,
+        truth,
+    }
+}
+
+fn seed(seed: u64) -> SimConfig {
+    SimConfig {
+        seed,
+        ..SimConfig::default()
+    }
+}
+
+const CANDY: [&str; 6] = ["gummies", "kinder#1", "kinder#2", "snickers#1", "snickers#2", "lollipop"];
+const SALAD: [&str; 7] = ["spinach", "coleslaw", "meatball", "chicken", "tomato", "sauce", "container"];
+
+#[test]
+fn candy_trace() {
+    let r = run("tasks/candy.yaml", seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(r.summary.completed(), CANDY);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn salad_trace() {
+    let r = run("tasks/salad.yaml", seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(r.summary.completed(), SALAD);
+    assert_eq!(r.truth.packed, SALAD);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_bytes() {
+    let a = run("tasks/candy.yaml", seed(42));
+    let b = run("tasks/candy.yaml", seed(42));
+    let c = run("tasks/candy.yaml", seed(43));
+    assert_eq!(a.jsonl, b.jsonl);
+    assert_ne!(a.jsonl, c.jsonl);
+}
+
+#[test]
+fn two_hundred_seeds_of_candy_pack_in_order_without_sequence_errors() {
+    for s in 0..200 {
+        let r = run("tasks/candy.yaml", seed(s));
+        assert_eq!(r.result.outcome, RunOutcome::Success, "seed {s}");
+        assert_eq!(r.summary.completed(), CANDY, "seed {s}");
+        assert_eq!(r.truth.packed, CANDY, "seed {s}");
+        assert!(r.summary.sequence_errors.is_empty(), "seed {s}: {:?}", r.summary.sequence_errors);
+        assert!(r.truth.left_undone.is_empty(), "seed {s}: {:?}", r.truth.left_undone);
+    }
+}
+
+#[test]
+fn every_line_is_an_event_and_run_finished_is_last() {
+    let r = run("tasks/candy.yaml", seed(5));
+    let parsed = seqrun::trace::read_jsonl(&r.jsonl).unwrap();
+    assert_eq!(parsed, r.events);
+    assert!(matches!(parsed.first(), Some(Event::RunStarted { .. })));
+    assert!(matches!(parsed.last(), Some(Event::RunFinished { .. })));
+}
+
+#[test]
+fn the_chunk_that_came_with_a_low_p_is_never_executed() {
+    let r = run("tasks/candy.yaml", seed(9));
+    // Ground truth is the simulator's, not a step of the executor.
+    let steps: Vec<&Event> = r.events.iter().filter(|e| !matches!(e, Event::Truth { .. })).collect();
+    for w in steps.windows(2) {
+        if let Event::Inference { gate: GateDecision::Complete, .. } = &w[0] {
+            assert!(matches!(w[1], Event::Stop { .. }), "{:?}", w[1]);
+        }
+        if let Event::Actions { .. } = w[1] {
+            assert!(
+                matches!(w[0], Event::Inference { gate: GateDecision::Continue, .. }),
+                "actions after {:?}",
+                w[0]
+            );
+        }
+    }
+}
+
+#[test]
+fn stressed_noisy_p_leaves_stages_early() {
+    // At high noise, a single low p (no debounce) ends stages before their work is done.
+    let r = run(
+        "tests/tasks/stress.yaml",
+        SimConfig {
+            noise: 0.3,
+            ..seed(1)
+        },
+    );
+    assert!(!r.summary.sequence_errors.is_empty());
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn stressed_spurious_dip_is_held_by_debounce() {
+    let cfg = SimConfig {
+        dip_rate: 0.15,
+        ..seed(4)
+    };
+    let with = run("tests/tasks/debounce.yaml", cfg.clone());
+    let holds = with
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::Inference { gate: GateDecision::Hold, .. }))
+        .count();
+    assert!(holds > 0, "no dip was held");
+    assert!(with.summary.sequence_errors.is_empty(), "{:?}", with.summary.sequence_errors);
+    assert_eq!(with.result.outcome, RunOutcome::Success);
+    // The same dips without debounce end a stage early.
+    let without = run("tests/tasks/stress.yaml", cfg);
+    assert!(!without.summary.sequence_errors.is_empty());
+    insta::assert_snapshot!(with.jsonl);
+}
+
+#[test]
+fn stressed_stall_times_out_and_is_skipped() {
+    let r = run(
+        "tests/tasks/stress.yaml",
+        SimConfig {
+            stalls: vec!["place".parse::<Stall>().unwrap()],
+            ..seed(5)
+        },
+    );
+    // The run reaches the end, but a skipped stage means it did not succeed.
+    assert_eq!(r.result.outcome, RunOutcome::Failed);
+    assert_eq!(r.result.reason.as_deref(), Some("stages skipped: place (timeout)"));
+    let last = r.summary.stages.last().unwrap();
+    assert_eq!(last.reason.as_deref(), Some("timeout"));
+    assert_eq!(r.truth.packed, ["reach", "grasp"]);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn stressed_stall_is_retried_until_it_clears() {
+    // `grasp` stalls on its first two attempts; the policy allows two retries.
+    let r = run(
+        "tests/tasks/stress.yaml",
+        SimConfig {
+            stalls: vec!["grasp:2".parse::<Stall>().unwrap()],
+            ..seed(6)
+        },
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    let grasp = &r.summary.stages[1];
+    assert_eq!((grasp.attempts, grasp.reason.as_deref()), (3, Some("completion")));
+    assert_eq!(r.truth.packed, ["reach", "grasp", "place"]);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn stressed_stall_beyond_the_retries_aborts_at_home() {
+    let r = run(
+        "tests/tasks/stress.yaml",
+        SimConfig {
+            stalls: vec!["grasp".parse::<Stall>().unwrap()],
+            ..seed(7)
+        },
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(r.result.reason.as_deref(), Some("timeout in grasp"));
+    let n = r.events.len();
+    assert!(matches!(r.events[n - 2], Event::Home { .. }), "{:?}", r.events[n - 2]);
+    assert_eq!(r.summary.stages[1].attempts, 3);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn stressed_faults_fail_the_stage_and_follow_on_failure() {
+    let r = run(
+        "tests/tasks/stress.yaml",
+        SimConfig {
+            fault_rate: 0.08,
+            ..seed(11)
+        },
+    );
+    let faults = r.events.iter().filter(|e| matches!(e, Event::Fault { .. })).count();
+    assert!(faults > 1);
+    let retried = r.summary.stages.iter().any(|s| s.attempts > 1);
+    assert!(retried, "no stage was retried after a fault");
+    // A fault never leads to actions: the next event after one is the stop.
+    for w in r.events.windows(2) {
+        if let Event::Fault { .. } = &w[0] {
+            assert!(matches!(w[1], Event::Stop { .. }), "{:?}", w[1]);
+        }
+    }
+    insta::assert_snapshot!(r.jsonl);
+}
