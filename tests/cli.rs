@@ -1,0 +1,216 @@
+//! The `seqrun` binary: verbs, output and exit codes.
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
+
+fn seqrun(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap()
+}
+
+fn code(o: &Output) -> i32 {
+    o.status.code().unwrap()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn last_event(trace: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(trace).unwrap();
+    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+}
+
+#[test]
+fn bare_task_runs_candy_on_the_simulator_and_says_so_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("candy.jsonl");
+    let o = seqrun(&["tasks/candy.yaml", "--trace", trace.to_str().unwrap()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.lines().next().unwrap().contains("on the built-in simulator"), "{out}");
+    let order: Vec<&str> = out
+        .lines()
+        .filter(|l| l.starts_with('│') && l.contains("completion"))
+        .map(|l| l.split('┆').nth(1).unwrap().trim())
+        .collect();
+    assert_eq!(order, ["gummies", "kinder#1", "kinder#2", "snickers#1", "snickers#2", "lollipop"]);
+    assert!(out.contains("outcome: success"), "{out}");
+    assert_eq!(last_event(&trace)["outcome"], "success");
+}
+
+#[test]
+fn same_seed_writes_byte_identical_trace_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.jsonl");
+    let b = dir.path().join("b.jsonl");
+    for t in [&a, &b] {
+        let o = seqrun(&["run", "tasks/salad.yaml", "--seed", "17", "-q", "--trace", t.to_str().unwrap()]);
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}
+
+#[test]
+fn default_trace_goes_under_runs_named_after_the_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = std::fs::canonicalize("tasks/candy.yaml").unwrap();
+    let o = Command::new(BIN)
+        .args([task.to_str().unwrap(), "-q"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let files: Vec<_> = std::fs::read_dir(dir.path().join("runs")).unwrap().collect();
+    assert_eq!(files.len(), 1);
+    let name = files[0].as_ref().unwrap().file_name().into_string().unwrap();
+    assert!(name.starts_with("candy-") && name.ends_with(".jsonl"), "{name}");
+}
+
+#[test]
+fn check_accepts_the_shipped_tasks() {
+    let o = seqrun(&["check", "tasks/candy.yaml", "tasks/salad.yaml"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert!(stdout(&o).contains("ok: tasks/candy.yaml (task `candy`, 6 stages)"));
+}
+
+#[test]
+fn check_reports_every_invalid_file_with_locations_and_exits_2() {
+    let mut files: Vec<String> = std::fs::read_dir("tests/invalid")
+        .unwrap()
+        .map(|e| e.unwrap().path().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let mut args = vec!["check"];
+    args.extend(files.iter().map(String::as_str));
+    let o = seqrun(&args);
+    assert_eq!(code(&o), 2);
+    let err = stderr(&o);
+    for f in &files {
+        assert!(err.contains(&format!("[{f}:")), "no located diagnostic for {f}");
+    }
+    assert!(err.contains(&format!("{} of {} task files have errors", files.len(), files.len())));
+    let short = seqrun(&["check", "--format", "short", "tests/invalid/unknown-arm.yaml"]);
+    assert_eq!(code(&short), 2);
+    assert_eq!(
+        stderr(&short).lines().next().unwrap(),
+        "tests/invalid/unknown-arm.yaml:15:10: error: unknown arm `rigth`"
+    );
+}
+
+#[test]
+fn graph_prints_dot_that_graphviz_renders() {
+    let o = seqrun(&["graph", "tasks/candy.yaml", "--format", "dot"]);
+    assert_eq!(code(&o), 0);
+    insta::assert_snapshot!("candy_dot", stdout(&o));
+    let mut dot = match Command::new("dot")
+        .arg("-Tsvg")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+    {
+        Ok(c) => c,
+        Err(e) => panic!("Graphviz `dot` is needed for this test ({e}); `bash tests/run` installs it"),
+    };
+    use std::io::Write;
+    dot.stdin.take().unwrap().write_all(&o.stdout).unwrap();
+    let out = dot.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let svg = String::from_utf8_lossy(&out.stdout);
+    assert!(svg.contains("<svg") && svg.contains("kinder#2"));
+}
+
+#[test]
+fn graph_prints_mermaid() {
+    let o = seqrun(&["graph", "tests/tasks/stress.yaml", "--format", "mermaid"]);
+    assert_eq!(code(&o), 0);
+    insta::assert_snapshot!("stress_mermaid", stdout(&o));
+}
+
+#[test]
+fn schema_prints_the_checked_in_schema() {
+    let o = seqrun(&["schema"]);
+    assert_eq!(code(&o), 0);
+    assert_eq!(stdout(&o), std::fs::read_to_string("schema/task.schema.json").unwrap());
+}
+
+#[test]
+fn exit_codes() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
+    // 1: the task ran but did not succeed (aborted; skipped stages).
+    let abort = seqrun(&["tests/tasks/stress.yaml", "-q", "--sim-stall", "grasp", "--trace", &t("a.jsonl")]);
+    assert_eq!(code(&abort), 1, "{}", stdout(&abort));
+    assert!(stdout(&abort).contains("outcome: aborted"));
+    let skip = seqrun(&["tests/tasks/stress.yaml", "-q", "--sim-stall", "place", "--trace", &t("s.jsonl")]);
+    assert_eq!(code(&skip), 1);
+    assert!(stdout(&skip).contains("outcome: failed"));
+    // 2: invalid input of every kind.
+    for args in [
+        vec!["tests/invalid/repeat-zero.yaml"],
+        vec!["no/such/task.yaml"],
+        vec!["tasks/candy.yaml", "--no-such-flag"],
+        vec!["tasks/candy.yaml", "--sim-stall", "nosuch"],
+        vec!["tasks/candy.yaml", "--sim-image", "big"],
+        vec!["graph", "tests/invalid/empty-file.yaml"],
+        vec!["check"],
+    ] {
+        let o = seqrun(&args);
+        assert_eq!(code(&o), 2, "{args:?}: {}", stderr(&o));
+    }
+    // Help and version are not errors.
+    assert_eq!(code(&seqrun(&["--help"])), 0);
+    assert_eq!(code(&seqrun(&["--version"])), 0);
+}
+
+#[test]
+fn sigint_stops_the_run_and_closes_the_trace_with_exit_130() {
+    // A stall with a timeout of days keeps the simulator busy until the signal comes.
+    let dir = tempfile::tempdir().unwrap();
+    let task = dir.path().join("long.yaml");
+    let text = std::fs::read_to_string("tests/tasks/stress.yaml")
+        .unwrap()
+        .replace("timeout_s: 10", "timeout_s: 1000000");
+    std::fs::write(&task, text).unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let mut child = Command::new(BIN)
+        .args([task.to_str().unwrap(), "-q", "--sim-stall", "reach", "--trace", trace.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    // Wait until the run is under way.
+    while std::fs::metadata(&trace).map_or(0, |m| m.len()) < 2000 {
+        assert!(started.elapsed() < Duration::from_secs(20), "the run did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("seqrun did not stop after SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(status.code(), Some(130));
+    let last = last_event(&trace);
+    assert_eq!(last["event"], "run_finished");
+    assert_eq!(last["outcome"], "interrupted");
+    assert_eq!(last["reason"], "SIGINT");
+}
