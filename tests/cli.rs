@@ -38,13 +38,29 @@ fn bare_task_runs_candy_on_the_simulator_and_says_so_first() {
     let o = seqrun(&["tasks/candy.yaml", "--trace", trace.to_str().unwrap()]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let out = stdout(&o);
-    assert!(out.lines().next().unwrap().contains("on the built-in simulator"), "{out}");
+    assert!(
+        out.lines()
+            .next()
+            .unwrap()
+            .contains("on the built-in simulator"),
+        "{out}"
+    );
     let order: Vec<&str> = out
         .lines()
         .filter(|l| l.starts_with('│') && l.contains("completion"))
         .map(|l| l.split('┆').nth(1).unwrap().trim())
         .collect();
-    assert_eq!(order, ["gummies", "kinder#1", "kinder#2", "snickers#1", "snickers#2", "lollipop"]);
+    assert_eq!(
+        order,
+        [
+            "gummies",
+            "kinder#1",
+            "kinder#2",
+            "snickers#1",
+            "snickers#2",
+            "lollipop"
+        ]
+    );
     assert!(out.contains("outcome: success"), "{out}");
     assert_eq!(last_event(&trace)["outcome"], "success");
 }
@@ -55,7 +71,15 @@ fn same_seed_writes_byte_identical_trace_files() {
     let a = dir.path().join("a.jsonl");
     let b = dir.path().join("b.jsonl");
     for t in [&a, &b] {
-        let o = seqrun(&["run", "tasks/salad.yaml", "--seed", "17", "-q", "--trace", t.to_str().unwrap()]);
+        let o = seqrun(&[
+            "run",
+            "tasks/salad.yaml",
+            "--seed",
+            "17",
+            "-q",
+            "--trace",
+            t.to_str().unwrap(),
+        ]);
         assert_eq!(code(&o), 0, "{}", stderr(&o));
     }
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
@@ -71,10 +95,20 @@ fn default_trace_goes_under_runs_named_after_the_task() {
         .output()
         .unwrap();
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let files: Vec<_> = std::fs::read_dir(dir.path().join("runs")).unwrap().collect();
+    let files: Vec<_> = std::fs::read_dir(dir.path().join("runs"))
+        .unwrap()
+        .collect();
     assert_eq!(files.len(), 1);
-    let name = files[0].as_ref().unwrap().file_name().into_string().unwrap();
-    assert!(name.starts_with("candy-") && name.ends_with(".jsonl"), "{name}");
+    let name = files[0]
+        .as_ref()
+        .unwrap()
+        .file_name()
+        .into_string()
+        .unwrap();
+    assert!(
+        name.starts_with("candy-") && name.ends_with(".jsonl"),
+        "{name}"
+    );
 }
 
 #[test]
@@ -97,10 +131,22 @@ fn check_reports_every_invalid_file_with_locations_and_exits_2() {
     assert_eq!(code(&o), 2);
     let err = stderr(&o);
     for f in &files {
-        assert!(err.contains(&format!("[{f}:")), "no located diagnostic for {f}");
+        assert!(
+            err.contains(&format!("[{f}:")),
+            "no located diagnostic for {f}"
+        );
     }
-    assert!(err.contains(&format!("{} of {} task files have errors", files.len(), files.len())));
-    let short = seqrun(&["check", "--format", "short", "tests/invalid/unknown-arm.yaml"]);
+    assert!(err.contains(&format!(
+        "{} of {} task files have errors",
+        files.len(),
+        files.len()
+    )));
+    let short = seqrun(&[
+        "check",
+        "--format",
+        "short",
+        "tests/invalid/unknown-arm.yaml",
+    ]);
     assert_eq!(code(&short), 2);
     assert_eq!(
         stderr(&short).lines().next().unwrap(),
@@ -121,12 +167,18 @@ fn graph_prints_dot_that_graphviz_renders() {
         .spawn()
     {
         Ok(c) => c,
-        Err(e) => panic!("Graphviz `dot` is needed for this test ({e}); `bash tests/run` installs it"),
+        Err(e) => {
+            panic!("Graphviz `dot` is needed for this test ({e}); `bash tests/run` installs it")
+        }
     };
     use std::io::Write;
     dot.stdin.take().unwrap().write_all(&o.stdout).unwrap();
     let out = dot.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let svg = String::from_utf8_lossy(&out.stdout);
     assert!(svg.contains("<svg") && svg.contains("kinder#2"));
 }
@@ -142,7 +194,10 @@ fn graph_prints_mermaid() {
 fn schema_prints_the_checked_in_schema() {
     let o = seqrun(&["schema"]);
     assert_eq!(code(&o), 0);
-    assert_eq!(stdout(&o), std::fs::read_to_string("schema/task.schema.json").unwrap());
+    assert_eq!(
+        stdout(&o),
+        std::fs::read_to_string("schema/task.schema.json").unwrap()
+    );
 }
 
 #[test]
@@ -150,10 +205,24 @@ fn exit_codes() {
     let dir = tempfile::tempdir().unwrap();
     let t = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
     // 1: the task ran but did not succeed (aborted; skipped stages).
-    let abort = seqrun(&["tests/tasks/stress.yaml", "-q", "--sim-stall", "grasp", "--trace", &t("a.jsonl")]);
+    let abort = seqrun(&[
+        "tests/tasks/stress.yaml",
+        "-q",
+        "--sim-stall",
+        "grasp",
+        "--trace",
+        &t("a.jsonl"),
+    ]);
     assert_eq!(code(&abort), 1, "{}", stdout(&abort));
     assert!(stdout(&abort).contains("outcome: aborted"));
-    let skip = seqrun(&["tests/tasks/stress.yaml", "-q", "--sim-stall", "place", "--trace", &t("s.jsonl")]);
+    let skip = seqrun(&[
+        "tests/tasks/stress.yaml",
+        "-q",
+        "--sim-stall",
+        "place",
+        "--trace",
+        &t("s.jsonl"),
+    ]);
     assert_eq!(code(&skip), 1);
     assert!(stdout(&skip).contains("outcome: failed"));
     // 2: invalid input of every kind.
@@ -185,17 +254,30 @@ fn sigint_stops_the_run_and_closes_the_trace_with_exit_130() {
     std::fs::write(&task, text).unwrap();
     let trace = dir.path().join("t.jsonl");
     let mut child = Command::new(BIN)
-        .args([task.to_str().unwrap(), "-q", "--sim-stall", "reach", "--trace", trace.to_str().unwrap()])
+        .args([
+            task.to_str().unwrap(),
+            "-q",
+            "--sim-stall",
+            "reach",
+            "--trace",
+            trace.to_str().unwrap(),
+        ])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
     let started = Instant::now();
     // Wait until the run is under way.
     while std::fs::metadata(&trace).map_or(0, |m| m.len()) < 2000 {
-        assert!(started.elapsed() < Duration::from_secs(20), "the run did not start");
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the run did not start"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(kill.success());
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {

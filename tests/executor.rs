@@ -149,7 +149,9 @@ fn run_with(
     if let Some(rx) = stop {
         ex = ex.with_stop(rx);
     }
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
     let outcome = rt.block_on(ex.run(RunInfo::default()));
     Harness {
         log,
@@ -168,7 +170,12 @@ fn low_p_stops_homes_and_switches_the_prompt_without_executing_its_chunk() {
     let g = graph(TASK);
     let h = run_with(
         &g,
-        vec![reply(0.9, 1.0), reply(0.1, 2.0), reply(0.9, 3.0), reply(0.05, 4.0)],
+        vec![
+            reply(0.9, 1.0),
+            reply(0.1, 2.0),
+            reply(0.9, 3.0),
+            reply(0.05, 4.0),
+        ],
         None,
         None,
         None,
@@ -216,9 +223,17 @@ fn malformed_replies_become_faults_naming_the_field_and_are_never_executed() {
         .collect();
     assert_eq!(faults.len(), 2);
     assert_eq!(faults[0].1.as_deref(), Some("actions"));
-    assert!(faults[0].0.contains("actions[1][1] is not finite"), "{}", faults[0].0);
+    assert!(
+        faults[0].0.contains("actions[1][1] is not finite"),
+        "{}",
+        faults[0].0
+    );
     assert_eq!(faults[1].1.as_deref(), Some("p"));
-    assert!(!log(&h).iter().any(|l| l.starts_with("execute")), "{:?}", log(&h));
+    assert!(
+        !log(&h).iter().any(|l| l.starts_with("execute")),
+        "{:?}",
+        log(&h)
+    );
 }
 
 #[test]
@@ -228,7 +243,9 @@ fn robot_errors_fail_the_stage_with_a_robot_fault() {
     let r = h.outcome.as_ref().unwrap();
     assert_eq!(r.outcome, RunOutcome::Aborted);
     let ev = h.memory.events();
-    assert!(ev.iter().any(|e| matches!(e, Event::Fault { source, kind, .. } if source == "robot" && kind == "driver")));
+    assert!(ev.iter().any(
+        |e| matches!(e, Event::Fault { source, kind, .. } if source == "robot" && kind == "driver")
+    ));
     assert_eq!(log(&h), ["stop", "home"]);
 }
 
@@ -237,7 +254,12 @@ fn debounce_holds_without_executing() {
     let g = graph(&TASK.replace("defaults: {", "defaults: {debounce: 2, "));
     let h = run_with(
         &g,
-        vec![reply(0.1, 1.0), reply(0.9, 2.0), reply(0.1, 3.0), reply(0.1, 4.0)],
+        vec![
+            reply(0.1, 1.0),
+            reply(0.9, 2.0),
+            reply(0.1, 3.0),
+            reply(0.1, 4.0),
+        ],
         None,
         None,
         None,
@@ -260,13 +282,16 @@ fn debounce_holds_without_executing() {
 fn an_interrupt_stops_homes_and_closes_the_trace() {
     let g = graph(TASK);
     let (tx, rx) = tokio::sync::watch::channel(None);
-    tx.send(Some(StopRequest::Interrupt("SIGINT".into()))).unwrap();
+    tx.send(Some(StopRequest::Interrupt("SIGINT".into())))
+        .unwrap();
     let h = run_with(&g, vec![], None, None, Some(rx));
     let r = h.outcome.as_ref().unwrap();
     assert_eq!(r.outcome, RunOutcome::Interrupted);
     assert_eq!(log(&h), ["stop", "home"]);
     let ev = h.memory.events();
-    assert!(matches!(ev.last(), Some(Event::RunFinished { outcome: RunOutcome::Interrupted, reason: Some(r), .. }) if r == "SIGINT"));
+    assert!(
+        matches!(ev.last(), Some(Event::RunFinished { outcome: RunOutcome::Interrupted, reason: Some(r), .. }) if r == "SIGINT")
+    );
 }
 
 /// Fails every write after the first `ok` events, like a full disk.
@@ -318,8 +343,15 @@ impl Guard for FinishedFast {
 #[test]
 fn a_new_guard_branches_without_changing_the_executor() {
     let mut g = graph(TASK);
-    g.add_edge("a", "c", Arc::new(FinishedFast { within: Duration::from_millis(50) }), -1)
-        .unwrap();
+    g.add_edge(
+        "a",
+        "c",
+        Arc::new(FinishedFast {
+            within: Duration::from_millis(50),
+        }),
+        -1,
+    )
+    .unwrap();
     // `a` completes on its first inference (10 ms): the new edge jumps over `b`.
     let h = run_with(&g, vec![reply(0.0, 0.0)], None, None, None);
     assert_eq!(h.outcome.as_ref().unwrap().outcome, RunOutcome::Success);
@@ -328,7 +360,9 @@ fn a_new_guard_branches_without_changing_the_executor() {
         .events()
         .into_iter()
         .filter_map(|e| match e {
-            Event::Transition { from, to, reason, .. } => Some((from, to, reason)),
+            Event::Transition {
+                from, to, reason, ..
+            } => Some((from, to, reason)),
             _ => None,
         })
         .collect();

@@ -48,8 +48,23 @@ fn seed(seed: u64) -> SimConfig {
     }
 }
 
-const CANDY: [&str; 6] = ["gummies", "kinder#1", "kinder#2", "snickers#1", "snickers#2", "lollipop"];
-const SALAD: [&str; 7] = ["spinach", "coleslaw", "meatball", "chicken", "tomato", "sauce", "container"];
+const CANDY: [&str; 6] = [
+    "gummies",
+    "kinder#1",
+    "kinder#2",
+    "snickers#1",
+    "snickers#2",
+    "lollipop",
+];
+const SALAD: [&str; 7] = [
+    "spinach",
+    "coleslaw",
+    "meatball",
+    "chicken",
+    "tomato",
+    "sauce",
+    "container",
+];
 
 #[test]
 fn candy_trace() {
@@ -84,8 +99,16 @@ fn two_hundred_seeds_of_candy_pack_in_order_without_sequence_errors() {
         assert_eq!(r.result.outcome, RunOutcome::Success, "seed {s}");
         assert_eq!(r.summary.completed(), CANDY, "seed {s}");
         assert_eq!(r.truth.packed, CANDY, "seed {s}");
-        assert!(r.summary.sequence_errors.is_empty(), "seed {s}: {:?}", r.summary.sequence_errors);
-        assert!(r.truth.left_undone.is_empty(), "seed {s}: {:?}", r.truth.left_undone);
+        assert!(
+            r.summary.sequence_errors.is_empty(),
+            "seed {s}: {:?}",
+            r.summary.sequence_errors
+        );
+        assert!(
+            r.truth.left_undone.is_empty(),
+            "seed {s}: {:?}",
+            r.truth.left_undone
+        );
     }
 }
 
@@ -102,14 +125,28 @@ fn every_line_is_an_event_and_run_finished_is_last() {
 fn the_chunk_that_came_with_a_low_p_is_never_executed() {
     let r = run("tasks/candy.yaml", seed(9));
     // Ground truth is the simulator's, not a step of the executor.
-    let steps: Vec<&Event> = r.events.iter().filter(|e| !matches!(e, Event::Truth { .. })).collect();
+    let steps: Vec<&Event> = r
+        .events
+        .iter()
+        .filter(|e| !matches!(e, Event::Truth { .. }))
+        .collect();
     for w in steps.windows(2) {
-        if let Event::Inference { gate: GateDecision::Complete, .. } = &w[0] {
+        if let Event::Inference {
+            gate: GateDecision::Complete,
+            ..
+        } = &w[0]
+        {
             assert!(matches!(w[1], Event::Stop { .. }), "{:?}", w[1]);
         }
         if let Event::Actions { .. } = w[1] {
             assert!(
-                matches!(w[0], Event::Inference { gate: GateDecision::Continue, .. }),
+                matches!(
+                    w[0],
+                    Event::Inference {
+                        gate: GateDecision::Continue,
+                        ..
+                    }
+                ),
                 "actions after {:?}",
                 w[0]
             );
@@ -141,10 +178,22 @@ fn stressed_spurious_dip_is_held_by_debounce() {
     let holds = with
         .events
         .iter()
-        .filter(|e| matches!(e, Event::Inference { gate: GateDecision::Hold, .. }))
+        .filter(|e| {
+            matches!(
+                e,
+                Event::Inference {
+                    gate: GateDecision::Hold,
+                    ..
+                }
+            )
+        })
         .count();
     assert!(holds > 0, "no dip was held");
-    assert!(with.summary.sequence_errors.is_empty(), "{:?}", with.summary.sequence_errors);
+    assert!(
+        with.summary.sequence_errors.is_empty(),
+        "{:?}",
+        with.summary.sequence_errors
+    );
     assert_eq!(with.result.outcome, RunOutcome::Success);
     // The same dips without debounce end a stage early.
     let without = run("tests/tasks/stress.yaml", cfg);
@@ -163,7 +212,10 @@ fn stressed_stall_times_out_and_is_skipped() {
     );
     // The run reaches the end, but a skipped stage means it did not succeed.
     assert_eq!(r.result.outcome, RunOutcome::Failed);
-    assert_eq!(r.result.reason.as_deref(), Some("stages skipped: place (timeout)"));
+    assert_eq!(
+        r.result.reason.as_deref(),
+        Some("stages skipped: place (timeout)")
+    );
     let last = r.summary.stages.last().unwrap();
     assert_eq!(last.reason.as_deref(), Some("timeout"));
     assert_eq!(r.truth.packed, ["reach", "grasp"]);
@@ -182,7 +234,10 @@ fn stressed_stall_is_retried_until_it_clears() {
     );
     assert_eq!(r.result.outcome, RunOutcome::Success);
     let grasp = &r.summary.stages[1];
-    assert_eq!((grasp.attempts, grasp.reason.as_deref()), (3, Some("completion")));
+    assert_eq!(
+        (grasp.attempts, grasp.reason.as_deref()),
+        (3, Some("completion"))
+    );
     assert_eq!(r.truth.packed, ["reach", "grasp", "place"]);
     insta::assert_snapshot!(r.jsonl);
 }
@@ -199,7 +254,11 @@ fn stressed_stall_beyond_the_retries_aborts_at_home() {
     assert_eq!(r.result.outcome, RunOutcome::Aborted);
     assert_eq!(r.result.reason.as_deref(), Some("timeout in grasp"));
     let n = r.events.len();
-    assert!(matches!(r.events[n - 2], Event::Home { .. }), "{:?}", r.events[n - 2]);
+    assert!(
+        matches!(r.events[n - 2], Event::Home { .. }),
+        "{:?}",
+        r.events[n - 2]
+    );
     assert_eq!(r.summary.stages[1].attempts, 3);
     insta::assert_snapshot!(r.jsonl);
 }
@@ -213,7 +272,11 @@ fn stressed_faults_fail_the_stage_and_follow_on_failure() {
             ..seed(11)
         },
     );
-    let faults = r.events.iter().filter(|e| matches!(e, Event::Fault { .. })).count();
+    let faults = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::Fault { .. }))
+        .count();
     assert!(faults > 1);
     let retried = r.summary.stages.iter().any(|s| s.attempts > 1);
     assert!(retried, "no stage was retried after a fault");

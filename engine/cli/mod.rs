@@ -146,7 +146,11 @@ pub fn main() -> ExitCode {
         Ok(c) => c,
         Err(e) => {
             let _ = e.print();
-            return ExitCode::from(if e.use_stderr() { EXIT_INVALID } else { EXIT_OK });
+            return ExitCode::from(if e.use_stderr() {
+                EXIT_INVALID
+            } else {
+                EXIT_OK
+            });
         }
     };
     ExitCode::from(match cli.cmd {
@@ -233,7 +237,13 @@ fn default_trace_path(task: &str) -> PathBuf {
         .collect();
     let safe: String = task
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect();
     PathBuf::from("runs").join(format!("{safe}-{stamp}.jsonl"))
 }
@@ -253,7 +263,10 @@ fn run(a: RunArgs) -> u8 {
             return EXIT_INVALID;
         }
     }
-    let trace_path = a.trace.clone().unwrap_or_else(|| default_trace_path(&loaded.task.task));
+    let trace_path = a
+        .trace
+        .clone()
+        .unwrap_or_else(|| default_trace_path(&loaded.task.task));
     let file = match JsonlFile::create(&trace_path) {
         Ok(f) => f,
         Err(e) => {
@@ -275,7 +288,10 @@ fn run(a: RunArgs) -> u8 {
         },
         ..SimConfig::default()
     };
-    if !(0.0..=1.0).contains(&cfg.dip_rate) || !(0.0..=1.0).contains(&cfg.fault_rate) || cfg.noise < 0.0 {
+    if !(0.0..=1.0).contains(&cfg.dip_rate)
+        || !(0.0..=1.0).contains(&cfg.fault_rate)
+        || cfg.noise < 0.0
+    {
         eprintln!("error: --sim-noise must be ≥ 0, --sim-dip-rate and --sim-fault-rate in [0, 1]");
         return EXIT_INVALID;
     }
@@ -300,7 +316,10 @@ fn run(a: RunArgs) -> u8 {
         robot: "sim".into(),
         ..RunInfo::default()
     };
-    let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -350,7 +369,13 @@ mod tests {
             with_default_verb(v(&["seqrun", "tasks/candy.yaml"])),
             v(&["seqrun", "run", "tasks/candy.yaml"])
         );
-        assert_eq!(with_default_verb(v(&["seqrun", "check", "x"])), v(&["seqrun", "check", "x"]));
-        assert_eq!(with_default_verb(v(&["seqrun", "--help"])), v(&["seqrun", "--help"]));
+        assert_eq!(
+            with_default_verb(v(&["seqrun", "check", "x"])),
+            v(&["seqrun", "check", "x"])
+        );
+        assert_eq!(
+            with_default_verb(v(&["seqrun", "--help"])),
+            v(&["seqrun", "--help"])
+        );
     }
 }

@@ -36,7 +36,16 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
     let mut t = Table::new();
     t.load_preset(presets::UTF8_FULL_CONDENSED)
         .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(vec!["#", "stage", "prompt", "attempts", "inferences", "time (s)", "transition", "truly done"]);
+        .set_header(vec![
+            "#",
+            "stage",
+            "prompt",
+            "attempts",
+            "inferences",
+            "time (s)",
+            "transition",
+            "truly done",
+        ]);
     for st in graph.stage_list() {
         let row = s.stages.iter().find(|r| r.stage == st.id);
         let cells: Vec<String> = match row {
@@ -88,9 +97,16 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
         } else {
             s.sequence_errors.join(", ")
         };
-        let _ = writeln!(out, "ground truth: sequence errors (left by completion before done): {errors}");
+        let _ = writeln!(
+            out,
+            "ground truth: sequence errors (left by completion before done): {errors}"
+        );
         if !s.left_undone.is_empty() {
-            let _ = writeln!(out, "ground truth: left undone: {}", s.left_undone.join(", "));
+            let _ = writeln!(
+                out,
+                "ground truth: left undone: {}",
+                s.left_undone.join(", ")
+            );
         }
     }
     out

@@ -168,7 +168,14 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
             let then = match policy {
                 Policy::Final(p) => p,
                 Policy::Retry(r) => {
-                    edge(n, Arc::new(Retry { on: outcome, max: r.retry }), base);
+                    edge(
+                        n,
+                        Arc::new(Retry {
+                            on: outcome,
+                            max: r.retry,
+                        }),
+                        base,
+                    );
                     r.then
                 }
             };
@@ -202,7 +209,11 @@ fn robot_model(task: &TaskFile) -> RobotModel {
                 name: name.clone(),
                 joints: a.joints.iter().map(|&j| j as usize).collect(),
                 gripper: a.gripper.map(|g| g as usize),
-                limits: a.limits.iter().map(|[l, h]| [*l as f32, *h as f32]).collect(),
+                limits: a
+                    .limits
+                    .iter()
+                    .map(|[l, h]| [*l as f32, *h as f32])
+                    .collect(),
             })
             .collect(),
         home: r.home.iter().map(|&v| v as f32).collect(),
@@ -266,9 +277,9 @@ impl TaskGraph {
         ctx: &GuardContext<'_>,
         taken: &dyn Fn(EdgeIndex) -> u32,
     ) -> Option<(EdgeIndex, NodeIndex, &Edge)> {
-        self.edges_in_order(n).into_iter().find(|(id, _, e)| {
-            e.guard.bound().is_none_or(|b| taken(*id) < b) && e.guard.fires(ctx)
-        })
+        self.edges_in_order(n)
+            .into_iter()
+            .find(|(id, _, e)| e.guard.bound().is_none_or(|b| taken(*id) < b) && e.guard.fires(ctx))
     }
 
     /// Adds a conditional edge between two stages (or to the end with `to = "end"`), then
@@ -333,10 +344,8 @@ impl TaskGraph {
         }
         // Every cycle must contain a bounded edge, i.e. the unbounded edges form a DAG. The
         // executor takes a bounded edge at most `bound` times per run, so every run ends.
-        let mut unbounded: DiGraph<(), EdgeIndex> = DiGraph::with_capacity(
-            self.graph.node_count(),
-            self.graph.edge_count(),
-        );
+        let mut unbounded: DiGraph<(), EdgeIndex> =
+            DiGraph::with_capacity(self.graph.node_count(), self.graph.edge_count());
         for _ in self.graph.node_indices() {
             unbounded.add_node(());
         }
@@ -426,7 +435,10 @@ mod tests {
         assert_eq!(follow(&g, "a", Outcome::TimedOut, 3).as_deref(), Some("b"));
         assert_eq!(follow(&g, "a", Outcome::Failed, 1).as_deref(), Some("b"));
         assert_eq!(follow(&g, "b", Outcome::TimedOut, 1), None);
-        assert_eq!(follow(&g, "b", Outcome::Completed, 1).as_deref(), Some("end"));
+        assert_eq!(
+            follow(&g, "b", Outcome::Completed, 1).as_deref(),
+            Some("end")
+        );
     }
 
     #[test]
@@ -435,10 +447,21 @@ mod tests {
             "subtasks:\n  - {id: a, prompt: A, arm: left}\n  - {id: b, prompt: B, arm: left}\n",
         );
         let back = g.add_edge("b", "a", Arc::new(OnOutcome(Outcome::TimedOut)), 5);
-        assert!(matches!(back, Err(CompileError::UnboundedCycle(..))), "{back:?}");
+        assert!(
+            matches!(back, Err(CompileError::UnboundedCycle(..))),
+            "{back:?}"
+        );
         // The rejected edge was rolled back.
         assert!(g.validate().is_ok());
-        let bounded = g.add_edge("b", "a", Arc::new(Retry { on: Outcome::TimedOut, max: 1 }), 5);
+        let bounded = g.add_edge(
+            "b",
+            "a",
+            Arc::new(Retry {
+                on: Outcome::TimedOut,
+                max: 1,
+            }),
+            5,
+        );
         assert_eq!(bounded, Ok(()));
         // A bounded edge stops firing once its bound is used up.
         let b = g.node_by_id("b").unwrap();
@@ -466,6 +489,9 @@ mod tests {
             ..g.stage(g.entry()).unwrap().clone()
         }));
         g.stages.push(orphan);
-        assert_eq!(g.validate(), Err(CompileError::Unreachable("orphan".into())));
+        assert_eq!(
+            g.validate(),
+            Err(CompileError::Unreachable("orphan".into()))
+        );
     }
 }

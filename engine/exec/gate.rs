@@ -49,13 +49,18 @@ mod tests {
     use GateDecision::*;
 
     fn run(g: &mut Gate, ps: &[f64]) -> Vec<GateDecision> {
-        ps.iter().map(|&p| g.observe(p, Duration::from_secs(10))).collect()
+        ps.iter()
+            .map(|&p| g.observe(p, Duration::from_secs(10)))
+            .collect()
     }
 
     #[test]
     fn single_low_p_completes_by_default() {
         let mut g = Gate::new(0.2, 1, Duration::ZERO);
-        assert_eq!(run(&mut g, &[0.9, 0.5, 0.19]), [Continue, Continue, Complete]);
+        assert_eq!(
+            run(&mut g, &[0.9, 0.5, 0.19]),
+            [Continue, Continue, Complete]
+        );
     }
 
     #[test]

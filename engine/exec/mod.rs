@@ -489,11 +489,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 GateDecision::Hold => {}
                 GateDecision::Continue => {
                     let steps = stage.actions_per_chunk.min(reply.actions.horizon);
-                    if let Err(e) = self
-                        .robot
-                        .execute(reply.actions.first(steps), dof)
-                        .await
-                    {
+                    if let Err(e) = self.robot.execute(reply.actions.first(steps), dof).await {
                         self.fault_robot(stage, &e)?;
                         self.stop_robot(stage, "fault").await?;
                         let elapsed = self.clock.now().saturating_sub(t0);

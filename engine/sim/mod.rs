@@ -200,7 +200,9 @@ impl World {
                 Item {
                     stage: s.id.clone(),
                     prompt: s.prompt.clone(),
-                    steps_needed: rng.random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min)).max(1),
+                    steps_needed: rng
+                        .random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min))
+                        .max(1),
                     steps_done: 0,
                     done: false,
                     stall: cfg.stalls.iter().find(|st| st.stage == s.id).cloned(),
@@ -311,11 +313,7 @@ impl WorldState {
                 data.push(q + 0.002 * w);
             }
         }
-        Actions {
-            horizon,
-            dof,
-            data,
-        }
+        Actions { horizon, dof, data }
     }
 
     fn image(&mut self, cam: usize, level: u8) -> Bytes {
@@ -352,7 +350,10 @@ impl Vla for SimVla {
         let i = w.select(prompt);
         let p = w.p_for(i);
         if fault {
-            return Err(VlaError::new("no_reply", "the simulated VLA did not answer"));
+            return Err(VlaError::new(
+                "no_reply",
+                "the simulated VLA did not answer",
+            ));
         }
         let actions = w.chunk(i);
         let mut extra = serde_json::Map::new();
@@ -383,7 +384,9 @@ impl Robot for SimRobot {
     async fn observe(&mut self) -> Result<Observation, RobotError> {
         let mut guard = self.0.lock();
         let w = &mut *guard;
-        let level = w.active.map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
+        let level = w
+            .active
+            .map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
         let (h, wd) = (w.cfg.image_height, w.cfg.image_width);
         let shape = match w.cfg.image_layout {
             ImageLayout::Chw => vec![3, h, wd],
@@ -498,4 +501,104 @@ pub async fn run(
     }
     let result = ex.run(info).await?;
     Ok((result, sim.world.truth()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::compile::compile;
+    use crate::spec::load_path;
+
+    fn candy() -> TaskGraph {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tasks/candy.yaml");
+        compile(&load_path(path.as_ref()).unwrap().task).unwrap()
+    }
+
+    fn block<F: std::future::Future>(f: F) -> F::Output {
+        tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap()
+            .block_on(f)
+    }
+
+    #[test]
+    fn observations_are_shaped_like_aloha() {
+        let g = candy();
+        for (layout, shape) in [
+            (ImageLayout::Chw, vec![3, 48, 64]),
+            (ImageLayout::Hwc, vec![48, 64, 3]),
+        ] {
+            let cfg = SimConfig {
+                image_height: 48,
+                image_width: 64,
+                image_layout: layout,
+                ..SimConfig::default()
+            };
+            let mut sim = Sim::new(&g, cfg, None);
+            let obs = block(sim.robot.observe()).unwrap();
+            assert_eq!(obs.state.len(), 14);
+            let names: Vec<&str> = obs.images.iter().map(|i| i.name.as_str()).collect();
+            assert_eq!(names, CAMERAS);
+            for img in &obs.images {
+                assert_eq!(img.shape, shape);
+                assert_eq!(img.data.len(), 3 * 48 * 64);
+            }
+        }
+    }
+
+    #[test]
+    fn p_falls_only_once_the_work_is_done_and_time_is_virtual() {
+        let g = candy();
+        let mut sim = Sim::new(&g, SimConfig::default(), None);
+        let obs = block(sim.robot.observe()).unwrap();
+        let mut ps = Vec::new();
+        loop {
+            let r = block(sim.vla.infer(&obs, "Pick up the gummies")).unwrap();
+            let done = r.extra["sim"]["done"].as_bool().unwrap();
+            ps.push((r.p, done));
+            if done {
+                break;
+            }
+            assert_eq!((r.actions.horizon, r.actions.dof), (50, 14));
+            block(sim.robot.execute(r.actions.first(25), 14)).unwrap();
+        }
+        assert!(ps[..ps.len() - 1].iter().all(|&(p, _)| p > 0.2), "{ps:?}");
+        assert!(ps.last().unwrap().0 < 0.2);
+        // 86 ms per inference and 20 ms per action, nothing else.
+        let n = ps.len() as u64;
+        assert_eq!(
+            sim.clock.now(),
+            Duration::from_millis(86 * n + 25 * 20 * (n - 1))
+        );
+        assert_eq!(sim.world.truth().packed, ["gummies"]);
+    }
+
+    #[test]
+    fn a_repeated_prompt_moves_to_the_next_item_only_after_home() {
+        let g = candy();
+        let mut sim = Sim::new(&g, SimConfig::default(), None);
+        let obs = block(sim.robot.observe()).unwrap();
+        let stage_of = |r: &Reply| r.extra["sim"]["stage"].as_str().unwrap().to_owned();
+        let mut r = block(sim.vla.infer(&obs, "Pick up the kinder")).unwrap();
+        assert_eq!(stage_of(&r), "kinder#1");
+        while !r.extra["sim"]["done"].as_bool().unwrap() {
+            block(sim.robot.execute(r.actions.first(50), 14)).unwrap();
+            r = block(sim.vla.infer(&obs, "Pick up the kinder")).unwrap();
+        }
+        // Still about the first bar (now done) until the robot has been home.
+        let again = block(sim.vla.infer(&obs, "Pick up the kinder")).unwrap();
+        assert_eq!(stage_of(&again), "kinder#1");
+        block(sim.robot.home(&g.robot.home)).unwrap();
+        let next = block(sim.vla.infer(&obs, "Pick up the kinder")).unwrap();
+        assert_eq!(stage_of(&next), "kinder#2");
+    }
+
+    #[test]
+    fn stall_specs_parse() {
+        let s: Stall = "kinder#2:1".parse().unwrap();
+        assert_eq!((s.stage.as_str(), s.attempts), ("kinder#2", Some(1)));
+        let s: Stall = "gummies".parse().unwrap();
+        assert_eq!(s.attempts, None);
+        assert!("kinder:x".parse::<Stall>().is_err());
+    }
 }

@@ -10,7 +10,7 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    ArmSpec, BOTH, Defaults, FinalPolicy, FORMAT_VERSION, Policy, RetryPolicy, RobotSpec, Subtask,
+    ArmSpec, BOTH, Defaults, FORMAT_VERSION, FinalPolicy, Policy, RetryPolicy, RobotSpec, Subtask,
     TaskFile, fields,
 };
 
@@ -59,7 +59,10 @@ struct Fields<'a> {
 
 impl<'a> Fields<'a> {
     fn get(&self, name: &str) -> Option<&'a Node> {
-        self.entries.iter().find(|(k, _)| *k == name).map(|(_, v)| *v)
+        self.entries
+            .iter()
+            .find(|(k, _)| *k == name)
+            .map(|(_, v)| *v)
     }
 
     fn require(&self, cx: &mut Cx<'_>, name: &str) -> Option<&'a Node> {
@@ -155,7 +158,9 @@ impl Cx<'_> {
                         out.suggested.push(s);
                         d.with_help(format!("did you mean `{s}`?"))
                     }
-                    None => d.with_help(format!("the fields of {what} are: {}", allowed.join(", "))),
+                    None => {
+                        d.with_help(format!("the fields of {what} are: {}", allowed.join(", ")))
+                    }
                 };
                 self.diags.push(d);
                 continue;
@@ -311,7 +316,9 @@ impl Cx<'_> {
                         format!("`{field}: retry` needs a count"),
                         node,
                         "how many retries?",
-                        format!("write `{field}: {{retry: 2}}` or `{field}: {{retry: 2, then: skip}}`"),
+                        format!(
+                            "write `{field}: {{retry: 2}}` or `{field}: {{retry: 2, then: skip}}`"
+                        ),
                     );
                     None
                 }
@@ -319,7 +326,9 @@ impl Cx<'_> {
                     let found = s.text.as_str();
                     let mut d = Diagnostic::new(
                         "unknown-policy",
-                        format!("`{field}` must be `abort`, `skip` or `{{retry: N}}`, found `{found}`"),
+                        format!(
+                            "`{field}` must be `abort`, `skip` or `{{retry: N}}`, found `{found}`"
+                        ),
                         node.span,
                         "unknown policy",
                     );
@@ -356,7 +365,10 @@ impl Cx<'_> {
             _ => {
                 self.err_help(
                     "unknown-policy",
-                    format!("`then` must be `abort` or `skip`, found {}", node.type_name()),
+                    format!(
+                        "`then` must be `abort` or `skip`, found {}",
+                        node.type_name()
+                    ),
                     node,
                     "expected abort or skip",
                     "`then` says what happens once the retries are used up".into(),
@@ -440,7 +452,9 @@ impl Cx<'_> {
             threshold: opt(f.get("threshold"), |n| {
                 self.number_in(n, "threshold", 0.0, Some(1.0))
             }),
-            debounce: opt(f.get("debounce"), |n| self.integer_in(n, "debounce", 1, 100)),
+            debounce: opt(f.get("debounce"), |n| {
+                self.integer_in(n, "debounce", 1, 100)
+            }),
             min_stage_time_s: opt(f.get("min_stage_time_s"), |n| {
                 self.number_in(n, "min_stage_time_s", 0.0, None)
             }),
@@ -666,7 +680,10 @@ impl Cx<'_> {
             if items.len() != d as usize {
                 self.err(
                     "length-mismatch",
-                    format!("`home` has {} values but the robot has {d} dimensions", items.len()),
+                    format!(
+                        "`home` has {} values but the robot has {d} dimensions",
+                        items.len()
+                    ),
                     node,
                     &format!("expected {d} values"),
                 );

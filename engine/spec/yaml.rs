@@ -220,7 +220,10 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
     {
         return Err(Diagnostic::new(
             "control-character",
-            format!("the task file contains the control character U+{:04X}", c as u32),
+            format!(
+                "the task file contains the control character U+{:04X}",
+                c as u32
+            ),
             Span::new(at, at + c.len_utf8()),
             "not allowed in YAML",
         )
@@ -445,7 +448,10 @@ mod tests {
         assert_eq!(scalar("true", true), Value::Bool(true));
         assert_eq!(scalar("yes", true), Value::Str("yes"));
         assert_eq!(scalar("1.2.3", true), Value::Str("1.2.3"));
-        assert_eq!(scalar("Pick up the kinder", true), Value::Str("Pick up the kinder"));
+        assert_eq!(
+            scalar("Pick up the kinder", true),
+            Value::Str("Pick up the kinder")
+        );
     }
 
     #[test]

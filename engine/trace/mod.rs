@@ -239,7 +239,10 @@ pub struct Memory {
 
 impl Memory {
     pub fn events(&self) -> Vec<Event> {
-        self.events.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.events
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// The trace as a JSONL file would hold it.
