@@ -14,3 +14,4 @@ pub mod exec;
 pub mod sim;
 pub mod spec;
 pub mod trace;
+pub mod transport;

@@ -2,10 +2,11 @@
 //!
 //! `seqrun TASK` is `seqrun run TASK`. Every verb maps its result to the exit codes of the
 //! README: 0 success, 1 the task ran but did not succeed, 2 invalid input, 3 a peer could not
-//! be reached, 130 interrupted. Library errors are rendered here and nowhere else.
+//! be reached, 130 interrupted by SIGINT, 143 by SIGTERM. Library errors are rendered here and nowhere else.
 
 mod progress;
 mod report;
+mod run;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -14,10 +15,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::compile::{self, TaskGraph, render};
-use crate::exec::{RunInfo, StopRequest};
-use crate::sim::{ImageLayout, SimConfig, Stall};
 use crate::spec::{self, LoadError, LoadedTask, TaskFileErrors};
-use crate::trace::{JsonlFile, Memory, RunOutcome, Summary, Tracer};
 
 pub use report::render_diagnostics;
 
@@ -26,6 +24,7 @@ pub const EXIT_NOT_SUCCESS: u8 = 1;
 pub const EXIT_INVALID: u8 = 2;
 pub const EXIT_UNREACHABLE: u8 = 3;
 pub const EXIT_INTERRUPTED: u8 = 130;
+pub const EXIT_TERMINATED: u8 = 143;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -42,61 +41,22 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Run a task (on the built-in simulator unless peers are configured).
-    Run(RunArgs),
+    Run(run::RunArgs),
     /// Check task files and report every error found.
     Check(CheckArgs),
     /// Print the compiled stage graph.
     Graph(GraphArgs),
     /// Print the JSON Schema of task files.
     Schema,
+    /// The simulator as a separate process.
+    #[command(subcommand)]
+    Sim(SimCmd),
 }
 
-#[derive(Debug, clap::Args)]
-struct RunArgs {
-    /// The task file.
-    task: PathBuf,
-    /// Where to write the trace [default: runs/TASK-TIME.jsonl].
-    #[arg(long, value_name = "PATH")]
-    trace: Option<PathBuf>,
-    /// Simulator seed: the same seed gives the same trace, byte for byte.
-    #[arg(long, default_value_t = 0, value_name = "N")]
-    seed: u64,
-    /// Standard deviation of the noise on the simulated p.
-    #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().noise)]
-    sim_noise: f64,
-    /// Probability per inference of a spurious dip of the simulated p.
-    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_dip_rate: f64,
-    /// Probability per inference that the simulated VLA does not answer.
-    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_fault_rate: f64,
-    /// Make a stage stall: STAGE (every attempt) or STAGE:N (its first N attempts). Repeatable.
-    #[arg(long, value_name = "STAGE[:N]")]
-    sim_stall: Vec<Stall>,
-    /// Simulated camera image size.
-    #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = parse_size)]
-    sim_image: (usize, usize),
-    /// Simulated camera image layout.
-    #[arg(long, value_enum, default_value_t = Layout::Chw)]
-    sim_layout: Layout,
-    /// No progress display.
-    #[arg(long, short)]
-    quiet: bool,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Layout {
-    Chw,
-    Hwc,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("`{s}`: expected HEIGHTxWIDTH, such as 224x224"))?;
-    let h = h.parse().map_err(|_| format!("`{h}` is not a height"))?;
-    let w = w.parse().map_err(|_| format!("`{w}` is not a width"))?;
-    Ok((h, w))
+#[derive(Debug, Subcommand)]
+enum SimCmd {
+    /// Serve the simulated VLA and robot as zenoh peers.
+    Serve(run::ServeArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -128,7 +88,7 @@ enum GraphFormat {
     Mermaid,
 }
 
-const VERBS: &[&str] = &["run", "check", "graph", "schema", "help"];
+const VERBS: &[&str] = &["run", "check", "graph", "schema", "sim", "help"];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
 fn with_default_verb(mut args: Vec<String>) -> Vec<String> {
@@ -154,7 +114,8 @@ pub fn main() -> ExitCode {
         }
     };
     ExitCode::from(match cli.cmd {
-        Cmd::Run(a) => run(a),
+        Cmd::Run(a) => run::run(a),
+        Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
         Cmd::Check(a) => check(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {
@@ -227,132 +188,6 @@ fn graph(a: GraphArgs) -> u8 {
         GraphFormat::Mermaid => print!("{}", render::mermaid(&g)),
     }
     EXIT_OK
-}
-
-fn default_trace_path(task: &str) -> PathBuf {
-    let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
-    let stamp: String = now
-        .chars()
-        .filter(|c| c.is_ascii_digit() || *c == 'T')
-        .collect();
-    let safe: String = task
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    PathBuf::from("runs").join(format!("{safe}-{stamp}.jsonl"))
-}
-
-fn run(a: RunArgs) -> u8 {
-    let Ok((loaded, graph)) = load_and_compile(&a.task, Format::Full) else {
-        return EXIT_INVALID;
-    };
-    for stall in &a.sim_stall {
-        if graph.node_by_id(&stall.stage).is_none() {
-            let ids: Vec<&str> = graph.stage_list().map(|s| s.id.as_str()).collect();
-            eprintln!(
-                "error: --sim-stall: no stage `{}` (stages: {})",
-                stall.stage,
-                ids.join(", ")
-            );
-            return EXIT_INVALID;
-        }
-    }
-    let trace_path = a
-        .trace
-        .clone()
-        .unwrap_or_else(|| default_trace_path(&loaded.task.task));
-    let file = match JsonlFile::create(&trace_path) {
-        Ok(f) => f,
-        Err(e) => {
-            eprintln!("error: cannot create trace {}: {e}", trace_path.display());
-            return EXIT_INVALID;
-        }
-    };
-    let cfg = SimConfig {
-        seed: a.seed,
-        noise: a.sim_noise,
-        dip_rate: a.sim_dip_rate,
-        fault_rate: a.sim_fault_rate,
-        stalls: a.sim_stall.clone(),
-        image_height: a.sim_image.0,
-        image_width: a.sim_image.1,
-        image_layout: match a.sim_layout {
-            Layout::Chw => ImageLayout::Chw,
-            Layout::Hwc => ImageLayout::Hwc,
-        },
-        ..SimConfig::default()
-    };
-    if !(0.0..=1.0).contains(&cfg.dip_rate)
-        || !(0.0..=1.0).contains(&cfg.fault_rate)
-        || cfg.noise < 0.0
-    {
-        eprintln!("error: --sim-noise must be ≥ 0, --sim-dip-rate and --sim-fault-rate in [0, 1]");
-        return EXIT_INVALID;
-    }
-    println!(
-        "seqrun {}: running `{}` ({} stages) on the built-in simulator (no VLA endpoint configured), seed {}",
-        env!("CARGO_PKG_VERSION"),
-        loaded.task.task,
-        graph.stages.len(),
-        a.seed
-    );
-    println!("trace: {}", trace_path.display());
-    let memory = Memory::default();
-    let mut tracer = Tracer::new().with(file).with(memory.clone());
-    let progress = (!a.quiet).then(|| progress::Progress::new(graph.stages.len()));
-    if let Some(p) = &progress {
-        tracer = tracer.with(p.clone());
-    }
-    let info = RunInfo {
-        file: loaded.path.clone(),
-        file_hash: loaded.hash.clone(),
-        vla: "sim".into(),
-        robot: "sim".into(),
-        ..RunInfo::default()
-    };
-    let rt = match tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("error: cannot start the async runtime: {e}");
-            return EXIT_NOT_SUCCESS;
-        }
-    };
-    let result = rt.block_on(async {
-        let (tx, rx) = tokio::sync::watch::channel(None);
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                let _ = tx.send(Some(StopRequest::Interrupt("SIGINT".into())));
-            }
-        });
-        crate::sim::run(&graph, cfg, tracer, info, Some(rx)).await
-    });
-    if let Some(p) = &progress {
-        p.finish();
-    }
-    let summary = Summary::from_events(&memory.events());
-    match result {
-        Ok((res, _truth)) => {
-            print!("{}", report::summary_table(&summary, &graph));
-            match res.outcome {
-                RunOutcome::Success => EXIT_OK,
-                RunOutcome::Interrupted => EXIT_INTERRUPTED,
-                RunOutcome::Aborted | RunOutcome::Failed => EXIT_NOT_SUCCESS,
-            }
-        }
-        Err(e) => {
-            eprintln!("error: {e}; the robot was stopped and sent home");
-            EXIT_NOT_SUCCESS
-        }
-    }
 }
 
 #[cfg(test)]

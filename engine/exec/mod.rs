@@ -158,8 +158,40 @@ impl Clock for WallClock {
 /// Why a run should stop early, sent by whoever owns the process (Ctrl-C, e-stop).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum StopRequest {
-    /// Stop, go home, finish as `interrupted`.
+    /// Stop, go home, finish as `interrupted` (the reason: `SIGINT`, `SIGTERM`).
     Interrupt(String),
+    /// Emergency stop: stop at once, do not go home, finish as `aborted` with reason `estop`.
+    /// The text says who sent it, if they said.
+    Estop(String),
+}
+
+/// Awaits `fut` unless a stop request comes first; in-flight requests are dropped then.
+async fn race<F: Future>(
+    stop: Option<&mut watch::Receiver<Option<StopRequest>>>,
+    fut: F,
+) -> Result<F::Output, StopRequest> {
+    let Some(rx) = stop else {
+        return Ok(fut.await);
+    };
+    if let Some(req) = rx.borrow_and_update().clone() {
+        return Err(req);
+    }
+    tokio::pin!(fut);
+    loop {
+        tokio::select! {
+            biased;
+            changed = rx.changed() => match changed {
+                Ok(()) => {
+                    if let Some(req) = rx.borrow_and_update().clone() {
+                        return Err(req);
+                    }
+                }
+                // Nobody can send a stop any more.
+                Err(_) => return Ok(fut.await),
+            },
+            out = &mut fut => return Ok(out),
+        }
+    }
 }
 
 /// What the trace's `run_started` says about the run besides the task.
@@ -300,6 +332,10 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     self.go_home(stage).await?;
                     break (RunOutcome::Interrupted, Some(why));
                 }
+                // No home after an e-stop: whoever pressed it decides what moves next.
+                StageEnd::Stopped(StopRequest::Estop(_)) => {
+                    break (RunOutcome::Aborted, Some("estop".into()));
+                }
                 StageEnd::Done {
                     outcome,
                     inferences,
@@ -407,6 +443,16 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         })
     }
 
+    /// Stops the robot for a stop request; the caller decides about home.
+    async fn stopped(&mut self, stage: &Stage, req: StopRequest) -> Result<StageEnd, TraceError> {
+        let reason = match &req {
+            StopRequest::Interrupt(_) => "interrupt",
+            StopRequest::Estop(_) => "estop",
+        };
+        self.stop_robot(stage, reason).await?;
+        Ok(StageEnd::Stopped(req))
+    }
+
     async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
         let t0 = self.clock.now();
         let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
@@ -428,28 +474,27 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 tokio::task::yield_now().await;
             }
             if let Some(req) = self.stop_requested() {
-                self.stop_robot(stage, "interrupt").await?;
-                return Ok(StageEnd::Stopped(req));
+                return self.stopped(stage, req).await;
             }
             let elapsed = self.clock.now().saturating_sub(t0);
             if elapsed >= stage.timeout {
                 self.stop_robot(stage, "timeout").await?;
                 return end(Outcome::TimedOut, n, last_p, elapsed);
             }
-            let obs = match self.robot.observe().await {
-                Ok(o) => o,
-                Err(e) => {
+            let obs = match race(self.stop.as_mut(), self.robot.observe()).await {
+                Err(req) => return self.stopped(stage, req).await,
+                Ok(Ok(o)) => o,
+                Ok(Err(e)) => {
                     self.fault_robot(stage, &e)?;
                     self.stop_robot(stage, "fault").await?;
                     return end(Outcome::Failed, n, last_p, elapsed);
                 }
             };
             let t_req = self.clock.now();
-            let reply = self
-                .vla
-                .infer(&obs, &stage.prompt)
-                .await
-                .and_then(|r| check_reply(r, dof));
+            let reply = match race(self.stop.as_mut(), self.vla.infer(&obs, &stage.prompt)).await {
+                Err(req) => return self.stopped(stage, req).await,
+                Ok(r) => r.and_then(|r| check_reply(r, dof)),
+            };
             let now = self.clock.now();
             let elapsed = now.saturating_sub(t0);
             let reply = match reply {

@@ -250,6 +250,23 @@ impl WorldState {
         }
     }
 
+    /// Advances an item by `steps` control steps, unless it is done or stalled.
+    fn progress(&mut self, i: usize, steps: u32) {
+        for _ in 0..steps {
+            let item = &mut self.items[i];
+            if item.done || item.stalled() {
+                return;
+            }
+            item.steps_done += 1;
+            if item.steps_done >= item.steps_needed {
+                item.done = true;
+                let stage = item.stage.clone();
+                self.truth.packed.push(stage);
+                self.truth_event(i, "complete");
+            }
+        }
+    }
+
     /// Makes the item the prompt is about the active one, noting an item left undone. The
     /// active item stays while the prompt does and the robot has not gone home after it was
     /// done: a repeated prompt (`kinder#1`, `kinder#2`) moves on to the next item only then.
@@ -338,16 +355,41 @@ fn round6(x: f64) -> f64 {
 
 /// The simulated VLA.
 #[derive(Clone)]
-pub struct SimVla(pub World);
+pub struct SimVla {
+    world: World,
+    open_loop: Option<u32>,
+}
+
+impl SimVla {
+    pub fn new(world: World) -> Self {
+        SimVla {
+            world,
+            open_loop: None,
+        }
+    }
+
+    /// For a robot that is not the simulated one: the VLA cannot see the robot's progress, so it
+    /// assumes `steps` actions were executed between two of its inferences about an item.
+    pub fn open_loop(mut self, steps: u32) -> Self {
+        self.open_loop = Some(steps);
+        self
+    }
+}
 
 impl Vla for SimVla {
     async fn infer(&mut self, _obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
-        let mut guard = self.0.lock();
+        let mut guard = self.world.lock();
         let w = &mut *guard;
         w.clock
             .advance(Duration::from_secs_f64(w.cfg.inference_ms / 1000.0));
         let fault = w.rng.random_bool(w.cfg.fault_rate.clamp(0.0, 1.0));
+        let previous = w.active;
         let i = w.select(prompt);
+        if let (Some(steps), Some(i)) = (self.open_loop, i) {
+            if previous == Some(i) {
+                w.progress(i, steps);
+            }
+        }
         let p = w.p_for(i);
         if fault {
             return Err(VlaError::new(
@@ -418,17 +460,8 @@ impl Robot for SimRobot {
         for row in actions.chunks_exact(dof) {
             w.clock.advance(step);
             w.pose.copy_from_slice(row);
-            let Some(i) = w.active else { continue };
-            let item = &mut w.items[i];
-            if item.done || item.stalled() {
-                continue;
-            }
-            item.steps_done += 1;
-            if item.steps_done >= item.steps_needed {
-                item.done = true;
-                let stage = item.stage.clone();
-                w.truth.packed.push(stage);
-                w.truth_event(i, "complete");
+            if let Some(i) = w.active {
+                w.progress(i, 1);
             }
         }
         Ok(())
@@ -469,7 +502,7 @@ impl Sim {
         let clock = SimClock::default();
         let world = World::new(graph, cfg, clock.clone(), tracer);
         Sim {
-            vla: SimVla(world.clone()),
+            vla: SimVla::new(world.clone()),
             robot: SimRobot(world.clone()),
             world,
             clock,

@@ -1,0 +1,524 @@
+//! `seqrun run` and `seqrun sim serve`: choosing the VLA and the robot (simulator or zenoh
+//! peers), wiring the trace sinks, signals and e-stop, and mapping the outcome to an exit code.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::ValueEnum;
+use tokio::sync::watch;
+
+use super::{
+    EXIT_INTERRUPTED, EXIT_INVALID, EXIT_NOT_SUCCESS, EXIT_OK, EXIT_TERMINATED, EXIT_UNREACHABLE,
+    Format, load_and_compile, progress, report,
+};
+use crate::compile::TaskGraph;
+use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
+use crate::sim::{ImageLayout, Sim, SimConfig, Stall};
+use crate::trace::{JsonlFile, Memory, RunOutcome, Summary, Tracer};
+use crate::transport::peer::{self, EventPublisher, PeerError, PeerOptions, ZenohRobot, ZenohVla};
+use crate::transport::serve as sim_serve;
+
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// Simulator seed: the same seed gives the same trace, byte for byte.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    seed: u64,
+    /// Standard deviation of the noise on the simulated p.
+    #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().noise)]
+    sim_noise: f64,
+    /// Probability per inference of a spurious dip of the simulated p.
+    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
+    sim_dip_rate: f64,
+    /// Probability per inference that the simulated VLA does not answer.
+    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
+    sim_fault_rate: f64,
+    /// Make a stage stall: STAGE (every attempt) or STAGE:N (its first N attempts). Repeatable.
+    #[arg(long, value_name = "STAGE[:N]")]
+    sim_stall: Vec<Stall>,
+    /// Simulated camera image size.
+    #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = parse_size)]
+    sim_image: (usize, usize),
+    /// Simulated camera image layout.
+    #[arg(long, value_enum, default_value_t = Layout::Chw)]
+    sim_layout: Layout,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Layout {
+    Chw,
+    Hwc,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected HEIGHTxWIDTH, such as 224x224"))?;
+    let h = h.parse().map_err(|_| format!("`{h}` is not a height"))?;
+    let w = w.parse().map_err(|_| format!("`{w}` is not a width"))?;
+    Ok((h, w))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PeerArgs {
+    /// A zenoh endpoint to connect to, such as tcp/10.0.0.5:7447. Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// A zenoh endpoint to listen on, such as tcp/127.0.0.1:7447. Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// A zenoh JSON5 config file, used as given (TLS, access control, routers).
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+    /// Key-expression prefix of this robot's peers.
+    #[arg(long, default_value = "seqrun")]
+    prefix: String,
+    /// Seconds to wait for the peers before giving up (exit 3).
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    connect_timeout: f64,
+    /// Seconds to wait for each reply of a peer.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    request_timeout: f64,
+}
+
+impl PeerArgs {
+    fn any(&self) -> bool {
+        !self.connect.is_empty() || !self.listen.is_empty() || self.zenoh_config.is_some()
+    }
+
+    fn options(&self) -> Result<PeerOptions, String> {
+        let secs = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 && v < 1e6 {
+                Ok(Duration::from_secs_f64(v))
+            } else {
+                Err(format!("--{name} must be a positive number of seconds"))
+            }
+        };
+        if self.prefix.is_empty() || self.prefix.contains(['*', '$', '#', '?']) {
+            return Err(format!(
+                "--prefix `{}` is not a valid key-expression prefix",
+                self.prefix
+            ));
+        }
+        Ok(PeerOptions {
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+            config_file: self.zenoh_config.clone(),
+            prefix: self.prefix.trim_end_matches('/').to_owned(),
+            connect_timeout: secs("connect-timeout", self.connect_timeout)?,
+            request_timeout: secs("request-timeout", self.request_timeout)?,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Backend {
+    Sim,
+    Zenoh,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The task file.
+    task: PathBuf,
+    /// Where to write the trace [default: runs/TASK-TIME.jsonl].
+    #[arg(long, value_name = "PATH")]
+    trace: Option<PathBuf>,
+    /// The VLA [default: zenoh when a zenoh option is given, else sim].
+    #[arg(long, value_enum)]
+    vla: Option<Backend>,
+    /// The robot [default: zenoh when a zenoh option is given, else sim].
+    #[arg(long, value_enum)]
+    robot: Option<Backend>,
+    #[command(flatten)]
+    sim: SimArgs,
+    #[command(flatten)]
+    peers: PeerArgs,
+    /// No progress display.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// The task file (the simulator's items are its stages).
+    task: PathBuf,
+    #[command(flatten)]
+    sim: SimArgs,
+    #[command(flatten)]
+    peers: PeerArgs,
+}
+
+fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
+    for stall in &a.sim_stall {
+        if graph.node_by_id(&stall.stage).is_none() {
+            let ids: Vec<&str> = graph.stage_list().map(|s| s.id.as_str()).collect();
+            return Err(format!(
+                "--sim-stall: no stage `{}` (stages: {})",
+                stall.stage,
+                ids.join(", ")
+            ));
+        }
+    }
+    let cfg = SimConfig {
+        seed: a.seed,
+        noise: a.sim_noise,
+        dip_rate: a.sim_dip_rate,
+        fault_rate: a.sim_fault_rate,
+        stalls: a.sim_stall.clone(),
+        image_height: a.sim_image.0,
+        image_width: a.sim_image.1,
+        image_layout: match a.sim_layout {
+            Layout::Chw => ImageLayout::Chw,
+            Layout::Hwc => ImageLayout::Hwc,
+        },
+        ..SimConfig::default()
+    };
+    if !(0.0..=1.0).contains(&cfg.dip_rate)
+        || !(0.0..=1.0).contains(&cfg.fault_rate)
+        || cfg.noise < 0.0
+    {
+        return Err(
+            "--sim-noise must be ≥ 0, --sim-dip-rate and --sim-fault-rate in [0, 1]".into(),
+        );
+    }
+    Ok(cfg)
+}
+
+fn default_trace_path(task: &str) -> PathBuf {
+    let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
+    let stamp: String = now
+        .chars()
+        .filter(|c| c.is_ascii_digit() || *c == 'T')
+        .collect();
+    let safe: String = task
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    PathBuf::from("runs").join(format!("{safe}-{stamp}.jsonl"))
+}
+
+/// Sends SIGINT and SIGTERM as interrupts.
+fn watch_signals(tx: watch::Sender<Option<StopRequest>>) {
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            let (Ok(mut int), Ok(mut term)) = (
+                signal(SignalKind::interrupt()),
+                signal(SignalKind::terminate()),
+            ) else {
+                return;
+            };
+            let name = tokio::select! {
+                _ = int.recv() => "SIGINT",
+                _ = term.recv() => "SIGTERM",
+            };
+            let _ = tx.send(Some(StopRequest::Interrupt(name.into())));
+        }
+        #[cfg(not(unix))]
+        if tokio::signal::ctrl_c().await.is_ok() {
+            let _ = tx.send(Some(StopRequest::Interrupt("SIGINT".into())));
+        }
+    });
+}
+
+/// What the run failed on before or outside the executor.
+enum Failure {
+    Unreachable(String),
+    Invalid(String),
+    Other(String),
+}
+
+impl From<PeerError> for Failure {
+    fn from(e: PeerError) -> Self {
+        match e {
+            PeerError::Config(m) => Failure::Invalid(m),
+            e @ (PeerError::Open { .. } | PeerError::NoPeer { .. }) => {
+                Failure::Unreachable(e.to_string())
+            }
+            e @ PeerError::Zenoh(_) => Failure::Other(e.to_string()),
+        }
+    }
+}
+
+async fn drive<V: Vla, R: Robot, C: Clock>(
+    graph: &TaskGraph,
+    vla: V,
+    robot: R,
+    clock: C,
+    tracer: Tracer,
+    info: RunInfo,
+    stop: watch::Receiver<Option<StopRequest>>,
+) -> Result<RunResult, Failure> {
+    let mut ex = Executor::new(graph, vla, robot, clock, tracer).with_stop(stop);
+    ex.run(info)
+        .await
+        .map_err(|e| Failure::Other(format!("{e}; the robot was stopped and sent home")))
+}
+
+/// Picks the VLA and the robot and runs the executor over them.
+async fn execute(
+    graph: &TaskGraph,
+    backends: (Backend, Backend),
+    cfg: SimConfig,
+    opts: Option<PeerOptions>,
+    tracer: Tracer,
+    mut info: RunInfo,
+) -> Result<RunResult, Failure> {
+    let (tx, rx) = watch::channel(None);
+    watch_signals(tx.clone());
+    let needs_sim = backends.0 == Backend::Sim || backends.1 == Backend::Sim;
+    if needs_sim {
+        info.seed = Some(cfg.seed);
+        info.sim = Some(serde_json::to_value(&cfg).expect("the config is JSON"));
+    }
+    let horizon_guess = graph
+        .stage_list()
+        .map(|s| s.actions_per_chunk)
+        .max()
+        .unwrap_or(25) as u32;
+    let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+    let Some(opts) = opts else {
+        return drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await;
+    };
+    let session = peer::open(&opts).await?;
+    let (publisher, _publishing) = EventPublisher::start(&session, &opts.prefix).await?;
+    let tracer = tracer.with(publisher);
+    let _estop = peer::watch_estop(&session, &opts.prefix, tx).await?;
+    let dof = graph.robot.dof;
+    let result = match backends {
+        (Backend::Sim, Backend::Sim) => {
+            drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await
+        }
+        (Backend::Zenoh, Backend::Sim) => {
+            let vla = ZenohVla::connect(&session, &opts, dof, tracer.clone()).await?;
+            drive(
+                graph,
+                vla,
+                sim.robot,
+                WallClock::default(),
+                tracer,
+                info,
+                rx,
+            )
+            .await
+        }
+        (Backend::Sim, Backend::Zenoh) => {
+            let robot = ZenohRobot::connect(&session, &opts, tracer.clone()).await?;
+            let vla = sim.vla.open_loop(horizon_guess);
+            drive(graph, vla, robot, WallClock::default(), tracer, info, rx).await
+        }
+        (Backend::Zenoh, Backend::Zenoh) => {
+            let vla = ZenohVla::connect(&session, &opts, dof, tracer.clone()).await?;
+            let robot = ZenohRobot::connect(&session, &opts, tracer.clone()).await?;
+            drive(graph, vla, robot, WallClock::default(), tracer, info, rx).await
+        }
+    };
+    // Let the last live events go out before the session closes.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let _ = session.close().await;
+    result
+}
+
+fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str) -> String {
+    match (b, opts) {
+        (Backend::Zenoh, Some(o)) => format!("{what} over zenoh (`{}/{what}/…`)", o.prefix),
+        _ => format!("{what} on the built-in simulator"),
+    }
+}
+
+fn runtime(multi: bool) -> std::io::Result<tokio::runtime::Runtime> {
+    if multi {
+        // zenoh needs a multi-threaded runtime.
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+    } else {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+    }
+}
+
+pub fn run(a: RunArgs) -> u8 {
+    let Ok((loaded, graph)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    let cfg = match sim_config(&a.sim, &graph) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let network = a.peers.any();
+    let default = if network {
+        Backend::Zenoh
+    } else {
+        Backend::Sim
+    };
+    let backends = (a.vla.unwrap_or(default), a.robot.unwrap_or(default));
+    let opts = if backends == (Backend::Sim, Backend::Sim) && !network {
+        None
+    } else {
+        match a.peers.options() {
+            Ok(o) => Some(o),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return EXIT_INVALID;
+            }
+        }
+    };
+    let trace_path = a
+        .trace
+        .clone()
+        .unwrap_or_else(|| default_trace_path(&loaded.task.task));
+    let file = match JsonlFile::create(&trace_path) {
+        Ok(f) => f,
+        Err(e) => {
+            eprintln!("error: cannot create trace {}: {e}", trace_path.display());
+            return EXIT_INVALID;
+        }
+    };
+    let head = format!(
+        "seqrun {}: running `{}` ({} stages)",
+        env!("CARGO_PKG_VERSION"),
+        loaded.task.task,
+        graph.stages.len()
+    );
+    if backends == (Backend::Sim, Backend::Sim) {
+        println!(
+            "{head} on the built-in simulator (no VLA endpoint configured), seed {}",
+            cfg.seed
+        );
+    } else {
+        println!(
+            "{head}: {}, {}",
+            describe(backends.0, opts.as_ref(), "vla"),
+            describe(backends.1, opts.as_ref(), "robot")
+        );
+    }
+    println!("trace: {}", trace_path.display());
+    let memory = Memory::default();
+    let mut tracer = Tracer::new().with(file).with(memory.clone());
+    let progress = (!a.quiet).then(|| progress::Progress::new(graph.stages.len()));
+    if let Some(p) = &progress {
+        tracer = tracer.with(p.clone());
+    }
+    let info = RunInfo {
+        file: loaded.path.clone(),
+        file_hash: loaded.hash.clone(),
+        vla: format!("{:?}", backends.0).to_lowercase(),
+        robot: format!("{:?}", backends.1).to_lowercase(),
+        ..RunInfo::default()
+    };
+    let rt = match runtime(opts.is_some()) {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return EXIT_NOT_SUCCESS;
+        }
+    };
+    let result = rt.block_on(execute(&graph, backends, cfg, opts, tracer, info));
+    if let Some(p) = &progress {
+        p.finish();
+    }
+    match result {
+        Ok(res) => {
+            let summary = Summary::from_events(&memory.events());
+            print!("{}", report::summary_table(&summary, &graph));
+            match res.outcome {
+                RunOutcome::Success => EXIT_OK,
+                RunOutcome::Interrupted if res.reason.as_deref() == Some("SIGTERM") => {
+                    EXIT_TERMINATED
+                }
+                RunOutcome::Interrupted => EXIT_INTERRUPTED,
+                RunOutcome::Aborted | RunOutcome::Failed => EXIT_NOT_SUCCESS,
+            }
+        }
+        Err(Failure::Unreachable(m)) => {
+            eprintln!("error: {m}");
+            EXIT_UNREACHABLE
+        }
+        Err(Failure::Invalid(m)) => {
+            eprintln!("error: {m}");
+            EXIT_INVALID
+        }
+        Err(Failure::Other(m)) => {
+            eprintln!("error: {m}");
+            EXIT_NOT_SUCCESS
+        }
+    }
+}
+
+pub fn serve(a: ServeArgs) -> u8 {
+    let Ok((loaded, graph)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    let cfg = match sim_config(&a.sim, &graph) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let mut opts = match a.peers.options() {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    if opts.listen.is_empty() && opts.config_file.is_none() {
+        opts.listen.push("tcp/127.0.0.1:7447".into());
+    }
+    let rt = match runtime(true) {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return EXIT_NOT_SUCCESS;
+        }
+    };
+    let seed = cfg.seed;
+    let endpoints = if opts.listen.is_empty() {
+        "the configured endpoints".to_owned()
+    } else {
+        opts.listen.join(", ")
+    };
+    let result = rt.block_on(async {
+        let (tx, mut rx) = watch::channel(None);
+        watch_signals(tx);
+        let shutdown = async move {
+            let _ = rx.wait_for(Option::is_some).await;
+        };
+        let ready = || {
+            println!(
+                "seqrun {}: serving the simulated VLA and robot for `{}` under `{}/` on {endpoints}, seed {seed}",
+                env!("CARGO_PKG_VERSION"),
+                loaded.task.task,
+                opts.prefix,
+            );
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        };
+        sim_serve::serve(&graph, cfg, &opts, ready, shutdown).await
+    });
+    match result {
+        Ok(()) => EXIT_OK,
+        Err(e) => {
+            eprintln!("error: {e}");
+            match Failure::from(e) {
+                Failure::Unreachable(_) => EXIT_UNREACHABLE,
+                Failure::Invalid(_) => EXIT_INVALID,
+                Failure::Other(_) => EXIT_NOT_SUCCESS,
+            }
+        }
+    }
+}

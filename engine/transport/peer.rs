@@ -1,0 +1,411 @@
+//! zenoh adapters: the VLA and the robot behind the executor's traits, the live event stream
+//! and the e-stop.
+//!
+//! Key expressions, under a prefix (default `seqrun`):
+//!
+//! | key | who declares it | request → reply |
+//! |---|---|---|
+//! | `<prefix>/vla/infer` | VLA server (queryable) | observation with `prompt` → `{actions, p, ...}` |
+//! | `<prefix>/robot/observe` | robot driver (queryable) | empty → `{state, images}` |
+//! | `<prefix>/robot/execute` | robot driver (queryable) | `{actions: f32[N, dof]}` → `{ok: true}` once executed |
+//! | `<prefix>/robot/stop` | robot driver (queryable) | `{}` → `{ok: true}` once stopped |
+//! | `<prefix>/robot/home` | robot driver (queryable) | `{pose: f32[dof]}` → `{ok: true}` once home |
+//! | `<prefix>/events` | engine (publisher) | every trace line, JSON |
+//! | `<prefix>/estop` | anyone (put) | the engine stops at once, no home |
+//!
+//! A peer answers an error with `reply_err({"error": str, "kind": str})`.
+//!
+//! Invariants: no session is ever opened from `zenoh::Config::default()`: multicast scouting
+//! is off and the session listens only on the endpoints it is given; opening and the wait for
+//! the peers' queryables are bounded by the connect timeout; every request is bounded by the
+//! request timeout, and a late reply to an earlier request is never seen (each request has its
+//! own reply channel).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use bytes::Bytes;
+use tokio::sync::{mpsc, watch};
+use zenoh::Session;
+use zenoh::query::Querier;
+
+use super::wire;
+use crate::exec::{Observation, Reply, Robot, RobotError, StopRequest, Vla, VlaError};
+use crate::trace::{Event, TraceSink, Tracer};
+
+/// How to reach the peers.
+#[derive(Debug, Clone)]
+pub struct PeerOptions {
+    pub connect: Vec<String>,
+    pub listen: Vec<String>,
+    /// A zenoh JSON5 config, used as given (TLS, access control, routers); `connect` and
+    /// `listen` are added to it when set.
+    pub config_file: Option<PathBuf>,
+    pub prefix: String,
+    pub connect_timeout: Duration,
+    pub request_timeout: Duration,
+}
+
+impl Default for PeerOptions {
+    fn default() -> Self {
+        PeerOptions {
+            connect: Vec::new(),
+            listen: Vec::new(),
+            config_file: None,
+            prefix: "seqrun".into(),
+            connect_timeout: Duration::from_secs(10),
+            request_timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PeerError {
+    #[error("invalid zenoh configuration: {0}")]
+    Config(String),
+    #[error("cannot open a zenoh session (connect to {endpoints}): {message}")]
+    Open { endpoints: String, message: String },
+    #[error("no {what} answers on `{key}` after {secs:.1} s (connected peers: {peers})")]
+    NoPeer {
+        what: String,
+        key: String,
+        secs: f64,
+        peers: String,
+    },
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::to_string(items).expect("strings are JSON")
+}
+
+/// The session configuration: the file as given, or a peer that listens only where told, with
+/// multicast scouting off; connecting fails after the connect timeout.
+pub fn config(opts: &PeerOptions) -> Result<zenoh::Config, PeerError> {
+    let cfg_err = |e: zenoh::Error| PeerError::Config(e.to_string());
+    let mut cfg = match &opts.config_file {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| PeerError::Config(format!("{}: {e}", path.display())))?,
+        None => {
+            let text = format!(
+                r#"{{
+                    mode: "peer",
+                    listen: {{ endpoints: [] }},
+                    connect: {{ endpoints: [], timeout_ms: {}, exit_on_failure: true }},
+                    scouting: {{ multicast: {{ enabled: false }} }},
+                }}"#,
+                opts.connect_timeout.as_millis()
+            );
+            zenoh::Config::from_json5(&text).map_err(cfg_err)?
+        }
+    };
+    if !opts.connect.is_empty() {
+        cfg.insert_json5("connect/endpoints", &json_list(&opts.connect))
+            .map_err(cfg_err)?;
+    }
+    if !opts.listen.is_empty() {
+        cfg.insert_json5("listen/endpoints", &json_list(&opts.listen))
+            .map_err(cfg_err)?;
+    }
+    Ok(cfg)
+}
+
+pub async fn open(opts: &PeerOptions) -> Result<Session, PeerError> {
+    let cfg = config(opts)?;
+    let endpoints = if opts.connect.is_empty() {
+        "the configured endpoints".to_owned()
+    } else {
+        opts.connect.join(", ")
+    };
+    // zenoh bounds the connection by `connect/timeout_ms`; this bounds everything else.
+    let limit = opts.connect_timeout + Duration::from_secs(2);
+    match tokio::time::timeout(limit, zenoh::open(cfg)).await {
+        Ok(Ok(s)) => Ok(s),
+        Ok(Err(e)) => Err(PeerError::Open {
+            endpoints,
+            message: e.to_string(),
+        }),
+        Err(_) => Err(PeerError::Open {
+            endpoints,
+            message: format!("timed out after {:.1} s", limit.as_secs_f64()),
+        }),
+    }
+}
+
+/// `<prefix>/<suffix>`.
+pub fn key(prefix: &str, suffix: &str) -> String {
+    format!("{}/{suffix}", prefix.trim_end_matches('/'))
+}
+
+async fn querier(
+    session: &Session,
+    key: String,
+    timeout: Duration,
+) -> Result<Querier<'static>, PeerError> {
+    session
+        .declare_querier(key)
+        .timeout(timeout)
+        .await
+        .map_err(|e| PeerError::Zenoh(e.to_string()))
+}
+
+/// Waits until some queryable matches the querier, up to `deadline`.
+async fn wait_for(
+    session: &Session,
+    q: &Querier<'static>,
+    what: &str,
+    deadline: tokio::time::Instant,
+    timeout: Duration,
+) -> Result<(), PeerError> {
+    loop {
+        let matching = q
+            .matching_status()
+            .await
+            .map(|s| s.matching())
+            .unwrap_or(false);
+        if matching {
+            return Ok(());
+        }
+        if tokio::time::Instant::now() >= deadline {
+            let peers: Vec<String> = session
+                .info()
+                .peers_zid()
+                .await
+                .map(|z| z.to_string())
+                .collect();
+            return Err(PeerError::NoPeer {
+                what: what.into(),
+                key: q.key_expr().to_string(),
+                secs: timeout.as_secs_f64(),
+                peers: if peers.is_empty() {
+                    "none".into()
+                } else {
+                    peers.join(", ")
+                },
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+}
+
+enum Answer {
+    Ok(Bytes),
+    Err(Bytes),
+}
+
+/// One request, one reply: the first reply, or `None` when none came in time.
+async fn ask(q: &Querier<'static>, payload: Vec<u8>) -> Result<Option<Answer>, String> {
+    let replies = q.get().payload(payload).await.map_err(|e| e.to_string())?;
+    match replies.recv_async().await {
+        Ok(reply) => Ok(Some(match reply.result() {
+            Ok(sample) => Answer::Ok(Bytes::from(sample.payload().to_bytes().into_owned())),
+            Err(e) => Answer::Err(Bytes::from(e.payload().to_bytes().into_owned())),
+        })),
+        // The channel closes when the query times out without a reply.
+        Err(_) => Ok(None),
+    }
+}
+
+/// Adds the events a peer sent along (the simulator's ground truth) to the trace.
+fn forward(tracer: &Tracer, events: Vec<serde_json::Value>) {
+    for e in events {
+        if let Ok(ev) = serde_json::from_value::<Event>(e) {
+            // A failing trace is reported by the executor on its next event.
+            let _ = tracer.emit(ev);
+        }
+    }
+}
+
+/// The VLA, queried on `<prefix>/vla/infer`.
+pub struct ZenohVla {
+    infer: Querier<'static>,
+    dof: usize,
+    timeout: Duration,
+    tracer: Tracer,
+}
+
+impl ZenohVla {
+    pub async fn connect(
+        session: &Session,
+        opts: &PeerOptions,
+        dof: usize,
+        tracer: Tracer,
+    ) -> Result<Self, PeerError> {
+        let q = querier(
+            session,
+            key(&opts.prefix, "vla/infer"),
+            opts.request_timeout,
+        )
+        .await?;
+        let deadline = tokio::time::Instant::now() + opts.connect_timeout;
+        wait_for(session, &q, "VLA server", deadline, opts.connect_timeout).await?;
+        Ok(ZenohVla {
+            infer: q,
+            dof,
+            timeout: opts.request_timeout,
+            tracer,
+        })
+    }
+}
+
+impl Vla for ZenohVla {
+    async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        let payload = wire::encode_observation(obs, Some(prompt));
+        match ask(&self.infer, payload).await {
+            Err(e) => Err(VlaError::new("disconnected", e)),
+            Ok(None) => Err(VlaError::new(
+                "timeout",
+                format!("no reply within {:.1} s", self.timeout.as_secs_f64()),
+            )),
+            Ok(Some(Answer::Err(b))) => {
+                let (kind, message) = wire::decode_error(&b);
+                Err(VlaError::new("error_reply", format!("{kind}: {message}")))
+            }
+            Ok(Some(Answer::Ok(b))) => match wire::decode_reply(&b, self.dof) {
+                Ok((reply, events)) => {
+                    forward(&self.tracer, events);
+                    Ok(reply)
+                }
+                Err(e) => Err(VlaError::malformed(&e.field, e.message)),
+            },
+        }
+    }
+}
+
+/// The robot driver, queried on `<prefix>/robot/{observe,execute,stop,home}`.
+pub struct ZenohRobot {
+    observe: Querier<'static>,
+    execute: Querier<'static>,
+    stop: Querier<'static>,
+    home: Querier<'static>,
+    timeout: Duration,
+    tracer: Tracer,
+}
+
+impl ZenohRobot {
+    pub async fn connect(
+        session: &Session,
+        opts: &PeerOptions,
+        tracer: Tracer,
+    ) -> Result<Self, PeerError> {
+        let t = opts.request_timeout;
+        let p = &opts.prefix;
+        let robot = ZenohRobot {
+            observe: querier(session, key(p, "robot/observe"), t).await?,
+            execute: querier(session, key(p, "robot/execute"), t).await?,
+            stop: querier(session, key(p, "robot/stop"), t).await?,
+            home: querier(session, key(p, "robot/home"), t).await?,
+            timeout: t,
+            tracer,
+        };
+        let deadline = tokio::time::Instant::now() + opts.connect_timeout;
+        for q in [&robot.observe, &robot.execute, &robot.stop, &robot.home] {
+            wait_for(session, q, "robot driver", deadline, opts.connect_timeout).await?;
+        }
+        Ok(robot)
+    }
+
+    async fn command(&self, q: &Querier<'static>, payload: Vec<u8>) -> Result<Bytes, RobotError> {
+        match ask(q, payload).await {
+            Err(e) => Err(RobotError::new("disconnected", e)),
+            Ok(None) => Err(RobotError::new(
+                "timeout",
+                format!(
+                    "no reply on `{}` within {:.1} s",
+                    q.key_expr(),
+                    self.timeout.as_secs_f64()
+                ),
+            )),
+            Ok(Some(Answer::Err(b))) => {
+                let (kind, message) = wire::decode_error(&b);
+                Err(RobotError::new(&kind, message))
+            }
+            Ok(Some(Answer::Ok(b))) => Ok(b),
+        }
+    }
+
+    async fn acked(&self, q: &Querier<'static>, payload: Vec<u8>) -> Result<(), RobotError> {
+        let b = self.command(q, payload).await?;
+        let events =
+            wire::decode_ack(&b).map_err(|e| RobotError::new("malformed", e.to_string()))?;
+        forward(&self.tracer, events);
+        Ok(())
+    }
+}
+
+impl Robot for ZenohRobot {
+    async fn observe(&mut self) -> Result<Observation, RobotError> {
+        let b = self.command(&self.observe, wire::encode_empty()).await?;
+        wire::decode_observation(&b)
+            .map(|(obs, _)| obs)
+            .map_err(|e| RobotError::new("malformed", e.to_string()))
+    }
+
+    async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
+        self.acked(&self.execute, wire::encode_execute(actions, dof))
+            .await
+    }
+
+    async fn stop(&mut self) -> Result<(), RobotError> {
+        self.acked(&self.stop, wire::encode_empty()).await
+    }
+
+    async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
+        self.acked(&self.home, wire::encode_home(pose)).await
+    }
+}
+
+/// Publishes every trace line on `<prefix>/events`, off the control loop: the sink only
+/// queues the line, a task sends it.
+pub struct EventPublisher {
+    tx: mpsc::UnboundedSender<String>,
+}
+
+impl EventPublisher {
+    pub async fn start(
+        session: &Session,
+        prefix: &str,
+    ) -> Result<(Self, tokio::task::JoinHandle<()>), PeerError> {
+        let publisher = session
+            .declare_publisher(key(prefix, "events"))
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await
+            .map_err(|e| PeerError::Zenoh(e.to_string()))?;
+        let (tx, mut rx) = mpsc::unbounded_channel::<String>();
+        let task = tokio::spawn(async move {
+            while let Some(line) = rx.recv().await {
+                // Live events are best effort; the trace file is the record.
+                let _ = publisher.put(line).await;
+            }
+        });
+        Ok((EventPublisher { tx }, task))
+    }
+}
+
+impl TraceSink for EventPublisher {
+    fn record(&mut self, _: &Event, line: &str) -> std::io::Result<()> {
+        let _ = self.tx.send(line.to_owned());
+        Ok(())
+    }
+}
+
+/// Turns any put on `<prefix>/estop` into a [`StopRequest::Estop`].
+pub async fn watch_estop(
+    session: &Session,
+    prefix: &str,
+    stop: watch::Sender<Option<StopRequest>>,
+) -> Result<zenoh::pubsub::Subscriber<()>, PeerError> {
+    session
+        .declare_subscriber(key(prefix, "estop"))
+        .callback(move |sample| {
+            let who = sample
+                .payload()
+                .try_to_string()
+                .map(|s| s.into_owned())
+                .unwrap_or_default();
+            let _ = stop.send(Some(StopRequest::Estop(who)));
+        })
+        .await
+        .map_err(|e| PeerError::Zenoh(e.to_string()))
+}

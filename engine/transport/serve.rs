@@ -1,0 +1,149 @@
+//! `seqrun sim serve`: the simulator's VLA and robot as zenoh peers, for running the engine and
+//! the simulator as separate processes or on separate machines.
+//!
+//! One loop answers the queries one at a time, in arrival order, so a run against the served
+//! simulator gives the same replies as the in-process one for the same seed. The ground truth the
+//! simulator records travels back in the replies (`seqrun_events`) and lands in the engine's
+//! trace.
+
+use std::sync::{Arc, Mutex};
+
+use bytes::Bytes;
+use zenoh::query::Query;
+
+use super::peer::{PeerError, PeerOptions, key, open};
+use super::wire;
+use crate::compile::TaskGraph;
+use crate::exec::{Robot, Vla};
+use crate::sim::{Sim, SimConfig};
+use crate::trace::{Event, TraceSink, Tracer};
+
+/// Collects the simulator's events until the next reply carries them.
+#[derive(Clone, Default)]
+struct Pending(Arc<Mutex<Vec<serde_json::Value>>>);
+
+impl Pending {
+    fn take(&self) -> Vec<serde_json::Value> {
+        std::mem::take(&mut *self.0.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+}
+
+impl TraceSink for Pending {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        let v = serde_json::to_value(event).map_err(std::io::Error::other)?;
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).push(v);
+        Ok(())
+    }
+}
+
+fn payload(q: &Query) -> Bytes {
+    q.payload()
+        .map(|p| Bytes::from(p.to_bytes().into_owned()))
+        .unwrap_or_default()
+}
+
+async fn answer(q: &Query, result: Result<Vec<u8>, (String, String)>) {
+    // A peer that went away cannot be answered; the next query goes on.
+    let _ = match result {
+        Ok(bytes) => q.reply(q.key_expr().clone(), bytes).await,
+        Err((kind, message)) => q.reply_err(wire::encode_error(&kind, &message)).await,
+    };
+}
+
+fn bad(e: wire::WireError) -> (String, String) {
+    ("malformed".into(), e.to_string())
+}
+
+/// Serves until `shutdown` resolves. `ready` is called once every queryable is declared.
+pub async fn serve(
+    graph: &TaskGraph,
+    cfg: SimConfig,
+    opts: &PeerOptions,
+    ready: impl FnOnce(),
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), PeerError> {
+    let session = open(opts).await?;
+    let zerr = |e: zenoh::Error| PeerError::Zenoh(e.to_string());
+    let p = &opts.prefix;
+    let infer = session
+        .declare_queryable(key(p, "vla/infer"))
+        .await
+        .map_err(zerr)?;
+    let observe = session
+        .declare_queryable(key(p, "robot/observe"))
+        .await
+        .map_err(zerr)?;
+    let execute = session
+        .declare_queryable(key(p, "robot/execute"))
+        .await
+        .map_err(zerr)?;
+    let stop = session
+        .declare_queryable(key(p, "robot/stop"))
+        .await
+        .map_err(zerr)?;
+    let home = session
+        .declare_queryable(key(p, "robot/home"))
+        .await
+        .map_err(zerr)?;
+    let pending = Pending::default();
+    let mut sim = Sim::new(graph, cfg, Some(Tracer::new().with(pending.clone())));
+    let dof = graph.robot.dof;
+    ready();
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            Ok(q) = infer.recv_async() => {
+                let r = match wire::decode_observation(&payload(&q)) {
+                    Err(e) => Err(bad(e)),
+                    Ok((_, None)) => Err(("malformed".into(), "prompt: missing".into())),
+                    Ok((obs, Some(prompt))) => match sim.vla.infer(&obs, &prompt).await {
+                        Ok(reply) => Ok(wire::encode_reply(&reply, &pending.take())),
+                        Err(e) => Err((e.kind, e.message)),
+                    },
+                };
+                answer(&q, r).await;
+            }
+            Ok(q) = observe.recv_async() => {
+                let r = match sim.robot.observe().await {
+                    Ok(obs) => Ok(wire::encode_observation(&obs, None)),
+                    Err(e) => Err((e.kind, e.message)),
+                };
+                answer(&q, r).await;
+            }
+            Ok(q) = execute.recv_async() => {
+                let r = match wire::decode_execute(&payload(&q)) {
+                    Err(e) => Err(bad(e)),
+                    Ok(wire::Command::Execute { actions, dof: d }) if d == dof => {
+                        match sim.robot.execute(&actions, d).await {
+                            Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                            Err(e) => Err((e.kind, e.message)),
+                        }
+                    }
+                    Ok(_) => Err(("malformed".into(), format!("actions.shape: expected [N, {dof}]"))),
+                };
+                answer(&q, r).await;
+            }
+            Ok(q) = stop.recv_async() => {
+                let r = match sim.robot.stop().await {
+                    Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                    Err(e) => Err((e.kind, e.message)),
+                };
+                answer(&q, r).await;
+            }
+            Ok(q) = home.recv_async() => {
+                let r = match wire::decode_home(&payload(&q)) {
+                    Err(e) => Err(bad(e)),
+                    Ok(wire::Command::Home { pose }) => match sim.robot.home(&pose).await {
+                        Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                        Err(e) => Err((e.kind, e.message)),
+                    },
+                    Ok(_) => Err(("malformed".into(), "pose: missing".into())),
+                };
+                answer(&q, r).await;
+            }
+        }
+    }
+    let _ = session.close().await;
+    Ok(())
+}

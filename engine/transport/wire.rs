@@ -1,0 +1,794 @@
+//! Wire format v1: MessagePack with openpi's `msgpack_numpy` array encoding.
+//!
+//! An ndarray is a map of four entries whose keys are msgpack **bin**: `__ndarray__: true`,
+//! `data: <C-order bytes>`, `dtype: <str>` and `shape: [ints]`; a numpy scalar is
+//! `{__npgeneric__: true, data: <number>, dtype: <str>}`. Messages are maps with str keys:
+//!
+//! - observation: `{"state": f32[dof], "images": {name: u8[...]}, "prompt": str}`;
+//! - VLA reply: `{"actions": f32|f64[H, dof], "p": float, ...}`, other fields kept;
+//! - robot commands and replies: see `schema/wire.schema.json` and the README.
+//!
+//! Invariants: decoding never panics and never allocates more than the input's size; every
+//! error names the field (`images.cam_high.dtype`); image bytes are never copied by the decoder
+//! (they are slices of the received buffer); the encoder writes exactly what Python's `msgpack`
+//! writes for the same message (smallest integer and length forms, float64 for floats), so
+//! test vectors made in Python round-trip byte for byte.
+
+use bytes::Bytes;
+use rmpv::ValueRef;
+
+use crate::exec::{Actions, Image, Observation, Reply};
+
+/// Deepest nesting accepted in a message.
+const MAX_DEPTH: usize = 32;
+
+/// A message that cannot be used, and the field at fault.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct WireError {
+    /// Dotted path of the field, such as `actions` or `images.cam_high.shape`; `$` for the
+    /// message as a whole.
+    pub field: String,
+    pub message: String,
+}
+
+fn err(field: &str, message: impl Into<String>) -> WireError {
+    WireError {
+        field: field.to_owned(),
+        message: message.into(),
+    }
+}
+
+/// The element types the protocol carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dtype {
+    F4,
+    F8,
+    U1,
+}
+
+impl Dtype {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Dtype::F4 => "<f4",
+            Dtype::F8 => "<f8",
+            Dtype::U1 => "|u1",
+        }
+    }
+
+    fn parse(s: &str) -> Option<Dtype> {
+        match s {
+            "<f4" => Some(Dtype::F4),
+            "<f8" => Some(Dtype::F8),
+            "|u1" | "<u1" => Some(Dtype::U1),
+            _ => None,
+        }
+    }
+
+    fn size(self) -> usize {
+        match self {
+            Dtype::F4 => 4,
+            Dtype::F8 => 8,
+            Dtype::U1 => 1,
+        }
+    }
+}
+
+/// A decoded ndarray: its bytes are borrowed from the message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NdArray<'a> {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: &'a [u8],
+}
+
+impl NdArray<'_> {
+    /// The values as `f32`, from `<f4` or `<f8`.
+    pub fn to_f32(&self, field: &str) -> Result<Vec<f32>, WireError> {
+        let out: Vec<f32> = match self.dtype {
+            Dtype::F4 => self
+                .data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            Dtype::F8 => self
+                .data
+                .chunks_exact(8)
+                .map(|c| {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(c);
+                    f64::from_le_bytes(b) as f32
+                })
+                .collect(),
+            Dtype::U1 => {
+                return Err(err(
+                    &format!("{field}.dtype"),
+                    "expected `<f4` or `<f8`, found `|u1`",
+                ));
+            }
+        };
+        if let Some(i) = out.iter().position(|v| !v.is_finite()) {
+            return Err(err(
+                field,
+                format!("element {i} is not finite ({})", out[i]),
+            ));
+        }
+        Ok(out)
+    }
+}
+
+/// Parses one message; trailing bytes are an error.
+pub fn parse(buf: &[u8]) -> Result<ValueRef<'_>, WireError> {
+    let mut rd = buf;
+    let v = rmpv::decode::read_value_ref_with_max_depth(&mut rd, MAX_DEPTH)
+        .map_err(|e| err("$", format!("not MessagePack: {e}")))?;
+    if !rd.is_empty() {
+        return Err(err(
+            "$",
+            format!("{} bytes after the end of the message", rd.len()),
+        ));
+    }
+    Ok(v)
+}
+
+fn type_name(v: &ValueRef<'_>) -> &'static str {
+    match v {
+        ValueRef::Nil => "nil",
+        ValueRef::Boolean(_) => "a boolean",
+        ValueRef::Integer(_) => "an integer",
+        ValueRef::F32(_) | ValueRef::F64(_) => "a float",
+        ValueRef::String(_) => "a str",
+        ValueRef::Binary(_) => "a bin",
+        ValueRef::Array(_) => "an array",
+        ValueRef::Map(_) => "a map",
+        ValueRef::Ext(..) => "an ext",
+    }
+}
+
+/// The entries of a message map with str keys.
+pub fn entries<'v, 'a>(
+    v: &'v ValueRef<'a>,
+    field: &str,
+) -> Result<&'v [(ValueRef<'a>, ValueRef<'a>)], WireError> {
+    match v {
+        ValueRef::Map(m) => Ok(m),
+        other => Err(err(
+            field,
+            format!("expected a map, found {}", type_name(other)),
+        )),
+    }
+}
+
+fn key_str<'v>(k: &'v ValueRef<'_>) -> Option<&'v str> {
+    match k {
+        ValueRef::String(s) => s.as_str(),
+        _ => None,
+    }
+}
+
+pub fn get<'v, 'a>(map: &'v [(ValueRef<'a>, ValueRef<'a>)], key: &str) -> Option<&'v ValueRef<'a>> {
+    map.iter()
+        .find(|(k, _)| key_str(k) == Some(key))
+        .map(|(_, v)| v)
+}
+
+fn marker<'v, 'a>(
+    map: &'v [(ValueRef<'a>, ValueRef<'a>)],
+    key: &str,
+    field: &str,
+) -> Result<Option<&'v ValueRef<'a>>, WireError> {
+    for (k, v) in map {
+        match k {
+            ValueRef::Binary(b) if *b == key.as_bytes() => return Ok(Some(v)),
+            ValueRef::String(s) if s.as_str() == Some(key) => {
+                return Err(err(
+                    &format!("{field}.{key}"),
+                    "ndarray marker keys must be msgpack bin (as msgpack_numpy writes them), found str",
+                ));
+            }
+            _ => {}
+        }
+    }
+    Ok(None)
+}
+
+fn as_usize(v: &ValueRef<'_>) -> Option<usize> {
+    match v {
+        ValueRef::Integer(i) => i.as_u64().and_then(|u| usize::try_from(u).ok()),
+        _ => None,
+    }
+}
+
+/// Whether a value is an msgpack_numpy ndarray (bin `__ndarray__` key).
+fn is_ndarray(v: &ValueRef<'_>) -> bool {
+    matches!(v, ValueRef::Map(m) if m.iter().any(|(k, _)| matches!(k, ValueRef::Binary(b) if *b == b"__ndarray__")))
+}
+
+/// Decodes an msgpack_numpy ndarray.
+pub fn ndarray<'a>(v: &ValueRef<'a>, field: &str) -> Result<NdArray<'a>, WireError> {
+    let map = entries(v, field)?;
+    if marker(map, "__ndarray__", field)?.is_none() {
+        return Err(err(
+            field,
+            format!(
+                "expected an ndarray (a map with bin key `__ndarray__`), found {}",
+                type_name(v)
+            ),
+        ));
+    }
+    let f = |k: &str| format!("{field}.{k}");
+    let dtype = match marker(map, "dtype", field)? {
+        Some(ValueRef::String(s)) => {
+            let s = s.as_str().ok_or_else(|| err(&f("dtype"), "not UTF-8"))?;
+            Dtype::parse(s).ok_or_else(|| {
+                err(
+                    &f("dtype"),
+                    format!("unsupported dtype `{s}` (expected `<f4`, `<f8` or `|u1`)"),
+                )
+            })?
+        }
+        Some(other) => {
+            return Err(err(
+                &f("dtype"),
+                format!("expected a str, found {}", type_name(other)),
+            ));
+        }
+        None => return Err(err(&f("dtype"), "missing")),
+    };
+    let shape = match marker(map, "shape", field)? {
+        Some(ValueRef::Array(dims)) => dims
+            .iter()
+            .map(|d| {
+                as_usize(d)
+                    .ok_or_else(|| err(&f("shape"), "dimensions must be non-negative integers"))
+            })
+            .collect::<Result<Vec<usize>, _>>()?,
+        Some(other) => {
+            return Err(err(
+                &f("shape"),
+                format!("expected an array of integers, found {}", type_name(other)),
+            ));
+        }
+        None => return Err(err(&f("shape"), "missing")),
+    };
+    let data: &'a [u8] = match marker(map, "data", field)? {
+        Some(ValueRef::Binary(b)) => b,
+        Some(other) => {
+            return Err(err(
+                &f("data"),
+                format!("expected a bin, found {}", type_name(other)),
+            ));
+        }
+        None => return Err(err(&f("data"), "missing")),
+    };
+    let count = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| err(&f("shape"), "too large"))?;
+    let expected = count
+        .checked_mul(dtype.size())
+        .ok_or_else(|| err(&f("shape"), "too large"))?;
+    if data.len() != expected {
+        return Err(err(
+            &f("data"),
+            format!(
+                "{} bytes do not fill shape {shape:?} of {} ({expected} bytes)",
+                data.len(),
+                dtype.as_str()
+            ),
+        ));
+    }
+    Ok(NdArray { dtype, shape, data })
+}
+
+/// A probability: a float, 0 or 1, a numpy scalar, or a one-element float ndarray.
+fn probability(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
+    let p = match v {
+        ValueRef::F64(x) => *x,
+        ValueRef::F32(x) => f64::from(*x),
+        ValueRef::Integer(i) => i.as_f64().ok_or_else(|| err(field, "not a number"))?,
+        ValueRef::Map(_) if is_ndarray(v) => {
+            let a = ndarray(v, field)?;
+            if a.shape.iter().product::<usize>() != 1 {
+                return Err(err(
+                    field,
+                    format!("expected one value, found shape {:?}", a.shape),
+                ));
+            }
+            match a.dtype {
+                Dtype::F8 => f64::from_le_bytes(a.data[..8].try_into().expect("8 bytes")),
+                Dtype::F4 => {
+                    f64::from(f32::from_le_bytes(a.data[..4].try_into().expect("4 bytes")))
+                }
+                Dtype::U1 => {
+                    return Err(err(
+                        &format!("{field}.dtype"),
+                        "expected `<f4` or `<f8`, found `|u1`",
+                    ));
+                }
+            }
+        }
+        ValueRef::Map(m) => {
+            if marker(m, "__npgeneric__", field)?.is_none() {
+                return Err(err(field, "expected a number, found a map"));
+            }
+            match marker(m, "data", field)? {
+                Some(inner) => probability(inner, &format!("{field}.data"))?,
+                None => return Err(err(&format!("{field}.data"), "missing")),
+            }
+        }
+        other => {
+            return Err(err(
+                field,
+                format!("expected a number, found {}", type_name(other)),
+            ));
+        }
+    };
+    if !p.is_finite() || !(0.0..=1.0).contains(&p) {
+        return Err(err(field, format!("must be a number in [0, 1], found {p}")));
+    }
+    Ok(p)
+}
+
+/// A msgpack value as JSON, for the trace. Arrays of numbers stay arrays; ndarrays become
+/// `{"dtype", "shape"}` summaries and bins their length, so a trace never holds raw buffers.
+pub fn to_json(v: &ValueRef<'_>) -> serde_json::Value {
+    use serde_json::Value as J;
+    match v {
+        ValueRef::Nil => J::Null,
+        ValueRef::Boolean(b) => J::Bool(*b),
+        ValueRef::Integer(i) => i
+            .as_i64()
+            .map(J::from)
+            .or_else(|| i.as_u64().map(J::from))
+            .unwrap_or(J::Null),
+        ValueRef::F32(x) => serde_json::Number::from_f64(f64::from(*x)).map_or(J::Null, J::Number),
+        ValueRef::F64(x) => serde_json::Number::from_f64(*x).map_or(J::Null, J::Number),
+        ValueRef::String(s) => J::String(s.as_str().unwrap_or("<invalid UTF-8>").to_owned()),
+        ValueRef::Binary(b) => serde_json::json!({ "bin_bytes": b.len() }),
+        ValueRef::Array(items) => J::Array(items.iter().map(to_json).collect()),
+        ValueRef::Map(_) if is_ndarray(v) => match ndarray(v, "") {
+            Ok(a) => serde_json::json!({ "dtype": a.dtype.as_str(), "shape": a.shape }),
+            Err(e) => serde_json::json!({ "invalid_ndarray": e.message }),
+        },
+        ValueRef::Map(m) => J::Object(
+            m.iter()
+                .map(|(k, v)| {
+                    let key = match k {
+                        ValueRef::String(s) => s.as_str().unwrap_or("?").to_owned(),
+                        ValueRef::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                        other => to_json(other).to_string(),
+                    };
+                    (key, to_json(v))
+                })
+                .collect(),
+        ),
+        ValueRef::Ext(t, d) => serde_json::json!({ "ext": t, "bytes": d.len() }),
+    }
+}
+
+/// JSON as msgpack (str keys, float64 for non-integers), for events sent over the wire.
+pub fn write_json(buf: &mut Vec<u8>, v: &serde_json::Value) {
+    use serde_json::Value as J;
+    match v {
+        J::Null => buf.push(0xc0),
+        J::Bool(b) => buf.push(if *b { 0xc3 } else { 0xc2 }),
+        J::Number(n) => {
+            if let Some(u) = n.as_u64() {
+                let _ = rmp::encode::write_uint(buf, u);
+            } else if let Some(i) = n.as_i64() {
+                let _ = rmp::encode::write_sint(buf, i);
+            } else {
+                let _ = rmp::encode::write_f64(buf, n.as_f64().unwrap_or(f64::NAN));
+            }
+        }
+        J::String(s) => write_str(buf, s),
+        J::Array(items) => {
+            let _ = rmp::encode::write_array_len(buf, items.len() as u32);
+            for i in items {
+                write_json(buf, i);
+            }
+        }
+        J::Object(m) => {
+            let _ = rmp::encode::write_map_len(buf, m.len() as u32);
+            for (k, v) in m {
+                write_str(buf, k);
+                write_json(buf, v);
+            }
+        }
+    }
+}
+
+// Writing into a Vec cannot fail; rmp's Result is for generic writers.
+pub fn write_str(buf: &mut Vec<u8>, s: &str) {
+    let _ = rmp::encode::write_str(buf, s);
+}
+
+pub fn write_map_len(buf: &mut Vec<u8>, n: usize) {
+    let _ = rmp::encode::write_map_len(buf, n as u32);
+}
+
+pub fn write_f64(buf: &mut Vec<u8>, x: f64) {
+    let _ = rmp::encode::write_f64(buf, x);
+}
+
+pub fn write_bool(buf: &mut Vec<u8>, b: bool) {
+    let _ = rmp::encode::write_bool(buf, b);
+}
+
+/// Writes an ndarray exactly as `msgpack_numpy.pack_array` does.
+pub fn write_ndarray(buf: &mut Vec<u8>, dtype: Dtype, shape: &[usize], data: &[u8]) {
+    write_map_len(buf, 4);
+    let _ = rmp::encode::write_bin(buf, b"__ndarray__");
+    write_bool(buf, true);
+    let _ = rmp::encode::write_bin(buf, b"data");
+    let _ = rmp::encode::write_bin(buf, data);
+    let _ = rmp::encode::write_bin(buf, b"dtype");
+    write_str(buf, dtype.as_str());
+    let _ = rmp::encode::write_bin(buf, b"shape");
+    let _ = rmp::encode::write_array_len(buf, shape.len() as u32);
+    for &d in shape {
+        let _ = rmp::encode::write_uint(buf, d as u64);
+    }
+}
+
+pub fn write_f32_array(buf: &mut Vec<u8>, shape: &[usize], values: &[f32]) {
+    let mut data = Vec::with_capacity(values.len() * 4);
+    for v in values {
+        data.extend_from_slice(&v.to_le_bytes());
+    }
+    write_ndarray(buf, Dtype::F4, shape, &data);
+}
+
+/// Re-encodes a parsed message (the generic round trip of the test vectors).
+pub fn write_value(buf: &mut Vec<u8>, v: &ValueRef<'_>) {
+    let _ = rmpv::encode::write_value_ref(buf, v);
+}
+
+/// Encodes an observation: `{"state", "images", "prompt"}` (prompt omitted when `None`, as
+/// in the robot's observe reply).
+pub fn encode_observation(obs: &Observation, prompt: Option<&str>) -> Vec<u8> {
+    let image_bytes: usize = obs.images.iter().map(|i| i.data.len() + 64).sum();
+    let mut buf = Vec::with_capacity(image_bytes + 256);
+    write_map_len(&mut buf, if prompt.is_some() { 3 } else { 2 });
+    write_str(&mut buf, "state");
+    write_f32_array(&mut buf, &[obs.state.len()], &obs.state);
+    write_str(&mut buf, "images");
+    write_map_len(&mut buf, obs.images.len());
+    for img in &obs.images {
+        write_str(&mut buf, &img.name);
+        write_ndarray(&mut buf, Dtype::U1, &img.shape, &img.data);
+    }
+    if let Some(p) = prompt {
+        write_str(&mut buf, "prompt");
+        write_str(&mut buf, p);
+    }
+    buf
+}
+
+/// Decodes an observation; image bytes are slices of `payload`, not copies.
+pub fn decode_observation(payload: &Bytes) -> Result<(Observation, Option<String>), WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    let state = get(map, "state").ok_or_else(|| err("state", "missing"))?;
+    let state_arr = ndarray(state, "state")?;
+    if state_arr.shape.len() != 1 {
+        return Err(err(
+            "state.shape",
+            format!("expected one dimension, found {:?}", state_arr.shape),
+        ));
+    }
+    let state = state_arr.to_f32("state")?;
+    let images_v = get(map, "images").ok_or_else(|| err("images", "missing"))?;
+    let mut images = Vec::new();
+    for (k, v) in entries(images_v, "images")? {
+        let name = key_str(k).ok_or_else(|| err("images", "image names must be str"))?;
+        let field = format!("images.{name}");
+        let a = ndarray(v, &field)?;
+        if a.dtype != Dtype::U1 {
+            return Err(err(
+                &format!("{field}.dtype"),
+                format!("expected `|u1`, found `{}`", a.dtype.as_str()),
+            ));
+        }
+        if a.shape.len() != 3 {
+            return Err(err(
+                &format!("{field}.shape"),
+                format!("expected 3 dimensions (CHW or HWC), found {:?}", a.shape),
+            ));
+        }
+        images.push(Image {
+            name: name.to_owned(),
+            shape: a.shape,
+            data: payload.slice_ref(a.data),
+        });
+    }
+    let prompt = match get(map, "prompt") {
+        None => None,
+        Some(ValueRef::String(s)) => Some(
+            s.as_str()
+                .ok_or_else(|| err("prompt", "not UTF-8"))?
+                .to_owned(),
+        ),
+        Some(other) => {
+            return Err(err(
+                "prompt",
+                format!("expected a str, found {}", type_name(other)),
+            ));
+        }
+    };
+    Ok((Observation { state, images }, prompt))
+}
+
+/// Key in replies whose value is a list of trace events the peer adds to the engine's trace
+/// (the simulator's ground truth when it runs as a separate process).
+pub const EVENTS_KEY: &str = "seqrun_events";
+
+/// Decodes a VLA reply for a robot with `dof` action dimensions.
+pub fn decode_reply(
+    payload: &[u8],
+    dof: usize,
+) -> Result<(Reply, Vec<serde_json::Value>), WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    let actions_v = get(map, "actions").ok_or_else(|| err("actions", "missing"))?;
+    let a = ndarray(actions_v, "actions")?;
+    if a.shape.len() != 2 || a.shape[1] != dof || a.shape[0] == 0 {
+        return Err(err(
+            "actions.shape",
+            format!("expected [H, {dof}] with H ≥ 1, found {:?}", a.shape),
+        ));
+    }
+    let data = a.to_f32("actions")?;
+    let p_v = get(map, "p").ok_or_else(|| err("p", "missing"))?;
+    let p = probability(p_v, "p")?;
+    let mut extra = serde_json::Map::new();
+    let mut events = Vec::new();
+    for (k, v) in map {
+        let Some(key) = key_str(k) else { continue };
+        match key {
+            "actions" | "p" => {}
+            EVENTS_KEY => events = events_of(v),
+            _ => {
+                extra.insert(key.to_owned(), to_json(v));
+            }
+        }
+    }
+    Ok((
+        Reply {
+            actions: Actions {
+                horizon: a.shape[0],
+                dof,
+                data,
+            },
+            p,
+            extra,
+        },
+        events,
+    ))
+}
+
+fn events_of(v: &ValueRef<'_>) -> Vec<serde_json::Value> {
+    match to_json(v) {
+        serde_json::Value::Array(items) => items,
+        _ => Vec::new(),
+    }
+}
+
+/// Encodes a VLA reply as a Python server would: `actions` (f32), `p`, then the extra fields.
+pub fn encode_reply(reply: &Reply, events: &[serde_json::Value]) -> Vec<u8> {
+    let mut buf = Vec::with_capacity(reply.actions.data.len() * 4 + 128);
+    let n = 2 + reply.extra.len() + usize::from(!events.is_empty());
+    write_map_len(&mut buf, n);
+    write_str(&mut buf, "actions");
+    write_f32_array(
+        &mut buf,
+        &[reply.actions.horizon, reply.actions.dof],
+        &reply.actions.data,
+    );
+    write_str(&mut buf, "p");
+    write_f64(&mut buf, reply.p);
+    for (k, v) in &reply.extra {
+        write_str(&mut buf, k);
+        write_json(&mut buf, v);
+    }
+    if !events.is_empty() {
+        write_str(&mut buf, EVENTS_KEY);
+        write_json(&mut buf, &serde_json::Value::Array(events.to_vec()));
+    }
+    buf
+}
+
+/// Robot commands: `{"actions": f32[N, dof]}`, `{"pose": f32[dof]}`, `{}`.
+pub fn encode_execute(actions: &[f32], dof: usize) -> Vec<u8> {
+    let mut buf = Vec::with_capacity(actions.len() * 4 + 64);
+    write_map_len(&mut buf, 1);
+    write_str(&mut buf, "actions");
+    write_f32_array(&mut buf, &[actions.len() / dof.max(1), dof], actions);
+    buf
+}
+
+pub fn encode_home(pose: &[f32]) -> Vec<u8> {
+    let mut buf = Vec::with_capacity(pose.len() * 4 + 64);
+    write_map_len(&mut buf, 1);
+    write_str(&mut buf, "pose");
+    write_f32_array(&mut buf, &[pose.len()], pose);
+    buf
+}
+
+pub fn encode_empty() -> Vec<u8> {
+    vec![0x80]
+}
+
+/// A robot command as the driver receives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    Execute { actions: Vec<f32>, dof: usize },
+    Home { pose: Vec<f32> },
+}
+
+pub fn decode_execute(payload: &[u8]) -> Result<Command, WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    let a = ndarray(
+        get(map, "actions").ok_or_else(|| err("actions", "missing"))?,
+        "actions",
+    )?;
+    if a.shape.len() != 2 {
+        return Err(err(
+            "actions.shape",
+            format!("expected [N, dof], found {:?}", a.shape),
+        ));
+    }
+    Ok(Command::Execute {
+        actions: a.to_f32("actions")?,
+        dof: a.shape[1],
+    })
+}
+
+pub fn decode_home(payload: &[u8]) -> Result<Command, WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    let a = ndarray(
+        get(map, "pose").ok_or_else(|| err("pose", "missing"))?,
+        "pose",
+    )?;
+    Ok(Command::Home {
+        pose: a.to_f32("pose")?,
+    })
+}
+
+/// A robot driver's acknowledgement: `{"ok": true}` plus optional events.
+pub fn encode_ack(events: &[serde_json::Value]) -> Vec<u8> {
+    let mut buf = Vec::new();
+    write_map_len(&mut buf, if events.is_empty() { 1 } else { 2 });
+    write_str(&mut buf, "ok");
+    write_bool(&mut buf, true);
+    if !events.is_empty() {
+        write_str(&mut buf, EVENTS_KEY);
+        write_json(&mut buf, &serde_json::Value::Array(events.to_vec()));
+    }
+    buf
+}
+
+/// Checks an acknowledgement; returns the events it carries.
+pub fn decode_ack(payload: &[u8]) -> Result<Vec<serde_json::Value>, WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    match get(map, "ok") {
+        Some(ValueRef::Boolean(true)) => {}
+        Some(other) => {
+            return Err(err(
+                "ok",
+                format!("expected true, found {}", to_json(other)),
+            ));
+        }
+        None => return Err(err("ok", "missing")),
+    }
+    Ok(get(map, EVENTS_KEY).map(events_of).unwrap_or_default())
+}
+
+/// An error reply: `{"error": str, "kind": str}`.
+pub fn encode_error(kind: &str, message: &str) -> Vec<u8> {
+    let mut buf = Vec::new();
+    write_map_len(&mut buf, 2);
+    write_str(&mut buf, "error");
+    write_str(&mut buf, message);
+    write_str(&mut buf, "kind");
+    write_str(&mut buf, kind);
+    buf
+}
+
+/// Reads an error reply as (kind, message); anything else is shown as best it can be.
+pub fn decode_error(payload: &[u8]) -> (String, String) {
+    let Ok(v) = parse(payload) else {
+        return (
+            "error".into(),
+            String::from_utf8_lossy(payload).into_owned(),
+        );
+    };
+    let Ok(map) = entries(&v, "$") else {
+        return ("error".into(), to_json(&v).to_string());
+    };
+    let text = |k: &str| {
+        get(map, k).and_then(|v| match v {
+            ValueRef::String(s) => s.as_str().map(str::to_owned),
+            _ => None,
+        })
+    };
+    (
+        text("kind").unwrap_or_else(|| "error".into()),
+        text("error").unwrap_or_else(|| to_json(&v).to_string()),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs() -> Observation {
+        Observation {
+            state: (0..14).map(|i| i as f32 * 0.5).collect(),
+            images: vec![Image {
+                name: "cam_high".into(),
+                shape: vec![3, 2, 2],
+                data: Bytes::from((0u8..12).collect::<Vec<_>>()),
+            }],
+        }
+    }
+
+    #[test]
+    fn observations_round_trip_without_copying_images() {
+        let bytes = Bytes::from(encode_observation(&obs(), Some("Pick up the kinder")));
+        let (back, prompt) = decode_observation(&bytes).unwrap();
+        assert_eq!(back, obs());
+        assert_eq!(prompt.as_deref(), Some("Pick up the kinder"));
+        // The image is a view into the received buffer.
+        let img = &back.images[0].data;
+        let start = img.as_ptr() as usize - bytes.as_ptr() as usize;
+        assert!(start < bytes.len());
+    }
+
+    #[test]
+    fn replies_round_trip_and_keep_unknown_fields() {
+        let mut extra = serde_json::Map::new();
+        extra.insert(
+            "policy_timing".into(),
+            serde_json::json!({"infer_ms": 12.5}),
+        );
+        let r = Reply {
+            actions: Actions {
+                horizon: 2,
+                dof: 3,
+                data: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0],
+            },
+            p: 0.25,
+            extra,
+        };
+        let (back, events) = decode_reply(&encode_reply(&r, &[]), 3).unwrap();
+        assert_eq!(back, r);
+        assert!(events.is_empty());
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let field = |bytes: &[u8], dof| decode_reply(bytes, dof).unwrap_err().field;
+        let r = Reply {
+            actions: Actions {
+                horizon: 1,
+                dof: 2,
+                data: vec![0.0, f32::NAN],
+            },
+            p: 0.5,
+            extra: Default::default(),
+        };
+        assert_eq!(field(&encode_reply(&r, &[]), 2), "actions");
+        let mut ok = r.clone();
+        ok.actions.data[1] = 1.0;
+        assert_eq!(field(&encode_reply(&ok, &[]), 3), "actions.shape");
+        ok.p = 1.5;
+        assert_eq!(field(&encode_reply(&ok, &[]), 2), "p");
+        assert_eq!(field(b"\xc1 garbage", 2), "$");
+        assert_eq!(field(&[0x80], 2), "actions");
+    }
+}
