@@ -1,0 +1,166 @@
+//! Wire format v1 against bytes made by Python's msgpack + numpy (`examples/make_wire_vectors.py`):
+//! decoded, checked, and re-encoded byte for byte.
+
+use bytes::Bytes;
+use seqrun::transport::wire;
+
+fn vectors() -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string("tests/wire/vectors.json").unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn bytes(v: &serde_json::Value) -> Bytes {
+    Bytes::from(std::fs::read(format!("tests/wire/{}", v["file"].as_str().unwrap())).unwrap())
+}
+
+fn of_kind(kind: &str) -> Vec<serde_json::Value> {
+    let all: Vec<_> = vectors().into_iter().filter(|v| v["kind"] == kind).collect();
+    assert!(!all.is_empty(), "no {kind} vectors");
+    all
+}
+
+#[test]
+fn every_valid_message_reencodes_byte_for_byte() {
+    for v in vectors().iter().filter(|v| v["kind"] != "bad_reply") {
+        let b = bytes(v);
+        let parsed = wire::parse(&b).unwrap();
+        let mut out = Vec::new();
+        wire::write_value(&mut out, &parsed);
+        assert!(out == b[..], "{}", v["file"]);
+    }
+}
+
+#[test]
+fn observations_decode_and_encode_like_python() {
+    for v in of_kind("observation") {
+        let b = bytes(&v);
+        let (obs, prompt) = wire::decode_observation(&b).unwrap();
+        assert_eq!(prompt.as_deref(), v["prompt"].as_str());
+        let state: Vec<f32> = v["state"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+        assert_eq!(obs.state, state);
+        let names: Vec<&str> = obs.images.iter().map(|i| i.name.as_str()).collect();
+        assert_eq!(names, ["cam_high", "cam_left_wrist", "cam_right_wrist"]);
+        for img in &obs.images {
+            let e = &v["images"][img.name.as_str()];
+            let shape: Vec<usize> = e["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+            assert_eq!(img.shape, shape);
+            let sum: u64 = img.data.iter().map(|&x| u64::from(x)).sum();
+            assert_eq!(sum, e["sum"].as_u64().unwrap());
+            // Not copied: the image is a window into the received buffer.
+            let start = img.data.as_ptr() as usize - b.as_ptr() as usize;
+            assert!(start + img.data.len() <= b.len());
+        }
+        let again = wire::encode_observation(&obs, prompt.as_deref());
+        assert!(again == b[..], "{}: typed encoding differs from Python's", v["file"]);
+    }
+}
+
+#[test]
+fn replies_decode_f4_f8_and_numpy_scalars() {
+    for v in of_kind("reply") {
+        let b = bytes(&v);
+        let (reply, events) = wire::decode_reply(&b, 14).unwrap_or_else(|e| panic!("{}: {e}", v["file"]));
+        assert!(events.is_empty());
+        assert_eq!(reply.p, v["p"].as_f64().unwrap(), "{}", v["file"]);
+        assert_eq!(reply.actions.horizon, v["horizon"].as_u64().unwrap() as usize);
+        let first: Vec<f32> = v["first"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+        assert_eq!(&reply.actions.data[..14], &first[..], "{}", v["file"]);
+        assert_eq!(serde_json::Value::Object(reply.extra.clone()), v["extra"], "{}", v["file"]);
+        if v["reencode"] == true {
+            assert!(wire::encode_reply(&reply, &[]) == b[..], "{}: typed encoding differs", v["file"]);
+        }
+    }
+}
+
+#[test]
+fn malformed_replies_are_rejected_naming_the_field() {
+    for v in of_kind("bad_reply") {
+        let b = bytes(&v);
+        match wire::decode_reply(&b, 14) {
+            Ok(_) => panic!("{} was accepted", v["file"]),
+            Err(e) => assert_eq!(e.field, v["field"].as_str().unwrap(), "{}: {e}", v["file"]),
+        }
+    }
+}
+
+#[test]
+fn random_bytes_and_mutated_messages_never_panic() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let samples: Vec<Bytes> = vectors().iter().map(bytes).collect();
+    for i in 0..5000 {
+        let mut m = samples[i % samples.len()].to_vec();
+        match rng.random_range(0..3) {
+            0 => {
+                for _ in 0..rng.random_range(1..6) {
+                    let j = rng.random_range(0..m.len());
+                    m[j] = rng.random();
+                }
+            }
+            1 => m.truncate(rng.random_range(0..m.len())),
+            _ => m = (0..rng.random_range(0..64)).map(|_| rng.random()).collect(),
+        }
+        let m = Bytes::from(m);
+        let _ = wire::decode_reply(&m, 14);
+        let _ = wire::decode_observation(&m);
+        let _ = wire::decode_execute(&m);
+        let _ = wire::decode_ack(&m);
+    }
+}
+
+/// A message as the wire schema describes it: bin as a string.
+fn schema_json(v: &rmpv::ValueRef<'_>) -> serde_json::Value {
+    use rmpv::ValueRef as V;
+    match v {
+        V::Binary(b) => serde_json::Value::String(format!("<{} bytes>", b.len())),
+        V::Array(items) => serde_json::Value::Array(items.iter().map(schema_json).collect()),
+        V::Map(m) => serde_json::Value::Object(
+            m.iter()
+                .map(|(k, v)| {
+                    let key = match k {
+                        V::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                        V::String(s) => s.as_str().unwrap().to_owned(),
+                        other => panic!("key {other:?}"),
+                    };
+                    (key, schema_json(v))
+                })
+                .collect(),
+        ),
+        other => wire::to_json(other),
+    }
+}
+
+fn validator(def: &str) -> jsonschema::Validator {
+    let mut schema: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string("schema/wire.schema.json").unwrap()).unwrap();
+    schema["$ref"] = serde_json::Value::String(format!("#/$defs/{def}"));
+    jsonschema::validator_for(&schema).unwrap()
+}
+
+#[test]
+fn the_wire_schema_describes_the_vectors() {
+    for (kind, def) in [("observation", "Observation"), ("reply", "VlaReply")] {
+        let val = validator(def);
+        for v in of_kind(kind) {
+            let b = bytes(&v);
+            let json = schema_json(&wire::parse(&b).unwrap());
+            let errors: Vec<String> = val.iter_errors(&json).map(|e| e.to_string()).collect();
+            assert!(errors.is_empty(), "{}: {errors:?}", v["file"]);
+        }
+    }
+    let reply = validator("VlaReply");
+    for file in ["bad_p_above_one", "bad_missing_p", "bad_int_dtype", "bad_p_string"] {
+        let b = std::fs::read(format!("tests/wire/{file}.msgpack")).unwrap();
+        let json = schema_json(&wire::parse(&b).unwrap());
+        assert!(!reply.is_valid(&json), "the schema accepts {file}");
+    }
+    // The robot's messages, as the engine encodes them.
+    let exec = wire::encode_execute(&[0.5; 28], 14);
+    assert!(validator("ExecuteCommand").is_valid(&schema_json(&wire::parse(&exec).unwrap())));
+    let home = wire::encode_home(&[0.0; 14]);
+    assert!(validator("HomeCommand").is_valid(&schema_json(&wire::parse(&home).unwrap())));
+    let ack = wire::encode_ack(&[]);
+    assert!(validator("Ack").is_valid(&schema_json(&wire::parse(&ack).unwrap())));
+    let stop = wire::encode_empty();
+    assert!(validator("StopCommand").is_valid(&schema_json(&wire::parse(&stop).unwrap())));
+}
