@@ -14,7 +14,10 @@ fn bytes(v: &serde_json::Value) -> Bytes {
 }
 
 fn of_kind(kind: &str) -> Vec<serde_json::Value> {
-    let all: Vec<_> = vectors().into_iter().filter(|v| v["kind"] == kind).collect();
+    let all: Vec<_> = vectors()
+        .into_iter()
+        .filter(|v| v["kind"] == kind)
+        .collect();
     assert!(!all.is_empty(), "no {kind} vectors");
     all
 }
@@ -36,13 +39,23 @@ fn observations_decode_and_encode_like_python() {
         let b = bytes(&v);
         let (obs, prompt) = wire::decode_observation(&b).unwrap();
         assert_eq!(prompt.as_deref(), v["prompt"].as_str());
-        let state: Vec<f32> = v["state"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+        let state: Vec<f32> = v["state"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
         assert_eq!(obs.state, state);
         let names: Vec<&str> = obs.images.iter().map(|i| i.name.as_str()).collect();
         assert_eq!(names, ["cam_high", "cam_left_wrist", "cam_right_wrist"]);
         for img in &obs.images {
             let e = &v["images"][img.name.as_str()];
-            let shape: Vec<usize> = e["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+            let shape: Vec<usize> = e["shape"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap() as usize)
+                .collect();
             assert_eq!(img.shape, shape);
             let sum: u64 = img.data.iter().map(|&x| u64::from(x)).sum();
             assert_eq!(sum, e["sum"].as_u64().unwrap());
@@ -51,7 +64,11 @@ fn observations_decode_and_encode_like_python() {
             assert!(start + img.data.len() <= b.len());
         }
         let again = wire::encode_observation(&obs, prompt.as_deref());
-        assert!(again == b[..], "{}: typed encoding differs from Python's", v["file"]);
+        assert!(
+            again == b[..],
+            "{}: typed encoding differs from Python's",
+            v["file"]
+        );
     }
 }
 
@@ -59,15 +76,33 @@ fn observations_decode_and_encode_like_python() {
 fn replies_decode_f4_f8_and_numpy_scalars() {
     for v in of_kind("reply") {
         let b = bytes(&v);
-        let (reply, events) = wire::decode_reply(&b, 14).unwrap_or_else(|e| panic!("{}: {e}", v["file"]));
+        let (reply, events) =
+            wire::decode_reply(&b, 14).unwrap_or_else(|e| panic!("{}: {e}", v["file"]));
         assert!(events.is_empty());
         assert_eq!(reply.p, v["p"].as_f64().unwrap(), "{}", v["file"]);
-        assert_eq!(reply.actions.horizon, v["horizon"].as_u64().unwrap() as usize);
-        let first: Vec<f32> = v["first"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+        assert_eq!(
+            reply.actions.horizon,
+            v["horizon"].as_u64().unwrap() as usize
+        );
+        let first: Vec<f32> = v["first"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
         assert_eq!(&reply.actions.data[..14], &first[..], "{}", v["file"]);
-        assert_eq!(serde_json::Value::Object(reply.extra.clone()), v["extra"], "{}", v["file"]);
+        assert_eq!(
+            serde_json::Value::Object(reply.extra.clone()),
+            v["extra"],
+            "{}",
+            v["file"]
+        );
         if v["reencode"] == true {
-            assert!(wire::encode_reply(&reply, &[]) == b[..], "{}: typed encoding differs", v["file"]);
+            assert!(
+                wire::encode_reply(&reply, &[]) == b[..],
+                "{}: typed encoding differs",
+                v["file"]
+            );
         }
     }
 }
@@ -149,7 +184,12 @@ fn the_wire_schema_describes_the_vectors() {
         }
     }
     let reply = validator("VlaReply");
-    for file in ["bad_p_above_one", "bad_missing_p", "bad_int_dtype", "bad_p_string"] {
+    for file in [
+        "bad_p_above_one",
+        "bad_missing_p",
+        "bad_int_dtype",
+        "bad_p_string",
+    ] {
         let b = std::fs::read(format!("tests/wire/{file}.msgpack")).unwrap();
         let json = schema_json(&wire::parse(&b).unwrap());
         assert!(!reply.is_valid(&json), "the schema accepts {file}");

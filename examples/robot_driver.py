@@ -1,0 +1,147 @@
+#!/usr/bin/env python3
+"""A robot driver for seqrun, over zenoh: a stand-in to adapt to a real robot.
+
+Answers the engine on `<prefix>/robot/{observe,execute,stop,home}` (seqrun wire protocol v1,
+see schema/wire.schema.json). Replace the three marked functions with calls into your robot's
+SDK (for ALOHA: read the joint states and the three cameras; command joint positions at 50 Hz).
+
+    python3 examples/robot_driver.py --listen tcp/127.0.0.1:7448 --dof 14
+
+Needs: pip install eclipse-zenoh msgpack numpy
+"""
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import zenoh
+
+
+def pack_numpy(obj):
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    raise TypeError(f"cannot pack {type(obj)}")
+
+
+def unpack_numpy(obj):
+    if b"__ndarray__" in obj:
+        return np.ndarray(buffer=obj[b"data"], dtype=np.dtype(obj[b"dtype"]), shape=obj[b"shape"])
+    return obj
+
+
+def packb(obj):
+    return msgpack.packb(obj, default=pack_numpy)
+
+
+def unpackb(data):
+    return msgpack.unpackb(data, object_hook=unpack_numpy) if data else {}
+
+
+class Robot:
+    """Replace read_state, read_images and command with your robot's SDK."""
+
+    def __init__(self, dof, image_shape, hz):
+        self.state = np.zeros(dof, dtype=np.float32)
+        self.image_shape = image_shape
+        self.period = 1.0 / hz if hz > 0 else 0.0
+        self.stopping = threading.Event()
+
+    def read_state(self):  # <- joint positions from the robot
+        return self.state.copy()
+
+    def read_images(self):  # <- camera frames, uint8
+        return {name: np.zeros(self.image_shape, dtype=np.uint8) for name in ("cam_high", "cam_left_wrist", "cam_right_wrist")}
+
+    def command(self, joints):  # <- send one joint-position target
+        self.state = np.asarray(joints, dtype=np.float32)
+
+    def execute(self, actions):
+        """Runs the actions at the control rate; a stop request ends it between two steps."""
+        self.stopping.clear()
+        for row in actions:
+            if self.stopping.is_set():
+                return
+            self.command(row)
+            if self.period:
+                time.sleep(self.period)
+
+
+def zenoh_config(args):
+    if args.zenoh_config:
+        conf = zenoh.Config.from_file(args.zenoh_config)
+    else:
+        conf = zenoh.Config.from_json5(
+            json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}}, "listen": {"endpoints": []}})
+        )
+    if args.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+    return conf
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--listen", action="append", default=[])
+    ap.add_argument("--connect", action="append", default=[])
+    ap.add_argument("--zenoh-config")
+    ap.add_argument("--prefix", default="seqrun")
+    ap.add_argument("--dof", type=int, default=14)
+    ap.add_argument("--image", default="3x224x224", help="image shape, such as 3x224x224 or 480x640x3")
+    ap.add_argument("--hz", type=float, default=50.0, help="control rate (0: as fast as possible)")
+    args = ap.parse_args()
+
+    robot = Robot(args.dof, tuple(int(x) for x in args.image.split("x")), args.hz)
+    ok = packb({"ok": True})
+
+    def guarded(handler):
+        def on_query(query):
+            try:
+                reply = handler(unpackb(query.payload.to_bytes() if query.payload else b""))
+                query.reply(query.key_expr, reply)
+            except Exception as e:
+                query.reply_err(packb({"error": str(e), "kind": type(e).__name__}))
+
+        return on_query
+
+    def observe(_):
+        return packb({"state": robot.read_state(), "images": robot.read_images()})
+
+    def execute(msg):
+        actions = np.asarray(msg["actions"])
+        if actions.ndim != 2 or actions.shape[1] != args.dof:
+            raise ValueError(f"actions: expected [N, {args.dof}], got {list(actions.shape)}")
+        robot.execute(actions)
+        return ok
+
+    def stop(_):
+        robot.stopping.set()
+        return ok
+
+    def home(msg):
+        robot.command(np.asarray(msg["pose"]))
+        return ok
+
+    session = zenoh.open(zenoh_config(args))
+    p = args.prefix.rstrip("/")
+    handlers = {"observe": observe, "execute": execute, "stop": stop, "home": home}
+    queryables = [session.declare_queryable(f"{p}/robot/{name}", guarded(h)) for name, h in handlers.items()]
+    print(f"robot_driver: answering on {p}/robot/*, listening on {args.listen or 'the configured endpoints'}", flush=True)
+
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait()
+    for q in queryables:
+        q.undeclare()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

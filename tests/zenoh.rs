@@ -1,0 +1,452 @@
+//! The engine across processes over zenoh, on loopback: against `seqrun sim serve`, against the
+//! Python reference VLA peer, with malformed replies, an absent peer and an e-stop. Each test
+//! starts its peers and stops them (a guard kills them, also when the test fails).
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
+
+/// A child process that is killed when dropped.
+struct Peer {
+    child: Child,
+    name: String,
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Starts a peer and waits until it prints a line containing `ready`.
+fn start(mut cmd: Command, name: &str, ready: &str) -> Peer {
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let peer = Peer {
+        child,
+        name: name.into(),
+    };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) if line.contains(ready) => return peer,
+            Ok(_) => {}
+            Err(_) => panic!("{} did not get ready", peer.name),
+        }
+    }
+}
+
+fn sim_serve(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(BIN);
+    cmd.args([
+        "sim",
+        "serve",
+        "tasks/candy.yaml",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ])
+    .args(extra);
+    start(
+        cmd,
+        "seqrun sim serve",
+        "serving the simulated VLA and robot",
+    )
+}
+
+fn python() -> String {
+    let py = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&py)
+        .args(["-c", "import zenoh, msgpack, numpy"])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "{py} lacks eclipse-zenoh, msgpack or numpy: `bash tests/run` installs them"
+    );
+    py
+}
+
+fn python_vla(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(python());
+    cmd.args([
+        "examples/vla_server.py",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ])
+    .args(extra);
+    start(cmd, "examples/vla_server.py", "vla_server: answering")
+}
+
+/// Runs the engine to its end, within a bound.
+fn engine(args: &[&str]) -> Output {
+    let mut child = Command::new(BIN)
+        .args(args)
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the engine did not finish: {args:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn events(trace: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(trace)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The trace without what legitimately differs between runs over the network and in process:
+/// wall-clock fields (`*_ms`) and how `run_started` describes the peers.
+fn redacted(trace: &Path) -> Vec<serde_json::Value> {
+    events(trace)
+        .into_iter()
+        .map(|mut e| {
+            let m = e.as_object_mut().unwrap();
+            m.retain(|k, _| !k.ends_with("_ms"));
+            if m["event"] == "run_started" {
+                for k in ["vla", "robot", "seed", "sim"] {
+                    m.remove(k);
+                }
+            }
+            e
+        })
+        .collect()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn engine_against_sim_serve_matches_the_in_process_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _serve = sim_serve(port, &["--seed", "5"]);
+    let remote = dir.path().join("remote.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&remote),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let local = dir.path().join("local.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--seed",
+        "5",
+        "-q",
+        "--trace",
+        s(&local),
+    ]);
+    assert_eq!(o.status.code(), Some(0));
+    let (r, l) = (redacted(&remote), redacted(&local));
+    assert_eq!(r.len(), l.len());
+    for (a, b) in r.iter().zip(&l) {
+        assert_eq!(a, b);
+    }
+    // Ground truth crossed the wire too.
+    assert!(r.iter().any(|e| e["event"] == "truth"));
+    assert_eq!(events(&remote)[0]["vla"], "zenoh");
+}
+
+fn python_vla_drives_candy(dtype: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _vla = python_vla(port, &["--schedule", "0.9*5,0.1", "--dtype", dtype]);
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "sim",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    let transitions: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| e["from"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        transitions,
+        [
+            "gummies",
+            "kinder#1",
+            "kinder#2",
+            "snickers#1",
+            "snickers#2",
+            "lollipop"
+        ]
+    );
+    // Each stage ends exactly on its first reply with p < 0.2: the sixth.
+    for e in ev.iter().filter(|e| e["event"] == "inference") {
+        let low = e["p"].as_f64().unwrap() < 0.2;
+        assert_eq!(low, e["n"] == 6, "{e}");
+        assert_eq!(e["gate"] == "complete", low, "{e}");
+    }
+    // Extra reply fields are kept.
+    let first = ev.iter().find(|e| e["event"] == "inference").unwrap();
+    assert_eq!(first["reply"]["policy_timing"]["infer_ms"], 0.0);
+}
+
+#[test]
+fn python_vla_with_f4_actions_drives_candy() {
+    python_vla_drives_candy("f4");
+}
+
+#[test]
+fn python_vla_with_f8_actions_drives_candy() {
+    python_vla_drives_candy("f8");
+}
+
+#[test]
+fn malformed_replies_become_faults_naming_the_field_and_the_trace_closes() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _vla = python_vla(port, &["--malform", "cycle"]);
+    // The peer cycles through these, one per request.
+    for field in ["$", "actions", "actions.shape", "actions.dtype", "p", "p"] {
+        let trace = dir.path().join("t.jsonl");
+        let o = engine(&[
+            "run",
+            "tasks/candy.yaml",
+            "--vla",
+            "zenoh",
+            "--robot",
+            "sim",
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "-q",
+            "--trace",
+            s(&trace),
+        ]);
+        assert_eq!(
+            o.status.code(),
+            Some(1),
+            "{field}: {}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        let ev = events(&trace);
+        let fault = ev
+            .iter()
+            .find(|e| e["event"] == "fault")
+            .expect("a fault event");
+        assert_eq!(fault["field"], field, "{fault}");
+        assert_eq!(fault["kind"], "malformed");
+        assert!(
+            !ev.iter().any(|e| e["event"] == "actions"),
+            "a malformed chunk was executed"
+        );
+        let last = ev.last().unwrap();
+        assert_eq!(
+            (last["event"].as_str(), last["outcome"].as_str()),
+            (Some("run_finished"), Some("aborted"))
+        );
+    }
+}
+
+#[test]
+fn an_absent_peer_exits_3_within_the_connect_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let started = Instant::now();
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--connect-timeout",
+        "1",
+        "-q",
+        "--trace",
+        s(&dir.path().join("t.jsonl")),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "took {:?}",
+        started.elapsed()
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains(&format!("tcp/127.0.0.1:{port}")));
+}
+
+#[test]
+fn a_peer_without_the_vla_queryable_exits_3() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _serve = sim_serve(port, &["--prefix", "lab/aloha-2"]);
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--prefix",
+        "lab/aloha-1",
+        "--connect-timeout",
+        "1",
+        "-q",
+        "--trace",
+        s(&dir.path().join("t.jsonl")),
+    ]);
+    assert_eq!(o.status.code(), Some(3));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no VLA server answers on `lab/aloha-1/vla/infer`"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_estop_put_stops_the_run_without_going_home_and_events_are_live() {
+    let dir = tempfile::tempdir().unwrap();
+    let (serve_port, engine_port) = (free_port(), free_port());
+    // A stall keeps the first stage running until the e-stop.
+    let _serve = sim_serve(serve_port, &["--sim-stall", "gummies"]);
+    let trace = dir.path().join("t.jsonl");
+    let mut child = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--connect",
+            &format!("tcp/127.0.0.1:{serve_port}"),
+            "--listen",
+            &format!("tcp/127.0.0.1:{engine_port}"),
+            "-q",
+            "--trace",
+            s(&trace),
+        ])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let received = rt.block_on(async {
+        let opts = seqrun::transport::peer::PeerOptions {
+            connect: vec![format!("tcp/127.0.0.1:{engine_port}")],
+            ..Default::default()
+        };
+        let session = seqrun::transport::peer::open(&opts).await.unwrap();
+        let events = session.declare_subscriber("seqrun/events").await.unwrap();
+        let mut received = Vec::new();
+        // Watch the run go on for a while, then press the e-stop.
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while received.len() < 20 {
+            assert!(Instant::now() < deadline, "no live events");
+            if let Ok(Ok(s)) =
+                tokio::time::timeout(Duration::from_secs(1), events.recv_async()).await
+            {
+                received.push(s.payload().try_to_string().unwrap().into_owned());
+            }
+        }
+        session.put("seqrun/estop", "test").await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !received.last().unwrap().contains("run_finished") {
+            assert!(
+                Instant::now() < deadline,
+                "no run_finished after the e-stop"
+            );
+            if let Ok(Ok(s)) =
+                tokio::time::timeout(Duration::from_secs(1), events.recv_async()).await
+            {
+                received.push(s.payload().try_to_string().unwrap().into_owned());
+            }
+        }
+        let _ = session.close().await;
+        received
+    });
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "the engine did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(status.code(), Some(1));
+    let ev = events(&trace);
+    let n = ev.len();
+    assert_eq!(ev[n - 1]["event"], "run_finished");
+    assert_eq!(ev[n - 1]["outcome"], "aborted");
+    assert_eq!(ev[n - 1]["reason"], "estop");
+    assert_eq!(ev[n - 2]["event"], "stop");
+    assert_eq!(ev[n - 2]["reason"], "estop");
+    assert!(
+        !ev.iter().any(|e| e["event"] == "home"),
+        "went home after an e-stop"
+    );
+    // Every live event is a line of the trace, in the same order.
+    let lines: Vec<String> = std::fs::read_to_string(&trace)
+        .unwrap()
+        .lines()
+        .map(str::to_owned)
+        .collect();
+    let start = lines
+        .iter()
+        .position(|l| *l == received[0])
+        .expect("live event in the trace");
+    assert_eq!(&lines[start..], &received[..]);
+}
