@@ -47,6 +47,10 @@ impl Clock for TestClock {
     fn now(&self) -> Duration {
         Duration::from_nanos(self.0.load(Ordering::Relaxed))
     }
+
+    async fn sleep(&self, d: Duration) {
+        self.0.fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
+    }
 }
 
 /// Answers from a script; when it runs out, `p = 0` (done).
@@ -72,7 +76,16 @@ impl Vla for Script {
     async fn infer(&mut self, _: &Observation, prompt: &str) -> Result<Reply, VlaError> {
         self.clock.advance_ms(10);
         self.prompts.lock().unwrap().push(prompt.to_owned());
-        self.replies.pop_front().unwrap_or_else(|| reply(0.0, 0.0))
+        let next = self.replies.pop_front().unwrap_or_else(|| reply(0.0, 0.0));
+        match &next {
+            // Script words: a VLA that never answers, and one that answers after 6 s.
+            Err(e) if e.kind == "hang" => std::future::pending().await,
+            Err(e) if e.kind == "slow" => {
+                self.clock.advance_ms(6000);
+                reply(0.9, 0.25)
+            }
+            _ => next,
+        }
     }
 }
 
@@ -93,13 +106,15 @@ impl Robot for Recorder {
     }
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
         self.clock.advance_ms(20 * (actions.len() / dof) as u64);
-        if Some(actions[0]) == self.fail_execute_on {
+        // The state is all zeros, so a held arm adds nothing: the sum is the stage arm's value.
+        let marker: f32 = actions[..dof].iter().sum();
+        if Some(marker) == self.fail_execute_on {
             return Err(RobotError::new("driver", "arm overheated"));
         }
         self.log
             .lock()
             .unwrap()
-            .push(format!("execute {}x{}", actions.len() / dof, actions[0]));
+            .push(format!("execute {}x{marker}", actions.len() / dof));
         Ok(())
     }
     async fn stop(&mut self) -> Result<(), RobotError> {
@@ -171,10 +186,10 @@ fn low_p_stops_homes_and_switches_the_prompt_without_executing_its_chunk() {
     let h = run_with(
         &g,
         vec![
-            reply(0.9, 1.0),
-            reply(0.1, 2.0),
-            reply(0.9, 3.0),
-            reply(0.05, 4.0),
+            reply(0.9, 0.25),
+            reply(0.1, 0.5),
+            reply(0.9, 0.75),
+            reply(0.05, 0.875),
         ],
         None,
         None,
@@ -184,17 +199,25 @@ fn low_p_stops_homes_and_switches_the_prompt_without_executing_its_chunk() {
     // Chunks 2 and 4 came with p < 0.2: never executed. 2 of 3 actions per chunk are.
     assert_eq!(
         log(&h)[..6],
-        ["execute 2x1", "stop", "home", "execute 2x3", "stop", "home"]
+        [
+            "execute 2x0.25",
+            "stop",
+            "home",
+            "execute 2x0.75",
+            "stop",
+            "home"
+        ]
     );
     assert_eq!(h.prompts.lock().unwrap()[..4], ["A", "A", "B", "B"]);
 }
 
 #[test]
 fn malformed_replies_become_faults_naming_the_field_and_are_never_executed() {
-    let g = graph(TASK);
-    let mut nan = reply(0.9, 7.0).unwrap();
+    // One fault fails the stage, so each reply below meets a fresh attempt.
+    let g = graph(&TASK.replace("defaults: {", "defaults: {faults: {max_consecutive: 1}, "));
+    let mut nan = reply(0.9, 0.7).unwrap();
     nan.actions.data[3] = f32::NAN;
-    let mut short = reply(0.9, 8.0).unwrap();
+    let mut short = reply(0.9, 0.8).unwrap();
     short.actions.dof = 1;
     short.actions.data.truncate(3);
     let h = run_with(
@@ -202,7 +225,7 @@ fn malformed_replies_become_faults_naming_the_field_and_are_never_executed() {
         vec![
             reply(0.0, 0.0), // a done
             Ok(nan),         // b attempt 1: fault, retried
-            reply(1.5, 9.0), // b attempt 2: p out of range, no retry left: abort
+            reply(1.5, 0.9), // b attempt 2: p out of range, no retry left: abort
             Ok(short),
         ],
         None,
@@ -239,7 +262,7 @@ fn malformed_replies_become_faults_naming_the_field_and_are_never_executed() {
 #[test]
 fn robot_errors_fail_the_stage_with_a_robot_fault() {
     let g = graph(TASK);
-    let h = run_with(&g, vec![reply(0.9, 5.0)], Some(5.0), None, None);
+    let h = run_with(&g, vec![reply(0.9, 0.5)], Some(0.5), None, None);
     let r = h.outcome.as_ref().unwrap();
     assert_eq!(r.outcome, RunOutcome::Aborted);
     let ev = h.memory.events();
@@ -255,10 +278,10 @@ fn debounce_holds_without_executing() {
     let h = run_with(
         &g,
         vec![
-            reply(0.1, 1.0),
-            reply(0.9, 2.0),
-            reply(0.1, 3.0),
-            reply(0.1, 4.0),
+            reply(0.1, 0.25),
+            reply(0.9, 0.5),
+            reply(0.1, 0.75),
+            reply(0.1, 0.875),
         ],
         None,
         None,
@@ -275,7 +298,7 @@ fn debounce_holds_without_executing() {
         .collect();
     use GateDecision::*;
     assert_eq!(gates, [Hold, Continue, Hold, Complete]);
-    assert_eq!(log(&h)[..3], ["execute 2x2", "stop", "home"]);
+    assert_eq!(log(&h)[..3], ["execute 2x0.5", "stop", "home"]);
 }
 
 #[test]
@@ -375,4 +398,111 @@ fn a_new_guard_branches_without_changing_the_executor() {
     );
     // The graph renders the new edge too.
     assert!(seqrun::compile::render::dot(&g).contains("\"a\" -> \"c\" [label=\"finished_fast\""));
+}
+
+fn fault(kind: &str) -> Result<Reply, VlaError> {
+    Err(VlaError::new(kind, "scripted"))
+}
+
+fn faults(h: &Harness) -> Vec<(String, u32)> {
+    h.memory
+        .events()
+        .into_iter()
+        .filter_map(|e| match e {
+            Event::Fault {
+                kind, consecutive, ..
+            } => Some((kind, consecutive)),
+            _ => None,
+        })
+        .collect()
+}
+
+fn t_of(h: &Harness, pick: impl Fn(&Event) -> bool) -> Vec<f64> {
+    h.memory
+        .events()
+        .iter()
+        .filter(|e| pick(e))
+        .map(|e| serde_json::to_value(e).unwrap()["t_ms"].as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn vla_faults_stop_the_robot_back_off_and_the_stage_resumes() {
+    let g = graph(TASK);
+    let h = run_with(
+        &g,
+        vec![
+            reply(0.9, 0.25),
+            fault("no_reply"),
+            fault("no_reply"),
+            reply(0.9, 0.5),
+        ],
+        None,
+        None,
+        None,
+    );
+    assert_eq!(h.outcome.as_ref().unwrap().outcome, RunOutcome::Success);
+    assert_eq!(faults(&h), [("no_reply".into(), 1), ("no_reply".into(), 2)]);
+    // Stopped once, at the first fault; no home until the stage completes.
+    assert_eq!(
+        log(&h)[..4],
+        ["execute 2x0.25", "stop", "execute 2x0.5", "stop"]
+    );
+    // Backoff 0.2 s, then 0.4 s (plus 10 ms per inference).
+    let f = t_of(&h, |e| matches!(e, Event::Fault { .. }));
+    let resumed = t_of(
+        &h,
+        |e| matches!(e, Event::Inference { n: 2, stage, .. } if stage == "a"),
+    );
+    assert_eq!(f[1] - f[0], 210.0);
+    assert_eq!(resumed[0] - f[1], 410.0);
+}
+
+#[test]
+fn reaching_the_fault_limit_fails_the_stage_and_aborts_at_home() {
+    let g = graph(TASK);
+    let h = run_with(&g, vec![fault("no_reply"); 3], None, None, None);
+    let r = h.outcome.as_ref().unwrap();
+    assert_eq!(
+        (r.outcome, r.reason.as_deref()),
+        (RunOutcome::Aborted, Some("failure in a"))
+    );
+    assert_eq!(faults(&h).len(), 3);
+    assert_eq!(log(&h), ["stop", "home"]);
+}
+
+#[test]
+fn hold_at_the_limit_keeps_asking_until_the_vla_is_back() {
+    let g = graph(&TASK.replace(
+        "defaults: {",
+        "defaults: {faults: {max_consecutive: 2, on_limit: hold, backoff_max_s: 1}, ",
+    ));
+    let mut script = vec![fault("disconnected"); 5];
+    script.push(reply(0.9, 0.25));
+    let h = run_with(&g, script, None, None, None);
+    assert_eq!(h.outcome.as_ref().unwrap().outcome, RunOutcome::Success);
+    let holds: Vec<Event> = h
+        .memory
+        .events()
+        .into_iter()
+        .filter(|e| matches!(e, Event::Hold { .. }))
+        .collect();
+    assert_eq!(holds.len(), 1, "one hold event when the limit is reached");
+    assert_eq!(faults(&h).len(), 5);
+    assert_eq!(log(&h)[..2], ["stop", "execute 2x0.25"]);
+}
+
+#[test]
+fn a_reply_after_the_timeout_is_ignored_and_a_silent_vla_times_out() {
+    let g = graph(&TASK.replace("defaults: {", "defaults: {faults: {max_consecutive: 1}, "));
+    let h = run_with(&g, vec![fault("slow")], None, None, None);
+    assert_eq!(faults(&h), [("late".into(), 1)]);
+    assert!(
+        !log(&h).iter().any(|l| l.starts_with("execute")),
+        "{:?}",
+        log(&h)
+    );
+    let h = run_with(&g, vec![fault("hang")], None, None, None);
+    assert_eq!(faults(&h), [("timeout".into(), 1)]);
+    assert_eq!(h.outcome.as_ref().unwrap().outcome, RunOutcome::Aborted);
 }

@@ -264,27 +264,37 @@ fn stressed_stall_beyond_the_retries_aborts_at_home() {
 }
 
 #[test]
-fn stressed_faults_fail_the_stage_and_follow_on_failure() {
+fn stressed_faults_back_off_resume_and_at_the_limit_fail_the_stage() {
     let r = run(
         "tests/tasks/stress.yaml",
         SimConfig {
-            fault_rate: 0.08,
+            fault_rate: 0.45,
             ..seed(11)
         },
     );
-    let faults = r
+    let steps: Vec<&Event> = r
         .events
         .iter()
-        .filter(|e| matches!(e, Event::Fault { .. }))
-        .count();
-    assert!(faults > 1);
-    let retried = r.summary.stages.iter().any(|s| s.attempts > 1);
-    assert!(retried, "no stage was retried after a fault");
-    // A fault never leads to actions: the next event after one is the stop.
-    for w in r.events.windows(2) {
-        if let Event::Fault { .. } = &w[0] {
-            assert!(matches!(w[1], Event::Stop { .. }), "{:?}", w[1]);
+        .filter(|e| !matches!(e, Event::Truth { .. }))
+        .collect();
+    let mut resumed = 0;
+    for w in steps.windows(2) {
+        if let Event::Fault { consecutive, .. } = w[0] {
+            // The robot is stopped at the first fault of a streak; a faulty reply never moves it.
+            if *consecutive == 1 {
+                assert!(matches!(w[1], Event::Stop { .. }), "{:?}", w[1]);
+            }
+            assert!(!matches!(w[1], Event::Actions { .. }), "{:?}", w[1]);
+            resumed += usize::from(matches!(w[1], Event::Inference { .. }));
         }
     }
+    assert!(resumed > 0, "no stage resumed after a fault");
+    // Three faults in a row fail the stage; `on_failure` then retries it.
+    let limit = r
+        .events
+        .iter()
+        .any(|e| matches!(e, Event::Fault { consecutive: 3, .. }));
+    let retried = r.summary.stages.iter().any(|s| s.attempts > 1);
+    assert!(limit && retried, "the fault limit was never reached");
     insta::assert_snapshot!(r.jsonl);
 }

@@ -258,11 +258,17 @@ fn python_vla_with_f8_actions_drives_candy() {
 #[test]
 fn malformed_replies_become_faults_naming_the_field_and_the_trace_closes() {
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let _vla = python_vla(port, &["--malform", "cycle"]);
-    // The peer cycles through these, one per request.
-    for field in ["$", "actions", "actions.shape", "actions.dtype", "p", "p"] {
-        let trace = dir.path().join("t.jsonl");
+    for (mode, field) in [
+        ("garbage", "$"),
+        ("nan", "actions"),
+        ("shape", "actions.shape"),
+        ("dtype", "actions.dtype"),
+        ("p", "p"),
+        ("missing-p", "p"),
+    ] {
+        let port = free_port();
+        let _vla = python_vla(port, &["--malform", mode]);
+        let trace = dir.path().join(format!("{mode}.jsonl"));
         let o = engine(&[
             "run",
             "tasks/candy.yaml",
@@ -279,16 +285,17 @@ fn malformed_replies_become_faults_naming_the_field_and_the_trace_closes() {
         assert_eq!(
             o.status.code(),
             Some(1),
-            "{field}: {}",
+            "{mode}: {}",
             String::from_utf8_lossy(&o.stdout)
         );
         let ev = events(&trace);
-        let fault = ev
-            .iter()
-            .find(|e| e["event"] == "fault")
-            .expect("a fault event");
-        assert_eq!(fault["field"], field, "{fault}");
-        assert_eq!(fault["kind"], "malformed");
+        let faults: Vec<&serde_json::Value> = ev.iter().filter(|e| e["event"] == "fault").collect();
+        // Retried with backoff up to the limit (3 in a row), then the stage fails: abort.
+        assert_eq!(faults.len(), 3, "{mode}");
+        for f in &faults {
+            assert_eq!(f["field"], field, "{f}");
+            assert_eq!(f["kind"], "malformed");
+        }
         assert!(
             !ev.iter().any(|e| e["event"] == "actions"),
             "a malformed chunk was executed"

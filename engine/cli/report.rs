@@ -31,6 +31,20 @@ pub fn render_diagnostics(errs: &TaskFileErrors, color: bool) -> String {
     out
 }
 
+fn safety_cell(i: &crate::exec::safety::Interventions) -> String {
+    if !i.any() {
+        return "-".into();
+    }
+    let mut parts = Vec::new();
+    if i.clamped_steps > 0 {
+        parts.push(format!("{} clamped (≤{:.3})", i.clamped_steps, i.max_clamp));
+    }
+    if i.held_steps > 0 {
+        parts.push(format!("{} held", i.held_steps));
+    }
+    parts.join(", ")
+}
+
 /// The table printed at the end of a run.
 pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
     let mut t = Table::new();
@@ -62,6 +76,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                     Some(false) => "NO".into(),
                     None => "-".into(),
                 },
+                safety_cell(&r.safety),
             ],
             None => vec![
                 (st.index + 1).to_string(),
@@ -71,6 +86,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                 "-".into(),
                 "-".into(),
                 "(not reached)".into(),
+                "-".into(),
                 "-".into(),
             ],
         };

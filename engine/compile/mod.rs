@@ -24,7 +24,7 @@ use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
 pub use guard::{Guard, GuardContext, OnOutcome, Outcome, Retry};
 
-use crate::spec::{BOTH, FinalPolicy, Policy, TaskFile};
+use crate::spec::{BOTH, Faults, FinalPolicy, OnLimit, Policy, TaskFile};
 
 /// One stage of the run: a subtask, or one repetition of it.
 #[derive(Debug, Clone, PartialEq)]
@@ -44,12 +44,44 @@ pub struct Stage {
     pub min_stage_time: Duration,
     pub timeout: Duration,
     pub actions_per_chunk: usize,
+    pub faults: FaultHandling,
+}
+
+/// How VLA faults are handled in a stage, resolved from the task file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultHandling {
+    pub reply_timeout: Duration,
+    pub max_consecutive: u32,
+    pub backoff: Duration,
+    pub backoff_max: Duration,
+    pub hold_at_limit: bool,
+}
+
+impl FaultHandling {
+    fn resolve(f: Faults) -> Self {
+        let secs = |v: Option<f64>, d: f64| Duration::from_secs_f64(v.unwrap_or(d));
+        FaultHandling {
+            reply_timeout: secs(f.reply_timeout_s, 5.0),
+            max_consecutive: f.max_consecutive.unwrap_or(3),
+            backoff: secs(f.backoff_s, 0.2),
+            backoff_max: secs(f.backoff_max_s, 2.0),
+            hold_at_limit: f.on_limit == Some(OnLimit::Hold),
+        }
+    }
+
+    /// The wait after the `n`-th fault in a row (1-based): doubling, capped.
+    pub fn backoff_after(&self, n: u32) -> Duration {
+        let factor = 2f64.powi(n.saturating_sub(1).min(30) as i32);
+        self.backoff
+            .mul_f64(factor)
+            .min(self.backoff_max.max(self.backoff))
+    }
 }
 
 #[derive(Debug, Clone)]
 pub enum Node {
     Start,
-    Stage(Stage),
+    Stage(Box<Stage>),
     End,
 }
 
@@ -67,6 +99,8 @@ pub struct Arm {
     pub joints: Vec<usize>,
     pub gripper: Option<usize>,
     pub limits: Vec<[f32; 2]>,
+    /// Largest change per control step of each joint, if limited.
+    pub max_step: Option<f32>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -134,8 +168,9 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
                 ),
                 timeout: Duration::from_secs_f64(sub.timeout_s.unwrap_or(d.timeout_s)),
                 actions_per_chunk: sub.actions_per_chunk.unwrap_or(d.actions_per_chunk) as usize,
+                faults: FaultHandling::resolve(sub.faults.unwrap_or_default().or(d.faults)),
             };
-            let n = graph.add_node(Node::Stage(stage));
+            let n = graph.add_node(Node::Stage(Box::new(stage)));
             by_id.insert(id, n);
             stages.push(n);
             policies.push((
@@ -214,6 +249,7 @@ fn robot_model(task: &TaskFile) -> RobotModel {
                     .iter()
                     .map(|[l, h]| [*l as f32, *h as f32])
                     .collect(),
+                max_step: a.max_step.or(r.max_step).map(|m| m as f32),
             })
             .collect(),
         home: r.home.iter().map(|&v| v as f32).collect(),
@@ -484,10 +520,10 @@ mod tests {
     #[test]
     fn unreachable_stages_are_rejected() {
         let mut g = graph("subtasks:\n  - {id: a, prompt: A, arm: left}\n");
-        let orphan = g.graph.add_node(Node::Stage(Stage {
+        let orphan = g.graph.add_node(Node::Stage(Box::new(Stage {
             id: "orphan".into(),
             ..g.stage(g.entry()).unwrap().clone()
-        }));
+        })));
         g.stages.push(orphan);
         assert_eq!(
             g.validate(),

@@ -12,6 +12,7 @@
 //! been sent `stop` and, when it is safe, `home`, and `run_finished` is the last event.
 
 pub mod gate;
+pub mod safety;
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -137,6 +138,8 @@ pub trait Robot {
 /// Time since the run started: virtual on the simulator, the wall clock on a robot.
 pub trait Clock {
     fn now(&self) -> Duration;
+    /// Waits `d` (on a virtual clock: advances it).
+    fn sleep(&self, d: Duration) -> impl Future<Output = ()> + Send;
 }
 
 /// The wall clock.
@@ -152,6 +155,10 @@ impl Default for WallClock {
 impl Clock for WallClock {
     fn now(&self) -> Duration {
         self.0.elapsed()
+    }
+
+    async fn sleep(&self, d: Duration) {
+        tokio::time::sleep(d).await;
     }
 }
 
@@ -440,6 +447,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             kind: e.kind.clone(),
             field: None,
             message: e.message.clone(),
+            consecutive: 1,
         })
     }
 
@@ -456,8 +464,13 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
     async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
         let t0 = self.clock.now();
         let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
+        let guard = safety::Guardrails::new(&self.graph.robot, stage);
+        let faults = stage.faults;
+        let mut command: Vec<f32> = Vec::new();
         let mut n = 0u32;
         let mut last_p = None;
+        // VLA faults in a row; the robot was stopped at the first of them.
+        let mut streak = 0u32;
         let dof = self.graph.robot.dof;
         let end = |outcome, n, last_p, elapsed| {
             Ok(StageEnd::Done {
@@ -491,15 +504,42 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
             };
             let t_req = self.clock.now();
-            let reply = match race(self.stop.as_mut(), self.vla.infer(&obs, &stage.prompt)).await {
+            let asked = with_timeout(
+                self.clock.sleep(faults.reply_timeout),
+                self.vla.infer(&obs, &stage.prompt),
+            );
+            let reply = match race(self.stop.as_mut(), asked).await {
                 Err(req) => return self.stopped(stage, req).await,
-                Ok(r) => r.and_then(|r| check_reply(r, dof)),
+                Ok(None) => Err(VlaError::new(
+                    "timeout",
+                    format!(
+                        "no reply within {:.3} s",
+                        faults.reply_timeout.as_secs_f64()
+                    ),
+                )),
+                Ok(Some(r)) => r.and_then(|r| {
+                    // A reply that came after the timeout is not acted upon, however good.
+                    let latency = self.clock.now().saturating_sub(t_req);
+                    if latency > faults.reply_timeout {
+                        Err(VlaError::new(
+                            "late",
+                            format!(
+                                "reply after {:.3} s, past the {:.3} s timeout: ignored",
+                                latency.as_secs_f64(),
+                                faults.reply_timeout.as_secs_f64()
+                            ),
+                        ))
+                    } else {
+                        check_reply(r, dof)
+                    }
+                }),
             };
             let now = self.clock.now();
             let elapsed = now.saturating_sub(t0);
             let reply = match reply {
                 Ok(r) => r,
                 Err(e) => {
+                    streak += 1;
                     self.emit(Event::Fault {
                         t_ms: ms(now),
                         stage: stage.id.clone(),
@@ -507,11 +547,32 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                         kind: e.kind,
                         field: e.field,
                         message: e.message,
+                        consecutive: streak,
                     })?;
-                    self.stop_robot(stage, "fault").await?;
-                    return end(Outcome::Failed, n, last_p, elapsed);
+                    if streak == 1 {
+                        self.stop_robot(stage, "fault").await?;
+                    }
+                    let wait = if streak < faults.max_consecutive {
+                        faults.backoff_after(streak)
+                    } else if faults.hold_at_limit {
+                        if streak == faults.max_consecutive {
+                            self.emit(Event::Hold {
+                                t_ms: self.t(),
+                                stage: stage.id.clone(),
+                                faults: streak,
+                            })?;
+                        }
+                        faults.backoff_max
+                    } else {
+                        return end(Outcome::Failed, n, last_p, elapsed);
+                    };
+                    if let Err(req) = race(self.stop.as_mut(), self.clock.sleep(wait)).await {
+                        return self.stopped(stage, req).await;
+                    }
+                    continue;
                 }
             };
+            streak = 0;
             n += 1;
             self.inferences += 1;
             last_p = Some(reply.p);
@@ -534,20 +595,50 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 GateDecision::Hold => {}
                 GateDecision::Continue => {
                     let steps = stage.actions_per_chunk.min(reply.actions.horizon);
-                    if let Err(e) = self.robot.execute(reply.actions.first(steps), dof).await {
-                        self.fault_robot(stage, &e)?;
-                        self.stop_robot(stage, "fault").await?;
-                        let elapsed = self.clock.now().saturating_sub(t0);
-                        return end(Outcome::Failed, n, last_p, elapsed);
+                    command.clear();
+                    command.extend_from_slice(reply.actions.first(steps));
+                    // The rules measure from the observed state; without a usable one, from home.
+                    let current = if obs.state.len() == dof {
+                        &obs.state
+                    } else {
+                        &self.graph.robot.home
+                    };
+                    let interventions = guard.apply(current, &mut command);
+                    let executed =
+                        race(self.stop.as_mut(), self.robot.execute(&command, dof)).await;
+                    match executed {
+                        Err(req) => return self.stopped(stage, req).await,
+                        Ok(Err(e)) => {
+                            self.fault_robot(stage, &e)?;
+                            self.stop_robot(stage, "fault").await?;
+                            let elapsed = self.clock.now().saturating_sub(t0);
+                            return end(Outcome::Failed, n, last_p, elapsed);
+                        }
+                        Ok(Ok(())) => {}
                     }
                     self.emit(Event::Actions {
                         t_ms: self.t(),
                         stage: stage.id.clone(),
                         steps,
+                        safety: interventions.any().then_some(interventions),
                     })?;
                 }
             }
         }
+    }
+}
+
+/// `fut`'s output, or `None` if `timer` finishes first (the future is then dropped).
+async fn with_timeout<T, F: Future<Output = T>>(
+    timer: impl Future<Output = ()>,
+    fut: F,
+) -> Option<T> {
+    tokio::pin!(fut);
+    tokio::pin!(timer);
+    tokio::select! {
+        biased;
+        out = &mut fut => Some(out),
+        () = &mut timer => None,
     }
 }
 

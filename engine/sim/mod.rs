@@ -133,12 +133,18 @@ impl Clock for SimClock {
     fn now(&self) -> Duration {
         Duration::from_nanos(self.0.load(Ordering::Relaxed))
     }
+
+    async fn sleep(&self, d: Duration) {
+        self.advance(d);
+    }
 }
 
 #[derive(Debug, Clone)]
 struct Item {
     stage: String,
     prompt: String,
+    /// Action dimensions of the stage's arm: the only ones the simulated VLA moves.
+    dims: Vec<usize>,
     steps_needed: u32,
     steps_done: u32,
     done: bool,
@@ -200,6 +206,7 @@ impl World {
                 Item {
                     stage: s.id.clone(),
                     prompt: s.prompt.clone(),
+                    dims: s.dims.clone(),
                     steps_needed: rng
                         .random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min))
                         .max(1),
@@ -322,12 +329,13 @@ impl WorldState {
         let dof = self.pose.len();
         let horizon = self.cfg.horizon.max(1);
         let phase = i.map_or(0.0, |i| self.items[i].progress()) as f32;
+        let dims: &[usize] = i.map_or(&[], |i| &self.items[i].dims);
         let mut data = Vec::with_capacity(horizon * dof);
         for step in 0..horizon {
             for (d, &q) in self.pose.iter().enumerate() {
-                // Small, smooth motions around the current pose.
+                // Small, smooth motions of the stage's arm around the current pose.
                 let w = (phase * 6.0 + step as f32 * 0.05 + d as f32).sin();
-                data.push(q + 0.002 * w);
+                data.push(if dims.contains(&d) { q + 0.002 * w } else { q });
             }
         }
         Actions { horizon, dof, data }

@@ -10,8 +10,8 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    ArmSpec, BOTH, Defaults, FORMAT_VERSION, FinalPolicy, Policy, RetryPolicy, RobotSpec, Subtask,
-    TaskFile, fields,
+    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FinalPolicy, OnLimit, Policy, RetryPolicy,
+    RobotSpec, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic.
@@ -354,6 +354,45 @@ impl Cx<'_> {
         }))
     }
 
+    fn faults(&mut self, node: &Node) -> Option<Faults> {
+        let f = self.fields(node, "`faults`", fields::FAULTS)?;
+        let num = |cx: &mut Self, name: &str, min: f64| match f.get(name) {
+            None => Some(None),
+            Some(n) => cx.number_in(n, name, min, None).map(Some),
+        };
+        let reply_timeout_s = num(self, "reply_timeout_s", 0.001);
+        let backoff_s = num(self, "backoff_s", 0.0);
+        let backoff_max_s = num(self, "backoff_max_s", 0.0);
+        let max_consecutive = match f.get("max_consecutive") {
+            None => Some(None),
+            Some(n) => self.integer_in(n, "max_consecutive", 1, 1000).map(Some),
+        };
+        let on_limit = match f.get("on_limit") {
+            None => Some(None),
+            Some(n) => match &n.kind {
+                NodeKind::Scalar(s) if s.text == "abort" => Some(Some(OnLimit::Abort)),
+                NodeKind::Scalar(s) if s.text == "hold" => Some(Some(OnLimit::Hold)),
+                _ => {
+                    self.err_help(
+                        "unknown-policy",
+                        format!("`on_limit` must be `abort` or `hold`, found {}", n.type_name()),
+                        n,
+                        "expected abort or hold",
+                        "`abort` fails the stage; `hold` keeps the robot still and waits for the VLA".into(),
+                    );
+                    None
+                }
+            },
+        };
+        Some(Faults {
+            reply_timeout_s: reply_timeout_s?,
+            max_consecutive: max_consecutive?,
+            backoff_s: backoff_s?,
+            backoff_max_s: backoff_max_s?,
+            on_limit: on_limit?,
+        })
+    }
+
     fn final_policy(&mut self, node: &Node) -> Option<FinalPolicy> {
         let text = match &node.kind {
             NodeKind::Scalar(s) => Some(s.text.as_str()),
@@ -437,6 +476,7 @@ impl Cx<'_> {
             actions_per_chunk: o.actions_per_chunk?.unwrap_or(d.actions_per_chunk),
             on_timeout: o.on_timeout?.unwrap_or(d.on_timeout),
             on_failure: o.on_failure?.unwrap_or(d.on_failure),
+            faults: o.faults?.unwrap_or_default(),
         })
     }
 
@@ -466,6 +506,7 @@ impl Cx<'_> {
             }),
             on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
+            faults: opt(f.get("faults"), |n| self.faults(n)),
         }
     }
 
@@ -482,11 +523,13 @@ impl Cx<'_> {
         let arms = arms_node.and_then(|n| self.arms(n, dof));
         let home_node = f.require(self, "home");
         let home = home_node.and_then(|n| self.home(n, dof, arms.as_ref()));
+        let max_step = self.max_step(&f);
         Some(RobotSpec {
             name: name?,
             dof: dof?,
             arms: arms?,
             home: home?,
+            max_step: max_step?,
         })
     }
 
@@ -633,11 +676,33 @@ impl Cx<'_> {
             }
             ok.then_some(out)
         });
+        let max_step = self.max_step(&f);
         Some(ArmSpec {
             joints: joints?,
             gripper: gripper?,
             limits: limits?,
+            max_step: max_step?,
         })
+    }
+
+    /// An optional `max_step`; outer `None`: invalid.
+    fn max_step(&mut self, f: &Fields<'_>) -> Option<Option<f64>> {
+        match f.get("max_step") {
+            None => Some(None),
+            Some(n) => {
+                let v = self.number(n, "max_step")?;
+                if v <= 0.0 {
+                    self.err(
+                        "out-of-range",
+                        format!("`max_step` must be greater than 0, found {v}"),
+                        n,
+                        "must be > 0",
+                    );
+                    return None;
+                }
+                Some(Some(v))
+            }
+        }
     }
 
     fn limit(&mut self, node: &Node) -> Option<[f64; 2]> {
@@ -813,6 +878,7 @@ impl Cx<'_> {
             actions_per_chunk: o.actions_per_chunk?,
             on_timeout: o.on_timeout?,
             on_failure: o.on_failure?,
+            faults: o.faults?,
         })
     }
 }
@@ -828,6 +894,7 @@ struct Overrides {
     actions_per_chunk: Option<Option<u32>>,
     on_timeout: Option<Option<Policy>>,
     on_failure: Option<Option<Policy>>,
+    faults: Option<Option<Faults>>,
 }
 
 /// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.

@@ -79,9 +79,65 @@ pub struct Defaults {
     /// What to do when a stage times out.
     #[serde(default)]
     pub on_timeout: Policy,
-    /// What to do when a stage fails (the VLA or the robot reports an error).
+    /// What to do when a stage fails (the VLA or the robot reports an error, or the VLA's faults
+    /// reached their limit).
     #[serde(default)]
     pub on_failure: Policy,
+    /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
+    #[serde(default)]
+    pub faults: Faults,
+}
+
+/// Handling of VLA faults within a stage. Unset fields fall back to `defaults.faults`, then to
+/// the built-in values. On each fault the robot is stopped at once and the VLA is asked again
+/// after a backoff that doubles from `backoff_s` up to `backoff_max_s`; after
+/// `max_consecutive` faults in a row, `on_limit` applies.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Faults {
+    /// Seconds to wait for a VLA reply [default: 5]; a later reply is ignored and counted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.001))]
+    pub reply_timeout_s: Option<f64>,
+    /// Faults in a row that reach the limit [default: 3].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
+    pub max_consecutive: Option<u32>,
+    /// First wait before asking again, in seconds [default: 0.2].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub backoff_s: Option<f64>,
+    /// Longest wait between two attempts, in seconds [default: 2].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub backoff_max_s: Option<f64>,
+    /// At the limit: `abort` fails the stage (then `on_failure` applies: by default the run
+    /// aborts with the robot sent home); `hold` keeps the robot still where it is and keeps
+    /// asking at the longest backoff until the VLA answers, the stage times out, or the
+    /// operator stops the run [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_limit: Option<OnLimit>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OnLimit {
+    #[default]
+    Abort,
+    Hold,
+}
+
+impl Faults {
+    /// `self` where set, else `other`.
+    pub fn or(self, other: Faults) -> Faults {
+        Faults {
+            reply_timeout_s: self.reply_timeout_s.or(other.reply_timeout_s),
+            max_consecutive: self.max_consecutive.or(other.max_consecutive),
+            backoff_s: self.backoff_s.or(other.backoff_s),
+            backoff_max_s: self.backoff_max_s.or(other.backoff_max_s),
+            on_limit: self.on_limit.or(other.on_limit),
+        }
+    }
 }
 
 fn default_threshold() -> f64 {
@@ -107,6 +163,7 @@ impl Default for Defaults {
             actions_per_chunk: default_actions(),
             on_timeout: Policy::default(),
             on_failure: Policy::default(),
+            faults: Faults::default(),
         }
     }
 }
@@ -160,6 +217,11 @@ pub struct RobotSpec {
     pub arms: BTreeMap<String, ArmSpec>,
     /// Home pose, one value per dimension; the robot returns here between stages.
     pub home: Vec<f64>,
+    /// Largest change of any joint from one control step to the next (robot units, such as
+    /// radians); larger steps are clamped. Arms may set their own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.000001))]
+    pub max_step: Option<f64>,
 }
 
 /// One arm: the action dimensions it owns and their limits.
@@ -174,6 +236,10 @@ pub struct ArmSpec {
     pub gripper: Option<u32>,
     /// `[lower, upper]` per entry of `joints`, in the robot's units (radians; gripper normalised).
     pub limits: Vec<[f64; 2]>,
+    /// This arm's step limit, overriding the robot's `max_step`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.000001))]
+    pub max_step: Option<f64>,
 }
 
 /// One subtask. With `repeat: N` it becomes N stages `id#1` … `id#N`.
@@ -211,6 +277,8 @@ pub struct Subtask {
     pub on_timeout: Option<Policy>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub on_failure: Option<Policy>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<Faults>,
 }
 
 /// Field names the converter accepts, per object; a test checks them against the schema.
@@ -231,9 +299,10 @@ pub mod fields {
         "actions_per_chunk",
         "on_timeout",
         "on_failure",
+        "faults",
     ];
-    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home"];
-    pub const ARM: &[&str] = &["joints", "gripper", "limits"];
+    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
+    pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
     pub const SUBTASK: &[&str] = &[
         "id",
         "prompt",
@@ -246,8 +315,16 @@ pub mod fields {
         "actions_per_chunk",
         "on_timeout",
         "on_failure",
+        "faults",
     ];
     pub const RETRY: &[&str] = &["retry", "then"];
+    pub const FAULTS: &[&str] = &[
+        "reply_timeout_s",
+        "max_consecutive",
+        "backoff_s",
+        "backoff_max_s",
+        "on_limit",
+    ];
 }
 
 /// The name of the built-in arm that means "all arms".

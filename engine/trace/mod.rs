@@ -89,6 +89,9 @@ pub enum Event {
         t_ms: f64,
         stage: String,
         steps: usize,
+        /// What the safety rules changed, when they changed anything.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        safety: Option<crate::exec::safety::Interventions>,
     },
     Stop {
         t_ms: f64,
@@ -118,6 +121,23 @@ pub enum Event {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         field: Option<String>,
         message: String,
+        /// Faults in a row in this stage, this one included.
+        #[serde(default)]
+        consecutive: u32,
+    },
+    /// The VLA's faults reached their limit with `on_limit: hold`: the robot holds still and
+    /// the engine keeps asking.
+    Hold {
+        t_ms: f64,
+        stage: String,
+        faults: u32,
+    },
+    /// A reply that came after its request had timed out: ignored.
+    LateReply {
+        t_ms: f64,
+        /// Which request it answered (1-based, per run).
+        request: u64,
+        late_by_ms: f64,
     },
     /// Ground truth the simulator knows (never emitted with real peers).
     Truth {

@@ -14,6 +14,8 @@ pub struct StageRow {
     pub reason: Option<String>,
     /// Whether the stage's work was truly done when it was left (simulator ground truth).
     pub truly_done: Option<bool>,
+    /// What the safety rules changed in the stage's actions.
+    pub safety: crate::exec::safety::Interventions,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -31,6 +33,8 @@ pub struct Summary {
     /// Stages left, for any reason, before their work was done (ground truth).
     pub left_undone: Vec<String>,
     pub faults: u32,
+    /// Replies that came after their request timed out (ignored).
+    pub late_replies: u32,
 }
 
 /// `reply.sim.done` of an inference, when the simulator put its ground truth there.
@@ -65,6 +69,7 @@ impl Summary {
                             duration_ms: 0.0,
                             reason: None,
                             truly_done: None,
+                            safety: Default::default(),
                         }),
                     }
                 }
@@ -91,6 +96,8 @@ impl Summary {
                     }
                 }
                 Event::Fault { .. } => s.faults += 1,
+                Event::LateReply { .. } => s.late_replies += 1,
+                Event::Hold { .. } => {}
                 Event::Truth { stage, what, .. } => match what.as_str() {
                     "complete" => s.packed.push(stage.clone()),
                     "left_undone" => s.left_undone.push(stage.clone()),
@@ -105,6 +112,15 @@ impl Summary {
                     s.outcome = Some(*outcome);
                     s.reason = reason.clone();
                     s.t_ms = *t_ms;
+                }
+                Event::Actions {
+                    stage,
+                    safety: Some(i),
+                    ..
+                } => {
+                    if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == stage) {
+                        row.safety.add(i);
+                    }
                 }
                 Event::Actions { .. } | Event::Stop { .. } | Event::Home { .. } => {}
             }

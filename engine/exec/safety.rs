@@ -1,0 +1,193 @@
+//! Safety on every action before it reaches the robot.
+//!
+//! Three rules, applied row by row to the part of a chunk that will be executed:
+//!
+//! 1. an arm the stage does not own holds its current position (unless the stage's arm is
+//!    `both`), whatever the VLA sent for it;
+//! 2. every owned joint is clamped to its arm's limits;
+//! 3. no joint moves more than `max_step` from one step to the next (LeRobot's
+//!    `max_relative_target`), the first step measured from the observed state.
+//!
+//! Each change is counted, so the trace says how often and by how much the VLA was overruled.
+
+use serde::{Deserialize, Serialize};
+
+use crate::compile::{RobotModel, Stage};
+
+/// What the rules changed in one chunk.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Interventions {
+    /// Steps in which a joint was clamped to its limits or its step limit.
+    pub clamped_steps: u32,
+    /// Largest change made to any joint by clamping.
+    pub max_clamp: f64,
+    /// Steps in which the arm the stage does not own was held against the VLA's command.
+    pub held_steps: u32,
+}
+
+impl Interventions {
+    pub fn any(&self) -> bool {
+        self.clamped_steps > 0 || self.held_steps > 0
+    }
+
+    pub fn add(&mut self, other: &Interventions) {
+        self.clamped_steps += other.clamped_steps;
+        self.held_steps += other.held_steps;
+        self.max_clamp = self.max_clamp.max(other.max_clamp);
+    }
+}
+
+/// The rules for one stage.
+#[derive(Debug, Clone)]
+pub struct Guardrails {
+    owned: Vec<bool>,
+    limits: Vec<Option<[f32; 2]>>,
+    max_step: Vec<Option<f32>>,
+}
+
+impl Guardrails {
+    pub fn new(robot: &RobotModel, stage: &Stage) -> Self {
+        let mut owned = vec![false; robot.dof];
+        for &d in &stage.dims {
+            owned[d] = true;
+        }
+        let mut limits = vec![None; robot.dof];
+        let mut max_step = vec![None; robot.dof];
+        for arm in &robot.arms {
+            for (&j, &l) in arm.joints.iter().zip(&arm.limits) {
+                limits[j] = Some(l);
+                max_step[j] = arm.max_step;
+            }
+        }
+        // Dimensions no arm owns (rare) are not held: nothing says what they control.
+        for (d, o) in owned.iter_mut().enumerate() {
+            if limits[d].is_none() {
+                *o = true;
+            }
+        }
+        Guardrails {
+            owned,
+            limits,
+            max_step,
+        }
+    }
+
+    /// Applies the rules in place to `rows` (row-major, `current.len()` values per row);
+    /// `current` is the robot's state when the chunk was requested.
+    pub fn apply(&self, current: &[f32], rows: &mut [f32]) -> Interventions {
+        let dof = current.len();
+        let mut out = Interventions::default();
+        let mut prev = current.to_vec();
+        for row in rows.chunks_exact_mut(dof) {
+            let (mut clamped, mut held) = (false, false);
+            for d in 0..dof {
+                let asked = row[d];
+                let mut v = asked;
+                if !self.owned[d] {
+                    v = current[d];
+                    held |= v != asked;
+                } else {
+                    if let Some([lo, hi]) = self.limits[d] {
+                        v = v.clamp(lo, hi);
+                    }
+                    if let Some(ms) = self.max_step[d] {
+                        v = prev[d] + (v - prev[d]).clamp(-ms, ms);
+                    }
+                    if v != asked {
+                        clamped = true;
+                        out.max_clamp = out.max_clamp.max(f64::from((v - asked).abs()));
+                    }
+                }
+                row[d] = v;
+                prev[d] = v;
+            }
+            out.clamped_steps += u32::from(clamped);
+            out.held_steps += u32::from(held);
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+    use crate::compile::Arm;
+
+    fn robot(max_step: Option<f32>) -> RobotModel {
+        RobotModel {
+            name: None,
+            dof: 4,
+            arms: vec![
+                Arm {
+                    name: "left".into(),
+                    joints: vec![0, 1],
+                    gripper: Some(1),
+                    limits: vec![[-1.0, 1.0], [0.0, 1.0]],
+                    max_step,
+                },
+                Arm {
+                    name: "right".into(),
+                    joints: vec![2, 3],
+                    gripper: Some(3),
+                    limits: vec![[-1.0, 1.0], [0.0, 1.0]],
+                    max_step,
+                },
+            ],
+            home: vec![0.0; 4],
+        }
+    }
+
+    fn stage(dims: Vec<usize>) -> Stage {
+        Stage {
+            id: "s".into(),
+            subtask: "s".into(),
+            index: 0,
+            prompt: "p".into(),
+            arm: "left".into(),
+            dims,
+            threshold: 0.2,
+            debounce: 1,
+            min_stage_time: Duration::ZERO,
+            timeout: Duration::from_secs(1),
+            actions_per_chunk: 2,
+            faults: crate::compile::FaultHandling {
+                reply_timeout: Duration::from_secs(1),
+                max_consecutive: 3,
+                backoff: Duration::ZERO,
+                backoff_max: Duration::ZERO,
+                hold_at_limit: false,
+            },
+        }
+    }
+
+    #[test]
+    fn limits_clamp_and_are_counted() {
+        let g = Guardrails::new(&robot(None), &stage(vec![0, 1, 2, 3]));
+        let mut rows = vec![1.5, 0.5, 0.0, 0.5, 0.2, -0.25, 0.0, 0.5];
+        let i = g.apply(&[0.0, 0.5, 0.0, 0.5], &mut rows);
+        assert_eq!(rows, [1.0, 0.5, 0.0, 0.5, 0.2, 0.0, 0.0, 0.5]);
+        assert_eq!((i.clamped_steps, i.max_clamp, i.held_steps), (2, 0.5, 0));
+    }
+
+    #[test]
+    fn the_arm_a_stage_does_not_own_holds_still() {
+        let g = Guardrails::new(&robot(None), &stage(vec![0, 1]));
+        let mut rows = vec![0.1, 0.5, 0.9, 0.9, 0.2, 0.5, 0.3, 0.1];
+        let i = g.apply(&[0.0, 0.5, -0.2, 0.4], &mut rows);
+        assert_eq!(rows, [0.1, 0.5, -0.2, 0.4, 0.2, 0.5, -0.2, 0.4]);
+        assert_eq!((i.clamped_steps, i.held_steps), (0, 2));
+    }
+
+    #[test]
+    fn steps_are_limited_from_the_observed_state() {
+        let g = Guardrails::new(&robot(Some(0.1)), &stage(vec![0, 1, 2, 3]));
+        let mut rows = vec![0.5, 0.5, 0.0, 0.5, 0.5, 0.5, 0.0, 0.5];
+        let i = g.apply(&[0.0, 0.5, 0.0, 0.5], &mut rows);
+        assert_eq!(rows[0], 0.1);
+        assert!((rows[4] - 0.2).abs() < 1e-6);
+        assert_eq!(i.clamped_steps, 2);
+        assert!((i.max_clamp - 0.4).abs() < 1e-6);
+    }
+}
