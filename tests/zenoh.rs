@@ -2,132 +2,13 @@
 //! Python reference VLA peer, with malformed replies, an absent peer and an e-stop. Each test
 //! starts its peers and stops them (a guard kills them, also when the test fails).
 
-use std::io::{BufRead, BufReader};
+mod common;
+
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::mpsc;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
-
-/// A child process that is killed when dropped.
-struct Peer {
-    child: Child,
-    name: String,
-}
-
-impl Drop for Peer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Starts a peer and waits until it prints a line containing `ready`.
-fn start(mut cmd: Command, name: &str, ready: &str) -> Peer {
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let peer = Peer {
-        child,
-        name: name.into(),
-    };
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok(line) if line.contains(ready) => return peer,
-            Ok(_) => {}
-            Err(_) => panic!("{} did not get ready", peer.name),
-        }
-    }
-}
-
-fn sim_serve(port: u16, extra: &[&str]) -> Peer {
-    let mut cmd = Command::new(BIN);
-    cmd.args([
-        "sim",
-        "serve",
-        "tasks/candy.yaml",
-        "--listen",
-        &format!("tcp/127.0.0.1:{port}"),
-    ])
-    .args(extra);
-    start(
-        cmd,
-        "seqrun sim serve",
-        "serving the simulated VLA and robot",
-    )
-}
-
-fn python() -> String {
-    let py = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(&py)
-        .args(["-c", "import zenoh, msgpack, numpy"])
-        .status()
-        .is_ok_and(|s| s.success());
-    assert!(
-        ok,
-        "{py} lacks eclipse-zenoh, msgpack or numpy: `bash tests/run` installs them"
-    );
-    py
-}
-
-fn python_vla(port: u16, extra: &[&str]) -> Peer {
-    let mut cmd = Command::new(python());
-    cmd.args([
-        "examples/vla_server.py",
-        "--listen",
-        &format!("tcp/127.0.0.1:{port}"),
-    ])
-    .args(extra);
-    start(cmd, "examples/vla_server.py", "vla_server: answering")
-}
-
-/// Runs the engine to its end, within a bound.
-fn engine(args: &[&str]) -> Output {
-    let mut child = Command::new(BIN)
-        .args(args)
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("the engine did not finish: {args:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.wait_with_output().unwrap()
-}
-
-fn events(trace: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(trace)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
+use common::{BIN, engine, events, free_port, python_vla, sim_serve};
 
 /// The trace without what legitimately differs between runs over the network and in process:
 /// wall-clock fields (`*_ms`) and how `run_started` describes the peers.

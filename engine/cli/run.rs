@@ -287,38 +287,48 @@ async fn execute(
     let Some(opts) = opts else {
         return drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await;
     };
-    let session = peer::open(&opts).await?;
+    // A run that cannot reach its peers still leaves a complete trace.
+    let unreachable = |e: PeerError, tracer: &Tracer, info: RunInfo| {
+        let f = Failure::from(e);
+        if let Failure::Unreachable(m) = &f {
+            let _ =
+                crate::exec::record_unstarted(graph, tracer, info, &format!("unreachable: {m}"));
+        }
+        f
+    };
+    let session = match peer::open(&opts).await {
+        Ok(s) => s,
+        Err(e) => return Err(unreachable(e, &tracer, info)),
+    };
     let (publisher, _publishing) = EventPublisher::start(&session, &opts.prefix).await?;
     let tracer = tracer.with(publisher);
     let _estop = peer::watch_estop(&session, &opts.prefix, tx).await?;
     let dof = graph.robot.dof;
-    let result = match backends {
-        (Backend::Sim, Backend::Sim) => {
-            drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await
+    let clock = WallClock::default();
+    let vla = match backends.0 {
+        Backend::Zenoh => {
+            match ZenohVla::connect(&session, &opts, dof, tracer.clone(), clock.clone()).await {
+                Ok(v) => Some(v),
+                Err(e) => return Err(unreachable(e, &tracer, info)),
+            }
         }
-        (Backend::Zenoh, Backend::Sim) => {
-            let vla = ZenohVla::connect(&session, &opts, dof, tracer.clone()).await?;
-            drive(
-                graph,
-                vla,
-                sim.robot,
-                WallClock::default(),
-                tracer,
-                info,
-                rx,
-            )
-            .await
-        }
-        (Backend::Sim, Backend::Zenoh) => {
-            let robot = ZenohRobot::connect(&session, &opts, tracer.clone()).await?;
+        Backend::Sim => None,
+    };
+    let robot = match backends.1 {
+        Backend::Zenoh => match ZenohRobot::connect(&session, &opts, tracer.clone()).await {
+            Ok(r) => Some(r),
+            Err(e) => return Err(unreachable(e, &tracer, info)),
+        },
+        Backend::Sim => None,
+    };
+    let result = match (vla, robot) {
+        (None, None) => drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await,
+        (Some(vla), None) => drive(graph, vla, sim.robot, clock, tracer, info, rx).await,
+        (None, Some(robot)) => {
             let vla = sim.vla.open_loop(horizon_guess);
-            drive(graph, vla, robot, WallClock::default(), tracer, info, rx).await
+            drive(graph, vla, robot, clock, tracer, info, rx).await
         }
-        (Backend::Zenoh, Backend::Zenoh) => {
-            let vla = ZenohVla::connect(&session, &opts, dof, tracer.clone()).await?;
-            let robot = ZenohRobot::connect(&session, &opts, tracer.clone()).await?;
-            drive(graph, vla, robot, WallClock::default(), tracer, info, rx).await
-        }
+        (Some(vla), Some(robot)) => drive(graph, vla, robot, clock, tracer, info, rx).await,
     };
     // Let the last live events go out before the session closes.
     tokio::time::sleep(Duration::from_millis(50)).await;

@@ -294,18 +294,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
     async fn run_inner(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
         let g = self.graph;
-        self.emit(Event::RunStarted {
-            format: trace::FORMAT,
-            seqrun: env!("CARGO_PKG_VERSION").into(),
-            task: g.task.clone(),
-            file: info.file,
-            file_hash: info.file_hash,
-            stages: g.stage_list().map(|s| s.id.clone()).collect(),
-            vla: info.vla,
-            robot: info.robot,
-            seed: info.seed,
-            sim: info.sim,
-        })?;
+        self.emit(run_started(g, info))?;
         let mut node = g.entry();
         let mut attempt = 1;
         let mut completed = 0;
@@ -640,6 +629,40 @@ async fn with_timeout<T, F: Future<Output = T>>(
         out = &mut fut => Some(out),
         () = &mut timer => None,
     }
+}
+
+fn run_started(g: &TaskGraph, info: RunInfo) -> Event {
+    Event::RunStarted {
+        format: trace::FORMAT,
+        seqrun: env!("CARGO_PKG_VERSION").into(),
+        task: g.task.clone(),
+        file: info.file,
+        file_hash: info.file_hash,
+        stages: g.stage_list().map(|s| s.id.clone()).collect(),
+        vla: info.vla,
+        robot: info.robot,
+        seed: info.seed,
+        sim: info.sim,
+    }
+}
+
+/// Records a run that could not start (a peer could not be reached): `run_started` and
+/// `run_finished` with outcome `aborted`, so even that trace is complete.
+pub fn record_unstarted(
+    g: &TaskGraph,
+    tracer: &Tracer,
+    info: RunInfo,
+    reason: &str,
+) -> Result<(), TraceError> {
+    tracer.emit(run_started(g, info))?;
+    tracer.emit(Event::RunFinished {
+        t_ms: 0.0,
+        outcome: RunOutcome::Aborted,
+        reason: Some(reason.to_owned()),
+        completed: 0,
+        of: g.stages.len(),
+        inferences: 0,
+    })
 }
 
 /// Rejects replies that must never reach the robot, naming the field.

@@ -24,14 +24,19 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use std::collections::VecDeque;
+
 use bytes::Bytes;
 use tokio::sync::{mpsc, watch};
 use zenoh::Session;
+use zenoh::handlers::FifoChannelHandler;
 use zenoh::query::Querier;
 
 use super::wire;
-use crate::exec::{Observation, Reply, Robot, RobotError, StopRequest, Vla, VlaError};
-use crate::trace::{Event, TraceSink, Tracer};
+use crate::exec::{
+    Clock, Observation, Reply, Robot, RobotError, StopRequest, Vla, VlaError, WallClock,
+};
+use crate::trace::{Event, TraceSink, Tracer, ms};
 
 /// How to reach the peers.
 #[derive(Debug, Clone)]
@@ -217,12 +222,24 @@ fn forward(tracer: &Tracer, events: Vec<serde_json::Value>) {
     }
 }
 
+/// A request whose reply has not come yet.
+struct Outstanding {
+    request: u64,
+    replies: FifoChannelHandler<zenoh::query::Reply>,
+    sent: Duration,
+}
+
 /// The VLA, queried on `<prefix>/vla/infer`.
 pub struct ZenohVla {
     infer: Querier<'static>,
     dof: usize,
     timeout: Duration,
     tracer: Tracer,
+    clock: WallClock,
+    requests: u64,
+    /// Requests given up on by the engine (its reply timeout) that zenoh still waits for: a
+    /// reply that comes now is late, ignored and counted.
+    outstanding: VecDeque<Outstanding>,
 }
 
 impl ZenohVla {
@@ -231,6 +248,7 @@ impl ZenohVla {
         opts: &PeerOptions,
         dof: usize,
         tracer: Tracer,
+        clock: WallClock,
     ) -> Result<Self, PeerError> {
         let q = querier(
             session,
@@ -245,24 +263,68 @@ impl ZenohVla {
             dof,
             timeout: opts.request_timeout,
             tracer,
+            clock,
+            requests: 0,
+            outstanding: VecDeque::new(),
         })
+    }
+
+    /// Counts the late replies that came for abandoned requests; forgets the requests zenoh
+    /// has closed.
+    fn collect_late(&mut self) {
+        let now = self.clock.now();
+        let tracer = &self.tracer;
+        self.outstanding.retain(|o| match o.replies.try_recv() {
+            Ok(Some(_)) => {
+                let _ = tracer.emit(Event::LateReply {
+                    t_ms: ms(now),
+                    request: o.request,
+                    late_by_ms: ms(now.saturating_sub(o.sent)),
+                });
+                false
+            }
+            Ok(None) => true,
+            Err(_) => false,
+        });
     }
 }
 
 impl Vla for ZenohVla {
     async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        self.collect_late();
         let payload = wire::encode_observation(obs, Some(prompt));
-        match ask(&self.infer, payload).await {
-            Err(e) => Err(VlaError::new("disconnected", e)),
-            Ok(None) => Err(VlaError::new(
+        let replies = self
+            .infer
+            .get()
+            .payload(payload)
+            .await
+            .map_err(|e| VlaError::new("disconnected", e.to_string()))?;
+        self.requests += 1;
+        self.outstanding.push_back(Outstanding {
+            request: self.requests,
+            replies,
+            sent: self.clock.now(),
+        });
+        // If the engine gives up on this request (its reply timeout) the entry stays behind,
+        // and a reply that comes later is counted as late.
+        let first = match self.outstanding.back() {
+            Some(o) => o.replies.recv_async().await.ok(),
+            None => None,
+        };
+        self.outstanding.pop_back();
+        let Some(reply) = first else {
+            // zenoh closes the channel when its query timeout passes without a reply.
+            return Err(VlaError::new(
                 "timeout",
                 format!("no reply within {:.1} s", self.timeout.as_secs_f64()),
-            )),
-            Ok(Some(Answer::Err(b))) => {
-                let (kind, message) = wire::decode_error(&b);
+            ));
+        };
+        match reply.result() {
+            Err(e) => {
+                let (kind, message) = wire::decode_error(&e.payload().to_bytes());
                 Err(VlaError::new("error_reply", format!("{kind}: {message}")))
             }
-            Ok(Some(Answer::Ok(b))) => match wire::decode_reply(&b, self.dof) {
+            Ok(sample) => match wire::decode_reply(&sample.payload().to_bytes(), self.dof) {
                 Ok((reply, events)) => {
                     forward(&self.tracer, events);
                     Ok(reply)

@@ -1,0 +1,187 @@
+//! Helpers for tests that run real processes: peers that are killed when dropped, free
+//! loopback ports, waiting for a peer to be ready, running the engine within a bound.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+pub const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
+
+/// A child process that is killed when dropped.
+pub struct Peer {
+    pub child: Child,
+    pub name: String,
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Starts a peer and waits until it prints a line containing `ready`.
+pub fn start(mut cmd: Command, name: &str, ready: &str) -> Peer {
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let peer = Peer {
+        child,
+        name: name.into(),
+    };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) if line.contains(ready) => return peer,
+            Ok(_) => {}
+            Err(_) => panic!("{} did not get ready", peer.name),
+        }
+    }
+}
+
+pub fn sim_serve(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(BIN);
+    cmd.args([
+        "sim",
+        "serve",
+        "tasks/candy.yaml",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ])
+    .args(extra);
+    start(
+        cmd,
+        "seqrun sim serve",
+        "serving the simulated VLA and robot",
+    )
+}
+
+pub fn python() -> String {
+    let py = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&py)
+        .args(["-c", "import zenoh, msgpack, numpy"])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "{py} lacks eclipse-zenoh, msgpack or numpy: `bash tests/run` installs them"
+    );
+    py
+}
+
+pub fn python_vla(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(python());
+    cmd.args([
+        "examples/vla_server.py",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ])
+    .args(extra);
+    start(cmd, "examples/vla_server.py", "vla_server: answering")
+}
+
+/// Runs the engine to its end, within a bound.
+pub fn engine(args: &[&str]) -> Output {
+    let mut child = Command::new(BIN)
+        .args(args)
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the engine did not finish: {args:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+pub fn events(trace: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(trace)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+pub fn python_robot(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(python());
+    cmd.args([
+        "examples/robot_driver.py",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ])
+    .args(extra);
+    start(cmd, "examples/robot_driver.py", "robot_driver: answering")
+}
+
+/// Candy with extra settings in `defaults`, written next to the trace.
+pub fn candy_with(dir: &Path, defaults: &str) -> String {
+    let text = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace("defaults:\n", &format!("defaults:\n{defaults}\n"));
+    let path = dir.join("candy.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+/// Waits until the trace has at least `n` lines.
+pub fn wait_lines(trace: &Path, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::fs::read_to_string(trace).map_or(0, |t| t.lines().count()) < n {
+        assert!(
+            Instant::now() < deadline,
+            "the trace did not grow to {n} lines"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits for a child to exit, within a bound.
+pub fn wait_exit(child: &mut Child, secs: u64) -> std::process::ExitStatus {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the process did not exit within {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Whether every line parses as JSON and the file ends with a newline.
+pub fn valid_jsonl(path: &Path) -> bool {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.ends_with('\n')
+        && text
+            .lines()
+            .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
+}
