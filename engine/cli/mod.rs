@@ -48,6 +48,8 @@ enum Cmd {
     Graph(GraphArgs),
     /// Print the JSON Schema of task files.
     Schema,
+    /// Continue a run from the first stage its trace did not complete.
+    Resume(run::ResumeArgs),
     /// The simulator as a separate process.
     #[command(subcommand)]
     Sim(SimCmd),
@@ -88,7 +90,7 @@ enum GraphFormat {
     Mermaid,
 }
 
-const VERBS: &[&str] = &["run", "check", "graph", "schema", "sim", "help"];
+const VERBS: &[&str] = &["run", "check", "graph", "schema", "sim", "resume", "help"];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
 fn with_default_verb(mut args: Vec<String>) -> Vec<String> {
@@ -116,6 +118,7 @@ pub fn main() -> ExitCode {
     ExitCode::from(match cli.cmd {
         Cmd::Run(a) => run::run(a),
         Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
+        Cmd::Resume(a) => run::resume(a),
         Cmd::Check(a) => check(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {

@@ -85,7 +85,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                 "0".into(),
                 "-".into(),
                 "-".into(),
-                "(not reached)".into(),
+                "(not in this run)".into(),
                 "-".into(),
                 "-".into(),
             ],

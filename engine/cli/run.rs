@@ -14,7 +14,8 @@ use super::{
 use crate::compile::TaskGraph;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
 use crate::sim::{ImageLayout, Sim, SimConfig, Stall};
-use crate::trace::{JsonlFile, Memory, RunOutcome, Summary, Tracer};
+use crate::spec::LoadedTask;
+use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
 use crate::transport::peer::{self, EventPublisher, PeerError, PeerOptions, ZenohRobot, ZenohVla};
 use crate::transport::serve as sim_serve;
 
@@ -270,6 +271,7 @@ async fn execute(
     opts: Option<PeerOptions>,
     tracer: Tracer,
     mut info: RunInfo,
+    done: &[String],
 ) -> Result<RunResult, Failure> {
     let (tx, rx) = watch::channel(None);
     watch_signals(tx.clone());
@@ -284,6 +286,7 @@ async fn execute(
         .max()
         .unwrap_or(25) as u32;
     let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+    sim.world.assume_done(done);
     let Some(opts) = opts else {
         return drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await;
     };
@@ -368,6 +371,40 @@ pub fn run(a: RunArgs) -> u8 {
             return EXIT_INVALID;
         }
     };
+    launch(Launch {
+        loaded,
+        graph,
+        cfg,
+        vla: a.vla,
+        robot: a.robot,
+        peers: a.peers,
+        trace: a.trace,
+        quiet: a.quiet,
+        resume: None,
+        done: Vec::new(),
+    })
+}
+
+/// Everything a run needs once its task is loaded.
+struct Launch {
+    loaded: LoadedTask,
+    graph: TaskGraph,
+    cfg: SimConfig,
+    vla: Option<Backend>,
+    robot: Option<Backend>,
+    peers: PeerArgs,
+    trace: Option<PathBuf>,
+    quiet: bool,
+    resume: Option<Resumed>,
+    /// Stages an earlier run completed (a resumed run).
+    done: Vec<String>,
+}
+
+fn launch(a: Launch) -> u8 {
+    let Launch {
+        loaded, graph, cfg, ..
+    } = &a;
+    let (loaded, graph, cfg) = (loaded, graph, cfg.clone());
     let network = a.peers.any();
     let default = if network {
         Backend::Zenoh
@@ -427,6 +464,7 @@ pub fn run(a: RunArgs) -> u8 {
         file_hash: loaded.hash.clone(),
         vla: format!("{:?}", backends.0).to_lowercase(),
         robot: format!("{:?}", backends.1).to_lowercase(),
+        resume: a.resume.clone(),
         ..RunInfo::default()
     };
     let rt = match runtime(opts.is_some()) {
@@ -436,14 +474,14 @@ pub fn run(a: RunArgs) -> u8 {
             return EXIT_NOT_SUCCESS;
         }
     };
-    let result = rt.block_on(execute(&graph, backends, cfg, opts, tracer, info));
+    let result = rt.block_on(execute(graph, backends, cfg, opts, tracer, info, &a.done));
     if let Some(p) = &progress {
         p.finish();
     }
     match result {
         Ok(res) => {
             let summary = Summary::from_events(&memory.events());
-            print!("{}", report::summary_table(&summary, &graph));
+            print!("{}", report::summary_table(&summary, graph));
             match res.outcome {
                 RunOutcome::Success => EXIT_OK,
                 RunOutcome::Interrupted if res.reason.as_deref() == Some("SIGTERM") => {
@@ -531,4 +569,132 @@ pub fn serve(a: ServeArgs) -> u8 {
             }
         }
     }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ResumeArgs {
+    /// The trace of the run to continue.
+    from: PathBuf,
+    /// Where to write the new trace [default: next to the old one, `-resumed-TIME`].
+    #[arg(long, value_name = "PATH")]
+    trace: Option<PathBuf>,
+    /// The VLA [default: as in the earlier run when no zenoh option is given, else zenoh].
+    #[arg(long, value_enum)]
+    vla: Option<Backend>,
+    /// The robot [default: as in the earlier run when no zenoh option is given, else zenoh].
+    #[arg(long, value_enum)]
+    robot: Option<Backend>,
+    #[command(flatten)]
+    peers: PeerArgs,
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+/// `seqrun resume`: continues a run from the first stage its trace did not complete.
+pub fn resume(a: ResumeArgs) -> u8 {
+    let invalid = |m: String| {
+        eprintln!("error: {}: {m}", a.from.display());
+        EXIT_INVALID
+    };
+    let bytes = match std::fs::read(&a.from) {
+        Ok(b) => b,
+        Err(e) => return invalid(format!("cannot read the trace: {e}")),
+    };
+    let text = String::from_utf8_lossy(&bytes);
+    let events = match crate::trace::read_jsonl(&text) {
+        Ok(e) => e,
+        Err(e) => return invalid(format!("not a seqrun trace: {e}")),
+    };
+    let Some(crate::trace::Event::RunStarted {
+        file,
+        file_hash,
+        vla,
+        robot,
+        sim,
+        ..
+    }) = events.first().cloned()
+    else {
+        return invalid("the trace does not start with `run_started`".into());
+    };
+    let loaded = match crate::spec::load_path(file.as_ref()) {
+        Ok(l) => l,
+        Err(e) => return invalid(format!("cannot load its task file: {e}")),
+    };
+    if loaded.hash != file_hash {
+        return invalid(format!(
+            "refusing to resume: the task file {file} changed since the trace was written (hash {} then, {} now)",
+            &file_hash[..12.min(file_hash.len())],
+            &loaded.hash[..12]
+        ));
+    }
+    let graph = match crate::compile::compile(&loaded.task) {
+        Ok(g) => g,
+        Err(e) => return invalid(e.to_string()),
+    };
+    let summary = Summary::from_events(&events);
+    if summary.outcome == Some(RunOutcome::Success) {
+        println!("{}: the run succeeded; nothing to resume", a.from.display());
+        return EXIT_OK;
+    }
+    let completed = summary.completed();
+    let Some(next) = graph
+        .stage_list()
+        .find(|s| !completed.contains(&s.id.as_str()))
+    else {
+        println!(
+            "{}: every stage completed; nothing to resume",
+            a.from.display()
+        );
+        return EXIT_OK;
+    };
+    let stage = next.id.clone();
+    let done: Vec<String> = graph
+        .stage_list()
+        .take_while(|s| s.id != stage)
+        .map(|s| s.id.clone())
+        .collect();
+    // The earlier run's simulator, so a resumed simulated run is as reproducible as the first.
+    let cfg = sim
+        .and_then(|v| serde_json::from_value::<SimConfig>(v).ok())
+        .unwrap_or_default();
+    let parse = |s: &str| {
+        if s == "zenoh" {
+            Backend::Zenoh
+        } else {
+            Backend::Sim
+        }
+    };
+    let network = a.peers.any();
+    let trace = a.trace.clone().or_else(|| {
+        let stem = a.from.file_stem()?.to_string_lossy().into_owned();
+        let stamp = default_trace_path("x");
+        let stamp = stamp
+            .file_name()?
+            .to_string_lossy()
+            .trim_start_matches("x-")
+            .to_owned();
+        Some(a.from.with_file_name(format!("{stem}-resumed-{stamp}")))
+    });
+    println!(
+        "resuming {} at stage `{stage}` ({} of {} done before)",
+        a.from.display(),
+        done.len(),
+        graph.stages.len()
+    );
+    launch(Launch {
+        cfg,
+        vla: a.vla.or((!network).then(|| parse(&vla))),
+        robot: a.robot.or((!network).then(|| parse(&robot))),
+        peers: a.peers,
+        trace,
+        quiet: a.quiet,
+        resume: Some(Resumed {
+            trace: a.from.display().to_string(),
+            trace_hash: crate::spec::sha256_hex(&bytes),
+            stage,
+        }),
+        done,
+        loaded,
+        graph,
+    })
 }

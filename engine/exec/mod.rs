@@ -210,6 +210,8 @@ pub struct RunInfo {
     pub robot: String,
     pub seed: Option<u64>,
     pub sim: Option<serde_json::Value>,
+    /// Continue an earlier run: start at this stage instead of the first.
+    pub resume: Option<trace::Resumed>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -217,6 +219,9 @@ pub enum ExecError {
     /// The trace could not be written: the run was stopped, since it would go unrecorded.
     #[error(transparent)]
     Trace(#[from] TraceError),
+    /// A resumed run named a stage the task does not have.
+    #[error("no stage `{0}` to resume at")]
+    UnknownStage(String),
 }
 
 /// The result of a run that produced a complete trace.
@@ -294,8 +299,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
     async fn run_inner(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
         let g = self.graph;
+        let start = info.resume.clone();
         self.emit(run_started(g, info))?;
-        let mut node = g.entry();
+        let mut node = match &start {
+            None => g.entry(),
+            Some(r) => g
+                .node_by_id(&r.stage)
+                .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?,
+        };
         let mut attempt = 1;
         let mut completed = 0;
         let mut taken: HashMap<EdgeIndex, u32> = HashMap::new();
@@ -643,6 +654,7 @@ fn run_started(g: &TaskGraph, info: RunInfo) -> Event {
         robot: info.robot,
         seed: info.seed,
         sim: info.sim,
+        resumed_from: info.resume,
     }
 }
 

@@ -22,7 +22,7 @@ use bytes::Bytes;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::compile::TaskGraph;
 use crate::exec::{Actions, Clock, Image, Observation, Reply, Robot, RobotError, Vla, VlaError};
@@ -31,7 +31,7 @@ use crate::trace::{Event, Tracer, ms};
 /// The three ALOHA cameras, in openpi's names.
 pub const CAMERAS: [&str; 3] = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ImageLayout {
     /// `[3, H, W]`, openpi's ALOHA layout.
@@ -41,7 +41,7 @@ pub enum ImageLayout {
 }
 
 /// A stage that never completes (on its first `attempts` attempts, or always).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Stall {
     pub stage: String,
     /// Progress at which it sticks, in [0, 1).
@@ -71,7 +71,8 @@ impl std::str::FromStr for Stall {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct SimConfig {
     pub seed: u64,
     /// Standard deviation of the Gaussian noise on `p`.
@@ -240,6 +241,16 @@ impl World {
 
     pub fn truth(&self) -> Truth {
         self.lock().truth.clone()
+    }
+
+    /// Marks the items of these stages as done already (a resumed run: an earlier run did
+    /// them).
+    pub fn assume_done(&self, stages: &[String]) {
+        let mut w = self.lock();
+        for item in w.items.iter_mut().filter(|i| stages.contains(&i.stage)) {
+            item.steps_done = item.steps_needed;
+            item.done = true;
+        }
     }
 }
 

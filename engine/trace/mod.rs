@@ -59,6 +59,9 @@ pub enum Event {
         /// Simulator settings, when the simulator is in use.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         sim: Option<serde_json::Value>,
+        /// Set when this run continues an earlier one (`seqrun resume`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        resumed_from: Option<Resumed>,
     },
     StageStarted {
         t_ms: f64,
@@ -156,6 +159,17 @@ pub enum Event {
         of: usize,
         inferences: u64,
     },
+}
+
+/// Where a resumed run comes from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Resumed {
+    /// The earlier trace file.
+    pub trace: String,
+    /// SHA-256 of the earlier trace file.
+    pub trace_hash: String,
+    /// The first stage it had not completed, where this run starts.
+    pub stage: String,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
