@@ -506,3 +506,25 @@ fn a_reply_after_the_timeout_is_ignored_and_a_silent_vla_times_out() {
     assert_eq!(faults(&h), [("timeout".into(), 1)]);
     assert_eq!(h.outcome.as_ref().unwrap().outcome, RunOutcome::Aborted);
 }
+
+#[test]
+fn actions_beyond_the_limits_are_clamped_and_the_other_arm_holds_before_the_robot_sees_them() {
+    let g = graph(TASK);
+    // 5.0 on both joints: joint 0 (left, the stage's arm) is clamped to its limit 1.0, joint 1
+    // (the right arm) holds its observed position 0.
+    let h = run_with(&g, vec![reply(0.9, 5.0)], None, None, None);
+    assert_eq!(log(&h)[0], "execute 2x1");
+    let safety = h
+        .memory
+        .events()
+        .into_iter()
+        .find_map(|e| match e {
+            Event::Actions { safety, .. } => safety,
+            _ => None,
+        })
+        .expect("the interventions are in the trace");
+    assert_eq!(
+        (safety.clamped_steps, safety.max_clamp, safety.held_steps),
+        (2, 4.0, 2)
+    );
+}
