@@ -2,7 +2,6 @@
 
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 
@@ -241,58 +240,4 @@ fn exit_codes() {
     // Help and version are not errors.
     assert_eq!(code(&seqrun(&["--help"])), 0);
     assert_eq!(code(&seqrun(&["--version"])), 0);
-}
-
-#[test]
-fn sigint_stops_the_run_and_closes_the_trace_with_exit_130() {
-    // A stall with a timeout of days keeps the simulator busy until the signal comes.
-    let dir = tempfile::tempdir().unwrap();
-    let task = dir.path().join("long.yaml");
-    let text = std::fs::read_to_string("tests/tasks/stress.yaml")
-        .unwrap()
-        .replace("timeout_s: 10", "timeout_s: 1000000");
-    std::fs::write(&task, text).unwrap();
-    let trace = dir.path().join("t.jsonl");
-    let mut child = Command::new(BIN)
-        .args([
-            task.to_str().unwrap(),
-            "-q",
-            "--sim-stall",
-            "reach",
-            "--trace",
-            trace.to_str().unwrap(),
-        ])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let started = Instant::now();
-    // Wait until the run is under way.
-    while std::fs::metadata(&trace).map_or(0, |m| m.len()) < 2000 {
-        assert!(
-            started.elapsed() < Duration::from_secs(20),
-            "the run did not start"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let deadline = Instant::now() + Duration::from_secs(20);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("seqrun did not stop after SIGINT");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    assert_eq!(status.code(), Some(130));
-    let last = last_event(&trace);
-    assert_eq!(last["event"], "run_finished");
-    assert_eq!(last["outcome"], "interrupted");
-    assert_eq!(last["reason"], "SIGINT");
 }

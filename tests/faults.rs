@@ -235,32 +235,35 @@ fn endless(dir: &std::path::Path) -> (std::process::Child, std::path::PathBuf) {
 }
 
 #[test]
-fn sigterm_stops_homes_and_exits_143() {
+fn sigint_and_sigterm_stop_home_and_exit_130_and_143() {
     let dir = tempfile::tempdir().unwrap();
-    let (mut child, trace) = endless(dir.path());
-    wait_lines(&trace, 50);
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &child.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
-    assert_eq!(wait_exit(&mut child, 20).code(), Some(143));
-    let ev = events(&trace);
-    let n = ev.len();
-    assert_eq!(
-        (ev[n - 1]["outcome"].as_str(), ev[n - 1]["reason"].as_str()),
-        (Some("interrupted"), Some("SIGTERM"))
-    );
-    assert_eq!(ev[n - 2]["event"], "home");
+    for (signal, name, code) in [("-INT", "SIGINT", 130), ("-TERM", "SIGTERM", 143)] {
+        let sub = dir.path().join(name);
+        std::fs::create_dir(&sub).unwrap();
+        let (mut child, trace) = endless(&sub);
+        wait_lines(&trace, 50);
+        let kill = Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status();
+        assert!(kill.unwrap().success());
+        assert_eq!(wait_exit(&mut child, 20).code(), Some(code));
+        let ev = events(&trace);
+        let n = ev.len();
+        assert_eq!(
+            (ev[n - 1]["outcome"].as_str(), ev[n - 1]["reason"].as_str()),
+            (Some("interrupted"), Some(name))
+        );
+        assert_eq!(ev[n - 2]["event"], "home");
+    }
 }
 
 #[test]
 fn kill_9_of_the_engine_leaves_only_whole_lines() {
     let dir = tempfile::tempdir().unwrap();
     for wait in [200, 400, 1000] {
-        let (mut child, trace) = endless(dir.path());
+        let sub = dir.path().join(wait.to_string());
+        std::fs::create_dir(&sub).unwrap();
+        let (mut child, trace) = endless(&sub);
         wait_lines(&trace, wait);
         child.kill().unwrap();
         let _ = child.wait();

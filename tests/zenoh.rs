@@ -306,14 +306,7 @@ fn an_estop_put_stops_the_run_without_going_home_and_events_are_live() {
         let _ = session.close().await;
         received
     });
-    let deadline = Instant::now() + Duration::from_secs(20);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(Instant::now() < deadline, "the engine did not stop");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = common::wait_exit(&mut child, 20);
     assert_eq!(status.code(), Some(1));
     let ev = events(&trace);
     let n = ev.len();
