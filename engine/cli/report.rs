@@ -106,6 +106,13 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
         let _ = write!(out, " ({r})");
     }
     out.push('\n');
+    if s.faults > 0 || s.late_replies > 0 {
+        let _ = writeln!(
+            out,
+            "faults: {}, late replies ignored: {}",
+            s.faults, s.late_replies
+        );
+    }
     if !s.packed.is_empty() || !s.left_undone.is_empty() {
         let _ = writeln!(out, "ground truth: done in order: {}", s.packed.join(", "));
         let errors = if s.sequence_errors.is_empty() {
