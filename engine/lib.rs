@@ -11,6 +11,7 @@
 pub mod cli;
 pub mod compile;
 pub mod exec;
+pub mod head;
 pub mod sim;
 pub mod spec;
 pub mod trace;

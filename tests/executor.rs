@@ -67,7 +67,8 @@ fn reply(p: f64, marker: f32) -> Result<Reply, VlaError> {
             dof: 2,
             data: vec![marker; 6],
         },
-        p,
+        p: Some(p),
+        features: None,
         extra: Default::default(),
     })
 }

@@ -185,7 +185,8 @@ impl Vla for RandomVla {
                 dof,
                 data: vec![v; 4 * dof],
             },
-            p,
+            p: Some(p),
+            features: None,
             extra: Default::default(),
         };
         // When the steps run out the VLA reports done, so every run ends.

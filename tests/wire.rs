@@ -79,7 +79,7 @@ fn replies_decode_f4_f8_and_numpy_scalars() {
         let (reply, events) =
             wire::decode_reply(&b, 14).unwrap_or_else(|e| panic!("{}: {e}", v["file"]));
         assert!(events.is_empty());
-        assert_eq!(reply.p, v["p"].as_f64().unwrap(), "{}", v["file"]);
+        assert_eq!(reply.p, v["p"].as_f64(), "{}", v["file"]);
         assert_eq!(
             reply.actions.horizon,
             v["horizon"].as_u64().unwrap() as usize

@@ -50,15 +50,26 @@ enum Cmd {
     Schema,
     /// Continue a run from the first stage its trace did not complete.
     Resume(run::ResumeArgs),
-    /// The simulator as a separate process.
+    /// The simulator as a separate process, and recording its episodes.
     #[command(subcommand)]
     Sim(SimCmd),
+    /// The completion head.
+    #[command(subcommand)]
+    Head(HeadCmd),
 }
 
 #[derive(Debug, Subcommand)]
 enum SimCmd {
     /// Serve the simulated VLA and robot as zenoh peers.
     Serve(run::ServeArgs),
+    /// Record features and ground-truth labels of simulated episodes.
+    Record(run::RecordArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum HeadCmd {
+    /// Fit a completion head by binary cross-entropy on recorded features.
+    Fit(run::FitArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -90,7 +101,9 @@ enum GraphFormat {
     Mermaid,
 }
 
-const VERBS: &[&str] = &["run", "check", "graph", "schema", "sim", "resume", "help"];
+const VERBS: &[&str] = &[
+    "run", "check", "graph", "schema", "sim", "resume", "head", "help",
+];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
 fn with_default_verb(mut args: Vec<String>) -> Vec<String> {
@@ -119,6 +132,8 @@ pub fn main() -> ExitCode {
         Cmd::Run(a) => run::run(a),
         Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
         Cmd::Resume(a) => run::resume(a),
+        Cmd::Sim(SimCmd::Record(a)) => run::record(a),
+        Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {

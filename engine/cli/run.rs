@@ -1,7 +1,9 @@
 //! `seqrun run` and `seqrun sim serve`: choosing the VLA and the robot (simulator or zenoh
 //! peers), wiring the trace sinks, signals and e-stop, and mapping the outcome to an exit code.
 
-use std::path::PathBuf;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use clap::ValueEnum;
@@ -13,6 +15,7 @@ use super::{
 };
 use crate::compile::TaskGraph;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
+use crate::head::Head;
 use crate::sim::{ImageLayout, Sim, SimConfig, Stall};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
@@ -42,6 +45,9 @@ pub struct SimArgs {
     /// Simulated camera image layout.
     #[arg(long, value_enum, default_value_t = Layout::Chw)]
     sim_layout: Layout,
+    /// The simulated VLA also sends `features` (for a completion head in the engine).
+    #[arg(long)]
+    sim_features: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -172,6 +178,7 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
             Layout::Chw => ImageLayout::Chw,
             Layout::Hwc => ImageLayout::Hwc,
         },
+        features: a.sim_features,
         ..SimConfig::default()
     };
     if !(0.0..=1.0).contains(&cfg.dip_rate)
@@ -183,6 +190,34 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
         );
     }
     Ok(cfg)
+}
+
+type Heads = HashMap<String, Arc<Head>>;
+
+/// The completion heads the stages name, each file loaded once, by stage id.
+fn load_heads(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Heads, String> {
+    let dir = Path::new(&loaded.path).parent().unwrap_or(Path::new("."));
+    let mut files: HashMap<PathBuf, Arc<Head>> = HashMap::new();
+    let mut heads = Heads::new();
+    for stage in graph.stage_list() {
+        let Some(name) = &stage.head else { continue };
+        let path = dir.join(name);
+        let head = match files.get(&path) {
+            Some(h) => h.clone(),
+            None => {
+                let h = Arc::new(Head::load(&path).map_err(|e| {
+                    format!(
+                        "cannot load the completion head of stage `{}`: {e}",
+                        stage.id
+                    )
+                })?);
+                files.insert(path, h.clone());
+                h
+            }
+        };
+        heads.insert(stage.id.clone(), head);
+    }
+    Ok(heads)
 }
 
 fn default_trace_path(task: &str) -> PathBuf {
@@ -248,31 +283,53 @@ impl From<PeerError> for Failure {
     }
 }
 
-async fn drive<V: Vla, R: Robot, C: Clock>(
-    graph: &TaskGraph,
-    vla: V,
-    robot: R,
-    clock: C,
+/// What every executor of a run is wired to, whichever VLA and robot it drives.
+struct Wiring<'a> {
+    graph: &'a TaskGraph,
     tracer: Tracer,
     info: RunInfo,
     stop: watch::Receiver<Option<StopRequest>>,
+    heads: &'a Heads,
+}
+
+async fn drive<V: Vla, R: Robot, C: Clock>(
+    w: Wiring<'_>,
+    vla: V,
+    robot: R,
+    clock: C,
 ) -> Result<RunResult, Failure> {
-    let mut ex = Executor::new(graph, vla, robot, clock, tracer).with_stop(stop);
-    ex.run(info)
+    let mut ex = Executor::new(w.graph, vla, robot, clock, w.tracer)
+        .with_stop(w.stop)
+        .with_heads(w.heads.clone());
+    ex.run(w.info)
         .await
         .map_err(|e| Failure::Other(format!("{e}; the robot was stopped and sent home")))
+}
+
+/// What a run is made of, besides its trace.
+struct Plan<'a> {
+    backends: (Backend, Backend),
+    cfg: SimConfig,
+    opts: Option<PeerOptions>,
+    /// Stages an earlier run completed (a resumed run).
+    done: &'a [String],
+    heads: &'a Heads,
 }
 
 /// Picks the VLA and the robot and runs the executor over them.
 async fn execute(
     graph: &TaskGraph,
-    backends: (Backend, Backend),
-    cfg: SimConfig,
-    opts: Option<PeerOptions>,
+    plan: Plan<'_>,
     tracer: Tracer,
     mut info: RunInfo,
-    done: &[String],
 ) -> Result<RunResult, Failure> {
+    let Plan {
+        backends,
+        cfg,
+        opts,
+        done,
+        heads,
+    } = plan;
     let (tx, rx) = watch::channel(None);
     watch_signals(tx.clone());
     let needs_sim = backends.0 == Backend::Sim || backends.1 == Backend::Sim;
@@ -288,7 +345,14 @@ async fn execute(
     let sim = Sim::new(graph, cfg, Some(tracer.clone()));
     sim.world.assume_done(done);
     let Some(opts) = opts else {
-        return drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await;
+        let w = Wiring {
+            graph,
+            tracer,
+            info,
+            stop: rx,
+            heads,
+        };
+        return drive(w, sim.vla, sim.robot, sim.clock).await;
     };
     // A run that cannot reach its peers still leaves a complete trace.
     let unreachable = |e: PeerError, tracer: &Tracer, info: RunInfo| {
@@ -324,14 +388,18 @@ async fn execute(
         },
         Backend::Sim => None,
     };
+    let w = Wiring {
+        graph,
+        tracer,
+        info,
+        stop: rx,
+        heads,
+    };
     let result = match (vla, robot) {
-        (None, None) => drive(graph, sim.vla, sim.robot, sim.clock, tracer, info, rx).await,
-        (Some(vla), None) => drive(graph, vla, sim.robot, clock, tracer, info, rx).await,
-        (None, Some(robot)) => {
-            let vla = sim.vla.open_loop(horizon_guess);
-            drive(graph, vla, robot, clock, tracer, info, rx).await
-        }
-        (Some(vla), Some(robot)) => drive(graph, vla, robot, clock, tracer, info, rx).await,
+        (None, None) => drive(w, sim.vla, sim.robot, sim.clock).await,
+        (Some(vla), None) => drive(w, vla, sim.robot, clock).await,
+        (None, Some(robot)) => drive(w, sim.vla.open_loop(horizon_guess), robot, clock).await,
+        (Some(vla), Some(robot)) => drive(w, vla, robot, clock).await,
     };
     // Let the last live events go out before the session closes.
     tokio::time::sleep(Duration::from_millis(50)).await;
@@ -405,6 +473,13 @@ fn launch(a: Launch) -> u8 {
         loaded, graph, cfg, ..
     } = &a;
     let (loaded, graph, cfg) = (loaded, graph, cfg.clone());
+    let heads = match load_heads(loaded, graph) {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
     let network = a.peers.any();
     let default = if network {
         Backend::Zenoh
@@ -474,7 +549,14 @@ fn launch(a: Launch) -> u8 {
             return EXIT_NOT_SUCCESS;
         }
     };
-    let result = rt.block_on(execute(graph, backends, cfg, opts, tracer, info, &a.done));
+    let plan = Plan {
+        backends,
+        cfg,
+        opts,
+        done: &a.done,
+        heads: &heads,
+    };
+    let result = rt.block_on(execute(graph, plan, tracer, info));
     if let Some(p) = &progress {
         p.finish();
     }
@@ -697,4 +779,139 @@ pub fn resume(a: ResumeArgs) -> u8 {
         loaded,
         graph,
     })
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    /// The task file.
+    task: PathBuf,
+    /// Episodes to simulate (seeds SEED, SEED+1, ...).
+    #[arg(long, default_value_t = 20)]
+    episodes: u32,
+    /// Where to write the data (safetensors: `features`, `labels`, `episode`).
+    #[arg(short, long, value_name = "PATH")]
+    output: PathBuf,
+    #[command(flatten)]
+    sim: SimArgs,
+}
+
+/// `seqrun sim record`: features and ground-truth labels of simulated episodes.
+pub fn record(a: RecordArgs) -> u8 {
+    let Ok((_, graph)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    let cfg = match sim_config(&a.sim, &graph) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let data =
+        match runtime(false).map(|rt| rt.block_on(crate::sim::record(&graph, cfg, a.episodes))) {
+            Ok(Ok(d)) => d,
+            Ok(Err(e)) => {
+                eprintln!("error: {e}");
+                return EXIT_NOT_SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("error: cannot start the async runtime: {e}");
+                return EXIT_NOT_SUCCESS;
+            }
+        };
+    if let Err(e) = data.save(&a.output) {
+        eprintln!("error: cannot write {}: {e}", a.output.display());
+        return EXIT_INVALID;
+    }
+    let done = data.labels.iter().filter(|&&l| l == 0.0).count();
+    println!(
+        "recorded {} inferences ({} in progress, {done} complete) of {} episodes, {} features each, to {}",
+        data.len(),
+        data.len() - done,
+        a.episodes,
+        data.dim,
+        a.output.display()
+    );
+    EXIT_OK
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FitArgs {
+    /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]).
+    data: PathBuf,
+    /// Where to write the head (safetensors: `weight` [D], `bias` [1]).
+    #[arg(short, long, value_name = "PATH")]
+    output: PathBuf,
+    #[arg(long, default_value_t = 300)]
+    epochs: usize,
+    #[arg(long, default_value_t = 0.5)]
+    learning_rate: f64,
+    /// Fraction of the episodes held out for evaluation.
+    #[arg(long, default_value_t = 0.2)]
+    holdout: f64,
+}
+
+/// `seqrun head fit`.
+pub fn fit(a: FitArgs) -> u8 {
+    use crate::head::fit;
+    if !(0.0..1.0).contains(&a.holdout) || !a.learning_rate.is_finite() || a.learning_rate <= 0.0 {
+        eprintln!("error: --holdout must be in [0, 1) and --learning-rate positive");
+        return EXIT_INVALID;
+    }
+    let data = match fit::Data::load(&a.data) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(a.epochs as u64),
+        indicatif::ProgressDrawTarget::stderr(),
+    );
+    let opts = fit::FitOptions {
+        epochs: a.epochs,
+        learning_rate: a.learning_rate,
+        holdout: a.holdout,
+        ..fit::FitOptions::default()
+    };
+    let result = fit::fit(&data, &opts, |epoch, loss| {
+        bar.set_position(epoch as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    });
+    bar.finish_and_clear();
+    let (head, report) = match result {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    if let Err(e) = head.save(&a.output) {
+        eprintln!("error: cannot write {}: {e}", a.output.display());
+        return EXIT_INVALID;
+    }
+    let show = |name: &str, rows: usize, eps: usize, m: &fit::Metrics| {
+        println!(
+            "{name:<9} {rows:>6} rows {eps:>4} episodes  loss {:.4}  accuracy {:.4}  entropy {:.4} bits  KS {:.4}",
+            m.loss, m.accuracy, m.entropy_bits, m.ks
+        );
+    };
+    show(
+        "train",
+        report.train_rows,
+        report.train_episodes,
+        &report.train,
+    );
+    match &report.held_out {
+        Some(m) => show(
+            "held-out",
+            report.held_out_rows,
+            report.held_out_episodes,
+            m,
+        ),
+        None => println!("held-out  none (too few episodes)"),
+    }
+    println!("head written to {}", a.output.display());
+    EXIT_OK
 }

@@ -45,6 +45,8 @@ pub struct Stage {
     pub timeout: Duration,
     pub actions_per_chunk: usize,
     pub faults: FaultHandling,
+    /// The completion head file, as the task file names it (relative to the task file).
+    pub head: Option<String>,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -169,6 +171,7 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
                 timeout: Duration::from_secs_f64(sub.timeout_s.unwrap_or(d.timeout_s)),
                 actions_per_chunk: sub.actions_per_chunk.unwrap_or(d.actions_per_chunk) as usize,
                 faults: FaultHandling::resolve(sub.faults.unwrap_or_default().or(d.faults)),
+                head: sub.head.clone().or_else(|| d.head.clone()),
             };
             let n = graph.add_node(Node::Stage(Box::new(stage)));
             by_id.insert(id, n);

@@ -16,6 +16,7 @@ pub mod safety;
 
 use std::collections::HashMap;
 use std::future::Future;
+use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
@@ -25,6 +26,7 @@ use tokio::sync::watch;
 pub use gate::Gate;
 
 use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
+use crate::head::Head;
 use crate::trace::{self, Event, GateDecision, RunOutcome, TraceError, Tracer, ms};
 
 /// One camera image as the robot sent it.
@@ -61,8 +63,10 @@ impl Actions {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Reply {
     pub actions: Actions,
-    /// Probability that the subtask is still in progress.
-    pub p: f64,
+    /// Probability that the subtask is still in progress, when the VLA computed it.
+    pub p: Option<f64>,
+    /// The VLA's embedding, for a completion head run in the engine.
+    pub features: Option<Vec<f32>>,
     /// Any other fields of the reply, kept for the trace.
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
@@ -241,6 +245,8 @@ pub struct Executor<'g, V, R, C> {
     tracer: Tracer,
     stop: Option<watch::Receiver<Option<StopRequest>>>,
     inferences: u64,
+    /// Completion heads by stage id.
+    heads: HashMap<String, Arc<Head>>,
 }
 
 /// How one stage attempt ended.
@@ -264,7 +270,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             tracer,
             stop: None,
             inferences: 0,
+            heads: HashMap::new(),
         }
+    }
+
+    /// Computes `p` with these completion heads (by stage id) when a reply carries features.
+    pub fn with_heads(mut self, heads: HashMap<String, Arc<Head>>) -> Self {
+        self.heads = heads;
+        self
     }
 
     /// Lets a [`StopRequest`] sent on this channel end the run.
@@ -530,13 +543,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                             ),
                         ))
                     } else {
-                        check_reply(r, dof)
+                        let head = self.heads.get(&stage.id).map(|h| h.as_ref());
+                        check_reply(r, dof).and_then(|r| gated_p(&r, head).map(|g| (r, g)))
                     }
                 }),
             };
             let now = self.clock.now();
             let elapsed = now.saturating_sub(t0);
-            let reply = match reply {
+            let (reply, gated) = match reply {
                 Ok(r) => r,
                 Err(e) => {
                     streak += 1;
@@ -575,13 +589,15 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             streak = 0;
             n += 1;
             self.inferences += 1;
-            last_p = Some(reply.p);
-            let decision = gate.observe(reply.p, elapsed);
+            last_p = Some(gated.p);
+            let decision = gate.observe(gated.p, elapsed);
             self.emit(Event::Inference {
                 t_ms: ms(now),
                 stage: stage.id.clone(),
                 n,
-                p: reply.p,
+                p: gated.p,
+                p_source: gated.from_head.then(|| "head".to_owned()),
+                p_reply: if gated.from_head { reply.p } else { None },
                 latency_ms: ms(now.saturating_sub(t_req)),
                 chunk: reply.actions.horizon,
                 gate: decision,
@@ -677,13 +693,47 @@ pub fn record_unstarted(
     })
 }
 
+/// The `p` the gate sees and where it came from.
+struct Gated {
+    p: f64,
+    from_head: bool,
+}
+
+/// With a head and features, the head's `p`; else the reply's.
+fn gated_p(r: &Reply, head: Option<&Head>) -> Result<Gated, VlaError> {
+    match (head, &r.features) {
+        (Some(h), Some(f)) => h
+            .p(f)
+            .map(|p| Gated { p, from_head: true })
+            .map_err(|e| VlaError::malformed("features", e.to_string())),
+        _ => {
+            r.p.map(|p| Gated {
+                p,
+                from_head: false,
+            })
+            .ok_or_else(|| {
+                VlaError::malformed(
+                    "p",
+                    if r.features.is_some() {
+                        "missing, and the stage has no completion head for the features"
+                    } else {
+                        "missing"
+                    },
+                )
+            })
+        }
+    }
+}
+
 /// Rejects replies that must never reach the robot, naming the field.
 pub fn check_reply(r: Reply, dof: usize) -> Result<Reply, VlaError> {
-    if !r.p.is_finite() || !(0.0..=1.0).contains(&r.p) {
-        return Err(VlaError::malformed(
-            "p",
-            format!("p must be a number in [0, 1], got {}", r.p),
-        ));
+    if let Some(p) = r.p {
+        if !p.is_finite() || !(0.0..=1.0).contains(&p) {
+            return Err(VlaError::malformed(
+                "p",
+                format!("p must be a number in [0, 1], got {p}"),
+            ));
+        }
     }
     let a = &r.actions;
     if a.horizon == 0 || a.dof != dof || a.data.len() != a.horizon * a.dof {

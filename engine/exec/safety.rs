@@ -159,6 +159,7 @@ mod tests {
                 backoff_max: Duration::ZERO,
                 hold_at_limit: false,
             },
+            head: None,
         }
     }
 

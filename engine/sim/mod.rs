@@ -96,6 +96,11 @@ pub struct SimConfig {
     pub image_height: usize,
     pub image_width: usize,
     pub image_layout: ImageLayout,
+    /// Whether the VLA's replies carry `features` (for a completion head in the engine).
+    pub features: bool,
+    pub feature_dim: usize,
+    /// Standard deviation of the noise on each feature.
+    pub feature_noise: f64,
 }
 
 impl Default for SimConfig {
@@ -116,6 +121,9 @@ impl Default for SimConfig {
             image_height: 224,
             image_width: 224,
             image_layout: ImageLayout::Chw,
+            features: false,
+            feature_dim: 1024,
+            feature_noise: 0.5,
         }
     }
 }
@@ -336,6 +344,30 @@ impl WorldState {
         (base + noise).clamp(0.0, 1.0)
     }
 
+    /// A synthetic embedding: one direction that flips when the item's work is done, one that
+    /// grows with its progress, and Gaussian noise on every dimension.
+    fn features(&mut self, i: Option<usize>) -> Vec<f32> {
+        let (x, done) = i.map_or((0.0, false), |i| {
+            (self.items[i].progress(), self.items[i].done)
+        });
+        let sign = |k: usize, salt: usize| {
+            if (k.wrapping_mul(2_654_435_761).wrapping_add(salt) >> 7) & 1 == 0 {
+                1.0
+            } else {
+                -1.0
+            }
+        };
+        let noise =
+            Normal::new(0.0, self.cfg.feature_noise.max(0.0)).expect("a non-negative deviation");
+        (0..self.cfg.feature_dim)
+            .map(|k| {
+                let phase = if done { -0.6 } else { 0.6 };
+                let v = phase * sign(k, 0) + 0.4 * x * sign(k, 977) + noise.sample(&mut self.rng);
+                v as f32
+            })
+            .collect()
+    }
+
     fn chunk(&self, i: Option<usize>) -> Actions {
         let dof = self.pose.len();
         let horizon = self.cfg.horizon.max(1);
@@ -417,6 +449,7 @@ impl Vla for SimVla {
             ));
         }
         let actions = w.chunk(i);
+        let features = w.cfg.features.then(|| w.features(i));
         let mut extra = serde_json::Map::new();
         if let Some(i) = i {
             let item = &w.items[i];
@@ -431,7 +464,8 @@ impl Vla for SimVla {
         }
         Ok(Reply {
             actions,
-            p: round6(p),
+            p: Some(round6(p)),
+            features,
             extra,
         })
     }
@@ -555,6 +589,73 @@ pub async fn run(
     Ok((result, sim.world.truth()))
 }
 
+/// Taps a VLA's replies: their features, labelled 1 while the simulator says the work is in
+/// progress and 0 once it is done, for fitting a completion head.
+struct Recording<V> {
+    inner: V,
+    rows: Arc<Mutex<crate::head::fit::Data>>,
+    episode: u32,
+}
+
+impl<V: Vla + Send> Vla for Recording<V> {
+    async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        let r = self.inner.infer(obs, prompt).await?;
+        let done = r
+            .extra
+            .get("sim")
+            .and_then(|s| s.get("done"))
+            .and_then(|d| d.as_bool());
+        if let (Some(f), Some(done)) = (&r.features, done) {
+            let mut rows = self.rows.lock().unwrap_or_else(|p| p.into_inner());
+            rows.dim = f.len();
+            rows.features.extend_from_slice(f);
+            rows.labels.push(if done { 0.0 } else { 1.0 });
+            rows.episodes.push(self.episode);
+        }
+        Ok(r)
+    }
+}
+
+/// Runs `episodes` simulated episodes (seeds `cfg.seed`, `cfg.seed + 1`, ...) with features on
+/// and records every inference's features and ground-truth label.
+pub async fn record(
+    graph: &TaskGraph,
+    cfg: SimConfig,
+    episodes: u32,
+) -> Result<crate::head::fit::Data, crate::exec::ExecError> {
+    let rows = Arc::new(Mutex::new(crate::head::fit::Data {
+        features: Vec::new(),
+        dim: cfg.feature_dim,
+        labels: Vec::new(),
+        episodes: Vec::new(),
+    }));
+    for e in 0..episodes {
+        let cfg = SimConfig {
+            seed: cfg.seed + u64::from(e),
+            features: true,
+            ..cfg.clone()
+        };
+        let sim = Sim::new(graph, cfg, None);
+        let vla = Recording {
+            inner: sim.vla,
+            rows: rows.clone(),
+            episode: e,
+        };
+        let mut ex = crate::exec::Executor::new(graph, vla, sim.robot, sim.clock, Tracer::new());
+        ex.run(crate::exec::RunInfo::default()).await?;
+    }
+    let data = std::mem::replace(
+        &mut *rows.lock().unwrap_or_else(|p| p.into_inner()),
+        crate::head::fit::Data {
+            features: Vec::new(),
+            dim: 0,
+            labels: Vec::new(),
+            episodes: Vec::new(),
+        },
+    );
+    Ok(data)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -607,7 +708,7 @@ mod tests {
         loop {
             let r = block(sim.vla.infer(&obs, "Pick up the gummies")).unwrap();
             let done = r.extra["sim"]["done"].as_bool().unwrap();
-            ps.push((r.p, done));
+            ps.push((r.p.unwrap(), done));
             if done {
                 break;
             }

@@ -477,6 +477,7 @@ impl Cx<'_> {
             on_timeout: o.on_timeout?.unwrap_or(d.on_timeout),
             on_failure: o.on_failure?.unwrap_or(d.on_failure),
             faults: o.faults?.unwrap_or_default(),
+            head: o.head?,
         })
     }
 
@@ -507,6 +508,7 @@ impl Cx<'_> {
             on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
             faults: opt(f.get("faults"), |n| self.faults(n)),
+            head: opt(f.get("head"), |n| self.string(n, "head")),
         }
     }
 
@@ -879,6 +881,7 @@ impl Cx<'_> {
             on_timeout: o.on_timeout?,
             on_failure: o.on_failure?,
             faults: o.faults?,
+            head: o.head?,
         })
     }
 }
@@ -895,6 +898,7 @@ struct Overrides {
     on_timeout: Option<Option<Policy>>,
     on_failure: Option<Option<Policy>>,
     faults: Option<Option<Faults>>,
+    head: Option<Option<String>>,
 }
 
 /// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.

@@ -86,6 +86,10 @@ pub struct Defaults {
     /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
     #[serde(default)]
     pub faults: Faults,
+    /// A completion head (safetensors, `weight` [1024] and `bias`), relative to the task file:
+    /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head: Option<String>,
 }
 
 /// Handling of VLA faults within a stage. Unset fields fall back to `defaults.faults`, then to
@@ -164,6 +168,7 @@ impl Default for Defaults {
             on_timeout: Policy::default(),
             on_failure: Policy::default(),
             faults: Faults::default(),
+            head: None,
         }
     }
 }
@@ -279,6 +284,8 @@ pub struct Subtask {
     pub on_failure: Option<Policy>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub faults: Option<Faults>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head: Option<String>,
 }
 
 /// Field names the converter accepts, per object; a test checks them against the schema.
@@ -300,6 +307,7 @@ pub mod fields {
         "on_timeout",
         "on_failure",
         "faults",
+        "head",
     ];
     pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
@@ -316,6 +324,7 @@ pub mod fields {
         "on_timeout",
         "on_failure",
         "faults",
+        "head",
     ];
     pub const RETRY: &[&str] = &["retry", "then"];
     pub const FAULTS: &[&str] = &[

@@ -84,6 +84,12 @@ pub enum Event {
         /// Actions in the returned chunk.
         chunk: usize,
         gate: GateDecision,
+        /// `head` when a completion head in the engine computed `p` from the reply's features.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        p_source: Option<String>,
+        /// The reply's own `p`, when a head gated instead.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        p_reply: Option<f64>,
         /// Fields of the reply beyond `actions` and `p`, kept as sent.
         #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
         reply: serde_json::Map<String, serde_json::Value>,

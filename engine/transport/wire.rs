@@ -540,14 +540,31 @@ pub fn decode_reply(
         ));
     }
     let data = a.to_f32("actions")?;
-    let p_v = get(map, "p").ok_or_else(|| err("p", "missing"))?;
-    let p = probability(p_v, "p")?;
+    let features = match get(map, "features") {
+        None => None,
+        Some(v) => {
+            let a = ndarray(v, "features")?;
+            if a.shape.iter().filter(|&&d| d != 1).count() > 1 {
+                return Err(err(
+                    "features.shape",
+                    format!("expected one dimension, found {:?}", a.shape),
+                ));
+            }
+            Some(a.to_f32("features")?)
+        }
+    };
+    // Without `p` the engine needs features for its completion head.
+    let p = match get(map, "p") {
+        Some(p_v) => Some(probability(p_v, "p")?),
+        None if features.is_some() => None,
+        None => return Err(err("p", "missing")),
+    };
     let mut extra = serde_json::Map::new();
     let mut events = Vec::new();
     for (k, v) in map {
         let Some(key) = key_str(k) else { continue };
         match key {
-            "actions" | "p" => {}
+            "actions" | "p" | "features" => {}
             EVENTS_KEY => events = events_of(v),
             _ => {
                 extra.insert(key.to_owned(), to_json(v));
@@ -562,6 +579,7 @@ pub fn decode_reply(
                 data,
             },
             p,
+            features,
             extra,
         },
         events,
@@ -578,7 +596,11 @@ fn events_of(v: &ValueRef<'_>) -> Vec<serde_json::Value> {
 /// Encodes a VLA reply as a Python server would: `actions` (f32), `p`, then the extra fields.
 pub fn encode_reply(reply: &Reply, events: &[serde_json::Value]) -> Vec<u8> {
     let mut buf = Vec::with_capacity(reply.actions.data.len() * 4 + 128);
-    let n = 2 + reply.extra.len() + usize::from(!events.is_empty());
+    let n = 1
+        + usize::from(reply.p.is_some())
+        + usize::from(reply.features.is_some())
+        + reply.extra.len()
+        + usize::from(!events.is_empty());
     write_map_len(&mut buf, n);
     write_str(&mut buf, "actions");
     write_f32_array(
@@ -586,8 +608,14 @@ pub fn encode_reply(reply: &Reply, events: &[serde_json::Value]) -> Vec<u8> {
         &[reply.actions.horizon, reply.actions.dof],
         &reply.actions.data,
     );
-    write_str(&mut buf, "p");
-    write_f64(&mut buf, reply.p);
+    if let Some(p) = reply.p {
+        write_str(&mut buf, "p");
+        write_f64(&mut buf, p);
+    }
+    if let Some(f) = &reply.features {
+        write_str(&mut buf, "features");
+        write_f32_array(&mut buf, &[f.len()], f);
+    }
     for (k, v) in &reply.extra {
         write_str(&mut buf, k);
         write_json(&mut buf, v);
@@ -762,7 +790,8 @@ mod tests {
                 dof: 3,
                 data: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0],
             },
-            p: 0.25,
+            p: Some(0.25),
+            features: None,
             extra,
         };
         let (back, events) = decode_reply(&encode_reply(&r, &[]), 3).unwrap();
@@ -779,14 +808,15 @@ mod tests {
                 dof: 2,
                 data: vec![0.0, f32::NAN],
             },
-            p: 0.5,
+            p: Some(0.5),
+            features: None,
             extra: Default::default(),
         };
         assert_eq!(field(&encode_reply(&r, &[]), 2), "actions");
         let mut ok = r.clone();
         ok.actions.data[1] = 1.0;
         assert_eq!(field(&encode_reply(&ok, &[]), 3), "actions.shape");
-        ok.p = 1.5;
+        ok.p = Some(1.5);
         assert_eq!(field(&encode_reply(&ok, &[]), 2), "p");
         assert_eq!(field(b"\xc1 garbage", 2), "$");
         assert_eq!(field(&[0x80], 2), "actions");
