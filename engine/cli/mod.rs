@@ -48,6 +48,8 @@ enum Cmd {
     Graph(GraphArgs),
     /// Print the JSON Schema of task files.
     Schema,
+    /// Per-stage statistics of p from traces: entropy, KS between the phases.
+    Analyze(AnalyzeArgs),
     /// Continue a run from the first stage its trace did not complete.
     Resume(run::ResumeArgs),
     /// The simulator as a separate process, and recording its episodes.
@@ -89,6 +91,60 @@ enum Format {
 }
 
 #[derive(Debug, clap::Args)]
+struct AnalyzeArgs {
+    /// Trace files; stages with the same id are pooled.
+    #[arg(required = true)]
+    traces: Vec<PathBuf>,
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Bins of [0, 1] for the entropy of p.
+    #[arg(long, default_value_t = 10)]
+    bins: usize,
+    /// Logarithm base of the entropy (2: bits, 2.718281828459045: nats).
+    #[arg(long, default_value_t = 2.0)]
+    base: f64,
+}
+
+fn analyze(a: AnalyzeArgs) -> u8 {
+    if a.bins == 0 || !(a.base > 0.0 && a.base != 1.0) {
+        eprintln!("error: --bins must be at least 1 and --base positive and not 1");
+        return EXIT_INVALID;
+    }
+    let mut traces = Vec::new();
+    for path in &a.traces {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("error: cannot read {}: {e}", path.display());
+                return EXIT_INVALID;
+            }
+        };
+        match crate::trace::read_jsonl(&text) {
+            Ok(ev) => traces.push(ev),
+            Err(e) => {
+                eprintln!("error: {}: not a seqrun trace: {e}", path.display());
+                return EXIT_INVALID;
+            }
+        }
+    }
+    let opts = crate::trace::analyze::Options {
+        bins: a.bins,
+        base: a.base,
+    };
+    let result = crate::trace::analyze::analyze(&traces, opts);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&result).expect("an analysis is JSON")
+        );
+    } else {
+        print!("{}", report::analysis_table(&result));
+    }
+    EXIT_OK
+}
+
+#[derive(Debug, clap::Args)]
 struct GraphArgs {
     task: PathBuf,
     #[arg(long, value_enum, default_value_t = GraphFormat::Dot)]
@@ -102,7 +158,7 @@ enum GraphFormat {
 }
 
 const VERBS: &[&str] = &[
-    "run", "check", "graph", "schema", "sim", "resume", "head", "help",
+    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -132,6 +188,7 @@ pub fn main() -> ExitCode {
         Cmd::Run(a) => run::run(a),
         Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
         Cmd::Resume(a) => run::resume(a),
+        Cmd::Analyze(a) => analyze(a),
         Cmd::Sim(SimCmd::Record(a)) => run::record(a),
         Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),

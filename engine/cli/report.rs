@@ -134,3 +134,39 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
     }
     out
 }
+
+/// The table `seqrun analyze` prints.
+pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
+    let mut t = Table::new();
+    t.load_preset(presets::UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(vec![
+            "stage",
+            "inferences",
+            "time (s)",
+            "transition",
+            "entropy",
+            "exec/compl",
+            "KS",
+            "KS p-value",
+            "phases from",
+        ]);
+    let opt = |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |x| format!("{x:.digits$}"));
+    for s in a.stages.iter().chain(std::iter::once(&a.overall)) {
+        t.add_row(vec![
+            s.stage.clone(),
+            s.inferences.to_string(),
+            format!("{:.2}", s.duration_ms / 1000.0),
+            s.transition.clone().unwrap_or_else(|| "-".into()),
+            format!("{:.4}", s.entropy),
+            format!("{}/{}", s.execution, s.completion),
+            opt(s.ks, 4),
+            s.ks_pvalue.map_or("-".to_owned(), |p| format!("{p:.3e}")),
+            s.phases_from.clone(),
+        ]);
+    }
+    format!(
+        "{t}\n{} trace(s); entropy over {} bins of [0, 1], log base {}\n",
+        a.traces, a.bins, a.base
+    )
+}

@@ -9,6 +9,7 @@
 //! may be added. Time fields end in `_ms`; on the simulator they are virtual, so a seed fixes
 //! the trace byte for byte. Sinks never see a partially serialised event.
 
+pub mod analyze;
 pub mod summary;
 
 use std::fs::File;
