@@ -50,6 +50,8 @@ enum Cmd {
     Schema,
     /// Per-stage statistics of p from traces: entropy, KS between the phases.
     Analyze(AnalyzeArgs),
+    /// Replay recorded p under other thresholds and debounce settings.
+    Sweep(SweepArgs),
     /// Continue a run from the first stage its trace did not complete.
     Resume(run::ResumeArgs),
     /// The simulator as a separate process, and recording its episodes.
@@ -106,28 +108,74 @@ struct AnalyzeArgs {
     base: f64,
 }
 
-fn analyze(a: AnalyzeArgs) -> u8 {
-    if a.bins == 0 || !(a.base > 0.0 && a.base != 1.0) {
-        eprintln!("error: --bins must be at least 1 and --base positive and not 1");
-        return EXIT_INVALID;
-    }
+/// Reads trace files, printing what is wrong with the first bad one.
+fn read_traces(paths: &[PathBuf]) -> Option<Vec<Vec<crate::trace::Event>>> {
     let mut traces = Vec::new();
-    for path in &a.traces {
+    for path in paths {
         let text = match std::fs::read_to_string(path) {
             Ok(t) => t,
             Err(e) => {
                 eprintln!("error: cannot read {}: {e}", path.display());
-                return EXIT_INVALID;
+                return None;
             }
         };
         match crate::trace::read_jsonl(&text) {
             Ok(ev) => traces.push(ev),
             Err(e) => {
                 eprintln!("error: {}: not a seqrun trace: {e}", path.display());
-                return EXIT_INVALID;
+                return None;
             }
         }
     }
+    Some(traces)
+}
+
+#[derive(Debug, clap::Args)]
+struct SweepArgs {
+    /// Trace files.
+    #[arg(required = true)]
+    traces: Vec<PathBuf>,
+    /// Thresholds: START..END:STEP or one value.
+    #[arg(long, default_value = "0.05..0.5:0.05", value_parser = |s: &str| crate::trace::sweep::parse_thresholds(s).map(Thresholds))]
+    threshold: Thresholds,
+    /// Debounce settings: START..END or one value.
+    #[arg(long, default_value = "1", value_parser = |s: &str| crate::trace::sweep::parse_debounce(s).map(Debounces))]
+    debounce: Debounces,
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+// One argument, many values: clap needs them wrapped.
+#[derive(Debug, Clone)]
+struct Thresholds(Vec<f64>);
+#[derive(Debug, Clone)]
+struct Debounces(Vec<u32>);
+
+fn sweep(a: SweepArgs) -> u8 {
+    let Some(traces) = read_traces(&a.traces) else {
+        return EXIT_INVALID;
+    };
+    let result = crate::trace::sweep::sweep(&traces, &a.threshold.0, &a.debounce.0);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&result).expect("a sweep is JSON")
+        );
+    } else {
+        print!("{}", report::sweep_table(&result));
+    }
+    EXIT_OK
+}
+
+fn analyze(a: AnalyzeArgs) -> u8 {
+    if a.bins == 0 || !(a.base > 0.0 && a.base != 1.0) {
+        eprintln!("error: --bins must be at least 1 and --base positive and not 1");
+        return EXIT_INVALID;
+    }
+    let Some(traces) = read_traces(&a.traces) else {
+        return EXIT_INVALID;
+    };
     let opts = crate::trace::analyze::Options {
         bins: a.bins,
         base: a.base,
@@ -158,7 +206,7 @@ enum GraphFormat {
 }
 
 const VERBS: &[&str] = &[
-    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "help",
+    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -189,6 +237,7 @@ pub fn main() -> ExitCode {
         Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
         Cmd::Resume(a) => run::resume(a),
         Cmd::Analyze(a) => analyze(a),
+        Cmd::Sweep(a) => sweep(a),
         Cmd::Sim(SimCmd::Record(a)) => run::record(a),
         Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),

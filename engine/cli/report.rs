@@ -170,3 +170,44 @@ pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
         a.traces, a.bins, a.base
     )
 }
+
+/// The table `seqrun sweep` prints.
+pub fn sweep_table(s: &crate::trace::sweep::Sweep) -> String {
+    let mut t = Table::new();
+    t.load_preset(presets::UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(vec![
+            "threshold",
+            "debounce",
+            "early",
+            "on time",
+            "late",
+            "mean late (inferences)",
+            "never",
+            "",
+        ]);
+    for r in &s.settings {
+        t.add_row(vec![
+            format!("{}", r.threshold),
+            r.debounce.to_string(),
+            r.early.to_string(),
+            r.on_time.to_string(),
+            r.late.to_string(),
+            format!("{:.2}", r.mean_late),
+            r.never.to_string(),
+            if r.recommended {
+                "← recommended".into()
+            } else {
+                String::new()
+            },
+        ]);
+    }
+    let mut out = format!(
+        "{t}\n{} stage attempts replayed, {} with ground truth\n",
+        s.attempts, s.with_truth
+    );
+    if !s.settings.iter().any(|r| r.recommended) {
+        out.push_str("no setting avoids early transitions on these traces\n");
+    }
+    out
+}

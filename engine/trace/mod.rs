@@ -11,6 +11,7 @@
 
 pub mod analyze;
 pub mod summary;
+pub mod sweep;
 
 use std::fs::File;
 use std::io::{self, Write};

@@ -1,0 +1,227 @@
+//! `seqrun sweep`: replays the recorded `p` of every stage attempt under other thresholds and
+//! debounce settings, and counts the transitions that would have come early, late or never.
+//!
+//! The reference point of an attempt is the first inference whose ground truth says the work is
+//! done (`reply.sim.done`), or, without ground truth, the inference that completed the stage in
+//! the recording. A setting `(τ, k)` transitions at the first inference that ends a run of `k`
+//! inferences in a row with `p < τ`. Before the reference it is *early* (a sequence error), after
+//! it *late* by that many inferences, and if the recording ends first, *never* (within what was
+//! recorded: the robot stopped at the recorded transition, so nothing later is known).
+
+use serde::Serialize;
+
+use super::Event;
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Setting {
+    pub threshold: f64,
+    pub debounce: u32,
+    pub early: u32,
+    pub late: u32,
+    /// Mean lateness of the late transitions, in inferences.
+    pub mean_late: f64,
+    pub never: u32,
+    pub on_time: u32,
+    pub recommended: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Sweep {
+    /// Stage attempts replayed.
+    pub attempts: usize,
+    /// Of those, how many had ground truth.
+    pub with_truth: usize,
+    pub settings: Vec<Setting>,
+}
+
+struct Attempt {
+    ps: Vec<f64>,
+    reference: Option<usize>,
+}
+
+/// The stage attempts of a trace: their `p` in order and their reference inference.
+fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
+    let mut out = Vec::new();
+    let mut truth = 0;
+    let mut current: Option<(Vec<f64>, Option<usize>, bool)> = None;
+    let mut close = |c: Option<(Vec<f64>, Option<usize>, bool)>, completed_at: Option<usize>| {
+        if let Some((ps, done_at, has_truth)) = c {
+            if ps.is_empty() {
+                return;
+            }
+            if has_truth {
+                truth += 1;
+            }
+            let reference = if has_truth { done_at } else { completed_at };
+            out.push(Attempt { ps, reference });
+        }
+    };
+    for e in events {
+        match e {
+            Event::StageStarted { .. } => {
+                close(current.take(), None);
+                current = Some((Vec::new(), None, true));
+            }
+            Event::Inference { p, reply, .. } => {
+                if let Some((ps, done_at, has_truth)) = current.as_mut() {
+                    let done = reply
+                        .get("sim")
+                        .and_then(|s| s.get("done"))
+                        .and_then(|d| d.as_bool());
+                    match done {
+                        Some(true) if done_at.is_none() => *done_at = Some(ps.len()),
+                        Some(_) => {}
+                        None => *has_truth = false,
+                    }
+                    ps.push(*p);
+                }
+            }
+            Event::Transition { reason, .. } => {
+                let c = current.take();
+                let completed_at = c
+                    .as_ref()
+                    .filter(|_| reason == "completion")
+                    .map(|(ps, _, _)| ps.len().saturating_sub(1));
+                close(c, completed_at);
+            }
+            _ => {}
+        }
+    }
+    close(current.take(), None);
+    (out, truth)
+}
+
+/// Where `(τ, k)` would transition in `ps`.
+fn transition_at(ps: &[f64], threshold: f64, debounce: u32) -> Option<usize> {
+    let mut run = 0;
+    for (i, &p) in ps.iter().enumerate() {
+        run = if p < threshold { run + 1 } else { 0 };
+        if run >= debounce.max(1) {
+            return Some(i);
+        }
+    }
+    None
+}
+
+pub fn sweep(traces: &[Vec<Event>], thresholds: &[f64], debounces: &[u32]) -> Sweep {
+    let mut all = Vec::new();
+    let mut with_truth = 0;
+    for t in traces {
+        let (a, truth) = attempts(t);
+        with_truth += truth;
+        all.extend(a);
+    }
+    let mut settings = Vec::new();
+    for &k in debounces {
+        for &tau in thresholds {
+            let mut s = Setting {
+                threshold: tau,
+                debounce: k,
+                early: 0,
+                late: 0,
+                mean_late: 0.0,
+                never: 0,
+                on_time: 0,
+                recommended: false,
+            };
+            let mut lateness = 0usize;
+            for a in &all {
+                match (transition_at(&a.ps, tau, k), a.reference) {
+                    (None, _) => s.never += 1,
+                    // Left before the work was ever done.
+                    (Some(_), None) => s.early += 1,
+                    (Some(t), Some(r)) if t < r => s.early += 1,
+                    (Some(t), Some(r)) if t == r => s.on_time += 1,
+                    (Some(t), Some(r)) => {
+                        s.late += 1;
+                        lateness += t - r;
+                    }
+                }
+            }
+            if s.late > 0 {
+                s.mean_late = lateness as f64 / f64::from(s.late);
+            }
+            settings.push(s);
+        }
+    }
+    // No early transitions first, then the fewest that never come, then the least lateness.
+    let best = settings
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.early == 0)
+        .min_by(|(_, a), (_, b)| {
+            let total = |s: &Setting| s.mean_late * f64::from(s.late);
+            (a.never, total(a))
+                .partial_cmp(&(b.never, total(b)))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        })
+        .map(|(i, _)| i);
+    if let Some(i) = best {
+        settings[i].recommended = true;
+    }
+    Sweep {
+        attempts: all.len(),
+        with_truth,
+        settings,
+    }
+}
+
+/// `0.05..0.5:0.05` (inclusive, with a step) or a single value.
+pub fn parse_thresholds(s: &str) -> Result<Vec<f64>, String> {
+    let bad = || format!("`{s}`: expected START..END:STEP (such as 0.05..0.5:0.05) or one value");
+    let Some((range, step)) = s.split_once(':') else {
+        let v: f64 = s.parse().map_err(|_| bad())?;
+        return Ok(vec![v]);
+    };
+    let (a, b) = range.split_once("..").ok_or_else(bad)?;
+    let (a, b, step): (f64, f64, f64) = (
+        a.parse().map_err(|_| bad())?,
+        b.parse().map_err(|_| bad())?,
+        step.parse().map_err(|_| bad())?,
+    );
+    if step.is_nan() || step <= 0.0 || a > b || !(0.0..=1.0).contains(&a) || b > 1.0 {
+        return Err(bad());
+    }
+    let n = ((b - a) / step + 1e-9).floor() as usize;
+    // Rounded so that 0.1 + 0.2 prints as 0.3.
+    Ok((0..=n)
+        .map(|i| ((a + step * i as f64) * 1e9).round() / 1e9)
+        .collect())
+}
+
+/// `1..3` (inclusive) or a single value.
+pub fn parse_debounce(s: &str) -> Result<Vec<u32>, String> {
+    let bad = || format!("`{s}`: expected START..END (such as 1..3) or one value");
+    match s.split_once("..") {
+        None => Ok(vec![s.parse().ok().filter(|&v| v > 0).ok_or_else(bad)?]),
+        Some((a, b)) => {
+            let (a, b): (u32, u32) = (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+            if a == 0 || a > b || b > 100 {
+                return Err(bad());
+            }
+            Ok((a..=b).collect())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_parse() {
+        assert_eq!(parse_thresholds("0.1..0.3:0.1").unwrap(), [0.1, 0.2, 0.3]);
+        assert_eq!(parse_thresholds("0.2").unwrap(), [0.2]);
+        assert!(parse_thresholds("0.3..0.1:0.1").is_err());
+        assert_eq!(parse_debounce("1..3").unwrap(), [1, 2, 3]);
+        assert!(parse_debounce("0").is_err());
+    }
+
+    #[test]
+    fn replay_finds_the_first_run_of_lows() {
+        let ps = [0.9, 0.15, 0.9, 0.1, 0.05];
+        assert_eq!(transition_at(&ps, 0.2, 1), Some(1));
+        assert_eq!(transition_at(&ps, 0.2, 2), Some(4));
+        assert_eq!(transition_at(&ps, 0.01, 1), None);
+    }
+}
