@@ -52,6 +52,8 @@ enum Cmd {
     Analyze(AnalyzeArgs),
     /// Replay recorded p under other thresholds and debounce settings.
     Sweep(SweepArgs),
+    /// Plot p over time, with the thresholds, stage boundaries and transitions (SVG).
+    Plot(PlotArgs),
     /// Continue a run from the first stage its trace did not complete.
     Resume(run::ResumeArgs),
     /// The simulator as a separate process, and recording its episodes.
@@ -146,6 +148,31 @@ struct SweepArgs {
     json: bool,
 }
 
+#[derive(Debug, clap::Args)]
+struct PlotArgs {
+    /// The trace.
+    trace: PathBuf,
+    /// The SVG file to write.
+    #[arg(short, long, value_name = "FILE.svg")]
+    output: PathBuf,
+}
+
+fn plot(a: PlotArgs) -> u8 {
+    let Some(traces) = read_traces(std::slice::from_ref(&a.trace)) else {
+        return EXIT_INVALID;
+    };
+    match crate::trace::plot::plot(&traces[0], &a.output) {
+        Ok(()) => {
+            println!("wrote {}", a.output.display());
+            EXIT_OK
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", a.trace.display());
+            EXIT_INVALID
+        }
+    }
+}
+
 // One argument, many values: clap needs them wrapped.
 #[derive(Debug, Clone)]
 struct Thresholds(Vec<f64>);
@@ -206,7 +233,7 @@ enum GraphFormat {
 }
 
 const VERBS: &[&str] = &[
-    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "help",
+    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -238,6 +265,7 @@ pub fn main() -> ExitCode {
         Cmd::Resume(a) => run::resume(a),
         Cmd::Analyze(a) => analyze(a),
         Cmd::Sweep(a) => sweep(a),
+        Cmd::Plot(a) => plot(a),
         Cmd::Sim(SimCmd::Record(a)) => run::record(a),
         Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),

@@ -1,0 +1,172 @@
+//! `seqrun plot`: `p` over time for each stage, with the threshold, the stage boundaries and the
+//! transitions, like the paper's completion-confidence figures. SVG, drawn with plotters.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use super::Event;
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot draw the plot: {0}")]
+pub struct PlotError(String);
+
+struct StageRun {
+    id: String,
+    start_s: f64,
+    end_s: f64,
+    threshold: f64,
+    points: Vec<(f64, f64)>,
+    completed_at: Option<(f64, f64)>,
+}
+
+fn stages(events: &[Event]) -> (String, Vec<StageRun>) {
+    let mut task = String::new();
+    let mut runs: Vec<StageRun> = Vec::new();
+    let mut last_p: Option<(f64, f64)> = None;
+    for e in events {
+        match e {
+            Event::RunStarted { task: t, .. } => task = t.clone(),
+            Event::StageStarted {
+                t_ms,
+                stage,
+                threshold,
+                ..
+            } => {
+                if let Some(prev) = runs.last_mut() {
+                    prev.end_s = prev.end_s.max(t_ms / 1000.0);
+                }
+                runs.push(StageRun {
+                    id: stage.clone(),
+                    start_s: t_ms / 1000.0,
+                    end_s: t_ms / 1000.0,
+                    threshold: *threshold,
+                    points: Vec::new(),
+                    completed_at: None,
+                });
+            }
+            Event::Inference { t_ms, p, .. } => {
+                if let Some(r) = runs.last_mut() {
+                    r.points.push((t_ms / 1000.0, *p));
+                    r.end_s = r.end_s.max(t_ms / 1000.0);
+                    last_p = Some((t_ms / 1000.0, *p));
+                }
+            }
+            Event::Transition { t_ms, reason, .. } => {
+                if let Some(r) = runs.last_mut() {
+                    r.end_s = r.end_s.max(t_ms / 1000.0);
+                    if reason == "completion" {
+                        r.completed_at = last_p;
+                    }
+                }
+            }
+            Event::RunFinished { t_ms, .. } => {
+                if let Some(r) = runs.last_mut() {
+                    r.end_s = r.end_s.max(t_ms / 1000.0);
+                }
+            }
+            _ => {}
+        }
+    }
+    (task, runs)
+}
+
+/// Draws the trace's `p` into an SVG file.
+pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
+    let err = |e: &dyn std::fmt::Display| PlotError(e.to_string());
+    let (task, runs) = stages(events);
+    if runs.iter().all(|r| r.points.is_empty()) {
+        return Err(PlotError("the trace has no inference to plot".into()));
+    }
+    let t_max = runs
+        .iter()
+        .map(|r| r.end_s)
+        .fold(0.0f64, f64::max)
+        .max(1e-3);
+    let root = SVGBackend::new(path, (1400, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{task}: completion probability p per stage"),
+            ("sans-serif", 24),
+        )
+        .margin(20)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..t_max * 1.01, 0f64..1.08f64)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("p (subtask in progress)")
+        .axis_desc_style(("sans-serif", 18))
+        .label_style(("sans-serif", 14))
+        .disable_x_mesh()
+        .draw()
+        .map_err(|e| err(&e))?;
+    let palette = [
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(23, 190, 207),
+        RGBColor(140, 86, 75),
+        RGBColor(188, 189, 34),
+    ];
+    for (i, r) in runs.iter().enumerate() {
+        let color = palette[i % palette.len()];
+        // Stage boundary and name.
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(r.start_s, 0.0), (r.start_s, 1.08)],
+                BLACK.mix(0.25),
+            )))
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                r.id.clone(),
+                (r.start_s + t_max * 0.004, 1.06),
+                ("sans-serif", 14).into_font().color(&color),
+            )))
+            .map_err(|e| err(&e))?;
+        let series = chart
+            .draw_series(LineSeries::new(
+                r.points.iter().copied(),
+                color.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?;
+        if i == 0 {
+            series.label("p").legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        }
+        let tau = chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(r.start_s, r.threshold), (r.end_s, r.threshold)],
+                RED.stroke_width(2),
+            )))
+            .map_err(|e| err(&e))?;
+        if i == 0 {
+            tau.label("threshold τ")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
+        }
+        if let Some(at) = r.completed_at {
+            let mark = chart
+                .draw_series(std::iter::once(Cross::new(at, 7, BLACK.stroke_width(2))))
+                .map_err(|e| err(&e))?;
+            if i == 0 {
+                mark.label("transition")
+                    .legend(|(x, y)| Cross::new((x + 10, y), 6, BLACK.stroke_width(2)));
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::MiddleLeft)
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.4))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
