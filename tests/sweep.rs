@@ -64,8 +64,21 @@ fn sweep_shows_early_stops_at_high_thresholds_and_lateness_at_low_ones() {
     assert_eq!(recommended.len(), 1);
     assert_eq!(recommended[0]["early"], 0);
     // The table, for people.
-    let mut args = vec!["sweep", "--threshold", "0.1..0.5:0.1"];
+    let svg = dir.path().join("sweep.svg");
+    let mut args = vec![
+        "sweep",
+        "--threshold",
+        "0.1..0.5:0.1",
+        "--plot",
+        svg.to_str().unwrap(),
+    ];
     args.extend(traces.iter().map(String::as_str));
     let table = Command::new(BIN).args(&args).output().unwrap();
+    let drawn = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        drawn.starts_with("<svg")
+            && drawn.contains("threshold τ")
+            && drawn.contains("early (debounce 1)")
+    );
     insta::assert_snapshot!("sweep_noisy_candy", String::from_utf8_lossy(&table.stdout));
 }

@@ -146,6 +146,9 @@ struct SweepArgs {
     /// JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Also draw early, late and missed transitions against the threshold (SVG).
+    #[arg(long, value_name = "FILE.svg")]
+    plot: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -184,6 +187,12 @@ fn sweep(a: SweepArgs) -> u8 {
         return EXIT_INVALID;
     };
     let result = crate::trace::sweep::sweep(&traces, &a.threshold.0, &a.debounce.0);
+    if let Some(path) = &a.plot {
+        if let Err(e) = crate::trace::plot::plot_sweep(&result, path) {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    }
     if a.json {
         println!(
             "{}",

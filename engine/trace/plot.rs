@@ -170,3 +170,88 @@ pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
+
+/// Draws a sweep: early, late and missed transitions against the threshold, one line per
+/// debounce setting.
+pub fn plot_sweep(s: &super::sweep::Sweep, path: &Path) -> Result<(), PlotError> {
+    let err = |e: &dyn std::fmt::Display| PlotError(e.to_string());
+    if s.settings.is_empty() {
+        return Err(PlotError("no setting to plot".into()));
+    }
+    let t_min = s
+        .settings
+        .iter()
+        .map(|r| r.threshold)
+        .fold(f64::INFINITY, f64::min);
+    let t_max = s
+        .settings
+        .iter()
+        .map(|r| r.threshold)
+        .fold(0.0f64, f64::max);
+    let y_max = s
+        .settings
+        .iter()
+        .map(|r| r.early.max(r.late).max(r.never))
+        .max()
+        .unwrap_or(1)
+        .max(1) as f64;
+    let root = SVGBackend::new(path, (1000, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let pad = ((t_max - t_min) * 0.03).max(0.005);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("threshold sweep over {} stage attempts", s.attempts),
+            ("sans-serif", 24),
+        )
+        .margin(20)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d((t_min - pad)..(t_max + pad), 0f64..y_max * 1.1)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("threshold τ")
+        .y_desc("stage attempts")
+        .axis_desc_style(("sans-serif", 18))
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let mut debounces: Vec<u32> = s.settings.iter().map(|r| r.debounce).collect();
+    debounces.sort_unstable();
+    debounces.dedup();
+    type Count = fn(&super::sweep::Setting) -> u32;
+    let kinds: [(&str, RGBColor, Count); 3] = [
+        ("early", RGBColor(214, 39, 40), |r| r.early),
+        ("late", RGBColor(31, 119, 180), |r| r.late),
+        ("never", RGBColor(127, 127, 127), |r| r.never),
+    ];
+    for (d, &k) in debounces.iter().enumerate() {
+        for (name, color, value) in kinds {
+            let points: Vec<(f64, f64)> = s
+                .settings
+                .iter()
+                .filter(|r| r.debounce == k)
+                .map(|r| (r.threshold, f64::from(value(r))))
+                .collect();
+            let style = color.stroke_width(if d == 0 { 3 } else { 1 });
+            chart
+                .draw_series(LineSeries::new(points.iter().copied(), style))
+                .map_err(|e| err(&e))?
+                .label(format!("{name} (debounce {k})"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+            chart
+                .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| err(&e))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperMiddle)
+        .label_font(("sans-serif", 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.4))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
