@@ -1,9 +1,8 @@
 //! The completion head in the engine: `p = sigmoid(W·F + b)` over the VLA's features.
 //!
 //! A head is a safetensors file with `weight` (`[D]` or `[1, D]`, D = 1024 for pi0) and `bias`
-//! (`[]` or `[1]`), both f32. [`Head::p`] runs on candle's CPU backend; for one 1024-wide dot
-//! product candle stays on the calling thread (no thread pool hand-off), which keeps the cost
-//! per inference in microseconds.
+//! (`[]` or `[1]`), both f32. [`Head::p`] is one elementwise product and a sum on candle's CPU
+//! backend, a few microseconds per inference (`examples/head_cost.rs` measures it).
 //!
 //! [`fit`] trains a head by binary cross-entropy with logits on recorded features and the
 //! paper's 1…1 0…0 labels.
