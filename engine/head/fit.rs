@@ -13,6 +13,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::{Head, HeadError};
+use crate::trace::analyze::{entropy, ks_statistic};
 
 pub struct Data {
     pub features: Vec<f32>,
@@ -241,50 +242,6 @@ pub fn metrics(head: &Head, data: &Data) -> Result<Metrics, HeadError> {
         entropy_bits: entropy(&ps, 10, 2.0),
         ks: ks_statistic(&going, &done),
     })
-}
-
-/// Entropy of values in [0, 1] over `bins` equal bins (the last one closed), in base `base`.
-pub fn entropy(values: &[f64], bins: usize, base: f64) -> f64 {
-    if values.is_empty() || bins == 0 {
-        return 0.0;
-    }
-    let mut counts = vec![0usize; bins];
-    for &v in values {
-        let i = ((v.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1);
-        counts[i] += 1;
-    }
-    let n = values.len() as f64;
-    -counts
-        .iter()
-        .filter(|&&c| c > 0)
-        .map(|&c| {
-            let q = c as f64 / n;
-            q * q.ln() / base.ln()
-        })
-        .sum::<f64>()
-}
-
-/// Two-sample Kolmogorov–Smirnov statistic: the largest gap between the two empirical CDFs.
-pub fn ks_statistic(a: &[f64], b: &[f64]) -> f64 {
-    if a.is_empty() || b.is_empty() {
-        return 0.0;
-    }
-    let mut a = a.to_vec();
-    let mut b = b.to_vec();
-    a.sort_by(f64::total_cmp);
-    b.sort_by(f64::total_cmp);
-    let (mut i, mut j, mut d) = (0usize, 0usize, 0f64);
-    while i < a.len() && j < b.len() {
-        let x = a[i].min(b[j]);
-        while i < a.len() && a[i] <= x {
-            i += 1;
-        }
-        while j < b.len() && b[j] <= x {
-            j += 1;
-        }
-        d = d.max((i as f64 / a.len() as f64 - j as f64 / b.len() as f64).abs());
-    }
-    d
 }
 
 /// The logit of a probability, for tests and tools.
