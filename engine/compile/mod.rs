@@ -24,7 +24,7 @@ use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
 pub use guard::{Guard, GuardContext, OnOutcome, Outcome, Retry};
 
-use crate::spec::{BOTH, Faults, FinalPolicy, OnLimit, Policy, TaskFile};
+use crate::spec::{BOTH, Faults, FinalPolicy, Inference, OnLimit, Policy, TaskFile};
 
 /// One stage of the run: a subtask, or one repetition of it.
 #[derive(Debug, Clone, PartialEq)]
@@ -44,6 +44,7 @@ pub struct Stage {
     pub min_stage_time: Duration,
     pub timeout: Duration,
     pub actions_per_chunk: usize,
+    pub inference: Inference,
     pub faults: FaultHandling,
     /// The completion head file, as the task file names it (relative to the task file).
     pub head: Option<String>,
@@ -170,6 +171,7 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
                 ),
                 timeout: Duration::from_secs_f64(sub.timeout_s.unwrap_or(d.timeout_s)),
                 actions_per_chunk: sub.actions_per_chunk.unwrap_or(d.actions_per_chunk) as usize,
+                inference: sub.inference.unwrap_or(d.inference),
                 faults: FaultHandling::resolve(sub.faults.unwrap_or_default().or(d.faults)),
                 head: sub.head.clone().or_else(|| d.head.clone()),
             };

@@ -12,6 +12,7 @@
 //! been sent `stop` and, when it is safe, `home`, and `run_finished` is the last event.
 
 pub mod gate;
+mod pipeline;
 pub mod safety;
 
 use std::collections::HashMap;
@@ -27,6 +28,7 @@ pub use gate::Gate;
 
 use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
 use crate::head::Head;
+use crate::spec::Inference;
 use crate::trace::{self, Event, GateDecision, RunOutcome, TraceError, Tracer, ms};
 
 /// One camera image as the robot sent it.
@@ -240,13 +242,20 @@ pub struct RunResult {
 pub struct Executor<'g, V, R, C> {
     graph: &'g TaskGraph,
     vla: V,
+    /// Everything but the VLA, so that an inference can be in flight while the robot moves.
+    io: Io<'g, R, C>,
+    inferences: u64,
+    /// Completion heads by stage id.
+    heads: HashMap<String, Arc<Head>>,
+}
+
+/// The robot, the clock, the trace and the stop channel.
+struct Io<'g, R, C> {
+    graph: &'g TaskGraph,
     robot: R,
     clock: C,
     tracer: Tracer,
     stop: Option<watch::Receiver<Option<StopRequest>>>,
-    inferences: u64,
-    /// Completion heads by stage id.
-    heads: HashMap<String, Arc<Head>>,
 }
 
 /// How one stage attempt ended.
@@ -265,10 +274,13 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         Executor {
             graph,
             vla,
-            robot,
-            clock,
-            tracer,
-            stop: None,
+            io: Io {
+                graph,
+                robot,
+                clock,
+                tracer,
+                stop: None,
+            },
             inferences: 0,
             heads: HashMap::new(),
         }
@@ -282,20 +294,12 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
     /// Lets a [`StopRequest`] sent on this channel end the run.
     pub fn with_stop(mut self, stop: watch::Receiver<Option<StopRequest>>) -> Self {
-        self.stop = Some(stop);
+        self.io.stop = Some(stop);
         self
     }
 
     pub fn into_parts(self) -> (V, R) {
-        (self.vla, self.robot)
-    }
-
-    fn t(&self) -> f64 {
-        ms(self.clock.now())
-    }
-
-    fn emit(&self, e: Event) -> Result<(), TraceError> {
-        self.tracer.emit(e)
+        (self.vla, self.io.robot)
     }
 
     /// Runs the task to its end. `Err` only when the trace itself failed; the robot has then
@@ -304,8 +308,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let result = self.run_inner(info).await;
         if result.is_err() {
             // The trace is gone: make the robot safe without recording it.
-            let _ = self.robot.stop().await;
-            let _ = self.robot.home(&self.graph.robot.home).await;
+            let _ = self.io.robot.stop().await;
+            let _ = self.io.robot.home(&self.graph.robot.home).await;
         }
         result
     }
@@ -313,7 +317,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
     async fn run_inner(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
         let g = self.graph;
         let start = info.resume.clone();
-        self.emit(run_started(g, info))?;
+        self.io.emit(run_started(g, info))?;
         let mut node = match &start {
             None => g.entry(),
             Some(r) => g
@@ -337,8 +341,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
                 Node::Start => unreachable!("no edge leads back to the start"),
             };
-            self.emit(Event::StageStarted {
-                t_ms: self.t(),
+            self.io.emit(Event::StageStarted {
+                t_ms: self.io.t(),
                 stage: stage.id.clone(),
                 index: stage.index + 1,
                 of: g.stages.len(),
@@ -349,7 +353,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             })?;
             let (outcome, inferences, last_p, elapsed) = match self.run_stage(stage).await? {
                 StageEnd::Stopped(StopRequest::Interrupt(why)) => {
-                    self.go_home(stage).await?;
+                    self.io.go_home(stage).await?;
                     break (RunOutcome::Interrupted, Some(why));
                 }
                 // No home after an e-stop: whoever pressed it decides what moves next.
@@ -363,7 +367,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     elapsed,
                 } => (outcome, inferences, last_p, elapsed),
             };
-            if !self.go_home(stage).await? {
+            if !self.io.go_home(stage).await? {
                 break (
                     RunOutcome::Aborted,
                     Some(format!("robot could not go home after {}", stage.id)),
@@ -389,8 +393,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             } else if to != node {
                 skipped.push(format!("{} ({})", stage.id, outcome.as_str()));
             }
-            self.emit(Event::Transition {
-                t_ms: self.t(),
+            self.io.emit(Event::Transition {
+                t_ms: self.io.t(),
                 from: stage.id.clone(),
                 to: g.stage(to).map_or_else(|| "end".into(), |s| s.id.clone()),
                 reason: edge.guard.reason().to_owned(),
@@ -401,8 +405,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             attempt = if to == node { attempt + 1 } else { 1 };
             node = to;
         };
-        self.emit(Event::RunFinished {
-            t_ms: self.t(),
+        self.io.emit(Event::RunFinished {
+            t_ms: self.io.t(),
             outcome,
             reason: reason.clone(),
             completed,
@@ -415,6 +419,119 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             completed,
             inferences: self.inferences,
         })
+    }
+
+    async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
+        match stage.inference {
+            Inference::Synchronous => self.run_stage_synchronous(stage).await,
+            Inference::Pipelined => self.run_stage_pipelined(stage).await,
+        }
+    }
+
+    /// Observe, infer, gate, execute the chunk's first `actions_per_chunk` actions, repeat.
+    async fn run_stage_synchronous(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
+        let t0 = self.io.clock.now();
+        let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
+        let guard = safety::Guardrails::new(&self.graph.robot, stage);
+        let faults = stage.faults;
+        let mut command: Vec<f32> = Vec::new();
+        let mut tally = Tally::default();
+        let dof = self.graph.robot.dof;
+        loop {
+            if let Some(end) = self.io.checkpoint(stage, t0, &tally).await? {
+                return Ok(end);
+            }
+            let obs = match race(self.io.stop.as_mut(), self.io.robot.observe()).await {
+                Err(req) => return self.io.stopped(stage, req).await,
+                Ok(Ok(o)) => o,
+                Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
+            };
+            let t_req = self.io.clock.now();
+            let asked = with_timeout(
+                self.io.clock.sleep(faults.reply_timeout),
+                self.vla.infer(&obs, &stage.prompt),
+            );
+            let raw = match race(self.io.stop.as_mut(), asked).await {
+                Err(req) => return self.io.stopped(stage, req).await,
+                Ok(raw) => raw,
+            };
+            let now = self.io.clock.now();
+            let head = self.heads.get(&stage.id).map(|h| h.as_ref());
+            let (mut reply, gated) =
+                match accept(raw, now.saturating_sub(t_req), &faults, dof, head) {
+                    Ok(r) => r,
+                    Err(e) => match self.io.vla_fault(stage, e, t0, &mut tally).await? {
+                        Some(end) => return Ok(end),
+                        None => continue,
+                    },
+                };
+            self.inferences += 1;
+            let decision = self
+                .io
+                .inference(stage, &mut gate, &mut tally, &mut reply, &gated, t0, t_req)?;
+            match decision {
+                GateDecision::Complete => {
+                    self.io.stop_robot(stage, "completion").await?;
+                    return Ok(tally.end(Outcome::Completed, now.saturating_sub(t0)));
+                }
+                GateDecision::Hold => {}
+                GateDecision::Continue => {
+                    let steps = stage.actions_per_chunk.min(reply.actions.horizon);
+                    command.clear();
+                    command.extend_from_slice(reply.actions.first(steps));
+                    // The rules measure from the observed state; without a usable one, from home.
+                    let current = if obs.state.len() == dof {
+                        &obs.state
+                    } else {
+                        &self.graph.robot.home
+                    };
+                    let interventions = guard.apply(current, &mut command);
+                    let executed =
+                        race(self.io.stop.as_mut(), self.io.robot.execute(&command, dof)).await;
+                    match executed {
+                        Err(req) => return self.io.stopped(stage, req).await,
+                        Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
+                        Ok(Ok(())) => {}
+                    }
+                    self.io.emit(Event::Actions {
+                        t_ms: self.io.t(),
+                        stage: stage.id.clone(),
+                        steps,
+                        safety: interventions.any().then_some(interventions),
+                    })?;
+                }
+            }
+        }
+    }
+}
+
+/// What a stage attempt has counted so far.
+#[derive(Debug, Default)]
+struct Tally {
+    inferences: u32,
+    last_p: Option<f64>,
+    /// VLA faults in a row; the robot was stopped at the first of them.
+    streak: u32,
+}
+
+impl Tally {
+    fn end(&self, outcome: Outcome, elapsed: Duration) -> StageEnd {
+        StageEnd::Done {
+            outcome,
+            inferences: self.inferences,
+            last_p: self.last_p,
+            elapsed,
+        }
+    }
+}
+
+impl<R: Robot, C: Clock> Io<'_, R, C> {
+    fn t(&self) -> f64 {
+        ms(self.clock.now())
+    }
+
+    fn emit(&self, e: Event) -> Result<(), TraceError> {
+        self.tracer.emit(e)
     }
 
     fn stop_requested(&self) -> Option<StopRequest> {
@@ -474,173 +591,118 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         Ok(StageEnd::Stopped(req))
     }
 
-    async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
-        let t0 = self.clock.now();
-        let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
-        let guard = safety::Guardrails::new(&self.graph.robot, stage);
-        let faults = stage.faults;
-        let mut command: Vec<f32> = Vec::new();
-        let mut n = 0u32;
-        let mut last_p = None;
-        // VLA faults in a row; the robot was stopped at the first of them.
-        let mut streak = 0u32;
-        let dof = self.graph.robot.dof;
-        let end = |outcome, n, last_p, elapsed| {
-            Ok(StageEnd::Done {
-                outcome,
-                inferences: n,
-                last_p,
-                elapsed,
-            })
-        };
-        loop {
-            if self.stop.is_some() {
-                // Lets the process's signal handlers run even when every future below is ready
-                // at once, as on the simulator.
-                tokio::task::yield_now().await;
-            }
-            if let Some(req) = self.stop_requested() {
-                return self.stopped(stage, req).await;
-            }
-            let elapsed = self.clock.now().saturating_sub(t0);
-            if elapsed >= stage.timeout {
-                self.stop_robot(stage, "timeout").await?;
-                return end(Outcome::TimedOut, n, last_p, elapsed);
-            }
-            let obs = match race(self.stop.as_mut(), self.robot.observe()).await {
-                Err(req) => return self.stopped(stage, req).await,
-                Ok(Ok(o)) => o,
-                Ok(Err(e)) => {
-                    self.fault_robot(stage, &e)?;
-                    self.stop_robot(stage, "fault").await?;
-                    return end(Outcome::Failed, n, last_p, elapsed);
-                }
-            };
-            let t_req = self.clock.now();
-            let asked = with_timeout(
-                self.clock.sleep(faults.reply_timeout),
-                self.vla.infer(&obs, &stage.prompt),
-            );
-            let reply = match race(self.stop.as_mut(), asked).await {
-                Err(req) => return self.stopped(stage, req).await,
-                Ok(None) => Err(VlaError::new(
-                    "timeout",
-                    format!(
-                        "no reply within {:.3} s",
-                        faults.reply_timeout.as_secs_f64()
-                    ),
-                )),
-                Ok(Some(r)) => r.and_then(|r| {
-                    // A reply that came after the timeout is not acted upon, however good.
-                    let latency = self.clock.now().saturating_sub(t_req);
-                    if latency > faults.reply_timeout {
-                        Err(VlaError::new(
-                            "late",
-                            format!(
-                                "reply after {:.3} s, past the {:.3} s timeout: ignored",
-                                latency.as_secs_f64(),
-                                faults.reply_timeout.as_secs_f64()
-                            ),
-                        ))
-                    } else {
-                        let head = self.heads.get(&stage.id).map(|h| h.as_ref());
-                        check_reply(r, dof).and_then(|r| gated_p(&r, head).map(|g| (r, g)))
-                    }
-                }),
-            };
-            let now = self.clock.now();
-            let elapsed = now.saturating_sub(t0);
-            let (reply, gated) = match reply {
-                Ok(r) => r,
-                Err(e) => {
-                    streak += 1;
-                    self.emit(Event::Fault {
-                        t_ms: ms(now),
-                        stage: stage.id.clone(),
-                        source: "vla".into(),
-                        kind: e.kind,
-                        field: e.field,
-                        message: e.message,
-                        consecutive: streak,
-                    })?;
-                    if streak == 1 {
-                        self.stop_robot(stage, "fault").await?;
-                    }
-                    let wait = if streak < faults.max_consecutive {
-                        faults.backoff_after(streak)
-                    } else if faults.hold_at_limit {
-                        if streak == faults.max_consecutive {
-                            self.emit(Event::Hold {
-                                t_ms: self.t(),
-                                stage: stage.id.clone(),
-                                faults: streak,
-                            })?;
-                        }
-                        faults.backoff_max
-                    } else {
-                        return end(Outcome::Failed, n, last_p, elapsed);
-                    };
-                    if let Err(req) = race(self.stop.as_mut(), self.clock.sleep(wait)).await {
-                        return self.stopped(stage, req).await;
-                    }
-                    continue;
-                }
-            };
-            streak = 0;
-            n += 1;
-            self.inferences += 1;
-            last_p = Some(gated.p);
-            let decision = gate.observe(gated.p, elapsed);
-            self.emit(Event::Inference {
-                t_ms: ms(now),
-                stage: stage.id.clone(),
-                n,
-                p: gated.p,
-                p_source: gated.from_head.then(|| "head".to_owned()),
-                p_reply: if gated.from_head { reply.p } else { None },
-                latency_ms: ms(now.saturating_sub(t_req)),
-                chunk: reply.actions.horizon,
-                gate: decision,
-                reply: reply.extra,
-            })?;
-            match decision {
-                GateDecision::Complete => {
-                    self.stop_robot(stage, "completion").await?;
-                    return end(Outcome::Completed, n, last_p, elapsed);
-                }
-                GateDecision::Hold => {}
-                GateDecision::Continue => {
-                    let steps = stage.actions_per_chunk.min(reply.actions.horizon);
-                    command.clear();
-                    command.extend_from_slice(reply.actions.first(steps));
-                    // The rules measure from the observed state; without a usable one, from home.
-                    let current = if obs.state.len() == dof {
-                        &obs.state
-                    } else {
-                        &self.graph.robot.home
-                    };
-                    let interventions = guard.apply(current, &mut command);
-                    let executed =
-                        race(self.stop.as_mut(), self.robot.execute(&command, dof)).await;
-                    match executed {
-                        Err(req) => return self.stopped(stage, req).await,
-                        Ok(Err(e)) => {
-                            self.fault_robot(stage, &e)?;
-                            self.stop_robot(stage, "fault").await?;
-                            let elapsed = self.clock.now().saturating_sub(t0);
-                            return end(Outcome::Failed, n, last_p, elapsed);
-                        }
-                        Ok(Ok(())) => {}
-                    }
-                    self.emit(Event::Actions {
-                        t_ms: self.t(),
-                        stage: stage.id.clone(),
-                        steps,
-                        safety: interventions.any().then_some(interventions),
-                    })?;
-                }
-            }
+    /// Between two steps of a stage: a stop request or the stage's timeout ends it.
+    async fn checkpoint(
+        &mut self,
+        stage: &Stage,
+        t0: Duration,
+        tally: &Tally,
+    ) -> Result<Option<StageEnd>, TraceError> {
+        if self.stop.is_some() {
+            // Lets the process's signal handlers run even when every future below is ready
+            // at once, as on the simulator.
+            tokio::task::yield_now().await;
         }
+        if let Some(req) = self.stop_requested() {
+            return self.stopped(stage, req).await.map(Some);
+        }
+        let elapsed = self.clock.now().saturating_sub(t0);
+        if elapsed >= stage.timeout {
+            self.stop_robot(stage, "timeout").await?;
+            return Ok(Some(tally.end(Outcome::TimedOut, elapsed)));
+        }
+        Ok(None)
+    }
+
+    /// The robot reported an error: the stage fails.
+    async fn robot_failed(
+        &mut self,
+        stage: &Stage,
+        e: &RobotError,
+        t0: Duration,
+        tally: &Tally,
+    ) -> Result<StageEnd, TraceError> {
+        self.fault_robot(stage, e)?;
+        self.stop_robot(stage, "fault").await?;
+        let elapsed = self.clock.now().saturating_sub(t0);
+        Ok(tally.end(Outcome::Failed, elapsed))
+    }
+
+    /// A VLA fault: recorded, the robot stopped at the first of a streak, then a backoff
+    /// (`None`: ask again) or, at the limit, the end of the stage or a hold.
+    async fn vla_fault(
+        &mut self,
+        stage: &Stage,
+        e: VlaError,
+        t0: Duration,
+        tally: &mut Tally,
+    ) -> Result<Option<StageEnd>, TraceError> {
+        let faults = stage.faults;
+        tally.streak += 1;
+        let streak = tally.streak;
+        let now = self.clock.now();
+        self.emit(Event::Fault {
+            t_ms: ms(now),
+            stage: stage.id.clone(),
+            source: "vla".into(),
+            kind: e.kind,
+            field: e.field,
+            message: e.message,
+            consecutive: streak,
+        })?;
+        if streak == 1 {
+            self.stop_robot(stage, "fault").await?;
+        }
+        let wait = if streak < faults.max_consecutive {
+            faults.backoff_after(streak)
+        } else if faults.hold_at_limit {
+            if streak == faults.max_consecutive {
+                self.emit(Event::Hold {
+                    t_ms: self.t(),
+                    stage: stage.id.clone(),
+                    faults: streak,
+                })?;
+            }
+            faults.backoff_max
+        } else {
+            return Ok(Some(tally.end(Outcome::Failed, now.saturating_sub(t0))));
+        };
+        if let Err(req) = race(self.stop.as_mut(), self.clock.sleep(wait)).await {
+            return self.stopped(stage, req).await.map(Some);
+        }
+        Ok(None)
+    }
+
+    /// Counts an accepted reply, asks the gate and records the inference.
+    #[allow(clippy::too_many_arguments)]
+    fn inference(
+        &self,
+        stage: &Stage,
+        gate: &mut Gate,
+        tally: &mut Tally,
+        reply: &mut Reply,
+        gated: &Gated,
+        t0: Duration,
+        t_req: Duration,
+    ) -> Result<GateDecision, TraceError> {
+        let now = self.clock.now();
+        tally.streak = 0;
+        tally.inferences += 1;
+        tally.last_p = Some(gated.p);
+        let decision = gate.observe(gated.p, now.saturating_sub(t0));
+        self.emit(Event::Inference {
+            t_ms: ms(now),
+            stage: stage.id.clone(),
+            n: tally.inferences,
+            p: gated.p,
+            p_source: gated.from_head.then(|| "head".to_owned()),
+            p_reply: if gated.from_head { reply.p } else { None },
+            latency_ms: ms(now.saturating_sub(t_req)),
+            chunk: reply.actions.horizon,
+            gate: decision,
+            reply: std::mem::take(&mut reply.extra),
+        })?;
+        Ok(decision)
     }
 }
 
@@ -691,6 +753,40 @@ pub fn record_unstarted(
         of: g.stages.len(),
         inferences: 0,
     })
+}
+
+/// A reply the gate may see: in time, well-formed, with a `p` (its own or its head's).
+fn accept(
+    raw: Option<Result<Reply, VlaError>>,
+    latency: Duration,
+    faults: &crate::compile::FaultHandling,
+    dof: usize,
+    head: Option<&Head>,
+) -> Result<(Reply, Gated), VlaError> {
+    let Some(r) = raw else {
+        return Err(VlaError::new(
+            "timeout",
+            format!(
+                "no reply within {:.3} s",
+                faults.reply_timeout.as_secs_f64()
+            ),
+        ));
+    };
+    let r = r?;
+    // A reply that came after the timeout is not acted upon, however good.
+    if latency > faults.reply_timeout {
+        return Err(VlaError::new(
+            "late",
+            format!(
+                "reply after {:.3} s, past the {:.3} s timeout: ignored",
+                latency.as_secs_f64(),
+                faults.reply_timeout.as_secs_f64()
+            ),
+        ));
+    }
+    let r = check_reply(r, dof)?;
+    let g = gated_p(&r, head)?;
+    Ok((r, g))
 }
 
 /// The `p` the gate sees and where it came from.

@@ -152,6 +152,7 @@ mod tests {
             min_stage_time: Duration::ZERO,
             timeout: Duration::from_secs(1),
             actions_per_chunk: 2,
+            inference: crate::spec::Inference::Synchronous,
             faults: crate::compile::FaultHandling {
                 reply_timeout: Duration::from_secs(1),
                 max_consecutive: 3,

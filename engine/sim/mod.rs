@@ -129,22 +129,81 @@ impl Default for SimConfig {
 }
 
 /// Virtual time shared by the simulated VLA and robot.
+///
+/// Executing an action moves it forward by one control period. A wait (an inference's
+/// latency, a timer) lets time pass only when nothing else does: it jumps to its deadline
+/// once it has been polled twice in a row without the clock moving in between. Everything that
+/// runs concurrently in one task is polled between two polls of the wait, so an inference in
+/// flight while the robot executes finishes when the robot's actions have taken it to its
+/// deadline, and an inference alone finishes at once, `inference_ms` later.
 #[derive(Debug, Clone, Default)]
-pub struct SimClock(Arc<AtomicU64>);
+pub struct SimClock(Arc<ClockState>);
+
+#[derive(Debug, Default)]
+struct ClockState {
+    nanos: AtomicU64,
+    /// Counts every move of the clock.
+    epoch: AtomicU64,
+}
 
 impl SimClock {
-    fn advance(&self, d: Duration) {
-        self.0.fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
+    /// Moves virtual time forward, as a robot's action does.
+    pub fn advance(&self, d: Duration) {
+        self.0
+            .nanos
+            .fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
+        self.0.epoch.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Waits until virtual time reaches `deadline`.
+    pub fn until(&self, deadline: Duration) -> Until {
+        Until {
+            clock: self.clone(),
+            deadline,
+            seen: None,
+        }
     }
 }
 
 impl Clock for SimClock {
     fn now(&self) -> Duration {
-        Duration::from_nanos(self.0.load(Ordering::Relaxed))
+        Duration::from_nanos(self.0.nanos.load(Ordering::Relaxed))
     }
 
     async fn sleep(&self, d: Duration) {
-        self.advance(d);
+        self.until(self.now() + d).await;
+    }
+}
+
+/// A wait for a virtual deadline: see [`SimClock`].
+#[derive(Debug)]
+pub struct Until {
+    clock: SimClock,
+    deadline: Duration,
+    /// The clock's epoch when last polled.
+    seen: Option<u64>,
+}
+
+impl std::future::Future for Until {
+    type Output = ();
+
+    fn poll(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<()> {
+        let now = self.clock.now();
+        if now >= self.deadline {
+            return std::task::Poll::Ready(());
+        }
+        let epoch = self.clock.0.epoch.load(Ordering::Relaxed);
+        if self.seen == Some(epoch) {
+            // Nothing moved the clock since the last poll: time passes by waiting.
+            self.clock.advance(self.deadline - now);
+            return std::task::Poll::Ready(());
+        }
+        self.seen = Some(epoch);
+        cx.waker().wake_by_ref();
+        std::task::Poll::Pending
     }
 }
 
@@ -160,6 +219,8 @@ struct Item {
     stall: Option<Stall>,
     /// Attempts that ended (the robot went home) while this item was active and not done.
     attempts: u32,
+    /// When its work was done, until the robot's first stop after that.
+    done_at: Option<Duration>,
 }
 
 impl Item {
@@ -181,6 +242,9 @@ pub struct Truth {
     pub packed: Vec<String>,
     /// Stages whose prompt was left before the work was done.
     pub left_undone: Vec<String>,
+    /// Per stage whose work was done, the virtual time from that moment to the robot's next
+    /// stop: how late the engine stopped it.
+    pub stop_latency: Vec<(String, Duration)>,
 }
 
 struct WorldState {
@@ -223,6 +287,7 @@ impl World {
                     done: false,
                     stall: cfg.stalls.iter().find(|st| st.stage == s.id).cloned(),
                     attempts: 0,
+                    done_at: None,
                 }
             })
             .collect();
@@ -286,6 +351,7 @@ impl WorldState {
             item.steps_done += 1;
             if item.steps_done >= item.steps_needed {
                 item.done = true;
+                item.done_at = Some(self.clock.now());
                 let stage = item.stage.clone();
                 self.truth.packed.push(stage);
                 self.truth_event(i, "complete");
@@ -429,10 +495,21 @@ impl SimVla {
 
 impl Vla for SimVla {
     async fn infer(&mut self, _obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
-        let mut guard = self.world.lock();
-        let w = &mut *guard;
-        w.clock
-            .advance(Duration::from_secs_f64(w.cfg.inference_ms / 1000.0));
+        // The model answers about the scene as it is now, when the observation was taken; the
+        // answer arrives `inference_ms` later, whatever the robot does meanwhile.
+        let (reply, clock, deadline) = {
+            let mut guard = self.world.lock();
+            let w = &mut *guard;
+            let deadline = w.clock.now() + Duration::from_secs_f64(w.cfg.inference_ms / 1000.0);
+            (self.answer(w, prompt), w.clock.clone(), deadline)
+        };
+        clock.until(deadline).await;
+        reply
+    }
+}
+
+impl SimVla {
+    fn answer(&self, w: &mut WorldState, prompt: &str) -> Result<Reply, VlaError> {
         let fault = w.rng.random_bool(w.cfg.fault_rate.clamp(0.0, 1.0));
         let previous = w.active;
         let i = w.select(prompt);
@@ -521,6 +598,15 @@ impl Robot for SimRobot {
     }
 
     async fn stop(&mut self) -> Result<(), RobotError> {
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        if let Some(i) = w.active {
+            let now = w.clock.now();
+            if let Some(at) = w.items[i].done_at.take() {
+                let stage = w.items[i].stage.clone();
+                w.truth.stop_latency.push((stage, now.saturating_sub(at)));
+            }
+        }
         Ok(())
     }
 

@@ -10,8 +10,8 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FinalPolicy, OnLimit, Policy, RetryPolicy,
-    RobotSpec, Subtask, TaskFile, fields,
+    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FinalPolicy, Inference, OnLimit, Policy,
+    RetryPolicy, RobotSpec, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic.
@@ -393,6 +393,24 @@ impl Cx<'_> {
         })
     }
 
+    fn inference(&mut self, n: &Node) -> Option<Inference> {
+        match &n.kind {
+            NodeKind::Scalar(s) if s.text == "synchronous" => Some(Inference::Synchronous),
+            NodeKind::Scalar(s) if s.text == "pipelined" => Some(Inference::Pipelined),
+            _ => {
+                let found = n.type_name();
+                self.err_help(
+                    "unknown-inference",
+                    format!("`inference` must be `synchronous` or `pipelined`, found {found}"),
+                    n,
+                    "expected synchronous or pipelined",
+                    "`pipelined` asks the next inference while a chunk executes".into(),
+                );
+                None
+            }
+        }
+    }
+
     fn final_policy(&mut self, node: &Node) -> Option<FinalPolicy> {
         let text = match &node.kind {
             NodeKind::Scalar(s) => Some(s.text.as_str()),
@@ -474,6 +492,7 @@ impl Cx<'_> {
             min_stage_time_s: o.min_stage_time_s?.unwrap_or(d.min_stage_time_s),
             timeout_s: o.timeout_s?.unwrap_or(d.timeout_s),
             actions_per_chunk: o.actions_per_chunk?.unwrap_or(d.actions_per_chunk),
+            inference: o.inference?.unwrap_or(d.inference),
             on_timeout: o.on_timeout?.unwrap_or(d.on_timeout),
             on_failure: o.on_failure?.unwrap_or(d.on_failure),
             faults: o.faults?.unwrap_or_default(),
@@ -505,6 +524,7 @@ impl Cx<'_> {
             actions_per_chunk: opt(f.get("actions_per_chunk"), |n| {
                 self.integer_in(n, "actions_per_chunk", 1, 10_000)
             }),
+            inference: opt(f.get("inference"), |n| self.inference(n)),
             on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
             faults: opt(f.get("faults"), |n| self.faults(n)),
@@ -878,6 +898,7 @@ impl Cx<'_> {
             min_stage_time_s: o.min_stage_time_s?,
             timeout_s: o.timeout_s?,
             actions_per_chunk: o.actions_per_chunk?,
+            inference: o.inference?,
             on_timeout: o.on_timeout?,
             on_failure: o.on_failure?,
             faults: o.faults?,
@@ -895,6 +916,7 @@ struct Overrides {
     min_stage_time_s: Option<Option<f64>>,
     timeout_s: Option<Option<f64>>,
     actions_per_chunk: Option<Option<u32>>,
+    inference: Option<Option<Inference>>,
     on_timeout: Option<Option<Policy>>,
     on_failure: Option<Option<Policy>>,
     faults: Option<Option<Faults>>,

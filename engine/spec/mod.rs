@@ -76,6 +76,11 @@ pub struct Defaults {
     #[serde(default = "default_actions")]
     #[schemars(range(min = 1, max = 10000))]
     pub actions_per_chunk: u32,
+    /// How inference is scheduled: `synchronous` (infer, then execute the chunk's first
+    /// `actions_per_chunk` actions) or `pipelined` (the next inference is already asked while
+    /// the chunk executes, so `p` is checked several times per chunk).
+    #[serde(default)]
+    pub inference: Inference,
     /// What to do when a stage times out.
     #[serde(default)]
     pub on_timeout: Policy,
@@ -165,12 +170,28 @@ impl Default for Defaults {
             min_stage_time_s: 0.0,
             timeout_s: default_timeout(),
             actions_per_chunk: default_actions(),
+            inference: Inference::default(),
             on_timeout: Policy::default(),
             on_failure: Policy::default(),
             faults: Faults::default(),
             head: None,
         }
     }
+}
+
+/// How a stage schedules its inferences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Inference {
+    /// Observe, infer, execute the chunk's first `actions_per_chunk` actions, repeat: the robot
+    /// waits during each inference and `p` is checked once per chunk.
+    #[default]
+    Synchronous,
+    /// One inference is always in flight, asked with a fresh observation while the chunk
+    /// executes: each reply's `p` is checked as it arrives, a low `p` stops the robot in the
+    /// middle of a chunk, and a chunk that passes the gate replaces the one executing (from the
+    /// action that matches the time elapsed since its observation).
+    Pipelined,
 }
 
 /// What happens when a stage times out or fails: `abort`, `skip`, or `{retry: N, then: abort|skip}`.
@@ -279,6 +300,8 @@ pub struct Subtask {
     #[schemars(range(min = 1, max = 10000))]
     pub actions_per_chunk: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inference: Option<Inference>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub on_timeout: Option<Policy>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub on_failure: Option<Policy>,
@@ -304,6 +327,7 @@ pub mod fields {
         "min_stage_time_s",
         "timeout_s",
         "actions_per_chunk",
+        "inference",
         "on_timeout",
         "on_failure",
         "faults",
@@ -321,6 +345,7 @@ pub mod fields {
         "min_stage_time_s",
         "timeout_s",
         "actions_per_chunk",
+        "inference",
         "on_timeout",
         "on_failure",
         "faults",

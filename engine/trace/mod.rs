@@ -110,6 +110,14 @@ pub enum Event {
         stage: String,
         reason: String,
     },
+    /// Pipelined inference: a request was still in flight when the stage ended. Its reply, if
+    /// it comes, is never executed.
+    Dropped {
+        t_ms: f64,
+        stage: String,
+        /// How long the request had been in flight.
+        waited_ms: f64,
+    },
     Home {
         t_ms: f64,
         stage: String,

@@ -122,7 +122,10 @@ impl Summary {
                         row.safety.add(i);
                     }
                 }
-                Event::Actions { .. } | Event::Stop { .. } | Event::Home { .. } => {}
+                Event::Actions { .. }
+                | Event::Stop { .. }
+                | Event::Dropped { .. }
+                | Event::Home { .. } => {}
             }
         }
         s
