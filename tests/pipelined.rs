@@ -384,3 +384,18 @@ fn on_the_simulator_pipelining_stops_sooner_with_no_more_sequence_errors() {
     assert!(median(steps_per_inference.1) < 8.0);
     assert!(median(steps_per_inference.0) > 20.0);
 }
+
+#[test]
+fn a_vla_that_answers_at_once_still_moves_the_robot() {
+    // Replies take no time at all: each one is in before the next action could be sent, yet
+    // one action of every chunk is executed. Each chunk after the first starts at its action
+    // 1: one action was executed between its observation and its reply.
+    let o = run(TASK, &[("A", &[0.9; 10]), ("B", &[0.1])], 0);
+    assert_eq!(o.result.outcome, RunOutcome::Success);
+    let (rows, _) = rows_until_stop(&o.log, 0);
+    assert_eq!(rows.len(), 10);
+    for (k, (_, row)) in rows.iter().enumerate() {
+        let first = if k == 0 { 0.0 } else { 0.01 };
+        assert_eq!(row, &vec![marker("A", k + 1), first], "action {k}");
+    }
+}

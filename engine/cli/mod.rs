@@ -4,6 +4,7 @@
 //! README: 0 success, 1 the task ran but did not succeed, 2 invalid input, 3 a peer could not
 //! be reached, 130 interrupted by SIGINT, 143 by SIGTERM. Library errors are rendered here and nowhere else.
 
+mod bench;
 mod progress;
 mod report;
 mod run;
@@ -62,6 +63,9 @@ enum Cmd {
     /// The completion head.
     #[command(subcommand)]
     Head(HeadCmd),
+    /// Studies on the simulator: stop latency, transition accuracy.
+    #[command(subcommand)]
+    Bench(bench::BenchCmd),
 }
 
 #[derive(Debug, Subcommand)]
@@ -242,7 +246,8 @@ enum GraphFormat {
 }
 
 const VERBS: &[&str] = &[
-    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot", "help",
+    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot",
+    "bench", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -278,6 +283,7 @@ pub fn main() -> ExitCode {
         Cmd::Sim(SimCmd::Record(a)) => run::record(a),
         Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),
+        Cmd::Bench(c) => bench::bench(c),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {
             print!("{}", spec::json_schema_text());

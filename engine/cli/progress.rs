@@ -37,6 +37,10 @@ impl Progress {
 }
 
 impl TraceSink for Progress {
+    fn needs_line(&self) -> bool {
+        false
+    }
+
     fn record(&mut self, event: &Event, _: &str) -> io::Result<()> {
         match event {
             Event::StageStarted {

@@ -841,7 +841,10 @@ pub fn check_reply(r: Reply, dof: usize) -> Result<Reply, VlaError> {
             ),
         ));
     }
-    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+    // All finite is the common case: checked without an early exit, which vectorises.
+    if !a.data.iter().fold(true, |ok, v| ok & v.is_finite())
+        && let Some(i) = a.data.iter().position(|v| !v.is_finite())
+    {
         return Err(VlaError::malformed(
             "actions",
             format!(

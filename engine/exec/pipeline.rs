@@ -35,10 +35,13 @@ async fn ask<V: Vla>(
 }
 
 /// Executes one action (`exec`) while polling the request in flight and its reply timer.
-/// `None`: the reply (or its timeout) came before the action was sent, which then never is;
-/// a reply that comes once the action was sent is kept in `slot` until the action is done,
-/// so the robot is never cut off between a command and its acknowledgement.
+/// `None`: the reply (or its timeout) came before the action was sent, which then never is
+/// (only when `may_skip`: the first action of a chunk is always executed, so that a VLA that
+/// answers at once still moves the robot); a reply that comes once the action was sent is
+/// kept in `slot` until the action is done, so the robot is never cut off between a command
+/// and its acknowledgement.
 async fn drive<E, P, T>(
+    may_skip: bool,
     exec: E,
     mut pending: P,
     timer: T,
@@ -61,7 +64,7 @@ where
             } else if timer.as_mut().poll(cx).is_ready() {
                 *slot = Some(None);
             }
-            if slot.is_some() && !started {
+            if slot.is_some() && !started && may_skip {
                 return Poll::Ready(None);
             }
         }
@@ -175,7 +178,13 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 let timer = io.clock.sleep(deadline.saturating_sub(io.clock.now()));
                 let done = race(
                     io.stop.as_mut(),
-                    drive(io.robot.execute(row, dof), fut.as_mut(), timer, &mut slot),
+                    drive(
+                        seg.next > 0,
+                        io.robot.execute(row, dof),
+                        fut.as_mut(),
+                        timer,
+                        &mut slot,
+                    ),
                 )
                 .await;
                 match done {

@@ -41,8 +41,10 @@ impl Interventions {
 #[derive(Debug, Clone)]
 pub struct Guardrails {
     owned: Vec<bool>,
-    limits: Vec<Option<[f32; 2]>>,
-    max_step: Vec<Option<f32>>,
+    /// Per dimension: `[lower, upper]`, infinite where there is no limit.
+    limits: Vec<[f32; 2]>,
+    /// Per dimension, infinite where there is no limit.
+    max_step: Vec<f32>,
 }
 
 impl Guardrails {
@@ -67,8 +69,14 @@ impl Guardrails {
         }
         Guardrails {
             owned,
-            limits,
-            max_step,
+            limits: limits
+                .iter()
+                .map(|l| l.unwrap_or([f32::NEG_INFINITY, f32::INFINITY]))
+                .collect(),
+            max_step: max_step
+                .iter()
+                .map(|m| m.unwrap_or(f32::INFINITY))
+                .collect(),
         }
     }
 
@@ -78,28 +86,36 @@ impl Guardrails {
         let dof = current.len();
         let mut out = Interventions::default();
         let mut prev = current.to_vec();
+        let rules = self
+            .owned
+            .iter()
+            .zip(&self.limits)
+            .zip(&self.max_step)
+            .zip(current);
         for row in rows.chunks_exact_mut(dof) {
             let (mut clamped, mut held) = (false, false);
-            for d in 0..dof {
-                let asked = row[d];
-                let mut v = asked;
-                if !self.owned[d] {
-                    v = current[d];
-                    held |= v != asked;
+            for ((((&owned, &[lo, hi]), &ms), &now), (v, prev)) in
+                rules.clone().zip(row.iter_mut().zip(prev.iter_mut()))
+            {
+                let asked = *v;
+                let safe = if !owned {
+                    held |= now != asked;
+                    now
                 } else {
-                    if let Some([lo, hi]) = self.limits[d] {
-                        v = v.clamp(lo, hi);
-                    }
-                    if let Some(ms) = self.max_step[d] {
-                        v = prev[d] + (v - prev[d]).clamp(-ms, ms);
-                    }
-                    if v != asked {
+                    let limited = asked.clamp(lo, hi);
+                    let safe = if ms.is_finite() {
+                        *prev + (limited - *prev).clamp(-ms, ms)
+                    } else {
+                        limited
+                    };
+                    if safe != asked {
                         clamped = true;
-                        out.max_clamp = out.max_clamp.max(f64::from((v - asked).abs()));
+                        out.max_clamp = out.max_clamp.max(f64::from((safe - asked).abs()));
                     }
-                }
-                row[d] = v;
-                prev[d] = v;
+                    safe
+                };
+                *v = safe;
+                *prev = safe;
             }
             out.clamped_steps += u32::from(clamped);
             out.held_steps += u32::from(held);

@@ -13,6 +13,8 @@
 //! events (an item done; an item left undone) and in each reply's `sim` field, but it never
 //! looks at the executor's thresholds: it only knows what a real robot and model would.
 
+pub mod study;
+
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -261,6 +263,7 @@ struct WorldState {
     tracer: Option<Tracer>,
     clock: SimClock,
     images: Vec<(u8, Bytes)>,
+    step_table: Vec<(f32, f32)>,
 }
 
 /// The simulated world the VLA and the robot share.
@@ -304,6 +307,9 @@ impl World {
             tracer,
             clock,
             images: Vec::new(),
+            step_table: (0..cfg.horizon.max(1))
+                .map(|k| (k as f32 * 0.05).sin_cos())
+                .collect(),
             cfg,
         })))
     }
@@ -440,14 +446,31 @@ impl WorldState {
         let phase = i.map_or(0.0, |i| self.items[i].progress()) as f32;
         let dims: &[usize] = i.map_or(&[], |i| &self.items[i].dims);
         let mut data = Vec::with_capacity(horizon * dof);
-        for step in 0..horizon {
-            for (d, &q) in self.pose.iter().enumerate() {
-                // Small, smooth motions of the stage's arm around the current pose.
-                let w = (phase * 6.0 + step as f32 * 0.05 + d as f32).sin();
-                data.push(if dims.contains(&d) { q + 0.002 * w } else { q });
+        for _ in 0..horizon {
+            data.extend_from_slice(&self.pose);
+        }
+        // Small, smooth motions of the stage's arm around the current pose:
+        // sin(a_d + 0.05·step), expanded so that only a sine and cosine per joint are computed
+        // per inference, since this runs for every inference of every simulated episode.
+        let start: Vec<(usize, f32, f32)> = dims
+            .iter()
+            .filter(|&&d| d < dof)
+            .map(|&d| {
+                let (s, c) = (phase * 6.0 + d as f32).sin_cos();
+                (d, 0.002 * s, 0.002 * c)
+            })
+            .collect();
+        for (row, &(s_step, c_step)) in data.chunks_exact_mut(dof).zip(self.steps()) {
+            for &(d, s, c) in &start {
+                row[d] += s * c_step + c * s_step;
             }
         }
         Actions { horizon, dof, data }
+    }
+
+    /// `sin` and `cos` of `0.05·step` for each step of a chunk.
+    fn steps(&self) -> &[(f32, f32)] {
+        &self.step_table
     }
 
     fn image(&mut self, cam: usize, level: u8) -> Bytes {

@@ -815,14 +815,16 @@ impl Cx<'_> {
         }
         let mut out = Vec::new();
         let mut ok = true;
-        let mut ids: HashMap<String, (usize, usize)> = HashMap::new();
+        let mut ids: HashMap<String, usize> = HashMap::new();
         let mut stages = 0u64;
         for item in items {
             // Duplicate ids are checked on the id alone, so they are found even when the rest
             // of the subtask has errors of its own.
             let id = id_text(item);
             if let Some(id) = &id {
-                if let Some((line, col)) = ids.get(id) {
+                if let Some(&first) = ids.get(id) {
+                    // Only located when reported: locating every id would be quadratic.
+                    let (line, col) = line_col(self.text, first);
                     self.err_help(
                         "duplicate-id",
                         format!("subtask id `{id}` is used twice"),
@@ -834,7 +836,7 @@ impl Cx<'_> {
                     );
                     ok = false;
                 } else {
-                    ids.insert(id.clone(), line_col(self.text, id_node(item).span.start));
+                    ids.insert(id.clone(), id_node(item).span.start);
                 }
             }
             let Some(s) = self.subtask(item, arms) else {

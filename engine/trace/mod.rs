@@ -212,6 +212,11 @@ impl RunOutcome {
 /// Receives every event with its serialised line (no trailing newline).
 pub trait TraceSink: Send {
     fn record(&mut self, event: &Event, line: &str) -> io::Result<()>;
+
+    /// Whether it reads `line`; when no sink does, events are not serialised at all.
+    fn needs_line(&self) -> bool {
+        true
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -241,9 +246,14 @@ impl Tracer {
 
     /// Sends the event to every sink; the first error is returned after all sinks had it.
     pub fn emit(&self, event: Event) -> Result<(), TraceError> {
-        let line = serde_json::to_string(&event).map_err(io::Error::other)?;
+        let mut sinks = self.lock();
+        let line = if sinks.iter().any(|s| s.needs_line()) {
+            serde_json::to_string(&event).map_err(io::Error::other)?
+        } else {
+            String::new()
+        };
         let mut first = None;
-        for sink in self.lock().iter_mut() {
+        for sink in sinks.iter_mut() {
             if let Err(e) = sink.record(&event, &line) {
                 first.get_or_insert(e);
             }

@@ -99,6 +99,12 @@ pub fn config(opts: &PeerOptions) -> Result<zenoh::Config, PeerError> {
                     listen: {{ endpoints: [] }},
                     connect: {{ endpoints: [], timeout_ms: {}, exit_on_failure: true }},
                     scouting: {{ multicast: {{ enabled: false }} }},
+                    transport: {{
+                        link: {{
+                            tx: {{ queue: {{ size: {{ data: 16 }} }} }},
+                            rx: {{ buffer_size: 4194304 }},
+                        }},
+                    }},
                 }}"#,
                 opts.connect_timeout.as_millis()
             );

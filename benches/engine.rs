@@ -1,0 +1,276 @@
+//! In-process benchmarks: compiling task files, the executor's own cost per inference, the
+//! wire format, and simulated episodes per second.
+//!
+//! `cargo bench --bench engine`; figures go to `target/seqrun-bench.jsonl`.
+
+mod common;
+
+use std::hint::black_box;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use criterion::Criterion;
+
+use seqrun::compile::compile;
+use seqrun::exec::{
+    Actions, Executor, Image, Observation, Reply, Robot, RobotError, RunInfo, Vla, VlaError,
+    WallClock,
+};
+use seqrun::sim::{self, SimConfig};
+use seqrun::spec::load_bytes;
+use seqrun::trace::{JsonlFile, Tracer};
+use seqrun::transport::wire;
+
+use common::{criterion, figures, record, record_rate, timed};
+
+/// A task file with `n` subtasks on the ALOHA robot of `tasks/candy.yaml`.
+fn task_text(n: usize) -> String {
+    let candy = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tasks/candy.yaml"))
+        .expect("tasks/candy.yaml");
+    let head = &candy[..candy.find("subtasks:").expect("a subtasks list")];
+    let mut text = format!("{head}subtasks:\n");
+    for i in 0..n {
+        let arm = if i % 2 == 0 { "left" } else { "right" };
+        text.push_str(&format!(
+            "  - id: s{i}\n    prompt: Pick up item {i}\n    arm: {arm}\n"
+        ));
+    }
+    text
+}
+
+fn compile_task(c: &mut Criterion) {
+    for n in [100, 1_000, 10_000] {
+        let text = task_text(n);
+        let name = format!("{n} stages");
+        let work = || {
+            let loaded = load_bytes("bench.yaml", text.as_bytes()).expect("a valid task");
+            black_box(compile(&loaded.task).expect("a valid graph"));
+        };
+        c.bench_function(&format!("compile/{name}"), |b| b.iter(work));
+        timed(
+            "compile",
+            &name,
+            if n == 10_000 { 30 } else { 200 },
+            1,
+            work,
+        );
+    }
+}
+
+/// Answers at once with the same chunk and a high `p`, `n` times, then a low one; notes when
+/// each request came.
+struct NullVla {
+    reply: Reply,
+    left: usize,
+    calls: Arc<Mutex<Vec<Instant>>>,
+}
+
+impl Vla for NullVla {
+    async fn infer(&mut self, _: &Observation, _: &str) -> Result<Reply, VlaError> {
+        self.calls.lock().unwrap().push(Instant::now());
+        let mut r = self.reply.clone();
+        if self.left == 0 {
+            r.p = Some(0.0);
+        } else {
+            self.left -= 1;
+        }
+        Ok(r)
+    }
+}
+
+/// Does nothing, at once.
+struct NullRobot {
+    obs: Observation,
+}
+
+impl Robot for NullRobot {
+    async fn observe(&mut self) -> Result<Observation, RobotError> {
+        Ok(self.obs.clone())
+    }
+    async fn execute(&mut self, _: &[f32], _: usize) -> Result<(), RobotError> {
+        Ok(())
+    }
+    async fn stop(&mut self) -> Result<(), RobotError> {
+        Ok(())
+    }
+    async fn home(&mut self, _: &[f32]) -> Result<(), RobotError> {
+        Ok(())
+    }
+}
+
+fn chunk() -> Reply {
+    Reply {
+        actions: Actions {
+            horizon: 50,
+            dof: 14,
+            data: vec![0.1; 50 * 14],
+        },
+        p: Some(0.9),
+        features: None,
+        extra: Default::default(),
+    }
+}
+
+/// One stage of `inferences` inferences with null peers; the time between two requests is
+/// one executor step, everything but the VLA's and the robot's own work.
+fn executor_steps(inferences: usize, tracer: Tracer, inference: &str) -> Vec<Duration> {
+    let text = task_text(1).replace(
+        "defaults:\n",
+        &format!("defaults:\n  inference: {inference}\n"),
+    );
+    let graph = compile(&load_bytes("bench.yaml", text.as_bytes()).unwrap().task).unwrap();
+    let calls = Arc::new(Mutex::new(Vec::with_capacity(inferences + 1)));
+    let vla = NullVla {
+        reply: chunk(),
+        left: inferences,
+        calls: calls.clone(),
+    };
+    let robot = NullRobot {
+        obs: Observation {
+            state: graph.robot.home.clone(),
+            images: Vec::new(),
+        },
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let mut ex = Executor::new(&graph, vla, robot, WallClock::default(), tracer);
+    rt.block_on(ex.run(RunInfo::default())).unwrap();
+    let calls = calls.lock().unwrap();
+    calls.windows(2).map(|w| w[1] - w[0]).collect()
+}
+
+fn executor_overhead(c: &mut Criterion) {
+    let n = if common::measuring() { 20_000 } else { 10 };
+    c.bench_function("executor/1000 inferences, no trace", |b| {
+        b.iter(|| executor_steps(1_000, Tracer::new(), "synchronous"))
+    });
+    record(
+        "executor",
+        "per inference, no trace sink",
+        figures(executor_steps(n, Tracer::new(), "synchronous")),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let file = JsonlFile::create(&dir.path().join("trace.jsonl")).unwrap();
+    record(
+        "executor",
+        "per inference, JSONL trace file",
+        figures(executor_steps(n, Tracer::new().with(file), "synchronous")),
+    );
+    record(
+        "executor",
+        "per inference, pipelined, no trace sink",
+        figures(executor_steps(n, Tracer::new(), "pipelined")),
+    );
+}
+
+/// An observation of three cameras of `shape`, 14 joint values.
+pub fn observation(shape: [usize; 3]) -> Observation {
+    let size = shape.iter().product();
+    Observation {
+        state: vec![0.25; 14],
+        images: sim::CAMERAS
+            .iter()
+            .enumerate()
+            .map(|(i, name)| Image {
+                name: (*name).into(),
+                shape: shape.to_vec(),
+                data: Bytes::from(vec![i as u8; size]),
+            })
+            .collect(),
+    }
+}
+
+fn wire_format(c: &mut Criterion) {
+    for (label, shape) in [("452 KB", [3, 224, 224]), ("2.76 MB", [480, 640, 3])] {
+        let obs = observation(shape);
+        let bytes = Bytes::from(wire::encode_observation(&obs, Some("Pick up the kinder")));
+        c.bench_function(&format!("wire/encode observation {label}"), |b| {
+            b.iter(|| black_box(wire::encode_observation(&obs, Some("Pick up the kinder"))))
+        });
+        c.bench_function(&format!("wire/decode observation {label}"), |b| {
+            b.iter(|| black_box(wire::decode_observation(&bytes).unwrap()))
+        });
+        timed(
+            "wire",
+            &format!("encode observation {label}"),
+            2_000,
+            1,
+            || {
+                black_box(wire::encode_observation(&obs, Some("Pick up the kinder")));
+            },
+        );
+        timed(
+            "wire",
+            &format!("decode observation {label}"),
+            2_000,
+            1,
+            || {
+                black_box(wire::decode_observation(&bytes).unwrap());
+            },
+        );
+    }
+    let reply = chunk();
+    let encoded = wire::encode_reply(&reply, &[]);
+    timed("wire", "encode reply 50×14", 20_000, 1, || {
+        black_box(wire::encode_reply(&reply, &[]));
+    });
+    timed("wire", "decode reply 50×14", 20_000, 1, || {
+        black_box(wire::decode_reply(&encoded, 14).unwrap());
+    });
+}
+
+/// Whole candy episodes on the simulator, on this thread, with no trace sink.
+fn episodes(c: &mut Criterion) {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tasks/candy.yaml");
+    let text = std::fs::read(path).unwrap();
+    let graph = compile(&load_bytes(path, &text).unwrap().task).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    for (label, size) in [("8×8 images", 8), ("224×224 images", 224)] {
+        let mut seed = 0;
+        let mut episode = || {
+            let cfg = SimConfig {
+                seed,
+                image_height: size,
+                image_width: size,
+                ..SimConfig::default()
+            };
+            seed += 1;
+            let (r, _) = rt
+                .block_on(sim::run(
+                    &graph,
+                    cfg,
+                    Tracer::new(),
+                    RunInfo::default(),
+                    None,
+                ))
+                .unwrap();
+            black_box(r);
+        };
+        c.bench_function(&format!("sim/candy episode, {label}"), |b| {
+            b.iter(&mut episode)
+        });
+        let n = if common::measuring() { 2_000 } else { 2 };
+        let t = Instant::now();
+        for _ in 0..n {
+            episode();
+        }
+        record_rate(
+            "sim",
+            &format!("candy episodes, {label}"),
+            n as f64 / t.elapsed().as_secs_f64(),
+        );
+    }
+}
+
+fn main() {
+    let mut c = criterion();
+    compile_task(&mut c);
+    executor_overhead(&mut c);
+    wire_format(&mut c);
+    episodes(&mut c);
+    c.final_summary();
+}

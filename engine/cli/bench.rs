@@ -1,0 +1,231 @@
+//! `seqrun bench`: studies on the simulator, judged by its ground truth.
+//!
+//! `stop` compares how late the robot stops after a stage is done, synchronous chunking
+//! against pipelined inference; `accuracy` compares fixed time budgets with the completion
+//! gate, at the default and at a high noise level. Both run on virtual time, single-threaded,
+//! with small camera images (the simulated VLA does not look at them).
+
+use std::path::PathBuf;
+
+use comfy_table::{ContentArrangement, Table, presets};
+use serde::Serialize;
+
+use super::{EXIT_INVALID, EXIT_OK, Format, load_and_compile};
+use crate::sim::SimConfig;
+use crate::sim::study::{self, Outcome, Strategy};
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCmd {
+    /// Stop latency: synchronous chunking against pipelined inference, over many seeds.
+    Stop(StopArgs),
+    /// Transition accuracy: fixed time budgets against the completion gate, over many seeds.
+    Accuracy(AccuracyArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct StopArgs {
+    /// Task file.
+    task: PathBuf,
+    /// Seeds 0..N.
+    #[arg(long, default_value_t = 200)]
+    seeds: u64,
+    /// Actions executed per chunk in synchronous mode (of the simulator's 50).
+    #[arg(long, default_value_t = 25)]
+    actions_per_chunk: u32,
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct AccuracyArgs {
+    /// Task file.
+    task: PathBuf,
+    /// Seeds 0..N, for each noise level.
+    #[arg(long, default_value_t = 1000)]
+    seeds: u64,
+    /// Threshold τ of the gate.
+    #[arg(long, default_value_t = 0.2)]
+    threshold: f64,
+    /// Debounce of the debounced gate.
+    #[arg(long, default_value_t = 2)]
+    debounce: u32,
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The simulator as the studies use it.
+fn base() -> SimConfig {
+    SimConfig {
+        image_height: 8,
+        image_width: 8,
+        ..SimConfig::default()
+    }
+}
+
+fn evaluate_all(
+    task: &crate::spec::TaskFile,
+    strategies: &[(String, Strategy)],
+    cfg: &SimConfig,
+    seeds: u64,
+) -> Result<Vec<Outcome>, String> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .map_err(|e| e.to_string())?;
+    rt.block_on(async {
+        let mut out = Vec::new();
+        for (name, s) in strategies {
+            let o = study::evaluate(name, task, s, cfg, 0..seeds)
+                .await
+                .map_err(|e| e.to_string())?;
+            out.push(o);
+        }
+        Ok(out)
+    })
+}
+
+fn table(rows: &[Outcome], with_stalls: bool) -> Table {
+    let mut t = Table::new();
+    let mut header = vec![
+        "strategy",
+        "early (sequence errors)",
+        "late: median (ms)",
+        "mean (ms)",
+        "p95 (ms)",
+    ];
+    if with_stalls {
+        header.push("stalls");
+    }
+    header.push("episodes ok");
+    t.load_preset(presets::UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(header);
+    for r in rows {
+        let mut row = vec![
+            r.name.clone(),
+            format!(
+                "{} ({:.1}%)",
+                r.early,
+                100.0 * r.early as f64 / r.stages.max(1) as f64
+            ),
+            format!("{:.0}", r.late_median_ms),
+            format!("{:.0}", r.late_mean_ms),
+            format!("{:.0}", r.late_p95_ms),
+        ];
+        if with_stalls {
+            row.push(r.stalls.to_string());
+        }
+        row.push(format!("{}/{}", r.succeeded, r.episodes));
+        t.add_row(row);
+    }
+    t
+}
+
+#[derive(Serialize)]
+struct Column<'a> {
+    noise: &'a str,
+    sim: SimConfig,
+    strategies: Vec<Outcome>,
+}
+
+pub fn bench(cmd: BenchCmd) -> u8 {
+    match cmd {
+        BenchCmd::Stop(a) => stop(a),
+        BenchCmd::Accuracy(a) => accuracy(a),
+    }
+}
+
+fn stop(a: StopArgs) -> u8 {
+    let Ok((loaded, _)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    if a.seeds == 0 || a.actions_per_chunk == 0 {
+        eprintln!("error: --seeds and --actions-per-chunk must be at least 1");
+        return EXIT_INVALID;
+    }
+    let cfg = base();
+    let strategies = study::stop_latency_strategies(&loaded.task, a.actions_per_chunk);
+    let rows = match evaluate_all(&loaded.task, &strategies, &cfg, a.seeds) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    if a.json {
+        let col = Column {
+            noise: "default",
+            sim: cfg,
+            strategies: rows,
+        };
+        println!("{}", serde_json::to_string_pretty(&col).expect("JSON"));
+        return EXIT_OK;
+    }
+    println!(
+        "stop latency: from a stage's work truly done to the robot's stop, `{}`, seeds 0..{}",
+        loaded.task.task, a.seeds
+    );
+    println!(
+        "(simulator: inference {} ms, control {} Hz, chunks of {}, noise {})",
+        cfg.inference_ms, cfg.control_hz, cfg.horizon, cfg.noise
+    );
+    println!("{}", table(&rows, false));
+    if let [s, p] = &rows[..] {
+        if p.late_median_ms > 0.0 {
+            println!(
+                "median: {:.1}× lower with pipelining; p95: {:.1}× lower",
+                s.late_median_ms / p.late_median_ms,
+                s.late_p95_ms / p.late_p95_ms.max(f64::MIN_POSITIVE)
+            );
+        }
+    }
+    EXIT_OK
+}
+
+fn accuracy(a: AccuracyArgs) -> u8 {
+    let Ok((loaded, _)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    if a.seeds == 0 || a.debounce == 0 || !(0.0..=1.0).contains(&a.threshold) {
+        eprintln!("error: --seeds and --debounce must be at least 1, --threshold in [0, 1]");
+        return EXIT_INVALID;
+    }
+    let default = base();
+    let high = study::high_noise(&default);
+    let mut columns = Vec::new();
+    for (noise, cfg) in [("default", default), ("high", high)] {
+        let strategies = study::accuracy_strategies(&loaded.task, &cfg, a.threshold, a.debounce);
+        match evaluate_all(&loaded.task, &strategies, &cfg, a.seeds) {
+            Ok(rows) => columns.push(Column {
+                noise,
+                sim: cfg,
+                strategies: rows,
+            }),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return EXIT_INVALID;
+            }
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&columns).expect("JSON"));
+        return EXIT_OK;
+    }
+    for c in &columns {
+        println!(
+            "transition accuracy, `{}`, {} noise (σ = {}, spurious dips {}%), seeds 0..{}",
+            loaded.task.task,
+            c.noise,
+            c.sim.noise,
+            c.sim.dip_rate * 100.0,
+            a.seeds
+        );
+        println!("{}\n", table(&c.strategies, true));
+    }
+    println!(
+        "early: stages left before their work was done; late: from done to the robot's stop; \
+         stalls: stages that ran into their timeout"
+    );
+    EXIT_OK
+}

@@ -1,0 +1,283 @@
+//! Studies on the simulator: one task under several strategies, over many seeds, judged by
+//! ground truth. `seqrun bench stop` and `seqrun bench accuracy` print them.
+//!
+//! A strategy rewrites the task file's stage settings (threshold, debounce, inference,
+//! timeouts) and nothing else, so every strategy meets the same items, noise and dips for a
+//! given seed. Lateness is the simulator's stop latency: the virtual time from the moment a
+//! stage's work is truly done to the robot's next stop.
+
+use std::ops::Range;
+use std::sync::{Arc, Mutex};
+
+use serde::Serialize;
+
+use super::SimConfig;
+use crate::compile::{CompileError, compile};
+use crate::exec::{ExecError, RunInfo};
+use crate::spec::{FinalPolicy, Inference, Policy, TaskFile};
+use crate::trace::{Event, RunOutcome, TraceSink, Tracer};
+
+/// How stages end.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Strategy {
+    /// Each stage runs for a fixed time and then the run moves on, whatever the VLA says:
+    /// what people do without a completion signal.
+    FixedBudget { seconds: f64 },
+    /// The completion gate on the VLA's `p`.
+    Gate {
+        threshold: f64,
+        debounce: u32,
+        inference: Inference,
+        /// Actions executed per chunk; `None`: as the task file says.
+        actions_per_chunk: Option<u32>,
+    },
+}
+
+impl Strategy {
+    /// The task with every stage set up for this strategy.
+    pub fn apply(&self, task: &TaskFile) -> TaskFile {
+        let mut t = task.clone();
+        match *self {
+            Strategy::FixedBudget { seconds } => {
+                // p is never below 0, so the gate never fires: the timeout ends each stage.
+                t.defaults.threshold = 0.0;
+                t.defaults.debounce = 1;
+                t.defaults.timeout_s = seconds;
+                t.defaults.on_timeout = Policy::Final(FinalPolicy::Skip);
+                for s in &mut t.subtasks {
+                    s.threshold = None;
+                    s.timeout_s = None;
+                    s.on_timeout = None;
+                }
+            }
+            Strategy::Gate {
+                threshold,
+                debounce,
+                inference,
+                actions_per_chunk,
+            } => {
+                t.defaults.threshold = threshold;
+                t.defaults.debounce = debounce;
+                t.defaults.inference = inference;
+                if let Some(n) = actions_per_chunk {
+                    t.defaults.actions_per_chunk = n;
+                }
+                for s in &mut t.subtasks {
+                    s.threshold = None;
+                    s.debounce = None;
+                    s.inference = None;
+                    if actions_per_chunk.is_some() {
+                        s.actions_per_chunk = None;
+                    }
+                }
+            }
+        }
+        t
+    }
+}
+
+/// A strategy's results over all seeds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Outcome {
+    pub name: String,
+    pub strategy: Strategy,
+    pub episodes: u64,
+    /// Episodes that ended in `success`.
+    pub succeeded: u64,
+    /// Stage attempts started.
+    pub stages: u64,
+    /// Stages left before their work was done: sequence errors.
+    pub early: u64,
+    /// Stage attempts that ended by their timeout: the gate never fired in time.
+    pub stalls: u64,
+    /// Stop latency of every stage whose work was done, sorted, in milliseconds.
+    #[serde(skip)]
+    pub latencies_ms: Vec<f64>,
+    pub late_mean_ms: f64,
+    pub late_median_ms: f64,
+    pub late_p95_ms: f64,
+    pub late_max_ms: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StudyError {
+    #[error(transparent)]
+    Compile(#[from] CompileError),
+    #[error(transparent)]
+    Exec(#[from] ExecError),
+}
+
+/// Counts stage starts and timeouts without serialising anything.
+#[derive(Clone, Default)]
+struct Counts(Arc<Mutex<(u64, u64)>>);
+
+impl TraceSink for Counts {
+    fn needs_line(&self) -> bool {
+        false
+    }
+
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        let mut c = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        match event {
+            Event::StageStarted { .. } => c.0 += 1,
+            Event::Stop { reason, .. } if reason == "timeout" => c.1 += 1,
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// Nearest-rank percentile of sorted values; 0 for none.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let rank = (q * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+/// Runs `strategy` on `task` for each seed in `seeds`, with `cfg` otherwise.
+pub async fn evaluate(
+    name: &str,
+    task: &TaskFile,
+    strategy: &Strategy,
+    cfg: &SimConfig,
+    seeds: Range<u64>,
+) -> Result<Outcome, StudyError> {
+    let graph = compile(&strategy.apply(task))?;
+    let mut out = Outcome {
+        name: name.to_owned(),
+        strategy: strategy.clone(),
+        episodes: 0,
+        succeeded: 0,
+        stages: 0,
+        early: 0,
+        stalls: 0,
+        latencies_ms: Vec::new(),
+        late_mean_ms: 0.0,
+        late_median_ms: 0.0,
+        late_p95_ms: 0.0,
+        late_max_ms: 0.0,
+    };
+    for seed in seeds {
+        let counts = Counts::default();
+        let tracer = Tracer::new().with(counts.clone());
+        let cfg = SimConfig {
+            seed,
+            ..cfg.clone()
+        };
+        let (result, truth) = super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        let (stages, stalls) = *counts.0.lock().unwrap_or_else(|p| p.into_inner());
+        out.episodes += 1;
+        out.succeeded += u64::from(result.outcome == RunOutcome::Success);
+        out.stages += stages;
+        out.stalls += stalls;
+        out.early += truth.left_undone.len() as u64;
+        out.latencies_ms.extend(
+            truth
+                .stop_latency
+                .iter()
+                .map(|(_, d)| d.as_secs_f64() * 1000.0),
+        );
+    }
+    let l = &mut out.latencies_ms;
+    l.sort_by(f64::total_cmp);
+    if !l.is_empty() {
+        out.late_mean_ms = l.iter().sum::<f64>() / l.len() as f64;
+    }
+    out.late_median_ms = percentile(l, 0.5);
+    out.late_p95_ms = percentile(l, 0.95);
+    out.late_max_ms = l.last().copied().unwrap_or(0.0);
+    Ok(out)
+}
+
+/// Stop latency: synchronous `actions_per_chunk`-of-`horizon` chunking against pipelined
+/// inference, with the task's threshold and debounce.
+pub fn stop_latency_strategies(task: &TaskFile, actions_per_chunk: u32) -> Vec<(String, Strategy)> {
+    let d = &task.defaults;
+    let gate = |inference| Strategy::Gate {
+        threshold: d.threshold,
+        debounce: d.debounce,
+        inference,
+        actions_per_chunk: Some(actions_per_chunk),
+    };
+    vec![
+        (
+            format!("synchronous, {actions_per_chunk} actions per chunk"),
+            gate(Inference::Synchronous),
+        ),
+        ("pipelined".to_owned(), gate(Inference::Pipelined)),
+    ]
+}
+
+/// The simulator settings of the "high noise" column: noisier `p` and spurious dips.
+pub fn high_noise(cfg: &SimConfig) -> SimConfig {
+    SimConfig {
+        noise: 0.15,
+        dip_rate: 0.05,
+        ..cfg.clone()
+    }
+}
+
+/// Transition accuracy: fixed time budgets against the completion gate at `threshold`, with
+/// and without debounce, synchronous and pipelined.
+pub fn accuracy_strategies(
+    task: &TaskFile,
+    cfg: &SimConfig,
+    threshold: f64,
+    debounce: u32,
+) -> Vec<(String, Strategy)> {
+    // Time a stage takes with synchronous chunking, per control step of work.
+    let apc = f64::from(task.defaults.actions_per_chunk.max(1));
+    let per_step = 1.0 / cfg.control_hz + cfg.inference_ms / 1000.0 / apc;
+    let median = f64::from(cfg.steps_min + cfg.steps_max) / 2.0 * per_step;
+    let longest = f64::from(cfg.steps_max.max(cfg.steps_min)) * per_step;
+    let gate = |debounce, inference| Strategy::Gate {
+        threshold,
+        debounce,
+        inference,
+        actions_per_chunk: None,
+    };
+    vec![
+        (
+            format!("fixed budget {:.1} s (median stage)", median),
+            Strategy::FixedBudget { seconds: median },
+        ),
+        (
+            format!("fixed budget {:.1} s (longest stage)", longest),
+            Strategy::FixedBudget { seconds: longest },
+        ),
+        (
+            format!("gate τ={threshold}"),
+            gate(1, Inference::Synchronous),
+        ),
+        (
+            format!("gate τ={threshold}, debounce {debounce}"),
+            gate(debounce, Inference::Synchronous),
+        ),
+        (
+            format!("gate τ={threshold}, pipelined"),
+            gate(1, Inference::Pipelined),
+        ),
+        (
+            format!("gate τ={threshold}, debounce {debounce}, pipelined"),
+            gate(debounce, Inference::Pipelined),
+        ),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&v, 0.5), 50.0);
+        assert_eq!(percentile(&v, 0.95), 95.0);
+        assert_eq!(percentile(&v, 1.0), 100.0);
+        assert_eq!(percentile(&[3.0], 0.95), 3.0);
+        assert_eq!(percentile(&[], 0.5), 0.0);
+    }
+}
