@@ -36,6 +36,15 @@ use seqrun::transport::wire;
 
 use common::{figures, record};
 
+/// Labels the figures of a build with zenoh's shared-memory transport.
+fn zenoh_label(what: &str) -> String {
+    if cfg!(feature = "shm") {
+        format!("{what}, shared memory")
+    } else {
+        what.to_owned()
+    }
+}
+
 const PROMPT: &str = "Pick up the kinder";
 
 fn observation(shape: [usize; 3]) -> Observation {
@@ -317,7 +326,7 @@ fn main() {
             }
             record(
                 "transport",
-                &format!("raw zenoh query/reply {label}"),
+                &format!("{} {label}", zenoh_label("raw zenoh query/reply")),
                 figures(raw),
             );
             let vla = ZenohVla::connect(&session, &opts, 14, Tracer::new(), WallClock::default())
@@ -326,9 +335,13 @@ fn main() {
             let steps = engine_steps(vla, &obs, secs).await;
             record(
                 "transport",
-                &format!("engine step, zenoh {label}"),
+                &format!("{} {label}", zenoh_label("engine step, zenoh")),
                 figures(steps),
             );
+            if cfg!(feature = "shm") {
+                // The websocket does not change with zenoh's features.
+                continue;
+            }
             let ws = WebsocketVla::connect(wport).await;
             let steps = engine_steps(ws, &obs, secs).await;
             record(

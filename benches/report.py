@@ -1,0 +1,278 @@
+#!/usr/bin/env python3
+"""Runs every seqrun benchmark and writes BENCHMARKS.md.
+
+    python3 benches/report.py            # cargo benches, the simulator studies, shared memory
+    python3 benches/report.py --no-shm   # without the zenoh build with shared memory
+
+The figures come from `cargo bench` (target/seqrun-bench.jsonl, written by benches/common)
+and from `seqrun bench stop|accuracy --json`; each target is checked against them here, so
+the verdicts in BENCHMARKS.md are those of this run. The paragraphs that explain a miss are
+the findings of profiling it (BENCHMARKS.md says how); they are printed only for a target
+this run missed.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIGURES = os.path.join(ROOT, "target", "seqrun-bench.jsonl")
+
+
+def run(cmd, **kw):
+    print("+", " ".join(cmd), file=sys.stderr, flush=True)
+    return subprocess.run(cmd, cwd=ROOT, check=True, **kw)
+
+
+def machine():
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    rustc = subprocess.run(["rustc", "--version"], capture_output=True, text=True).stdout.strip()
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "kernel": platform.release(),
+        "rustc": rustc,
+        "date": datetime.date.today().isoformat(),
+    }
+
+
+def load_figures():
+    out = {}
+    with open(FIGURES) as f:
+        for line in f:
+            r = json.loads(line)
+            out[(r["group"], r["name"])] = r
+    return out
+
+
+def ms(ns):
+    return ns / 1e6
+
+
+def fmt_time(ns):
+    if ns < 1e3:
+        return f"{ns:.0f} ns"
+    if ns < 1e6:
+        return f"{ns / 1e3:.2f} µs"
+    return f"{ns / 1e6:.3f} ms"
+
+
+def verdict(ok):
+    return "met" if ok else "**missed**"
+
+
+MISSES = {
+    "zenoh_vs_raw": """The engine step adds, to the raw query/reply, the executor (about 1.3 µs,
+see the executor figures), encoding the observation (one copy of the images into a MessagePack
+buffer: the wire figures) and the server decoding it (one more copy out of zenoh's buffer). On
+this 2-core machine two runs of the same raw query differ by more than these costs.""",
+    "zenoh_vs_websocket": """On TCP loopback, zenoh is slower than a plain websocket for messages
+of several hundred KB on this 2-core machine. A profile of the transport benchmark (`perf record
+-g -- target/release/deps/transport-* --bench`, which follows the server processes too) puts
+about 40 % of all samples in zenoh's own transport threads (`tx-0` about 20 %, `rx-0` and
+`rx-1` about 20 %), mostly socket copies and wake-ups (`_copy_from_iter`, `_copy_to_iter`,
+`_raw_spin_unlock_irqrestore`, `finish_task_switch`), and about 16 % in user-space `memmove`.
+zenoh copies a payload into 64 KB batches on the way out, hands each batch from the session to
+its TX thread, and on the way in from its RX thread back, reassembling the fragments: several
+copies and thread hand-offs per message, where a websocket writes its frame from the calling
+task. zenoh's `lowlatency` transport skips that pipeline but cannot fragment, so it cannot carry
+an observation over 64 KB. What zenoh brings instead is routing, discovery, access control, TLS
+and shared memory on one host (below).""",
+    "episodes": """A candy episode is about 63 inferences and 1,500 simulated control steps, so
+10,000 episodes/s needs about 1.6 µs per inference, simulator included; this run needed more (its
+figure divided by 63). The profile (`cargo build --release --example episodes` then `perf record
+-g target/release/examples/episodes 20000`) spreads that time: the safety rules on each executed
+chunk (about 16 %), the simulated VLA's reply — a fresh 50×14 chunk, its `p` and the `sim`
+ground-truth fields (about 14 %), the executor's own loop (about 14 %), the allocator (about
+13 %: each reply, observation and event allocates), checking the reply (about 4 %). No single
+part would get the figure to the target; it would take fewer allocations per inference
+throughout.""",
+    "stop_latency": """With one inference in flight at a time, a pipelined stop needs, after the
+stage is truly done, the next observation (on average half an inference period later), one
+inference (86 ms) and the end of the action under way (up to 20 ms): at best a median of about
+86 + 43 = 129 ms, so against synchronous 25-of-50 chunking (median about 250 + 86 = 336 ms) the
+best possible ratio is about 2.6×. A 3× lower median needs a second inference in flight, which
+only a VLA server that computes two at once (two GPUs, or batching) could answer without
+queueing; seqrun keeps one in flight.""",
+    "shm": """This is zenoh's implicit shared-memory transport (`transport_optimization`, on
+by default in a build with `shared-memory`): zenoh copies large queries and replies into a
+shared-memory pool and hands them over without the socket. That removes the socket copies, not
+the others: the engine encodes the images into one MessagePack buffer (the wire figures), zenoh
+copies that buffer into shared memory, and the server copies the received payload out to decode
+it, with zenoh's thread hand-offs on both sides. Reaching 0.5 ms would need the engine to encode
+straight into a buffer allocated from zenoh's `ShmProvider` and the server to decode in place;
+seqrun does not do that. The `shm` feature stays available since it lowers the large step.""",
+}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
+    ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
+    args = ap.parse_args()
+
+    if os.path.exists(FIGURES):
+        os.remove(FIGURES)
+    run(["cargo", "bench", "--locked", "--bench", "engine"])
+    run(["cargo", "bench", "--locked", "--bench", "transport"])
+    if not args.no_shm:
+        run(["cargo", "bench", "--locked", "--bench", "transport", "--features", "shm"])
+    run(["cargo", "build", "--release", "--locked"])
+    seqrun = os.path.join(ROOT, "target", "release", "seqrun")
+    stop = json.loads(
+        run([seqrun, "bench", "stop", "tasks/candy.yaml", "--seeds", "200", "--json"],
+            capture_output=True, text=True).stdout)
+    accuracy = json.loads(
+        run([seqrun, "bench", "accuracy", "tasks/candy.yaml", "--seeds", "1000", "--json"],
+            capture_output=True, text=True).stdout)
+    f = load_figures()
+    m = machine()
+
+    def fig(group, name):
+        return f.get((group, name))
+
+    out = []
+    w = out.append
+    w("# seqrun benchmarks\n")
+    w(f"Measured on {m['date']}: {m['cpu']}, {m['cores']} cores, Linux {m['kernel']}, "
+      f"{m['rustc']}. The machine is shared, so repeated runs move by 10-30 %.\n")
+    w("Regenerate everything (about 5 minutes, 10 more for the shared-memory build):\n")
+    w("```sh\npython3 benches/report.py\n```\n")
+    w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
+      "transport`, `cargo bench --bench transport --features shm`, `seqrun bench stop "
+      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`. The cargo benchmarks use "
+      "criterion for their estimates and then time each iteration on its own for the median "
+      "and 99th percentile below.\n")
+
+    # Targets.
+    targets = []
+    raw = fig("transport", "raw zenoh query/reply 452 KB")
+    zen = fig("transport", "engine step, zenoh 452 KB")
+    ws = fig("transport", "engine step, websocket (openpi) 452 KB")
+    if raw and zen:
+        r = zen["median_ns"] / raw["median_ns"]
+        targets.append(("engine step ≤ 1.2× raw zenoh (452 KB)", f"{r:.2f}×", r <= 1.2,
+                        "zenoh_vs_raw"))
+    if ws and zen:
+        r = zen["median_ns"] / ws["median_ns"]
+        targets.append(("engine step ≤ 0.35× the websocket step (452 KB)", f"{r:.2f}×",
+                        r <= 0.35, "zenoh_vs_websocket"))
+    ov = fig("executor", "per inference, JSONL trace file")
+    if ov:
+        targets.append(("executor overhead ≤ 20 µs per inference (with a JSONL trace)",
+                        fmt_time(ov["median_ns"]) + f" (p99 {fmt_time(ov['p99_ns'])})",
+                        ov["median_ns"] <= 20_000, None))
+    ep = fig("sim", "candy episodes, 8×8 images")
+    if ep:
+        targets.append(("≥ 10,000 candy episodes/s on one core", f"{ep['per_second']:,.0f}/s",
+                        ep["per_second"] >= 10_000, "episodes"))
+    comp = fig("compile", "10000 stages")
+    if comp:
+        targets.append(("10,000 stages compile in ≤ 100 ms", fmt_time(comp["median_ns"]),
+                        comp["median_ns"] <= 100e6, None))
+    s, p = stop["strategies"]
+    ratio = s["late_median_ms"] / p["late_median_ms"]
+    targets.append(("stop latency: ≥ 3× lower median with pipelining", f"{ratio:.2f}×",
+                    ratio >= 3, "stop_latency"))
+    targets.append(("stop latency: no more sequence errors with pipelining",
+                    f"{p['early']} vs {s['early']}", p["early"] <= s["early"], None))
+    shm = fig("transport", "engine step, zenoh, shared memory 2.76 MB")
+    if shm:
+        targets.append(("same host, shared memory: 2.76 MB per step ≤ 0.5 ms",
+                        fmt_time(shm["median_ns"]), shm["median_ns"] <= 0.5e6, "shm"))
+    w("## Targets\n")
+    w("| target | this run | |\n|---|---|---|")
+    for name, value, ok, _ in targets:
+        w(f"| {name} | {value} | {verdict(ok)} |")
+    w("")
+    missed = [(n, k) for n, _, ok, k in targets if not ok and k]
+    if missed:
+        w("### Why the missed targets are missed\n")
+        for name, key in missed:
+            w(f"**{name}.** {MISSES[key]}\n")
+
+    # Transport.
+    w("## One engine step over the wire, two processes on TCP loopback\n")
+    w("A full engine step: the executor asks a null robot for an observation of three cameras, "
+      "sends it to a VLA server in another process, which decodes it and answers a 50×14 chunk "
+      "(no model), then gates the reply, traces it and executes it on the null robot. The "
+      "websocket row is openpi's transport (one binary websocket message each way, the same "
+      "MessagePack messages; tokio-tungstenite on both sides). Raw zenoh is one query/reply of "
+      "the same bytes with no encoding or decoding: the floor.\n")
+    w("| | 452 KB median | p99 | 2.76 MB median | p99 |\n|---|---|---|---|---|")
+    for what in ["raw zenoh query/reply", "engine step, zenoh", "engine step, websocket (openpi)",
+                 "raw zenoh query/reply, shared memory", "engine step, zenoh, shared memory"]:
+        a = fig("transport", f"{what} 452 KB")
+        b = fig("transport", f"{what} 2.76 MB")
+        if not a or not b:
+            continue
+        w(f"| {what} | {fmt_time(a['median_ns'])} | {fmt_time(a['p99_ns'])} | "
+          f"{fmt_time(b['median_ns'])} | {fmt_time(b['p99_ns'])} |")
+    w("")
+
+    # In-process.
+    w("## In the engine\n")
+    w("| | median | p99 |\n|---|---|---|")
+    for group in ["compile", "executor", "wire"]:
+        for (g, name), r in f.items():
+            if g == group and "median_ns" in r:
+                w(f"| {g}: {name} | {fmt_time(r['median_ns'])} | {fmt_time(r['p99_ns'])} |")
+    for (g, name), r in f.items():
+        if "per_second" in r:
+            w(f"| {g}: {name} | {r['per_second']:,.0f} per second | |")
+    w("")
+    w("Compile times cover reading the YAML text, checking it and building the graph; they grow "
+      "linearly with the number of stages. The executor figures are the time between two "
+      "requests with a VLA and a robot that answer at once: everything the engine itself does "
+      "per inference. Episodes run on virtual time on one thread with no trace sink; with 224×224 "
+      "images the simulator's own image generation dominates.\n")
+
+    # Stop latency.
+    w("## Stop latency on the simulator\n")
+    w(f"From the moment a stage's work is truly done (the simulator's ground truth) to the "
+      f"robot's stop, `tasks/candy.yaml`, seeds 0..200, inference {stop['sim']['inference_ms']} ms, "
+      f"control {stop['sim']['control_hz']} Hz, chunks of {stop['sim']['horizon']}. Command: "
+      f"`seqrun bench stop tasks/candy.yaml`.\n")
+    w("| | median | mean | p95 | sequence errors |\n|---|---|---|---|---|")
+    for r in stop["strategies"]:
+        w(f"| {r['name']} | {r['late_median_ms']:.0f} ms | {r['late_mean_ms']:.0f} ms | "
+          f"{r['late_p95_ms']:.0f} ms | {r['early']} |")
+    w("")
+
+    # Accuracy.
+    w("## Transition accuracy on the simulator\n")
+    w("Same seeds for every strategy; command: `seqrun bench accuracy tasks/candy.yaml`. "
+      "Early: stages left before their work was done (sequence errors), of all stage attempts. "
+      "Late: from done to the robot's stop. Stalls: stages that ran into their timeout. A fixed "
+      "budget ends every stage by its timeout, so its stalls are not counted.\n")
+    for col in accuracy:
+        c = col["sim"]
+        w(f"**{col['noise']} noise** (σ = {c['noise']}, spurious dips {c['dip_rate'] * 100:.0f}% "
+          f"of inferences), 1,000 seeds\n")
+        w("| strategy | early | late mean | late p95 | stalls |\n|---|---|---|---|---|")
+        for r in col["strategies"]:
+            fixed = r["strategy"]["kind"] == "fixed_budget"
+            early = f"{r['early']} ({100 * r['early'] / max(r['stages'], 1):.1f}%)"
+            stalls = "—" if fixed else str(r["stalls"])
+            w(f"| {r['name']} | {early} | {r['late_mean_ms']:.0f} ms | "
+              f"{r['late_p95_ms']:.0f} ms | {stalls} |")
+        w("")
+    with open(args.out, "w") as fh:
+        fh.write("\n".join(out))
+    print(f"wrote {args.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
