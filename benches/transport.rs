@@ -311,13 +311,14 @@ fn main() {
             let bytes = wire::encode_observation(&obs, Some(PROMPT));
             let n = if common::measuring() { 2_000 } else { 5 };
             let mut raw = Vec::with_capacity(n);
+            // A declared querier, as the engine's VLA adapter uses.
+            let querier = session
+                .declare_querier("bench/raw")
+                .await
+                .expect("a querier");
             for i in 0..n + n / 10 {
                 let t = Instant::now();
-                let replies = session
-                    .get("bench/raw")
-                    .payload(bytes.clone())
-                    .await
-                    .expect("a query");
+                let replies = querier.get().payload(bytes.clone()).await.expect("a query");
                 let r = replies.recv_async().await.expect("a reply");
                 std::hint::black_box(r.result().expect("ok").payload().to_bytes());
                 if i >= n / 10 {

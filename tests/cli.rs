@@ -241,3 +241,70 @@ fn exit_codes() {
     assert_eq!(code(&seqrun(&["--help"])), 0);
     assert_eq!(code(&seqrun(&["--version"])), 0);
 }
+
+#[test]
+fn bench_stop_compares_synchronous_and_pipelined_stop_latency() {
+    let o = seqrun(&[
+        "bench",
+        "stop",
+        "tasks/candy.yaml",
+        "--seeds",
+        "5",
+        "--json",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let rows = v["strategies"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["strategy"]["inference"], "synchronous");
+    assert_eq!(rows[1]["strategy"]["inference"], "pipelined");
+    for r in rows {
+        assert_eq!(r["episodes"], 5);
+        assert_eq!(r["succeeded"], 5);
+    }
+    let median = |r: &serde_json::Value| r["late_median_ms"].as_f64().unwrap();
+    assert!(median(&rows[1]) < median(&rows[0]), "{v}");
+    // The table says the same.
+    let o = seqrun(&["bench", "stop", "tasks/candy.yaml", "--seeds", "5"]);
+    assert_eq!(code(&o), 0);
+    assert!(stdout(&o).contains("pipelined"), "{}", stdout(&o));
+}
+
+#[test]
+fn bench_accuracy_prints_both_noise_levels_and_rejects_bad_arguments() {
+    let o = seqrun(&[
+        "bench",
+        "accuracy",
+        "tasks/candy.yaml",
+        "--seeds",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let cols = v.as_array().unwrap();
+    assert_eq!(cols.len(), 2);
+    assert_eq!(
+        (cols[0]["noise"].as_str(), cols[1]["noise"].as_str()),
+        (Some("default"), Some("high"))
+    );
+    for c in cols {
+        let kinds: Vec<&str> = c["strategies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["strategy"]["kind"].as_str().unwrap())
+            .collect();
+        assert_eq!(kinds.iter().filter(|k| **k == "fixed_budget").count(), 2);
+        assert_eq!(kinds.iter().filter(|k| **k == "gate").count(), 4);
+    }
+    let o = seqrun(&["bench", "accuracy", "tasks/candy.yaml", "--threshold", "2"]);
+    assert_eq!(code(&o), 2);
+    let o = seqrun(&["bench", "stop", "tests/invalid/unknown-inference.yaml"]);
+    assert_eq!(code(&o), 2);
+    assert!(
+        stderr(&o).contains("unknown-inference.yaml:13:16"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -273,8 +273,22 @@ fn a_reply_in_flight_when_its_stage_ends_is_never_executed() {
         .count();
     let answered_a = o.answered.iter().filter(|p| *p == "A").count();
     assert_eq!(answered_a, inferences_a);
-    // The stop came within one action of the timeout.
+    // The stop came within one action of the timeout, and the trace records a's actions
+    // before it, as they happened.
     assert!((500..=520).contains(&stop_a), "{stop_a}");
+    let position = |f: &dyn Fn(&Event) -> bool| o.events.iter().rposition(f).unwrap();
+    let last_actions = position(&|e| matches!(e, Event::Actions { stage, .. } if stage == "a"));
+    let stop = position(&|e| matches!(e, Event::Stop { stage, .. } if stage == "a"));
+    assert!(last_actions < stop);
+    let steps_a: usize = o
+        .events
+        .iter()
+        .map(|e| match e {
+            Event::Actions { stage, steps, .. } if stage == "a" => *steps,
+            _ => 0,
+        })
+        .sum();
+    assert_eq!(steps_a, rows_a.len());
 }
 
 #[test]

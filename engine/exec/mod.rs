@@ -591,6 +591,11 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         Ok(StageEnd::Stopped(req))
     }
 
+    /// Whether a stop request or the stage's timeout will end the stage at the next checkpoint.
+    fn ending(&self, stage: &Stage, t0: Duration) -> bool {
+        self.stop_requested().is_some() || self.clock.now().saturating_sub(t0) >= stage.timeout
+    }
+
     /// Between two steps of a stage: a stop request or the stage's timeout ends it.
     async fn checkpoint(
         &mut self,

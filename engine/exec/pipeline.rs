@@ -188,9 +188,13 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 )
                 .await;
                 match done {
-                    Err(req) => finish!(io.stopped(stage, req).await?, true),
+                    Err(req) => {
+                        seg.close(io, stage)?;
+                        finish!(io.stopped(stage, req).await?, true)
+                    }
                     Ok(None) => {}
                     Ok(Some(Err(e))) => {
+                        seg.close(io, stage)?;
                         finish!(io.robot_failed(stage, &e, t0, &tally).await?, true)
                     }
                     Ok(Some(Ok(()))) => {
@@ -202,10 +206,11 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 if let Some(a) = slot {
                     break a;
                 }
-                if seg.remaining(dof) == 0 {
+                // Between two actions: the stop requests and the stage's timeout. The actions
+                // executed so far are recorded before the stop that ends them.
+                if seg.remaining(dof) == 0 || io.ending(stage, t0) {
                     seg.close(io, stage)?;
                 }
-                // Between two actions: the stop requests and the stage's timeout.
                 if let Some(end) = io.checkpoint(stage, t0, &tally).await? {
                     finish!(end, true);
                 }
