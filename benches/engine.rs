@@ -13,16 +13,13 @@ use bytes::Bytes;
 use criterion::Criterion;
 
 use seqrun::compile::compile;
-use seqrun::exec::{
-    Actions, Executor, Image, Observation, Reply, Robot, RobotError, RunInfo, Vla, VlaError,
-    WallClock,
-};
+use seqrun::exec::{Executor, Observation, Reply, RunInfo, Vla, VlaError, WallClock};
 use seqrun::sim::{self, SimConfig};
 use seqrun::spec::load_bytes;
 use seqrun::trace::{JsonlFile, Tracer};
 use seqrun::transport::wire;
 
-use common::{criterion, figures, record, record_rate, timed};
+use common::{NullRobot, chunk, criterion, figures, observation, record, record_rate, timed};
 
 /// A task file with `n` subtasks on the ALOHA robot of `tasks/candy.yaml`.
 fn task_text(n: usize) -> String {
@@ -79,39 +76,6 @@ impl Vla for NullVla {
     }
 }
 
-/// Does nothing, at once.
-struct NullRobot {
-    obs: Observation,
-}
-
-impl Robot for NullRobot {
-    async fn observe(&mut self) -> Result<Observation, RobotError> {
-        Ok(self.obs.clone())
-    }
-    async fn execute(&mut self, _: &[f32], _: usize) -> Result<(), RobotError> {
-        Ok(())
-    }
-    async fn stop(&mut self) -> Result<(), RobotError> {
-        Ok(())
-    }
-    async fn home(&mut self, _: &[f32]) -> Result<(), RobotError> {
-        Ok(())
-    }
-}
-
-fn chunk() -> Reply {
-    Reply {
-        actions: Actions {
-            horizon: 50,
-            dof: 14,
-            data: vec![0.1; 50 * 14],
-        },
-        p: Some(0.9),
-        features: None,
-        extra: Default::default(),
-    }
-}
-
 /// One stage of `inferences` inferences with null peers; the time between two requests is
 /// one executor step, everything but the VLA's and the robot's own work.
 fn executor_steps(inferences: usize, tracer: Tracer, inference: &str) -> Vec<Duration> {
@@ -131,6 +95,7 @@ fn executor_steps(inferences: usize, tracer: Tracer, inference: &str) -> Vec<Dur
             state: graph.robot.home.clone(),
             images: Vec::new(),
         },
+        observed: None,
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()
@@ -163,23 +128,6 @@ fn executor_overhead(c: &mut Criterion) {
         "per inference, pipelined, no trace sink",
         figures(executor_steps(n, Tracer::new(), "pipelined")),
     );
-}
-
-/// An observation of three cameras of `shape`, 14 joint values.
-pub fn observation(shape: [usize; 3]) -> Observation {
-    let size = shape.iter().product();
-    Observation {
-        state: vec![0.25; 14],
-        images: sim::CAMERAS
-            .iter()
-            .enumerate()
-            .map(|(i, name)| Image {
-                name: (*name).into(),
-                shape: shape.to_vec(),
-                data: Bytes::from(vec![i as u8; size]),
-            })
-            .collect(),
-    }
 }
 
 fn wire_format(c: &mut Criterion) {

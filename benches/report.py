@@ -74,10 +74,15 @@ def verdict(ok):
 
 
 MISSES = {
-    "zenoh_vs_raw": """The engine step adds, to the raw query/reply, the executor (about 1.3 µs,
-see the executor figures), encoding the observation (one copy of the images into a MessagePack
-buffer: the wire figures) and the server decoding it (one more copy out of zenoh's buffer). On
-this 2-core machine two runs of the same raw query differ by more than these costs.""",
+    "zenoh_vs_raw": """Across four runs on this machine the ratio was 1.2× to 1.45× (and 0.93× in
+one run whose floor used `session.get` instead of a declared querier). What the engine step adds
+to the raw query/reply, measured apart: the executor's own step (the executor figures, about
+2 µs), encoding the observation (the wire figures, about 10 µs for 452 KB), and on the server
+copying the received payload — which zenoh delivers as 64 KB fragments — into one buffer to
+decode it, a fresh 452 KB allocation per step with its page faults and unmapping (the raw
+server never reads the payload). The copy is the part that moves most with the machine's load.
+Decoding in place, without the copy, is the next thing to try; seqrun's wire decoder
+needs one contiguous buffer today.""",
     "zenoh_vs_websocket": """On TCP loopback, zenoh is slower than a plain websocket for messages
 of several hundred KB on this 2-core machine. A profile of the transport benchmark (`perf record
 -g -- target/release/deps/transport-* --bench`, which follows the server processes too) puts

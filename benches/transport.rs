@@ -25,16 +25,13 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
 use seqrun::compile::{TaskGraph, compile};
-use seqrun::exec::{
-    Actions, Executor, Image, Observation, Reply, Robot, RobotError, RunInfo, Vla, VlaError,
-    WallClock,
-};
+use seqrun::exec::{Executor, Observation, Reply, RunInfo, Vla, VlaError, WallClock};
 use seqrun::spec::load_bytes;
 use seqrun::trace::Tracer;
 use seqrun::transport::peer::{self, PeerOptions, ZenohVla};
 use seqrun::transport::wire;
 
-use common::{figures, record};
+use common::{NullRobot, chunk, figures, observation, record};
 
 /// Labels the figures of a build with zenoh's shared-memory transport.
 fn zenoh_label(what: &str) -> String {
@@ -47,34 +44,8 @@ fn zenoh_label(what: &str) -> String {
 
 const PROMPT: &str = "Pick up the kinder";
 
-fn observation(shape: [usize; 3]) -> Observation {
-    let size = shape.iter().product();
-    Observation {
-        state: vec![0.25; 14],
-        images: seqrun::sim::CAMERAS
-            .iter()
-            .enumerate()
-            .map(|(i, name)| Image {
-                name: (*name).into(),
-                shape: shape.to_vec(),
-                data: Bytes::from(vec![i as u8; size]),
-            })
-            .collect(),
-    }
-}
-
 fn reply() -> Vec<u8> {
-    let r = Reply {
-        actions: Actions {
-            horizon: 50,
-            dof: 14,
-            data: vec![0.1; 50 * 14],
-        },
-        p: Some(0.9),
-        features: None,
-        extra: Default::default(),
-    };
-    wire::encode_reply(&r, &[])
+    wire::encode_reply(&chunk(), &[])
 }
 
 fn runtime() -> tokio::runtime::Runtime {
@@ -239,29 +210,6 @@ impl Vla for WebsocketVla {
     }
 }
 
-/// Returns the observation at once and notes when it was asked: the time between two
-/// observations is one engine step.
-struct NullRobot {
-    obs: Observation,
-    observed: Arc<Mutex<Vec<Instant>>>,
-}
-
-impl Robot for NullRobot {
-    async fn observe(&mut self) -> Result<Observation, RobotError> {
-        self.observed.lock().unwrap().push(Instant::now());
-        Ok(self.obs.clone())
-    }
-    async fn execute(&mut self, _: &[f32], _: usize) -> Result<(), RobotError> {
-        Ok(())
-    }
-    async fn stop(&mut self) -> Result<(), RobotError> {
-        Ok(())
-    }
-    async fn home(&mut self, _: &[f32]) -> Result<(), RobotError> {
-        Ok(())
-    }
-}
-
 /// One stage that never completes (the server's `p` is 0.9) and times out after `secs`.
 fn task(secs: f64) -> TaskGraph {
     let candy = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tasks/candy.yaml"))
@@ -278,7 +226,7 @@ async fn engine_steps<V: Vla>(vla: V, obs: &Observation, secs: f64) -> Vec<Durat
     let observed = Arc::new(Mutex::new(Vec::new()));
     let robot = NullRobot {
         obs: obs.clone(),
-        observed: observed.clone(),
+        observed: Some(observed.clone()),
     };
     let mut ex = Executor::new(&graph, vla, robot, WallClock::default(), Tracer::new());
     ex.run(RunInfo::default()).await.expect("a run");

@@ -9,9 +9,12 @@
 #![allow(dead_code)]
 
 use std::io::Write;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use bytes::Bytes;
 use criterion::Criterion;
+use seqrun::exec::{Actions, Image, Observation, Reply, Robot, RobotError};
 
 /// Whether this is a real benchmark run (`cargo bench`) rather than a smoke test.
 pub fn measuring() -> bool {
@@ -115,5 +118,61 @@ pub fn human(d: Duration) -> String {
         format!("{:.2} µs", ns / 1e3)
     } else {
         format!("{:.3} ms", ns / 1e6)
+    }
+}
+
+/// An observation of three cameras of `shape`, 14 joint values.
+pub fn observation(shape: [usize; 3]) -> Observation {
+    let size = shape.iter().product();
+    Observation {
+        state: vec![0.25; 14],
+        images: seqrun::sim::CAMERAS
+            .iter()
+            .enumerate()
+            .map(|(i, name)| Image {
+                name: (*name).into(),
+                shape: shape.to_vec(),
+                data: Bytes::from(vec![i as u8; size]),
+            })
+            .collect(),
+    }
+}
+
+/// A 50×14 chunk with a high `p`, as an ALOHA VLA answers.
+pub fn chunk() -> Reply {
+    Reply {
+        actions: Actions {
+            horizon: 50,
+            dof: 14,
+            data: vec![0.1; 50 * 14],
+        },
+        p: Some(0.9),
+        features: None,
+        extra: Default::default(),
+    }
+}
+
+/// Returns its observation and does everything else at once; notes when it was asked to
+/// observe, if told to (the time between two observations is one engine step).
+pub struct NullRobot {
+    pub obs: Observation,
+    pub observed: Option<Arc<Mutex<Vec<Instant>>>>,
+}
+
+impl Robot for NullRobot {
+    async fn observe(&mut self) -> Result<Observation, RobotError> {
+        if let Some(t) = &self.observed {
+            t.lock().unwrap().push(Instant::now());
+        }
+        Ok(self.obs.clone())
+    }
+    async fn execute(&mut self, _: &[f32], _: usize) -> Result<(), RobotError> {
+        Ok(())
+    }
+    async fn stop(&mut self) -> Result<(), RobotError> {
+        Ok(())
+    }
+    async fn home(&mut self, _: &[f32]) -> Result<(), RobotError> {
+        Ok(())
     }
 }
