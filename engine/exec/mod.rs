@@ -4,8 +4,9 @@
 //! *complete* (stop, home, follow the graph's edge), *hold* (a low `p` not yet confirmed by
 //! debounce: the chunk is not executed), or *continue* (execute the chunk's first N actions).
 //! That is `inference: synchronous`; with `inference: pipelined` the stage runs in
-//! `pipeline.rs` instead, the next inference in flight while the chunk executes. A stage past its timeout, or whose VLA or robot reports an error, ends with that outcome and
-//! the graph's guards decide what follows (retry, skip, or no edge: abort).
+//! `pipeline.rs` instead, the next inference in flight while the chunk executes. A stage past
+//! its timeout, or whose VLA or robot reports an error, ends with that outcome and the graph's
+//! guards decide what follows (retry, skip, or no edge: abort).
 //!
 //! Invariants: the executor is generic over [`Vla`], [`Robot`] and [`Clock`] and does no I/O of
 //! its own; every step is a trace event; a chunk that came with a low `p` or with a fault is
