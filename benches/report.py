@@ -205,6 +205,8 @@ def main():
     missed = [(n, k) for n, _, ok, k in targets if not ok and k]
     if missed:
         w("### Why the missed targets are missed\n")
+        w("What profiling found on 2026-12-13, when these targets were first missed; the "
+          "figures of this run are the ones above.\n")
         for name, key in missed:
             w(f"**{name}.** {MISSES[key]}\n")
 

@@ -263,6 +263,7 @@ struct WorldState {
     tracer: Option<Tracer>,
     clock: SimClock,
     images: Vec<(u8, Bytes)>,
+    /// `sin` and `cos` of `0.05·step` for each step of a chunk.
     step_table: Vec<(f32, f32)>,
 }
 
@@ -460,17 +461,12 @@ impl WorldState {
                 (d, 0.002 * s, 0.002 * c)
             })
             .collect();
-        for (row, &(s_step, c_step)) in data.chunks_exact_mut(dof).zip(self.steps()) {
+        for (row, &(s_step, c_step)) in data.chunks_exact_mut(dof).zip(&self.step_table) {
             for &(d, s, c) in &start {
                 row[d] += s * c_step + c * s_step;
             }
         }
         Actions { horizon, dof, data }
-    }
-
-    /// `sin` and `cos` of `0.05·step` for each step of a chunk.
-    fn steps(&self) -> &[(f32, f32)] {
-        &self.step_table
     }
 
     fn image(&mut self, cam: usize, level: u8) -> Bytes {

@@ -91,9 +91,6 @@ pub struct Outcome {
     pub early: u64,
     /// Stage attempts that ended by their timeout: the gate never fired in time.
     pub stalls: u64,
-    /// Stop latency of every stage whose work was done, sorted, in milliseconds.
-    #[serde(skip)]
-    pub latencies_ms: Vec<f64>,
     pub late_mean_ms: f64,
     pub late_median_ms: f64,
     pub late_p95_ms: f64,
@@ -154,12 +151,13 @@ pub async fn evaluate(
         stages: 0,
         early: 0,
         stalls: 0,
-        latencies_ms: Vec::new(),
         late_mean_ms: 0.0,
         late_median_ms: 0.0,
         late_p95_ms: 0.0,
         late_max_ms: 0.0,
     };
+    // Stop latency of every stage whose work was done, in milliseconds.
+    let mut latencies = Vec::new();
     for seed in seeds {
         let counts = Counts::default();
         let tracer = Tracer::new().with(counts.clone());
@@ -174,14 +172,14 @@ pub async fn evaluate(
         out.stages += stages;
         out.stalls += stalls;
         out.early += truth.left_undone.len() as u64;
-        out.latencies_ms.extend(
+        latencies.extend(
             truth
                 .stop_latency
                 .iter()
                 .map(|(_, d)| d.as_secs_f64() * 1000.0),
         );
     }
-    let l = &mut out.latencies_ms;
+    let l = &mut latencies;
     l.sort_by(f64::total_cmp);
     if !l.is_empty() {
         out.late_mean_ms = l.iter().sum::<f64>() / l.len() as f64;
