@@ -2,12 +2,10 @@
 //! signals, and the engine itself killed. Every case ends with the robot stopped and a trace
 //! whose every line is whole.
 
-mod common;
-
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 
 fn kinds(ev: &[serde_json::Value], event: &str) -> Vec<serde_json::Value> {
     ev.iter().filter(|e| e["event"] == event).cloned().collect()

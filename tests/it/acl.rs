@@ -3,12 +3,10 @@
 //! the robot nor stop the engine, while the engine runs the task with the VLA server and the
 //! robot driver.
 
-mod common;
-
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 
 fn client(port: u16, role: Option<&str>) -> zenoh::Config {
     let auth = role.map_or(String::new(), |r| {

@@ -12,7 +12,7 @@ fn corpus_is_large_enough() {
 
 #[test]
 fn every_invalid_file_gets_located_diagnostics() {
-    insta::glob!("invalid/*.yaml", |path| {
+    insta::glob!("..", "invalid/*.yaml", |path| {
         let bytes = std::fs::read(path).unwrap();
         let name = format!(
             "tests/invalid/{}",

@@ -26,7 +26,7 @@ fn config(cases: u32) -> Config {
     }
 }
 
-const CANDY: &str = include_str!("../tasks/candy.yaml");
+const CANDY: &str = include_str!("../../tasks/candy.yaml");
 
 /// Pieces of task-file syntax to splice in: plausible keys, values and YAML punctuation.
 fn fragment() -> impl Strategy<Value = String> {

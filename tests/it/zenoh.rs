@@ -2,13 +2,11 @@
 //! Python reference VLA peer, with malformed replies, an absent peer and an e-stop. Each test
 //! starts its peers and stops them (a guard kills them, also when the test fails).
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{BIN, engine, events, free_port, python_vla, sim_serve};
+use crate::common::{BIN, engine, events, free_port, python_vla, sim_serve};
 
 /// The trace without what legitimately differs between runs over the network and in process:
 /// wall-clock fields (`*_ms`) and how `run_started` describes the peers.
@@ -306,7 +304,7 @@ fn an_estop_put_stops_the_run_without_going_home_and_events_are_live() {
         let _ = session.close().await;
         received
     });
-    let status = common::wait_exit(&mut child, 20);
+    let status = crate::common::wait_exit(&mut child, 20);
     assert_eq!(status.code(), Some(1));
     let ev = events(&trace);
     let n = ev.len();
