@@ -59,6 +59,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
             "time (s)",
             "transition",
             "truly done",
+            "safety",
         ]);
     for st in graph.stage_list() {
         let row = s.stages.iter().find(|r| r.stage == st.id);

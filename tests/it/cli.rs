@@ -308,3 +308,25 @@ fn bench_accuracy_prints_both_noise_levels_and_rejects_bad_arguments() {
         stderr(&o)
     );
 }
+
+#[test]
+fn the_summary_table_has_a_header_for_every_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("candy.jsonl");
+    let o = seqrun(&["tasks/candy.yaml", "-q", "--trace", trace.to_str().unwrap()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let out = stdout(&o);
+    let cells = |l: &str| -> Vec<String> {
+        l.trim_matches('│')
+            .split('┆')
+            .map(|c| c.trim().to_owned())
+            .collect()
+    };
+    let mut rows = out.lines().filter(|l| l.starts_with('│')).map(cells);
+    let header = rows.next().unwrap();
+    assert_eq!(header.last().map(String::as_str), Some("safety"), "{out}");
+    assert!(header.iter().all(|h| !h.is_empty()), "{header:?}");
+    for row in rows {
+        assert_eq!(row.len(), header.len(), "{row:?}");
+    }
+}
