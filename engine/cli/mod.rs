@@ -93,7 +93,7 @@ struct CheckArgs {
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum Format {
+pub(crate) enum Format {
     Full,
     Short,
 }
@@ -296,7 +296,7 @@ fn color() -> bool {
     std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none()
 }
 
-fn print_errors(errs: &TaskFileErrors, format: Format) {
+pub(crate) fn print_errors(errs: &TaskFileErrors, format: Format) {
     match format {
         Format::Full => eprint!("{}", render_diagnostics(errs, color())),
         Format::Short => eprint!("{}", errs.short()),
@@ -328,7 +328,17 @@ fn load_and_compile(path: &Path, format: Format) -> Result<(LoadedTask, TaskGrap
 fn check(a: CheckArgs) -> u8 {
     let mut bad = 0;
     for path in &a.tasks {
-        match load_and_compile(path, a.format) {
+        let loaded = load_and_compile(path, a.format).and_then(|(l, g)| {
+            // The files the task names must be there and readable, as `run` will need them.
+            match crate::head::load_named(&l) {
+                Ok(_) => Ok((l, g)),
+                Err(errs) => {
+                    print_errors(&errs, a.format);
+                    Err(())
+                }
+            }
+        });
+        match loaded {
             Ok((l, g)) => println!(
                 "ok: {} (task `{}`, {} stages)",
                 path.display(),

@@ -2,7 +2,7 @@
 //! peers), wiring the trace sinks, signals and e-stop, and mapping the outcome to an exit code.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -195,27 +195,16 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
 type Heads = HashMap<String, Arc<Head>>;
 
 /// The completion heads the stages name, each file loaded once, by stage id.
-fn load_heads(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Heads, String> {
-    let dir = Path::new(&loaded.path).parent().unwrap_or(Path::new("."));
-    let mut files: HashMap<PathBuf, Arc<Head>> = HashMap::new();
+fn load_heads(
+    loaded: &LoadedTask,
+    graph: &TaskGraph,
+) -> Result<Heads, Box<crate::spec::TaskFileErrors>> {
+    let files = crate::head::load_named(loaded)?;
     let mut heads = Heads::new();
     for stage in graph.stage_list() {
-        let Some(name) = &stage.head else { continue };
-        let path = dir.join(name);
-        let head = match files.get(&path) {
-            Some(h) => h.clone(),
-            None => {
-                let h = Arc::new(Head::load(&path).map_err(|e| {
-                    format!(
-                        "cannot load the completion head of stage `{}`: {e}",
-                        stage.id
-                    )
-                })?);
-                files.insert(path, h.clone());
-                h
-            }
-        };
-        heads.insert(stage.id.clone(), head);
+        if let Some(h) = stage.head.as_ref().and_then(|name| files.get(name)) {
+            heads.insert(stage.id.clone(), h.clone());
+        }
     }
     Ok(heads)
 }
@@ -475,8 +464,8 @@ fn launch(a: Launch) -> u8 {
     let (loaded, graph, cfg) = (loaded, graph, cfg.clone());
     let heads = match load_heads(loaded, graph) {
         Ok(h) => h,
-        Err(e) => {
-            eprintln!("error: {e}");
+        Err(errs) => {
+            super::print_errors(&errs, super::Format::Full);
             return EXIT_INVALID;
         }
     };

@@ -14,6 +14,7 @@ pub mod fit;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 
@@ -128,6 +129,59 @@ impl Head {
 
     pub fn bias(&self) -> f32 {
         self.bias
+    }
+}
+
+/// The heads a task file names, by the name written in it (relative to the task file), each
+/// file loaded once. A file that is missing or not a head is a diagnostic at the `head:` value
+/// that names it, every such value reported at once.
+pub fn load_named(
+    loaded: &crate::spec::LoadedTask,
+) -> Result<HashMap<String, Arc<Head>>, Box<crate::spec::TaskFileErrors>> {
+    let mut heads = HashMap::new();
+    let mut diagnostics = Vec::new();
+    for r in loaded.files.iter().filter(|r| r.field == "head") {
+        if heads.contains_key(&r.value) {
+            continue;
+        }
+        let path = loaded.resolve(&r.value);
+        match Head::load(&path) {
+            Ok(h) => {
+                heads.insert(r.value.clone(), Arc::new(h));
+            }
+            Err(e) => {
+                let (message, label) = if path.exists() {
+                    let why = match &e {
+                        HeadError::Load { message, .. } => message.clone(),
+                        other => other.to_string(),
+                    };
+                    (
+                        format!(
+                            "cannot load the completion head `{}`: {why}",
+                            path.display()
+                        ),
+                        "not a completion head",
+                    )
+                } else {
+                    (
+                        format!("the completion head `{}` does not exist", path.display()),
+                        "no such file",
+                    )
+                };
+                diagnostics.push(
+                    crate::spec::Diagnostic::new("head-unreadable", message, r.span, label)
+                        .with_help(
+                            "`head:` is a safetensors file with `weight` and `bias`, relative to \
+                             the task file; `seqrun head fit` writes one",
+                        ),
+                );
+            }
+        }
+    }
+    if diagnostics.is_empty() {
+        Ok(heads)
+    } else {
+        Err(Box::new(loaded.errors(diagnostics)))
     }
 }
 

@@ -10,14 +10,15 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FinalPolicy, Inference, OnLimit, Policy,
-    RetryPolicy, RobotSpec, Subtask, TaskFile, fields,
+    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FileRef, FinalPolicy, Inference, OnLimit,
+    Policy, RetryPolicy, RobotSpec, Subtask, TaskFile, fields,
 };
 
-/// Converts task-file text. Returns the task only when there is no diagnostic.
-pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>) {
+/// Converts task-file text. Returns the task only when there is no diagnostic, and the files
+/// the task names (checked later by whoever knows where the task file lives).
+pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>, Vec<FileRef>) {
     let root = match yaml::parse(text) {
-        Err(d) => return (None, vec![d]),
+        Err(d) => return (None, vec![d], Vec::new()),
         Ok(None) => {
             let d = Diagnostic::new(
                 "empty-file",
@@ -26,26 +27,28 @@ pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>) {
                 "nothing here",
             )
             .with_help("a task file needs at least `task`, `robot` and `subtasks`");
-            return (None, vec![d]);
+            return (None, vec![d], Vec::new());
         }
         Ok(Some(root)) => root,
     };
     let mut cx = Cx {
         text,
         diags: Vec::new(),
+        files: Vec::new(),
     };
     let task = cx.task(&root);
     cx.diags.sort_by_key(|d| d.span.start);
     if cx.diags.is_empty() {
-        (task, cx.diags)
+        (task, cx.diags, cx.files)
     } else {
-        (None, cx.diags)
+        (None, cx.diags, cx.files)
     }
 }
 
 struct Cx<'t> {
     text: &'t str,
     diags: Vec<Diagnostic>,
+    files: Vec<FileRef>,
 }
 
 /// The entries of a mapping whose keys were checked against the allowed field names.
@@ -528,7 +531,15 @@ impl Cx<'_> {
             on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
             faults: opt(f.get("faults"), |n| self.faults(n)),
-            head: opt(f.get("head"), |n| self.string(n, "head")),
+            head: opt(f.get("head"), |n| {
+                let name = self.string(n, "head")?;
+                self.files.push(FileRef {
+                    field: "head",
+                    value: name.clone(),
+                    span: n.span,
+                });
+                Some(name)
+            }),
         }
     }
 

@@ -372,6 +372,39 @@ pub struct LoadedTask {
     /// SHA-256 of the file's bytes, hex; recorded in traces.
     pub hash: String,
     pub task: TaskFile,
+    /// The files the task names (`head:`), where it names them.
+    pub files: Vec<FileRef>,
+}
+
+/// A file named in a task file, relative to the task file's directory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FileRef {
+    /// The field that names it, such as `head`.
+    pub field: &'static str,
+    /// The path as written.
+    pub value: String,
+    /// Where it is written.
+    pub span: Span,
+}
+
+impl LoadedTask {
+    /// Where a file the task names lives: relative paths are relative to the task file.
+    pub fn resolve(&self, value: &str) -> std::path::PathBuf {
+        let dir = std::path::Path::new(&self.path)
+            .parent()
+            .unwrap_or(std::path::Path::new("."));
+        dir.join(value)
+    }
+
+    /// Diagnostics found after loading (such as a named file that cannot be read), located in
+    /// this task file.
+    pub fn errors(&self, diagnostics: Vec<Diagnostic>) -> TaskFileErrors {
+        TaskFileErrors {
+            path: self.path.clone(),
+            text: self.text.clone(),
+            diagnostics,
+        }
+    }
 }
 
 /// Why a task file could not be loaded.
@@ -399,10 +432,10 @@ pub fn load_path(path: &std::path::Path) -> Result<LoadedTask, LoadError> {
 /// Checks a task file's bytes; `path` is only used in diagnostics.
 pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileErrors>> {
     let hash = sha256_hex(bytes);
-    let (text, diagnostics, task) = match std::str::from_utf8(bytes) {
+    let (text, diagnostics, task, files) = match std::str::from_utf8(bytes) {
         Ok(text) => {
-            let (task, diags) = convert::convert(text);
-            (Arc::<str>::from(text), diags, task)
+            let (task, diags, files) = convert::convert(text);
+            (Arc::<str>::from(text), diags, task, files)
         }
         Err(e) => {
             let at = e.valid_up_to();
@@ -414,7 +447,7 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
                 "invalid byte here",
             )
             .with_help("task files are UTF-8 text; was a binary file passed by mistake?");
-            (text, vec![d], None)
+            (text, vec![d], None, Vec::new())
         }
     };
     match task {
@@ -423,6 +456,7 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
             text,
             hash,
             task,
+            files,
         }),
         _ => Err(Box::new(TaskFileErrors {
             path: path.to_owned(),

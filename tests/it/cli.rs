@@ -330,3 +330,56 @@ fn the_summary_table_has_a_header_for_every_column() {
         assert_eq!(row.len(), header.len(), "{row:?}");
     }
 }
+
+/// Candy with a `head:` in its defaults, written next to the head files under `dir`.
+fn candy_with_head(dir: &Path, head: &str) -> String {
+    let text = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace("  debounce: 1 ", &format!("  head: {head}\n  debounce: 1 "));
+    let path = dir.join("candy.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn check_and_run_report_a_missing_or_broken_head_at_its_location() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_with_head(dir.path(), "heads/missing.safetensors");
+    // `head:` is on line 11, its value from column 9.
+    let at = format!("{task}:11:9");
+    let o = seqrun(&["check", &task, "--format", "short"]);
+    assert_eq!(code(&o), 2);
+    assert!(stderr(&o).contains(&at), "{}", stderr(&o));
+    assert!(stderr(&o).contains("does not exist"), "{}", stderr(&o));
+    let o = seqrun(&["check", &task]);
+    assert_eq!(code(&o), 2);
+    assert!(
+        stderr(&o).contains("seqrun::head-unreadable"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        stderr(&o).contains("heads/missing.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    // `run` says the same, before anything moves.
+    let trace = dir.path().join("t.jsonl");
+    let o = seqrun(&["run", &task, "-q", "--trace", trace.to_str().unwrap()]);
+    assert_eq!(code(&o), 2);
+    assert!(
+        stderr(&o).contains("seqrun::head-unreadable"),
+        "{}",
+        stderr(&o)
+    );
+    // A file that is there but is not a head.
+    std::fs::create_dir(dir.path().join("heads")).unwrap();
+    std::fs::write(dir.path().join("heads/missing.safetensors"), b"not a head").unwrap();
+    let o = seqrun(&["check", &task, "--format", "short"]);
+    assert_eq!(code(&o), 2);
+    let err = stderr(&o);
+    assert!(
+        err.contains(&at) && err.contains("cannot load the completion head"),
+        "{err}"
+    );
+}

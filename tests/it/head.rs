@@ -49,6 +49,8 @@ fn record_fit_and_run_with_the_fitted_head() {
         .unwrap()
         .replace("defaults:\n", "defaults:\n  head: head.safetensors\n");
     std::fs::write(path("candy.yaml"), task).unwrap();
+    // `check` loads the head too (and fails on a missing one: see below).
+    seqrun(&["check", &path("candy.yaml")]);
     for seed in 0..10 {
         let trace = path(&format!("t{seed}.jsonl"));
         let out = seqrun(&[
@@ -103,8 +105,9 @@ fn a_missing_or_broken_head_is_invalid_input() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr)
-            .contains("cannot load the completion head of stage `gummies`")
-    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    // Located at the `head:` value (line 10 once inserted after `defaults:`).
+    assert!(err.contains("seqrun::head-unreadable"), "{err}");
+    assert!(err.contains("candy.yaml:10:9"), "{err}");
+    assert!(err.contains("nowhere.safetensors` does not exist"), "{err}");
 }
