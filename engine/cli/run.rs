@@ -16,7 +16,7 @@ use super::{
 use crate::compile::TaskGraph;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
 use crate::head::Head;
-use crate::sim::{ImageLayout, Sim, SimConfig, Stall};
+use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
 use crate::transport::peer::{self, EventPublisher, PeerError, PeerOptions, ZenohRobot, ZenohVla};
@@ -138,6 +138,11 @@ pub struct RunArgs {
     robot: Option<Backend>,
     #[command(flatten)]
     sim: SimArgs,
+    /// How fast the simulated robot (or VLA) runs beside a real peer: `realtime` (actions at
+    /// the control rate on the wall clock, as on a robot), a speed-up such as `10x`, or
+    /// `virtual` (at once). A run on the simulator alone always runs on virtual time.
+    #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
+    sim_pace: Pace,
     #[command(flatten)]
     peers: PeerArgs,
     /// No progress display.
@@ -151,6 +156,11 @@ pub struct ServeArgs {
     task: PathBuf,
     #[command(flatten)]
     sim: SimArgs,
+    /// How fast the served simulator runs: `realtime` (actions at the control rate, inferences
+    /// and homing as long as configured, on the wall clock), a speed-up such as `10x`, or
+    /// `virtual` (every query answered at once).
+    #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
+    sim_pace: Pace,
     #[command(flatten)]
     peers: PeerArgs,
 }
@@ -299,6 +309,7 @@ async fn drive<V: Vla, R: Robot, C: Clock>(
 struct Plan<'a> {
     backends: (Backend, Backend),
     cfg: SimConfig,
+    pace: Pace,
     opts: Option<PeerOptions>,
     /// Stages an earlier run completed (a resumed run).
     done: &'a [String],
@@ -315,6 +326,7 @@ async fn execute(
     let Plan {
         backends,
         cfg,
+        pace,
         opts,
         done,
         heads,
@@ -331,9 +343,9 @@ async fn execute(
         .map(|s| s.actions_per_chunk)
         .max()
         .unwrap_or(25) as u32;
-    let sim = Sim::new(graph, cfg, Some(tracer.clone()));
-    sim.world.assume_done(done);
     let Some(opts) = opts else {
+        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+        sim.world.assume_done(done);
         let w = Wiring {
             graph,
             tracer,
@@ -352,15 +364,27 @@ async fn execute(
         }
         f
     };
+    if let Some(serde_json::Value::Object(m)) = info.sim.as_mut() {
+        // Beside a real peer the simulated half's pace says what its times mean.
+        m.insert("pace".into(), pace.to_string().into());
+    }
     let session = match peer::open(&opts).await {
         Ok(s) => s,
         Err(e) => return Err(unreachable(e, &tracer, info)),
     };
+    let sim_tracer = tracer.clone();
     let (publisher, _publishing) = EventPublisher::start(&session, &opts.prefix).await?;
     let tracer = tracer.with(publisher);
     let _estop = peer::watch_estop(&session, &opts.prefix, tx).await?;
     let dof = graph.robot.dof;
     let clock = WallClock::default();
+    // Beside a real peer, the simulated half keeps the peer's time: the wall clock.
+    let sim_clock = match pace {
+        Pace::Speed(speed) => SimClock::paced(clock.origin(), speed),
+        Pace::Virtual => SimClock::default(),
+    };
+    let sim = Sim::with_clock(graph, cfg, Some(sim_tracer), sim_clock);
+    sim.world.assume_done(done);
     let vla = match backends.0 {
         Backend::Zenoh => {
             match ZenohVla::connect(&session, &opts, dof, tracer.clone(), clock.clone()).await {
@@ -432,6 +456,7 @@ pub fn run(a: RunArgs) -> u8 {
         loaded,
         graph,
         cfg,
+        pace: a.sim_pace,
         vla: a.vla,
         robot: a.robot,
         peers: a.peers,
@@ -447,6 +472,7 @@ struct Launch {
     loaded: LoadedTask,
     graph: TaskGraph,
     cfg: SimConfig,
+    pace: Pace,
     vla: Option<Backend>,
     robot: Option<Backend>,
     peers: PeerArgs,
@@ -541,6 +567,7 @@ fn launch(a: Launch) -> u8 {
     let plan = Plan {
         backends,
         cfg,
+        pace: a.pace,
         opts,
         done: &a.done,
         heads: &heads,
@@ -627,7 +654,7 @@ pub fn serve(a: ServeArgs) -> u8 {
             use std::io::Write;
             let _ = std::io::stdout().flush();
         };
-        sim_serve::serve(&graph, cfg, &opts, ready, shutdown).await
+        sim_serve::serve(&graph, cfg, a.sim_pace, &opts, ready, shutdown).await
     });
     match result {
         Ok(()) => EXIT_OK,
@@ -655,6 +682,9 @@ pub struct ResumeArgs {
     /// The robot [default: as in the earlier run when no zenoh option is given, else zenoh].
     #[arg(long, value_enum)]
     robot: Option<Backend>,
+    /// How fast the simulated half runs beside a real peer (as for `run`).
+    #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
+    sim_pace: Pace,
     #[command(flatten)]
     peers: PeerArgs,
     #[arg(long, short)]
@@ -754,6 +784,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
     );
     launch(Launch {
         cfg,
+        pace: a.sim_pace,
         vla: a.vla.or((!network).then(|| parse(&vla))),
         robot: a.robot.or((!network).then(|| parse(&robot))),
         peers: a.peers,

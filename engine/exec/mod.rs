@@ -160,6 +160,13 @@ impl Default for WallClock {
     }
 }
 
+impl WallClock {
+    /// The instant `now()` counts from.
+    pub fn origin(&self) -> tokio::time::Instant {
+        self.0
+    }
+}
+
 impl Clock for WallClock {
     fn now(&self) -> Duration {
         self.0.elapsed()

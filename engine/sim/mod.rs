@@ -130,6 +130,43 @@ impl Default for SimConfig {
     }
 }
 
+/// How fast the simulator runs beside a real peer (a VLA server, a robot driver, an engine).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// As fast as it is asked: simulated time jumps (stage times then mean nothing).
+    Virtual,
+    /// Actions at the control rate, homing and inferences as long as configured, on the wall
+    /// clock, this many times faster than real time (1: real time).
+    Speed(f64),
+}
+
+impl std::fmt::Display for Pace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Pace::Virtual => f.write_str("virtual"),
+            Pace::Speed(x) if *x == 1.0 => f.write_str("realtime"),
+            Pace::Speed(x) => write!(f, "{x}x"),
+        }
+    }
+}
+
+impl std::str::FromStr for Pace {
+    type Err = String;
+    /// `realtime`, `virtual`, or a speed-up such as `10x`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "realtime" => Ok(Pace::Speed(1.0)),
+            "virtual" => Ok(Pace::Virtual),
+            _ => match s.strip_suffix('x').map(str::parse::<f64>) {
+                Some(Ok(x)) if x.is_finite() && x > 0.0 && x <= 1e6 => Ok(Pace::Speed(x)),
+                _ => Err(format!(
+                    "`{s}`: expected realtime, virtual or a speed-up such as 10x"
+                )),
+            },
+        }
+    }
+}
+
 /// Virtual time shared by the simulated VLA and robot.
 ///
 /// Executing an action moves it forward by one control period. A wait (an inference's
@@ -138,6 +175,11 @@ impl Default for SimConfig {
 /// runs concurrently in one task is polled between two polls of the wait, so an inference in
 /// flight while the robot executes finishes when the robot's actions have taken it to its
 /// deadline, and an inference alone finishes at once, `inference_ms` later.
+///
+/// A *paced* clock ([`SimClock::paced`]) is for a simulator that runs beside real peers (a
+/// VLA server, a robot driver), whose time is the wall clock: it reads the wall clock, and the
+/// simulator's actions, homing and inferences take their time for real, `speed` times faster
+/// than on a robot.
 #[derive(Debug, Clone, Default)]
 pub struct SimClock(Arc<ClockState>);
 
@@ -146,11 +188,43 @@ struct ClockState {
     nanos: AtomicU64,
     /// Counts every move of the clock.
     epoch: AtomicU64,
+    paced: Option<Pacing>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pacing {
+    origin: tokio::time::Instant,
+    speed: f64,
 }
 
 impl SimClock {
-    /// Moves virtual time forward, as a robot's action does.
+    /// A clock that follows the wall clock from `origin` (the executor's own clock's origin, so
+    /// that the simulator's ground truth and the executor's events share one time line).
+    /// `speed` > 1 runs the simulated robot and VLA faster than real time.
+    pub fn paced(origin: tokio::time::Instant, speed: f64) -> SimClock {
+        SimClock(Arc::new(ClockState {
+            paced: Some(Pacing {
+                origin,
+                speed: if speed.is_finite() && speed > 0.0 {
+                    speed
+                } else {
+                    1.0
+                },
+            }),
+            ..Default::default()
+        }))
+    }
+
+    /// Whether simulated durations take their time on the wall clock.
+    pub fn is_paced(&self) -> bool {
+        self.0.paced.is_some()
+    }
+
+    /// Moves virtual time forward, as a robot's action does. A paced clock moves by itself.
     pub fn advance(&self, d: Duration) {
+        if self.0.paced.is_some() {
+            return;
+        }
         self.0
             .nanos
             .fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
@@ -163,13 +237,27 @@ impl SimClock {
             clock: self.clone(),
             deadline,
             seen: None,
+            sleep: None,
+        }
+    }
+
+    /// Lets a simulated duration pass: on virtual time at once (by [`SimClock::advance`]), on a
+    /// paced clock by sleeping until `from + d / speed`, `from` being when the simulated
+    /// activity started (so that per-action overheads do not add up).
+    async fn take(&self, from: tokio::time::Instant, d: Duration) {
+        match self.0.paced {
+            Some(p) => tokio::time::sleep_until(from + d.div_f64(p.speed)).await,
+            None => self.advance(d),
         }
     }
 }
 
 impl Clock for SimClock {
     fn now(&self) -> Duration {
-        Duration::from_nanos(self.0.nanos.load(Ordering::Relaxed))
+        match self.0.paced {
+            Some(p) => p.origin.elapsed(),
+            None => Duration::from_nanos(self.0.nanos.load(Ordering::Relaxed)),
+        }
     }
 
     async fn sleep(&self, d: Duration) {
@@ -177,13 +265,16 @@ impl Clock for SimClock {
     }
 }
 
-/// A wait for a virtual deadline: see [`SimClock`].
+/// A wait for a virtual deadline: see [`SimClock`]. On a paced clock, a wait of `d` from now
+/// takes `d / speed` on the wall clock.
 #[derive(Debug)]
 pub struct Until {
     clock: SimClock,
     deadline: Duration,
     /// The clock's epoch when last polled.
     seen: Option<u64>,
+    /// The wall-clock wait of a paced clock, made at the first poll.
+    sleep: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
 }
 
 impl std::future::Future for Until {
@@ -194,6 +285,13 @@ impl std::future::Future for Until {
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<()> {
         let now = self.clock.now();
+        if let Some(p) = self.clock.0.paced {
+            let left = self.deadline.saturating_sub(now).div_f64(p.speed);
+            let sleep = self
+                .sleep
+                .get_or_insert_with(|| Box::pin(tokio::time::sleep(left)));
+            return sleep.as_mut().poll(cx);
+        }
         if now >= self.deadline {
             return std::task::Poll::Ready(());
         }
@@ -345,6 +443,14 @@ impl WorldState {
                 what: what.into(),
                 progress: round6(item.progress()),
             });
+        }
+    }
+
+    /// The robot moves to one action's pose, and the active item progresses by a step.
+    fn apply(&mut self, row: &[f32]) {
+        self.pose.copy_from_slice(row);
+        if let Some(i) = self.active {
+            self.progress(i, 1);
         }
     }
 
@@ -597,21 +703,32 @@ impl Robot for SimRobot {
     }
 
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
-        let mut guard = self.0.lock();
-        let w = &mut *guard;
-        if dof != w.pose.len() {
-            return Err(RobotError::new(
-                "bad_command",
-                format!("expected {} values per action, got {dof}", w.pose.len()),
-            ));
-        }
-        let step = Duration::from_secs_f64(1.0 / w.cfg.control_hz);
-        for row in actions.chunks_exact(dof) {
-            w.clock.advance(step);
-            w.pose.copy_from_slice(row);
-            if let Some(i) = w.active {
-                w.progress(i, 1);
+        let (step, clock) = {
+            let mut guard = self.0.lock();
+            let w = &mut *guard;
+            if dof != w.pose.len() {
+                return Err(RobotError::new(
+                    "bad_command",
+                    format!("expected {} values per action, got {dof}", w.pose.len()),
+                ));
             }
+            let step = Duration::from_secs_f64(1.0 / w.cfg.control_hz);
+            if !w.clock.is_paced() {
+                // Virtual time: the whole chunk at once, under one lock.
+                for row in actions.chunks_exact(dof) {
+                    w.clock.advance(step);
+                    w.apply(row);
+                }
+                return Ok(());
+            }
+            (step, w.clock.clone())
+        };
+        // Paced: each action takes its control period on the wall clock, and the world changes
+        // action by action, as an observation taken meanwhile would see it.
+        let start = tokio::time::Instant::now();
+        for (k, row) in actions.chunks_exact(dof).enumerate() {
+            self.0.lock().apply(row);
+            clock.take(start, step * (k as u32 + 1)).await;
         }
         Ok(())
     }
@@ -630,10 +747,16 @@ impl Robot for SimRobot {
     }
 
     async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
+        let (clock, homing) = {
+            let w = self.0.lock();
+            (
+                w.clock.clone(),
+                Duration::from_secs_f64(w.cfg.home_ms / 1000.0),
+            )
+        };
+        clock.take(tokio::time::Instant::now(), homing).await;
         let mut guard = self.0.lock();
         let w = &mut *guard;
-        w.clock
-            .advance(Duration::from_secs_f64(w.cfg.home_ms / 1000.0));
         w.pose.clear();
         w.pose.extend_from_slice(pose);
         if let Some(i) = w.active {
@@ -657,7 +780,16 @@ pub struct Sim {
 
 impl Sim {
     pub fn new(graph: &TaskGraph, cfg: SimConfig, tracer: Option<Tracer>) -> Self {
-        let clock = SimClock::default();
+        Sim::with_clock(graph, cfg, tracer, SimClock::default())
+    }
+
+    /// A simulator on the given clock (a [`SimClock::paced`] one beside real peers).
+    pub fn with_clock(
+        graph: &TaskGraph,
+        cfg: SimConfig,
+        tracer: Option<Tracer>,
+        clock: SimClock,
+    ) -> Self {
         let world = World::new(graph, cfg, clock.clone(), tracer);
         Sim {
             vla: SimVla::new(world.clone()),
@@ -777,6 +909,64 @@ mod tests {
             .build()
             .unwrap()
             .block_on(f)
+    }
+
+    fn block_timed<F: std::future::Future>(f: F) -> F::Output {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap()
+            .block_on(f)
+    }
+
+    #[test]
+    fn pace_reads_realtime_virtual_and_speed_ups() {
+        assert_eq!("realtime".parse(), Ok(Pace::Speed(1.0)));
+        assert_eq!("virtual".parse(), Ok(Pace::Virtual));
+        assert_eq!("12.5x".parse(), Ok(Pace::Speed(12.5)));
+        for text in ["realtime", "virtual", "12.5x", "20x"] {
+            assert_eq!(text.parse::<Pace>().unwrap().to_string(), text);
+        }
+        for bad in ["", "x", "0x", "-2x", "fast", "10", "infx", "NaNx"] {
+            assert!(bad.parse::<Pace>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_paced_robot_takes_its_control_period_per_action_on_the_wall_clock() {
+        let g = candy();
+        let origin = tokio::time::Instant::now();
+        // 25 actions at 50 Hz are 0.5 s on a robot: 50 ms at 10x; homing 1.5 s: 150 ms.
+        let mut sim = Sim::with_clock(
+            &g,
+            SimConfig::default(),
+            None,
+            SimClock::paced(origin, 10.0),
+        );
+        let obs = block_timed(sim.robot.observe()).unwrap();
+        let r = block_timed(sim.vla.infer(&obs, "Pick up the gummies")).unwrap();
+        let infer = origin.elapsed();
+        assert!(infer >= Duration::from_micros(8_600), "{infer:?}");
+        let before = (
+            tokio::time::Instant::now(),
+            sim.world.lock().items[0].steps_done,
+        );
+        block_timed(sim.robot.execute(r.actions.first(25), 14)).unwrap();
+        let took = before.0.elapsed();
+        assert!(took >= Duration::from_millis(50), "{took:?}");
+        assert_eq!(sim.world.lock().items[0].steps_done, before.1 + 25);
+        // Its clock is the wall clock since the origin, as the executor's is.
+        let now = sim.clock.now();
+        assert!(now >= infer + took, "{now:?}");
+        let start = tokio::time::Instant::now();
+        block_timed(sim.robot.home(&g.robot.home)).unwrap();
+        assert!(start.elapsed() >= Duration::from_millis(150));
+        // A virtual robot takes no wall time and moves its clock instead.
+        let mut sim = Sim::new(&g, SimConfig::default(), None);
+        let start = std::time::Instant::now();
+        block(sim.robot.execute(r.actions.first(25), 14)).unwrap();
+        assert_eq!(sim.clock.now(), Duration::from_millis(500));
+        assert!(start.elapsed() < Duration::from_millis(500));
     }
 
     #[test]

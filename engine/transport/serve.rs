@@ -1,10 +1,12 @@
 //! `seqrun sim serve`: the simulator's VLA and robot as zenoh peers, for running the engine and
 //! the simulator as separate processes or on separate machines.
 //!
-//! One loop answers the queries one at a time, in arrival order, so a run against the served
-//! simulator gives the same replies as the in-process one for the same seed. The ground truth the
-//! simulator records travels back in the replies (`seqrun_events`) and lands in the engine's
-//! trace.
+//! The VLA and the robot each answer their own queries one at a time, in arrival order, and
+//! concurrently with each other, as a model server and a robot driver would. A synchronous run
+//! against the served simulator thus gives the same replies as the in-process one for the same
+//! seed. Paced (the default), the simulator's actions, homing and inferences take their time on
+//! the wall clock. The ground truth the simulator records travels back in the replies
+//! (`seqrun_events`) and lands in the engine's trace.
 
 use std::sync::{Arc, Mutex};
 
@@ -15,7 +17,7 @@ use super::peer::{PeerError, PeerOptions, key, open};
 use super::wire;
 use crate::compile::TaskGraph;
 use crate::exec::{Robot, Vla};
-use crate::sim::{Sim, SimConfig};
+use crate::sim::{Pace, Sim, SimClock, SimConfig};
 use crate::trace::{Event, TraceSink, Tracer};
 
 /// Collects the simulator's events until the next reply carries them.
@@ -58,6 +60,7 @@ fn bad(e: wire::WireError) -> (String, String) {
 pub async fn serve(
     graph: &TaskGraph,
     cfg: SimConfig,
+    pace: Pace,
     opts: &PeerOptions,
     ready: impl FnOnce(),
     shutdown: impl std::future::Future<Output = ()>,
@@ -86,63 +89,82 @@ pub async fn serve(
         .await
         .map_err(zerr)?;
     let pending = Pending::default();
-    let mut sim = Sim::new(graph, cfg, Some(Tracer::new().with(pending.clone())));
+    // Paced, the served simulator takes the time a robot and a model would, on the wall clock.
+    let clock = match pace {
+        Pace::Speed(speed) => SimClock::paced(tokio::time::Instant::now(), speed),
+        Pace::Virtual => SimClock::default(),
+    };
+    let tracer = Tracer::new().with(pending.clone());
+    let Sim {
+        mut vla, mut robot, ..
+    } = Sim::with_clock(graph, cfg, Some(tracer), clock);
     let dof = graph.robot.dof;
     ready();
-    tokio::pin!(shutdown);
-    loop {
-        tokio::select! {
-            _ = &mut shutdown => break,
-            Ok(q) = infer.recv_async() => {
-                let r = match wire::decode_observation(&payload(&q)) {
-                    Err(e) => Err(bad(e)),
-                    Ok((_, None)) => Err(("malformed".into(), "prompt: missing".into())),
-                    Ok((obs, Some(prompt))) => match sim.vla.infer(&obs, &prompt).await {
-                        Ok(reply) => Ok(wire::encode_reply(&reply, &pending.take())),
+    // The VLA and the robot answer concurrently, as a model server and a robot driver would, so
+    // that a pipelined engine's inference overlaps its actions; each answers its own queries in
+    // arrival order. A synchronous engine has one query in flight at a time, so its replies are
+    // those of the in-process simulator.
+    let models = async {
+        while let Ok(q) = infer.recv_async().await {
+            let r = match wire::decode_observation(&payload(&q)) {
+                Err(e) => Err(bad(e)),
+                Ok((_, None)) => Err(("malformed".into(), "prompt: missing".into())),
+                Ok((obs, Some(prompt))) => match vla.infer(&obs, &prompt).await {
+                    Ok(reply) => Ok(wire::encode_reply(&reply, &pending.take())),
+                    Err(e) => Err((e.kind, e.message)),
+                },
+            };
+            answer(&q, r).await;
+        }
+    };
+    let robots = async {
+        loop {
+            tokio::select! {
+                Ok(q) = observe.recv_async() => {
+                    let r = match robot.observe().await {
+                        Ok(obs) => Ok(wire::encode_observation(&obs, None)),
                         Err(e) => Err((e.kind, e.message)),
-                    },
-                };
-                answer(&q, r).await;
-            }
-            Ok(q) = observe.recv_async() => {
-                let r = match sim.robot.observe().await {
-                    Ok(obs) => Ok(wire::encode_observation(&obs, None)),
-                    Err(e) => Err((e.kind, e.message)),
-                };
-                answer(&q, r).await;
-            }
-            Ok(q) = execute.recv_async() => {
-                let r = match wire::decode_execute(&payload(&q)) {
-                    Err(e) => Err(bad(e)),
-                    Ok(wire::Command::Execute { actions, dof: d }) if d == dof => {
-                        match sim.robot.execute(&actions, d).await {
-                            Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                            Err(e) => Err((e.kind, e.message)),
+                    };
+                    answer(&q, r).await;
+                }
+                Ok(q) = execute.recv_async() => {
+                    let r = match wire::decode_execute(&payload(&q)) {
+                        Err(e) => Err(bad(e)),
+                        Ok(wire::Command::Execute { actions, dof: d }) if d == dof => {
+                            match robot.execute(&actions, d).await {
+                                Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                                Err(e) => Err((e.kind, e.message)),
+                            }
                         }
-                    }
-                    Ok(_) => Err(("malformed".into(), format!("actions.shape: expected [N, {dof}]"))),
-                };
-                answer(&q, r).await;
-            }
-            Ok(q) = stop.recv_async() => {
-                let r = match sim.robot.stop().await {
-                    Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                    Err(e) => Err((e.kind, e.message)),
-                };
-                answer(&q, r).await;
-            }
-            Ok(q) = home.recv_async() => {
-                let r = match wire::decode_home(&payload(&q)) {
-                    Err(e) => Err(bad(e)),
-                    Ok(wire::Command::Home { pose }) => match sim.robot.home(&pose).await {
+                        Ok(_) => Err(("malformed".into(), format!("actions.shape: expected [N, {dof}]"))),
+                    };
+                    answer(&q, r).await;
+                }
+                Ok(q) = stop.recv_async() => {
+                    let r = match robot.stop().await {
                         Ok(()) => Ok(wire::encode_ack(&pending.take())),
                         Err(e) => Err((e.kind, e.message)),
-                    },
-                    Ok(_) => Err(("malformed".into(), "pose: missing".into())),
-                };
-                answer(&q, r).await;
+                    };
+                    answer(&q, r).await;
+                }
+                Ok(q) = home.recv_async() => {
+                    let r = match wire::decode_home(&payload(&q)) {
+                        Err(e) => Err(bad(e)),
+                        Ok(wire::Command::Home { pose }) => match robot.home(&pose).await {
+                            Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                            Err(e) => Err((e.kind, e.message)),
+                        },
+                        Ok(_) => Err(("malformed".into(), "pose: missing".into())),
+                    };
+                    answer(&q, r).await;
+                }
+                else => break,
             }
         }
+    };
+    tokio::select! {
+        _ = shutdown => {}
+        _ = async { tokio::join!(models, robots) } => {}
     }
     let _ = session.close().await;
     Ok(())

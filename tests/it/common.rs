@@ -60,12 +60,19 @@ pub fn start(mut cmd: Command, name: &str, ready: &str) -> Peer {
     }
 }
 
+/// How fast the simulated half of a run beside real peers goes in tests that are not about its
+/// pace: paced on the wall clock, 20 times faster than a robot.
+pub const PACE: &str = "20x";
+
+/// `seqrun sim serve` of candy, paced at [`PACE`].
 pub fn sim_serve(port: u16, extra: &[&str]) -> Peer {
     let mut cmd = Command::new(BIN);
     cmd.args([
         "sim",
         "serve",
         "tasks/candy.yaml",
+        "--sim-pace",
+        PACE,
         "--listen",
         &format!("tcp/127.0.0.1:{port}"),
     ])

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{BIN, engine, events, free_port, python_vla, sim_serve};
+use crate::common::{BIN, PACE, engine, events, free_port, python_vla, sim_serve, start};
 
 /// The trace without what legitimately differs between runs over the network and in process:
 /// wall-clock fields (`*_ms`) and how `run_started` describes the peers.
@@ -84,6 +84,8 @@ fn python_vla_drives_candy(dtype: &str) {
         "zenoh",
         "--robot",
         "sim",
+        "--sim-pace",
+        PACE,
         "--connect",
         &format!("tcp/127.0.0.1:{port}"),
         "-q",
@@ -155,6 +157,8 @@ fn malformed_replies_become_faults_naming_the_field_and_the_trace_closes() {
             "zenoh",
             "--robot",
             "sim",
+            "--sim-pace",
+            PACE,
             "--connect",
             &format!("tcp/127.0.0.1:{port}"),
             "-q",
@@ -328,4 +332,110 @@ fn an_estop_put_stops_the_run_without_going_home_and_events_are_live() {
         .position(|l| *l == received[0])
         .expect("live event in the trace");
     assert_eq!(&lines[start..], &received[..]);
+}
+
+/// The first stage of candy alone, for runs that take real time.
+fn gummies_only(dir: &Path) -> String {
+    let text = std::fs::read_to_string("tasks/candy.yaml").unwrap();
+    let cut = text.find("  - id: kinder").unwrap();
+    let path = dir.join("gummies.yaml");
+    std::fs::write(&path, &text[..cut]).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+fn executed_steps(ev: &[serde_json::Value]) -> u64 {
+    ev.iter()
+        .filter(|e| e["event"] == "actions")
+        .map(|e| e["steps"].as_u64().unwrap())
+        .sum()
+}
+
+fn first(ev: &[serde_json::Value], event: &str) -> serde_json::Value {
+    ev.iter().find(|e| e["event"] == event).unwrap().clone()
+}
+
+#[test]
+fn beside_a_real_vla_the_simulated_robot_acts_at_the_control_rate_in_real_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = gummies_only(dir.path());
+    let port = free_port();
+    // Three chunks, then p = 0.1: the stage executes 75 actions, 1.5 s at 50 Hz.
+    let _vla = python_vla(port, &["--schedule", "0.9*3,0.1"]);
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        &task,
+        "--vla",
+        "zenoh",
+        "--robot",
+        "sim",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    assert_eq!(ev[0]["sim"]["pace"], "realtime");
+    assert_eq!(executed_steps(&ev), 75);
+    let stage = first(&ev, "transition")["duration_ms"].as_f64().unwrap();
+    assert!(stage >= 1500.0, "75 actions at 50 Hz took {stage} ms");
+    let home = first(&ev, "home")["duration_ms"].as_f64().unwrap();
+    assert!(home >= 1500.0, "homing took {home} ms");
+    // The summary tells the same time.
+    let out = String::from_utf8_lossy(&o.stdout);
+    let row = out.lines().find(|l| l.contains("gummies")).unwrap();
+    let secs: f64 = row.split('┆').nth(5).unwrap().trim().parse().unwrap();
+    assert!(secs >= 1.5, "{row}");
+}
+
+#[test]
+fn sim_serve_paces_its_robot_and_model_and_keeps_the_replies_of_the_in_process_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = gummies_only(dir.path());
+    let port = free_port();
+    let serve = {
+        let mut c = std::process::Command::new(BIN);
+        c.args(["sim", "serve", &task, "--seed", "2", "--sim-pace", "4x"])
+            .args(["--listen", &format!("tcp/127.0.0.1:{port}")]);
+        start(c, "seqrun sim serve", "serving the simulated VLA and robot")
+    };
+    let remote = dir.path().join("remote.jsonl");
+    let o = engine(&[
+        "run",
+        &task,
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&remote),
+    ]);
+    drop(serve);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let local = dir.path().join("local.jsonl");
+    let o = engine(&["run", &task, "--seed", "2", "-q", "--trace", s(&local)]);
+    assert_eq!(o.status.code(), Some(0));
+    assert_eq!(redacted(&remote), redacted(&local));
+    // On virtual time the stage took D; served at 4x it takes at least D / 4 on the wall clock.
+    let (r, l) = (events(&remote), events(&local));
+    let virtual_ms = first(&l, "transition")["duration_ms"].as_f64().unwrap();
+    let wall_ms = first(&r, "transition")["duration_ms"].as_f64().unwrap();
+    assert!(virtual_ms > 2000.0, "{virtual_ms}");
+    assert!(
+        wall_ms >= virtual_ms / 4.0,
+        "{wall_ms} ms on the wall, {virtual_ms} ms simulated"
+    );
+    let home = first(&r, "home")["duration_ms"].as_f64().unwrap();
+    assert!(home >= 1500.0 / 4.0, "homing took {home} ms");
 }
