@@ -11,6 +11,7 @@ mod common;
 
 mod acl;
 mod analyze;
+mod build;
 mod cli;
 mod diagnostics;
 mod executor;
