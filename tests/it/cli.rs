@@ -331,22 +331,12 @@ fn the_summary_table_has_a_header_for_every_column() {
     }
 }
 
-/// Candy with a `head:` in its defaults, written next to the head files under `dir`.
-fn candy_with_head(dir: &Path, head: &str) -> String {
-    let text = std::fs::read_to_string("tasks/candy.yaml")
-        .unwrap()
-        .replace("  debounce: 1 ", &format!("  head: {head}\n  debounce: 1 "));
-    let path = dir.join("candy.yaml");
-    std::fs::write(&path, text).unwrap();
-    path.to_str().unwrap().to_owned()
-}
-
 #[test]
 fn check_and_run_report_a_missing_or_broken_head_at_its_location() {
     let dir = tempfile::tempdir().unwrap();
-    let task = candy_with_head(dir.path(), "heads/missing.safetensors");
-    // `head:` is on line 11, its value from column 9.
-    let at = format!("{task}:11:9");
+    let task = crate::common::candy_with(dir.path(), "  head: heads/missing.safetensors");
+    // `head:` is on line 10, right after `defaults:`; its value from column 9.
+    let at = format!("{task}:10:9");
     let o = seqrun(&["check", &task, "--format", "short"]);
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains(&at), "{}", stderr(&o));
