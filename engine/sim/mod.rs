@@ -6,10 +6,11 @@
 //! progress and falls near 0 once it is done, with configurable noise, spurious dips and
 //! faults. The [`SimRobot`] advances the active item's progress by one step per executed
 //! action at the control rate; a stalled item stops progressing. Inference, actions and homing
-//! advance the [`SimClock`], never the wall clock.
+//! advance the [`SimClock`], never the wall clock — unless the clock is paced (beside a real
+//! peer), when they take their time on the wall clock.
 //!
 //! Invariants: the same [`SimConfig`] (seed included) and the same calls give the same replies
-//! and the same virtual times, bit for bit. The simulator records ground truth as `truth`
+//! and, on virtual time, the same times, bit for bit. The simulator records ground truth as `truth`
 //! events (an item done; an item left undone) and in each reply's `sim` field, but it never
 //! looks at the executor's thresholds: it only knows what a real robot and model would.
 
