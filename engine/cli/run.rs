@@ -379,10 +379,7 @@ async fn execute(
     let dof = graph.robot.dof;
     let clock = WallClock::default();
     // Beside a real peer, the simulated half keeps the peer's time: the wall clock.
-    let sim_clock = match pace {
-        Pace::Speed(speed) => SimClock::paced(clock.origin(), speed),
-        Pace::Virtual => SimClock::default(),
-    };
+    let sim_clock = SimClock::for_pace(pace, clock.origin());
     let sim = Sim::with_clock(graph, cfg, Some(sim_tracer), sim_clock);
     sim.world.assume_done(done);
     let vla = match backends.0 {

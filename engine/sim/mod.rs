@@ -216,6 +216,14 @@ impl SimClock {
         }))
     }
 
+    /// The clock for a pace: virtual, or paced from `origin` at its speed.
+    pub fn for_pace(pace: Pace, origin: tokio::time::Instant) -> SimClock {
+        match pace {
+            Pace::Speed(speed) => SimClock::paced(origin, speed),
+            Pace::Virtual => SimClock::default(),
+        }
+    }
+
     /// Whether simulated durations take their time on the wall clock.
     pub fn is_paced(&self) -> bool {
         self.0.paced.is_some()

@@ -90,10 +90,7 @@ pub async fn serve(
         .map_err(zerr)?;
     let pending = Pending::default();
     // Paced, the served simulator takes the time a robot and a model would, on the wall clock.
-    let clock = match pace {
-        Pace::Speed(speed) => SimClock::paced(tokio::time::Instant::now(), speed),
-        Pace::Virtual => SimClock::default(),
-    };
+    let clock = SimClock::for_pace(pace, tokio::time::Instant::now());
     let tracer = Tracer::new().with(pending.clone());
     let Sim {
         mut vla, mut robot, ..
