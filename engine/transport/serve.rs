@@ -97,10 +97,7 @@ pub async fn serve(
     } = Sim::with_clock(graph, cfg, Some(tracer), clock);
     let dof = graph.robot.dof;
     ready();
-    // The VLA and the robot answer concurrently, as a model server and a robot driver would, so
-    // that a pipelined engine's inference overlaps its actions; each answers its own queries in
-    // arrival order. A synchronous engine has one query in flight at a time, so its replies are
-    // those of the in-process simulator.
+    // Concurrent (see the module doc), so a pipelined engine's inference overlaps its actions.
     let models = async {
         while let Ok(q) = infer.recv_async().await {
             let r = match wire::decode_observation(&payload(&q)) {
