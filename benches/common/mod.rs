@@ -148,6 +148,7 @@ pub fn chunk() -> Reply {
         },
         p: Some(0.9),
         features: None,
+        outputs: Default::default(),
         extra: Default::default(),
     }
 }

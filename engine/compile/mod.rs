@@ -22,9 +22,13 @@ use petgraph::Direction;
 use petgraph::graph::{DiGraph, EdgeIndex, NodeIndex};
 use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
-pub use guard::{Guard, GuardContext, OnOutcome, Outcome, Retry};
+pub use guard::{EdgeStyle, Guard, GuardContext, OnOutcome, Outcome, Retry, never_left};
 
-use crate::spec::{BOTH, Faults, FinalPolicy, Inference, OnLimit, Policy, TaskFile};
+use crate::spec::flow::{Plan, Target};
+use crate::spec::{
+    BOTH, Faults, FinalPolicy, Group, Inference, Item, OnLimit, Order, Policy, Select, Settings,
+    Subtask, TaskFile,
+};
 
 /// One stage of the run: a subtask, or one repetition of it.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,6 +52,15 @@ pub struct Stage {
     pub faults: FaultHandling,
     /// The completion head file, as the task file names it (relative to the task file).
     pub head: Option<String>,
+    pub on_timeout: Policy,
+    pub on_failure: Policy,
+    /// Named outputs its replies are expected to carry: those it declares and those the
+    /// decisions after it read (an any-order group's scores).
+    pub outputs: Vec<String>,
+    /// The main part (a stage or group path) whose recovery this stage is in.
+    pub recovers: Option<String>,
+    /// Whether it is inside a member of an `order: any` group.
+    pub any_order: bool,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -85,7 +98,39 @@ impl FaultHandling {
 pub enum Node {
     Start,
     Stage(Box<Stage>),
+    /// A point the run passes through without running anything (a group's entry, exit or
+    /// selection, a recovery's way in): its edges are tried at once, on the context of the
+    /// stage that ended last.
+    Junction(Junction),
     End,
+    /// Reached by a `goto: abort` rule: the run ends aborted.
+    Abort,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Junction {
+    /// `sweets:select`: the instance path and the junction's role.
+    pub id: String,
+}
+
+/// A decision consulted when choosing an edge.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Consulted {
+    pub explained: guard::Explained,
+    pub held: bool,
+    /// Held, but its bound was used up.
+    pub exhausted: bool,
+    /// Where it leads, when taken.
+    pub to: Option<String>,
+}
+
+/// A group or a recovery, for drawing: the nodes inside it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cluster {
+    pub path: String,
+    pub label: String,
+    pub recovery: bool,
+    pub nodes: Vec<NodeIndex>,
 }
 
 #[derive(Debug, Clone)]
@@ -121,9 +166,11 @@ pub struct TaskGraph {
     pub graph: DiGraph<Node, Edge>,
     pub start: NodeIndex,
     pub end: NodeIndex,
-    /// Stage nodes in execution order.
+    /// Stage nodes in execution order (a recovery's after its main part).
     pub stages: Vec<NodeIndex>,
     by_id: HashMap<String, NodeIndex>,
+    /// Groups and recoveries, innermost first.
+    pub clusters: Vec<Cluster>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -142,89 +189,48 @@ pub enum CompileError {
 
 /// Compiles a checked task file into a validated graph.
 pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
+    let plan = Plan::new(&task.subtasks);
     let robot = robot_model(task);
-    let mut graph = DiGraph::new();
-    let start = graph.add_node(Node::Start);
-    let mut stages = Vec::new();
-    let mut by_id = HashMap::new();
-    let mut policies = Vec::new();
-    for sub in &task.subtasks {
-        let d = &task.defaults;
-        let dims = arm_dims(&robot, &sub.arm);
-        for k in 1..=sub.repeat {
-            let id = if sub.repeat > 1 {
-                format!("{}#{k}", sub.id)
-            } else {
-                sub.id.clone()
-            };
-            let stage = Stage {
-                id: id.clone(),
-                subtask: sub.id.clone(),
-                index: stages.len(),
-                prompt: sub.prompt.clone(),
-                arm: sub.arm.clone(),
-                dims: dims.clone(),
-                threshold: sub.threshold.unwrap_or(d.threshold),
-                debounce: sub.debounce.unwrap_or(d.debounce),
-                min_stage_time: Duration::from_secs_f64(
-                    sub.min_stage_time_s.unwrap_or(d.min_stage_time_s),
-                ),
-                timeout: Duration::from_secs_f64(sub.timeout_s.unwrap_or(d.timeout_s)),
-                actions_per_chunk: sub.actions_per_chunk.unwrap_or(d.actions_per_chunk) as usize,
-                inference: sub.inference.unwrap_or(d.inference),
-                faults: FaultHandling::resolve(sub.faults.unwrap_or_default().or(d.faults)),
-                head: sub.head.clone().or_else(|| d.head.clone()),
-            };
-            let n = graph.add_node(Node::Stage(Box::new(stage)));
-            by_id.insert(id, n);
-            stages.push(n);
-            policies.push((
-                sub.on_timeout.unwrap_or(d.on_timeout),
-                sub.on_failure.unwrap_or(d.on_failure),
-            ));
-        }
+    let mut b = Builder {
+        task,
+        plan: &plan,
+        robot: &robot,
+        graph: DiGraph::new(),
+        stages: Vec::new(),
+        by_id: HashMap::new(),
+        node: vec![None; plan.insts.len()],
+        junctions: HashMap::new(),
+        clusters: Vec::new(),
+        selects: Vec::new(),
+        abort: None,
+        end: NodeIndex::end(),
+    };
+    let start = b.graph.add_node(Node::Start);
+    let roots = plan.roots.clone();
+    for &r in &roots {
+        b.nodes(r);
     }
-    let end = graph.add_node(Node::End);
-    let always: Arc<dyn Guard> = Arc::new(guard::Always);
-    graph.add_edge(
+    b.end = b.graph.add_node(Node::End);
+    let entry = b.entry(roots[0]);
+    b.graph.add_edge(
         start,
-        stages[0],
+        entry,
         Edge {
-            guard: always,
+            guard: Arc::new(guard::Always),
             priority: 0,
         },
     );
-    for (i, &n) in stages.iter().enumerate() {
-        let next = stages.get(i + 1).copied().unwrap_or(end);
-        let mut edge = |to: NodeIndex, guard: Arc<dyn Guard>, priority: i32| {
-            graph.add_edge(n, to, Edge { guard, priority });
-        };
-        edge(next, Arc::new(OnOutcome(Outcome::Completed)), 0);
-        let (on_timeout, on_failure) = policies[i];
-        for (outcome, policy, base) in [
-            (Outcome::TimedOut, on_timeout, 10),
-            (Outcome::Failed, on_failure, 20),
-        ] {
-            let then = match policy {
-                Policy::Final(p) => p,
-                Policy::Retry(r) => {
-                    edge(
-                        n,
-                        Arc::new(Retry {
-                            on: outcome,
-                            max: r.retry,
-                        }),
-                        base,
-                    );
-                    r.then
-                }
-            };
-            if then == FinalPolicy::Skip {
-                edge(next, Arc::new(OnOutcome(outcome)), base + 1);
-            }
-        }
-    }
-    let g = TaskGraph {
+    let end = b.end;
+    b.wire(&roots, (end, false), &[]);
+    b.finish_selects();
+    let Builder {
+        graph,
+        stages,
+        by_id,
+        clusters,
+        ..
+    } = b;
+    let mut g = TaskGraph {
         task: task.task.clone(),
         robot,
         graph,
@@ -232,9 +238,495 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         end,
         stages,
         by_id,
+        clusters,
     };
+    g.note_outputs();
     g.validate()?;
     Ok(g)
+}
+
+/// A way into a recovery: the outcomes it handles and its junction.
+#[derive(Debug, Clone)]
+struct Handler {
+    on: Vec<Outcome>,
+    to: NodeIndex,
+}
+
+/// The junctions an instance needs, by role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Role {
+    /// An any-order group's entry and its selection.
+    Entry,
+    Select,
+    /// The end of an any-order member.
+    MemberEnd,
+    /// A group's exit, where its `next` rules are tried.
+    Exit,
+    /// Where the outcomes a recovery handles arrive.
+    Failed,
+    /// Where a failed recovery arrives.
+    RecoveryFailed,
+}
+
+struct Builder<'t, 'p> {
+    task: &'t TaskFile,
+    plan: &'p Plan<'t>,
+    robot: &'p RobotModel,
+    graph: DiGraph<Node, Edge>,
+    stages: Vec<NodeIndex>,
+    by_id: HashMap<String, NodeIndex>,
+    /// The stage node of each subtask instance.
+    node: Vec<Option<NodeIndex>>,
+    junctions: HashMap<(usize, Role), NodeIndex>,
+    clusters: Vec<Cluster>,
+    /// Any-order groups whose selection edges are added last (their bound needs every other).
+    selects: Vec<(NodeIndex, Arc<guard::Members>, NodeIndex)>,
+    abort: Option<NodeIndex>,
+    end: NodeIndex,
+}
+
+impl Builder<'_, '_> {
+    /// Adds the nodes of instance `i` (and inside it) in execution order.
+    fn nodes(&mut self, i: usize) {
+        let inst = &self.plan.insts[i];
+        let first = self.graph.node_count();
+        match inst.item {
+            Item::Subtask(sub) => {
+                let stage = self.stage(i, sub);
+                let n = self.graph.add_node(Node::Stage(Box::new(stage)));
+                self.by_id.insert(inst.path.clone(), n);
+                self.stages.push(n);
+                self.node[i] = Some(n);
+            }
+            Item::Group(g) => {
+                if g.order == Order::Any {
+                    self.junction(i, Role::Entry, "entry");
+                    self.junction(i, Role::Select, "select");
+                }
+                for c in inst.children.clone() {
+                    self.nodes(c);
+                    if g.order == Order::Any {
+                        self.junction(c, Role::MemberEnd, "done");
+                    }
+                }
+                if !g.next.is_empty() {
+                    self.junction(i, Role::Exit, "exit");
+                }
+            }
+        }
+        if inst.item.recover().is_some() {
+            self.junction(i, Role::Failed, "failed");
+            let rec_first = self.graph.node_count();
+            for c in inst.recovery.clone() {
+                self.nodes(c);
+            }
+            self.junction(i, Role::RecoveryFailed, "recovery failed");
+            self.clusters.push(Cluster {
+                path: format!("{}/recover", inst.path),
+                label: format!("recover {}", inst.path),
+                recovery: true,
+                nodes: (rec_first..self.graph.node_count())
+                    .map(NodeIndex::new)
+                    .collect(),
+            });
+        }
+        if let Item::Group(g) = inst.item {
+            let label = match (g.order, g.select) {
+                (Order::Any, Select::State) => format!("{} (any order, by state)", inst.path),
+                (Order::Any, Select::Listed) => format!("{} (any order)", inst.path),
+                _ => inst.path.clone(),
+            };
+            self.clusters.push(Cluster {
+                path: inst.path.clone(),
+                label,
+                recovery: false,
+                nodes: (first..self.graph.node_count())
+                    .map(NodeIndex::new)
+                    .collect(),
+            });
+        }
+    }
+
+    fn junction(&mut self, i: usize, role: Role, what: &str) -> NodeIndex {
+        let n = self.graph.add_node(Node::Junction(Junction {
+            id: format!("{}:{what}", self.plan.insts[i].path),
+        }));
+        self.junctions.insert((i, role), n);
+        n
+    }
+
+    fn j(&self, i: usize, role: Role) -> NodeIndex {
+        self.junctions[&(i, role)]
+    }
+
+    /// The node a run enters instance `i` at.
+    fn entry(&self, i: usize) -> NodeIndex {
+        let inst = &self.plan.insts[i];
+        match inst.item {
+            Item::Subtask(_) => self.node[i].expect("every subtask instance has a node"),
+            Item::Group(g) if g.order == Order::Any => self.j(i, Role::Entry),
+            Item::Group(_) => self.entry(inst.children[0]),
+        }
+    }
+
+    fn target(&mut self, t: Target) -> NodeIndex {
+        match t {
+            Target::End => self.end,
+            // Created when first needed, after the end, so that files without an `abort` target
+            // keep the graph they always had.
+            Target::Abort => *self
+                .abort
+                .get_or_insert_with(|| self.graph.add_node(Node::Abort)),
+            Target::Inst(i) => self.entry(i),
+        }
+    }
+
+    fn edge(&mut self, from: NodeIndex, to: NodeIndex, guard: Arc<dyn Guard>, priority: i32) {
+        self.graph.add_edge(from, to, Edge { guard, priority });
+    }
+
+    /// The groups enclosing instance `i`, innermost first (a recovery's items are inside their
+    /// main part's groups).
+    fn groups(&self, i: usize) -> Vec<&Group> {
+        let mut out = Vec::new();
+        let mut at = self.plan.insts[i].parent;
+        while let Some(x) = at {
+            if let Item::Group(g) = self.plan.insts[x].item {
+                out.push(g);
+            }
+            at = self.plan.insts[x].parent;
+        }
+        out
+    }
+
+    /// The stage of subtask instance `i`, its settings resolved: the subtask's own, else the
+    /// innermost group's `defaults`, outwards, else the task's.
+    fn stage(&self, i: usize, sub: &Subtask) -> Stage {
+        let d = &self.task.defaults;
+        let groups = self.groups(i);
+        let settings: Vec<&Settings> = groups.iter().filter_map(|g| g.defaults.as_ref()).collect();
+        macro_rules! pick {
+            ($f:ident, $default:expr) => {
+                sub.$f
+                    .clone()
+                    .or_else(|| settings.iter().find_map(|s| s.$f.clone()))
+                    .unwrap_or($default)
+            };
+        }
+        let faults = settings
+            .iter()
+            .filter_map(|s| s.faults)
+            .fold(sub.faults.unwrap_or_default(), Faults::or)
+            .or(d.faults);
+        let inst = &self.plan.insts[i];
+        let head = sub
+            .head
+            .clone()
+            .or_else(|| settings.iter().find_map(|s| s.head.clone()))
+            .or_else(|| d.head.clone());
+        Stage {
+            id: inst.path.clone(),
+            subtask: sub.id.clone(),
+            index: self.stages.len(),
+            prompt: sub.prompt.clone(),
+            arm: sub.arm.clone(),
+            dims: arm_dims(self.robot, &sub.arm),
+            threshold: pick!(threshold, d.threshold),
+            debounce: pick!(debounce, d.debounce),
+            min_stage_time: Duration::from_secs_f64(pick!(min_stage_time_s, d.min_stage_time_s)),
+            timeout: Duration::from_secs_f64(pick!(timeout_s, d.timeout_s)),
+            actions_per_chunk: pick!(actions_per_chunk, d.actions_per_chunk) as usize,
+            inference: pick!(inference, d.inference),
+            faults: FaultHandling::resolve(faults),
+            head,
+            on_timeout: pick!(on_timeout, d.on_timeout),
+            on_failure: pick!(on_failure, d.on_failure),
+            outputs: sub.outputs.clone(),
+            recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
+            any_order: inst.member.is_some(),
+        }
+    }
+
+    /// Adds the edges of a list of instances run in order; `cont` is where the last one goes
+    /// on completion (and whether that is a further attempt there), `handlers` the enclosing
+    /// recoveries, innermost first.
+    fn wire(&mut self, list: &[usize], cont: (NodeIndex, bool), handlers: &[Handler]) {
+        for (k, &i) in list.iter().enumerate() {
+            let next = match list.get(k + 1) {
+                Some(&n) => (self.entry(n), false),
+                None => cont,
+            };
+            self.wire_one(i, next, handlers);
+        }
+    }
+
+    fn wire_one(&mut self, i: usize, cont: (NodeIndex, bool), handlers: &[Handler]) {
+        let inst = &self.plan.insts[i];
+        let item = inst.item;
+        let recover = item.recover().map(|r| Handler {
+            on: r.on.iter().map(|&o| Outcome::from_name(o)).collect(),
+            to: self.j(i, Role::Failed),
+        });
+        match item {
+            Item::Subtask(_) => {
+                let n = self.node[i].expect("a stage node");
+                self.rules(i, n);
+                let on_completion: Arc<dyn Guard> = if cont.1 {
+                    Arc::new(guard::Recovered)
+                } else {
+                    Arc::new(OnOutcome(Outcome::Completed))
+                };
+                self.edge(n, cont.0, on_completion, 0);
+                let (on_timeout, on_failure) = match &self.graph[n] {
+                    Node::Stage(s) => (s.on_timeout, s.on_failure),
+                    _ => unreachable!("a stage node"),
+                };
+                let mut handled = Vec::new();
+                for (outcome, policy, base) in [
+                    (Outcome::TimedOut, on_timeout, 10),
+                    (Outcome::Failed, on_failure, 20),
+                ] {
+                    let then = match policy {
+                        Policy::Final(p) => p,
+                        Policy::Retry(r) => {
+                            self.edge(
+                                n,
+                                n,
+                                Arc::new(Retry {
+                                    on: outcome,
+                                    max: r.retry,
+                                }),
+                                base,
+                            );
+                            r.then
+                        }
+                    };
+                    if let Some(h) = recover.as_ref().filter(|h| h.on.contains(&outcome)) {
+                        self.edge(n, h.to, Arc::new(guard::OnAny(vec![outcome])), base + 1);
+                        handled.push(outcome);
+                    } else if then == FinalPolicy::Skip {
+                        self.edge(n, cont.0, Arc::new(OnOutcome(outcome)), base + 2);
+                        handled.push(outcome);
+                    }
+                }
+                self.handlers(n, handlers, &handled, 30);
+                if let Some(h) = recover {
+                    // Retries used up: the policy the recovery stood in for, then outwards.
+                    let mut handled = Vec::new();
+                    for (outcome, policy) in [
+                        (Outcome::TimedOut, on_timeout),
+                        (Outcome::Failed, on_failure),
+                    ] {
+                        let skip = match policy {
+                            Policy::Final(p) => p == FinalPolicy::Skip,
+                            Policy::Retry(r) => r.then == FinalPolicy::Skip,
+                        };
+                        if h.on.contains(&outcome) && skip {
+                            self.edge(h.to, cont.0, Arc::new(OnOutcome(outcome)), 10);
+                            handled.push(outcome);
+                        }
+                    }
+                    self.recovery(i, n, &h, handlers, &handled, on_failure);
+                }
+            }
+            Item::Group(g) => {
+                let exit = if g.next.is_empty() {
+                    cont
+                } else {
+                    (self.j(i, Role::Exit), false)
+                };
+                let mut inner: Vec<Handler> = recover.iter().cloned().collect();
+                inner.extend(handlers.iter().cloned());
+                let children = inst.children.clone();
+                if g.order == Order::Any {
+                    let (entry, select) = (self.j(i, Role::Entry), self.j(i, Role::Select));
+                    self.edge(entry, select, Arc::new(guard::Pass), 0);
+                    let members = Arc::new(guard::Members {
+                        group: inst.path.clone(),
+                        entry,
+                        members: children
+                            .iter()
+                            .map(|&c| {
+                                (
+                                    self.plan.insts[c].item.id().to_owned(),
+                                    self.j(c, Role::MemberEnd),
+                                )
+                            })
+                            .collect(),
+                        by_state: g.select == Select::State,
+                    });
+                    for &c in &children {
+                        let end = self.j(c, Role::MemberEnd);
+                        self.wire(&[c], (end, false), &inner);
+                        self.edge(end, select, Arc::new(guard::Pass), 0);
+                    }
+                    self.selects.push((select, members, exit.0));
+                } else {
+                    self.wire(&children, exit, &inner);
+                }
+                if !g.next.is_empty() {
+                    let x = self.j(i, Role::Exit);
+                    self.rules(i, x);
+                    self.edge(x, cont.0, Arc::new(guard::Pass), 100);
+                }
+                if let Some(h) = recover {
+                    self.recovery(i, self.entry(i), &h, handlers, &[], Policy::default());
+                }
+            }
+        }
+    }
+
+    /// Edges to the enclosing recoveries for the outcomes not handled yet.
+    fn handlers(&mut self, from: NodeIndex, handlers: &[Handler], handled: &[Outcome], base: i32) {
+        let mut handled = handled.to_vec();
+        for (k, h) in handlers.iter().enumerate() {
+            let on: Vec<Outcome> =
+                h.on.iter()
+                    .copied()
+                    .filter(|o| !handled.contains(o))
+                    .collect();
+            if on.is_empty() {
+                continue;
+            }
+            handled.extend(&on);
+            self.edge(from, h.to, Arc::new(guard::OnAny(on)), base + k as i32);
+        }
+    }
+
+    /// The recovery of instance `i`: from its `failed` junction into the recovery (bounded),
+    /// otherwise on outwards; the recovery's items return to `main` when they complete, and a
+    /// recovery that fails fails the main part.
+    fn recovery(
+        &mut self,
+        i: usize,
+        main: NodeIndex,
+        h: &Handler,
+        handlers: &[Handler],
+        handled: &[Outcome],
+        on_failure: Policy,
+    ) {
+        let inst = &self.plan.insts[i];
+        let rec = inst.item.recover().expect("an instance with a recovery");
+        let list = inst.recovery.clone();
+        let into = self.entry(list[0]);
+        self.edge(
+            h.to,
+            into,
+            Arc::new(guard::Recover {
+                on: h.on.clone(),
+                max: rec.retries,
+            }),
+            0,
+        );
+        self.handlers(h.to, handlers, handled, 30);
+        let failed = self.j(i, Role::RecoveryFailed);
+        let again = matches!(inst.item, Item::Subtask(_));
+        self.wire(
+            &list,
+            (main, again),
+            &[Handler {
+                on: vec![Outcome::TimedOut, Outcome::Failed],
+                to: failed,
+            }],
+        );
+        // A failed recovery fails the main part: its `on_failure` skip, else outwards.
+        let skip = match on_failure {
+            Policy::Final(p) => p == FinalPolicy::Skip,
+            Policy::Retry(r) => r.then == FinalPolicy::Skip,
+        };
+        let cont = self.continuation(i);
+        match (skip, cont) {
+            (true, Some(c)) => self.edge(failed, c, Arc::new(guard::Pass), 0),
+            _ => {
+                if let Some(h) = handlers.iter().find(|h| h.on.contains(&Outcome::Failed)) {
+                    self.edge(failed, h.to, Arc::new(guard::Pass), 0);
+                }
+            }
+        }
+    }
+
+    /// Where instance `i` goes on completion: found from its completion edge.
+    fn continuation(&self, i: usize) -> Option<NodeIndex> {
+        let n = self.node[i]?;
+        self.graph
+            .edges_directed(n, Direction::Outgoing)
+            .find(|e| e.weight().priority == 0)
+            .map(|e| e.target())
+    }
+
+    /// The `next` rules of instance `i`, as edges from `from` tried before everything else.
+    fn rules(&mut self, i: usize, from: NodeIndex) {
+        let inst = &self.plan.insts[i];
+        let path = inst.path.clone();
+        let rules: Vec<(crate::spec::Rule, Target)> = inst
+            .item
+            .next()
+            .iter()
+            .cloned()
+            .zip(
+                inst.targets
+                    .iter()
+                    .map(|t| t.clone().expect("targets resolved at load")),
+            )
+            .collect();
+        for (k, (r, t)) in rules.into_iter().enumerate() {
+            let to = self.target(t);
+            self.edge(
+                from,
+                to,
+                Arc::new(guard::Rule {
+                    name: format!("{path}.next[{k}]"),
+                    when: r.when,
+                    max: r.max,
+                    goto: r.goto,
+                }),
+                -1000 + k as i32,
+            );
+        }
+    }
+
+    /// Adds the selection edges of every any-order group, bounded by how often a group can be
+    /// entered: once, plus once per time any bounded edge is taken.
+    fn finish_selects(&mut self) {
+        let reentries: u32 = self
+            .graph
+            .edge_weights()
+            .filter_map(|e| e.guard.bound())
+            .fold(1u32, |a, b| a.saturating_add(b));
+        for (select, members, exit) in std::mem::take(&mut self.selects) {
+            let max = reentries;
+            for k in 0..members.members.len() {
+                let c = self.plan_member(&members, k);
+                self.edge(
+                    select,
+                    c,
+                    Arc::new(guard::Select {
+                        members: members.clone(),
+                        k,
+                        max,
+                    }),
+                    k as i32,
+                );
+            }
+            self.edge(
+                select,
+                exit,
+                Arc::new(guard::AllDone(members.clone())),
+                1000,
+            );
+        }
+    }
+
+    /// The entry node of member `k` of an any-order group.
+    fn plan_member(&self, members: &guard::Members, k: usize) -> NodeIndex {
+        let end = members.members[k].1;
+        let (&(c, _), _) = self
+            .junctions
+            .iter()
+            .find(|(key, n)| key.1 == Role::MemberEnd && **n == end)
+            .expect("a member's end junction");
+        self.entry(c)
+    }
 }
 
 fn robot_model(task: &TaskFile) -> RobotModel {
@@ -323,6 +815,34 @@ impl TaskGraph {
             .find(|(id, _, e)| e.guard.bound().is_none_or(|b| taken(*id) < b) && e.guard.fires(ctx))
     }
 
+    /// Like [`TaskGraph::next`], and also every decision it consulted on the way (the edges
+    /// whose guards [explain](Guard::explain) themselves), for the trace.
+    pub fn next_explained(
+        &self,
+        n: NodeIndex,
+        ctx: &GuardContext<'_>,
+        taken: &dyn Fn(EdgeIndex) -> u32,
+    ) -> (Option<(EdgeIndex, NodeIndex, &Edge)>, Vec<Consulted>) {
+        let mut consulted = Vec::new();
+        for (id, to, e) in self.edges_in_order(n) {
+            let held = e.guard.fires(ctx);
+            let exhausted = e.guard.bound().is_some_and(|b| taken(id) >= b);
+            let fired = held && !exhausted;
+            if let Some(x) = e.guard.explain(ctx, fired) {
+                consulted.push(Consulted {
+                    explained: x,
+                    held,
+                    exhausted: held && exhausted,
+                    to: fired.then(|| self.name(to)),
+                });
+            }
+            if fired {
+                return (Some((id, to, e)), consulted);
+            }
+        }
+        (None, consulted)
+    }
+
     /// Adds a conditional edge between two stages (or to the end with `to = "end"`), then
     /// re-validates the graph.
     pub fn add_edge(
@@ -349,11 +869,40 @@ impl TaskGraph {
         Ok(())
     }
 
-    fn name(&self, n: NodeIndex) -> String {
+    pub fn name(&self, n: NodeIndex) -> String {
         match &self.graph[n] {
             Node::Start => "start".into(),
             Node::End => "end".into(),
+            Node::Abort => "abort".into(),
+            Node::Junction(j) => j.id.clone(),
             Node::Stage(s) => s.id.clone(),
+        }
+    }
+
+    /// Adds to each stage's `outputs` the names read by the decisions right after it: the
+    /// guards of its edges and of the junctions it reaches without running another stage.
+    fn note_outputs(&mut self) {
+        for &n in &self.stages.clone() {
+            let mut names: Vec<String> = Vec::new();
+            let mut seen = vec![n];
+            let mut todo = vec![n];
+            while let Some(m) = todo.pop() {
+                for e in self.graph.edges_directed(m, Direction::Outgoing) {
+                    names.extend(e.weight().guard.reads());
+                    let t = e.target();
+                    if matches!(self.graph[t], Node::Junction(_)) && !seen.contains(&t) {
+                        seen.push(t);
+                        todo.push(t);
+                    }
+                }
+            }
+            if let Node::Stage(s) = &mut self.graph[n] {
+                for name in names {
+                    if !s.outputs.contains(&name) {
+                        s.outputs.push(name);
+                    }
+                }
+            }
         }
     }
 
@@ -461,6 +1010,8 @@ mod tests {
             inferences: 3,
             last_p: Some(0.5),
             elapsed: Duration::from_secs(1),
+            outputs: &Default::default(),
+            left: &never_left,
         };
         g.next(n, &ctx, &|_| 0).map(|(_, to, _)| g.name(to))
     }
@@ -513,6 +1064,8 @@ mod tests {
             inferences: 1,
             last_p: None,
             elapsed: Duration::ZERO,
+            outputs: &Default::default(),
+            left: &never_left,
         };
         assert!(g.next(b, &ctx, &|_| 0).is_some());
         assert!(g.next(b, &ctx, &|_| 1).is_none());

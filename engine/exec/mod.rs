@@ -17,13 +17,13 @@ pub mod gate;
 mod pipeline;
 pub mod safety;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
-use petgraph::graph::EdgeIndex;
+use petgraph::graph::{EdgeIndex, NodeIndex};
 use tokio::sync::watch;
 
 pub use gate::Gate;
@@ -71,6 +71,9 @@ pub struct Reply {
     pub p: Option<f64>,
     /// The VLA's embedding, for a completion head run in the engine.
     pub features: Option<Vec<f32>>,
+    /// Named outputs beside `p` (`outputs: {bowl_full: 0.9}`): what `next` rules and
+    /// any-order groups read.
+    pub outputs: BTreeMap<String, f64>,
     /// Any other fields of the reply, kept for the trace.
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
@@ -271,8 +274,7 @@ struct Io<'g, R, C> {
 enum StageEnd {
     Done {
         outcome: Outcome,
-        inferences: u32,
-        last_p: Option<f64>,
+        tally: Tally,
         elapsed: Duration,
     },
     Stopped(StopRequest),
@@ -336,20 +338,38 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let mut attempt = 1;
         let mut completed = 0;
         let mut taken: HashMap<EdgeIndex, u32> = HashMap::new();
-        // Stages left by a skip: the run reaches the end but does not succeed.
-        let mut skipped: Vec<String> = Vec::new();
+        // The attempt each node last started with, and when each node was last left (a step
+        // count): what retries, recoveries and any-order groups read.
+        let mut attempts: HashMap<NodeIndex, u32> = HashMap::new();
+        let mut left: HashMap<NodeIndex, u64> = HashMap::new();
+        let mut step: u64 = 0;
+        // Stages left without completing and not completed since: the run reaches the end but
+        // does not succeed.
+        let mut skipped: Vec<(String, Outcome)> = Vec::new();
+        let mut abort_rule: Option<String> = None;
         let (outcome, reason) = loop {
             let stage = match &g.graph[node] {
                 Node::Stage(s) => s,
                 Node::End if skipped.is_empty() => break (RunOutcome::Success, None),
                 Node::End => {
+                    let names: Vec<String> = skipped
+                        .iter()
+                        .map(|(id, o)| format!("{id} ({})", o.as_str()))
+                        .collect();
                     break (
                         RunOutcome::Failed,
-                        Some(format!("stages skipped: {}", skipped.join(", "))),
+                        Some(format!("stages skipped: {}", names.join(", "))),
                     );
                 }
-                Node::Start => unreachable!("no edge leads back to the start"),
+                Node::Abort => {
+                    let rule = abort_rule.take().unwrap_or_default();
+                    break (RunOutcome::Aborted, Some(format!("abort by {rule}")));
+                }
+                Node::Start | Node::Junction(_) => {
+                    unreachable!("the walk below passes junctions and never returns to the start")
+                }
             };
+            attempts.insert(node, attempt);
             self.io.emit(Event::StageStarted {
                 t_ms: self.io.t(),
                 stage: stage.id.clone(),
@@ -360,7 +380,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 threshold: stage.threshold,
                 attempt,
             })?;
-            let (outcome, inferences, last_p, elapsed) = match self.run_stage(stage).await? {
+            let (outcome, tally, elapsed) = match self.run_stage(stage).await? {
                 StageEnd::Stopped(StopRequest::Interrupt(why)) => {
                     self.io.go_home(stage).await?;
                     break (RunOutcome::Interrupted, Some(why));
@@ -371,10 +391,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
                 StageEnd::Done {
                     outcome,
-                    inferences,
-                    last_p,
+                    tally,
                     elapsed,
-                } => (outcome, inferences, last_p, elapsed),
+                } => (outcome, tally, elapsed),
             };
             if !self.io.go_home(stage).await? {
                 break (
@@ -382,16 +401,58 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     Some(format!("robot could not go home after {}", stage.id)),
                 );
             }
-            let ctx = GuardContext {
-                stage,
-                outcome,
-                attempt,
-                inferences,
-                last_p,
-                elapsed,
+            // Follow edges from the stage, through junctions, to the next stage or an end.
+            let mut at = node;
+            let mut first_reason: Option<String> = None;
+            let mut rule: Option<String> = None;
+            let mut hops = 0usize;
+            let walked = loop {
+                let seen = |n: NodeIndex| left.get(&n).copied();
+                let ctx = GuardContext {
+                    stage,
+                    outcome,
+                    attempt,
+                    inferences: tally.inferences,
+                    last_p: tally.last_p,
+                    elapsed,
+                    outputs: &tally.outputs,
+                    left: &seen,
+                };
+                let taken_so_far = |e: EdgeIndex| taken.get(&e).copied().unwrap_or(0);
+                let (chosen, consulted) = g.next_explained(at, &ctx, &taken_so_far);
+                for c in consulted {
+                    if c.to.is_some() && rule.is_none() {
+                        rule = Some(c.explained.rule.clone());
+                    }
+                    self.io.emit(Event::Decision {
+                        t_ms: self.io.t(),
+                        stage: stage.id.clone(),
+                        rule: c.explained.rule,
+                        held: c.held,
+                        values: c.explained.values,
+                        when: c.explained.when,
+                        to: c.to,
+                        exhausted: c.exhausted,
+                    })?;
+                }
+                let Some((edge_id, to, edge)) = chosen else {
+                    break None;
+                };
+                first_reason.get_or_insert_with(|| edge.guard.transition_reason(&ctx).to_owned());
+                let again = edge.guard.again();
+                *taken.entry(edge_id).or_insert(0) += 1;
+                step += 1;
+                left.insert(at, step);
+                hops += 1;
+                // Junction cycles are bounded by the graph's validation; this only guards
+                // against a graph built by hand without it.
+                if matches!(g.graph[to], Node::Junction(_)) && hops < 100_000 {
+                    at = to;
+                    continue;
+                }
+                break Some((to, again));
             };
-            let taken_so_far = |e: EdgeIndex| taken.get(&e).copied().unwrap_or(0);
-            let Some((edge_id, to, edge)) = g.next(node, &ctx, &taken_so_far) else {
+            let Some((to, again)) = walked else {
                 break (
                     RunOutcome::Aborted,
                     Some(format!("{} in {}", outcome.as_str(), stage.id)),
@@ -399,19 +460,27 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             };
             if outcome == Outcome::Completed {
                 completed += 1;
-            } else if to != node {
-                skipped.push(format!("{} ({})", stage.id, outcome.as_str()));
+                skipped.retain(|(id, _)| *id != stage.id);
+            } else if to != node && !skipped.iter().any(|(id, _)| *id == stage.id) {
+                skipped.push((stage.id.clone(), outcome));
+            }
+            if matches!(g.graph[to], Node::Abort) {
+                abort_rule = rule.clone();
             }
             self.io.emit(Event::Transition {
                 t_ms: self.io.t(),
                 from: stage.id.clone(),
-                to: g.stage(to).map_or_else(|| "end".into(), |s| s.id.clone()),
-                reason: edge.guard.reason().to_owned(),
-                inferences,
+                to: g.name(to),
+                reason: first_reason.unwrap_or_default(),
+                inferences: tally.inferences,
                 duration_ms: ms(elapsed),
+                rule,
             })?;
-            *taken.entry(edge_id).or_insert(0) += 1;
-            attempt = if to == node { attempt + 1 } else { 1 };
+            attempt = if again {
+                attempts.get(&to).copied().unwrap_or(0) + 1
+            } else {
+                1
+            };
             node = to;
         };
         self.io.emit(Event::RunFinished {
@@ -515,10 +584,12 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 }
 
 /// What a stage attempt has counted so far.
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 struct Tally {
     inferences: u32,
     last_p: Option<f64>,
+    /// Named outputs of the last valid reply.
+    outputs: BTreeMap<String, f64>,
     /// VLA faults in a row; the robot was stopped at the first of them.
     streak: u32,
 }
@@ -527,8 +598,7 @@ impl Tally {
     fn end(&self, outcome: Outcome, elapsed: Duration) -> StageEnd {
         StageEnd::Done {
             outcome,
-            inferences: self.inferences,
-            last_p: self.last_p,
+            tally: self.clone(),
             elapsed,
         }
     }
@@ -703,6 +773,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         tally.streak = 0;
         tally.inferences += 1;
         tally.last_p = Some(gated.p);
+        tally.outputs.clone_from(&reply.outputs);
         let decision = gate.observe(gated.p, now.saturating_sub(t0));
         self.emit(Event::Inference {
             t_ms: ms(now),
@@ -715,6 +786,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             chunk: reply.actions.horizon,
             gate: decision,
             reply: std::mem::take(&mut reply.extra),
+            outputs: std::mem::take(&mut reply.outputs),
         })?;
         Ok(decision)
     }

@@ -177,6 +177,11 @@ mod tests {
                 hold_at_limit: false,
             },
             head: None,
+            on_timeout: Default::default(),
+            on_failure: Default::default(),
+            outputs: Vec::new(),
+            recovers: None,
+            any_order: false,
         }
     }
 

@@ -16,7 +16,7 @@
 
 pub mod study;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -104,7 +104,35 @@ pub struct SimConfig {
     pub feature_dim: usize,
     /// Standard deviation of the noise on each feature.
     pub feature_noise: f64,
+    /// Probability per attempt that the item slips from the gripper (the robot reports a
+    /// failure; the item stays dropped, and prompting it stalls, until a recovery stage of its
+    /// main part completes).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fail_rate: f64,
+    /// Probability that an item inside an any-order group is blocked at the start (prompting
+    /// it stalls until it frees), for up to `block_s` seconds.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub block_rate: f64,
+    #[serde(skip_serializing_if = "is_default_block_s")]
+    pub block_s: f64,
+    /// Standard deviation of the Gaussian noise on named outputs.
+    #[serde(skip_serializing_if = "is_default_output_noise")]
+    pub output_noise: f64,
 }
+
+// New settings are left out of `run_started` at their defaults, so traces of runs that do
+// not use them stay byte for byte what they were.
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+fn is_default_block_s(x: &f64) -> bool {
+    *x == DEFAULT_BLOCK_S
+}
+fn is_default_output_noise(x: &f64) -> bool {
+    *x == DEFAULT_OUTPUT_NOISE
+}
+const DEFAULT_BLOCK_S: f64 = 20.0;
+const DEFAULT_OUTPUT_NOISE: f64 = 0.1;
 
 impl Default for SimConfig {
     fn default() -> Self {
@@ -127,6 +155,10 @@ impl Default for SimConfig {
             features: false,
             feature_dim: 1024,
             feature_noise: 0.5,
+            fail_rate: 0.0,
+            block_rate: 0.0,
+            block_s: DEFAULT_BLOCK_S,
+            output_noise: DEFAULT_OUTPUT_NOISE,
         }
     }
 }
@@ -330,6 +362,22 @@ struct Item {
     attempts: u32,
     /// When its work was done, until the robot's first stop after that.
     done_at: Option<Duration>,
+    /// Position in the task's stage order.
+    index: usize,
+    /// The main part (a stage or group path) whose recovery this item is in.
+    recovers: Option<String>,
+    /// Named outputs its replies carry.
+    outputs: Vec<String>,
+    /// The stage path's ids, repetitions stripped (`dish#2/spinach`: `dish`, `spinach`).
+    names: Vec<String>,
+    /// Slipped from the gripper: no progress until a recovery clears it.
+    dropped: bool,
+    /// This attempt drops the item when its progress reaches this point.
+    drop_at: Option<f64>,
+    /// A new attempt starts at the next prompt about it: draw whether it fails.
+    fresh: bool,
+    /// Cannot be done before this time.
+    blocked_until: Option<Duration>,
 }
 
 impl Item {
@@ -341,6 +389,19 @@ impl Item {
         self.stall.as_ref().is_some_and(|s| {
             s.attempts.is_none_or(|k| self.attempts < k) && self.progress() >= s.at
         })
+    }
+
+    fn blocked(&self, now: Duration) -> bool {
+        self.blocked_until.is_some_and(|t| now < t)
+    }
+
+    /// Whether this item is the main part `main` or inside it.
+    fn under(&self, main: &str) -> bool {
+        self.stage == main
+            || self
+                .stage
+                .strip_prefix(main)
+                .is_some_and(|rest| rest.starts_with('/'))
     }
 }
 
@@ -354,6 +415,11 @@ pub struct Truth {
     /// Per stage whose work was done, the virtual time from that moment to the robot's next
     /// stop: how late the engine stopped it.
     pub stop_latency: Vec<(String, Duration)>,
+    /// Stages whose item slipped, and stages whose item a recovery put back.
+    pub dropped: Vec<String>,
+    pub recovered: Vec<String>,
+    /// Stages prompted while their item was blocked.
+    pub prompted_blocked: Vec<String>,
 }
 
 struct WorldState {
@@ -372,6 +438,8 @@ struct WorldState {
     images: Vec<(u8, Bytes)>,
     /// `sin` and `cos` of `0.05·step` for each step of a chunk.
     step_table: Vec<(f32, f32)>,
+    /// The active item slipped during the chunk being executed: the robot reports it.
+    slipped: bool,
 }
 
 /// The simulated world the VLA and the robot share.
@@ -387,18 +455,39 @@ impl World {
             .enumerate()
             .map(|(i, s)| {
                 by_prompt.entry(s.prompt.clone()).or_default().push(i);
+                let steps_needed = rng
+                    .random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min))
+                    .max(1);
+                // Drawn only when blocking is on, so other runs keep their draws.
+                let blocked_until = (s.any_order && cfg.block_rate > 0.0)
+                    .then(|| {
+                        let blocked = rng.random_bool(cfg.block_rate.clamp(0.0, 1.0));
+                        let for_s = rng.random_range(0.3..=1.0) * cfg.block_s.max(0.0);
+                        blocked.then(|| Duration::from_secs_f64(round6(for_s)))
+                    })
+                    .flatten();
                 Item {
                     stage: s.id.clone(),
                     prompt: s.prompt.clone(),
                     dims: s.dims.clone(),
-                    steps_needed: rng
-                        .random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min))
-                        .max(1),
+                    steps_needed,
                     steps_done: 0,
                     done: false,
                     stall: cfg.stalls.iter().find(|st| st.stage == s.id).cloned(),
                     attempts: 0,
                     done_at: None,
+                    index: i,
+                    recovers: s.recovers.clone(),
+                    outputs: s.outputs.clone(),
+                    names: s
+                        .id
+                        .split('/')
+                        .map(|seg| seg.split('#').next().unwrap_or(seg).to_owned())
+                        .collect(),
+                    dropped: false,
+                    drop_at: None,
+                    fresh: true,
+                    blocked_until,
                 }
             })
             .collect();
@@ -418,6 +507,7 @@ impl World {
             step_table: (0..cfg.horizon.max(1))
                 .map(|k| (k as f32 * 0.05).sin_cos())
                 .collect(),
+            slipped: false,
             cfg,
         })))
     }
@@ -463,22 +553,125 @@ impl WorldState {
         }
     }
 
-    /// Advances an item by `steps` control steps, unless it is done or stalled.
+    /// Advances an item by `steps` control steps, unless it is done, stalled, dropped or
+    /// blocked.
     fn progress(&mut self, i: usize, steps: u32) {
+        let now = self.clock.now();
         for _ in 0..steps {
             let item = &mut self.items[i];
-            if item.done || item.stalled() {
+            if item.done || item.stalled() || item.dropped || item.blocked(now) {
                 return;
             }
             item.steps_done += 1;
+            if item.drop_at.is_some_and(|x| item.progress() >= x) {
+                // It slipped: the work is lost, and only a recovery puts it back.
+                item.drop_at = None;
+                item.dropped = true;
+                item.steps_done = 0;
+                self.slipped = true;
+                let stage = item.stage.clone();
+                self.truth.dropped.push(stage);
+                self.truth_event(i, "dropped");
+                return;
+            }
             if item.steps_done >= item.steps_needed {
                 item.done = true;
-                item.done_at = Some(self.clock.now());
+                item.done_at = Some(now);
                 let stage = item.stage.clone();
                 self.truth.packed.push(stage);
                 self.truth_event(i, "complete");
+                self.recovery_done(i);
             }
         }
+    }
+
+    /// A recovery stage's work is done: the items of its main part that slipped are back.
+    fn recovery_done(&mut self, i: usize) {
+        let Some(main) = self.items[i].recovers.clone() else {
+            return;
+        };
+        for k in 0..self.items.len() {
+            if self.items[k].dropped
+                && self.items[k].under(&main)
+                && self.items[k].recovers.is_none()
+            {
+                self.items[k].dropped = false;
+                let stage = self.items[k].stage.clone();
+                self.truth.recovered.push(stage);
+                self.truth_event(k, "recovered");
+            }
+        }
+    }
+
+    /// The start of an attempt at item `i`: whether it will slip (drawn only when failures
+    /// are on), and ground truth when it is blocked.
+    fn attempt_starts(&mut self, i: usize) {
+        if !std::mem::take(&mut self.items[i].fresh) {
+            return;
+        }
+        let now = self.clock.now();
+        let item = &self.items[i];
+        if item.blocked(now) {
+            let stage = item.stage.clone();
+            self.truth.prompted_blocked.push(stage);
+            self.truth_event(i, "blocked");
+        }
+        let item = &self.items[i];
+        if self.cfg.fail_rate > 0.0 && item.recovers.is_none() && !item.done && !item.dropped {
+            if self.rng.random_bool(self.cfg.fail_rate.clamp(0.0, 1.0)) {
+                let at = self.rng.random_range(0.2..0.8);
+                self.items[i].drop_at = Some(at);
+                // Its recoveries start over when it slips again.
+                let stage = self.items[i].stage.clone();
+                for r in self.items.iter_mut() {
+                    if r.recovers
+                        .as_ref()
+                        .is_some_and(|m| stage == *m || stage.starts_with(&format!("{m}/")))
+                    {
+                        r.steps_done = 0;
+                        r.done = false;
+                        r.fresh = true;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The named outputs of a reply about item `i`: what a perfect observer would say, and
+    /// what the model says (with noise). Names that are ids of items say whether the first of
+    /// them not yet done can be done now; `missing` whether an item before this one is not
+    /// done; the simulator knows nothing else (0.5).
+    fn outputs(&mut self, i: usize) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
+        let now = self.clock.now();
+        let mut truth = BTreeMap::new();
+        let mut seen = BTreeMap::new();
+        for name in self.items[i].outputs.clone() {
+            let of_name = self
+                .items
+                .iter()
+                .filter(|it| it.recovers.is_none() && it.names.contains(&name))
+                .find(|it| !it.done);
+            let v = if name == "missing" {
+                let before = self.items[i].index;
+                let missing = self
+                    .items
+                    .iter()
+                    .any(|it| it.index < before && it.recovers.is_none() && !it.done);
+                f64::from(u8::from(missing))
+            } else if self.items.iter().any(|it| it.names.contains(&name)) {
+                of_name.map_or(0.0, |it| {
+                    f64::from(u8::from(!it.blocked(now) && !it.dropped))
+                })
+            } else {
+                0.5
+            };
+            let noise = Normal::new(0.0, self.cfg.output_noise.max(0.0))
+                .expect("a non-negative deviation")
+                .sample(&mut self.rng);
+            truth.insert(name.clone(), v);
+            seen.insert(name, round6((v + noise).clamp(0.0, 1.0)));
+        }
+        (truth, seen)
     }
 
     /// Makes the item the prompt is about the active one, noting an item left undone. The
@@ -487,6 +680,7 @@ impl WorldState {
     fn select(&mut self, prompt: &str) -> Option<usize> {
         if let Some(a) = self.active {
             if self.items[a].prompt == prompt && !self.released {
+                self.attempt_starts(a);
                 return Some(a);
             }
         }
@@ -505,6 +699,9 @@ impl WorldState {
             }
         }
         self.active = next;
+        if let Some(i) = next {
+            self.attempt_starts(i);
+        }
         next
     }
 
@@ -600,6 +797,19 @@ impl WorldState {
     }
 }
 
+impl WorldState {
+    /// The robot's answer to a chunk during which the item slipped.
+    fn slip_reported(&mut self) -> Result<(), RobotError> {
+        if std::mem::take(&mut self.slipped) {
+            return Err(RobotError::new(
+                "dropped",
+                "the item slipped from the gripper",
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn round6(x: f64) -> f64 {
     (x * 1e6).round() / 1e6
 }
@@ -661,22 +871,28 @@ impl SimVla {
         }
         let actions = w.chunk(i);
         let features = w.cfg.features.then(|| w.features(i));
+        let (truth, outputs) = match i {
+            Some(i) if !w.items[i].outputs.is_empty() => w.outputs(i),
+            _ => Default::default(),
+        };
         let mut extra = serde_json::Map::new();
         if let Some(i) = i {
             let item = &w.items[i];
-            extra.insert(
-                "sim".into(),
-                serde_json::json!({
-                    "stage": item.stage,
-                    "progress": round6(item.progress()),
-                    "done": item.done,
-                }),
-            );
+            let mut sim = serde_json::json!({
+                "stage": item.stage,
+                "progress": round6(item.progress()),
+                "done": item.done,
+            });
+            if !truth.is_empty() {
+                sim["outputs"] = serde_json::json!(truth);
+            }
+            extra.insert("sim".into(), sim);
         }
         Ok(Reply {
             actions,
             p: Some(round6(p)),
             features,
+            outputs,
             extra,
         })
     }
@@ -727,8 +943,11 @@ impl Robot for SimRobot {
                 for row in actions.chunks_exact(dof) {
                     w.clock.advance(step);
                     w.apply(row);
+                    if w.slipped {
+                        break;
+                    }
                 }
-                return Ok(());
+                return w.slip_reported();
             }
             (step, w.clock.clone())
         };
@@ -736,10 +955,17 @@ impl Robot for SimRobot {
         // action by action, as an observation taken meanwhile would see it.
         let start = tokio::time::Instant::now();
         for (k, row) in actions.chunks_exact(dof).enumerate() {
-            self.0.lock().apply(row);
+            let slipped = {
+                let mut w = self.0.lock();
+                w.apply(row);
+                w.slipped
+            };
             clock.take(start, step * (k as u32 + 1)).await;
+            if slipped {
+                break;
+            }
         }
-        Ok(())
+        self.0.lock().slip_reported()
     }
 
     async fn stop(&mut self) -> Result<(), RobotError> {
@@ -773,6 +999,7 @@ impl Robot for SimRobot {
                 w.released = true;
             } else {
                 w.items[i].attempts += 1;
+                w.items[i].fresh = true;
             }
         }
         Ok(())

@@ -45,11 +45,16 @@ impl Strategy {
                 t.defaults.debounce = 1;
                 t.defaults.timeout_s = seconds;
                 t.defaults.on_timeout = Policy::Final(FinalPolicy::Skip);
-                for s in &mut t.subtasks {
+                t.for_each_subtask_mut(|s| {
                     s.threshold = None;
                     s.timeout_s = None;
                     s.on_timeout = None;
-                }
+                });
+                t.for_each_group_defaults_mut(|s| {
+                    s.threshold = None;
+                    s.timeout_s = None;
+                    s.on_timeout = None;
+                });
             }
             Strategy::Gate {
                 threshold,
@@ -63,14 +68,22 @@ impl Strategy {
                 if let Some(n) = actions_per_chunk {
                     t.defaults.actions_per_chunk = n;
                 }
-                for s in &mut t.subtasks {
+                t.for_each_subtask_mut(|s| {
                     s.threshold = None;
                     s.debounce = None;
                     s.inference = None;
                     if actions_per_chunk.is_some() {
                         s.actions_per_chunk = None;
                     }
-                }
+                });
+                t.for_each_group_defaults_mut(|s| {
+                    s.threshold = None;
+                    s.debounce = None;
+                    s.inference = None;
+                    if actions_per_chunk.is_some() {
+                        s.actions_per_chunk = None;
+                    }
+                });
             }
         }
         t

@@ -7,11 +7,13 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use super::diag::{Diagnostic, did_you_mean, line_col};
+use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    ArmSpec, BOTH, Defaults, FORMAT_VERSION, Faults, FileRef, FinalPolicy, Inference, OnLimit,
-    Policy, RetryPolicy, RobotSpec, Subtask, TaskFile, fields,
+    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, Compare, Cond, Defaults, FORMAT_VERSION, Faults,
+    FileRef, FinalPolicy, Group, Inference, Item, NotCond, OnLimit, Order, OutcomeCond,
+    OutcomeName, OutputCond, Policy, Recover, RetryPolicy, RobotSpec, Rule, Select, Settings,
+    Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
@@ -812,12 +814,41 @@ impl Cx<'_> {
         ok.then_some(values)
     }
 
-    fn subtasks(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Vec<Subtask>> {
-        let items = self.seq(node, "subtasks")?;
+    /// The `subtasks` of the task: its items, then the checks across them (stage count,
+    /// references between items: [`super::flow`]).
+    fn subtasks(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Vec<Item>> {
+        let items = self.items(node, arms, "subtasks", "a task")?;
+        let stages: u64 = items.iter().map(stage_count).fold(0, u64::saturating_add);
+        if stages > MAX_STAGES {
+            self.err(
+                "too-large",
+                format!("the task expands to {stages} stages, more than {MAX_STAGES}"),
+                node,
+                "too many stages",
+            );
+            return None;
+        }
+        let flow = super::flow::check(self.text, &items);
+        if !flow.is_empty() {
+            self.diags.extend(flow);
+            return None;
+        }
+        Some(items)
+    }
+
+    /// A list of items (subtasks and groups); ids are unique within one list.
+    fn items(
+        &mut self,
+        node: &Node,
+        arms: Option<&[String]>,
+        field: &str,
+        whose: &str,
+    ) -> Option<Vec<Item>> {
+        let items = self.seq(node, field)?;
         if items.is_empty() {
             self.err_help(
                 "empty-list",
-                "`subtasks` is empty: a task needs at least one subtask".into(),
+                format!("`{field}` is empty: {whose} needs at least one subtask"),
                 node,
                 "no subtasks",
                 "add `- {id: ..., prompt: ..., arm: ...}` entries".into(),
@@ -827,13 +858,11 @@ impl Cx<'_> {
         let mut out = Vec::new();
         let mut ok = true;
         let mut ids: HashMap<String, usize> = HashMap::new();
-        let mut stages = 0u64;
         for item in items {
             // Duplicate ids are checked on the id alone, so they are found even when the rest
             // of the subtask has errors of its own.
-            let id = id_text(item);
-            if let Some(id) = &id {
-                if let Some(&first) = ids.get(id) {
+            if let Some(id) = id_text(item) {
+                if let Some(&first) = ids.get(&id) {
                     // Only located when reported: locating every id would be quadratic.
                     let (line, col) = line_col(self.text, first);
                     self.err_help(
@@ -847,22 +876,427 @@ impl Cx<'_> {
                     );
                     ok = false;
                 } else {
-                    ids.insert(id.clone(), id_node(item).span.start);
+                    ids.insert(id, id_node(item).span.start);
                 }
             }
-            let Some(s) = self.subtask(item, arms) else {
-                ok = false;
-                continue;
+            let read = if has_key(item, "group") {
+                self.group(item, arms).map(Item::Group)
+            } else {
+                self.subtask(item, arms).map(Item::Subtask)
             };
-            stages += u64::from(s.repeat);
-            out.push(s);
+            match read {
+                Some(i) => out.push(i),
+                None => ok = false,
+            }
         }
-        if stages > MAX_STAGES {
-            self.err(
-                "too-large",
-                format!("the task expands to {stages} stages, more than {MAX_STAGES}"),
+        ok.then_some(out)
+    }
+
+    fn group(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Group> {
+        let f = self.fields(node, "a group", fields::GROUP)?;
+        let id_at = f.get("group").map_or(node.span, |n| n.span);
+        let id = f
+            .require(self, "group")
+            .and_then(|n| self.stage_id(n, "group id"));
+        let defaults = match f.get("defaults") {
+            None => Some(None),
+            Some(n) => self.settings(n).map(Some),
+        };
+        let repeat = match f.get("repeat") {
+            None => Some(1),
+            Some(n) => self.integer_in(n, "repeat", 1, 1000),
+        };
+        let order = match f.get("order") {
+            None => Some(Order::Listed),
+            Some(n) => self.keyword(
+                n,
+                "order",
+                &[("listed", Order::Listed), ("any", Order::Any)],
+            ),
+        };
+        let select = match f.get("select") {
+            None => Some(Select::Listed),
+            Some(n) => self.keyword(
+                n,
+                "select",
+                &[("listed", Select::Listed), ("state", Select::State)],
+            ),
+        };
+        let next = self.rules(f.get("next"));
+        let recover = self.recover(f.get("recover"), arms);
+        let subtasks = f
+            .require(self, "subtasks")
+            .and_then(|n| self.items(n, arms, "subtasks", "a group"));
+        Some(Group {
+            group: id?,
+            defaults: defaults?,
+            repeat: repeat?,
+            order: order?,
+            select: select?,
+            next: next?,
+            recover: recover?,
+            subtasks: subtasks?,
+            at: At(id_at),
+        })
+    }
+
+    /// A group's `defaults`: the stage settings, each optional.
+    fn settings(&mut self, node: &Node) -> Option<Settings> {
+        let f = self.fields(node, "a group's `defaults`", fields::SETTINGS)?;
+        let o = self.overrides(&f);
+        Some(Settings {
+            threshold: o.threshold?,
+            debounce: o.debounce?,
+            min_stage_time_s: o.min_stage_time_s?,
+            timeout_s: o.timeout_s?,
+            actions_per_chunk: o.actions_per_chunk?,
+            inference: o.inference?,
+            on_timeout: o.on_timeout?,
+            on_failure: o.on_failure?,
+            faults: o.faults?,
+            head: o.head?,
+        })
+    }
+
+    /// One of a few words.
+    fn keyword<T: Copy>(&mut self, node: &Node, field: &str, words: &[(&str, T)]) -> Option<T> {
+        if let NodeKind::Scalar(s) = &node.kind {
+            if let Some((_, v)) = words.iter().find(|(w, _)| *w == s.text) {
+                return Some(*v);
+            }
+        }
+        let names: Vec<&str> = words.iter().map(|(w, _)| *w).collect();
+        let found = match &node.kind {
+            NodeKind::Scalar(s) => format!("`{}`", s.text),
+            _ => node.type_name().to_owned(),
+        };
+        let mut d = Diagnostic::new(
+            "unknown-keyword",
+            format!("`{field}` must be {}, found {found}", or_list(&names)),
+            node.span,
+            &format!("expected {}", or_list(&names)),
+        );
+        if let NodeKind::Scalar(s) = &node.kind {
+            if let Some(w) = did_you_mean(&s.text, &names) {
+                d = d.with_help(format!("did you mean `{w}`?"));
+            }
+        }
+        self.diags.push(d);
+        None
+    }
+
+    fn rules(&mut self, node: Option<&Node>) -> Option<Vec<Rule>> {
+        let Some(node) = node else {
+            return Some(Vec::new());
+        };
+        let items = self.seq(node, "next")?;
+        let mut out = Vec::new();
+        let mut ok = true;
+        for item in items {
+            match self.rule(item) {
+                Some(r) => out.push(r),
+                None => ok = false,
+            }
+        }
+        ok.then_some(out)
+    }
+
+    fn rule(&mut self, node: &Node) -> Option<Rule> {
+        let f = self.fields(node, "a `next` rule", fields::RULE)?;
+        let when = match f.get("when") {
+            None => Some(None),
+            Some(n) => self.cond(n, 0).map(Some),
+        };
+        let goto_node = f.require(self, "goto");
+        let goto = goto_node.and_then(|n| self.target(n));
+        let max = match f.get("max") {
+            None => Some(None),
+            Some(n) => self.integer_in(n, "max", 1, 1000).map(Some),
+        };
+        Some(Rule {
+            when: when?,
+            goto: goto?,
+            max: max?,
+            at: At(node.span),
+            goto_at: At(goto_node.map_or(node.span, |n| n.span)),
+        })
+    }
+
+    /// A `goto` target: `end`, `abort`, an id, or a path of ids (`dish#2/spinach`).
+    fn target(&mut self, node: &Node) -> Option<String> {
+        let t = self.string(node, "goto")?;
+        let valid = t.split('/').all(|part| {
+            let (id, rep) = match part.split_once('#') {
+                Some((id, n)) => (id, Some(n)),
+                None => (part, None),
+            };
+            let mut chars = id.chars();
+            chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+                && chars.all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+                && rep.is_none_or(|n| n.parse::<u32>().is_ok_and(|k| k >= 1))
+        });
+        if !valid {
+            self.err_help(
+                "invalid-id",
+                format!("`{t}` is not a valid target"),
                 node,
-                "too many stages",
+                "invalid target",
+                "a target is `end`, `abort`, a stage or group id, or a path such as `dish#2/spinach`"
+                    .into(),
+            );
+            return None;
+        }
+        Some(t)
+    }
+
+    fn cond(&mut self, node: &Node, depth: usize) -> Option<Cond> {
+        let f = self.fields(node, "a condition", fields::CONDITION)?;
+        let kinds: Vec<&str> = ["outcome", "attempt", "output", "all", "any", "not"]
+            .into_iter()
+            .filter(|k| f.get(k).is_some())
+            .collect();
+        if kinds.len() != 1 {
+            self.err_help(
+                "bad-condition",
+                if kinds.is_empty() {
+                    "a condition needs one of `outcome`, `attempt`, `output`, `all`, `any`, `not`"
+                        .into()
+                } else {
+                    format!("a condition has one kind, found {}", kinds.join(" and "))
+                },
+                node,
+                "one condition here",
+                "combine several with `all: [...]` or `any: [...]`".into(),
+            );
+            return None;
+        }
+        if kinds[0] != "output" {
+            if let Some(n) = f.get("above").or(f.get("below")) {
+                self.err(
+                    "bad-condition",
+                    "`above` and `below` go with `output`".into(),
+                    n,
+                    "only for outputs",
+                );
+                return None;
+            }
+        }
+        let sub = |cx: &mut Self, n: &Node| {
+            if depth >= 16 {
+                cx.err(
+                    "too-deep",
+                    "conditions nest at most 16 deep".into(),
+                    n,
+                    "too deep",
+                );
+                return None;
+            }
+            cx.cond(n, depth + 1)
+        };
+        match kinds[0] {
+            "outcome" => {
+                let n = f.get("outcome")?;
+                self.outcome(n)
+                    .map(|outcome| Cond::Outcome(OutcomeCond { outcome }))
+            }
+            "attempt" => {
+                let n = f.get("attempt")?;
+                let c = self.fields(n, "an attempt comparison", fields::COMPARE)?;
+                let read = |cx: &mut Self, k: &str| match c.get(k) {
+                    None => Some(None),
+                    Some(v) => cx.integer_in(v, k, 1, 1000).map(Some),
+                };
+                let cmp = Compare {
+                    at_least: read(self, "at_least")?,
+                    at_most: read(self, "at_most")?,
+                    equals: read(self, "equals")?,
+                };
+                if cmp == Compare::default() {
+                    self.err_help(
+                        "bad-condition",
+                        "an attempt comparison needs `at_least`, `at_most` or `equals`".into(),
+                        n,
+                        "no bound",
+                        "such as `attempt: {at_least: 2}`".into(),
+                    );
+                    return None;
+                }
+                Some(Cond::Attempt(AttemptCond { attempt: cmp }))
+            }
+            "output" => {
+                let n = f.get("output")?;
+                let name = self.output_name(n)?;
+                let bound = |cx: &mut Self, k: &str| match f.get(k) {
+                    None => Some(None),
+                    Some(v) => cx.number(v, k).map(Some),
+                };
+                let (above, below) = (bound(self, "above")?, bound(self, "below")?);
+                if above.is_none() == below.is_none() {
+                    self.err_help(
+                        "bad-condition",
+                        format!(
+                            "the condition on output `{name}` needs exactly one of `above` and `below`"
+                        ),
+                        node,
+                        "one bound here",
+                        "such as `{output: bowl_full, above: 0.5}`".into(),
+                    );
+                    return None;
+                }
+                Some(Cond::Output(OutputCond {
+                    output: name,
+                    above,
+                    below,
+                    at: At(n.span),
+                }))
+            }
+            kind @ ("all" | "any") => {
+                let n = f.get(kind)?;
+                let items = self.seq(n, kind)?;
+                if items.is_empty() {
+                    self.err(
+                        "empty-list",
+                        format!("`{kind}` needs at least one condition"),
+                        n,
+                        "empty",
+                    );
+                    return None;
+                }
+                let mut out = Vec::new();
+                let mut ok = true;
+                for i in items {
+                    match sub(self, i) {
+                        Some(c) => out.push(c),
+                        None => ok = false,
+                    }
+                }
+                if !ok {
+                    return None;
+                }
+                Some(if kind == "all" {
+                    Cond::All(AllCond { all: out })
+                } else {
+                    Cond::Any(AnyCond { any: out })
+                })
+            }
+            _ => {
+                let n = f.get("not")?;
+                sub(self, n).map(|c| Cond::Not(NotCond { not: Box::new(c) }))
+            }
+        }
+    }
+
+    fn outcome(&mut self, node: &Node) -> Option<OutcomeName> {
+        self.keyword(
+            node,
+            "outcome",
+            &[
+                ("completion", OutcomeName::Completion),
+                ("timeout", OutcomeName::Timeout),
+                ("failure", OutcomeName::Failure),
+            ],
+        )
+    }
+
+    /// An output name: an id (letters, digits, `_`, `-`), not `p`.
+    fn output_name(&mut self, node: &Node) -> Option<String> {
+        let name = self.string(node, "output")?;
+        let mut chars = name.chars();
+        let valid = chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+            && chars.all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        if !valid || name == "p" {
+            self.err_help(
+                "invalid-id",
+                format!("`{name}` is not a valid output name"),
+                node,
+                "invalid output name",
+                "output names start with a letter and hold letters, digits, `_` and `-`; \
+                 `p` is the completion probability itself"
+                    .into(),
+            );
+            return None;
+        }
+        Some(name)
+    }
+
+    fn outputs(&mut self, node: Option<&Node>) -> Option<Vec<String>> {
+        let Some(node) = node else {
+            return Some(Vec::new());
+        };
+        let items = self.seq(node, "outputs")?;
+        let mut out: Vec<String> = Vec::new();
+        let mut ok = true;
+        for i in items {
+            match self.output_name(i) {
+                Some(n) if out.contains(&n) => {
+                    self.err(
+                        "duplicate-id",
+                        format!("output `{n}` is declared twice"),
+                        i,
+                        "second declaration",
+                    );
+                    ok = false;
+                }
+                Some(n) => out.push(n),
+                None => ok = false,
+            }
+        }
+        ok.then_some(out)
+    }
+
+    fn recover(&mut self, node: Option<&Node>, arms: Option<&[String]>) -> Option<Option<Recover>> {
+        let Some(node) = node else {
+            return Some(None);
+        };
+        let f = self.fields(node, "`recover`", fields::RECOVER)?;
+        let on = match f.get("on") {
+            None => Some(vec![OutcomeName::Timeout, OutcomeName::Failure]),
+            Some(n) => self.recover_on(n),
+        };
+        let retries = match f.get("retries") {
+            None => Some(1),
+            Some(n) => self.integer_in(n, "retries", 1, 100),
+        };
+        let with = f
+            .require(self, "with")
+            .and_then(|n| self.items(n, arms, "with", "a recovery"));
+        Some(Some(Recover {
+            on: on?,
+            retries: retries?,
+            with: with?,
+            at: At(f.get("with").map_or(node.span, |n| n.span)),
+        }))
+    }
+
+    /// `on: [timeout, failure]`: the outcomes a recovery starts on.
+    fn recover_on(&mut self, node: &Node) -> Option<Vec<OutcomeName>> {
+        let items = self.seq(node, "on")?;
+        let mut out: Vec<OutcomeName> = Vec::new();
+        let mut ok = true;
+        for i in items {
+            match self.outcome(i) {
+                Some(OutcomeName::Completion) => {
+                    self.err_help(
+                        "bad-condition",
+                        "a recovery starts on `timeout` or `failure`, not on `completion`".into(),
+                        i,
+                        "not a failure",
+                        "a completed stage needs no recovery; use `next` to branch on completion"
+                            .into(),
+                    );
+                    ok = false;
+                }
+                Some(o) if !out.contains(&o) => out.push(o),
+                Some(_) => {}
+                None => ok = false,
+            }
+        }
+        if ok && out.is_empty() {
+            self.err(
+                "empty-list",
+                "`on` needs `timeout`, `failure` or both".into(),
+                node,
+                "empty",
             );
             ok = false;
         }
@@ -871,6 +1305,7 @@ impl Cx<'_> {
 
     fn subtask(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Subtask> {
         let f = self.fields(node, "a subtask", fields::SUBTASK)?;
+        let id_at = f.get("id").map_or(node.span, |n| n.span);
         let id = f.require(self, "id").and_then(|n| self.stage_id(n, "id"));
         let prompt = f
             .require(self, "prompt")
@@ -901,6 +1336,9 @@ impl Cx<'_> {
             Some(n) => self.integer_in(n, "repeat", 1, 1000),
         };
         let o = self.overrides(&f);
+        let outputs = self.outputs(f.get("outputs"));
+        let next = self.rules(f.get("next"));
+        let recover = self.recover(f.get("recover"), arms);
         Some(Subtask {
             id: id?,
             prompt: prompt?,
@@ -916,8 +1354,47 @@ impl Cx<'_> {
             on_failure: o.on_failure?,
             faults: o.faults?,
             head: o.head?,
+            outputs: outputs?,
+            next: next?,
+            recover: recover?,
+            at: At(id_at),
         })
     }
+}
+
+/// Stages an item expands to, recoveries included.
+fn stage_count(item: &Item) -> u64 {
+    let own = match item {
+        Item::Subtask(_) => 1,
+        Item::Group(g) => g
+            .subtasks
+            .iter()
+            .map(stage_count)
+            .fold(0, u64::saturating_add),
+    };
+    let rec = item.recover().map_or(0, |r| {
+        r.with.iter().map(stage_count).fold(0, u64::saturating_add)
+    });
+    u64::from(item.repeat()).saturating_mul(own.saturating_add(rec))
+}
+
+fn or_list(words: &[&str]) -> String {
+    match words {
+        [] => String::new(),
+        [one] => format!("`{one}`"),
+        [init @ .., last] => format!(
+            "{} or `{last}`",
+            init.iter()
+                .map(|w| format!("`{w}`"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+fn has_key(node: &Node, key: &str) -> bool {
+    matches!(&node.kind, NodeKind::Map(entries)
+        if entries.iter().any(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if s.text == key)))
 }
 
 /// Most stages a task may expand to.

@@ -22,6 +22,18 @@ impl Span {
     }
 }
 
+/// Where something is written in the task file, kept beside the types for the checks across
+/// items. It takes no part in comparisons: two tasks that mean the same are equal wherever
+/// their text put things.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct At(pub Span);
+
+impl PartialEq for At {
+    fn eq(&self, _: &At) -> bool {
+        true
+    }
+}
+
 /// One problem in a task file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Diagnostic {

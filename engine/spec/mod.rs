@@ -10,6 +10,7 @@
 
 pub mod convert;
 pub mod diag;
+pub mod flow;
 pub mod yaml;
 
 use std::collections::BTreeMap;
@@ -18,7 +19,7 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-pub use diag::{Diagnostic, Span, TaskFileErrors};
+pub use diag::{At, Diagnostic, Span, TaskFileErrors};
 
 /// The task-file format this build reads.
 pub const FORMAT_VERSION: u32 = 1;
@@ -43,9 +44,313 @@ pub struct TaskFile {
     pub defaults: Defaults,
     /// The robot: which action dimensions each arm owns, joint limits, home pose.
     pub robot: RobotSpec,
-    /// The subtasks, in execution order.
+    /// The subtasks and groups, in execution order.
     #[schemars(length(min = 1))]
-    pub subtasks: Vec<Subtask>,
+    pub subtasks: Vec<Item>,
+}
+
+/// An entry of a `subtasks` list: a subtask, or a group of them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Item {
+    Group(Group),
+    Subtask(Subtask),
+}
+
+impl Item {
+    /// The id (`id` of a subtask, `group` of a group).
+    pub fn id(&self) -> &str {
+        match self {
+            Item::Group(g) => &g.group,
+            Item::Subtask(s) => &s.id,
+        }
+    }
+
+    pub fn repeat(&self) -> u32 {
+        match self {
+            Item::Group(g) => g.repeat,
+            Item::Subtask(s) => s.repeat,
+        }
+    }
+
+    pub fn next(&self) -> &[Rule] {
+        match self {
+            Item::Group(g) => &g.next,
+            Item::Subtask(s) => &s.next,
+        }
+    }
+
+    pub fn recover(&self) -> Option<&Recover> {
+        match self {
+            Item::Group(g) => g.recover.as_ref(),
+            Item::Subtask(s) => s.recover.as_ref(),
+        }
+    }
+
+    /// Where the item is written (its id).
+    pub fn at(&self) -> Span {
+        match self {
+            Item::Group(g) => g.at.0,
+            Item::Subtask(s) => s.at.0,
+        }
+    }
+
+    /// Every subtask inside, depth first, recoveries included.
+    pub fn for_each_subtask_mut(&mut self, f: &mut dyn FnMut(&mut Subtask)) {
+        match self {
+            Item::Subtask(s) => {
+                if let Some(r) = &mut s.recover {
+                    r.with.iter_mut().for_each(|i| i.for_each_subtask_mut(f));
+                }
+                f(s);
+            }
+            Item::Group(g) => {
+                if let Some(r) = &mut g.recover {
+                    r.with.iter_mut().for_each(|i| i.for_each_subtask_mut(f));
+                }
+                g.subtasks
+                    .iter_mut()
+                    .for_each(|i| i.for_each_subtask_mut(f));
+            }
+        }
+    }
+}
+
+impl TaskFile {
+    /// Every subtask of the task, depth first, recoveries included.
+    pub fn for_each_subtask_mut(&mut self, mut f: impl FnMut(&mut Subtask)) {
+        for i in &mut self.subtasks {
+            i.for_each_subtask_mut(&mut f);
+        }
+    }
+
+    /// Every group's `defaults` (where it has them), recoveries included.
+    pub fn for_each_group_defaults_mut(&mut self, mut f: impl FnMut(&mut Settings)) {
+        fn walk(items: &mut [Item], f: &mut dyn FnMut(&mut Settings)) {
+            for i in items {
+                match i {
+                    Item::Group(g) => {
+                        if let Some(d) = &mut g.defaults {
+                            f(d);
+                        }
+                        walk(&mut g.subtasks, f);
+                        if let Some(r) = &mut g.recover {
+                            walk(&mut r.with, f);
+                        }
+                    }
+                    Item::Subtask(s) => {
+                        if let Some(r) = &mut s.recover {
+                            walk(&mut r.with, f);
+                        }
+                    }
+                }
+            }
+        }
+        walk(&mut self.subtasks, &mut f);
+    }
+}
+
+/// A group of items: a naming scope (stage ids become paths such as `dish#2/spinach`), a
+/// defaults scope, and a unit that can be repeated, branched to and recovered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Group {
+    /// Group id: letters, digits, `_` and `-`, starting with a letter.
+    #[schemars(regex(pattern = r"^[A-Za-z][A-Za-z0-9_-]*$"))]
+    pub group: String,
+    /// Stage settings the items inside inherit (over the task's `defaults`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub defaults: Option<Settings>,
+    /// How many times the whole group is done in a row: `dish#1`, `dish#2`, ...
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = 1000))]
+    pub repeat: u32,
+    /// `listed` runs the items in the order written; `any` runs each exactly once, in an order
+    /// chosen at run time by `select`.
+    #[serde(default)]
+    pub order: Order,
+    /// With `order: any`: `listed` takes the first member not yet done; `state` the member with
+    /// the highest score in the last reply's `outputs` under the member's id.
+    #[serde(default)]
+    pub select: Select,
+    /// Rules tried in order when the group ends; the first whose `when` holds is taken.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub next: Vec<Rule>,
+    /// What runs when an item inside ends with one of `on` and nothing inside handles it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recover: Option<Recover>,
+    /// The group's items.
+    #[schemars(length(min = 1))]
+    pub subtasks: Vec<Item>,
+    #[serde(skip)]
+    pub at: At,
+}
+
+/// The stage settings a group's `defaults` may set; each one falls back outwards.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Settings {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub threshold: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 100))]
+    pub debounce: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub min_stage_time_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.001))]
+    pub timeout_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 10000))]
+    pub actions_per_chunk: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inference: Option<Inference>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_timeout: Option<Policy>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_failure: Option<Policy>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<Faults>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Order {
+    #[default]
+    Listed,
+    Any,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Select {
+    #[default]
+    Listed,
+    State,
+}
+
+/// A conditional edge: when the item ends and `when` holds, go to `goto`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Rule {
+    /// The condition; without one the rule always holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub when: Option<Cond>,
+    /// A stage or group id (or a path such as `dish#2/spinach`), `end` or `abort`.
+    pub goto: String,
+    /// Most times the rule may be taken in one run; required when it can jump backwards.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
+    pub max: Option<u32>,
+    #[serde(skip)]
+    pub at: At,
+    #[serde(skip)]
+    pub goto_at: At,
+}
+
+/// A condition on how an item ended: its outcome, the attempt, the last reply's outputs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Cond {
+    Outcome(OutcomeCond),
+    Attempt(AttemptCond),
+    Output(OutputCond),
+    All(AllCond),
+    Any(AnyCond),
+    Not(NotCond),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutcomeCond {
+    pub outcome: OutcomeName,
+}
+
+/// How a stage ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OutcomeName {
+    Completion,
+    Timeout,
+    Failure,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AttemptCond {
+    pub attempt: Compare,
+}
+
+/// A comparison of an attempt number (1 for the first attempt); at least one bound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Compare {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub at_least: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub at_most: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub equals: Option<u32>,
+}
+
+/// A named output of the stage's last reply against a bound: `{output: bowl_full, above: 0.5}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutputCond {
+    pub output: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub above: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub below: Option<f64>,
+    #[serde(skip)]
+    pub at: At,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AllCond {
+    #[schemars(length(min = 1))]
+    pub all: Vec<Cond>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AnyCond {
+    #[schemars(length(min = 1))]
+    pub any: Vec<Cond>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NotCond {
+    pub not: Box<Cond>,
+}
+
+/// Recovery (Nav2's RecoveryNode): when the main part ends with one of `on`, `with` runs, then
+/// the main part again; a successful recovery uses one retry, a failed one fails the main part.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Recover {
+    /// The outcomes that start the recovery [default: timeout and failure].
+    #[serde(default = "recover_on")]
+    pub on: Vec<OutcomeName>,
+    /// How many times the recovery may run [default: 1].
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = 100))]
+    pub retries: u32,
+    /// The recovery: subtasks or groups, whose ids live under the main part's.
+    #[schemars(length(min = 1))]
+    pub with: Vec<Item>,
+    #[serde(skip)]
+    pub at: At,
+}
+
+fn recover_on() -> Vec<OutcomeName> {
+    vec![OutcomeName::Timeout, OutcomeName::Failure]
 }
 
 fn default_version() -> u32 {
@@ -309,6 +614,17 @@ pub struct Subtask {
     pub faults: Option<Faults>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub outputs: Vec<String>,
+    /// Rules tried in order when the stage ends; the first whose `when` holds is taken.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub next: Vec<Rule>,
+    /// What runs when the stage ends with one of `on`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recover: Option<Recover>,
+    #[serde(skip)]
+    pub at: At,
 }
 
 /// Field names the converter accepts, per object; a test checks them against the schema.
@@ -350,7 +666,31 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "outputs",
+        "next",
+        "recover",
     ];
+    pub const GROUP: &[&str] = &[
+        "group", "defaults", "repeat", "order", "select", "next", "recover", "subtasks",
+    ];
+    pub const SETTINGS: &[&str] = &[
+        "threshold",
+        "debounce",
+        "min_stage_time_s",
+        "timeout_s",
+        "actions_per_chunk",
+        "inference",
+        "on_timeout",
+        "on_failure",
+        "faults",
+        "head",
+    ];
+    pub const RULE: &[&str] = &["when", "goto", "max"];
+    pub const RECOVER: &[&str] = &["on", "retries", "with"];
+    pub const CONDITION: &[&str] = &[
+        "outcome", "attempt", "output", "above", "below", "all", "any", "not",
+    ];
+    pub const COMPARE: &[&str] = &["at_least", "at_most", "equals"];
     pub const RETRY: &[&str] = &["retry", "then"];
     pub const FAULTS: &[&str] = &[
         "reply_timeout_s",

@@ -96,6 +96,9 @@ pub enum Event {
         /// Fields of the reply beyond `actions` and `p`, kept as sent.
         #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
         reply: serde_json::Map<String, serde_json::Value>,
+        /// The reply's named outputs (`outputs: {bowl_full: 0.9}`), when it had any.
+        #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+        outputs: std::collections::BTreeMap<String, f64>,
     },
     Actions {
         t_ms: f64,
@@ -131,6 +134,32 @@ pub enum Event {
         /// Inferences and time spent in the stage attempt that ended.
         inferences: u32,
         duration_ms: f64,
+        /// The `next` rule (or any-order selection) that chose where to go, if one did.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        rule: Option<String>,
+    },
+    /// A decision of the task's control flow: a `next` rule tried, or an any-order group's
+    /// choice, with the values it read.
+    Decision {
+        t_ms: f64,
+        /// The stage that ended and whose context was read.
+        stage: String,
+        /// `check.next[0]`, `sweets.select`.
+        rule: String,
+        /// Whether its condition held.
+        held: bool,
+        /// What it read: `outcome`, `attempt`, named outputs (`null` when the reply lacked one),
+        /// or an any-order group's scores.
+        values: serde_json::Value,
+        /// The rule's condition, as written in the task file (rules only).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        when: Option<serde_json::Value>,
+        /// Where it leads, when it was taken.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        to: Option<String>,
+        /// Set when the condition held but the rule's `max` was used up.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        exhausted: bool,
     },
     Fault {
         t_ms: f64,

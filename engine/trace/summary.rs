@@ -1,7 +1,11 @@
 //! A run's summary, computed from its events alone: the table `seqrun run` prints at the end,
 //! and the ground-truth checks (packing order, sequence errors) when the trace has truth.
 
+use std::collections::BTreeMap;
+
 use super::{Event, RunOutcome};
+use crate::compile::Outcome;
+use crate::compile::guard::cond_holds;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageRow {
@@ -35,6 +39,63 @@ pub struct Summary {
     pub faults: u32,
     /// Replies that came after their request timed out (ignored).
     pub late_replies: u32,
+    /// Control-flow decisions taken (`next` rules that held, any-order choices).
+    pub decisions: u32,
+    /// Decisions taken on named outputs that ground truth would have taken otherwise: the
+    /// rule (or selection) and the stage whose reply it read, as `rule@stage`.
+    pub wrong_decisions: Vec<String>,
+    /// Decisions the ground truth could judge (the reply carried true outputs).
+    pub judged_decisions: u32,
+    /// Items that slipped, items a recovery put back, stages prompted while blocked (truth).
+    pub dropped: Vec<String>,
+    pub recovered: Vec<String>,
+    pub prompted_blocked: Vec<String>,
+}
+
+/// `reply.sim.outputs` of an inference: the true values of its named outputs.
+fn truth_outputs(
+    reply: &serde_json::Map<String, serde_json::Value>,
+) -> Option<BTreeMap<String, f64>> {
+    let map = reply.get("sim")?.get("outputs")?.as_object()?;
+    Some(
+        map.iter()
+            .filter_map(|(k, v)| Some((k.clone(), v.as_f64()?)))
+            .collect(),
+    )
+}
+
+/// Whether ground truth would have decided as this decision did; `None` when it cannot say.
+fn judge(
+    values: &serde_json::Value,
+    when: Option<&serde_json::Value>,
+    held: bool,
+    truth: &BTreeMap<String, f64>,
+) -> Option<bool> {
+    if let Some(scores) = values.get("scores").and_then(|s| s.as_object()) {
+        // An any-order choice by state: right when the chosen member is truly among the best.
+        let chosen = values.get("chosen")?.as_str()?;
+        let best = scores
+            .keys()
+            .filter_map(|k| truth.get(k))
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        return Some(truth.get(chosen).is_some_and(|&v| v == best));
+    }
+    let cond: crate::spec::Cond = serde_json::from_value(when?.clone()).ok()?;
+    let obj = values.as_object()?;
+    if !obj.keys().any(|k| truth.contains_key(k)) {
+        return None;
+    }
+    let outcome = obj
+        .get("outcome")
+        .and_then(|o| o.as_str())
+        .and_then(Outcome::parse)
+        .unwrap_or(Outcome::Completed);
+    let attempt = obj
+        .get("attempt")
+        .and_then(|a| a.as_u64())
+        .map_or(1, |a| a as u32);
+    Some(cond_holds(&cond, outcome, attempt, truth) == held)
 }
 
 /// `reply.sim.done` of an inference, when the simulator put its ground truth there.
@@ -46,6 +107,7 @@ impl Summary {
     pub fn from_events(events: &[Event]) -> Summary {
         let mut s = Summary::default();
         let mut last_done: Option<bool> = None;
+        let mut last_truth: BTreeMap<String, BTreeMap<String, f64>> = BTreeMap::new();
         for ev in events {
             match ev {
                 Event::RunStarted { task, .. } => s.task = task.clone(),
@@ -76,6 +138,10 @@ impl Summary {
                 Event::Inference { stage, reply, .. } => {
                     s.inferences += 1;
                     last_done = truth_done(reply).or(last_done);
+                    match truth_outputs(reply) {
+                        Some(t) => last_truth.insert(stage.clone(), t),
+                        None => last_truth.remove(stage),
+                    };
                     if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == stage) {
                         row.inferences += 1;
                     }
@@ -101,8 +167,32 @@ impl Summary {
                 Event::Truth { stage, what, .. } => match what.as_str() {
                     "complete" => s.packed.push(stage.clone()),
                     "left_undone" => s.left_undone.push(stage.clone()),
+                    "dropped" => s.dropped.push(stage.clone()),
+                    "recovered" => s.recovered.push(stage.clone()),
+                    "blocked" => s.prompted_blocked.push(stage.clone()),
                     _ => {}
                 },
+                Event::Decision {
+                    stage,
+                    rule,
+                    held,
+                    values,
+                    when,
+                    to,
+                    ..
+                } => {
+                    if to.is_some() {
+                        s.decisions += 1;
+                    }
+                    let truth = last_truth.get(stage);
+                    if let Some(right) = truth.and_then(|t| judge(values, when.as_ref(), *held, t))
+                    {
+                        s.judged_decisions += 1;
+                        if !right {
+                            s.wrong_decisions.push(format!("{rule}@{stage}"));
+                        }
+                    }
+                }
                 Event::RunFinished {
                     t_ms,
                     outcome,

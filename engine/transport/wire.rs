@@ -14,6 +14,8 @@
 //! writes for the same message (smallest integer and length forms, float64 for floats), so
 //! test vectors made in Python round-trip byte for byte.
 
+use std::collections::BTreeMap;
+
 use bytes::Bytes;
 use rmpv::ValueRef;
 
@@ -283,6 +285,24 @@ pub fn ndarray<'a>(v: &ValueRef<'a>, field: &str) -> Result<NdArray<'a>, WireErr
 
 /// A probability: a float, 0 or 1, a numpy scalar, or a one-element float ndarray.
 fn probability(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
+    let p = any_number(v, field)?;
+    if !p.is_finite() || !(0.0..=1.0).contains(&p) {
+        return Err(err(field, format!("must be a number in [0, 1], found {p}")));
+    }
+    Ok(p)
+}
+
+/// A finite number.
+fn number(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
+    let p = any_number(v, field)?;
+    if !p.is_finite() {
+        return Err(err(field, format!("must be a finite number, found {p}")));
+    }
+    Ok(p)
+}
+
+/// A number: a float, an integer, a one-element ndarray or a numpy scalar.
+fn any_number(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
     let p = match v {
         ValueRef::F64(x) => *x,
         ValueRef::F32(x) => f64::from(*x),
@@ -313,7 +333,7 @@ fn probability(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
                 return Err(err(field, "expected a number, found a map"));
             }
             match marker(m, "data", field)? {
-                Some(inner) => probability(inner, &format!("{field}.data"))?,
+                Some(inner) => any_number(inner, &format!("{field}.data"))?,
                 None => return Err(err(&format!("{field}.data"), "missing")),
             }
         }
@@ -324,10 +344,17 @@ fn probability(v: &ValueRef<'_>, field: &str) -> Result<f64, WireError> {
             ));
         }
     };
-    if !p.is_finite() || !(0.0..=1.0).contains(&p) {
-        return Err(err(field, format!("must be a number in [0, 1], found {p}")));
-    }
     Ok(p)
+}
+
+/// `outputs: {NAME: number, ...}`: named outputs beside `p`.
+fn outputs(v: &ValueRef<'_>) -> Result<BTreeMap<String, f64>, WireError> {
+    let mut out = BTreeMap::new();
+    for (k, v) in entries(v, "outputs")? {
+        let name = key_str(k).ok_or_else(|| err("outputs", "output names must be str"))?;
+        out.insert(name.to_owned(), number(v, &format!("outputs.{name}"))?);
+    }
+    Ok(out)
 }
 
 /// A msgpack value as JSON, for the trace. Arrays of numbers stay arrays; ndarrays become
@@ -559,12 +586,16 @@ pub fn decode_reply(
         None if features.is_some() => None,
         None => return Err(err("p", "missing")),
     };
+    let outputs = match get(map, "outputs") {
+        None => BTreeMap::new(),
+        Some(v) => outputs(v)?,
+    };
     let mut extra = serde_json::Map::new();
     let mut events = Vec::new();
     for (k, v) in map {
         let Some(key) = key_str(k) else { continue };
         match key {
-            "actions" | "p" | "features" => {}
+            "actions" | "p" | "features" | "outputs" => {}
             EVENTS_KEY => events = events_of(v),
             _ => {
                 extra.insert(key.to_owned(), to_json(v));
@@ -580,6 +611,7 @@ pub fn decode_reply(
             },
             p,
             features,
+            outputs,
             extra,
         },
         events,
@@ -599,6 +631,7 @@ pub fn encode_reply(reply: &Reply, events: &[serde_json::Value]) -> Vec<u8> {
     let n = 1
         + usize::from(reply.p.is_some())
         + usize::from(reply.features.is_some())
+        + usize::from(!reply.outputs.is_empty())
         + reply.extra.len()
         + usize::from(!events.is_empty());
     write_map_len(&mut buf, n);
@@ -615,6 +648,14 @@ pub fn encode_reply(reply: &Reply, events: &[serde_json::Value]) -> Vec<u8> {
     if let Some(f) = &reply.features {
         write_str(&mut buf, "features");
         write_f32_array(&mut buf, &[f.len()], f);
+    }
+    if !reply.outputs.is_empty() {
+        write_str(&mut buf, "outputs");
+        write_map_len(&mut buf, reply.outputs.len());
+        for (k, v) in &reply.outputs {
+            write_str(&mut buf, k);
+            write_f64(&mut buf, *v);
+        }
     }
     for (k, v) in &reply.extra {
         write_str(&mut buf, k);
@@ -792,6 +833,7 @@ mod tests {
             },
             p: Some(0.25),
             features: None,
+            outputs: Default::default(),
             extra,
         };
         let (back, events) = decode_reply(&encode_reply(&r, &[]), 3).unwrap();
@@ -810,6 +852,7 @@ mod tests {
             },
             p: Some(0.5),
             features: None,
+            outputs: Default::default(),
             extra: Default::default(),
         };
         assert_eq!(field(&encode_reply(&r, &[]), 2), "actions");

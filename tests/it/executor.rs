@@ -69,6 +69,7 @@ fn reply(p: f64, marker: f32) -> Result<Reply, VlaError> {
         },
         p: Some(p),
         features: None,
+        outputs: Default::default(),
         extra: Default::default(),
     })
 }

@@ -66,6 +66,7 @@ impl Vla for Scripted {
             },
             p: Some(p),
             features: None,
+            outputs: Default::default(),
             extra: Default::default(),
         })
     }

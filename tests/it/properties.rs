@@ -187,6 +187,7 @@ impl Vla for RandomVla {
             },
             p: Some(p),
             features: None,
+            outputs: Default::default(),
             extra: Default::default(),
         };
         // When the steps run out the VLA reports done, so every run ends.
