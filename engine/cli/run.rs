@@ -39,6 +39,22 @@ pub struct SimArgs {
     /// Make a stage stall: STAGE (every attempt) or STAGE:N (its first N attempts). Repeatable.
     #[arg(long, value_name = "STAGE[:N]")]
     sim_stall: Vec<Stall>,
+    /// Probability per attempt that the item slips from the gripper (the robot reports a
+    /// failure; only a recovery stage puts the item back).
+    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
+    sim_fail_rate: f64,
+    /// Only items under this subtask or group id slip. Repeatable; none: every item.
+    #[arg(long, value_name = "ID")]
+    sim_fail_on: Vec<String>,
+    /// Probability that an item of an any-order group is blocked at the start, for up to
+    /// --sim-block-s seconds (prompting it stalls meanwhile).
+    #[arg(long, value_name = "RATE", default_value_t = 0.0)]
+    sim_block_rate: f64,
+    #[arg(long, value_name = "SECONDS", default_value_t = SimConfig::default().block_s)]
+    sim_block_s: f64,
+    /// Standard deviation of the noise on named outputs.
+    #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().output_noise)]
+    sim_output_noise: f64,
     /// Simulated camera image size.
     #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = parse_size)]
     sim_image: (usize, usize),
@@ -189,14 +205,21 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
             Layout::Hwc => ImageLayout::Hwc,
         },
         features: a.sim_features,
+        fail_rate: a.sim_fail_rate,
+        fail_on: a.sim_fail_on.clone(),
+        block_rate: a.sim_block_rate,
+        block_s: a.sim_block_s,
+        output_noise: a.sim_output_noise,
         ..SimConfig::default()
     };
-    if !(0.0..=1.0).contains(&cfg.dip_rate)
-        || !(0.0..=1.0).contains(&cfg.fault_rate)
-        || cfg.noise < 0.0
+    let rates = [cfg.dip_rate, cfg.fault_rate, cfg.fail_rate, cfg.block_rate];
+    if rates.iter().any(|r| !(0.0..=1.0).contains(r))
+        || !(cfg.noise >= 0.0 && cfg.output_noise >= 0.0 && cfg.block_s >= 0.0)
     {
         return Err(
-            "--sim-noise must be ≥ 0, --sim-dip-rate and --sim-fault-rate in [0, 1]".into(),
+            "--sim-noise, --sim-output-noise and --sim-block-s must be ≥ 0; --sim-dip-rate, \
+             --sim-fault-rate, --sim-fail-rate and --sim-block-rate in [0, 1]"
+                .into(),
         );
     }
     Ok(cfg)

@@ -279,6 +279,8 @@ impl Guard for OnAny {
 /// Into a recovery: at most `max` times per run (Nav2's RecoveryNode retries).
 #[derive(Debug)]
 pub struct Recover {
+    /// `meatball.recover`: the main part's path.
+    pub name: String,
     pub on: Vec<Outcome>,
     pub max: u32,
 }
@@ -298,6 +300,13 @@ impl Guard for Recover {
     }
     fn bound(&self) -> Option<u32> {
         Some(self.max)
+    }
+    fn explain(&self, ctx: &GuardContext<'_>, _fired: bool) -> Option<Explained> {
+        Some(Explained {
+            rule: self.name.clone(),
+            values: json!({"outcome": ctx.outcome.as_str(), "retries": self.max}),
+            when: None,
+        })
     }
     fn style(&self) -> EdgeStyle {
         EdgeStyle::Recovery
@@ -488,6 +497,8 @@ pub struct Members {
     pub entry: NodeIndex,
     /// Member ids (the scores' names) and their end junctions, in listed order.
     pub members: Vec<(String, NodeIndex)>,
+    /// The members as the trace names them (`kinder#2` for a repetition).
+    pub names: Vec<String>,
     /// `select: state`: by the last reply's scores.
     pub by_state: bool,
 }
@@ -593,7 +604,7 @@ impl Guard for Select {
         let mut values = serde_json::Map::new();
         values.insert(
             "remaining".into(),
-            json!(left.iter().map(|&k| &m.members[k].0).collect::<Vec<_>>()),
+            json!(left.iter().map(|&k| &m.names[k]).collect::<Vec<_>>()),
         );
         if m.by_state {
             let scores: serde_json::Map<String, Value> = left
@@ -607,6 +618,7 @@ impl Guard for Select {
         }
         values.insert("by".into(), json!(choice.by));
         values.insert("chosen".into(), json!(m.members[self.k].0));
+        values.insert("member".into(), json!(m.names[self.k]));
         Some(Explained {
             rule: format!("{}.select", m.group),
             values: Value::Object(values),

@@ -553,6 +553,13 @@ impl Builder<'_, '_> {
                                 )
                             })
                             .collect(),
+                        names: children
+                            .iter()
+                            .map(|&c| {
+                                let p = &self.plan.insts[c].path;
+                                p.rsplit('/').next().unwrap_or(p).to_owned()
+                            })
+                            .collect(),
                         by_state: g.select == Select::State,
                     });
                     for &c in &children {
@@ -613,6 +620,7 @@ impl Builder<'_, '_> {
             h.to,
             into,
             Arc::new(guard::Recover {
+                name: format!("{}.recover", inst.path),
                 on: h.on.clone(),
                 max: rec.retries,
             }),
@@ -779,6 +787,24 @@ impl TaskGraph {
     /// The stages in execution order.
     pub fn stage_list(&self) -> impl Iterator<Item = &Stage> {
         self.stages.iter().filter_map(|&n| self.stage(n))
+    }
+
+    /// The context a run's first decision reads when the task starts with a junction (an
+    /// any-order group): a stage named `start`, no reply yet.
+    pub fn origin(&self) -> Stage {
+        let first = self.stage_list().next().expect("a task has a stage");
+        Stage {
+            id: "start".into(),
+            subtask: "start".into(),
+            index: 0,
+            prompt: String::new(),
+            arm: String::new(),
+            dims: Vec::new(),
+            outputs: Vec::new(),
+            recovers: None,
+            any_order: false,
+            ..first.clone()
+        }
     }
 
     /// The first stage: the target of the start's only edge.

@@ -329,20 +329,33 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let g = self.graph;
         let start = info.resume.clone();
         self.io.emit(run_started(g, info))?;
+        let mut flow = Flow::default();
         let mut node = match &start {
-            None => g.entry(),
+            // A task that starts with a junction (an any-order group) decides its first stage
+            // from the start, before any reply.
+            None => {
+                let origin = g.origin();
+                let tally = Tally::default();
+                let at = Ended {
+                    stage: &origin,
+                    outcome: Outcome::Completed,
+                    attempt: 1,
+                    tally: &tally,
+                    elapsed: Duration::ZERO,
+                };
+                match flow.follow(g, &self.io, g.start, &at)? {
+                    Some(walk) => walk.to,
+                    None => g.entry(),
+                }
+            }
             Some(r) => g
                 .node_by_id(&r.stage)
                 .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?,
         };
         let mut attempt = 1;
         let mut completed = 0;
-        let mut taken: HashMap<EdgeIndex, u32> = HashMap::new();
-        // The attempt each node last started with, and when each node was last left (a step
-        // count): what retries, recoveries and any-order groups read.
+        // The attempt each node last started with: what retries and recoveries count on.
         let mut attempts: HashMap<NodeIndex, u32> = HashMap::new();
-        let mut left: HashMap<NodeIndex, u64> = HashMap::new();
-        let mut step: u64 = 0;
         // Stages left without completing and not completed since: the run reaches the end but
         // does not succeed.
         let mut skipped: Vec<(String, Outcome)> = Vec::new();
@@ -401,58 +414,20 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     Some(format!("robot could not go home after {}", stage.id)),
                 );
             }
-            // Follow edges from the stage, through junctions, to the next stage or an end.
-            let mut at = node;
-            let mut first_reason: Option<String> = None;
-            let mut rule: Option<String> = None;
-            let mut hops = 0usize;
-            let walked = loop {
-                let seen = |n: NodeIndex| left.get(&n).copied();
-                let ctx = GuardContext {
-                    stage,
-                    outcome,
-                    attempt,
-                    inferences: tally.inferences,
-                    last_p: tally.last_p,
-                    elapsed,
-                    outputs: &tally.outputs,
-                    left: &seen,
-                };
-                let taken_so_far = |e: EdgeIndex| taken.get(&e).copied().unwrap_or(0);
-                let (chosen, consulted) = g.next_explained(at, &ctx, &taken_so_far);
-                for c in consulted {
-                    if c.to.is_some() && rule.is_none() {
-                        rule = Some(c.explained.rule.clone());
-                    }
-                    self.io.emit(Event::Decision {
-                        t_ms: self.io.t(),
-                        stage: stage.id.clone(),
-                        rule: c.explained.rule,
-                        held: c.held,
-                        values: c.explained.values,
-                        when: c.explained.when,
-                        to: c.to,
-                        exhausted: c.exhausted,
-                    })?;
-                }
-                let Some((edge_id, to, edge)) = chosen else {
-                    break None;
-                };
-                first_reason.get_or_insert_with(|| edge.guard.transition_reason(&ctx).to_owned());
-                let again = edge.guard.again();
-                *taken.entry(edge_id).or_insert(0) += 1;
-                step += 1;
-                left.insert(at, step);
-                hops += 1;
-                // Junction cycles are bounded by the graph's validation; this only guards
-                // against a graph built by hand without it.
-                if matches!(g.graph[to], Node::Junction(_)) && hops < 100_000 {
-                    at = to;
-                    continue;
-                }
-                break Some((to, again));
+            let ended = Ended {
+                stage,
+                outcome,
+                attempt,
+                tally: &tally,
+                elapsed,
             };
-            let Some((to, again)) = walked else {
+            let Some(Walk {
+                to,
+                again,
+                reason: first_reason,
+                rule,
+            }) = flow.follow(g, &self.io, node, &ended)?
+            else {
                 break (
                     RunOutcome::Aborted,
                     Some(format!("{} in {}", outcome.as_str(), stage.id)),
@@ -471,7 +446,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 t_ms: self.io.t(),
                 from: stage.id.clone(),
                 to: g.name(to),
-                reason: first_reason.unwrap_or_default(),
+                reason: first_reason,
                 inferences: tally.inferences,
                 duration_ms: ms(elapsed),
                 rule,
@@ -580,6 +555,105 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
             }
         }
+    }
+}
+
+/// How the stage that just ended ended: what the guards after it read.
+struct Ended<'s> {
+    stage: &'s Stage,
+    outcome: Outcome,
+    attempt: u32,
+    tally: &'s Tally,
+    elapsed: Duration,
+}
+
+/// Where a walk over the graph's edges led.
+struct Walk {
+    /// A stage, the end or the abort node.
+    to: NodeIndex,
+    /// Whether the target runs again as a further attempt.
+    again: bool,
+    /// The `reason` of the first edge taken.
+    reason: String,
+    /// The first rule that chose the way, if any.
+    rule: Option<String>,
+}
+
+/// The run's counters the graph's guards depend on.
+#[derive(Default)]
+struct Flow {
+    /// How often each edge was taken (bounded edges stop firing at their bound).
+    taken: HashMap<EdgeIndex, u32>,
+    /// When each node was last left, as a step count that grows with every edge taken.
+    left: HashMap<NodeIndex, u64>,
+    step: u64,
+}
+
+impl Flow {
+    /// Follows edges from `from`, through junctions, to the next stage or an end, recording
+    /// each decision consulted. `None`: no edge fired.
+    fn follow<R: Robot, C: Clock>(
+        &mut self,
+        g: &TaskGraph,
+        io: &Io<'_, R, C>,
+        from: NodeIndex,
+        e: &Ended<'_>,
+    ) -> Result<Option<Walk>, TraceError> {
+        let mut at = from;
+        let mut reason: Option<String> = None;
+        let mut rule: Option<String> = None;
+        // Junction cycles contain bounded edges (the graph was validated); the cap only
+        // guards a graph changed by hand.
+        for _ in 0..1_000_000 {
+            let left = &self.left;
+            let seen = |n: NodeIndex| left.get(&n).copied();
+            let ctx = GuardContext {
+                stage: e.stage,
+                outcome: e.outcome,
+                attempt: e.attempt,
+                inferences: e.tally.inferences,
+                last_p: e.tally.last_p,
+                elapsed: e.elapsed,
+                outputs: &e.tally.outputs,
+                left: &seen,
+            };
+            let taken = &self.taken;
+            let taken_so_far = |id: EdgeIndex| taken.get(&id).copied().unwrap_or(0);
+            let (chosen, consulted) = g.next_explained(at, &ctx, &taken_so_far);
+            for c in consulted {
+                if c.to.is_some() && rule.is_none() {
+                    rule = Some(c.explained.rule.clone());
+                }
+                io.emit(Event::Decision {
+                    t_ms: io.t(),
+                    stage: e.stage.id.clone(),
+                    rule: c.explained.rule,
+                    held: c.held,
+                    values: c.explained.values,
+                    when: c.explained.when,
+                    to: c.to,
+                    exhausted: c.exhausted,
+                })?;
+            }
+            let Some((id, to, edge)) = chosen else {
+                return Ok(None);
+            };
+            reason.get_or_insert_with(|| edge.guard.transition_reason(&ctx).to_owned());
+            let again = edge.guard.again();
+            *self.taken.entry(id).or_insert(0) += 1;
+            self.step += 1;
+            self.left.insert(at, self.step);
+            if !matches!(g.graph[to], Node::Junction(_)) {
+                return Ok(Some(Walk {
+                    to,
+                    again,
+                    reason: reason.unwrap_or_default(),
+                    rule,
+                }));
+            }
+            at = to;
+        }
+        Ok(None)
     }
 }
 

@@ -109,6 +109,9 @@ pub struct SimConfig {
     /// main part completes).
     #[serde(skip_serializing_if = "is_zero")]
     pub fail_rate: f64,
+    /// Only items under these ids slip (a subtask or group id, at any depth); empty: all.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub fail_on: Vec<String>,
     /// Probability that an item inside an any-order group is blocked at the start (prompting
     /// it stalls until it frees), for up to `block_s` seconds.
     #[serde(skip_serializing_if = "is_zero")]
@@ -156,6 +159,7 @@ impl Default for SimConfig {
             feature_dim: 1024,
             feature_noise: 0.5,
             fail_rate: 0.0,
+            fail_on: Vec::new(),
             block_rate: 0.0,
             block_s: DEFAULT_BLOCK_S,
             output_noise: DEFAULT_OUTPUT_NOISE,
@@ -617,7 +621,14 @@ impl WorldState {
             self.truth_event(i, "blocked");
         }
         let item = &self.items[i];
-        if self.cfg.fail_rate > 0.0 && item.recovers.is_none() && !item.done && !item.dropped {
+        let may_fail = self.cfg.fail_on.is_empty()
+            || self.cfg.fail_on.iter().any(|id| item.names.contains(id));
+        if self.cfg.fail_rate > 0.0
+            && may_fail
+            && item.recovers.is_none()
+            && !item.done
+            && !item.dropped
+        {
             if self.rng.random_bool(self.cfg.fail_rate.clamp(0.0, 1.0)) {
                 let at = self.rng.random_range(0.2..0.8);
                 self.items[i].drop_at = Some(at);
@@ -637,10 +648,10 @@ impl WorldState {
         }
     }
 
-    /// The named outputs of a reply about item `i`: what a perfect observer would say, and
-    /// what the model says (with noise). Names that are ids of items say whether the first of
-    /// them not yet done can be done now; `missing` whether an item before this one is not
-    /// done; the simulator knows nothing else (0.5).
+    /// The named outputs of a reply about item `i`: what a perfect observer would say (1 or
+    /// 0), and what the model says: 0.9 or 0.1, with noise. Names that are ids of items say
+    /// whether the first of them not yet done can be done now; `missing` whether an item
+    /// before this one is not done; of any other name the simulator knows nothing (0.5).
     fn outputs(&mut self, i: usize) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
         let now = self.clock.now();
         let mut truth = BTreeMap::new();
@@ -668,8 +679,9 @@ impl WorldState {
             let noise = Normal::new(0.0, self.cfg.output_noise.max(0.0))
                 .expect("a non-negative deviation")
                 .sample(&mut self.rng);
+            let level = if v == 0.5 { 0.5 } else { 0.1 + 0.8 * v };
             truth.insert(name.clone(), v);
-            seen.insert(name, round6((v + noise).clamp(0.0, 1.0)));
+            seen.insert(name, round6((level + noise).clamp(0.0, 1.0)));
         }
         (truth, seen)
     }

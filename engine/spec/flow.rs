@@ -311,8 +311,8 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                                     "this rule can jump back to `{}` and has no `max`",
                                     ti.path
                                 ),
-                                r.at.0,
-                                "backward jump without a bound",
+                                r.goto_at.0,
+                                "jumps back without a bound",
                             )
                             .with_help(
                                 "add `max: N`: the rule is taken at most N times per run, so the \
@@ -388,7 +388,7 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                     Diagnostic::new(
                         "unreachable-rule",
                         "this rule is never tried: the rule before it always holds".into(),
-                        r.at.0,
+                        r.goto_at.0,
                         "never tried",
                     )
                     .with_help("give the earlier rule a `when`, or move this one before it"),
