@@ -91,6 +91,15 @@ def main():
            p=0.25, horizon=4, first=[float(x) for x in actions(4)[0]], extra={})
     vector("reply_p_integer.msgpack", {"actions": actions(2), "p": 1}, kind="reply", p=1.0, horizon=2,
            first=[float(x) for x in actions(2)[0]], extra={})
+    # Named outputs beside p (control flow: `next` rules and any-order groups read them).
+    vector("reply_outputs.msgpack", {"actions": actions(4), "p": 0.3, "outputs": {"bowl_full": 0.82, "kinder": 0.1}},
+           kind="reply", p=0.3, horizon=4, first=[float(x) for x in actions(4)[0]], extra={},
+           outputs={"bowl_full": 0.82, "kinder": 0.1}, reencode=True)
+    vector("reply_outputs_numpy.msgpack",
+           {"actions": actions(4), "p": 0.6, "outputs": {"missing": np.float32(0.25), "snickers": 1},
+            "policy_timing": {"infer_ms": 12.0}},
+           kind="reply", p=0.6, horizon=4, first=[float(x) for x in actions(4)[0]],
+           extra={"policy_timing": {"infer_ms": 12.0}}, outputs={"missing": 0.25, "snickers": 1.0})
 
     nan = actions(5)
     nan[2, 3] = np.nan
@@ -116,6 +125,11 @@ def main():
         ("bad_data_length.msgpack", {"actions": {b"__ndarray__": True, b"data": b"\x00" * 10, b"dtype": "<f4",
                                                  b"shape": [2, 14]}, "p": 0.5}, "actions.data"),
         ("bad_str_marker_keys.msgpack", {"actions": str_keys, "p": 0.5}, "actions.__ndarray__"),
+        ("bad_outputs_not_a_map.msgpack", {"actions": actions(2), "p": 0.5, "outputs": [0.5]}, "outputs"),
+        ("bad_output_string.msgpack", {"actions": actions(2), "p": 0.5, "outputs": {"bowl_full": "high"}},
+         "outputs.bowl_full"),
+        ("bad_output_nan.msgpack", {"actions": actions(2), "p": 0.5, "outputs": {"missing": float("nan")}},
+         "outputs.missing"),
     ]
     for name, obj, field in bad:
         vector(name, obj, kind="bad_reply", field=field)

@@ -46,8 +46,9 @@ subtasks:
     prompt: Pick up the coleslaw
     arm: left
   - group: right_items
-    defaults:
-      on_failure: skip    # an item still failing after its recoveries is left for the check
+    defaults:             # an item still failing after its recoveries is left for the check
+      on_failure: skip
+      on_timeout: skip
     subtasks:
       - id: meatball
         prompt: Pick up the meatball

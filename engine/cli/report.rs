@@ -133,6 +133,31 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
             );
         }
     }
+    if s.decisions > 0 {
+        let judged = if s.judged_decisions == 0 {
+            String::new()
+        } else {
+            let wrong = if s.wrong_decisions.is_empty() {
+                "none".to_owned()
+            } else {
+                s.wrong_decisions.join(", ")
+            };
+            format!(
+                "; {} judged by ground truth, wrong: {wrong}",
+                s.judged_decisions
+            )
+        };
+        let _ = writeln!(out, "decisions: {} taken{judged}", s.decisions);
+    }
+    for (what, stages) in [
+        ("slipped", &s.dropped),
+        ("put back by a recovery", &s.recovered),
+        ("prompted while blocked", &s.prompted_blocked),
+    ] {
+        if !stages.is_empty() {
+            let _ = writeln!(out, "ground truth: {what}: {}", stages.join(", "));
+        }
+    }
     out
 }
 

@@ -557,9 +557,13 @@ impl Members {
             .filter(|(_, s)| **s == best)
             .map(|(&k, _)| k)
             .collect();
+        // Repetitions of one item share its id and score: a tie is between different ids.
+        let tied = top
+            .iter()
+            .any(|&k| self.members[k].0 != self.members[top[0]].0);
         Choice {
             member: Some(top[0]),
-            by: if top.len() > 1 { "tie" } else { "state" },
+            by: if tied { "tie" } else { "state" },
         }
     }
 }

@@ -204,6 +204,7 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         selects: Vec::new(),
         abort: None,
         end: NodeIndex::end(),
+        in_recovery: false,
     };
     let start = b.graph.add_node(Node::Start);
     let roots = plan.roots.clone();
@@ -283,6 +284,8 @@ struct Builder<'t, 'p> {
     selects: Vec<(NodeIndex, Arc<guard::Members>, NodeIndex)>,
     abort: Option<NodeIndex>,
     end: NodeIndex,
+    /// Wiring a recovery's items: a `skip` there counts as the recovery failing.
+    in_recovery: bool,
 }
 
 impl Builder<'_, '_> {
@@ -504,7 +507,7 @@ impl Builder<'_, '_> {
                     if let Some(h) = recover.as_ref().filter(|h| h.on.contains(&outcome)) {
                         self.edge(n, h.to, Arc::new(guard::OnAny(vec![outcome])), base + 1);
                         handled.push(outcome);
-                    } else if then == FinalPolicy::Skip {
+                    } else if then == FinalPolicy::Skip && !self.in_recovery {
                         self.edge(n, cont.0, Arc::new(OnOutcome(outcome)), base + 2);
                         handled.push(outcome);
                     }
@@ -629,6 +632,7 @@ impl Builder<'_, '_> {
         self.handlers(h.to, handlers, handled, 30);
         let failed = self.j(i, Role::RecoveryFailed);
         let again = matches!(inst.item, Item::Subtask(_));
+        let outer = std::mem::replace(&mut self.in_recovery, true);
         self.wire(
             &list,
             (main, again),
@@ -637,6 +641,7 @@ impl Builder<'_, '_> {
                 to: failed,
             }],
         );
+        self.in_recovery = outer;
         // A failed recovery fails the main part: its `on_failure` skip, else outwards.
         let skip = match on_failure {
             Policy::Final(p) => p == FinalPolicy::Skip,

@@ -436,8 +436,12 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             if outcome == Outcome::Completed {
                 completed += 1;
                 skipped.retain(|(id, _)| *id != stage.id);
-            } else if to != node && !skipped.iter().any(|(id, _)| *id == stage.id) {
-                skipped.push((stage.id.clone(), outcome));
+            } else if to != node {
+                // Left again after a loop back: the latest way it ended counts.
+                match skipped.iter_mut().find(|(id, _)| *id == stage.id) {
+                    Some(entry) => entry.1 = outcome,
+                    None => skipped.push((stage.id.clone(), outcome)),
+                }
             }
             if matches!(g.graph[to], Node::Abort) {
                 abort_rule = rule.clone();

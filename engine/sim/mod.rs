@@ -623,33 +623,29 @@ impl WorldState {
         let item = &self.items[i];
         let may_fail = self.cfg.fail_on.is_empty()
             || self.cfg.fail_on.iter().any(|id| item.names.contains(id));
-        if self.cfg.fail_rate > 0.0
+        let eligible = self.cfg.fail_rate > 0.0
             && may_fail
             && item.recovers.is_none()
             && !item.done
-            && !item.dropped
-        {
-            if self.rng.random_bool(self.cfg.fail_rate.clamp(0.0, 1.0)) {
-                let at = self.rng.random_range(0.2..0.8);
-                self.items[i].drop_at = Some(at);
-                // Its recoveries start over when it slips again.
-                let stage = self.items[i].stage.clone();
-                for r in self.items.iter_mut() {
-                    if r.recovers
-                        .as_ref()
-                        .is_some_and(|m| stage == *m || stage.starts_with(&format!("{m}/")))
-                    {
-                        r.steps_done = 0;
-                        r.done = false;
-                        r.fresh = true;
-                    }
+            && !item.dropped;
+        // Drawn only when failures are on, so other runs keep their draws.
+        if eligible && self.rng.random_bool(self.cfg.fail_rate.clamp(0.0, 1.0)) {
+            let at = self.rng.random_range(0.2..0.8);
+            self.items[i].drop_at = Some(at);
+            // Its recoveries start over when it slips again.
+            let main = self.items[i].clone();
+            for r in self.items.iter_mut() {
+                if r.recovers.as_ref().is_some_and(|m| main.under(m)) {
+                    r.steps_done = 0;
+                    r.done = false;
+                    r.fresh = true;
                 }
             }
         }
     }
 
     /// The named outputs of a reply about item `i`: what a perfect observer would say (1 or
-    /// 0), and what the model says: 0.9 or 0.1, with noise. Names that are ids of items say
+    /// 0), and what the model says: 0.8 or 0.2, with noise. Names that are ids of items say
     /// whether the first of them not yet done can be done now; `missing` whether an item
     /// before this one is not done; of any other name the simulator knows nothing (0.5).
     fn outputs(&mut self, i: usize) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
@@ -679,7 +675,7 @@ impl WorldState {
             let noise = Normal::new(0.0, self.cfg.output_noise.max(0.0))
                 .expect("a non-negative deviation")
                 .sample(&mut self.rng);
-            let level = if v == 0.5 { 0.5 } else { 0.1 + 0.8 * v };
+            let level = if v == 0.5 { 0.5 } else { 0.2 + 0.6 * v };
             truth.insert(name.clone(), v);
             seen.insert(name, round6((level + noise).clamp(0.0, 1.0)));
         }

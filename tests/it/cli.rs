@@ -153,11 +153,8 @@ fn check_reports_every_invalid_file_with_locations_and_exits_2() {
     );
 }
 
-#[test]
-fn graph_prints_dot_that_graphviz_renders() {
-    let o = seqrun(&["graph", "tasks/candy.yaml", "--format", "dot"]);
-    assert_eq!(code(&o), 0);
-    insta::assert_snapshot!("candy_dot", stdout(&o));
+/// Renders DOT with Graphviz, failing the test if it does not render; the SVG.
+pub fn render_dot(text: &str) -> String {
     let mut dot = match Command::new("dot")
         .arg("-Tsvg")
         .stdin(Stdio::piped())
@@ -171,14 +168,26 @@ fn graph_prints_dot_that_graphviz_renders() {
         }
     };
     use std::io::Write;
-    dot.stdin.take().unwrap().write_all(&o.stdout).unwrap();
+    dot.stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
     let out = dot.wait_with_output().unwrap();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let svg = String::from_utf8_lossy(&out.stdout);
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn graph_prints_dot_that_graphviz_renders() {
+    let o = seqrun(&["graph", "tasks/candy.yaml", "--format", "dot"]);
+    assert_eq!(code(&o), 0);
+    insta::assert_snapshot!("candy_dot", stdout(&o));
+    let svg = render_dot(&stdout(&o));
     assert!(svg.contains("<svg") && svg.contains("kinder#2"));
 }
 

@@ -8,6 +8,12 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use seqrun::compile::compile;
+use seqrun::exec::{RunInfo, RunResult};
+use seqrun::sim::{self, SimConfig, Truth};
+use seqrun::spec::load_path;
+use seqrun::trace::{Event, Memory, Summary, Tracer};
+
 pub const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 
 /// A child process that is killed when dropped.
@@ -191,4 +197,40 @@ pub fn valid_jsonl(path: &Path) -> bool {
         && text
             .lines()
             .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
+}
+
+/// A run on the simulator, in this process: its trace, result, ground truth and summary.
+pub struct Run {
+    pub jsonl: String,
+    pub events: Vec<Event>,
+    pub result: RunResult,
+    pub truth: Truth,
+    pub summary: Summary,
+}
+
+/// Runs a task file on the simulator with this configuration.
+pub fn run(task: &str, cfg: SimConfig) -> Run {
+    let loaded = load_path(task.as_ref()).unwrap();
+    let graph = compile(&loaded.task).unwrap();
+    let memory = Memory::default();
+    let tracer = Tracer::new().with(memory.clone());
+    let info = RunInfo {
+        file: task.into(),
+        file_hash: loaded.hash.clone(),
+        ..RunInfo::default()
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let (result, truth) = rt
+        .block_on(sim::run(&graph, cfg, tracer, info, None))
+        .unwrap();
+    let events = memory.events();
+    Run {
+        jsonl: memory.jsonl(),
+        summary: Summary::from_events(&events),
+        events,
+        result,
+        truth,
+    }
 }

@@ -16,6 +16,7 @@ mod cli;
 mod diagnostics;
 mod executor;
 mod faults;
+mod flow;
 mod head;
 mod pipelined;
 mod plot;

@@ -1,45 +1,9 @@
 //! Full execution traces on the simulator: snapshot-tested for the shipped tasks and for
 //! stressed runs, byte-identical for a seed, and correct over many seeds.
 
-use seqrun::compile::compile;
-use seqrun::exec::{RunInfo, RunResult};
-use seqrun::sim::{self, SimConfig, Stall, Truth};
-use seqrun::spec::load_path;
-use seqrun::trace::{Event, GateDecision, Memory, RunOutcome, Summary, Tracer};
-
-struct Run {
-    jsonl: String,
-    events: Vec<Event>,
-    result: RunResult,
-    truth: Truth,
-    summary: Summary,
-}
-
-fn run(task: &str, cfg: SimConfig) -> Run {
-    let loaded = load_path(task.as_ref()).unwrap();
-    let graph = compile(&loaded.task).unwrap();
-    let memory = Memory::default();
-    let tracer = Tracer::new().with(memory.clone());
-    let info = RunInfo {
-        file: task.into(),
-        file_hash: loaded.hash.clone(),
-        ..RunInfo::default()
-    };
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .build()
-        .unwrap();
-    let (result, truth) = rt
-        .block_on(sim::run(&graph, cfg, tracer, info, None))
-        .unwrap();
-    let events = memory.events();
-    Run {
-        jsonl: memory.jsonl(),
-        summary: Summary::from_events(&events),
-        events,
-        result,
-        truth,
-    }
-}
+use crate::common::run;
+use seqrun::sim::{SimConfig, Stall};
+use seqrun::trace::{Event, GateDecision, RunOutcome};
 
 fn seed(seed: u64) -> SimConfig {
     SimConfig {

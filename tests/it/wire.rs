@@ -97,6 +97,12 @@ fn replies_decode_f4_f8_and_numpy_scalars() {
             "{}",
             v["file"]
         );
+        let outputs = serde_json::to_value(&reply.outputs).unwrap();
+        let expected = match &v["outputs"] {
+            serde_json::Value::Null => serde_json::json!({}),
+            o => o.clone(),
+        };
+        assert_eq!(outputs, expected, "{}", v["file"]);
         if v["reencode"] == true {
             assert!(
                 wire::encode_reply(&reply, &[]) == b[..],
@@ -189,6 +195,8 @@ fn the_wire_schema_describes_the_vectors() {
         "bad_missing_p",
         "bad_int_dtype",
         "bad_p_string",
+        "bad_output_string",
+        "bad_outputs_not_a_map",
     ] {
         let b = std::fs::read(format!("tests/wire/{file}.msgpack")).unwrap();
         let json = schema_json(&wire::parse(&b).unwrap());
