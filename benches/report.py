@@ -122,6 +122,37 @@ seqrun does not do that. The `shm` feature stays available since it lowers the l
 }
 
 
+def flow_section(flow, seeds):
+    """The control-flow study (`seqrun bench flow --json`) as Markdown lines."""
+    out = ["## Control flow on the simulator\n",
+           "Command: `seqrun bench flow` (seeds 0..%d, the same seeds for every row of a table). "
+           "Completed: runs that ended in success. Truly done: every item done, by ground truth. "
+           "Makespan: virtual time per run. Wrong decisions: `next` rules and any-order choices "
+           "that ground truth would have taken otherwise.\n" % seeds]
+    for study in flow:
+        c = study["sim"]
+        if c.get("fail_rate", 0) > 0:
+            out.append(f"**{study['what']}** (each attempt at a right-arm item slips with "
+                       f"probability {c['fail_rate']})\n")
+        else:
+            out.append(f"**{study['what']}** (each sweet blocked with probability "
+                       f"{c['block_rate']}, for up to {c.get('block_s', 20.0):g} s from the start)\n")
+        out.append("| task | completed | truly done | sequence errors | makespan median | "
+                   "completed: median | mean | timeouts | slipped / recovered | "
+                   "prompted while blocked | decisions (wrong) |")
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in study["rows"]:
+            n = r["episodes"]
+            out.append(f"| {r['name']} | {r['completed']}/{n} | {r['truly_done']}/{n} | "
+                       f"{r['sequence_errors']} | {r['makespan_median_s']:.1f} s | "
+                       f"{r['completed_makespan_median_s']:.1f} s | "
+                       f"{r['completed_makespan_mean_s']:.1f} s | {r['timeouts']} | "
+                       f"{r['slipped']} / {r['recovered']} | {r['prompted_blocked']} | "
+                       f"{r['decisions']} ({r['wrong_decisions']}) |")
+        out.append("")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
@@ -142,6 +173,9 @@ def main():
     accuracy = json.loads(
         run([seqrun, "bench", "accuracy", "tasks/candy.yaml", "--seeds", "1000", "--json"],
             capture_output=True, text=True).stdout)
+    flow = json.loads(
+        run([seqrun, "bench", "flow", "--seeds", "500", "--json"],
+            capture_output=True, text=True).stdout)
     f = load_figures()
     m = machine()
 
@@ -157,7 +191,7 @@ def main():
     w("```sh\npython3 benches/report.py\n```\n")
     w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
       "transport`, `cargo bench --bench transport --features shm`, `seqrun bench stop "
-      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`. The cargo benchmarks use "
+      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`. The cargo benchmarks use "
       "criterion for their estimates and then time each iteration on its own for the median "
       "and 99th percentile below.\n")
 
@@ -276,6 +310,7 @@ def main():
             w(f"| {r['name']} | {early} | {r['late_mean_ms']:.0f} ms | "
               f"{r['late_p95_ms']:.0f} ms | {stalls} |")
         w("")
+    out.extend(flow_section(flow, 500))
     with open(args.out, "w") as fh:
         fh.write("\n".join(out))
     print(f"wrote {args.out}", file=sys.stderr)

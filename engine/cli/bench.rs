@@ -20,6 +20,30 @@ pub enum BenchCmd {
     Stop(StopArgs),
     /// Transition accuracy: fixed time budgets against the completion gate, over many seeds.
     Accuracy(AccuracyArgs),
+    /// Control flow under failures and blocked items: the salad with and without recovery,
+    /// the candy in listed order against `select: state`.
+    Flow(FlowArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FlowArgs {
+    /// The directory with salad.yaml, salad-recovery.yaml, candy.yaml and candy-any-order.yaml.
+    #[arg(long, default_value = "tasks")]
+    tasks: PathBuf,
+    /// Seeds 0..N.
+    #[arg(long, default_value_t = 500)]
+    seeds: u64,
+    /// Probability per attempt that a right-arm salad item slips from the gripper.
+    #[arg(long, default_value_t = 0.2)]
+    fail_rate: f64,
+    /// Probability that a sweet is blocked at the start (for up to --block-s seconds).
+    #[arg(long, default_value_t = 0.5)]
+    block_rate: f64,
+    #[arg(long, default_value_t = 20.0)]
+    block_s: f64,
+    /// JSON instead of tables.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -133,7 +157,152 @@ pub fn bench(cmd: BenchCmd) -> u8 {
     match cmd {
         BenchCmd::Stop(a) => stop(a),
         BenchCmd::Accuracy(a) => accuracy(a),
+        BenchCmd::Flow(a) => flow(a),
     }
+}
+
+#[derive(Serialize)]
+struct FlowStudy {
+    what: &'static str,
+    sim: SimConfig,
+    rows: Vec<study::FlowOutcome>,
+}
+
+fn flow(a: FlowArgs) -> u8 {
+    if a.seeds == 0
+        || !(0.0..=1.0).contains(&a.fail_rate)
+        || !(0.0..=1.0).contains(&a.block_rate)
+        || a.block_s.is_nan()
+        || a.block_s < 0.0
+    {
+        eprintln!(
+            "error: --seeds must be at least 1, --fail-rate and --block-rate in [0, 1], \
+             --block-s at least 0"
+        );
+        return EXIT_INVALID;
+    }
+    let mut tasks = Vec::new();
+    for name in ["salad", "salad-recovery", "candy", "candy-any-order"] {
+        let path = a.tasks.join(format!("{name}.yaml"));
+        let Ok((loaded, _)) = load_and_compile(&path, Format::Full) else {
+            return EXIT_INVALID;
+        };
+        tasks.push(loaded.task);
+    }
+    let [salad, recovery, candy, any] = &tasks[..] else {
+        unreachable!("four tasks were loaded")
+    };
+    let slipping = SimConfig {
+        fail_rate: a.fail_rate,
+        fail_on: ["meatball", "chicken", "tomato", "sauce"]
+            .map(String::from)
+            .to_vec(),
+        ..base()
+    };
+    let blocking = SimConfig {
+        block_rate: a.block_rate,
+        block_s: a.block_s,
+        ..base()
+    };
+    let listed = study::select_listed(any);
+    let studies = [
+        (
+            "salad: right-arm items slip",
+            &slipping,
+            vec![("salad (no recovery)", salad), ("salad-recovery", recovery)],
+        ),
+        (
+            "candy: sweets blocked for a while",
+            &blocking,
+            vec![
+                ("candy (fixed order)", candy),
+                ("candy-any-order, select: listed", &listed),
+                ("candy-any-order, select: state", any),
+            ],
+        ),
+    ];
+    let rt = match tokio::runtime::Builder::new_current_thread().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let mut out = Vec::new();
+    for (what, cfg, rows) in studies {
+        let mut done = Vec::new();
+        for (name, task) in rows {
+            match rt.block_on(study::evaluate_flow(name, task, cfg, 0..a.seeds)) {
+                Ok(r) => done.push(r),
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return EXIT_INVALID;
+                }
+            }
+        }
+        out.push(FlowStudy {
+            what,
+            sim: cfg.clone(),
+            rows: done,
+        });
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out).expect("JSON"));
+        return EXIT_OK;
+    }
+    for s in &out {
+        let detail = if s.sim.fail_rate > 0.0 {
+            format!("slip rate {} per attempt", s.sim.fail_rate)
+        } else {
+            format!(
+                "block rate {}, for up to {} s",
+                s.sim.block_rate, s.sim.block_s
+            )
+        };
+        println!("{}, {detail}, seeds 0..{}", s.what, a.seeds);
+        println!("{}\n", flow_table(&s.rows));
+    }
+    println!(
+        "completed: runs that ended in success; truly done: every item done by ground truth; \
+         makespan: virtual time per run (median over all runs; median and mean over completed \
+         ones); wrong decisions: rules or selections ground truth would have taken otherwise"
+    );
+    EXIT_OK
+}
+
+fn flow_table(rows: &[study::FlowOutcome]) -> Table {
+    let mut t = Table::new();
+    t.load_preset(presets::UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(vec![
+            "task",
+            "completed",
+            "truly done",
+            "sequence errors",
+            "makespan median (s)",
+            "completed: median (s)",
+            "mean (s)",
+            "timeouts",
+            "slipped / recovered",
+            "prompted while blocked",
+            "decisions (wrong)",
+        ]);
+    for r in rows {
+        t.add_row(vec![
+            r.name.clone(),
+            format!("{}/{}", r.completed, r.episodes),
+            format!("{}/{}", r.truly_done, r.episodes),
+            r.sequence_errors.to_string(),
+            format!("{:.1}", r.makespan_median_s),
+            format!("{:.1}", r.completed_makespan_median_s),
+            format!("{:.1}", r.completed_makespan_mean_s),
+            r.timeouts.to_string(),
+            format!("{} / {}", r.slipped, r.recovered),
+            r.prompted_blocked.to_string(),
+            format!("{} ({})", r.decisions, r.wrong_decisions),
+        ]);
+    }
+    t
 }
 
 fn stop(a: StopArgs) -> u8 {

@@ -59,8 +59,6 @@ pub struct Stage {
     pub outputs: Vec<String>,
     /// The main part (a stage or group path) whose recovery this stage is in.
     pub recovers: Option<String>,
-    /// Whether it is inside a member of an `order: any` group.
-    pub any_order: bool,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -446,7 +444,6 @@ impl Builder<'_, '_> {
             on_failure: pick!(on_failure, d.on_failure),
             outputs: sub.outputs.clone(),
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
-            any_order: inst.member.is_some(),
         }
     }
 
@@ -807,7 +804,6 @@ impl TaskGraph {
             dims: Vec::new(),
             outputs: Vec::new(),
             recovers: None,
-            any_order: false,
             ..first.clone()
         }
     }

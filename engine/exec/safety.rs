@@ -181,7 +181,6 @@ mod tests {
             on_failure: Default::default(),
             outputs: Vec::new(),
             recovers: None,
-            any_order: false,
         }
     }
 

@@ -112,8 +112,8 @@ pub struct SimConfig {
     /// Only items under these ids slip (a subtask or group id, at any depth); empty: all.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub fail_on: Vec<String>,
-    /// Probability that an item inside an any-order group is blocked at the start (prompting
-    /// it stalls until it frees), for up to `block_s` seconds.
+    /// Probability that an item is blocked at the start (prompting it stalls until it frees),
+    /// for up to `block_s` seconds: what an any-order group's `select: state` steers around.
     #[serde(skip_serializing_if = "is_zero")]
     pub block_rate: f64,
     #[serde(skip_serializing_if = "is_default_block_s")]
@@ -462,8 +462,9 @@ impl World {
                 let steps_needed = rng
                     .random_range(cfg.steps_min..=cfg.steps_max.max(cfg.steps_min))
                     .max(1);
-                // Drawn only when blocking is on, so other runs keep their draws.
-                let blocked_until = (s.any_order && cfg.block_rate > 0.0)
+                // Drawn only when blocking is on, so other runs keep their draws. Recovery
+                // stages are not items of the scene.
+                let blocked_until = (s.recovers.is_none() && cfg.block_rate > 0.0)
                     .then(|| {
                         let blocked = rng.random_bool(cfg.block_rate.clamp(0.0, 1.0));
                         let for_s = rng.random_range(0.3..=1.0) * cfg.block_s.max(0.0);

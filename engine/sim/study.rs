@@ -203,6 +203,146 @@ pub async fn evaluate(
     Ok(out)
 }
 
+/// A task under control-flow stress (`seqrun bench flow`): what ground truth says of its
+/// runs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FlowOutcome {
+    pub name: String,
+    pub episodes: u64,
+    /// Runs that ended in `success`.
+    pub completed: u64,
+    /// Runs whose every item was truly done (ground truth), whatever the outcome.
+    pub truly_done: u64,
+    /// Stages left by completion before their work was done.
+    pub sequence_errors: u64,
+    /// Stage attempts that ended by their timeout.
+    pub timeouts: u64,
+    /// Items that slipped, and those a recovery put back.
+    pub slipped: u64,
+    pub recovered: u64,
+    /// Stages prompted while their item was blocked.
+    pub prompted_blocked: u64,
+    /// Control-flow decisions taken, and those ground truth calls wrong.
+    pub decisions: u64,
+    pub wrong_decisions: u64,
+    /// Virtual seconds per run, over all runs, and over completed runs.
+    pub makespan_median_s: f64,
+    pub makespan_p95_s: f64,
+    pub completed_makespan_median_s: f64,
+    pub completed_makespan_mean_s: f64,
+}
+
+/// Keeps the events of one run (no serialisation) for its summary.
+#[derive(Clone, Default)]
+struct Events(Arc<Mutex<Vec<Event>>>);
+
+impl TraceSink for Events {
+    fn needs_line(&self) -> bool {
+        false
+    }
+
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        self.0
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(event.clone());
+        Ok(())
+    }
+}
+
+/// Runs `task` as written on each seed of `seeds` with `cfg` otherwise.
+pub async fn evaluate_flow(
+    name: &str,
+    task: &TaskFile,
+    cfg: &SimConfig,
+    seeds: Range<u64>,
+) -> Result<FlowOutcome, StudyError> {
+    let graph = compile(task)?;
+    // The items a run must truly do: every stage that is not part of a recovery.
+    let items = graph.stage_list().filter(|s| s.recovers.is_none()).count();
+    let mut out = FlowOutcome {
+        name: name.to_owned(),
+        episodes: 0,
+        completed: 0,
+        truly_done: 0,
+        sequence_errors: 0,
+        timeouts: 0,
+        slipped: 0,
+        recovered: 0,
+        prompted_blocked: 0,
+        decisions: 0,
+        wrong_decisions: 0,
+        makespan_median_s: 0.0,
+        makespan_p95_s: 0.0,
+        completed_makespan_median_s: 0.0,
+        completed_makespan_mean_s: 0.0,
+    };
+    let (mut all, mut done) = (Vec::new(), Vec::new());
+    for seed in seeds {
+        let events = Events::default();
+        let tracer = Tracer::new().with(events.clone());
+        let cfg = SimConfig {
+            seed,
+            ..cfg.clone()
+        };
+        let (result, truth) = super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        let ev = std::mem::take(&mut *events.0.lock().unwrap_or_else(|p| p.into_inner()));
+        let s = crate::trace::Summary::from_events(&ev);
+        out.episodes += 1;
+        let ok = result.outcome == RunOutcome::Success;
+        out.completed += u64::from(ok);
+        let packed: std::collections::BTreeSet<&String> = truth
+            .packed
+            .iter()
+            .filter(|p| {
+                graph
+                    .stage_list()
+                    .any(|st| &st.id == *p && st.recovers.is_none())
+            })
+            .collect();
+        out.truly_done += u64::from(packed.len() == items);
+        out.sequence_errors += s.sequence_errors.len() as u64;
+        out.timeouts += ev
+            .iter()
+            .filter(|e| matches!(e, Event::Stop { reason, .. } if reason == "timeout"))
+            .count() as u64;
+        out.slipped += truth.dropped.len() as u64;
+        out.recovered += truth.recovered.len() as u64;
+        out.prompted_blocked += truth.prompted_blocked.len() as u64;
+        out.decisions += u64::from(s.decisions);
+        out.wrong_decisions += s.wrong_decisions.len() as u64;
+        let t = s.t_ms / 1000.0;
+        all.push(t);
+        if ok {
+            done.push(t);
+        }
+    }
+    all.sort_by(f64::total_cmp);
+    done.sort_by(f64::total_cmp);
+    out.makespan_median_s = percentile(&all, 0.5);
+    out.makespan_p95_s = percentile(&all, 0.95);
+    out.completed_makespan_median_s = percentile(&done, 0.5);
+    if !done.is_empty() {
+        out.completed_makespan_mean_s = done.iter().sum::<f64>() / done.len() as f64;
+    }
+    Ok(out)
+}
+
+/// The task with every any-order group choosing in listed order.
+pub fn select_listed(task: &TaskFile) -> TaskFile {
+    fn walk(items: &mut [crate::spec::Item]) {
+        for i in items {
+            if let crate::spec::Item::Group(g) = i {
+                g.select = crate::spec::Select::Listed;
+                walk(&mut g.subtasks);
+            }
+        }
+    }
+    let mut t = task.clone();
+    walk(&mut t.subtasks);
+    t
+}
+
 /// Stop latency: synchronous `actions_per_chunk`-of-`horizon` chunking against pipelined
 /// inference, with the task's threshold and debounce.
 pub fn stop_latency_strategies(task: &TaskFile, actions_per_chunk: u32) -> Vec<(String, Strategy)> {

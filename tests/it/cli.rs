@@ -382,3 +382,41 @@ fn check_and_run_report_a_missing_or_broken_head_at_its_location() {
         "{err}"
     );
 }
+
+#[test]
+fn bench_flow_shows_recovery_completing_runs_and_state_selection_saving_time() {
+    let o = seqrun(&["bench", "flow", "--seeds", "40", "--json"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let studies = v.as_array().unwrap();
+    assert_eq!(studies.len(), 2);
+    let row = |s: usize, name: &str| -> serde_json::Value {
+        studies[s]["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["name"] == name)
+            .unwrap_or_else(|| panic!("no row {name}"))
+            .clone()
+    };
+    let n = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap();
+    let plain = row(0, "salad (no recovery)");
+    let recovery = row(0, "salad-recovery");
+    assert!(n(&recovery, "completed") > n(&plain, "completed"), "{v}");
+    assert!(n(&recovery, "recovered") > 0.0);
+    assert_eq!(n(&plain, "recovered"), 0.0);
+    let listed = row(1, "candy-any-order, select: listed");
+    let state = row(1, "candy-any-order, select: state");
+    assert!(
+        n(&state, "makespan_median_s") < n(&listed, "makespan_median_s"),
+        "{v}"
+    );
+    for r in [&plain, &recovery, &listed, &state] {
+        assert_eq!(n(r, "sequence_errors"), 0.0, "{r}");
+        assert_eq!(n(r, "episodes"), 40.0);
+    }
+    let o = seqrun(&["bench", "flow", "--fail-rate", "2"]);
+    assert_eq!(code(&o), 2);
+    let o = seqrun(&["bench", "flow", "--tasks", "tests"]);
+    assert_eq!(code(&o), 2);
+}
