@@ -758,9 +758,10 @@ pub fn resume(a: ResumeArgs) -> u8 {
         return EXIT_OK;
     }
     let completed = summary.completed();
+    // A recovery's stages are not part of the task's own order: a run may never need them.
     let Some(next) = graph
         .stage_list()
-        .find(|s| !completed.contains(&s.id.as_str()))
+        .find(|s| s.recovers.is_none() && !completed.contains(&s.id.as_str()))
     else {
         println!(
             "{}: every stage completed; nothing to resume",
@@ -772,6 +773,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
     let done: Vec<String> = graph
         .stage_list()
         .take_while(|s| s.id != stage)
+        .filter(|s| s.recovers.is_none())
         .map(|s| s.id.clone())
         .collect();
     // The earlier run's simulator, so a resumed simulated run is as reproducible as the first.
@@ -877,9 +879,11 @@ pub fn record(a: RecordArgs) -> u8 {
 
 #[derive(Debug, clap::Args)]
 pub struct FitArgs {
-    /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]).
+    /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]; or `labels`
+    /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`).
     data: PathBuf,
-    /// Where to write the head (safetensors: `weight` [D], `bias` [1]).
+    /// Where to write the head (safetensors: `weight` [D], `bias` [1]; with several label
+    /// columns `weight` [K, D], `bias` [K] and `names`).
     #[arg(short, long, value_name = "PATH")]
     output: PathBuf,
     #[arg(long, default_value_t = 300)]
@@ -951,6 +955,10 @@ pub fn fit(a: FitArgs) -> u8 {
             m,
         ),
         None => println!("held-out  none (too few episodes)"),
+    }
+    for (name, train, held) in &report.outputs {
+        let held = held.map_or("-".to_owned(), |h| format!("{h:.4}"));
+        println!("output `{name}`: accuracy {train:.4} train, {held} held-out");
     }
     println!("head written to {}", a.output.display());
     EXIT_OK

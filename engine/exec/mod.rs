@@ -948,8 +948,8 @@ fn accept(
             ),
         ));
     }
-    let r = check_reply(r, dof)?;
-    let g = gated_p(&r, head)?;
+    let mut r = check_reply(r, dof)?;
+    let g = gated_p(&mut r, head)?;
     Ok((r, g))
 }
 
@@ -959,9 +959,17 @@ struct Gated {
     from_head: bool,
 }
 
-/// With a head and features, the head's `p`; else the reply's.
-fn gated_p(r: &Reply, head: Option<&Head>) -> Result<Gated, VlaError> {
+/// With a head and features, the head's `p` (and a multi-output head's named outputs, which
+/// take the place of the reply's of the same names); else the reply's.
+fn gated_p(r: &mut Reply, head: Option<&Head>) -> Result<Gated, VlaError> {
     match (head, &r.features) {
+        (Some(h), Some(f)) if h.has_outputs() => {
+            let (p, outputs) = h
+                .outputs(f)
+                .map_err(|e| VlaError::malformed("features", e.to_string()))?;
+            r.outputs.extend(outputs);
+            Ok(Gated { p, from_head: true })
+        }
         (Some(h), Some(f)) => h
             .p(f)
             .map(|p| Gated { p, from_head: true })

@@ -2,7 +2,10 @@
 //!
 //! Data: a safetensors file with `features` `[N, D]` (f32), `labels` `[N]` (1 while the
 //! subtask is in progress, 0 once it is complete: the paper's 1…1 0…0 per episode; any numeric
-//! dtype) and `episode` `[N]` (which episode each row comes from; any numeric dtype). The last
+//! dtype) and `episode` `[N]` (which episode each row comes from; any numeric dtype). With
+//! several label columns, `labels` is `[N, K]` and `names` names them (as in a head file: UTF-8
+//! names joined by newlines, as u8), one of them `p`; the others, 0 or 1 too, become the
+//! head's named outputs, fitted jointly with `p`. The last
 //! `holdout` fraction of the episodes (by id) is held out; the loss is the numerically stable
 //! `max(x, 0) − x·y + log(1 + e^−|x|)` over the logits `x`, minimised by full-batch gradient
 //! descent with a small L2 penalty.
@@ -18,8 +21,11 @@ use crate::trace::analyze::{entropy, ks_statistic};
 pub struct Data {
     pub features: Vec<f32>,
     pub dim: usize,
+    /// The `p` column.
     pub labels: Vec<f32>,
     pub episodes: Vec<u32>,
+    /// Label columns beyond `p`, by name: the named outputs a head fitted on them gives.
+    pub outputs: Vec<(String, Vec<f32>)>,
 }
 
 impl Data {
@@ -64,16 +70,57 @@ impl Data {
             }
             Ok(v.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
         };
-        let labels: Vec<f32> = vec("labels")?.into_iter().map(|l| l as f32).collect();
-        if labels.iter().any(|&l| l != 0.0 && l != 1.0) {
+        let l = get("labels")?;
+        let (k, names) = match l.dims() {
+            [m] if *m == n => (1, vec![super::P.to_owned()]),
+            [m, k] if *m == n => {
+                let names = match t.get("names") {
+                    Some(t) => super::decode_names(t).map_err(bad)?,
+                    None if *k == 1 => vec![super::P.to_owned()],
+                    None => {
+                        return Err(bad(format!(
+                            "`labels` has {k} columns but there is no `names` tensor naming them"
+                        )));
+                    }
+                };
+                (*k, names)
+            }
+            other => {
+                return Err(bad(format!(
+                    "`labels` must be [{n}] or [{n}, K], found {other:?}"
+                )));
+            }
+        };
+        if names.len() != k {
+            return Err(bad(format!(
+                "`names` names {} columns but `labels` has {k}",
+                names.len()
+            )));
+        }
+        let p_col = super::check_names(&names).map_err(bad)?;
+        let all: Vec<f32> = l
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1::<f64>()?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect();
+        if all.iter().any(|&v| v != 0.0 && v != 1.0) {
             return Err(bad("`labels` must be 0 or 1".into()));
         }
+        let column = |c: usize| (0..n).map(|i| all[i * k + c]).collect::<Vec<f32>>();
+        let labels = column(p_col);
+        let outputs = (0..k)
+            .filter(|&c| c != p_col)
+            .map(|c| (names[c].clone(), column(c)))
+            .collect();
         let episodes = vec("episode")?.into_iter().map(|e| e as u32).collect();
         Ok(Data {
             features,
             dim,
             labels,
             episodes,
+            outputs,
         })
     }
 
@@ -84,7 +131,16 @@ impl Data {
             "features",
             Tensor::from_slice(&self.features, (n, self.dim), &Device::Cpu)?,
         );
-        map.insert("labels", Tensor::from_slice(&self.labels, n, &Device::Cpu)?);
+        if self.outputs.is_empty() {
+            map.insert("labels", Tensor::from_slice(&self.labels, n, &Device::Cpu)?);
+        } else {
+            let (names, y) = self.label_matrix();
+            map.insert(
+                "labels",
+                Tensor::from_slice(&y, (n, names.len()), &Device::Cpu)?,
+            );
+            map.insert("names", super::encode_names(&names)?);
+        }
         map.insert(
             "episode",
             Tensor::from_slice(&self.episodes, n, &Device::Cpu)?,
@@ -93,12 +149,29 @@ impl Data {
         Ok(())
     }
 
+    /// The label columns' names (`p` first) and the labels row-major `[N, K]`.
+    fn label_matrix(&self) -> (Vec<String>, Vec<f32>) {
+        let mut names = vec![super::P.to_owned()];
+        names.extend(self.outputs.iter().map(|(n, _)| n.clone()));
+        let mut y = Vec::with_capacity(self.len() * names.len());
+        for i in 0..self.len() {
+            y.push(self.labels[i]);
+            y.extend(self.outputs.iter().map(|(_, c)| c[i]));
+        }
+        (names, y)
+    }
+
     fn subset(&self, keep: impl Fn(u32) -> bool) -> Data {
         let mut out = Data {
             features: Vec::new(),
             dim: self.dim,
             labels: Vec::new(),
             episodes: Vec::new(),
+            outputs: self
+                .outputs
+                .iter()
+                .map(|(n, _)| (n.clone(), Vec::new()))
+                .collect(),
         };
         for i in 0..self.len() {
             if keep(self.episodes[i]) {
@@ -106,6 +179,9 @@ impl Data {
                     .extend_from_slice(&self.features[i * self.dim..(i + 1) * self.dim]);
                 out.labels.push(self.labels[i]);
                 out.episodes.push(self.episodes[i]);
+                for (o, (_, c)) in out.outputs.iter_mut().zip(&self.outputs) {
+                    o.1.push(c[i]);
+                }
             }
         }
         out
@@ -143,6 +219,8 @@ pub struct Metrics {
 }
 
 pub struct FitReport {
+    /// Accuracy of each named output beside `p`: on the training rows, and held out.
+    pub outputs: Vec<(String, f64, Option<f64>)>,
     pub train_rows: usize,
     pub held_out_rows: usize,
     pub train_episodes: usize,
@@ -182,10 +260,12 @@ pub fn fit(
 
     let dev = Device::Cpu;
     let n = train.len();
+    let (names, labels) = train.label_matrix();
+    let k = names.len();
     let x = Tensor::from_slice(&train.features, (n, data.dim), &dev)?;
-    let y = Tensor::from_slice(&train.labels, (n, 1), &dev)?;
-    let w = Var::zeros((data.dim, 1), DType::F32, &dev)?;
-    let b = Var::zeros((1, 1), DType::F32, &dev)?;
+    let y = Tensor::from_slice(&labels, (n, k), &dev)?;
+    let w = Var::zeros((data.dim, k), DType::F32, &dev)?;
+    let b = Var::zeros((1, k), DType::F32, &dev)?;
     for epoch in 0..opts.epochs {
         let logits = x.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
         let penalty = (w.as_tensor().sqr()?.sum_all()? * (opts.l2 / 2.0))?;
@@ -198,10 +278,35 @@ pub fn fit(
         }
         progress(epoch + 1, f64::from(loss.to_scalar::<f32>()?));
     }
-    let weight = w.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-    let bias = b.as_tensor().flatten_all()?.to_vec1::<f32>()?[0];
-    let head = Head::new(&weight, bias)?;
+    // One row per output: the transpose of the fitted [D, K].
+    let weight = w
+        .as_tensor()
+        .t()?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let bias = b.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    let head = Head::multi(&weight, &bias, names)?;
+    let accuracy = |d: &Data, c: usize| -> Result<f64, HeadError> {
+        let mut right = 0usize;
+        for i in 0..d.len() {
+            let (_, out) = head.outputs(&d.features[i * d.dim..(i + 1) * d.dim])?;
+            let (name, col) = &d.outputs[c];
+            right += usize::from((out[name] >= 0.5) == (col[i] == 1.0));
+        }
+        Ok(right as f64 / d.len().max(1) as f64)
+    };
+    let mut outputs = Vec::new();
+    for (c, (name, _)) in data.outputs.iter().enumerate() {
+        let held = if test.is_empty() {
+            None
+        } else {
+            Some(accuracy(&test, c)?)
+        };
+        outputs.push((name.clone(), accuracy(&train, c)?, held));
+    }
     let report = FitReport {
+        outputs,
         train_rows: train.len(),
         held_out_rows: test.len(),
         train_episodes: episodes.len() - held,
@@ -272,6 +377,7 @@ mod tests {
             dim: 4,
             labels: Vec::new(),
             episodes: Vec::new(),
+            outputs: Vec::new(),
         };
         for e in 0..10u32 {
             for k in 0..20 {
@@ -294,5 +400,48 @@ mod tests {
         assert!(held.loss < 0.1, "{}", held.loss);
         assert!(head.p(&[1.0, 0.0, 0.0, 0.3]).unwrap() > 0.9);
         assert!(head.p(&[-1.0, 0.0, 0.0, 0.3]).unwrap() < 0.1);
+        assert!(!head.has_outputs());
+    }
+
+    #[test]
+    fn several_label_columns_fit_named_outputs_beside_p() {
+        // `p` follows dimension 0; `bowl_full` follows dimension 1, independently.
+        let mut data = Data {
+            features: Vec::new(),
+            dim: 3,
+            labels: Vec::new(),
+            episodes: Vec::new(),
+            outputs: vec![("bowl_full".into(), Vec::new())],
+        };
+        for e in 0..10u32 {
+            for k in 0..20u32 {
+                let going = k < 12;
+                let full = (k + e) % 3 == 0;
+                let s = if going { 1.0 } else { -1.0 };
+                let f = if full { 1.0 } else { -1.0 };
+                let jitter = ((e * 13 + k * 5) % 10) as f32 / 40.0;
+                data.features
+                    .extend_from_slice(&[s + jitter, f - jitter, 0.2]);
+                data.labels.push(if going { 1.0 } else { 0.0 });
+                data.outputs[0].1.push(if full { 1.0 } else { 0.0 });
+                data.episodes.push(e);
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("data.safetensors");
+        data.save(&path).unwrap();
+        let back = Data::load(&path).unwrap();
+        assert_eq!(back.labels, data.labels);
+        assert_eq!(back.outputs, data.outputs);
+        let (head, report) = fit(&back, &FitOptions::default(), |_, _| {}).unwrap();
+        assert_eq!(head.names(), ["p", "bowl_full"]);
+        assert_eq!(report.held_out.unwrap().accuracy, 1.0);
+        assert_eq!(report.outputs.len(), 1);
+        assert_eq!(report.outputs[0].0, "bowl_full");
+        assert_eq!(report.outputs[0].2, Some(1.0));
+        let (p, out) = head.outputs(&[1.0, -1.0, 0.2]).unwrap();
+        assert!(p > 0.9 && out["bowl_full"] < 0.1, "{p} {out:?}");
+        let (p, out) = head.outputs(&[-1.0, 1.0, 0.2]).unwrap();
+        assert!(p < 0.1 && out["bowl_full"] > 0.9, "{p} {out:?}");
     }
 }

@@ -1110,6 +1110,7 @@ pub async fn record(
         dim: cfg.feature_dim,
         labels: Vec::new(),
         episodes: Vec::new(),
+        outputs: Vec::new(),
     }));
     for e in 0..episodes {
         let cfg = SimConfig {
@@ -1133,6 +1134,7 @@ pub async fn record(
             dim: 0,
             labels: Vec::new(),
             episodes: Vec::new(),
+            outputs: Vec::new(),
         },
     );
     Ok(data)
