@@ -260,6 +260,15 @@ impl SimClock {
         }
     }
 
+    /// Simulated time since the start: what the scene's own clock reads (when a blocked item
+    /// frees). On a paced clock that is the wall clock times the speed-up.
+    pub fn scene_time(&self) -> Duration {
+        match self.0.paced {
+            Some(p) => self.now().mul_f64(p.speed),
+            None => self.now(),
+        }
+    }
+
     /// Whether simulated durations take their time on the wall clock.
     pub fn is_paced(&self) -> bool {
         self.0.paced.is_some()
@@ -380,7 +389,7 @@ struct Item {
     drop_at: Option<f64>,
     /// A new attempt starts at the next prompt about it: draw whether it fails.
     fresh: bool,
-    /// Cannot be done before this time.
+    /// Cannot be done before this time of the scene ([`SimClock::scene_time`]).
     blocked_until: Option<Duration>,
 }
 
@@ -562,9 +571,10 @@ impl WorldState {
     /// blocked.
     fn progress(&mut self, i: usize, steps: u32) {
         let now = self.clock.now();
+        let scene = self.clock.scene_time();
         for _ in 0..steps {
             let item = &mut self.items[i];
-            if item.done || item.stalled() || item.dropped || item.blocked(now) {
+            if item.done || item.stalled() || item.dropped || item.blocked(scene) {
                 return;
             }
             item.steps_done += 1;
@@ -614,9 +624,8 @@ impl WorldState {
         if !std::mem::take(&mut self.items[i].fresh) {
             return;
         }
-        let now = self.clock.now();
         let item = &self.items[i];
-        if item.blocked(now) {
+        if item.blocked(self.clock.scene_time()) {
             let stage = item.stage.clone();
             self.truth.prompted_blocked.push(stage);
             self.truth_event(i, "blocked");
@@ -650,7 +659,7 @@ impl WorldState {
     /// whether the first of them not yet done can be done now; `missing` whether an item
     /// before this one is not done; of any other name the simulator knows nothing (0.5).
     fn outputs(&mut self, i: usize) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
-        let now = self.clock.now();
+        let now = self.clock.scene_time();
         let mut truth = BTreeMap::new();
         let mut seen = BTreeMap::new();
         for name in self.items[i].outputs.clone() {

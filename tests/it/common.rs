@@ -72,11 +72,16 @@ pub const PACE: &str = "20x";
 
 /// `seqrun sim serve` of candy, paced at [`PACE`].
 pub fn sim_serve(port: u16, extra: &[&str]) -> Peer {
+    sim_serve_task("tasks/candy.yaml", port, extra)
+}
+
+/// `seqrun sim serve TASK`, paced, listening on `port`.
+pub fn sim_serve_task(task: &str, port: u16, extra: &[&str]) -> Peer {
     let mut cmd = Command::new(BIN);
     cmd.args([
         "sim",
         "serve",
-        "tasks/candy.yaml",
+        task,
         "--sim-pace",
         PACE,
         "--listen",

@@ -439,3 +439,47 @@ fn sim_serve_paces_its_robot_and_model_and_keeps_the_replies_of_the_in_process_s
     let home = first(&r, "home")["duration_ms"].as_f64().unwrap();
     assert!(home >= 1500.0 / 4.0, "homing took {home} ms");
 }
+
+#[test]
+fn named_outputs_cross_the_wire_and_an_any_order_group_chooses_by_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _serve = crate::common::sim_serve_task(
+        "tasks/candy-any-order.yaml",
+        port,
+        &["--seed", "1", "--sim-block-rate", "0.5"],
+    );
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy-any-order.yaml",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    let picks: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "decision" && e["rule"] == "sweets.select")
+        .collect();
+    assert_eq!(picks.len(), 6);
+    // After the first pick, each one read the scores the served VLA sent in `outputs`.
+    for p in &picks[1..] {
+        let scores = p["values"]["scores"].as_object().unwrap();
+        assert!(scores.values().all(|v| v.is_f64()), "{p}");
+        assert_ne!(p["values"]["by"], "missing", "{p}");
+    }
+    let replied = ev
+        .iter()
+        .filter(|e| e["event"] == "inference" && e["outputs"].is_object())
+        .count();
+    assert!(replied > 0);
+}
