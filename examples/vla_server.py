@@ -62,13 +62,15 @@ class ScriptedPolicy:
 
     `schedule` is a list of p values, `0.9*5` meaning five times 0.9; each stage walks through it
     and the last value ends the stage, after which the next inference starts the schedule again.
-    The actions hold the robot at its current state.
+    The actions hold the robot at its current state. `outputs`, when given, are sent beside `p`
+    with every reply (the named outputs a task file's `next` rules and any-order groups read).
     """
 
-    def __init__(self, schedule, horizon, dtype):
+    def __init__(self, schedule, horizon, dtype, outputs=None):
         self.schedule = schedule
         self.horizon = horizon
         self.dtype = dtype
+        self.outputs = outputs or {}
         self.step = 0
 
     def infer(self, obs):
@@ -76,7 +78,21 @@ class ScriptedPolicy:
         self.step = 0 if self.step + 1 >= len(self.schedule) else self.step + 1
         state = np.asarray(obs["state"], dtype=np.float64)
         actions = np.tile(state, (self.horizon, 1)).astype(self.dtype)
-        return {"actions": actions, "p": float(p), "policy_timing": {"infer_ms": 0.0}}
+        reply = {"actions": actions, "p": float(p), "policy_timing": {"infer_ms": 0.0}}
+        if self.outputs:
+            reply["outputs"] = dict(self.outputs)
+        return reply
+
+
+def parse_outputs(text):
+    """`missing=0.9,bowl_full=0.2` as {name: value}."""
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = part.partition("=")
+        if not sep or not name:
+            raise ValueError(f"`{part}`: expected NAME=VALUE")
+        out[name] = float(value)
+    return out
 
 
 def parse_schedule(text):
@@ -145,6 +161,7 @@ def main():
     ap.add_argument("--schedule", default="0.95*8,0.05", help="p schedule of the scripted stand-in")
     ap.add_argument("--horizon", type=int, default=50, help="actions per chunk of the stand-in")
     ap.add_argument("--dtype", choices=["f4", "f8"], default="f4", help="action dtype of the stand-in")
+    ap.add_argument("--outputs", default="", help="named outputs the stand-in sends beside p, such as missing=0.9")
     ap.add_argument("--delay", type=float, default=0.0, help="seconds each inference takes")
     ap.add_argument("--malform", choices=MALFORMED + ["cycle"], help="send broken replies (testing)")
     args = ap.parse_args()
@@ -152,7 +169,12 @@ def main():
     if args.openpi_config:
         policy = load_openpi(args.openpi_config, args.checkpoint)
     else:
-        policy = ScriptedPolicy(parse_schedule(args.schedule), args.horizon, {"f4": np.float32, "f8": np.float64}[args.dtype])
+        policy = ScriptedPolicy(
+            parse_schedule(args.schedule),
+            args.horizon,
+            {"f4": np.float32, "f8": np.float64}[args.dtype],
+            parse_outputs(args.outputs),
+        )
 
     lock = threading.Lock()  # one inference at a time, in arrival order
     served = [0]

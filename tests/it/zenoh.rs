@@ -483,3 +483,46 @@ fn named_outputs_cross_the_wire_and_an_any_order_group_chooses_by_them() {
         .count();
     assert!(replied > 0);
 }
+
+#[test]
+fn the_python_vla_sends_named_outputs_that_a_rule_reads() {
+    // The Python stand-in says `missing` is high on every reply: salad-recovery's check goes
+    // back over the right-arm items once, then its `max: 1` is used up.
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _vla = python_vla(
+        port,
+        &["--schedule", "0.9*2,0.1", "--outputs", "missing=0.9"],
+    );
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/salad-recovery.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "sim",
+        "--sim-pace",
+        PACE,
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    let checks: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "decision" && e["rule"] == "check.next[0]")
+        .collect();
+    assert_eq!(checks.len(), 2);
+    assert_eq!(checks[0]["values"]["missing"], 0.9);
+    assert_eq!(checks[0]["to"], "right_items/meatball");
+    assert_eq!(checks[1]["exhausted"], true);
+}
