@@ -239,3 +239,11 @@ pub fn run(task: &str, cfg: SimConfig) -> Run {
         truth,
     }
 }
+
+/// The default simulator with this seed.
+pub fn seed(seed: u64) -> SimConfig {
+    SimConfig {
+        seed,
+        ..SimConfig::default()
+    }
+}

@@ -4,16 +4,9 @@
 
 use std::collections::BTreeSet;
 
-use crate::common::{BIN, Run, run};
+use crate::common::{BIN, Run, run, seed};
 use seqrun::sim::{SimConfig, Stall};
 use seqrun::trace::{Event, RunOutcome};
-
-fn seed(seed: u64) -> SimConfig {
-    SimConfig {
-        seed,
-        ..SimConfig::default()
-    }
-}
 
 const SALAD_RECOVERY: [&str; 8] = [
     "spinach",

@@ -1,16 +1,9 @@
 //! Full execution traces on the simulator: snapshot-tested for the shipped tasks and for
 //! stressed runs, byte-identical for a seed, and correct over many seeds.
 
-use crate::common::run;
+use crate::common::{run, seed};
 use seqrun::sim::{SimConfig, Stall};
 use seqrun::trace::{Event, GateDecision, RunOutcome};
-
-fn seed(seed: u64) -> SimConfig {
-    SimConfig {
-        seed,
-        ..SimConfig::default()
-    }
-}
 
 const CANDY: [&str; 6] = [
     "gummies",

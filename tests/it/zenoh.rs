@@ -72,14 +72,13 @@ fn engine_against_sim_serve_matches_the_in_process_simulator() {
     assert_eq!(events(&remote)[0]["vla"], "zenoh");
 }
 
-fn python_vla_drives_candy(dtype: &str) {
-    let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let _vla = python_vla(port, &["--schedule", "0.9*5,0.1", "--dtype", dtype]);
-    let trace = dir.path().join("t.jsonl");
+/// Runs `task` with the VLA at `port` and the simulated robot (paced); it must succeed. The
+/// trace's events.
+fn against_python_vla(dir: &Path, task: &str, port: u16) -> Vec<serde_json::Value> {
+    let trace = dir.join("t.jsonl");
     let o = engine(&[
         "run",
-        "tasks/candy.yaml",
+        task,
         "--vla",
         "zenoh",
         "--robot",
@@ -98,7 +97,14 @@ fn python_vla_drives_candy(dtype: &str) {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let ev = events(&trace);
+    events(&trace)
+}
+
+fn python_vla_drives_candy(dtype: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _vla = python_vla(port, &["--schedule", "0.9*5,0.1", "--dtype", dtype]);
+    let ev = against_python_vla(dir.path(), "tasks/candy.yaml", port);
     let transitions: Vec<&str> = ev
         .iter()
         .filter(|e| e["event"] == "transition")
@@ -494,29 +500,7 @@ fn the_python_vla_sends_named_outputs_that_a_rule_reads() {
         port,
         &["--schedule", "0.9*2,0.1", "--outputs", "missing=0.9"],
     );
-    let trace = dir.path().join("t.jsonl");
-    let o = engine(&[
-        "run",
-        "tasks/salad-recovery.yaml",
-        "--vla",
-        "zenoh",
-        "--robot",
-        "sim",
-        "--sim-pace",
-        PACE,
-        "--connect",
-        &format!("tcp/127.0.0.1:{port}"),
-        "-q",
-        "--trace",
-        s(&trace),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let ev = events(&trace);
+    let ev = against_python_vla(dir.path(), "tasks/salad-recovery.yaml", port);
     let checks: Vec<&serde_json::Value> = ev
         .iter()
         .filter(|e| e["event"] == "decision" && e["rule"] == "check.next[0]")
