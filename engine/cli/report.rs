@@ -61,7 +61,19 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
             "truly done",
             "safety",
         ]);
-    for st in graph.stage_list() {
+    // Stages in the order they first ran (an any-order group's choice), then those that did
+    // not run, in the task's order.
+    let mut order: Vec<&crate::compile::Stage> = s
+        .stages
+        .iter()
+        .filter_map(|r| graph.stage_list().find(|st| st.id == r.stage))
+        .collect();
+    order.extend(
+        graph
+            .stage_list()
+            .filter(|st| !s.stages.iter().any(|r| r.stage == st.id)),
+    );
+    for st in order {
         let row = s.stages.iter().find(|r| r.stage == st.id);
         let cells: Vec<String> = match row {
             Some(r) => vec![
