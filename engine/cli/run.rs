@@ -19,6 +19,7 @@ use crate::head::Head;
 use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
+use crate::transport::openpi::{OpenpiOptions, OpenpiVla};
 use crate::transport::peer::{self, EventPublisher, PeerError, PeerOptions, ZenohRobot, ZenohVla};
 use crate::transport::serve as sim_serve;
 
@@ -101,6 +102,12 @@ pub struct PeerArgs {
     /// Seconds to wait for each reply of a peer.
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
     request_timeout: f64,
+    /// With `--vla openpi`: the openpi policy server, such as ws://gpu-box:8000.
+    #[arg(long, value_name = "URL")]
+    vla_url: Option<String>,
+    /// With `--vla openpi`: sent as `Authorization: Api-Key KEY`.
+    #[arg(long, value_name = "KEY")]
+    vla_api_key: Option<String>,
 }
 
 impl PeerArgs {
@@ -137,6 +144,27 @@ impl PeerArgs {
 enum Backend {
     Sim,
     Zenoh,
+    /// An openpi policy server over its websocket protocol (`--vla-url`; VLA only).
+    Openpi,
+}
+
+/// The VLA of a run with peers: over zenoh, or an openpi server.
+enum PeerVla {
+    Zenoh(ZenohVla),
+    Openpi(Box<OpenpiVla>),
+}
+
+impl Vla for PeerVla {
+    async fn infer(
+        &mut self,
+        obs: &crate::exec::Observation,
+        prompt: &str,
+    ) -> Result<crate::exec::Reply, crate::exec::VlaError> {
+        match self {
+            PeerVla::Zenoh(v) => v.infer(obs, prompt).await,
+            PeerVla::Openpi(v) => v.infer(obs, prompt).await,
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -328,9 +356,17 @@ async fn drive<V: Vla, R: Robot, C: Clock>(
         .map_err(|e| Failure::Other(format!("{e}; the robot was stopped and sent home")))
 }
 
+/// The openpi server of `--vla openpi`.
+#[derive(Debug, Clone, Default)]
+struct OpenpiTarget {
+    url: String,
+    api_key: Option<String>,
+}
+
 /// What a run is made of, besides its trace.
 struct Plan<'a> {
     backends: (Backend, Backend),
+    openpi: OpenpiTarget,
     cfg: SimConfig,
     pace: Pace,
     opts: Option<PeerOptions>,
@@ -348,6 +384,7 @@ async fn execute(
 ) -> Result<RunResult, Failure> {
     let Plan {
         backends,
+        openpi,
         cfg,
         pace,
         opts,
@@ -408,8 +445,31 @@ async fn execute(
     let vla = match backends.0 {
         Backend::Zenoh => {
             match ZenohVla::connect(&session, &opts, dof, tracer.clone(), clock.clone()).await {
-                Ok(v) => Some(v),
+                Ok(v) => Some(PeerVla::Zenoh(v)),
                 Err(e) => return Err(unreachable(e, &tracer, info)),
+            }
+        }
+        Backend::Openpi => {
+            let o = OpenpiOptions {
+                url: openpi.url.clone(),
+                api_key: openpi.api_key.clone(),
+                connect_timeout: opts.connect_timeout,
+            };
+            match OpenpiVla::connect(o, dof).await {
+                Ok(v) => {
+                    info.vla_metadata = Some(v.metadata.clone());
+                    Some(PeerVla::Openpi(Box::new(v)))
+                }
+                Err(e) => {
+                    let m = e.to_string();
+                    let _ = crate::exec::record_unstarted(
+                        graph,
+                        &tracer,
+                        info,
+                        &format!("unreachable: {m}"),
+                    );
+                    return Err(Failure::Unreachable(m));
+                }
             }
         }
         Backend::Sim => None,
@@ -419,7 +479,8 @@ async fn execute(
             Ok(r) => Some(r),
             Err(e) => return Err(unreachable(e, &tracer, info)),
         },
-        Backend::Sim => None,
+        // Refused when the arguments were read.
+        Backend::Sim | Backend::Openpi => None,
     };
     let w = Wiring {
         graph,
@@ -440,8 +501,9 @@ async fn execute(
     result
 }
 
-fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str) -> String {
+fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str, url: &str) -> String {
     match (b, opts) {
+        (Backend::Openpi, _) => format!("{what} an openpi server ({url})"),
         (Backend::Zenoh, Some(o)) => format!("{what} over zenoh (`{}/{what}/…`)", o.prefix),
         _ => format!("{what} on the built-in simulator"),
     }
@@ -522,6 +584,18 @@ fn launch(a: Launch) -> u8 {
         Backend::Sim
     };
     let backends = (a.vla.unwrap_or(default), a.robot.unwrap_or(default));
+    let openpi = OpenpiTarget {
+        url: a.peers.vla_url.clone().unwrap_or_default(),
+        api_key: a.peers.vla_api_key.clone(),
+    };
+    if backends.1 == Backend::Openpi {
+        eprintln!("error: --robot openpi: openpi serves policies; the robot is sim or zenoh");
+        return EXIT_INVALID;
+    }
+    if (backends.0 == Backend::Openpi) != a.peers.vla_url.is_some() {
+        eprintln!("error: --vla openpi and --vla-url URL go together");
+        return EXIT_INVALID;
+    }
     let opts = if backends == (Backend::Sim, Backend::Sim) && !network {
         None
     } else {
@@ -558,8 +632,8 @@ fn launch(a: Launch) -> u8 {
     } else {
         println!(
             "{head}: {}, {}",
-            describe(backends.0, opts.as_ref(), "vla"),
-            describe(backends.1, opts.as_ref(), "robot")
+            describe(backends.0, opts.as_ref(), "vla", &openpi.url),
+            describe(backends.1, opts.as_ref(), "robot", &openpi.url)
         );
     }
     println!("trace: {}", trace_path.display());
@@ -572,7 +646,10 @@ fn launch(a: Launch) -> u8 {
     let info = RunInfo {
         file: loaded.path.clone(),
         file_hash: loaded.hash.clone(),
-        vla: format!("{:?}", backends.0).to_lowercase(),
+        vla: match backends.0 {
+            Backend::Openpi => format!("openpi {}", openpi.url),
+            b => format!("{b:?}").to_lowercase(),
+        },
         robot: format!("{:?}", backends.1).to_lowercase(),
         resume: a.resume.clone(),
         ..RunInfo::default()
@@ -586,6 +663,7 @@ fn launch(a: Launch) -> u8 {
     };
     let plan = Plan {
         backends,
+        openpi,
         cfg,
         pace: a.pace,
         opts,

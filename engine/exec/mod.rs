@@ -230,6 +230,8 @@ pub struct RunInfo {
     pub sim: Option<serde_json::Value>,
     /// Continue an earlier run: start at this stage instead of the first.
     pub resume: Option<trace::Resumed>,
+    /// What the VLA server said of itself (openpi's metadata frame).
+    pub vla_metadata: Option<serde_json::Value>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -897,6 +899,7 @@ fn run_started(g: &TaskGraph, info: RunInfo) -> Event {
         seed: info.seed,
         sim: info.sim,
         resumed_from: info.resume,
+        vla_metadata: info.vla_metadata,
     }
 }
 

@@ -65,6 +65,9 @@ pub enum Event {
         /// Set when this run continues an earlier one (`seqrun resume`).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         resumed_from: Option<Resumed>,
+        /// The VLA server's own description of itself (openpi's metadata frame).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        vla_metadata: Option<serde_json::Value>,
     },
     StageStarted {
         t_ms: f64,

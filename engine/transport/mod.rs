@@ -4,6 +4,7 @@
 //! the VLA and the robot behind the executor's traits over zenoh, publishes trace events and
 //! listens for e-stops; [`serve`] runs the simulator as zenoh peers.
 
+pub mod openpi;
 pub mod peer;
 pub mod serve;
 pub mod wire;

@@ -18,6 +18,7 @@ mod executor;
 mod faults;
 mod flow;
 mod head;
+mod openpi;
 mod pipelined;
 mod plot;
 mod properties;

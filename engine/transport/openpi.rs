@@ -1,0 +1,310 @@
+//! openpi's websocket policy protocol, spoken directly: an unmodified `serve_policy.py` is a
+//! VLA server with no glue.
+//!
+//! The protocol: the client connects (optionally with `Authorization: Api-Key KEY`), the
+//! server first sends its metadata as one binary msgpack_numpy frame, then each request is one
+//! binary frame (the observation: `state`, `images` CHW uint8, `prompt`, exactly what
+//! [`wire::encode_observation`] writes) answered by one binary frame, in lock-step. A text
+//! frame is the server's traceback; it closes the connection (1011) after it. `GET /healthz`
+//! answers 200 once the server is up.
+//!
+//! Invariants: connecting is bounded by the connect timeout (health, handshake and metadata
+//! alike); a request whose reply was not read (the executor gave up on it, or the connection
+//! broke) leaves the connection out of step, so the next request opens a new one rather than
+//! take a stale reply for a fresh one. Faults go back to the executor as [`VlaError`]s; it
+//! decides about backoff and limits.
+
+use std::time::Duration;
+
+use futures_util::{SinkExt, StreamExt};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::http::HeaderValue;
+use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
+use tokio_tungstenite::tungstenite::{self, Message};
+use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
+
+use super::wire;
+use crate::exec::{Observation, Reply, Vla, VlaError};
+
+type Socket = WebSocketStream<MaybeTlsStream<TcpStream>>;
+
+/// Why an openpi server could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenpiError {
+    #[error("invalid --vla-url `{url}`: {why}")]
+    Url { url: String, why: String },
+    #[error("no openpi server answers at {url} after {secs:.1} s{detail}")]
+    Unreachable {
+        url: String,
+        secs: f64,
+        detail: String,
+    },
+}
+
+/// Where and how to reach the server.
+#[derive(Debug, Clone)]
+pub struct OpenpiOptions {
+    /// `ws://HOST:PORT[/PATH]`.
+    pub url: String,
+    pub api_key: Option<String>,
+    /// For health, handshake and the metadata frame, at the start and on every reconnect.
+    pub connect_timeout: Duration,
+}
+
+/// An openpi policy server as the executor's VLA.
+pub struct OpenpiVla {
+    opts: OpenpiOptions,
+    host: String,
+    port: u16,
+    dof: usize,
+    socket: Option<Socket>,
+    /// The server's metadata frame, as JSON.
+    pub metadata: serde_json::Value,
+    /// Connections opened, the first included.
+    pub connections: u32,
+}
+
+impl OpenpiVla {
+    /// Waits for `/healthz`, connects and reads the metadata frame, all within the connect
+    /// timeout.
+    pub async fn connect(opts: OpenpiOptions, dof: usize) -> Result<OpenpiVla, OpenpiError> {
+        let (host, port) = host_port(&opts.url)?;
+        let deadline = tokio::time::Instant::now() + opts.connect_timeout;
+        let (url, secs) = (opts.url.clone(), opts.connect_timeout.as_secs_f64());
+        let unreachable = |detail: String| OpenpiError::Unreachable {
+            url: url.clone(),
+            secs,
+            detail,
+        };
+        wait_healthy(&host, port, deadline)
+            .await
+            .map_err(|e| unreachable(format!(" ({e})")))?;
+        let mut vla = OpenpiVla {
+            host,
+            port,
+            dof,
+            socket: None,
+            metadata: serde_json::Value::Null,
+            connections: 0,
+            opts,
+        };
+        vla.open(deadline)
+            .await
+            .map_err(|e| unreachable(format!(": {}", e.message)))?;
+        Ok(vla)
+    }
+
+    /// A new connection: handshake, then the metadata frame, by `deadline`.
+    async fn open(&mut self, deadline: tokio::time::Instant) -> Result<(), VlaError> {
+        self.socket = None;
+        let mut request = self
+            .opts
+            .url
+            .as_str()
+            .into_client_request()
+            .map_err(|e| VlaError::new("disconnected", e.to_string()))?;
+        if let Some(key) = &self.opts.api_key {
+            let value = HeaderValue::from_str(&format!("Api-Key {key}"))
+                .map_err(|_| VlaError::new("disconnected", "the API key is not a header value"))?;
+            request.headers_mut().insert("Authorization", value);
+        }
+        let mut config = WebSocketConfig::default();
+        // openpi serves with no size limit: observations of three 480×640 cameras are large.
+        config.max_message_size = Some(256 << 20);
+        config.max_frame_size = Some(256 << 20);
+        let connecting = tokio_tungstenite::connect_async_with_config(request, Some(config), false);
+        let (mut socket, _) = tokio::time::timeout_at(deadline, connecting)
+            .await
+            .map_err(|_| VlaError::new("timeout", "no websocket handshake in time"))?
+            .map_err(|e| VlaError::new("disconnected", handshake_error(e)))?;
+        let first = tokio::time::timeout_at(deadline, socket.next())
+            .await
+            .map_err(|_| VlaError::new("timeout", "the server sent no metadata frame"))?;
+        self.metadata = match first {
+            Some(Ok(Message::Binary(b))) => wire::parse(&b)
+                .map(|v| wire::to_json(&v))
+                .map_err(|e| VlaError::malformed("metadata", e.message))?,
+            Some(Ok(Message::Text(t))) => {
+                return Err(VlaError::new(
+                    "error_reply",
+                    format!("instead of metadata: {t}"),
+                ));
+            }
+            Some(Ok(other)) => {
+                return Err(VlaError::malformed(
+                    "metadata",
+                    format!("expected a binary frame, found {other:?}"),
+                ));
+            }
+            Some(Err(e)) => return Err(VlaError::new("disconnected", e.to_string())),
+            None => return Err(VlaError::new("disconnected", "closed before its metadata")),
+        };
+        self.socket = Some(socket);
+        self.connections += 1;
+        Ok(())
+    }
+}
+
+fn handshake_error(e: tungstenite::Error) -> String {
+    match e {
+        tungstenite::Error::Http(r) => {
+            let status = r.status();
+            if status.as_u16() == 401 || status.as_u16() == 403 {
+                format!("the server refused the connection ({status}): check --vla-api-key")
+            } else {
+                format!("the server refused the websocket ({status})")
+            }
+        }
+        other => other.to_string(),
+    }
+}
+
+impl Vla for OpenpiVla {
+    async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        if self.socket.is_none() {
+            let deadline = tokio::time::Instant::now() + self.opts.connect_timeout;
+            self.open(deadline).await?;
+        }
+        let payload = wire::encode_observation(obs, Some(prompt));
+        // Taken out while the request is in flight: if this future is dropped before the
+        // reply was read, the connection is gone and the next request opens another.
+        let mut socket = self.socket.take().expect("connected above");
+        socket
+            .send(Message::Binary(payload.into()))
+            .await
+            .map_err(|e| VlaError::new("disconnected", e.to_string()))?;
+        loop {
+            match socket.next().await {
+                Some(Ok(Message::Binary(b))) => {
+                    self.socket = Some(socket);
+                    return wire::decode_reply(&b, self.dof)
+                        .map(|(r, _)| r)
+                        .map_err(|e| VlaError::malformed(&e.field, e.message));
+                }
+                // The server's traceback; it closes the connection after it.
+                Some(Ok(Message::Text(t))) => {
+                    return Err(VlaError::new("error_reply", t.trim_end().to_owned()));
+                }
+                Some(Ok(Message::Close(frame))) => {
+                    let why = frame.map_or_else(
+                        || "closed".to_owned(),
+                        |f| format!("closed ({}: {})", u16::from(f.code), f.reason),
+                    );
+                    return Err(VlaError::new("disconnected", why));
+                }
+                Some(Ok(_)) => continue,
+                Some(Err(e)) => return Err(VlaError::new("disconnected", e.to_string())),
+                None => {
+                    return Err(VlaError::new(
+                        "disconnected",
+                        "the server closed the connection",
+                    ));
+                }
+            }
+        }
+    }
+}
+
+impl OpenpiVla {
+    /// `host:port`, for messages.
+    pub fn address(&self) -> String {
+        format!("{}:{}", self.host, self.port)
+    }
+}
+
+/// Host and port of a `ws://` URL.
+fn host_port(url: &str) -> Result<(String, u16), OpenpiError> {
+    let bad = |why: &str| OpenpiError::Url {
+        url: url.to_owned(),
+        why: why.to_owned(),
+    };
+    let rest = match url.split_once("://") {
+        Some(("ws", rest)) => rest,
+        Some(("wss", _)) => {
+            return Err(bad(
+                "wss:// is not supported; reach the server over ws:// (a tunnel or a TLS-terminating proxy)",
+            ));
+        }
+        _ => return Err(bad("expected ws://HOST:PORT")),
+    };
+    let authority = rest.split('/').next().unwrap_or(rest);
+    let (host, port) = match authority.rsplit_once(':') {
+        Some((h, p)) => (
+            h.trim_start_matches('[').trim_end_matches(']'),
+            p.parse::<u16>()
+                .map_err(|_| bad("the port is not a number"))?,
+        ),
+        None => (authority, 80),
+    };
+    if host.is_empty() {
+        return Err(bad("no host"));
+    }
+    Ok((host.to_owned(), port))
+}
+
+/// Waits until `GET /healthz` answers 200, or the server answers HTTP at all without one (an
+/// older openpi), by `deadline`.
+async fn wait_healthy(host: &str, port: u16, deadline: tokio::time::Instant) -> Result<(), String> {
+    loop {
+        let attempt = async {
+            let mut s = TcpStream::connect((host, port))
+                .await
+                .map_err(|e| format!("cannot connect: {e}"))?;
+            let req = format!(
+                "GET /healthz HTTP/1.1\r\nHost: {host}:{port}\r\nConnection: close\r\n\r\n"
+            );
+            s.write_all(req.as_bytes())
+                .await
+                .map_err(|e| e.to_string())?;
+            let mut buf = [0u8; 64];
+            let n = s.read(&mut buf).await.map_err(|e| e.to_string())?;
+            let head = String::from_utf8_lossy(&buf[..n]).into_owned();
+            if head.starts_with("HTTP/") {
+                Ok(())
+            } else {
+                Err(format!("not an HTTP answer: {head:?}"))
+            }
+        };
+        let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+        let last = match tokio::time::timeout(left.min(Duration::from_secs(2)), attempt).await {
+            Ok(Ok(())) => return Ok(()),
+            Ok(Err(e)) => e,
+            Err(_) => "no answer to GET /healthz".into(),
+        };
+        if tokio::time::Instant::now() + Duration::from_millis(100) >= deadline {
+            return Err(last);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_give_host_and_port() {
+        assert_eq!(
+            host_port("ws://127.0.0.1:8000").unwrap(),
+            ("127.0.0.1".to_owned(), 8000)
+        );
+        assert_eq!(
+            host_port("ws://gpu-box:9000/policy").unwrap(),
+            ("gpu-box".to_owned(), 9000)
+        );
+        assert_eq!(
+            host_port("ws://[::1]:8000").unwrap(),
+            ("::1".to_owned(), 8000)
+        );
+        assert!(host_port("http://x:1").is_err());
+        assert!(
+            host_port("wss://x:1")
+                .unwrap_err()
+                .to_string()
+                .contains("wss")
+        );
+        assert!(host_port("ws://x:port").is_err());
+    }
+}
