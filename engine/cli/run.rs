@@ -189,9 +189,43 @@ pub struct RunArgs {
     sim_pace: Pace,
     #[command(flatten)]
     peers: PeerArgs,
+    /// `budget`: every stage completes on a time budget, whatever `p` says (the naive
+    /// chaining of a VLA without a completion head): its `completion.budget_s`, else its
+    /// timeout; `budget=S`: S seconds for every stage.
+    #[arg(long, value_name = "budget[=S]")]
+    completion: Option<CompletionArg>,
     /// No progress display.
     #[arg(long, short)]
     quiet: bool,
+}
+
+/// `--completion budget[=S]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CompletionArg(Option<f64>);
+
+impl std::str::FromStr for CompletionArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.split_once('=') {
+            None if s == "budget" => Ok(CompletionArg(None)),
+            Some(("budget", v)) => match v.parse::<f64>() {
+                Ok(x) if x.is_finite() && x >= 0.001 => Ok(CompletionArg(Some(x))),
+                _ => Err(format!(
+                    "`{v}`: the budget is a number of seconds, at least 0.001"
+                )),
+            },
+            _ => Err(format!("`{s}`: expected budget or budget=SECONDS")),
+        }
+    }
+}
+
+impl std::fmt::Display for CompletionArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            None => f.write_str("budget"),
+            Some(s) => write!(f, "budget={s}"),
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -524,9 +558,12 @@ fn runtime(multi: bool) -> std::io::Result<tokio::runtime::Runtime> {
 }
 
 pub fn run(a: RunArgs) -> u8 {
-    let Ok((loaded, graph)) = load_and_compile(&a.task, Format::Full) else {
+    let Ok((loaded, mut graph)) = load_and_compile(&a.task, Format::Full) else {
         return EXIT_INVALID;
     };
+    if let Some(c) = a.completion {
+        graph.complete_on_budget(c.0.map(Duration::from_secs_f64));
+    }
     let cfg = match sim_config(&a.sim, &graph) {
         Ok(c) => c,
         Err(e) => {
@@ -546,6 +583,7 @@ pub fn run(a: RunArgs) -> u8 {
         quiet: a.quiet,
         resume: None,
         done: Vec::new(),
+        completion: a.completion.map(|c| c.to_string()),
     })
 }
 
@@ -563,6 +601,8 @@ struct Launch {
     resume: Option<Resumed>,
     /// Stages an earlier run completed (a resumed run).
     done: Vec<String>,
+    /// `--completion`, as given.
+    completion: Option<String>,
 }
 
 fn launch(a: Launch) -> u8 {
@@ -652,6 +692,7 @@ fn launch(a: Launch) -> u8 {
         },
         robot: format!("{:?}", backends.1).to_lowercase(),
         resume: a.resume.clone(),
+        completion: a.completion.clone(),
         ..RunInfo::default()
     };
     let rt = match runtime(opts.is_some()) {
@@ -810,6 +851,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         vla,
         robot,
         sim,
+        completion,
         ..
     }) = events.first().cloned()
     else {
@@ -826,10 +868,17 @@ pub fn resume(a: ResumeArgs) -> u8 {
             &loaded.hash[..12]
         ));
     }
-    let graph = match crate::compile::compile(&loaded.task) {
+    let mut graph = match crate::compile::compile(&loaded.task) {
         Ok(g) => g,
         Err(e) => return invalid(e.to_string()),
     };
+    // A run on time budgets goes on on the same budgets.
+    if let Some(c) = &completion {
+        match c.parse::<CompletionArg>() {
+            Ok(c) => graph.complete_on_budget(c.0.map(Duration::from_secs_f64)),
+            Err(e) => return invalid(format!("its `completion`: {e}")),
+        }
+    }
     let summary = Summary::from_events(&events);
     if summary.outcome == Some(RunOutcome::Success) {
         println!("{}: the run succeeded; nothing to resume", a.from.display());
@@ -898,6 +947,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         done,
         loaded,
         graph,
+        completion,
     })
 }
 

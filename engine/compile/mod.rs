@@ -59,6 +59,8 @@ pub struct Stage {
     pub outputs: Vec<String>,
     /// The main part (a stage or group path) whose recovery this stage is in.
     pub recovers: Option<String>,
+    /// `completion: {budget_s}`: the stage completes after this long, whatever `p` says.
+    pub budget: Option<Duration>,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -444,6 +446,11 @@ impl Builder<'_, '_> {
             on_failure: pick!(on_failure, d.on_failure),
             outputs: sub.outputs.clone(),
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
+            budget: sub
+                .completion
+                .or_else(|| settings.iter().find_map(|s| s.completion))
+                .or(d.completion)
+                .map(|c| Duration::from_secs_f64(c.budget_s)),
         }
     }
 
@@ -791,6 +798,16 @@ impl TaskGraph {
         self.stages.iter().filter_map(|&n| self.stage(n))
     }
 
+    /// Makes every stage complete on a time budget (`--completion budget[=S]`): `S` for all,
+    /// or with `None` each stage's own `completion.budget_s`, else its timeout.
+    pub fn complete_on_budget(&mut self, all: Option<Duration>) {
+        for &n in &self.stages {
+            if let Node::Stage(s) = &mut self.graph[n] {
+                s.budget = Some(all.or(s.budget).unwrap_or(s.timeout));
+            }
+        }
+    }
+
     /// The context a run's first decision reads when the task starts with a junction (an
     /// any-order group): a stage named `start`, no reply yet.
     pub fn origin(&self) -> Stage {
@@ -804,6 +821,7 @@ impl TaskGraph {
             dims: Vec::new(),
             outputs: Vec::new(),
             recovers: None,
+            budget: None,
             ..first.clone()
         }
     }

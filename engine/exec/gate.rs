@@ -28,6 +28,17 @@ impl Gate {
         }
     }
 
+    /// The gate of a stage: on a time budget (`completion: {budget_s}`) `p` never completes
+    /// it, since the budget does.
+    pub fn for_stage(stage: &crate::compile::Stage) -> Self {
+        let threshold = if stage.budget.is_some() {
+            0.0
+        } else {
+            stage.threshold
+        };
+        Gate::new(threshold, stage.debounce, stage.min_stage_time)
+    }
+
     /// Decides on one inference's `p`, made `elapsed` into the stage.
     pub fn observe(&mut self, p: f64, elapsed: Duration) -> GateDecision {
         if p >= self.threshold || elapsed < self.min_time {

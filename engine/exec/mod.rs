@@ -232,6 +232,8 @@ pub struct RunInfo {
     pub resume: Option<trace::Resumed>,
     /// What the VLA server said of itself (openpi's metadata frame).
     pub vla_metadata: Option<serde_json::Value>,
+    /// `--completion` of the run, when the stages complete on a budget rather than on `p`.
+    pub completion: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -490,7 +492,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
     /// Observe, infer, gate, execute the chunk's first `actions_per_chunk` actions, repeat.
     async fn run_stage_synchronous(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
         let t0 = self.io.clock.now();
-        let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
+        let mut gate = Gate::for_stage(stage);
         let guard = safety::Guardrails::new(&self.graph.robot, stage);
         let faults = stage.faults;
         let mut command: Vec<f32> = Vec::new();
@@ -752,10 +754,14 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
 
     /// Whether a stop request or the stage's timeout will end the stage at the next checkpoint.
     fn ending(&self, stage: &Stage, t0: Duration) -> bool {
-        self.stop_requested().is_some() || self.clock.now().saturating_sub(t0) >= stage.timeout
+        let elapsed = self.clock.now().saturating_sub(t0);
+        self.stop_requested().is_some()
+            || elapsed >= stage.timeout
+            || stage.budget.is_some_and(|b| elapsed >= b)
     }
 
-    /// Between two steps of a stage: a stop request or the stage's timeout ends it.
+    /// Between two steps of a stage: a stop request, the stage's time budget or its timeout
+    /// ends it.
     async fn checkpoint(
         &mut self,
         stage: &Stage,
@@ -771,6 +777,11 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             return self.stopped(stage, req).await.map(Some);
         }
         let elapsed = self.clock.now().saturating_sub(t0);
+        // A stage on a time budget completes when it is used up, whatever `p` said.
+        if stage.budget.is_some_and(|b| elapsed >= b) {
+            self.stop_robot(stage, "budget").await?;
+            return Ok(Some(tally.end(Outcome::Completed, elapsed)));
+        }
         if elapsed >= stage.timeout {
             self.stop_robot(stage, "timeout").await?;
             return Ok(Some(tally.end(Outcome::TimedOut, elapsed)));
@@ -900,6 +911,7 @@ fn run_started(g: &TaskGraph, info: RunInfo) -> Event {
         sim: info.sim,
         resumed_from: info.resume,
         vla_metadata: info.vla_metadata,
+        completion: info.completion,
     }
 }
 

@@ -123,7 +123,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
         let io = &mut self.io;
         let vla = &mut self.vla;
         let t0 = io.clock.now();
-        let mut gate = Gate::new(stage.threshold, stage.debounce, stage.min_stage_time);
+        let mut gate = Gate::for_stage(stage);
         let guard = safety::Guardrails::new(&graph.robot, stage);
         let mut tally = Tally::default();
         let mut seg = Segment::default();

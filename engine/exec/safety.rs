@@ -181,6 +181,7 @@ mod tests {
             on_failure: Default::default(),
             outputs: Vec::new(),
             recovers: None,
+            budget: None,
         }
     }
 

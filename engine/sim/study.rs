@@ -14,15 +14,15 @@ use serde::Serialize;
 use super::SimConfig;
 use crate::compile::{CompileError, compile};
 use crate::exec::{ExecError, RunInfo};
-use crate::spec::{FinalPolicy, Inference, Policy, TaskFile};
+use crate::spec::{Completion, Inference, TaskFile};
 use crate::trace::{Event, RunOutcome, TraceSink, Tracer};
 
 /// How stages end.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Strategy {
-    /// Each stage runs for a fixed time and then the run moves on, whatever the VLA says:
-    /// what people do without a completion signal.
+    /// Each stage runs for a fixed time and then completes, whatever the VLA says: what people
+    /// do without a completion signal (naive chaining).
     FixedBudget { seconds: f64 },
     /// The completion gate on the VLA's `p`.
     Gate {
@@ -40,21 +40,11 @@ impl Strategy {
         let mut t = task.clone();
         match *self {
             Strategy::FixedBudget { seconds } => {
-                // p is never below 0, so the gate never fires: the timeout ends each stage.
-                t.defaults.threshold = 0.0;
-                t.defaults.debounce = 1;
-                t.defaults.timeout_s = seconds;
-                t.defaults.on_timeout = Policy::Final(FinalPolicy::Skip);
-                t.for_each_subtask_mut(|s| {
-                    s.threshold = None;
-                    s.timeout_s = None;
-                    s.on_timeout = None;
-                });
-                t.for_each_group_defaults_mut(|s| {
-                    s.threshold = None;
-                    s.timeout_s = None;
-                    s.on_timeout = None;
-                });
+                // Every stage completes on its budget, whatever `p` says (`completion:
+                // {budget_s}`, the path `--completion budget=S` takes too).
+                t.defaults.completion = Some(Completion { budget_s: seconds });
+                t.for_each_subtask_mut(|s| s.completion = None);
+                t.for_each_group_defaults_mut(|s| s.completion = None);
             }
             Strategy::Gate {
                 threshold,

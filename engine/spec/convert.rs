@@ -10,10 +10,10 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, Compare, Cond, Defaults, FORMAT_VERSION, Faults,
-    FileRef, FinalPolicy, Group, Inference, Item, NotCond, OnLimit, Order, OutcomeCond,
-    OutcomeName, OutputCond, Policy, Recover, RetryPolicy, RobotSpec, Rule, Select, Settings,
-    Subtask, TaskFile, fields,
+    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, Compare, Completion, Cond, Defaults,
+    FORMAT_VERSION, Faults, FileRef, FinalPolicy, Group, Inference, Item, NotCond, OnLimit, Order,
+    OutcomeCond, OutcomeName, OutputCond, Policy, Recover, RetryPolicy, RobotSpec, Rule, Select,
+    Settings, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
@@ -502,6 +502,7 @@ impl Cx<'_> {
             on_failure: o.on_failure?.unwrap_or(d.on_failure),
             faults: o.faults?.unwrap_or_default(),
             head: o.head?,
+            completion: o.completion?,
         })
     }
 
@@ -533,6 +534,7 @@ impl Cx<'_> {
             on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
             faults: opt(f.get("faults"), |n| self.faults(n)),
+            completion: opt(f.get("completion"), |n| self.completion(n)),
             head: opt(f.get("head"), |n| {
                 let name = self.string(n, "head")?;
                 self.files.push(FileRef {
@@ -955,7 +957,17 @@ impl Cx<'_> {
             on_failure: o.on_failure?,
             faults: o.faults?,
             head: o.head?,
+            completion: o.completion?,
         })
+    }
+
+    /// `completion: {budget_s: S}`.
+    fn completion(&mut self, node: &Node) -> Option<Completion> {
+        let f = self.fields(node, "`completion`", fields::COMPLETION)?;
+        let budget = f
+            .require(self, "budget_s")
+            .and_then(|n| self.number_in(n, "budget_s", 0.001, None));
+        Some(Completion { budget_s: budget? })
     }
 
     /// One of a few words.
@@ -1354,6 +1366,7 @@ impl Cx<'_> {
             on_failure: o.on_failure?,
             faults: o.faults?,
             head: o.head?,
+            completion: o.completion?,
             outputs: outputs?,
             next: next?,
             recover: recover?,
@@ -1411,6 +1424,7 @@ struct Overrides {
     on_failure: Option<Option<Policy>>,
     faults: Option<Option<Faults>>,
     head: Option<Option<String>>,
+    completion: Option<Option<Completion>>,
 }
 
 /// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.

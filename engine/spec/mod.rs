@@ -215,6 +215,8 @@ pub struct Settings {
     pub faults: Option<Faults>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub completion: Option<Completion>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
@@ -400,6 +402,19 @@ pub struct Defaults {
     /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    /// How a stage completes when not by `p`: `{budget_s: S}` completes it after S seconds,
+    /// whatever `p` says (naive chaining, the baseline of a VLA without a completion head).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub completion: Option<Completion>,
+}
+
+/// A stage that completes on a fixed time budget instead of `p`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Completion {
+    /// Seconds of the stage after which it completes.
+    #[schemars(range(min = 0.001))]
+    pub budget_s: f64,
 }
 
 /// Handling of VLA faults within a stage. Unset fields fall back to `defaults.faults`, then to
@@ -480,6 +495,7 @@ impl Default for Defaults {
             on_failure: Policy::default(),
             faults: Faults::default(),
             head: None,
+            completion: None,
         }
     }
 }
@@ -614,6 +630,8 @@ pub struct Subtask {
     pub faults: Option<Faults>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub completion: Option<Completion>,
     /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outputs: Vec<String>,
@@ -648,6 +666,7 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "completion",
     ];
     pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
@@ -666,6 +685,7 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "completion",
         "outputs",
         "next",
         "recover",
@@ -684,7 +704,9 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "completion",
     ];
+    pub const COMPLETION: &[&str] = &["budget_s"];
     pub const RULE: &[&str] = &["when", "goto", "max"];
     pub const RECOVER: &[&str] = &["on", "retries", "with"];
     pub const CONDITION: &[&str] = &[

@@ -68,6 +68,9 @@ pub enum Event {
         /// The VLA server's own description of itself (openpi's metadata frame).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         vla_metadata: Option<serde_json::Value>,
+        /// `--completion budget[=S]`: the stages completed on a time budget, not on `p`.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        completion: Option<String>,
     },
     StageStarted {
         t_ms: f64,

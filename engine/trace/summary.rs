@@ -108,6 +108,9 @@ impl Summary {
         let mut s = Summary::default();
         let mut last_done: Option<bool> = None;
         let mut last_truth: BTreeMap<String, BTreeMap<String, f64>> = BTreeMap::new();
+        // Stages whose work the simulator saw done: the last reply may predate it (a chunk
+        // executed after it, or a pipelined reply about an earlier moment).
+        let mut truly_complete: std::collections::BTreeSet<String> = Default::default();
         for ev in events {
             match ev {
                 Event::RunStarted { task, .. } => s.task = task.clone(),
@@ -155,7 +158,9 @@ impl Summary {
                     if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == from) {
                         row.duration_ms += duration_ms;
                         row.reason = Some(reason.clone());
-                        row.truly_done = last_done;
+                        let done = last_done.map(|d| d || truly_complete.contains(from));
+                        row.truly_done = done;
+                        let last_done = done;
                         if reason == "completion" && last_done == Some(false) {
                             s.sequence_errors.push(from.clone());
                         }
@@ -165,7 +170,10 @@ impl Summary {
                 Event::LateReply { .. } => s.late_replies += 1,
                 Event::Hold { .. } => {}
                 Event::Truth { stage, what, .. } => match what.as_str() {
-                    "complete" => s.packed.push(stage.clone()),
+                    "complete" => {
+                        truly_complete.insert(stage.clone());
+                        s.packed.push(stage.clone());
+                    }
                     "left_undone" => s.left_undone.push(stage.clone()),
                     "dropped" => s.dropped.push(stage.clone()),
                     "recovered" => s.recovered.push(stage.clone()),

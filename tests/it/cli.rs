@@ -420,3 +420,75 @@ fn bench_flow_shows_recovery_completing_runs_and_state_selection_saving_time() {
     let o = seqrun(&["bench", "flow", "--tasks", "tests"]);
     assert_eq!(code(&o), 2);
 }
+
+#[test]
+fn a_budget_run_reproduces_the_fixed_budget_row_of_bench_accuracy() {
+    let o = seqrun(&[
+        "bench",
+        "accuracy",
+        "tasks/candy.yaml",
+        "--seeds",
+        "4",
+        "--json",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let row = &v[0]["strategies"][0];
+    assert_eq!(row["strategy"]["kind"], "fixed_budget");
+    let secs = row["strategy"]["seconds"].as_f64().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (mut early, mut late, mut stops) = (0u64, 0.0, 0usize);
+    for seed in 0..4 {
+        let trace = dir.path().join(format!("t{seed}.jsonl"));
+        let o = seqrun(&[
+            "run",
+            "tasks/candy.yaml",
+            "--completion",
+            &format!("budget={secs}"),
+            "--seed",
+            &seed.to_string(),
+            "-q",
+            "--trace",
+            trace.to_str().unwrap(),
+        ]);
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        let ev: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(ev[0]["completion"], format!("budget={secs}"));
+        // Every stage ended on its budget, none on `p`.
+        for e in ev.iter().filter(|e| e["event"] == "stop") {
+            assert_eq!(e["reason"], "budget", "{e}");
+        }
+        early += ev
+            .iter()
+            .filter(|e| e["event"] == "truth" && e["what"] == "left_undone")
+            .count() as u64;
+        // Lateness: from a stage's work truly done to the robot's next stop.
+        let mut done_at: Option<f64> = None;
+        for e in &ev {
+            match e["event"].as_str() {
+                Some("truth") if e["what"] == "complete" => done_at = e["t_ms"].as_f64(),
+                Some("stop") => {
+                    if let Some(t) = done_at.take() {
+                        late += e["t_ms"].as_f64().unwrap() - t;
+                        stops += 1;
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    assert_eq!(early, row["early"].as_u64().unwrap());
+    let mean = late / stops as f64;
+    let bench = row["late_mean_ms"].as_f64().unwrap();
+    assert!(
+        (mean - bench).abs() < 1e-6,
+        "runs {mean} ms, bench {bench} ms"
+    );
+    assert_eq!(row["succeeded"], 4);
+    let o = seqrun(&["run", "tasks/candy.yaml", "--completion", "budget=-1"]);
+    assert_eq!(code(&o), 2);
+}

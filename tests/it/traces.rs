@@ -255,3 +255,31 @@ fn stressed_faults_back_off_resume_and_at_the_limit_fail_the_stage() {
     assert!(limit && retried, "the fault limit was never reached");
     insta::assert_snapshot!(r.jsonl);
 }
+
+#[test]
+fn a_stage_with_a_time_budget_completes_on_it_and_the_others_on_p() {
+    let text = std::fs::read_to_string("tasks/candy.yaml").unwrap().replace(
+        "  - id: gummies\n    prompt: Pick up the gummies\n    arm: left\n",
+        "  - id: gummies\n    prompt: Pick up the gummies\n    arm: left\n    completion: {budget_s: 2.5}\n",
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("candy.yaml");
+    std::fs::write(&path, text).unwrap();
+    let r = run(path.to_str().unwrap(), seed(2));
+    let stops: Vec<(String, String, f64)> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Stop { stage, reason, .. } => Some((stage.clone(), reason.clone(), 0.0)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(stops[0].0, "gummies");
+    assert_eq!(stops[0].1, "budget");
+    assert!(stops[1..].iter().all(|s| s.1 == "completion"), "{stops:?}");
+    // 2.5 s is too short for the gummies: left undone, a sequence error, and the run goes on.
+    let gummies = &r.summary.stages[0];
+    assert!(gummies.duration_ms >= 2500.0 && gummies.duration_ms < 3200.0);
+    assert_eq!(r.summary.sequence_errors, ["gummies"]);
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+}
