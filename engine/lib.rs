@@ -12,6 +12,7 @@ pub mod cli;
 pub mod compile;
 pub mod exec;
 pub mod head;
+pub mod record;
 pub mod sim;
 pub mod spec;
 pub mod trace;

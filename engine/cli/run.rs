@@ -194,6 +194,12 @@ pub struct RunArgs {
     /// timeout; `budget=S`: S seconds for every stage.
     #[arg(long, value_name = "budget[=S]")]
     completion: Option<CompletionArg>,
+    /// Record every executed step as a LeRobot dataset (v3.0) in this directory.
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+    /// Frames per second of the recording: the robot's control rate.
+    #[arg(long, value_name = "HZ", default_value_t = 50.0)]
+    record_fps: f64,
     /// No progress display.
     #[arg(long, short)]
     quiet: bool,
@@ -374,9 +380,23 @@ struct Wiring<'a> {
     info: RunInfo,
     stop: watch::Receiver<Option<StopRequest>>,
     heads: &'a Heads,
+    record: Option<crate::record::Recorder>,
 }
 
-async fn drive<V: Vla, R: Robot, C: Clock>(
+/// Runs the executor, recording every executed step when a recorder is given.
+async fn drive<V: Vla + Send, R: Robot + Send, C: Clock>(
+    w: Wiring<'_>,
+    vla: V,
+    robot: R,
+    clock: C,
+) -> Result<RunResult, Failure> {
+    match w.record.clone() {
+        Some(rec) => drive_with(w, rec.vla(vla), rec.robot(robot), clock).await,
+        None => drive_with(w, vla, robot, clock).await,
+    }
+}
+
+async fn drive_with<V: Vla, R: Robot, C: Clock>(
     w: Wiring<'_>,
     vla: V,
     robot: R,
@@ -407,6 +427,7 @@ struct Plan<'a> {
     /// Stages an earlier run completed (a resumed run).
     done: &'a [String],
     heads: &'a Heads,
+    record: Option<crate::record::Recorder>,
 }
 
 /// Picks the VLA and the robot and runs the executor over them.
@@ -424,6 +445,7 @@ async fn execute(
         opts,
         done,
         heads,
+        record,
     } = plan;
     let (tx, rx) = watch::channel(None);
     watch_signals(tx.clone());
@@ -446,6 +468,7 @@ async fn execute(
             info,
             stop: rx,
             heads,
+            record,
         };
         return drive(w, sim.vla, sim.robot, sim.clock).await;
     };
@@ -522,6 +545,7 @@ async fn execute(
         info,
         stop: rx,
         heads,
+        record,
     };
     let result = match (vla, robot) {
         (None, None) => drive(w, sim.vla, sim.robot, sim.clock).await,
@@ -584,6 +608,7 @@ pub fn run(a: RunArgs) -> u8 {
         resume: None,
         done: Vec::new(),
         completion: a.completion.map(|c| c.to_string()),
+        record: a.record.map(|d| (d, a.record_fps)),
     })
 }
 
@@ -603,6 +628,8 @@ struct Launch {
     done: Vec<String>,
     /// `--completion`, as given.
     completion: Option<String>,
+    /// `--record DIR` and its frame rate.
+    record: Option<(PathBuf, f64)>,
 }
 
 fn launch(a: Launch) -> u8 {
@@ -677,8 +704,45 @@ fn launch(a: Launch) -> u8 {
         );
     }
     println!("trace: {}", trace_path.display());
+    let record = match &a.record {
+        None => None,
+        Some((dir, fps)) => {
+            if !(fps.is_finite() && *fps > 0.0) {
+                eprintln!("error: --record-fps must be a positive number");
+                return EXIT_INVALID;
+            }
+            // Ground truth labels the frames only when the robot is the simulator's.
+            let truth = a.robot.unwrap_or(if a.peers.any() {
+                Backend::Zenoh
+            } else {
+                Backend::Sim
+            }) == Backend::Sim;
+            match crate::record::Recorder::create(
+                dir,
+                *fps,
+                graph.robot.dof,
+                graph.robot.name.clone(),
+                truth,
+            ) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    eprintln!("error: cannot record into {}: {e}", dir.display());
+                    return EXIT_INVALID;
+                }
+            }
+        }
+    };
     let memory = Memory::default();
     let mut tracer = Tracer::new().with(file).with(memory.clone());
+    if let Some(r) = &record {
+        tracer = tracer.with(r.clone());
+        println!(
+            "recording: {} (LeRobot v3.0)",
+            a.record
+                .as_ref()
+                .map_or(String::new(), |r| r.0.display().to_string())
+        );
+    }
     let progress = (!a.quiet).then(|| progress::Progress::new(graph.stages.len()));
     if let Some(p) = &progress {
         tracer = tracer.with(p.clone());
@@ -710,6 +774,7 @@ fn launch(a: Launch) -> u8 {
         opts,
         done: &a.done,
         heads: &heads,
+        record,
     };
     let result = rt.block_on(execute(graph, plan, tracer, info));
     if let Some(p) = &progress {
@@ -948,6 +1013,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         loaded,
         graph,
         completion,
+        record: None,
     })
 }
 
@@ -959,8 +1025,11 @@ pub struct RecordArgs {
     #[arg(long, default_value_t = 20)]
     episodes: u32,
     /// Where to write the data (safetensors: `features`, `labels`, `episode`).
-    #[arg(short, long, value_name = "PATH")]
-    output: PathBuf,
+    #[arg(short, long, value_name = "PATH", required_unless_present = "lerobot")]
+    output: Option<PathBuf>,
+    /// Write a LeRobot dataset (v3.0) of every executed step instead, with the features.
+    #[arg(long, value_name = "DIR", conflicts_with = "output")]
+    lerobot: Option<PathBuf>,
     #[command(flatten)]
     sim: SimArgs,
 }
@@ -977,6 +1046,10 @@ pub fn record(a: RecordArgs) -> u8 {
             return EXIT_INVALID;
         }
     };
+    if let Some(dir) = &a.lerobot {
+        return record_lerobot(&graph, cfg, a.episodes, dir);
+    }
+    let output = a.output.expect("clap requires --output without --lerobot");
     let data =
         match runtime(false).map(|rt| rt.block_on(crate::sim::record(&graph, cfg, a.episodes))) {
             Ok(Ok(d)) => d,
@@ -989,8 +1062,8 @@ pub fn record(a: RecordArgs) -> u8 {
                 return EXIT_NOT_SUCCESS;
             }
         };
-    if let Err(e) = data.save(&a.output) {
-        eprintln!("error: cannot write {}: {e}", a.output.display());
+    if let Err(e) = data.save(&output) {
+        eprintln!("error: cannot write {}: {e}", output.display());
         return EXIT_INVALID;
     }
     let done = data.labels.iter().filter(|&&l| l == 0.0).count();
@@ -1000,7 +1073,58 @@ pub fn record(a: RecordArgs) -> u8 {
         data.len() - done,
         a.episodes,
         data.dim,
-        a.output.display()
+        output.display()
+    );
+    EXIT_OK
+}
+
+/// `seqrun sim record --lerobot DIR`: simulated episodes (seeds SEED, SEED+1, ...) with
+/// features, every executed step recorded.
+fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::path::Path) -> u8 {
+    let rec = match crate::record::Recorder::create(
+        dir,
+        cfg.control_hz,
+        graph.robot.dof,
+        graph.robot.name.clone(),
+        true,
+    ) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot record into {}: {e}", dir.display());
+            return EXIT_INVALID;
+        }
+    };
+    let rt = match runtime(false) {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return EXIT_NOT_SUCCESS;
+        }
+    };
+    for e in 0..episodes {
+        let cfg = SimConfig {
+            seed: cfg.seed + u64::from(e),
+            features: true,
+            ..cfg.clone()
+        };
+        let tracer = Tracer::new().with(rec.clone());
+        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+        let mut ex = Executor::new(
+            graph,
+            rec.vla(sim.vla),
+            rec.robot(sim.robot),
+            sim.clock,
+            tracer,
+        );
+        if let Err(err) = rt.block_on(ex.run(RunInfo::default())) {
+            eprintln!("error: {err}");
+            return EXIT_NOT_SUCCESS;
+        }
+    }
+    println!(
+        "recorded {} episodes (stage attempts) of {episodes} simulated runs to {} (LeRobot v3.0)",
+        rec.episodes(),
+        dir.display()
     );
     EXIT_OK
 }
@@ -1008,7 +1132,8 @@ pub fn record(a: RecordArgs) -> u8 {
 #[derive(Debug, clap::Args)]
 pub struct FitArgs {
     /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]; or `labels`
-    /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`).
+    /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`), or a
+    /// LeRobot dataset directory (`observation.vla_features`, `subtask.in_progress`).
     data: PathBuf,
     /// Where to write the head (safetensors: `weight` [D], `bias` [1]; with several label
     /// columns `weight` [K, D], `bias` [K] and `names`).
@@ -1030,7 +1155,13 @@ pub fn fit(a: FitArgs) -> u8 {
         eprintln!("error: --holdout must be in [0, 1) and --learning-rate positive");
         return EXIT_INVALID;
     }
-    let data = match fit::Data::load(&a.data) {
+    // A directory is a LeRobot dataset (`--record`, `sim record --lerobot`).
+    let loaded = if a.data.is_dir() {
+        crate::record::read_for_fit(&a.data).map_err(|e| format!("{}: {e}", a.data.display()))
+    } else {
+        fit::Data::load(&a.data).map_err(|e| e.to_string())
+    };
+    let data = match loaded {
         Ok(d) => d,
         Err(e) => {
             eprintln!("error: {e}");

@@ -22,6 +22,7 @@ mod openpi;
 mod pipelined;
 mod plot;
 mod properties;
+mod record;
 mod resume;
 mod schema;
 mod sweep;

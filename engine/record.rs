@@ -1,0 +1,680 @@
+//! Recording runs as LeRobot datasets (format v3.0), for training.
+//!
+//! Layout, as LeRobot v3.0 has it: `meta/info.json` (features, fps, counts, paths),
+//! `meta/tasks.parquet` (`task`, `task_index`), `meta/episodes/chunk-000/file-000.parquet`
+//! (one row per episode: `episode_index`, `tasks`, `length`, where its rows are), and the
+//! frames under `data/chunk-NNN/file-MMM.parquet`. One episode is one stage attempt, its prompt
+//! the task. Each executed step is one frame: `observation.state`, `observation.images.<camera>`
+//! (an `image` feature: `{bytes: PNG, path: null}`, height × width × 3), `action` (the command
+//! after the safety rules), `timestamp` (`frame_index / fps`), `frame_index`, `episode_index`,
+//! `index`, `task_index`, `subtask.in_progress` (1 while the subtask is in progress, 0 once it
+//! is done: the paper's 1…1 0…0) and `subtask.label_source`: `truth` where the simulator says
+//! when the work was done, else `transition` (every executed frame of an attempt was in
+//! progress: the stage had not completed when it was executed). With `features` in the replies,
+//! `observation.vla_features` holds them (the reply whose chunk the frame executes), which
+//! `seqrun head fit` reads.
+//!
+//! Durability: each episode is its own data file, written whole when the attempt ends (its
+//! `transition`, or the end of the run: to a hidden temporary name, then renamed), and the
+//! `meta/` files are rewritten the same way after it. A run stopped by SIGINT or SIGTERM closes
+//! its last episode; after `kill -9` the dataset holds every episode whose attempt had ended,
+//! and nothing of the one running (the attempt of the trace's last `transition` may be missing
+//! too, if the kill fell between the two writes). A write error is a trace error: the run
+//! stops, the robot is sent home.
+//!
+//! Invariants: the recorder only writes what the run did (frames are what the robot executed,
+//! labels what ground truth or the transitions say); it never decides anything about the run.
+
+use std::collections::BTreeMap;
+use std::io;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use arrow_array::builder::{ListBuilder, StringBuilder};
+use arrow_array::{
+    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
+    StructArray,
+};
+use arrow_schema::{DataType, Field, Schema};
+
+use crate::exec::{Observation, Reply, Robot, RobotError, Vla, VlaError};
+use crate::trace::{Event, TraceSink};
+
+/// Frames per data file directory, as LeRobot's `chunks_size`.
+const CHUNK: usize = 1000;
+
+/// A recording in progress; cheap to clone (the sink, the robot and the VLA wrappers share it).
+#[derive(Clone)]
+pub struct Recorder(Arc<Mutex<State>>);
+
+struct State {
+    dir: PathBuf,
+    fps: f64,
+    robot_type: Option<String>,
+    dof: usize,
+    tasks: Vec<String>,
+    episodes: Vec<EpisodeMeta>,
+    current: Option<Episode>,
+    total_frames: usize,
+    /// `[height, width]` per camera, from the first frame.
+    cameras: Vec<(String, [usize; 2])>,
+    /// Width of `observation.vla_features`, once a reply carried features.
+    feature_dim: Option<usize>,
+    /// The features of the reply whose chunk executes.
+    features: Option<Vec<f32>>,
+    /// Labels come from the simulated robot's ground truth.
+    truth: bool,
+}
+
+struct Episode {
+    index: usize,
+    stage: String,
+    task_index: usize,
+    frames: Vec<Frame>,
+    /// The simulator said the work is done.
+    done: bool,
+    /// Labelled by ground truth (the robot is simulated).
+    truth: bool,
+}
+
+struct Frame {
+    state: Vec<f32>,
+    images: Vec<Vec<u8>>,
+    action: Vec<f32>,
+    in_progress: bool,
+    features: Option<Vec<f32>>,
+}
+
+struct EpisodeMeta {
+    index: usize,
+    task: String,
+    length: usize,
+    from: usize,
+    label_source: &'static str,
+}
+
+impl Recorder {
+    /// A recording into `dir` (created; it must not hold a dataset already). `truth`: the
+    /// robot is the simulator's, whose ground truth (`truth` events) labels the frames.
+    pub fn create(
+        dir: &Path,
+        fps: f64,
+        dof: usize,
+        robot_type: Option<String>,
+        truth: bool,
+    ) -> io::Result<Recorder> {
+        if dir.join("meta").join("info.json").exists() {
+            return Err(io::Error::new(
+                io::ErrorKind::AlreadyExists,
+                format!("{} already holds a dataset", dir.display()),
+            ));
+        }
+        std::fs::create_dir_all(dir.join("meta"))?;
+        Ok(Recorder(Arc::new(Mutex::new(State {
+            dir: dir.to_owned(),
+            fps,
+            robot_type,
+            dof,
+            tasks: Vec::new(),
+            episodes: Vec::new(),
+            current: None,
+            total_frames: 0,
+            cameras: Vec::new(),
+            feature_dim: None,
+            features: None,
+            truth,
+        }))))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Episodes written so far.
+    pub fn episodes(&self) -> usize {
+        self.lock().episodes.len()
+    }
+
+    /// Wraps the robot so that every executed step becomes a frame.
+    pub fn robot<R: Robot>(&self, inner: R) -> RecordingRobot<R> {
+        RecordingRobot {
+            inner,
+            recorder: self.clone(),
+            last: None,
+        }
+    }
+
+    /// Wraps the VLA so that frames carry the features of the reply they execute.
+    pub fn vla<V: Vla>(&self, inner: V) -> RecordingVla<V> {
+        RecordingVla {
+            inner,
+            recorder: self.clone(),
+        }
+    }
+
+    /// The frame of one action row, executed from `obs`: labelled by what is known before it
+    /// is executed. `None` outside an episode.
+    fn frame(&self, obs: &Observation, action: &[f32]) -> io::Result<Option<Frame>> {
+        let mut s = self.lock();
+        let s = &mut *s;
+        let Some(ep) = s.current.as_ref() else {
+            return Ok(None);
+        };
+        if s.cameras.is_empty() {
+            s.cameras = obs
+                .images
+                .iter()
+                .map(|i| (i.name.clone(), hw(&i.shape)))
+                .collect();
+        }
+        let images = obs
+            .images
+            .iter()
+            .map(png_hwc)
+            .collect::<io::Result<Vec<_>>>()?;
+        Ok(Some(Frame {
+            state: obs.state.clone(),
+            images,
+            action: action.to_vec(),
+            in_progress: !(ep.truth && ep.done),
+            features: s.features.clone(),
+        }))
+    }
+
+    /// Adds the frames of a chunk the robot executed whole.
+    fn commit(&self, frames: Vec<Frame>) {
+        if let Some(ep) = self.lock().current.as_mut() {
+            ep.frames.extend(frames);
+        }
+    }
+}
+
+/// Height and width of a CHW or HWC image.
+fn hw(shape: &[usize]) -> [usize; 2] {
+    match shape {
+        [3, h, w] => [*h, *w],
+        [h, w, _] => [*h, *w],
+        _ => [0, 0],
+    }
+}
+
+/// A camera image as PNG, height × width × RGB.
+fn png_hwc(img: &crate::exec::Image) -> io::Result<Vec<u8>> {
+    let bad = |m: String| io::Error::new(io::ErrorKind::InvalidData, m);
+    let (h, w, hwc) = match img.shape[..] {
+        [3, h, w] => (h, w, false),
+        [h, w, 3] => (h, w, true),
+        _ => return Err(bad(format!("image {} has shape {:?}", img.name, img.shape))),
+    };
+    let data: Vec<u8> = if hwc {
+        img.data.to_vec()
+    } else {
+        let plane = h * w;
+        (0..plane)
+            .flat_map(|i| (0..3).map(move |c| (c, i)))
+            .map(|(c, i)| img.data[c * plane + i])
+            .collect()
+    };
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(|e| bad(e.to_string()))?;
+        writer
+            .write_image_data(&data)
+            .map_err(|e| bad(e.to_string()))?;
+    }
+    Ok(out)
+}
+
+impl TraceSink for Recorder {
+    fn needs_line(&self) -> bool {
+        false
+    }
+
+    fn record(&mut self, event: &Event, _: &str) -> io::Result<()> {
+        match event {
+            // An attempt is written when it ends (its transition, or the end of the run).
+            Event::Transition { .. } | Event::RunFinished { .. } => self.lock().finish()?,
+            Event::StageStarted { stage, prompt, .. } => {
+                let mut s = self.lock();
+                s.finish()?;
+                let task_index = match s.tasks.iter().position(|t| t == prompt) {
+                    Some(i) => i,
+                    None => {
+                        s.tasks.push(prompt.clone());
+                        s.tasks.len() - 1
+                    }
+                };
+                let index = s.episodes.len();
+                let truth = s.truth;
+                s.current = Some(Episode {
+                    index,
+                    stage: stage.clone(),
+                    task_index,
+                    frames: Vec::new(),
+                    done: false,
+                    truth,
+                });
+                s.features = None;
+            }
+            Event::Truth { stage, what, .. } if what == "complete" => {
+                if let Some(ep) = self.lock().current.as_mut() {
+                    if &ep.stage == stage {
+                        ep.done = true;
+                    }
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+impl State {
+    /// Writes the current episode, if it has frames, and the metadata after it.
+    fn finish(&mut self) -> io::Result<()> {
+        let Some(ep) = self.current.take() else {
+            return Ok(());
+        };
+        if ep.frames.is_empty() {
+            return Ok(());
+        }
+        if self.feature_dim.is_none() {
+            self.feature_dim = ep
+                .frames
+                .iter()
+                .find_map(|f| f.features.as_ref().map(Vec::len));
+        }
+        let from = self.total_frames;
+        let batch = self.frames_batch(&ep, from).map_err(arrow_err)?;
+        let path = self.dir.join(data_path(ep.index));
+        write_parquet(&path, &batch)?;
+        self.total_frames += ep.frames.len();
+        self.episodes.push(EpisodeMeta {
+            index: ep.index,
+            task: self.tasks[ep.task_index].clone(),
+            length: ep.frames.len(),
+            from,
+            label_source: if ep.truth { "truth" } else { "transition" },
+        });
+        self.write_meta()
+    }
+
+    fn frames_batch(
+        &self,
+        ep: &Episode,
+        from: usize,
+    ) -> Result<RecordBatch, arrow_schema::ArrowError> {
+        let n = ep.frames.len();
+        let dof = self.dof;
+        let floats = |get: &dyn Fn(&Frame) -> &[f32],
+                      width: usize|
+         -> Result<ArrayRef, arrow_schema::ArrowError> {
+            let mut values = Vec::with_capacity(n * width);
+            for f in &ep.frames {
+                let v = get(f);
+                values.extend((0..width).map(|k| v.get(k).copied().unwrap_or(f32::NAN)));
+            }
+            Ok(Arc::new(FixedSizeListArray::try_new(
+                Arc::new(Field::new("item", DataType::Float32, true)),
+                width as i32,
+                Arc::new(Float32Array::from(values)),
+                None,
+            )?))
+        };
+        let mut fields = Vec::new();
+        let mut columns: Vec<ArrayRef> = Vec::new();
+        let mut add = |name: &str, col: ArrayRef| {
+            fields.push(Field::new(name, col.data_type().clone(), false));
+            columns.push(col);
+        };
+        add("observation.state", floats(&|f| &f.state, dof)?);
+        for (k, (cam, _)) in self.cameras.iter().enumerate() {
+            let bytes = BinaryArray::from_iter_values(
+                ep.frames
+                    .iter()
+                    .map(|f| f.images.get(k).map_or(&[][..], Vec::as_slice)),
+            );
+            let paths = StringArray::from(vec![None::<&str>; n]);
+            let image = StructArray::from(vec![
+                (
+                    Arc::new(Field::new("bytes", DataType::Binary, true)),
+                    Arc::new(bytes) as ArrayRef,
+                ),
+                (
+                    Arc::new(Field::new("path", DataType::Utf8, true)),
+                    Arc::new(paths) as ArrayRef,
+                ),
+            ]);
+            add(&format!("observation.images.{cam}"), Arc::new(image));
+        }
+        add("action", floats(&|f| &f.action, dof)?);
+        if let Some(dim) = self.feature_dim {
+            add(
+                "observation.vla_features",
+                floats(&|f| f.features.as_deref().unwrap_or(&[]), dim)?,
+            );
+        }
+        let fps = self.fps;
+        add(
+            "timestamp",
+            Arc::new(Float32Array::from_iter_values(
+                (0..n).map(|i| (i as f64 / fps) as f32),
+            )),
+        );
+        let ints = |f: &dyn Fn(usize) -> i64| -> ArrayRef {
+            Arc::new(Int64Array::from_iter_values((0..n).map(f)))
+        };
+        add("frame_index", ints(&|i| i as i64));
+        add("episode_index", ints(&|_| ep.index as i64));
+        add("index", ints(&|i| (from + i) as i64));
+        add("task_index", ints(&|_| ep.task_index as i64));
+        add(
+            "subtask.in_progress",
+            ints(&|i| i64::from(ep.frames[i].in_progress)),
+        );
+        let source = if ep.truth { "truth" } else { "transition" };
+        add(
+            "subtask.label_source",
+            Arc::new(StringArray::from(vec![source; n])),
+        );
+        RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
+    }
+
+    fn write_meta(&self) -> io::Result<()> {
+        // Tasks.
+        let tasks = RecordBatch::try_new(
+            Arc::new(Schema::new(vec![
+                Field::new("task_index", DataType::Int64, false),
+                Field::new("task", DataType::Utf8, false),
+            ])),
+            vec![
+                Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
+                Arc::new(StringArray::from_iter_values(&self.tasks)),
+            ],
+        )
+        .map_err(arrow_err)?;
+        write_parquet(&self.dir.join("meta/tasks.parquet"), &tasks)?;
+        // Episodes.
+        let e = &self.episodes;
+        let mut task_lists = ListBuilder::new(StringBuilder::new());
+        for ep in e {
+            task_lists.values().append_value(&ep.task);
+            task_lists.append(true);
+        }
+        let col = |f: &dyn Fn(&EpisodeMeta) -> i64| -> ArrayRef {
+            Arc::new(Int64Array::from_iter_values(e.iter().map(f)))
+        };
+        let tasks_col: ArrayRef = Arc::new(task_lists.finish());
+        let columns: Vec<(&str, ArrayRef)> = vec![
+            ("episode_index", col(&|m| m.index as i64)),
+            ("tasks", tasks_col),
+            ("length", col(&|m| m.length as i64)),
+            ("data/chunk_index", col(&|m| (m.index / CHUNK) as i64)),
+            ("data/file_index", col(&|m| (m.index % CHUNK) as i64)),
+            ("dataset_from_index", col(&|m| m.from as i64)),
+            ("dataset_to_index", col(&|m| (m.from + m.length) as i64)),
+            ("meta/episodes/chunk_index", col(&|_| 0)),
+            ("meta/episodes/file_index", col(&|_| 0)),
+            (
+                "subtask.label_source",
+                Arc::new(StringArray::from_iter_values(
+                    e.iter().map(|m| m.label_source),
+                )),
+            ),
+        ];
+        let schema = Schema::new(
+            columns
+                .iter()
+                .map(|(n, c)| Field::new(*n, c.data_type().clone(), false))
+                .collect::<Vec<_>>(),
+        );
+        let episodes = RecordBatch::try_new(
+            Arc::new(schema),
+            columns.into_iter().map(|(_, c)| c).collect(),
+        )
+        .map_err(arrow_err)?;
+        write_parquet(
+            &self.dir.join("meta/episodes/chunk-000/file-000.parquet"),
+            &episodes,
+        )?;
+        write_atomic(
+            &self.dir.join("meta/info.json"),
+            serde_json::to_string_pretty(&self.info())
+                .expect("info is JSON")
+                .as_bytes(),
+        )
+    }
+
+    fn info(&self) -> serde_json::Value {
+        use serde_json::json;
+        let vector = |n: usize| json!({"dtype": "float32", "shape": [n], "names": null});
+        let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
+        let mut features = BTreeMap::new();
+        features.insert("observation.state".to_owned(), vector(self.dof));
+        for (cam, [h, w]) in &self.cameras {
+            features.insert(
+                format!("observation.images.{cam}"),
+                json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]}),
+            );
+        }
+        features.insert("action".to_owned(), vector(self.dof));
+        if let Some(d) = self.feature_dim {
+            features.insert("observation.vla_features".to_owned(), vector(d));
+        }
+        features.insert("timestamp".to_owned(), scalar("float32"));
+        for k in [
+            "frame_index",
+            "episode_index",
+            "index",
+            "task_index",
+            "subtask.in_progress",
+        ] {
+            features.insert(k.to_owned(), scalar("int64"));
+        }
+        features.insert("subtask.label_source".to_owned(), scalar("string"));
+        let n = self.episodes.len();
+        json!({
+            "codebase_version": "v3.0",
+            "robot_type": self.robot_type,
+            "total_episodes": n,
+            "total_frames": self.total_frames,
+            "total_tasks": self.tasks.len(),
+            "chunks_size": CHUNK,
+            "fps": self.fps,
+            "splits": {"train": format!("0:{n}")},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": null,
+            "features": features,
+        })
+    }
+}
+
+fn data_path(episode: usize) -> String {
+    format!(
+        "data/chunk-{:03}/file-{:03}.parquet",
+        episode / CHUNK,
+        episode % CHUNK
+    )
+}
+
+fn arrow_err(e: arrow_schema::ArrowError) -> io::Error {
+    io::Error::other(e.to_string())
+}
+
+/// Writes `bytes` to a hidden temporary file beside `path`, then renames it over `path`, so a
+/// reader sees the old file or the new one, never half of one.
+fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let tmp = temp_beside(path)?;
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
+
+fn temp_beside(path: &Path) -> io::Result<PathBuf> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    // A leading dot: pyarrow and LeRobot skip such files when they list a directory.
+    Ok(dir.join(format!(".{name}.tmp")))
+}
+
+fn write_parquet(path: &Path, batch: &RecordBatch) -> io::Result<()> {
+    let tmp = temp_beside(path)?;
+    let file = std::fs::File::create(&tmp)?;
+    let mut w = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None)
+        .map_err(|e| io::Error::other(e.to_string()))?;
+    w.write(batch)
+        .map_err(|e| io::Error::other(e.to_string()))?;
+    let file = w
+        .into_inner()
+        .map_err(|e| io::Error::other(e.to_string()))?;
+    file.sync_all()?;
+    drop(file);
+    std::fs::rename(&tmp, path)
+}
+
+/// The robot, with every executed step recorded: each action row is executed on its own, with
+/// the observation it was executed from (the first row's is the observation the chunk was
+/// asked with; each later one is observed just before its row). The frames of a chunk are kept
+/// once it was executed whole, as the trace counts executed steps.
+pub struct RecordingRobot<R> {
+    inner: R,
+    recorder: Recorder,
+    last: Option<Observation>,
+}
+
+impl<R: Robot + Send> Robot for RecordingRobot<R> {
+    async fn observe(&mut self) -> Result<Observation, RobotError> {
+        let obs = self.inner.observe().await?;
+        self.last = Some(obs.clone());
+        Ok(obs)
+    }
+
+    async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
+        // Kept only when the whole chunk was executed: a chunk cut short (a fault, a stop)
+        // is not in the trace's count of executed steps either.
+        let mut frames = Vec::new();
+        for row in actions.chunks_exact(dof.max(1)) {
+            let obs = match self.last.take() {
+                Some(o) => o,
+                None => self.inner.observe().await?,
+            };
+            let frame = self
+                .recorder
+                .frame(&obs, row)
+                .map_err(|e| RobotError::new("record", e.to_string()))?;
+            self.inner.execute(row, dof).await?;
+            frames.extend(frame);
+        }
+        self.recorder.commit(frames);
+        Ok(())
+    }
+
+    async fn stop(&mut self) -> Result<(), RobotError> {
+        self.last = None;
+        self.inner.stop().await
+    }
+
+    async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
+        self.last = None;
+        self.inner.home(pose).await
+    }
+}
+
+/// The VLA, with the latest reply's features kept for the frames its chunk becomes.
+pub struct RecordingVla<V> {
+    inner: V,
+    recorder: Recorder,
+}
+
+impl<V: Vla + Send> Vla for RecordingVla<V> {
+    async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
+        let r = self.inner.infer(obs, prompt).await?;
+        if let Some(f) = &r.features {
+            self.recorder.lock().features = Some(f.clone());
+        }
+        Ok(r)
+    }
+}
+
+/// The rows of a dataset's data files that a head is fitted on: `observation.vla_features`,
+/// `subtask.in_progress`, `episode_index`.
+pub fn read_for_fit(dir: &Path) -> io::Result<crate::head::fit::Data> {
+    use arrow_array::Array;
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float32Type, Int64Type};
+    let bad = |m: String| io::Error::new(io::ErrorKind::InvalidData, m);
+    let mut files: Vec<PathBuf> = Vec::new();
+    for chunk in std::fs::read_dir(dir.join("data"))? {
+        let chunk = chunk?.path();
+        for f in std::fs::read_dir(&chunk)? {
+            let f = f?.path();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if name.ends_with(".parquet") && !name.starts_with('.') {
+                files.push(f);
+            }
+        }
+    }
+    files.sort();
+    let mut data = crate::head::fit::Data {
+        features: Vec::new(),
+        dim: 0,
+        labels: Vec::new(),
+        episodes: Vec::new(),
+        outputs: Vec::new(),
+    };
+    for f in files {
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&f)?,
+        )
+        .and_then(|b| b.build())
+        .map_err(|e| bad(format!("{}: {e}", f.display())))?;
+        for batch in reader {
+            let batch = batch.map_err(|e| bad(format!("{}: {e}", f.display())))?;
+            let col = |name: &str| {
+                batch.column_by_name(name).ok_or_else(|| {
+                    bad(format!(
+                        "{}: no column `{name}` (record with features: `--sim-features`, or a VLA that sends them)",
+                        f.display()
+                    ))
+                })
+            };
+            let feats = col("observation.vla_features")?.as_fixed_size_list();
+            let dim = feats.value_length() as usize;
+            data.dim = dim;
+            data.features.extend(
+                feats
+                    .values()
+                    .as_primitive::<Float32Type>()
+                    .values()
+                    .iter()
+                    .copied(),
+            );
+            let labels = col("subtask.in_progress")?.as_primitive::<Int64Type>();
+            data.labels
+                .extend(labels.values().iter().map(|&l| l as f32));
+            let eps = col("episode_index")?.as_primitive::<Int64Type>();
+            data.episodes.extend(eps.values().iter().map(|&e| e as u32));
+            if feats.len() != labels.len() {
+                return Err(bad(format!(
+                    "{}: columns of different lengths",
+                    f.display()
+                )));
+            }
+        }
+    }
+    if data.features.iter().any(|v| !v.is_finite()) {
+        return Err(bad(
+            "some frames have no features (their reply carried none)".into(),
+        ));
+    }
+    Ok(data)
+}

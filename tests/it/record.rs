@@ -1,0 +1,258 @@
+//! `--record DIR`: LeRobot v3.0 datasets, read back with pyarrow (`tests/lerobot_check.py`)
+//! and checked against the trace and its ground truth; interrupted and failing recordings;
+//! the record → fit → run loop through a dataset.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::common::{BIN, PACE, candy_with, engine, python, wait_exit};
+
+/// Checks the dataset against the trace with pyarrow; `partial` for a killed run.
+fn check(dataset: &Path, trace: &Path, partial: bool) -> String {
+    let mut cmd = Command::new(python());
+    cmd.args(["tests/lerobot_check.py"]).arg(dataset).arg(trace);
+    if partial {
+        cmd.arg("--partial");
+    }
+    let o = cmd.output().unwrap();
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn record(task: &str, dir: &Path, extra: &[&str]) -> (std::process::Output, std::path::PathBuf) {
+    let dataset = dir.join("ds");
+    let trace = dir.join("t.jsonl");
+    let mut args = vec![
+        "run",
+        task,
+        "--sim-image",
+        "24x32",
+        "-q",
+        "--record",
+        dataset.to_str().unwrap(),
+        "--trace",
+        trace.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    (engine(&args), dataset)
+}
+
+#[test]
+fn a_simulated_run_is_a_dataset_with_every_step_and_labels_from_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let (o, dataset) = record("tasks/candy.yaml", dir.path(), &["--seed", "3"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let out = check(&dataset, &dir.path().join("t.jsonl"), false);
+    assert!(out.contains("6 episodes"), "{out}");
+    // Failed attempts (an item slipped) and recoveries are episodes too, each its own task.
+    let dir = tempfile::tempdir().unwrap();
+    let (o, dataset) = record(
+        "tasks/salad-recovery.yaml",
+        dir.path(),
+        &[
+            "--seed",
+            "5",
+            "--sim-fail-rate",
+            "0.3",
+            "--sim-fail-on",
+            "right_items",
+        ],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    check(&dataset, &dir.path().join("t.jsonl"), false);
+}
+
+#[test]
+fn pipelined_runs_record_every_step_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_with(dir.path(), "  inference: pipelined");
+    let (o, dataset) = record(&task, dir.path(), &["--seed", "1"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    check(&dataset, &dir.path().join("t.jsonl"), false);
+}
+
+/// A recorded run against the Python VLA on a paced simulated robot, so that it lasts long
+/// enough to be stopped in the middle; returns it once `episodes` are written.
+fn slow_recording(dir: &Path, episodes: u64) -> (crate::common::Peer, std::process::Child) {
+    let port = crate::common::free_port();
+    let vla = crate::common::python_vla(port, &["--schedule", "0.9*12,0.1"]);
+    let dataset = dir.join("ds");
+    let child = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--vla",
+            "zenoh",
+            "--robot",
+            "sim",
+            "--sim-pace",
+            PACE,
+            "--sim-image",
+            "24x32",
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "-q",
+            "--record",
+        ])
+        .arg(&dataset)
+        .arg("--trace")
+        .arg(dir.join("t.jsonl"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let written = std::fs::read_to_string(dataset.join("meta/info.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["total_episodes"].as_u64())
+            .unwrap_or(0);
+        if written >= episodes {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no episodes written"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    (vla, child)
+}
+
+#[test]
+fn sigint_closes_the_episode_it_interrupts_and_kill_9_leaves_the_finished_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_vla, mut child) = slow_recording(dir.path(), 2);
+    let pid = child.id().to_string();
+    Command::new("kill").args(["-INT", &pid]).status().unwrap();
+    let status = wait_exit(&mut child, 20);
+    assert_eq!(status.code(), Some(130));
+    let out = check(&dir.path().join("ds"), &dir.path().join("t.jsonl"), false);
+    assert!(!out.contains(" 0 episodes"), "{out}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let (_vla, mut child) = slow_recording(dir.path(), 2);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    check(&dir.path().join("ds"), &dir.path().join("t.jsonl"), true);
+}
+
+#[test]
+fn a_write_error_stops_the_run_with_the_robot_at_home() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    std::fs::create_dir_all(&dataset).unwrap();
+    // `data` is a file: the first episode cannot be written.
+    std::fs::write(dataset.join("data"), b"in the way").unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "-q",
+        "--record",
+        dataset.to_str().unwrap(),
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("the robot was stopped and sent home"), "{err}");
+    // The trace stops at the transition whose episode could not be written; the file is whole.
+    let ev = crate::common::events(&trace);
+    let last = ev.last().unwrap();
+    assert_eq!(last["event"], "transition", "{last}");
+    // A second recording into the same directory is refused once it holds a dataset.
+    let dir = tempfile::tempdir().unwrap();
+    let (o, dataset) = record("tasks/candy.yaml", dir.path(), &[]);
+    assert_eq!(o.status.code(), Some(0));
+    let again = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "-q",
+        "--record",
+        dataset.to_str().unwrap(),
+    ]);
+    assert_eq!(again.status.code(), Some(2));
+}
+
+#[test]
+fn sim_record_writes_a_dataset_that_head_fit_reads_and_the_head_then_gates_candy() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    let run = |args: &[&str]| {
+        let o = Command::new(BIN).args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    run(&[
+        "sim",
+        "record",
+        "tasks/candy.yaml",
+        "--episodes",
+        "8",
+        "--seed",
+        "100",
+        "--sim-image",
+        "8x8",
+        "--lerobot",
+        &path("ds"),
+    ]);
+    let report = run(&["head", "fit", &path("ds"), "-o", &path("head.safetensors")]);
+    let held = report.lines().find(|l| l.starts_with("held-out")).unwrap();
+    assert!(held.contains("accuracy"), "{report}");
+    let task = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace("defaults:\n", "defaults:\n  head: head.safetensors\n");
+    std::fs::write(path("candy.yaml"), task).unwrap();
+    for seed in 0..5 {
+        let trace = path(&format!("t{seed}.jsonl"));
+        run(&[
+            "run",
+            &path("candy.yaml"),
+            "--sim-features",
+            "--seed",
+            &seed.to_string(),
+            "-q",
+            "--trace",
+            &trace,
+        ]);
+        let ev = crate::common::events(trace.as_ref());
+        assert!(
+            ev.iter()
+                .filter(|e| e["event"] == "inference")
+                .all(|e| e["p_source"] == "head")
+        );
+        assert_eq!(ev.last().unwrap()["outcome"], "success");
+        let early = ev
+            .iter()
+            .filter(|e| e["event"] == "truth" && e["what"] == "left_undone")
+            .count();
+        assert_eq!(early, 0, "seed {seed}");
+    }
+}
