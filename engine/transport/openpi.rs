@@ -167,7 +167,10 @@ impl Vla for OpenpiVla {
             let deadline = tokio::time::Instant::now() + self.opts.connect_timeout;
             self.open(deadline).await?;
         }
-        let payload = wire::encode_observation(obs, Some(prompt));
+        let payload = match to_chw(obs) {
+            Some(chw) => wire::encode_observation(&chw, Some(prompt)),
+            None => wire::encode_observation(obs, Some(prompt)),
+        };
         // Taken out while the request is in flight: if this future is dropped before the
         // reply was read, the connection is gone and the next request opens another.
         let mut socket = self.socket.take().expect("connected above");
@@ -205,6 +208,40 @@ impl Vla for OpenpiVla {
             }
         }
     }
+}
+
+/// The observation with HWC camera images made CHW, as openpi's ALOHA example sends them;
+/// `None` when they all are CHW already.
+fn to_chw(obs: &Observation) -> Option<Observation> {
+    let hwc = |shape: &[usize]| matches!(shape, [_, _, 3]) && shape[0] != 3;
+    if !obs.images.iter().any(|i| hwc(&i.shape)) {
+        return None;
+    }
+    let images = obs
+        .images
+        .iter()
+        .map(|img| {
+            if !hwc(&img.shape) {
+                return img.clone();
+            }
+            let (h, w) = (img.shape[0], img.shape[1]);
+            let mut data = vec![0u8; 3 * h * w];
+            for (i, px) in img.data.chunks_exact(3).enumerate() {
+                for (c, v) in px.iter().enumerate() {
+                    data[c * h * w + i] = *v;
+                }
+            }
+            crate::exec::Image {
+                name: img.name.clone(),
+                shape: vec![3, h, w],
+                data: data.into(),
+            }
+        })
+        .collect();
+    Some(Observation {
+        state: obs.state.clone(),
+        images,
+    })
 }
 
 impl OpenpiVla {
@@ -306,5 +343,23 @@ mod tests {
                 .contains("wss")
         );
         assert!(host_port("ws://x:port").is_err());
+    }
+
+    #[test]
+    fn hwc_images_are_sent_chw() {
+        let img = crate::exec::Image {
+            name: "cam_high".into(),
+            shape: vec![1, 2, 3],
+            // Two pixels: (1, 2, 3) and (4, 5, 6).
+            data: vec![1, 2, 3, 4, 5, 6].into(),
+        };
+        let obs = Observation {
+            state: vec![0.0],
+            images: vec![img],
+        };
+        let chw = to_chw(&obs).unwrap();
+        assert_eq!(chw.images[0].shape, [3, 1, 2]);
+        assert_eq!(&chw.images[0].data[..], [1, 4, 2, 5, 3, 6]);
+        assert!(to_chw(&chw).is_none());
     }
 }

@@ -264,3 +264,25 @@ fn an_absent_server_exits_3_within_the_connect_timeout() {
     let o = engine(&["run", "tasks/candy.yaml", "--vla", "openpi", "-q"]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn hwc_cameras_reach_the_server_chw_as_openpis_aloha_example_sends_them() {
+    // The server raises (a traceback, a fault) on anything but uint8 CHW images.
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _s = server(port, &["--schedule", "0.9,0.1"]);
+    let trace = dir.path().join("t.jsonl");
+    let o = run_openpi(
+        "tasks/candy.yaml",
+        port,
+        &trace,
+        &["--sim-layout", "hwc", "--sim-image", "48x64"],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(faults(&events(&trace)).is_empty());
+}

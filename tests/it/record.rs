@@ -256,3 +256,57 @@ fn sim_record_writes_a_dataset_that_head_fit_reads_and_the_head_then_gates_candy
         assert_eq!(early, 0, "seed {seed}");
     }
 }
+
+#[test]
+fn on_a_robot_without_ground_truth_the_labels_come_from_the_transitions() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = crate::common::free_port();
+    let _robot = crate::common::python_robot(port, &["--hz", "1000", "--image", "3x24x32"]);
+    let dataset = dir.path().join("ds");
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy.yaml",
+        "--vla",
+        "sim",
+        "--robot",
+        "zenoh",
+        "--sim-pace",
+        PACE,
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--record",
+        dataset.to_str().unwrap(),
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let script = format!(
+        "import pyarrow.dataset as ds\nt = ds.dataset('{}/data', format='parquet').to_table()\n\
+         assert set(t.column('subtask.label_source').to_pylist()) == {{'transition'}}\n\
+         assert set(t.column('subtask.in_progress').to_pylist()) == {{1}}\nprint(t.num_rows)",
+        dataset.display()
+    );
+    let out = Command::new(python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    let steps: u64 = crate::common::events(&trace)
+        .iter()
+        .filter(|e| e["event"] == "actions")
+        .map(|e| e["steps"].as_u64().unwrap())
+        .sum();
+    assert_eq!(rows as u64, steps);
+}
