@@ -247,3 +247,29 @@ pub fn seed(seed: u64) -> SimConfig {
         ..SimConfig::default()
     }
 }
+
+/// A candy run whose VLA said `p` 0.9 five times, then 0.1: every stage in order, each ended
+/// by its sixth reply, the first below the threshold.
+pub fn assert_candy_ends_on_the_sixth_reply(ev: &[serde_json::Value]) {
+    let transitions: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| e["from"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        transitions,
+        [
+            "gummies",
+            "kinder#1",
+            "kinder#2",
+            "snickers#1",
+            "snickers#2",
+            "lollipop"
+        ]
+    );
+    for e in ev.iter().filter(|e| e["event"] == "inference") {
+        let low = e["p"].as_f64().unwrap() < 0.2;
+        assert_eq!(low, e["n"] == 6, "{e}");
+        assert_eq!(e["gate"] == "complete", low, "{e}");
+    }
+}

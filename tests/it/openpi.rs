@@ -75,27 +75,8 @@ fn candy_runs_against_an_openpi_server_with_transitions_at_its_low_p() {
     // The metadata frame, as the server sent it.
     assert_eq!(started["vla_metadata"]["policy"], "scripted");
     assert_eq!(started["vla_metadata"]["action_horizon"], 50);
-    let transitions: Vec<&str> = ev
-        .iter()
-        .filter(|e| e["event"] == "transition")
-        .map(|e| e["from"].as_str().unwrap())
-        .collect();
-    assert_eq!(
-        transitions,
-        [
-            "gummies",
-            "kinder#1",
-            "kinder#2",
-            "snickers#1",
-            "snickers#2",
-            "lollipop"
-        ]
-    );
-    // Each stage ends on its sixth reply, the first with p < 0.2.
+    crate::common::assert_candy_ends_on_the_sixth_reply(&ev);
     for e in ev.iter().filter(|e| e["event"] == "inference") {
-        let low = e["p"].as_f64().unwrap() < 0.2;
-        assert_eq!(low, e["n"] == 6, "{e}");
-        assert_eq!(e["gate"] == "complete", low, "{e}");
         // openpi's timing fields are kept.
         assert!(e["reply"]["policy_timing"]["infer_ms"].is_f64(), "{e}");
         assert!(e["reply"]["server_timing"]["infer_ms"].is_f64(), "{e}");

@@ -105,28 +105,7 @@ fn python_vla_drives_candy(dtype: &str) {
     let port = free_port();
     let _vla = python_vla(port, &["--schedule", "0.9*5,0.1", "--dtype", dtype]);
     let ev = against_python_vla(dir.path(), "tasks/candy.yaml", port);
-    let transitions: Vec<&str> = ev
-        .iter()
-        .filter(|e| e["event"] == "transition")
-        .map(|e| e["from"].as_str().unwrap())
-        .collect();
-    assert_eq!(
-        transitions,
-        [
-            "gummies",
-            "kinder#1",
-            "kinder#2",
-            "snickers#1",
-            "snickers#2",
-            "lollipop"
-        ]
-    );
-    // Each stage ends exactly on its first reply with p < 0.2: the sixth.
-    for e in ev.iter().filter(|e| e["event"] == "inference") {
-        let low = e["p"].as_f64().unwrap() < 0.2;
-        assert_eq!(low, e["n"] == 6, "{e}");
-        assert_eq!(e["gate"] == "complete", low, "{e}");
-    }
+    crate::common::assert_candy_ends_on_the_sixth_reply(&ev);
     // Extra reply fields are kept.
     let first = ev.iter().find(|e| e["event"] == "inference").unwrap();
     assert_eq!(first["reply"]["policy_timing"]["infer_ms"], 0.0);
