@@ -10,6 +10,7 @@
 mod common;
 
 mod acl;
+mod aloha;
 mod analyze;
 mod build;
 mod cli;

@@ -1,0 +1,50 @@
+# yaml-language-server: $schema=../../schema/task.schema.json
+#
+# gym-aloha's transfer-cube task as seqrun stages, on its MuJoCo ALOHA with end-effector
+# control (examples/aloha_sim/driver.py): the right arm picks the cube up, then hands it to the
+# left arm. The action space is the scene's: per arm the gripper's target position (metres),
+# orientation (a unit quaternion w, x, y, z) and opening (0 closed, 1 open).
+version: 1
+task: aloha-transfer-cube
+description: Pick the cube up with the right arm and hand it over to the left arm (gym-aloha, MuJoCo).
+
+defaults:
+  threshold: 0.2
+  timeout_s: 60
+  actions_per_chunk: 25
+
+robot:
+  name: aloha-sim-ee
+  dof: 16
+  max_step: 0.05        # metres (or quaternion units) per 20 ms step
+  arms:
+    left:
+      joints: [0, 1, 2, 3, 4, 5, 6, 7]
+      gripper: 7
+      limits: &ee
+        - [-0.5, 0.5]   # x
+        - [0.2, 0.8]    # y
+        - [0.0, 0.6]    # z
+        - [-1.0, 1.0]   # qw
+        - [-1.0, 1.0]   # qx
+        - [-1.0, 1.0]   # qy
+        - [-1.0, 1.0]   # qz
+        - [0.0, 1.0]    # gripper
+    right:
+      joints: [8, 9, 10, 11, 12, 13, 14, 15]
+      gripper: 15
+      limits: *ee
+  # Between the stages: the left gripper where the scene starts it, the right one beside the
+  # meeting point, tilted down, closed (so a cube it holds stays held).
+  home: [-0.31718881, 0.5, 0.29525084, 1.0, 0.0, 0.0, 0.0, 0.0,
+         0.1, 0.5, 0.3, 0.8660254, 0.0, -0.5, 0.0, 0.0]
+
+subtasks:
+  - id: pick
+    prompt: Pick up the cube with the right arm
+    arm: right
+    timeout_s: 20       # the expert's pick takes 6 s of simulated time
+    on_timeout: {retry: 2}
+  - id: handover
+    prompt: Hand the cube to the left arm
+    arm: both

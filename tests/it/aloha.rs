@@ -1,0 +1,112 @@
+//! seqrun on physics it did not write: gym-aloha's MuJoCo ALOHA behind the robot protocol
+//! (`examples/aloha_sim/driver.py`), a scripted expert as the VLA (`expert.py`, a privileged
+//! oracle), the transfer-cube task as two stages.
+
+use std::process::Command;
+
+use crate::common::{Peer, engine, events, free_port, python, start};
+
+fn driver(port: u16, seed: u32) -> Peer {
+    let mut cmd = Command::new(python());
+    cmd.args(["examples/aloha_sim/driver.py", "--listen"])
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .args(["--seed", &seed.to_string()]);
+    start(
+        cmd,
+        "examples/aloha_sim/driver.py",
+        "aloha driver: answering",
+    )
+}
+
+fn expert(port: u16, driver: u16) -> Peer {
+    let mut cmd = Command::new(python());
+    cmd.args(["examples/aloha_sim/expert.py", "--listen"])
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .arg("--connect")
+        .arg(format!("tcp/127.0.0.1:{driver}"));
+    start(
+        cmd,
+        "examples/aloha_sim/expert.py",
+        "aloha expert: answering",
+    )
+}
+
+#[test]
+fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dport, eport) = (free_port(), free_port());
+    let _driver = driver(dport, 0);
+    let _expert = expert(eport, dport);
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "examples/aloha_sim/transfer.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "zenoh",
+        "--connect",
+        &format!("tcp/127.0.0.1:{dport}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{eport}"),
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    let transitions: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        transitions,
+        [("pick", "completion"), ("handover", "completion")]
+    );
+    // Each stage ended on the expert's low p, sent once the env's staged reward said so.
+    for stage in ["pick", "handover"] {
+        let last = ev
+            .iter()
+            .filter(|e| e["event"] == "inference" && e["stage"] == stage)
+            .last()
+            .unwrap();
+        assert_eq!(last["gate"], "complete", "{last}");
+        assert!(last["p"].as_f64().unwrap() < 0.2);
+        let reward = last["reply"]["oracle"]["reward"].as_i64().unwrap();
+        assert!(reward >= if stage == "pick" { 2 } else { 4 }, "{last}");
+    }
+    // The env's own signal, reported by the driver as ground truth: the cube was handed over
+    // and is still held by the left arm after the last homing.
+    let truths: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "truth")
+        .map(|e| e["what"].as_str().unwrap())
+        .collect();
+    assert!(
+        truths.iter().any(|t| t.starts_with("reached 2")),
+        "{truths:?}"
+    );
+    assert!(
+        truths.iter().any(|t| t.starts_with("reached 4")),
+        "{truths:?}"
+    );
+    assert_eq!(
+        truths.last(),
+        Some(&"at home: reward 4 (success)"),
+        "{truths:?}"
+    );
+    // Every executed step went through the safety rules; what they changed, the trace says.
+    let executed: u64 = ev
+        .iter()
+        .filter(|e| e["event"] == "actions")
+        .map(|e| e["steps"].as_u64().unwrap())
+        .sum();
+    assert!(executed >= 500, "{executed}");
+    assert_eq!(ev.last().unwrap()["outcome"], "success");
+}
