@@ -73,8 +73,7 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
     for stage in ["pick", "handover"] {
         let last = ev
             .iter()
-            .filter(|e| e["event"] == "inference" && e["stage"] == stage)
-            .last()
+            .rfind(|e| e["event"] == "inference" && e["stage"] == stage)
             .unwrap();
         assert_eq!(last["gate"], "complete", "{last}");
         assert!(last["p"].as_f64().unwrap() < 0.2);
