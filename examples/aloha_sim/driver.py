@@ -6,9 +6,9 @@ seqrun did not write.
 `execute` steps the simulation once per action (50 Hz of simulated time; `--realtime` also
 takes the time on the wall clock), `observe` renders the three cameras (small by default:
 rendering is the slow part on a CPU), `home` moves both grippers to the pose in 50 steps,
-`stop` holds. Every change of the scene's staged reward (1 touched, 2 lifted, 3 both touch, 4
-handed over) goes back to the engine as a `truth` event; `<prefix>/aloha/state` tells the
-expert the scene's true state.
+`stop` holds. Each stage the scene's staged reward reaches (1 touched, 2 lifted, 3 both touch,
+4 handed over: gym-aloha's `is_success`) goes back to the engine as a `truth` event, and the
+reward at every homing; `<prefix>/aloha/state` tells the expert the scene's true state.
 
     MUJOCO_GL=osmesa python3 examples/aloha_sim/driver.py --listen tcp/127.0.0.1:7448 --seed 0
 
@@ -103,8 +103,8 @@ def main():
         start = scene.command.copy()
         events = run([start + (pose - start) * (k + 1) / 50 for k in range(50)])
         with lock:
-            ok = "success" if scene.reward == 4 else "not handed over"
-            events.append(truth(f"at home: reward {scene.reward} ({ok})"))
+            ok = "handed over" if scene.max_reward == 4 else "not handed over"
+            events.append(truth(f"at home: reward {scene.reward}, {ok}"))
         if args.frames:
             from PIL import Image
 
@@ -139,7 +139,7 @@ def main():
     for q in queryables:
         q.undeclare()
     session.close()
-    print(f"aloha driver: final reward {scene.reward}, success {scene.reward == 4}", flush=True)
+    print(f"aloha driver: final reward {scene.reward}, handed over {scene.max_reward == 4}", flush=True)
     return 0
 
 

@@ -26,6 +26,8 @@ START_LEFT = np.array([-0.31718881, 0.5, 0.29525084, 1, 0, 0, 0, 0.0])
 START_RIGHT = np.array([0.31718881, 0.49999888, 0.29525084, 1, 0, 0, 0, 0.0])
 # Where the cube is handed over.
 MEET = np.array([0.0, 0.5, 0.25])
+# Where the right arm stands, in x and y.
+RIGHT_BASE = np.array([0.469, 0.5])
 
 
 def qmul(a, b):
@@ -100,7 +102,8 @@ class Scene:
             "cube": self.cube().tolist(),
             "reward": self.reward,
             "max_reward": self.max_reward,
-            "success": self.reward == 4,
+            # gym-aloha's `is_success`: the staged reward reached its maximum (handed over).
+            "success": self.max_reward == 4,
         }
 
 
@@ -124,13 +127,16 @@ def plan(prompt, truth):
     cube = np.asarray(truth["cube"])
     text = prompt.lower()
     if "pick" in text:
-        # The right arm picks the cube up and brings it to the meeting point.
+        # The right arm picks the cube up and brings it to the meeting point, its gripper
+        # turned towards the cube as seen from the arm's base.
         grasp = cube + [0, 0, -0.045]
+        yaw = -np.degrees(np.arctan2(cube[1] - RIGHT_BASE[1], RIGHT_BASE[0] - cube[0]))
+        q = qmul(qaxis([0, 0, 1], yaw), PICK_Q)
         r = [
             (0, right),
-            (90, pose(cube + [0, 0, 0.08], PICK_Q, 1)),
-            (130, pose(grasp, PICK_Q, 1)),
-            (170, pose(grasp, PICK_Q, 0)),
+            (90, pose(cube + [0, 0, 0.08], q, 1)),
+            (130, pose(grasp, q, 1)),
+            (170, pose(grasp, q, 0)),
             (200, pose(MEET + [0.05, 0, 0], PICK_Q, 0)),
             (220, pose(MEET, PICK_Q, 0)),
             (300, pose(MEET, PICK_Q, 0)),  # let the cube settle in the gripper

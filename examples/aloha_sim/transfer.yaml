@@ -34,10 +34,10 @@ robot:
       joints: [8, 9, 10, 11, 12, 13, 14, 15]
       gripper: 15
       limits: *ee
-  # Between the stages: the left gripper where the scene starts it, the right one beside the
-  # meeting point, tilted down, closed (so a cube it holds stays held).
+  # Between the stages: the left gripper where the scene starts it, the right one at the
+  # meeting point, tilted down, closed (so a cube it holds stays held, ready to hand over).
   home: [-0.31718881, 0.5, 0.29525084, 1.0, 0.0, 0.0, 0.0, 0.0,
-         0.1, 0.5, 0.3, 0.8660254, 0.0, -0.5, 0.0, 0.0]
+         0.0, 0.5, 0.25, 0.8660254, 0.0, -0.5, 0.0, 0.0]
 
 subtasks:
   - id: pick

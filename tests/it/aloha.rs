@@ -80,8 +80,9 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         let reward = last["reply"]["oracle"]["reward"].as_i64().unwrap();
         assert!(reward >= if stage == "pick" { 2 } else { 4 }, "{last}");
     }
-    // The env's own signal, reported by the driver as ground truth: the cube was handed over
-    // and is still held by the left arm after the last homing.
+    // The env's own signal, reported by the driver as ground truth: the staged reward reached
+    // 4 (gym-aloha's `is_success`: handed over), and the left arm still holds the cube after
+    // the last homing.
     let truths: Vec<&str> = ev
         .iter()
         .filter(|e| e["event"] == "truth")
@@ -97,7 +98,7 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
     );
     assert_eq!(
         truths.last(),
-        Some(&"at home: reward 4 (success)"),
+        Some(&"at home: reward 4, handed over"),
         "{truths:?}"
     );
     // Every executed step went through the safety rules; what they changed, the trace says.
