@@ -107,11 +107,20 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
     }
     let mut out = format!("{t}\n");
     let outcome = s.outcome.map_or("unknown", |o| o.as_str());
-    let done = s.completed().len();
+    // The task's own stages (a recovery's are not part of what a run has to do).
+    let done = s
+        .completed()
+        .iter()
+        .filter(|id| {
+            graph
+                .stage_list()
+                .any(|st| st.id == **id && st.recovers.is_none())
+        })
+        .count();
     let _ = write!(
         out,
         "outcome: {outcome} — {done}/{} stages completed, {} inferences, {:.2} s",
-        graph.stages.len(),
+        graph.main_stages(),
         s.inferences,
         s.t_ms / 1000.0
     );

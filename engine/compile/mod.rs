@@ -793,6 +793,11 @@ impl TaskGraph {
         self.by_id.get(id).copied()
     }
 
+    /// The task's own stages: all but those of recoveries (which a run may never need).
+    pub fn main_stages(&self) -> usize {
+        self.stage_list().filter(|s| s.recovers.is_none()).count()
+    }
+
     /// The stages in execution order.
     pub fn stage_list(&self) -> impl Iterator<Item = &Stage> {
         self.stages.iter().filter_map(|&n| self.stage(n))

@@ -357,7 +357,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?,
         };
         let mut attempt = 1;
-        let mut completed = 0;
+        // The task's own stages completed at least once (a recovery's do not count: a run need
+        // not use them; a stage done again after a loop back counts once).
+        let mut completed: std::collections::BTreeSet<NodeIndex> = Default::default();
         // The attempt each node last started with: what retries and recoveries count on.
         let mut attempts: HashMap<NodeIndex, u32> = HashMap::new();
         // Stages left without completing and not completed since: the run reaches the end but
@@ -438,7 +440,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 );
             };
             if outcome == Outcome::Completed {
-                completed += 1;
+                if stage.recovers.is_none() {
+                    completed.insert(node);
+                }
                 skipped.retain(|(id, _)| *id != stage.id);
             } else if to != node {
                 // Left again after a loop back: the latest way it ended counts.
@@ -466,12 +470,13 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             };
             node = to;
         };
+        let completed = completed.len();
         self.io.emit(Event::RunFinished {
             t_ms: self.io.t(),
             outcome,
             reason: reason.clone(),
             completed,
-            of: g.stages.len(),
+            of: g.main_stages(),
             inferences: self.inferences,
         })?;
         Ok(RunResult {
@@ -929,7 +934,7 @@ pub fn record_unstarted(
         outcome: RunOutcome::Aborted,
         reason: Some(reason.to_owned()),
         completed: 0,
-        of: g.stages.len(),
+        of: g.main_stages(),
         inferences: 0,
     })
 }
