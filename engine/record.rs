@@ -239,7 +239,6 @@ impl TraceSink for Recorder {
             Event::Transition { .. } | Event::RunFinished { .. } => self.lock().finish()?,
             Event::StageStarted { stage, prompt, .. } => {
                 let mut s = self.lock();
-                s.finish()?;
                 let task_index = match s.tasks.iter().position(|t| t == prompt) {
                     Some(i) => i,
                     None => {

@@ -7,9 +7,10 @@
 
 use std::path::PathBuf;
 
-use comfy_table::{ContentArrangement, Table, presets};
+use comfy_table::Table;
 use serde::Serialize;
 
+use super::report;
 use super::{EXIT_INVALID, EXIT_OK, Format, load_and_compile};
 use crate::sim::SimConfig;
 use crate::sim::study::{self, Outcome, Strategy};
@@ -110,7 +111,6 @@ fn evaluate_all(
 }
 
 fn table(rows: &[Outcome], with_stalls: bool) -> Table {
-    let mut t = Table::new();
     let mut header = vec![
         "strategy",
         "early (sequence errors)",
@@ -122,9 +122,7 @@ fn table(rows: &[Outcome], with_stalls: bool) -> Table {
         header.push("stalls");
     }
     header.push("episodes ok");
-    t.load_preset(presets::UTF8_FULL_CONDENSED)
-        .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(header);
+    let mut t = report::table(header);
     for r in rows {
         let mut row = vec![
             r.name.clone(),
@@ -271,22 +269,19 @@ fn flow(a: FlowArgs) -> u8 {
 }
 
 fn flow_table(rows: &[study::FlowOutcome]) -> Table {
-    let mut t = Table::new();
-    t.load_preset(presets::UTF8_FULL_CONDENSED)
-        .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(vec![
-            "task",
-            "completed",
-            "truly done",
-            "sequence errors",
-            "makespan median (s)",
-            "completed: median (s)",
-            "mean (s)",
-            "timeouts",
-            "slipped / recovered",
-            "prompted while blocked",
-            "decisions (wrong)",
-        ]);
+    let mut t = report::table(vec![
+        "task",
+        "completed",
+        "truly done",
+        "sequence errors",
+        "makespan median (s)",
+        "completed: median (s)",
+        "mean (s)",
+        "timeouts",
+        "slipped / recovered",
+        "prompted while blocked",
+        "decisions (wrong)",
+    ]);
     for r in rows {
         t.add_row(vec![
             r.name.clone(),

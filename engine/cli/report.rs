@@ -45,22 +45,29 @@ fn safety_cell(i: &crate::exec::safety::Interventions) -> String {
     parts.join(", ")
 }
 
-/// The table printed at the end of a run.
-pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
+/// A table as every command prints them: condensed UTF-8 borders, columns as wide as their
+/// content.
+pub(super) fn table(header: Vec<&str>) -> Table {
     let mut t = Table::new();
     t.load_preset(presets::UTF8_FULL_CONDENSED)
         .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(vec![
-            "#",
-            "stage",
-            "prompt",
-            "attempts",
-            "inferences",
-            "time (s)",
-            "transition",
-            "truly done",
-            "safety",
-        ]);
+        .set_header(header);
+    t
+}
+
+/// The table printed at the end of a run.
+pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
+    let mut t = table(vec![
+        "#",
+        "stage",
+        "prompt",
+        "attempts",
+        "inferences",
+        "time (s)",
+        "transition",
+        "truly done",
+        "safety",
+    ]);
     // Stages in the order they first ran (an any-order group's choice), then those that did
     // not run, in the task's order.
     let mut order: Vec<&crate::compile::Stage> = s
@@ -184,20 +191,17 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
 
 /// The table `seqrun analyze` prints.
 pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
-    let mut t = Table::new();
-    t.load_preset(presets::UTF8_FULL_CONDENSED)
-        .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(vec![
-            "stage",
-            "inferences",
-            "time (s)",
-            "transition",
-            "entropy",
-            "exec/compl",
-            "KS",
-            "KS p-value",
-            "phases from",
-        ]);
+    let mut t = table(vec![
+        "stage",
+        "inferences",
+        "time (s)",
+        "transition",
+        "entropy",
+        "exec/compl",
+        "KS",
+        "KS p-value",
+        "phases from",
+    ]);
     let opt = |v: Option<f64>, digits: usize| v.map_or("-".to_owned(), |x| format!("{x:.digits$}"));
     for s in a.stages.iter().chain(std::iter::once(&a.overall)) {
         t.add_row(vec![
@@ -220,19 +224,16 @@ pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
 
 /// The table `seqrun sweep` prints.
 pub fn sweep_table(s: &crate::trace::sweep::Sweep) -> String {
-    let mut t = Table::new();
-    t.load_preset(presets::UTF8_FULL_CONDENSED)
-        .set_content_arrangement(ContentArrangement::Disabled)
-        .set_header(vec![
-            "threshold",
-            "debounce",
-            "early",
-            "on time",
-            "late",
-            "mean late (inferences)",
-            "never",
-            "",
-        ]);
+    let mut t = table(vec![
+        "threshold",
+        "debounce",
+        "early",
+        "on time",
+        "late",
+        "mean late (inferences)",
+        "never",
+        "",
+    ]);
     for r in &s.settings {
         t.add_row(vec![
             format!("{}", r.threshold),

@@ -712,11 +712,7 @@ fn launch(a: Launch) -> u8 {
                 return EXIT_INVALID;
             }
             // Ground truth labels the frames only when the robot is the simulator's.
-            let truth = a.robot.unwrap_or(if a.peers.any() {
-                Backend::Zenoh
-            } else {
-                Backend::Sim
-            }) == Backend::Sim;
+            let truth = backends.1 == Backend::Sim;
             match crate::record::Recorder::create(
                 dir,
                 *fps,

@@ -438,20 +438,9 @@ impl Guard for Rule {
         })
     }
     fn reads(&self) -> Vec<String> {
-        fn walk(c: &Cond, out: &mut Vec<String>) {
-            match c {
-                Cond::Output(o) => out.push(o.output.clone()),
-                Cond::All(a) => a.all.iter().for_each(|c| walk(c, out)),
-                Cond::Any(a) => a.any.iter().for_each(|c| walk(c, out)),
-                Cond::Not(n) => walk(&n.not, out),
-                _ => {}
-            }
-        }
-        let mut out = Vec::new();
-        if let Some(c) = &self.when {
-            walk(c, &mut out);
-        }
-        out
+        self.when.as_ref().map_or_else(Vec::new, |c| {
+            c.outputs().into_iter().map(|o| o.output.clone()).collect()
+        })
     }
     fn style(&self) -> EdgeStyle {
         EdgeStyle::Rule

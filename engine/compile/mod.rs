@@ -281,7 +281,9 @@ struct Builder<'t, 'p> {
     junctions: HashMap<(usize, Role), NodeIndex>,
     clusters: Vec<Cluster>,
     /// Any-order groups whose selection edges are added last (their bound needs every other).
-    selects: Vec<(NodeIndex, Arc<guard::Members>, NodeIndex)>,
+    /// Each: the selection junction, the members, where the group goes when they are done,
+    /// and the entry node of each member.
+    selects: Vec<(NodeIndex, Arc<guard::Members>, NodeIndex, Vec<NodeIndex>)>,
     abort: Option<NodeIndex>,
     end: NodeIndex,
     /// Wiring a recovery's items: a `skip` there counts as the recovery failing.
@@ -533,7 +535,7 @@ impl Builder<'_, '_> {
                             handled.push(outcome);
                         }
                     }
-                    self.recovery(i, n, &h, handlers, &handled, on_failure);
+                    self.recovery(i, n, &h, handlers, &handled, on_failure, Some(cont.0));
                 }
             }
             Item::Group(g) => {
@@ -574,7 +576,8 @@ impl Builder<'_, '_> {
                         self.wire(&[c], (end, false), &inner);
                         self.edge(end, select, Arc::new(guard::Pass), 0);
                     }
-                    self.selects.push((select, members, exit.0));
+                    let entries = children.iter().map(|&c| self.entry(c)).collect();
+                    self.selects.push((select, members, exit.0, entries));
                 } else {
                     self.wire(&children, exit, &inner);
                 }
@@ -584,7 +587,7 @@ impl Builder<'_, '_> {
                     self.edge(x, cont.0, Arc::new(guard::Pass), 100);
                 }
                 if let Some(h) = recover {
-                    self.recovery(i, self.entry(i), &h, handlers, &[], Policy::default());
+                    self.recovery(i, self.entry(i), &h, handlers, &[], Policy::default(), None);
                 }
             }
         }
@@ -609,7 +612,9 @@ impl Builder<'_, '_> {
 
     /// The recovery of instance `i`: from its `failed` junction into the recovery (bounded),
     /// otherwise on outwards; the recovery's items return to `main` when they complete, and a
-    /// recovery that fails fails the main part.
+    /// recovery that fails fails the main part (skipping to `cont` when its `on_failure` says
+    /// skip and it has one: a stage's continuation).
+    #[allow(clippy::too_many_arguments)]
     fn recovery(
         &mut self,
         i: usize,
@@ -618,6 +623,7 @@ impl Builder<'_, '_> {
         handlers: &[Handler],
         handled: &[Outcome],
         on_failure: Policy,
+        cont: Option<NodeIndex>,
     ) {
         let inst = &self.plan.insts[i];
         let rec = inst.item.recover().expect("an instance with a recovery");
@@ -651,7 +657,6 @@ impl Builder<'_, '_> {
             Policy::Final(p) => p == FinalPolicy::Skip,
             Policy::Retry(r) => r.then == FinalPolicy::Skip,
         };
-        let cont = self.continuation(i);
         match (skip, cont) {
             (true, Some(c)) => self.edge(failed, c, Arc::new(guard::Pass), 0),
             _ => {
@@ -660,15 +665,6 @@ impl Builder<'_, '_> {
                 }
             }
         }
-    }
-
-    /// Where instance `i` goes on completion: found from its completion edge.
-    fn continuation(&self, i: usize) -> Option<NodeIndex> {
-        let n = self.node[i]?;
-        self.graph
-            .edges_directed(n, Direction::Outgoing)
-            .find(|e| e.weight().priority == 0)
-            .map(|e| e.target())
     }
 
     /// The `next` rules of instance `i`, as edges from `from` tried before everything else.
@@ -710,17 +706,15 @@ impl Builder<'_, '_> {
             .edge_weights()
             .filter_map(|e| e.guard.bound())
             .fold(1u32, |a, b| a.saturating_add(b));
-        for (select, members, exit) in std::mem::take(&mut self.selects) {
-            let max = reentries;
-            for k in 0..members.members.len() {
-                let c = self.plan_member(&members, k);
+        for (select, members, exit, entries) in std::mem::take(&mut self.selects) {
+            for (k, entry) in entries.into_iter().enumerate() {
                 self.edge(
                     select,
-                    c,
+                    entry,
                     Arc::new(guard::Select {
                         members: members.clone(),
                         k,
-                        max,
+                        max: reentries,
                     }),
                     k as i32,
                 );
@@ -732,17 +726,6 @@ impl Builder<'_, '_> {
                 1000,
             );
         }
-    }
-
-    /// The entry node of member `k` of an any-order group.
-    fn plan_member(&self, members: &guard::Members, k: usize) -> NodeIndex {
-        let end = members.members[k].1;
-        let (&(c, _), _) = self
-            .junctions
-            .iter()
-            .find(|(key, n)| key.1 == Role::MemberEnd && **n == end)
-            .expect("a member's end junction");
-        self.entry(c)
     }
 }
 

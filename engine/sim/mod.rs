@@ -407,15 +407,14 @@ impl Item {
     fn blocked(&self, now: Duration) -> bool {
         self.blocked_until.is_some_and(|t| now < t)
     }
+}
 
-    /// Whether this item is the main part `main` or inside it.
-    fn under(&self, main: &str) -> bool {
-        self.stage == main
-            || self
-                .stage
-                .strip_prefix(main)
-                .is_some_and(|rest| rest.starts_with('/'))
-    }
+/// Whether the stage path `stage` is the main part `main` or inside it.
+fn is_under(stage: &str, main: &str) -> bool {
+    stage == main
+        || stage
+            .strip_prefix(main)
+            .is_some_and(|rest| rest.starts_with('/'))
 }
 
 /// Ground truth at the end of a run.
@@ -607,7 +606,7 @@ impl WorldState {
         };
         for k in 0..self.items.len() {
             if self.items[k].dropped
-                && self.items[k].under(&main)
+                && is_under(&self.items[k].stage, &main)
                 && self.items[k].recovers.is_none()
             {
                 self.items[k].dropped = false;
@@ -643,9 +642,9 @@ impl WorldState {
             let at = self.rng.random_range(0.2..0.8);
             self.items[i].drop_at = Some(at);
             // Its recoveries start over when it slips again.
-            let main = self.items[i].clone();
+            let stage = self.items[i].stage.clone();
             for r in self.items.iter_mut() {
-                if r.recovers.as_ref().is_some_and(|m| main.under(m)) {
+                if r.recovers.as_ref().is_some_and(|m| is_under(&stage, m)) {
                     r.steps_done = 0;
                     r.done = false;
                     r.fresh = true;

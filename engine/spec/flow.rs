@@ -14,7 +14,7 @@
 //! Invariants: knows nothing about graphs; the checks only read the plan and the items.
 
 use super::diag::{Diagnostic, Span, did_you_mean, line_col};
-use super::{Cond, Item, Order, Rule, Select};
+use super::{Item, Order, Rule, Select};
 
 /// Where a rule goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -513,20 +513,12 @@ fn same_id(items: &[Item], id: &str) -> Vec<Span> {
 
 /// The outputs a rule's condition reads, with where each is written.
 pub fn outputs_read(r: &Rule) -> Vec<(&str, Span)> {
-    fn walk<'c>(c: &'c Cond, out: &mut Vec<(&'c str, Span)>) {
-        match c {
-            Cond::Output(o) => out.push((&o.output, o.at.0)),
-            Cond::All(a) => a.all.iter().for_each(|c| walk(c, out)),
-            Cond::Any(a) => a.any.iter().for_each(|c| walk(c, out)),
-            Cond::Not(n) => walk(&n.not, out),
-            Cond::Outcome(_) | Cond::Attempt(_) => {}
-        }
-    }
-    let mut out = Vec::new();
-    if let Some(c) = &r.when {
-        walk(c, &mut out);
-    }
-    out
+    r.when.as_ref().map_or_else(Vec::new, |c| {
+        c.outputs()
+            .into_iter()
+            .map(|o| (o.output.as_str(), o.at.0))
+            .collect()
+    })
 }
 
 fn list(paths: &[String]) -> String {

@@ -266,6 +266,24 @@ pub enum Cond {
     Not(NotCond),
 }
 
+impl Cond {
+    /// The conditions on outputs inside it, in the order written.
+    pub fn outputs(&self) -> Vec<&OutputCond> {
+        fn walk<'c>(c: &'c Cond, out: &mut Vec<&'c OutputCond>) {
+            match c {
+                Cond::Output(o) => out.push(o),
+                Cond::All(a) => a.all.iter().for_each(|c| walk(c, out)),
+                Cond::Any(a) => a.any.iter().for_each(|c| walk(c, out)),
+                Cond::Not(n) => walk(&n.not, out),
+                Cond::Outcome(_) | Cond::Attempt(_) => {}
+            }
+        }
+        let mut out = Vec::new();
+        walk(self, &mut out);
+        out
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OutcomeCond {
