@@ -142,15 +142,17 @@ fn slow_recording(dir: &Path, episodes: u64) -> (crate::common::Peer, std::proce
 }
 
 #[test]
-fn sigint_closes_the_episode_it_interrupts_and_kill_9_leaves_the_finished_ones() {
-    let dir = tempfile::tempdir().unwrap();
-    let (_vla, mut child) = slow_recording(dir.path(), 2);
-    let pid = child.id().to_string();
-    Command::new("kill").args(["-INT", &pid]).status().unwrap();
-    let status = wait_exit(&mut child, 20);
-    assert_eq!(status.code(), Some(130));
-    let out = check(&dir.path().join("ds"), &dir.path().join("t.jsonl"), false);
-    assert!(!out.contains(" 0 episodes"), "{out}");
+fn sigint_and_sigterm_close_the_episode_they_interrupt_and_kill_9_leaves_the_finished_ones() {
+    for (signal, code) in [("-INT", 130), ("-TERM", 143)] {
+        let dir = tempfile::tempdir().unwrap();
+        let (_vla, mut child) = slow_recording(dir.path(), 2);
+        let pid = child.id().to_string();
+        Command::new("kill").args([signal, &pid]).status().unwrap();
+        let status = wait_exit(&mut child, 20);
+        assert_eq!(status.code(), Some(code), "{signal}");
+        let out = check(&dir.path().join("ds"), &dir.path().join("t.jsonl"), false);
+        assert!(!out.contains(" 0 episodes"), "{out}");
+    }
 
     let dir = tempfile::tempdir().unwrap();
     let (_vla, mut child) = slow_recording(dir.path(), 2);
