@@ -253,6 +253,26 @@ impl Guard for Pass {
     }
 }
 
+/// A parallel region's fork to one of its branches: never taken by a walk (the executor
+/// starts every branch at once from the region's data); it is there so that the graph shows,
+/// and validation sees, the way into each branch.
+#[derive(Debug)]
+pub struct Fork {
+    pub branch: String,
+}
+
+impl Guard for Fork {
+    fn fires(&self, _: &GuardContext<'_>) -> bool {
+        false
+    }
+    fn reason(&self) -> &str {
+        "fork"
+    }
+    fn label(&self) -> String {
+        self.branch.clone()
+    }
+}
+
 /// Fires on any of these outcomes: into a recovery's junction, or on to an enclosing one.
 #[derive(Debug)]
 pub struct OnAny(pub Vec<Outcome>);

@@ -61,6 +61,8 @@ pub struct Stage {
     pub recovers: Option<String>,
     /// `completion: {budget_s}`: the stage completes after this long, whatever `p` says.
     pub budget: Option<Duration>,
+    /// The branch of a parallel region the stage runs in (named after its arms).
+    pub branch: Option<String>,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -105,6 +107,36 @@ pub enum Node {
     End,
     /// Reached by a `goto: abort` rule: the run ends aborted.
     Abort,
+    /// A parallel region starts here: every branch at once ([`TaskGraph::regions`]).
+    Fork(usize),
+    /// Where a region's branches end; its edges are tried once the region is done, on the
+    /// region's outcome.
+    Join(usize),
+}
+
+/// A parallel region: its fork and join nodes and its branches.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// The region's path (`parallel`, `pack/parallel`).
+    pub id: String,
+    pub fork: NodeIndex,
+    pub join: NodeIndex,
+    pub branches: Vec<Branch>,
+    /// Branches that must complete for the region to succeed.
+    pub needed: usize,
+    pub join_rule: crate::spec::Join,
+    pub on_failure: crate::spec::BranchFailure,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Branch {
+    /// Named after the arms its stages use, in order of first use: `left`, `right+wrist`.
+    pub name: String,
+    pub entry: NodeIndex,
+    /// The action dimensions its stages own, ascending: no other branch's stages touch them.
+    pub dims: Vec<usize>,
+    /// Its stages, in order.
+    pub stages: Vec<NodeIndex>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -171,6 +203,8 @@ pub struct TaskGraph {
     by_id: HashMap<String, NodeIndex>,
     /// Groups and recoveries, innermost first.
     pub clusters: Vec<Cluster>,
+    /// Parallel regions, by the index in their `Fork`/`Join` nodes.
+    pub regions: Vec<Region>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -185,6 +219,28 @@ pub enum CompileError {
     UnknownStage(String),
     #[error("the start must have exactly one edge, found {0}")]
     BadStart(usize),
+}
+
+/// A branch's name: the arms its subtasks use, in order of first use, joined by `+`.
+fn branch_name(plan: &Plan<'_>, list: &[usize]) -> String {
+    fn walk(item: &Item, out: &mut Vec<String>) {
+        if let Item::Subtask(s) = item {
+            if !out.contains(&s.arm) {
+                out.push(s.arm.clone());
+            }
+        }
+        for c in item.children() {
+            walk(c, out);
+        }
+        if let Some(r) = item.recover() {
+            r.with.iter().for_each(|c| walk(c, out));
+        }
+    }
+    let mut arms = Vec::new();
+    for &i in list {
+        walk(plan.insts[i].item, &mut arms);
+    }
+    arms.join("+")
 }
 
 /// Compiles a checked task file into a validated graph.
@@ -205,6 +261,9 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         abort: None,
         end: NodeIndex::end(),
         in_recovery: false,
+        regions: Vec::new(),
+        region_of: HashMap::new(),
+        branch: None,
     };
     let start = b.graph.add_node(Node::Start);
     let roots = plan.roots.clone();
@@ -229,6 +288,7 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         stages,
         by_id,
         clusters,
+        regions,
         ..
     } = b;
     let mut g = TaskGraph {
@@ -240,6 +300,7 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         stages,
         by_id,
         clusters,
+        regions,
     };
     g.note_outputs();
     g.validate()?;
@@ -288,6 +349,11 @@ struct Builder<'t, 'p> {
     end: NodeIndex,
     /// Wiring a recovery's items: a `skip` there counts as the recovery failing.
     in_recovery: bool,
+    regions: Vec<Region>,
+    /// The region of each parallel instance.
+    region_of: HashMap<usize, usize>,
+    /// The branch whose stages are being added.
+    branch: Option<String>,
 }
 
 impl Builder<'_, '_> {
@@ -317,6 +383,60 @@ impl Builder<'_, '_> {
                 if !g.next.is_empty() {
                     self.junction(i, Role::Exit, "exit");
                 }
+            }
+            Item::Parallel(p) => {
+                let r = self.regions.len();
+                let fork = self.graph.add_node(Node::Fork(r));
+                let mut branches = Vec::new();
+                for list in inst.branches.clone() {
+                    let name = branch_name(self.plan, &list);
+                    let outer = self.branch.replace(name.clone());
+                    let from = self.stages.len();
+                    for &c in &list {
+                        self.nodes(c);
+                    }
+                    self.branch = outer;
+                    let stages = self.stages[from..].to_vec();
+                    let mut dims: Vec<usize> = stages
+                        .iter()
+                        .flat_map(|&n| match &self.graph[n] {
+                            Node::Stage(s) => s.dims.clone(),
+                            _ => Vec::new(),
+                        })
+                        .collect();
+                    dims.sort_unstable();
+                    dims.dedup();
+                    branches.push(Branch {
+                        name,
+                        entry: NodeIndex::end(),
+                        dims,
+                        stages,
+                    });
+                }
+                let join = self.graph.add_node(Node::Join(r));
+                let n = branches.len();
+                self.regions.push(Region {
+                    id: inst.path.clone(),
+                    fork,
+                    join,
+                    branches,
+                    needed: p.parallel.join.needed(n),
+                    join_rule: p.parallel.join,
+                    on_failure: p.parallel.on_failure,
+                });
+                self.region_of.insert(i, r);
+                self.clusters.push(Cluster {
+                    path: inst.path.clone(),
+                    label: format!(
+                        "{} (parallel, join {})",
+                        inst.path,
+                        p.parallel.join.describe()
+                    ),
+                    recovery: false,
+                    nodes: (first..self.graph.node_count())
+                        .map(NodeIndex::new)
+                        .collect(),
+                });
             }
         }
         if inst.item.recover().is_some() {
@@ -371,6 +491,7 @@ impl Builder<'_, '_> {
             Item::Subtask(_) => self.node[i].expect("every subtask instance has a node"),
             Item::Group(g) if g.order == Order::Any => self.j(i, Role::Entry),
             Item::Group(_) => self.entry(inst.children[0]),
+            Item::Parallel(_) => self.regions[self.region_of[&i]].fork,
         }
     }
 
@@ -448,6 +569,7 @@ impl Builder<'_, '_> {
             on_failure: pick!(on_failure, d.on_failure),
             outputs: sub.outputs.clone(),
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
+            branch: self.branch.clone(),
             budget: sub
                 .completion
                 .or_else(|| settings.iter().find_map(|s| s.completion))
@@ -589,6 +711,21 @@ impl Builder<'_, '_> {
                 if let Some(h) = recover {
                     self.recovery(i, self.entry(i), &h, handlers, &[], Policy::default(), None);
                 }
+            }
+            Item::Parallel(_) => {
+                let r = self.region_of[&i];
+                let (fork, join) = (self.regions[r].fork, self.regions[r].join);
+                for (b, list) in inst.branches.clone().into_iter().enumerate() {
+                    let entry = self.entry(list[0]);
+                    self.regions[r].branches[b].entry = entry;
+                    let name = self.regions[r].branches[b].name.clone();
+                    self.edge(fork, entry, Arc::new(guard::Fork { branch: name }), 0);
+                    // A branch's failures stay in it: an enclosing recovery is for the
+                    // region as a whole, which fails at its join.
+                    self.wire(&list, (join, false), &[]);
+                }
+                self.edge(join, cont.0, Arc::new(OnOutcome(Outcome::Completed)), 0);
+                self.handlers(join, handlers, &[], 30);
             }
         }
     }
@@ -814,6 +951,23 @@ impl TaskGraph {
         }
     }
 
+    /// The context the decisions after a parallel region read: a stage named after the
+    /// region, no reply.
+    pub fn region_stage(&self, r: usize) -> Stage {
+        Stage {
+            id: self.regions[r].id.clone(),
+            subtask: self.regions[r].id.clone(),
+            ..self.origin()
+        }
+    }
+
+    /// The region whose branch holds stage node `n`.
+    pub fn region_of(&self, n: NodeIndex) -> Option<usize> {
+        self.regions
+            .iter()
+            .position(|r| r.branches.iter().any(|b| b.stages.contains(&n)))
+    }
+
     /// The first stage: the target of the start's only edge.
     pub fn entry(&self) -> NodeIndex {
         self.graph
@@ -907,6 +1061,8 @@ impl TaskGraph {
             Node::Start => "start".into(),
             Node::End => "end".into(),
             Node::Abort => "abort".into(),
+            Node::Fork(r) => format!("{}:fork", self.regions[*r].id),
+            Node::Join(r) => format!("{}:join", self.regions[*r].id),
             Node::Junction(j) => j.id.clone(),
             Node::Stage(s) => s.id.clone(),
         }

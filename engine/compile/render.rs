@@ -19,6 +19,8 @@ fn node_label(node: &Node) -> (String, String) {
         Node::Start => ("start".into(), "start".into()),
         Node::End => ("end".into(), "end".into()),
         Node::Abort => ("abort".into(), "abort".into()),
+        Node::Fork(r) => (format!("fork:{r}"), "fork".into()),
+        Node::Join(r) => (format!("join:{r}"), "join".into()),
         Node::Junction(j) => (
             j.id.clone(),
             j.id.rsplit(':').next().unwrap_or("").to_owned(),
@@ -73,6 +75,10 @@ fn dot_node(g: &TaskGraph, n: NodeIndex) -> String {
         Node::End => ", shape=doublecircle",
         Node::Abort => ", shape=octagon",
         Node::Junction(_) => ", shape=point, width=0.12, xlabel=\"\\N\"",
+        // Fork and join as UML activity bars.
+        Node::Fork(_) | Node::Join(_) => {
+            ", shape=box, style=filled, fillcolor=black, fontcolor=white, height=0.15, width=1.5"
+        }
         Node::Stage(_) => "",
     };
     let label = match g.graph[n] {
@@ -160,6 +166,8 @@ fn mermaid_node(g: &TaskGraph, n: NodeIndex) -> String {
         Node::Start => format!("{id}((start))"),
         Node::End => format!("{id}(((end)))"),
         Node::Abort => format!("{id}{{{{abort}}}}"),
+        Node::Fork(_) => format!("{id}[/\"fork\"\\]"),
+        Node::Join(_) => format!("{id}[\\\"join\"/]"),
         Node::Junction(j) => format!(
             "{id}((\"{}\"))",
             mermaid_escape(j.id.rsplit(':').next().unwrap_or(""))

@@ -15,6 +15,7 @@
 
 pub mod gate;
 mod pipeline;
+mod region;
 pub mod safety;
 
 use std::collections::{BTreeMap, HashMap};
@@ -124,16 +125,26 @@ impl RobotError {
 }
 
 /// The model: one inference per call.
-pub trait Vla {
+pub trait Vla: Send {
     fn infer(
         &mut self,
         obs: &Observation,
         prompt: &str,
     ) -> impl Future<Output = Result<Reply, VlaError>> + Send;
+
+    /// Another handle to the same model, whose requests can be in flight beside this one's
+    /// (the branches of a parallel region). `None`: the branches share this handle and ask
+    /// one at a time.
+    fn another(&self) -> Option<Self>
+    where
+        Self: Sized,
+    {
+        None
+    }
 }
 
 /// The robot: observe, execute actions at its control rate, stop, go home.
-pub trait Robot {
+pub trait Robot: Send {
     fn observe(&mut self) -> impl Future<Output = Result<Observation, RobotError>> + Send;
     /// Executes rows of `dof` values, returning when they were carried out.
     fn execute(
@@ -144,13 +155,47 @@ pub trait Robot {
     /// Stops at once, holding the current position.
     fn stop(&mut self) -> impl Future<Output = Result<(), RobotError>> + Send;
     fn home(&mut self, pose: &[f32]) -> impl Future<Output = Result<(), RobotError>> + Send;
+
+    /// Sends only the dimensions `dims` home: one arm, while the other may keep working.
+    /// `pose` is the home pose for `dims` and the last commanded position elsewhere, so a robot
+    /// that only homes whole poses does the right thing by [`Robot::home`].
+    fn home_dims(
+        &mut self,
+        pose: &[f32],
+        dims: &[usize],
+    ) -> impl Future<Output = Result<(), RobotError>> + Send {
+        let _ = dims;
+        self.home(pose)
+    }
+
+    /// A second handle to the same robot, for a request beside one in progress (an arm going
+    /// home while the other executes). `None`: one request at a time, so an arm going home
+    /// holds the other one still meanwhile.
+    fn split(&self) -> Option<Self>
+    where
+        Self: Sized,
+    {
+        None
+    }
 }
 
 /// Time since the run started: virtual on the simulator, the wall clock on a robot.
-pub trait Clock {
+pub trait Clock: Clone + Send + Sync + 'static {
     fn now(&self) -> Duration;
     /// Waits `d` (on a virtual clock: advances it).
     fn sleep(&self, d: Duration) -> impl Future<Output = ()> + Send;
+
+    /// Something happened that may lead to more work at this instant (a branch handed the
+    /// merger a request): a virtual clock must not let a wait jump past it yet.
+    fn touch(&self) {}
+
+    /// Returns once nothing else is about to happen at this instant: on a virtual clock, after
+    /// a poll that saw no touch and no move since the one before (every other future of the
+    /// task ran and is waiting); on the wall clock at once. The merger waits for it before each
+    /// control step, so that every branch whose next row is due has handed it over.
+    fn settle(&self) -> impl Future<Output = ()> + Send {
+        std::future::ready(())
+    }
 }
 
 /// The wall clock.
@@ -188,6 +233,9 @@ pub enum StopRequest {
     /// Emergency stop: stop at once, do not go home, finish as `aborted` with reason `estop`.
     /// The text says who sent it, if they said.
     Estop(String),
+    /// One branch of a parallel region is stopped (its `join` was met, a sibling failed): its
+    /// arm stops and goes home, and the branch ends `halted` with this reason.
+    Halt(String),
 }
 
 /// Awaits `fut` unless a stop request comes first; in-flight requests are dropped then.
@@ -272,6 +320,8 @@ struct Io<'g, R, C> {
     clock: C,
     tracer: Tracer,
     stop: Option<watch::Receiver<Option<StopRequest>>>,
+    /// The branch of a parallel region this stage loop runs, which tags its events.
+    branch: Option<String>,
 }
 
 /// How one stage attempt ended.
@@ -295,6 +345,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 clock,
                 tracer,
                 stop: None,
+                branch: None,
             },
             inferences: 0,
             heads: HashMap::new(),
@@ -333,7 +384,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let g = self.graph;
         let start = info.resume.clone();
         self.io.emit(run_started(g, info))?;
-        let mut flow = Flow::default();
+        let flow = std::sync::Mutex::new(Flow::default());
         let mut node = match &start {
             // A task that starts with a junction (an any-order group) decides its first stage
             // from the start, before any reply.
@@ -347,130 +398,76 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     tally: &tally,
                     elapsed: Duration::ZERO,
                 };
-                match flow.follow(g, &self.io, g.start, &at)? {
+                match lock(&flow).follow(g, &self.io, g.start, &at)? {
                     Some(walk) => walk.to,
                     None => g.entry(),
                 }
             }
-            Some(r) => g
-                .node_by_id(&r.stage)
-                .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?,
+            Some(r) => {
+                let n = g
+                    .node_by_id(&r.stage)
+                    .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?;
+                // A region is resumed as a whole, from its fork.
+                g.region_of(n).map_or(n, |r| g.regions[r].fork)
+            }
         };
         let mut attempt = 1;
-        // The task's own stages completed at least once (a recovery's do not count: a run need
-        // not use them; a stage done again after a loop back counts once).
-        let mut completed: std::collections::BTreeSet<NodeIndex> = Default::default();
-        // The attempt each node last started with: what retries and recoveries count on.
-        let mut attempts: HashMap<NodeIndex, u32> = HashMap::new();
-        // Stages left without completing and not completed since: the run reaches the end but
-        // does not succeed.
-        let mut skipped: Vec<(String, Outcome)> = Vec::new();
-        let mut abort_rule: Option<String> = None;
+        let mut w = Walker::default();
         let (outcome, reason) = loop {
-            let stage = match &g.graph[node] {
-                Node::Stage(s) => s,
-                Node::End if skipped.is_empty() => break (RunOutcome::Success, None),
-                Node::End => {
-                    let names: Vec<String> = skipped
-                        .iter()
-                        .map(|(id, o)| format!("{id} ({})", o.as_str()))
-                        .collect();
-                    break (
-                        RunOutcome::Failed,
-                        Some(format!("stages skipped: {}", names.join(", "))),
-                    );
-                }
-                Node::Abort => {
-                    let rule = abort_rule.take().unwrap_or_default();
-                    break (RunOutcome::Aborted, Some(format!("abort by {rule}")));
-                }
-                Node::Start | Node::Junction(_) => {
-                    unreachable!("the walk below passes junctions and never returns to the start")
-                }
+            let r = match self.walk(node, attempt, &mut w, &flow).await? {
+                Reached::Over(o, why) => break (o, why),
+                // Only a branch is halted.
+                Reached::Halted(why) => break (RunOutcome::Interrupted, Some(why)),
+                Reached::Fork(r) => r,
             };
-            attempts.insert(node, attempt);
-            self.io.emit(Event::StageStarted {
-                t_ms: self.io.t(),
-                stage: stage.id.clone(),
-                index: stage.index + 1,
-                of: g.stages.len(),
-                prompt: stage.prompt.clone(),
-                arm: stage.arm.clone(),
-                threshold: stage.threshold,
-                attempt,
-            })?;
-            let (outcome, tally, elapsed) = match self.run_stage(stage).await? {
-                StageEnd::Stopped(StopRequest::Interrupt(why)) => {
-                    self.io.go_home(stage).await?;
-                    break (RunOutcome::Interrupted, Some(why));
-                }
-                // No home after an e-stop: whoever pressed it decides what moves next.
-                StageEnd::Stopped(StopRequest::Estop(_)) => {
+            let region = &g.regions[r];
+            let (outcome, elapsed) = match self.run_region(r, &flow, &mut w).await? {
+                region::RegionEnd::Stopped(StopRequest::Estop(_)) => {
                     break (RunOutcome::Aborted, Some("estop".into()));
                 }
-                StageEnd::Done {
-                    outcome,
-                    tally,
-                    elapsed,
-                } => (outcome, tally, elapsed),
+                region::RegionEnd::Stopped(
+                    StopRequest::Interrupt(why) | StopRequest::Halt(why),
+                ) => {
+                    break (RunOutcome::Interrupted, Some(why));
+                }
+                region::RegionEnd::Done { outcome, elapsed } => (outcome, elapsed),
             };
-            if !self.io.go_home(stage).await? {
-                break (
-                    RunOutcome::Aborted,
-                    Some(format!("robot could not go home after {}", stage.id)),
-                );
-            }
+            let stage = g.region_stage(r);
+            let tally = Tally::default();
             let ended = Ended {
-                stage,
+                stage: &stage,
                 outcome,
-                attempt,
+                attempt: 1,
                 tally: &tally,
                 elapsed,
             };
-            let Some(Walk {
-                to,
-                again,
-                reason: first_reason,
-                rule,
-            }) = flow.follow(g, &self.io, node, &ended)?
-            else {
+            let Some(walk) = lock(&flow).follow(g, &self.io, region.join, &ended)? else {
                 break (
                     RunOutcome::Aborted,
-                    Some(format!("{} in {}", outcome.as_str(), stage.id)),
+                    Some(format!("{} in {}", outcome.as_str(), region.id)),
                 );
             };
-            if outcome == Outcome::Completed {
-                if stage.recovers.is_none() {
-                    completed.insert(node);
-                }
-                skipped.retain(|(id, _)| *id != stage.id);
-            } else if to != node {
-                // Left again after a loop back: the latest way it ended counts.
-                match skipped.iter_mut().find(|(id, _)| *id == stage.id) {
-                    Some(entry) => entry.1 = outcome,
-                    None => skipped.push((stage.id.clone(), outcome)),
-                }
-            }
-            if matches!(g.graph[to], Node::Abort) {
-                abort_rule = rule.clone();
+            if matches!(g.graph[walk.to], Node::Abort) {
+                w.abort_rule = walk.rule.clone();
             }
             self.io.emit(Event::Transition {
                 t_ms: self.io.t(),
-                from: stage.id.clone(),
-                to: g.name(to),
-                reason: first_reason,
-                inferences: tally.inferences,
+                from: region.id.clone(),
+                to: g.name(walk.to),
+                branch: None,
+                reason: walk.reason,
+                inferences: 0,
                 duration_ms: ms(elapsed),
-                rule,
+                rule: walk.rule,
             })?;
-            attempt = if again {
-                attempts.get(&to).copied().unwrap_or(0) + 1
+            attempt = if walk.again {
+                w.attempts.get(&walk.to).copied().unwrap_or(0) + 1
             } else {
                 1
             };
-            node = to;
+            node = walk.to;
         };
-        let completed = completed.len();
+        let completed = w.completed.len();
         self.io.emit(Event::RunFinished {
             t_ms: self.io.t(),
             outcome,
@@ -485,6 +482,141 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             completed,
             inferences: self.inferences,
         })
+    }
+
+    /// Runs stages from `node` until the walk reaches an end: the task's end or abort, a
+    /// parallel region's fork (the caller runs the region), or, in a branch, its join.
+    async fn walk(
+        &mut self,
+        mut node: NodeIndex,
+        mut attempt: u32,
+        w: &mut Walker,
+        flow: &std::sync::Mutex<Flow>,
+    ) -> Result<Reached, TraceError> {
+        let g = self.graph;
+        loop {
+            let stage = match &g.graph[node] {
+                Node::Stage(s) => s,
+                Node::End | Node::Join(_) if w.skipped.is_empty() => {
+                    return Ok(Reached::Over(RunOutcome::Success, None));
+                }
+                Node::End | Node::Join(_) => {
+                    let names: Vec<String> = w
+                        .skipped
+                        .iter()
+                        .map(|(id, o)| format!("{id} ({})", o.as_str()))
+                        .collect();
+                    return Ok(Reached::Over(
+                        RunOutcome::Failed,
+                        Some(format!("stages skipped: {}", names.join(", "))),
+                    ));
+                }
+                Node::Abort => {
+                    let rule = w.abort_rule.take().unwrap_or_default();
+                    return Ok(Reached::Over(
+                        RunOutcome::Aborted,
+                        Some(format!("abort by {rule}")),
+                    ));
+                }
+                Node::Fork(r) => return Ok(Reached::Fork(*r)),
+                Node::Start | Node::Junction(_) => {
+                    unreachable!("the walk below passes junctions and never returns to the start")
+                }
+            };
+            w.attempts.insert(node, attempt);
+            self.io.emit(Event::StageStarted {
+                t_ms: self.io.t(),
+                stage: stage.id.clone(),
+                branch: None,
+                index: stage.index + 1,
+                of: g.stages.len(),
+                prompt: stage.prompt.clone(),
+                arm: stage.arm.clone(),
+                threshold: stage.threshold,
+                attempt,
+            })?;
+            let (outcome, tally, elapsed) = match self.run_stage(stage).await? {
+                StageEnd::Stopped(StopRequest::Interrupt(why)) => {
+                    self.io.go_home(stage).await?;
+                    return Ok(Reached::Over(RunOutcome::Interrupted, Some(why)));
+                }
+                // No home after an e-stop: whoever pressed it decides what moves next.
+                StageEnd::Stopped(StopRequest::Estop(_)) => {
+                    return Ok(Reached::Over(RunOutcome::Aborted, Some("estop".into())));
+                }
+                StageEnd::Stopped(StopRequest::Halt(why)) => {
+                    self.io.go_home(stage).await?;
+                    self.io.emit(Event::Halted {
+                        t_ms: self.io.t(),
+                        branch: self.io.branch.clone().unwrap_or_default(),
+                        stage: stage.id.clone(),
+                        reason: why.clone(),
+                    })?;
+                    return Ok(Reached::Halted(why));
+                }
+                StageEnd::Done {
+                    outcome,
+                    tally,
+                    elapsed,
+                } => (outcome, tally, elapsed),
+            };
+            if !self.io.go_home(stage).await? {
+                return Ok(Reached::Over(
+                    RunOutcome::Aborted,
+                    Some(format!("robot could not go home after {}", stage.id)),
+                ));
+            }
+            let ended = Ended {
+                stage,
+                outcome,
+                attempt,
+                tally: &tally,
+                elapsed,
+            };
+            let Some(Walk {
+                to,
+                again,
+                reason: first_reason,
+                rule,
+            }) = lock(flow).follow(g, &self.io, node, &ended)?
+            else {
+                return Ok(Reached::Over(
+                    RunOutcome::Aborted,
+                    Some(format!("{} in {}", outcome.as_str(), stage.id)),
+                ));
+            };
+            if outcome == Outcome::Completed {
+                if stage.recovers.is_none() {
+                    w.completed.insert(node);
+                }
+                w.skipped.retain(|(id, _)| *id != stage.id);
+            } else if to != node {
+                // Left again after a loop back: the latest way it ended counts.
+                match w.skipped.iter_mut().find(|(id, _)| *id == stage.id) {
+                    Some(entry) => entry.1 = outcome,
+                    None => w.skipped.push((stage.id.clone(), outcome)),
+                }
+            }
+            if matches!(g.graph[to], Node::Abort) {
+                w.abort_rule = rule.clone();
+            }
+            self.io.emit(Event::Transition {
+                t_ms: self.io.t(),
+                from: stage.id.clone(),
+                to: g.name(to),
+                branch: None,
+                reason: first_reason,
+                inferences: tally.inferences,
+                duration_ms: ms(elapsed),
+                rule,
+            })?;
+            attempt = if again {
+                w.attempts.get(&to).copied().unwrap_or(0) + 1
+            } else {
+                1
+            };
+            node = to;
+        }
     }
 
     async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
@@ -560,6 +692,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                         Ok(Ok(())) => {}
                     }
                     self.io.emit(Event::Actions {
+                        branch: None,
                         t_ms: self.io.t(),
                         stage: stage.id.clone(),
                         steps,
@@ -569,6 +702,35 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             }
         }
     }
+}
+
+/// What one walk over the graph counted: the run's sequence, or one branch of a region.
+#[derive(Default)]
+struct Walker {
+    /// The task's own stages completed at least once (a recovery's do not count: a run need
+    /// not use them; a stage done again after a loop back counts once).
+    completed: std::collections::BTreeSet<NodeIndex>,
+    /// The attempt each node last started with: what retries and recoveries count on.
+    attempts: HashMap<NodeIndex, u32>,
+    /// Stages left without completing and not completed since: the walk reaches its end but
+    /// does not succeed.
+    skipped: Vec<(String, Outcome)>,
+    abort_rule: Option<String>,
+}
+
+/// Where a walk stopped.
+enum Reached {
+    /// The end, an abort, or a stop request: how the walk ends.
+    Over(RunOutcome, Option<String>),
+    /// A branch was halted; its arm went home.
+    Halted(String),
+    /// A parallel region's fork: the caller runs the region.
+    Fork(usize),
+}
+
+/// The run's counters, shared by the branches of a region (edge bounds hold per run).
+fn lock(flow: &std::sync::Mutex<Flow>) -> std::sync::MutexGuard<'_, Flow> {
+    flow.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// How the stage that just ended ended: what the guards after it read.
@@ -638,6 +800,7 @@ impl Flow {
                     rule = Some(c.explained.rule.clone());
                 }
                 io.emit(Event::Decision {
+                    branch: None,
                     t_ms: io.t(),
                     stage: e.stage.id.clone(),
                     rule: c.explained.rule,
@@ -696,7 +859,8 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         ms(self.clock.now())
     }
 
-    fn emit(&self, e: Event) -> Result<(), TraceError> {
+    fn emit(&self, mut e: Event) -> Result<(), TraceError> {
+        e.set_branch(self.branch.as_deref());
         self.tracer.emit(e)
     }
 
@@ -709,6 +873,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             self.fault_robot(stage, &e)?;
         }
         self.emit(Event::Stop {
+            branch: None,
             t_ms: self.t(),
             stage: stage.id.clone(),
             reason: reason.into(),
@@ -722,6 +887,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             Ok(()) => {
                 let now = self.clock.now();
                 self.emit(Event::Home {
+                    branch: None,
                     t_ms: ms(now),
                     stage: stage.id.clone(),
                     duration_ms: ms(now.saturating_sub(t0)),
@@ -737,6 +903,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
 
     fn fault_robot(&self, stage: &Stage, e: &RobotError) -> Result<(), TraceError> {
         self.emit(Event::Fault {
+            branch: None,
             t_ms: self.t(),
             stage: stage.id.clone(),
             source: "robot".into(),
@@ -752,6 +919,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         let reason = match &req {
             StopRequest::Interrupt(_) => "interrupt",
             StopRequest::Estop(_) => "estop",
+            StopRequest::Halt(_) => "halt",
         };
         self.stop_robot(stage, reason).await?;
         Ok(StageEnd::Stopped(req))
@@ -775,7 +943,8 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
     ) -> Result<Option<StageEnd>, TraceError> {
         if self.stop.is_some() {
             // Lets the process's signal handlers run even when every future below is ready
-            // at once, as on the simulator.
+            // at once, as on the simulator; the stage is not waiting meanwhile.
+            self.clock.touch();
             tokio::task::yield_now().await;
         }
         if let Some(req) = self.stop_requested() {
@@ -822,6 +991,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         let streak = tally.streak;
         let now = self.clock.now();
         self.emit(Event::Fault {
+            branch: None,
             t_ms: ms(now),
             stage: stage.id.clone(),
             source: "vla".into(),
@@ -838,6 +1008,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         } else if faults.hold_at_limit {
             if streak == faults.max_consecutive {
                 self.emit(Event::Hold {
+                    branch: None,
                     t_ms: self.t(),
                     stage: stage.id.clone(),
                     faults: streak,
@@ -872,6 +1043,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         tally.outputs.clone_from(&reply.outputs);
         let decision = gate.observe(gated.p, now.saturating_sub(t0));
         self.emit(Event::Inference {
+            branch: None,
             t_ms: ms(now),
             stage: stage.id.clone(),
             n: tally.inferences,

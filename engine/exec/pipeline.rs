@@ -99,6 +99,7 @@ impl Segment {
         if self.next > 0 {
             let s = self.safety;
             io.emit(Event::Actions {
+                branch: None,
                 t_ms: io.t(),
                 stage: stage.id.clone(),
                 steps: self.next,
@@ -140,6 +141,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 seg.close(io, stage)?;
                 if $in_flight {
                     io.emit(Event::Dropped {
+                        branch: None,
                         t_ms: io.t(),
                         stage: stage.id.clone(),
                         waited_ms: ms(io.clock.now().saturating_sub(sent.0)),

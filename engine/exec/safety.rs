@@ -9,6 +9,8 @@
 //!    `max_relative_target`), the first step measured from the observed state.
 //!
 //! Each change is counted, so the trace says how often and by how much the VLA was overruled.
+//! In a branch of a parallel region rule 1 still applies to the chunk but is not counted: the
+//! other dimensions belong to the other branches, and the merger takes them from there.
 
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +47,10 @@ pub struct Guardrails {
     limits: Vec<[f32; 2]>,
     /// Per dimension, infinite where there is no limit.
     max_step: Vec<f32>,
+    /// Whether holding a dimension the stage does not own is an intervention: not in a branch
+    /// of a parallel region, where the other dimensions are the other branches' and the merger
+    /// fills them in whatever the VLA sent.
+    count_held: bool,
 }
 
 impl Guardrails {
@@ -77,6 +83,7 @@ impl Guardrails {
                 .iter()
                 .map(|m| m.unwrap_or(f32::INFINITY))
                 .collect(),
+            count_held: stage.branch.is_none(),
         }
     }
 
@@ -118,7 +125,7 @@ impl Guardrails {
                 *prev = safe;
             }
             out.clamped_steps += u32::from(clamped);
-            out.held_steps += u32::from(held);
+            out.held_steps += u32::from(held && self.count_held);
         }
         out
     }

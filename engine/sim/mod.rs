@@ -226,6 +226,13 @@ struct ClockState {
     /// Counts every move of the clock.
     epoch: AtomicU64,
     paced: Option<Pacing>,
+    /// The deadlines being waited for, by wait: when nothing moves the clock it jumps to the
+    /// earliest, so that concurrent waits (two branches' inferences, an arm homing) each end
+    /// at their own time.
+    waits: std::sync::Mutex<Vec<(u64, Duration)>>,
+    next_wait: AtomicU64,
+    /// Parties waiting for the instant to settle ([`Clock::settle`]): no wait jumps meanwhile.
+    settling: AtomicU64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -292,7 +299,12 @@ impl SimClock {
             deadline,
             seen: None,
             sleep: None,
+            id: None,
         }
+    }
+
+    fn waits(&self) -> std::sync::MutexGuard<'_, Vec<(u64, Duration)>> {
+        self.0.waits.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Lets a simulated duration pass: on virtual time at once (by [`SimClock::advance`]), on a
@@ -302,6 +314,16 @@ impl SimClock {
         match self.0.paced {
             Some(p) => tokio::time::sleep_until(from + d.div_f64(p.speed)).await,
             None => self.advance(d),
+        }
+    }
+
+    /// Lets a simulated duration pass that other activity may overlap (an arm going home while
+    /// the other one works): on virtual time a wait that the other activity's moves count
+    /// towards.
+    async fn pass(&self, from: tokio::time::Instant, d: Duration) {
+        match self.0.paced {
+            Some(p) => tokio::time::sleep_until(from + d.div_f64(p.speed)).await,
+            None => self.until(self.now() + d).await,
         }
     }
 }
@@ -317,6 +339,63 @@ impl Clock for SimClock {
     async fn sleep(&self, d: Duration) {
         self.until(self.now() + d).await;
     }
+
+    fn touch(&self) {
+        if self.0.paced.is_none() {
+            self.0.epoch.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    async fn settle(&self) {
+        if self.0.paced.is_some() {
+            return;
+        }
+        Settle {
+            clock: self.clone(),
+            seen: None,
+        }
+        .await;
+    }
+}
+
+/// Waits until a poll sees the clock's epoch unchanged since the one before; meanwhile no
+/// wait may jump the clock (the settling party is about to move it).
+struct Settle {
+    clock: SimClock,
+    seen: Option<u64>,
+}
+
+impl std::future::Future for Settle {
+    type Output = ();
+
+    fn poll(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<()> {
+        let epoch = self.clock.0.epoch.load(Ordering::Relaxed);
+        match self.seen {
+            Some(seen) if seen == epoch => {
+                self.seen = None;
+                self.clock.0.settling.fetch_sub(1, Ordering::Relaxed);
+                return std::task::Poll::Ready(());
+            }
+            Some(_) => {}
+            None => {
+                self.clock.0.settling.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.seen = Some(epoch);
+        cx.waker().wake_by_ref();
+        std::task::Poll::Pending
+    }
+}
+
+impl Drop for Settle {
+    fn drop(&mut self) {
+        if self.seen.is_some() {
+            self.clock.0.settling.fetch_sub(1, Ordering::Relaxed);
+        }
+    }
 }
 
 /// A wait for a virtual deadline: see [`SimClock`]. On a paced clock, a wait of `d` from now
@@ -329,6 +408,25 @@ pub struct Until {
     seen: Option<u64>,
     /// The wall-clock wait of a paced clock, made at the first poll.
     sleep: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
+    /// Its entry among the clock's waits, once polled.
+    id: Option<u64>,
+}
+
+impl Until {
+    fn finish(&mut self) -> std::task::Poll<()> {
+        if let Some(id) = self.id.take() {
+            self.clock.waits().retain(|(w, _)| *w != id);
+        }
+        std::task::Poll::Ready(())
+    }
+}
+
+impl Drop for Until {
+    fn drop(&mut self) {
+        if let Some(id) = self.id.take() {
+            self.clock.waits().retain(|(w, _)| *w != id);
+        }
+    }
 }
 
 impl std::future::Future for Until {
@@ -347,15 +445,34 @@ impl std::future::Future for Until {
             return sleep.as_mut().poll(cx);
         }
         if now >= self.deadline {
-            return std::task::Poll::Ready(());
+            return self.finish();
+        }
+        if self.id.is_none() {
+            let id = self.clock.0.next_wait.fetch_add(1, Ordering::Relaxed);
+            let deadline = self.deadline;
+            self.clock.waits().push((id, deadline));
+            self.id = Some(id);
         }
         let epoch = self.clock.0.epoch.load(Ordering::Relaxed);
-        if self.seen == Some(epoch) {
-            // Nothing moved the clock since the last poll: time passes by waiting.
-            self.clock.advance(self.deadline - now);
-            return std::task::Poll::Ready(());
+        let settling = self.clock.0.settling.load(Ordering::Relaxed) > 0;
+        if self.seen == Some(epoch) && !settling {
+            // Nothing moved the clock since the last poll: time passes by waiting, to the
+            // earliest deadline anyone waits for.
+            let first = self
+                .clock
+                .waits()
+                .iter()
+                .map(|(_, d)| *d)
+                .filter(|d| *d > now)
+                .min()
+                .unwrap_or(self.deadline)
+                .min(self.deadline);
+            self.clock.advance(first - now);
+            if first >= self.deadline {
+                return self.finish();
+            }
         }
-        self.seen = Some(epoch);
+        self.seen = Some(self.clock.0.epoch.load(Ordering::Relaxed));
         cx.waker().wake_by_ref();
         std::task::Poll::Pending
     }
@@ -391,6 +508,8 @@ struct Item {
     fresh: bool,
     /// Cannot be done before this time of the scene ([`SimClock::scene_time`]).
     blocked_until: Option<Duration>,
+    /// Its lane: 0 for the task's sequence, one per branch of a parallel region after that.
+    lane: usize,
 }
 
 impl Item {
@@ -432,6 +551,9 @@ pub struct Truth {
     pub recovered: Vec<String>,
     /// Stages prompted while their item was blocked.
     pub prompted_blocked: Vec<String>,
+    /// Actions that moved a dimension no active stage owned (an arm moving in a stage that
+    /// did not own it), as the dimensions moved. Checked in tasks with parallel regions.
+    pub unowned_moves: Vec<usize>,
 }
 
 struct WorldState {
@@ -440,9 +562,13 @@ struct WorldState {
     normal: Normal<f64>,
     items: Vec<Item>,
     by_prompt: HashMap<String, Vec<usize>>,
-    active: Option<usize>,
-    /// The robot went home after the active item was done: the next inference picks a new one.
-    released: bool,
+    /// The item each lane works on: one lane for a sequence, one per branch in parallel.
+    active: Vec<Option<usize>>,
+    /// The lane's arm went home after its active item was done: the next inference about that
+    /// lane picks a new one.
+    released: Vec<bool>,
+    /// The task has parallel regions: an item progresses only by actions that move its arm.
+    parallel: bool,
     pose: Vec<f32>,
     truth: Truth,
     tracer: Option<Tracer>,
@@ -462,6 +588,12 @@ impl World {
     pub fn new(graph: &TaskGraph, cfg: SimConfig, clock: SimClock, tracer: Option<Tracer>) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let mut by_prompt: HashMap<String, Vec<usize>> = HashMap::new();
+        let mut lanes: Vec<Option<String>> = vec![None];
+        for s in graph.stage_list() {
+            if !lanes.contains(&s.branch) {
+                lanes.push(s.branch.clone());
+            }
+        }
         let items = graph
             .stage_list()
             .enumerate()
@@ -501,6 +633,7 @@ impl World {
                     drop_at: None,
                     fresh: true,
                     blocked_until,
+                    lane: lanes.iter().position(|l| *l == s.branch).unwrap_or(0),
                 }
             })
             .collect();
@@ -510,8 +643,9 @@ impl World {
             normal,
             items,
             by_prompt,
-            active: None,
-            released: false,
+            active: vec![None; lanes.len()],
+            released: vec![false; lanes.len()],
+            parallel: !graph.regions.is_empty(),
             pose: graph.robot.home.clone(),
             truth: Truth::default(),
             tracer,
@@ -550,6 +684,7 @@ impl WorldState {
             let item = &self.items[i];
             // Ground truth is best effort: a failing trace is reported by the executor.
             let _ = t.emit(Event::Truth {
+                branch: None,
                 t_ms: ms(self.clock.now()),
                 stage: item.stage.clone(),
                 what: what.into(),
@@ -560,9 +695,32 @@ impl WorldState {
 
     /// The robot moves to one action's pose, and the active item progresses by a step.
     fn apply(&mut self, row: &[f32]) {
+        if !self.parallel {
+            self.pose.copy_from_slice(row);
+            if let Some(i) = self.active[0] {
+                self.progress(i, 1);
+            }
+            return;
+        }
+        // With parallel arms, an item progresses by the actions that move its arm, and a
+        // dimension that moves must belong to an item being worked on.
+        let moved: Vec<usize> = (0..row.len().min(self.pose.len()))
+            .filter(|&d| row[d] != self.pose[d])
+            .collect();
         self.pose.copy_from_slice(row);
-        if let Some(i) = self.active {
-            self.progress(i, 1);
+        let working: Vec<usize> = (0..self.active.len())
+            .filter(|&l| !self.released[l])
+            .filter_map(|l| self.active[l])
+            .collect();
+        for d in &moved {
+            if !working.iter().any(|&i| self.items[i].dims.contains(d)) {
+                self.truth.unowned_moves.push(*d);
+            }
+        }
+        for i in working {
+            if self.items[i].dims.iter().any(|d| moved.contains(d)) {
+                self.progress(i, 1);
+            }
         }
     }
 
@@ -695,13 +853,20 @@ impl WorldState {
     /// active item stays while the prompt does and the robot has not gone home after it was
     /// done: a repeated prompt (`kinder#1`, `kinder#2`) moves on to the next item only then.
     fn select(&mut self, prompt: &str) -> Option<usize> {
-        if let Some(a) = self.active {
-            if self.items[a].prompt == prompt && !self.released {
+        // The lane the prompt is about: a branch's prompts are its own (a prompt used in two
+        // branches goes to the first).
+        let lane = self
+            .by_prompt
+            .get(prompt)
+            .and_then(|c| c.first())
+            .map_or(0, |&i| self.items[i].lane);
+        if let Some(a) = self.active[lane] {
+            if self.items[a].prompt == prompt && !self.released[lane] {
                 self.attempt_starts(a);
                 return Some(a);
             }
         }
-        self.released = false;
+        self.released[lane] = false;
         let next = self.by_prompt.get(prompt).map(|candidates| {
             candidates
                 .iter()
@@ -709,13 +874,13 @@ impl WorldState {
                 .find(|&i| !self.items[i].done)
                 .unwrap_or(*candidates.last().expect("non-empty"))
         });
-        if let Some(prev) = self.active {
+        if let Some(prev) = self.active[lane] {
             if next != Some(prev) && !self.items[prev].done {
                 self.truth.left_undone.push(self.items[prev].stage.clone());
                 self.truth_event(prev, "left_undone");
             }
         }
-        self.active = next;
+        self.active[lane] = next;
         if let Some(i) = next {
             self.attempt_starts(i);
         }
@@ -867,15 +1032,19 @@ impl Vla for SimVla {
         clock.until(deadline).await;
         reply
     }
+
+    fn another(&self) -> Option<Self> {
+        Some(self.clone())
+    }
 }
 
 impl SimVla {
     fn answer(&self, w: &mut WorldState, prompt: &str) -> Result<Reply, VlaError> {
         let fault = w.rng.random_bool(w.cfg.fault_rate.clamp(0.0, 1.0));
-        let previous = w.active;
+        let previous = w.active.clone();
         let i = w.select(prompt);
         if let (Some(steps), Some(i)) = (self.open_loop, i) {
-            if previous == Some(i) {
+            if previous[w.items[i].lane] == Some(i) {
                 w.progress(i, steps);
             }
         }
@@ -923,9 +1092,7 @@ impl Robot for SimRobot {
     async fn observe(&mut self) -> Result<Observation, RobotError> {
         let mut guard = self.0.lock();
         let w = &mut *guard;
-        let level = w
-            .active
-            .map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
+        let level = w.active[0].map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
         let (h, wd) = (w.cfg.image_height, w.cfg.image_width);
         let shape = match w.cfg.image_layout {
             ImageLayout::Chw => vec![3, h, wd],
@@ -988,38 +1155,88 @@ impl Robot for SimRobot {
     async fn stop(&mut self) -> Result<(), RobotError> {
         let mut guard = self.0.lock();
         let w = &mut *guard;
-        if let Some(i) = w.active {
-            let now = w.clock.now();
-            if let Some(at) = w.items[i].done_at.take() {
-                let stage = w.items[i].stage.clone();
-                w.truth.stop_latency.push((stage, now.saturating_sub(at)));
-            }
+        for l in 0..w.active.len() {
+            w.stopped(l);
         }
         Ok(())
     }
 
     async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
-        let (clock, homing) = {
-            let w = self.0.lock();
-            (
-                w.clock.clone(),
-                Duration::from_secs_f64(w.cfg.home_ms / 1000.0),
-            )
-        };
+        let (clock, homing) = self.homing();
         clock.take(tokio::time::Instant::now(), homing).await;
         let mut guard = self.0.lock();
         let w = &mut *guard;
         w.pose.clear();
         w.pose.extend_from_slice(pose);
-        if let Some(i) = w.active {
-            if w.items[i].done {
-                w.released = true;
-            } else {
-                w.items[i].attempts += 1;
-                w.items[i].fresh = true;
+        for l in 0..w.active.len() {
+            w.homed(l);
+        }
+        Ok(())
+    }
+
+    async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
+        let (clock, homing) = self.homing();
+        // The other arm may work meanwhile: the homing time is a wait its actions count
+        // towards.
+        clock.pass(tokio::time::Instant::now(), homing).await;
+        let mut guard = self.0.lock();
+        let w = &mut *guard;
+        for &d in dims {
+            if let (Some(v), Some(p)) = (pose.get(d), w.pose.get_mut(d)) {
+                *p = *v;
+            }
+        }
+        for l in 0..w.active.len() {
+            let homed =
+                w.active[l].is_some_and(|i| w.items[i].dims.iter().all(|d| dims.contains(d)));
+            if homed {
+                // The arm stopped before it went home; its stop latency counts to here.
+                w.stopped(l);
+                w.homed(l);
             }
         }
         Ok(())
+    }
+
+    fn split(&self) -> Option<Self> {
+        Some(self.clone())
+    }
+}
+
+impl SimRobot {
+    fn homing(&self) -> (SimClock, Duration) {
+        let w = self.0.lock();
+        (
+            w.clock.clone(),
+            Duration::from_secs_f64(w.cfg.home_ms / 1000.0),
+        )
+    }
+}
+
+impl WorldState {
+    /// The robot stopped lane `l`'s arm: how late, if its item was done.
+    fn stopped(&mut self, l: usize) {
+        if let Some(i) = self.active[l] {
+            let now = self.clock.now();
+            if let Some(at) = self.items[i].done_at.take() {
+                let stage = self.items[i].stage.clone();
+                self.truth
+                    .stop_latency
+                    .push((stage, now.saturating_sub(at)));
+            }
+        }
+    }
+
+    /// Lane `l`'s arm is home: a done item is left behind, an undone one gets a new attempt.
+    fn homed(&mut self, l: usize) {
+        if let Some(i) = self.active[l] {
+            if self.items[i].done {
+                self.released[l] = true;
+            } else {
+                self.items[i].attempts += 1;
+                self.items[i].fresh = true;
+            }
+        }
     }
 }
 

@@ -10,10 +10,10 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, Compare, Completion, Cond, Defaults,
-    FORMAT_VERSION, Faults, FileRef, FinalPolicy, Group, Inference, Item, NotCond, OnLimit, Order,
-    OutcomeCond, OutcomeName, OutputCond, Policy, Recover, RetryPolicy, RobotSpec, Rule, Select,
-    Settings, Subtask, TaskFile, fields,
+    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
+    Defaults, FORMAT_VERSION, Faults, FileRef, FinalPolicy, Group, Inference, Item, Join, JoinWord,
+    NotCond, OnLimit, Order, OutcomeCond, OutcomeName, OutputCond, Parallel, Policy, Recover,
+    Region, RetryPolicy, RobotSpec, Rule, Select, Settings, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
@@ -881,7 +881,9 @@ impl Cx<'_> {
                     ids.insert(id, id_node(item).span.start);
                 }
             }
-            let read = if has_key(item, "group") {
+            let read = if has_key(item, "parallel") {
+                self.parallel(item, arms).map(Item::Parallel)
+            } else if has_key(item, "group") {
                 self.group(item, arms).map(Item::Group)
             } else {
                 self.subtask(item, arms).map(Item::Subtask)
@@ -940,6 +942,185 @@ impl Cx<'_> {
             subtasks: subtasks?,
             at: At(id_at),
         })
+    }
+
+    /// `{parallel: {branches: [[...], [...]], join, on_failure, id}}`, with the checks that
+    /// need the whole region: ids unique across branches, no region inside a branch, and arms
+    /// owned by one branch only (checked before anything moves).
+    fn parallel(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Parallel> {
+        let outer = self.fields(node, "a parallel item", fields::PARALLEL)?;
+        let body = outer.require(self, "parallel")?;
+        let f = self.fields(body, "`parallel`", fields::REGION)?;
+        let id_at = f.get("id").map_or(node.span, |n| n.span);
+        let id = match f.get("id") {
+            None => Some("parallel".to_owned()),
+            Some(n) => self.stage_id(n, "region id"),
+        };
+        let join = match f.get("join") {
+            None => Some(Join::default()),
+            Some(n) if matches!(n.kind, NodeKind::Map(_)) => {
+                let j = self.fields(n, "`join`", fields::JOIN)?;
+                j.require(self, "at_least")
+                    .and_then(|k| self.integer_in(k, "at_least", 1, 16))
+                    .map(|at_least| Join::AtLeast { at_least })
+            }
+            Some(n) => self
+                .keyword(n, "join", &[("all", JoinWord::All), ("any", JoinWord::Any)])
+                .map(Join::Word),
+        };
+        let on_failure = match f.get("on_failure") {
+            None => Some(BranchFailure::Halt),
+            Some(n) => self.keyword(
+                n,
+                "on_failure",
+                &[
+                    ("halt", BranchFailure::Halt),
+                    ("continue", BranchFailure::Continue),
+                ],
+            ),
+        };
+        let list = f.require(self, "branches")?;
+        let lists = self.seq(list, "branches")?;
+        if lists.len() < 2 {
+            self.err_help(
+                "too-few-branches",
+                format!(
+                    "a parallel region needs at least two branches, found {}",
+                    lists.len()
+                ),
+                list,
+                "one branch",
+                "a single branch is a plain sequence: write its items in place of the region"
+                    .into(),
+            );
+            return None;
+        }
+        let mut branches = Vec::new();
+        let mut ok = true;
+        for b in lists {
+            match self.items(b, arms, "branches", "a branch") {
+                Some(items) => branches.push(items),
+                None => ok = false,
+            }
+        }
+        if let (Some(Join::AtLeast { at_least }), true) = (join, ok) {
+            if at_least as usize > branches.len() {
+                let n = f.get("join").unwrap_or(node);
+                self.err(
+                    "out-of-range",
+                    format!(
+                        "`at_least: {at_least}` but the region has {} branches",
+                        branches.len()
+                    ),
+                    n,
+                    "more than the branches",
+                );
+                ok = false;
+            }
+        }
+        if ok {
+            ok &= self.region_checks(&branches);
+        }
+        let (id, join, on_failure) = (id?, join?, on_failure?);
+        ok.then(|| Parallel {
+            parallel: Region {
+                id,
+                branches,
+                join,
+                on_failure,
+            },
+            at: At(id_at),
+        })
+    }
+
+    /// Ids unique across the branches (their stages keep bare ids), no region nested in a
+    /// branch, and each arm used by one branch only; `both` conflicts with every other arm.
+    fn region_checks(&mut self, branches: &[Vec<Item>]) -> bool {
+        fn walk<'i>(items: &'i [Item], out: &mut Vec<&'i Item>) {
+            for i in items {
+                out.push(i);
+                if let Some(r) = i.recover() {
+                    walk(&r.with, out);
+                }
+                if let Item::Group(g) = i {
+                    walk(&g.subtasks, out);
+                }
+            }
+        }
+        let mut ok = true;
+        let mut ids: HashMap<&str, (usize, usize)> = HashMap::new();
+        // Arm → (branch, where it was first used there).
+        let mut owner: Vec<(String, usize, usize)> = Vec::new();
+        for (b, items) in branches.iter().enumerate() {
+            // Only a branch's own top-level ids are paths of their own.
+            for i in items {
+                if let Some(&(first_b, first_at)) = ids.get(i.id()) {
+                    if first_b != b {
+                        let (line, col) = line_col(self.text, first_at);
+                        self.diags.push(
+                            Diagnostic::new(
+                                "duplicate-id",
+                                format!("`{}` is used in two branches", i.id()),
+                                i.at(),
+                                "second use",
+                            )
+                            .with_help(format!(
+                                "the first is at line {line}, column {col}; stages of a parallel                                  region keep their own ids, so they must differ across branches"
+                            )),
+                        );
+                        ok = false;
+                    }
+                } else {
+                    ids.insert(i.id(), (b, i.at().start));
+                }
+            }
+            let mut all = Vec::new();
+            walk(items, &mut all);
+            for i in all {
+                match i {
+                    Item::Parallel(p) => {
+                        self.diags.push(
+                            Diagnostic::new(
+                                "nested-parallel",
+                                "a parallel region inside a branch of another".into(),
+                                p.at.0,
+                                "nested region",
+                            )
+                            .with_help(
+                                "a branch owns its arms alone; write the inner branches as                                  branches of the outer region",
+                            ),
+                        );
+                        ok = false;
+                    }
+                    Item::Subtask(s) => {
+                        let clash = owner.iter().find(|(arm, ob, _)| {
+                            *ob != b && (*arm == s.arm || arm == BOTH || s.arm == BOTH)
+                        });
+                        if let Some((arm, _, first)) = clash {
+                            let (line, col) = line_col(self.text, *first);
+                            let what = if s.arm == *arm {
+                                format!("arm `{arm}` is already used by another branch")
+                            } else if s.arm == BOTH {
+                                format!("`both` arms here, but another branch uses arm `{arm}`")
+                            } else {
+                                format!("arm `{}` here, but another branch uses `both`", s.arm)
+                            };
+                            self.diags.push(
+                                Diagnostic::new("arm-conflict", what, s.arm_at.0, "second use")
+                                    .with_help(format!(
+                                        "the first use is at line {line}, column {col}; branches                                          of a parallel region run at the same time, so each arm                                          belongs to one branch"
+                                    )),
+                            );
+                            ok = false;
+                        } else if !owner.iter().any(|(arm, ob, _)| *ob == b && *arm == s.arm) {
+                            owner.push((s.arm.clone(), b, s.arm_at.0.start));
+                        }
+                    }
+                    Item::Group(_) => {}
+                }
+            }
+        }
+        ok
     }
 
     /// A group's `defaults`: the stage settings, each optional.
@@ -1322,6 +1503,7 @@ impl Cx<'_> {
         let prompt = f
             .require(self, "prompt")
             .and_then(|n| self.string(n, "prompt"));
+        let arm_at = f.get("arm").map_or(node.span, |n| n.span);
         let arm = f.require(self, "arm").and_then(|n| {
             let arm = self.string(n, "arm")?;
             let arms = arms?;
@@ -1371,6 +1553,7 @@ impl Cx<'_> {
             next: next?,
             recover: recover?,
             at: At(id_at),
+            arm_at: At(arm_at),
         })
     }
 }
@@ -1379,6 +1562,13 @@ impl Cx<'_> {
 fn stage_count(item: &Item) -> u64 {
     let own = match item {
         Item::Subtask(_) => 1,
+        Item::Parallel(p) => p
+            .parallel
+            .branches
+            .iter()
+            .flatten()
+            .map(stage_count)
+            .fold(0, u64::saturating_add),
         Item::Group(g) => g
             .subtasks
             .iter()

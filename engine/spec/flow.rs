@@ -48,6 +48,10 @@ pub struct Inst<'a> {
     pub member: Option<usize>,
     /// The rules' resolved targets, one per rule of `item.next()`.
     pub targets: Vec<Result<Target, Unresolved>>,
+    /// A parallel region's branches: its children, split by branch.
+    pub branches: Vec<Vec<usize>>,
+    /// The parallel region and the branch (its index) this instance is inside.
+    pub branch: Option<(usize, usize)>,
 }
 
 /// Why a target could not be resolved.
@@ -71,7 +75,7 @@ impl<'a> Plan<'a> {
             roots: Vec::new(),
         };
         let mut pos = 0;
-        plan.roots = plan.walk(items, None, "", &mut pos, None, None, false);
+        plan.roots = plan.walk(items, None, "", &mut pos, None, None, false, None);
         for i in 0..plan.insts.len() {
             let rules = plan.insts[i].item.next();
             let targets = rules.iter().map(|r| plan.resolve(i, &r.goto)).collect();
@@ -90,6 +94,7 @@ impl<'a> Plan<'a> {
         recovery_of: Option<usize>,
         member: Option<usize>,
         any: bool,
+        branch: Option<(usize, usize)>,
     ) -> Vec<usize> {
         let mut out = Vec::new();
         for item in items {
@@ -118,28 +123,57 @@ impl<'a> Plan<'a> {
                     recovery_of,
                     member: if any { Some(me) } else { member },
                     targets: Vec::new(),
+                    branches: Vec::new(),
+                    branch,
                 });
                 let member = self.insts[me].member;
-                if let Item::Group(g) = item {
-                    let kids = self.walk(
-                        &g.subtasks,
-                        Some(me),
-                        &path,
-                        pos,
-                        recovery_of,
-                        member,
-                        g.order == Order::Any,
-                    );
-                    self.insts[me].children = kids;
-                } else {
-                    *pos += 1;
+                match item {
+                    Item::Group(g) => {
+                        let kids = self.walk(
+                            &g.subtasks,
+                            Some(me),
+                            &path,
+                            pos,
+                            recovery_of,
+                            member,
+                            g.order == Order::Any,
+                            branch,
+                        );
+                        self.insts[me].children = kids;
+                    }
+                    Item::Parallel(p) => {
+                        // A region is no naming scope: its stages keep their own ids.
+                        for (b, items) in p.parallel.branches.iter().enumerate() {
+                            let kids = self.walk(
+                                items,
+                                Some(me),
+                                prefix,
+                                pos,
+                                recovery_of,
+                                member,
+                                false,
+                                Some((me, b)),
+                            );
+                            self.insts[me].children.extend(&kids);
+                            self.insts[me].branches.push(kids);
+                        }
+                    }
+                    Item::Subtask(_) => *pos += 1,
                 }
                 self.insts[me].last = pos.saturating_sub(1).max(self.insts[me].first);
                 if let Some(r) = item.recover() {
                     // Recovery stages take no place in the main order.
                     let mut rpos = *pos;
-                    let kids =
-                        self.walk(&r.with, Some(me), &path, &mut rpos, Some(me), member, false);
+                    let kids = self.walk(
+                        &r.with,
+                        Some(me),
+                        &path,
+                        &mut rpos,
+                        Some(me),
+                        member,
+                        false,
+                        branch,
+                    );
                     for &c in &kids {
                         self.reposition(c, self.insts[me].last);
                     }
@@ -212,6 +246,11 @@ impl<'a> Plan<'a> {
                     return false;
                 }
                 at = xi.parent;
+                // A region is no naming scope: paths go through it.
+                while let Some(p) = at.filter(|&p| matches!(self.insts[p].item, Item::Parallel(_)))
+                {
+                    at = self.insts[p].parent;
+                }
             }
             true
         };
@@ -250,7 +289,7 @@ impl<'a> Plan<'a> {
     fn declared(&self, i: usize) -> Vec<&'a str> {
         match self.insts[i].item {
             Item::Subtask(s) => s.outputs.iter().map(String::as_str).collect(),
-            Item::Group(_) => self.insts[i]
+            Item::Group(_) | Item::Parallel(_) => self.insts[i]
                 .children
                 .iter()
                 .flat_map(|&c| self.declared(c))
@@ -339,6 +378,31 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                                 ),
                             );
                         }
+                    }
+                    if inst.branch != ti.branch
+                        && !matches!(ti.item, Item::Parallel(_) if Some(t) == inst.branch.map(|b| b.0))
+                    {
+                        let (code, what, help) = match inst.branch {
+                            Some(_) => (
+                                "leaves-branch",
+                                format!("this rule leaves its branch for `{}`", ti.path),
+                                "a branch of a parallel region runs beside the others: its rules \
+                                 stay inside it (or go to `end`, the branch's end, or `abort`)",
+                            ),
+                            None => (
+                                "enters-branch",
+                                format!(
+                                    "this rule goes into a branch of a parallel region: `{}`",
+                                    ti.path
+                                ),
+                                "a region starts all its branches together: go to the region \
+                                 (its `id`) instead",
+                            ),
+                        };
+                        push(
+                            Diagnostic::new(code, what, r.goto_at.0, "crosses a branch")
+                                .with_help(help),
+                        );
                     }
                     if let Some(main) = inst.recovery_of {
                         if plan.within(t, main) && !within_recovery(&plan, t, main) {
@@ -455,7 +519,13 @@ fn unreachable(text: &str, plan: &Plan<'_>, push: &mut impl FnMut(Diagnostic)) {
     let lists: Vec<(Vec<usize>, bool)> = std::iter::once((plan.roots.clone(), false))
         .chain(plan.insts.iter().flat_map(|i| {
             let any = matches!(i.item, Item::Group(g) if g.order == Order::Any);
-            [(i.children.clone(), any), (i.recovery.clone(), false)]
+            let mut lists = vec![(i.recovery.clone(), false)];
+            if i.branches.is_empty() {
+                lists.push((i.children.clone(), any));
+            } else {
+                lists.extend(i.branches.iter().map(|b| (b.clone(), false)));
+            }
+            lists
         }))
         .collect();
     for (list, any) in lists {
@@ -506,6 +576,11 @@ fn same_id(items: &[Item], id: &str) -> Vec<Span> {
         }
         if let Item::Group(g) = i {
             out.extend(same_id(&g.subtasks, id));
+        }
+        if let Item::Parallel(p) = i {
+            for b in &p.parallel.branches {
+                out.extend(same_id(b, id));
+            }
         }
     }
     out

@@ -53,6 +53,7 @@ pub struct TaskFile {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(untagged)]
 pub enum Item {
+    Parallel(Parallel),
     Group(Group),
     Subtask(Subtask),
 }
@@ -61,6 +62,7 @@ impl Item {
     /// The id (`id` of a subtask, `group` of a group).
     pub fn id(&self) -> &str {
         match self {
+            Item::Parallel(p) => &p.parallel.id,
             Item::Group(g) => &g.group,
             Item::Subtask(s) => &s.id,
         }
@@ -68,6 +70,7 @@ impl Item {
 
     pub fn repeat(&self) -> u32 {
         match self {
+            Item::Parallel(_) => 1,
             Item::Group(g) => g.repeat,
             Item::Subtask(s) => s.repeat,
         }
@@ -75,6 +78,7 @@ impl Item {
 
     pub fn next(&self) -> &[Rule] {
         match self {
+            Item::Parallel(_) => &[],
             Item::Group(g) => &g.next,
             Item::Subtask(s) => &s.next,
         }
@@ -82,6 +86,7 @@ impl Item {
 
     pub fn recover(&self) -> Option<&Recover> {
         match self {
+            Item::Parallel(_) => None,
             Item::Group(g) => g.recover.as_ref(),
             Item::Subtask(s) => s.recover.as_ref(),
         }
@@ -90,6 +95,7 @@ impl Item {
     /// Where the item is written (its id).
     pub fn at(&self) -> Span {
         match self {
+            Item::Parallel(p) => p.at.0,
             Item::Group(g) => g.at.0,
             Item::Subtask(s) => s.at.0,
         }
@@ -112,6 +118,21 @@ impl Item {
                     .iter_mut()
                     .for_each(|i| i.for_each_subtask_mut(f));
             }
+            Item::Parallel(p) => p
+                .parallel
+                .branches
+                .iter_mut()
+                .flatten()
+                .for_each(|i| i.for_each_subtask_mut(f)),
+        }
+    }
+
+    /// The items directly inside: a group's, or every branch's in order.
+    pub fn children(&self) -> Vec<&Item> {
+        match self {
+            Item::Subtask(_) => Vec::new(),
+            Item::Group(g) => g.subtasks.iter().collect(),
+            Item::Parallel(p) => p.parallel.branches.iter().flatten().collect(),
         }
     }
 }
@@ -141,6 +162,11 @@ impl TaskFile {
                     Item::Subtask(s) => {
                         if let Some(r) = &mut s.recover {
                             walk(&mut r.with, f);
+                        }
+                    }
+                    Item::Parallel(p) => {
+                        for b in &mut p.parallel.branches {
+                            walk(b, f);
                         }
                     }
                 }
@@ -184,6 +210,93 @@ pub struct Group {
     pub subtasks: Vec<Item>,
     #[serde(skip)]
     pub at: At,
+}
+
+/// Branches that run at the same time, one per set of arms: `{parallel: {branches: [[...],
+/// [...]], join: all}}`. Each branch is a sequence of items; the branches own disjoint arms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Parallel {
+    pub parallel: Region,
+    #[serde(skip)]
+    pub at: At,
+}
+
+/// The body of a `parallel` item.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Region {
+    /// The region's id, for `goto` and drawing; the stages inside keep their own ids (they
+    /// are not prefixed with it). Default `parallel`.
+    #[serde(default = "parallel_id")]
+    #[schemars(regex(pattern = r"^[A-Za-z][A-Za-z0-9_-]*$"))]
+    pub id: String,
+    /// Two or more branches, each a list of items; a branch is named after the arms it uses
+    /// (`left`, `right`, `left+right`).
+    #[schemars(length(min = 2, max = 16))]
+    pub branches: Vec<Vec<Item>>,
+    /// When the region is done: every branch completed (`all`), the first one (`any`: the
+    /// others are halted), or `{at_least: N}` of them (then the rest are halted).
+    #[serde(default)]
+    pub join: Join,
+    /// When a branch fails: `halt` the others at once (the region fails), or let them
+    /// `continue` (the region succeeds if `join` is still met).
+    #[serde(default)]
+    pub on_failure: BranchFailure,
+}
+
+fn parallel_id() -> String {
+    "parallel".into()
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Join {
+    Word(JoinWord),
+    AtLeast {
+        #[schemars(range(min = 1))]
+        at_least: u32,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum JoinWord {
+    All,
+    Any,
+}
+
+impl Default for Join {
+    fn default() -> Self {
+        Join::Word(JoinWord::All)
+    }
+}
+
+impl Join {
+    /// Branches that must complete, of `n`.
+    pub fn needed(self, n: usize) -> usize {
+        match self {
+            Join::Word(JoinWord::All) => n,
+            Join::Word(JoinWord::Any) => 1,
+            Join::AtLeast { at_least } => (at_least as usize).min(n),
+        }
+    }
+
+    pub fn describe(self) -> String {
+        match self {
+            Join::Word(JoinWord::All) => "all".into(),
+            Join::Word(JoinWord::Any) => "any".into(),
+            Join::AtLeast { at_least } => format!("at_least {at_least}"),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BranchFailure {
+    #[default]
+    Halt,
+    Continue,
 }
 
 /// The stage settings a group's `defaults` may set; each one falls back outwards.
@@ -661,6 +774,9 @@ pub struct Subtask {
     pub recover: Option<Recover>,
     #[serde(skip)]
     pub at: At,
+    /// Where its `arm` is written.
+    #[serde(skip)]
+    pub arm_at: At,
 }
 
 /// Field names the converter accepts, per object; a test checks them against the schema.
@@ -708,6 +824,9 @@ pub mod fields {
         "next",
         "recover",
     ];
+    pub const PARALLEL: &[&str] = &["parallel"];
+    pub const REGION: &[&str] = &["id", "branches", "join", "on_failure"];
+    pub const JOIN: &[&str] = &["at_least"];
     pub const GROUP: &[&str] = &[
         "group", "defaults", "repeat", "order", "select", "next", "recover", "subtasks",
     ];

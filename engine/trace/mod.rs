@@ -75,6 +75,9 @@ pub enum Event {
     StageStarted {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// 1-based position in the task.
         index: usize,
         of: usize,
@@ -86,6 +89,9 @@ pub enum Event {
     Inference {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// 1-based count within the stage attempt.
         n: u32,
         p: f64,
@@ -109,6 +115,9 @@ pub enum Event {
     Actions {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         steps: usize,
         /// What the safety rules changed, when they changed anything.
         #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -117,6 +126,9 @@ pub enum Event {
     Stop {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         reason: String,
     },
     /// Pipelined inference: a request was still in flight when the stage ended. Its reply, if
@@ -124,18 +136,26 @@ pub enum Event {
     Dropped {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// How long the request had been in flight.
         waited_ms: f64,
     },
     Home {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         duration_ms: f64,
     },
     Transition {
         t_ms: f64,
         from: String,
         to: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         reason: String,
         /// Inferences and time spent in the stage attempt that ended.
         inferences: u32,
@@ -150,6 +170,9 @@ pub enum Event {
         t_ms: f64,
         /// The stage that ended and whose context was read.
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// `check.next[0]`, `sweets.select`.
         rule: String,
         /// Whether its condition held.
@@ -170,6 +193,9 @@ pub enum Event {
     Fault {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// `vla`, `robot` or `trace`.
         source: String,
         kind: String,
@@ -185,6 +211,9 @@ pub enum Event {
     Hold {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         faults: u32,
     },
     /// A reply that came after its request had timed out: ignored.
@@ -198,9 +227,51 @@ pub enum Event {
     Truth {
         t_ms: f64,
         stage: String,
+        /// The branch of a parallel region the stage runs in.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
         /// `complete`: the stage's work is truly done; `left_undone`: the run moved on before.
         what: String,
         progress: f64,
+    },
+    /// A parallel region starts its branches.
+    Fork {
+        t_ms: f64,
+        region: String,
+        /// The branches, named after their arms.
+        branches: Vec<String>,
+        /// Branches that must complete.
+        needed: usize,
+    },
+    /// A branch was stopped before its end (`join: any` met, a sibling failed, a stop
+    /// request): its arm stopped and went home.
+    Halted {
+        t_ms: f64,
+        branch: String,
+        /// The stage it was in.
+        stage: String,
+        reason: String,
+    },
+    /// A branch reached its end, or could not go on.
+    BranchFinished {
+        t_ms: f64,
+        branch: String,
+        /// `success`, `failed`, `aborted`, `halted` or `interrupted`.
+        outcome: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        reason: Option<String>,
+    },
+    /// A parallel region is done: how each branch ended, and the region's outcome.
+    Join {
+        t_ms: f64,
+        region: String,
+        /// `completion` when enough branches completed, else `failure`.
+        outcome: String,
+        completed: Vec<String>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        halted: Vec<String>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        failed: Vec<String>,
     },
     RunFinished {
         t_ms: f64,
@@ -211,6 +282,46 @@ pub enum Event {
         of: usize,
         inferences: u64,
     },
+}
+
+impl Event {
+    /// Tags an event about a stage with its branch.
+    pub fn set_branch(&mut self, name: Option<&str>) {
+        let Some(name) = name else { return };
+        match self {
+            Event::StageStarted { branch, .. }
+            | Event::Inference { branch, .. }
+            | Event::Actions { branch, .. }
+            | Event::Stop { branch, .. }
+            | Event::Dropped { branch, .. }
+            | Event::Home { branch, .. }
+            | Event::Transition { branch, .. }
+            | Event::Decision { branch, .. }
+            | Event::Fault { branch, .. }
+            | Event::Hold { branch, .. }
+            | Event::Truth { branch, .. } => *branch = Some(name.to_owned()),
+            _ => {}
+        }
+    }
+
+    /// The branch an event belongs to, if any.
+    pub fn branch(&self) -> Option<&str> {
+        match self {
+            Event::StageStarted { branch, .. }
+            | Event::Inference { branch, .. }
+            | Event::Actions { branch, .. }
+            | Event::Stop { branch, .. }
+            | Event::Dropped { branch, .. }
+            | Event::Home { branch, .. }
+            | Event::Transition { branch, .. }
+            | Event::Decision { branch, .. }
+            | Event::Fault { branch, .. }
+            | Event::Hold { branch, .. }
+            | Event::Truth { branch, .. } => branch.as_deref(),
+            Event::Halted { branch, .. } | Event::BranchFinished { branch, .. } => Some(branch),
+            _ => None,
+        }
+    }
 }
 
 /// Where a resumed run comes from.

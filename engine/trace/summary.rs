@@ -20,6 +20,8 @@ pub struct StageRow {
     pub truly_done: Option<bool>,
     /// What the safety rules changed in the stage's actions.
     pub safety: crate::exec::safety::Interventions,
+    /// The branch of a parallel region it ran in.
+    pub branch: Option<String>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -106,7 +108,9 @@ fn truth_done(reply: &serde_json::Map<String, serde_json::Value>) -> Option<bool
 impl Summary {
     pub fn from_events(events: &[Event]) -> Summary {
         let mut s = Summary::default();
-        let mut last_done: Option<bool> = None;
+        // Per stage: whether the simulator said its work was done at the last reply (branches
+        // of a parallel region interleave their events).
+        let mut last_dones: BTreeMap<String, Option<bool>> = BTreeMap::new();
         let mut last_truth: BTreeMap<String, BTreeMap<String, f64>> = BTreeMap::new();
         // Stages whose work the simulator saw done: the last reply may predate it (a chunk
         // executed after it, or a pipelined reply about an earlier moment).
@@ -118,9 +122,10 @@ impl Summary {
                     stage,
                     prompt,
                     attempt,
+                    branch,
                     ..
                 } => {
-                    last_done = None;
+                    last_dones.insert(stage.clone(), None);
                     match s.stages.iter_mut().find(|r| &r.stage == stage) {
                         Some(row) => {
                             row.attempts = *attempt;
@@ -135,12 +140,14 @@ impl Summary {
                             reason: None,
                             truly_done: None,
                             safety: Default::default(),
+                            branch: branch.clone(),
                         }),
                     }
                 }
                 Event::Inference { stage, reply, .. } => {
                     s.inferences += 1;
-                    last_done = truth_done(reply).or(last_done);
+                    let last_done = last_dones.entry(stage.clone()).or_default();
+                    *last_done = truth_done(reply).or(*last_done);
                     match truth_outputs(reply) {
                         Some(t) => last_truth.insert(stage.clone(), t),
                         None => last_truth.remove(stage),
@@ -158,6 +165,7 @@ impl Summary {
                     if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == from) {
                         row.duration_ms += duration_ms;
                         row.reason = Some(reason.clone());
+                        let last_done = last_dones.get(from).copied().flatten();
                         let done = last_done.map(|d| d || truly_complete.contains(from));
                         row.truly_done = done;
                         let last_done = done;
@@ -220,10 +228,18 @@ impl Summary {
                         row.safety.add(i);
                     }
                 }
+                Event::Halted { stage, .. } => {
+                    if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == stage) {
+                        row.reason = Some("halted".into());
+                    }
+                }
                 Event::Actions { .. }
                 | Event::Stop { .. }
                 | Event::Dropped { .. }
-                | Event::Home { .. } => {}
+                | Event::Home { .. }
+                | Event::Fork { .. }
+                | Event::BranchFinished { .. }
+                | Event::Join { .. } => {}
             }
         }
         s

@@ -260,6 +260,7 @@ fn a_reply_in_flight_when_its_stage_ends_is_never_executed() {
         stage,
         t_ms,
         waited_ms,
+        ..
     } = dropped[0]
     else {
         unreachable!()

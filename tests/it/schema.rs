@@ -10,7 +10,11 @@ fn task_json(path: &str) -> serde_json::Value {
     yaml::parse(&text).unwrap().unwrap().to_json()
 }
 
-const SHIPPED: [&str; 2] = ["tasks/candy.yaml", "tasks/salad.yaml"];
+const SHIPPED: [&str; 3] = [
+    "tasks/candy.yaml",
+    "tasks/salad.yaml",
+    "tasks/candy-dual.yaml",
+];
 
 #[test]
 fn checked_in_schema_is_current() {
@@ -91,4 +95,6 @@ fn converter_field_lists_match_the_schema() {
     assert_eq!(props(&defs["ArmSpec"]), set(fields::ARM));
     assert_eq!(props(&defs["Subtask"]), set(fields::SUBTASK));
     assert_eq!(props(&defs["RetryPolicy"]), set(fields::RETRY));
+    assert_eq!(props(&defs["Parallel"]), set(fields::PARALLEL));
+    assert_eq!(props(&defs["Region"]), set(fields::REGION));
 }
