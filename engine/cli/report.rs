@@ -55,9 +55,53 @@ pub(super) fn table(header: Vec<&str>) -> Table {
     t
 }
 
+/// A parallel region's branches side by side: each column a branch, each row the next stage
+/// it ran, with its time and how it ended.
+fn branches_table(s: &Summary, graph: &TaskGraph, r: &crate::compile::Region) -> String {
+    let names: Vec<String> = r
+        .branches
+        .iter()
+        .map(|b| format!("branch {}", b.name))
+        .collect();
+    let mut t = table(names.iter().map(String::as_str).collect());
+    let cols: Vec<Vec<String>> = r
+        .branches
+        .iter()
+        .map(|b| {
+            b.stages
+                .iter()
+                .filter_map(|&n| match &graph.graph[n] {
+                    crate::compile::Node::Stage(st) => Some(st),
+                    _ => None,
+                })
+                .filter(|st| st.recovers.is_none() || s.stages.iter().any(|row| row.stage == st.id))
+                .map(|st| match s.stages.iter().find(|row| row.stage == st.id) {
+                    Some(row) => format!(
+                        "{} {:.2} s {}",
+                        st.id,
+                        row.duration_ms / 1000.0,
+                        row.reason.as_deref().unwrap_or("(run ended)")
+                    ),
+                    None => format!("{} (not run)", st.id),
+                })
+                .collect()
+        })
+        .collect();
+    let rows = cols.iter().map(Vec::len).max().unwrap_or(0);
+    for k in 0..rows {
+        t.add_row(
+            cols.iter()
+                .map(|c| c.get(k).cloned().unwrap_or_default())
+                .collect::<Vec<_>>(),
+        );
+    }
+    format!("region {} (join {}):\n{t}\n", r.id, r.join_rule.describe())
+}
+
 /// The table printed at the end of a run.
 pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
-    let mut t = table(vec![
+    let parallel = !graph.regions.is_empty();
+    let mut header = vec![
         "#",
         "stage",
         "prompt",
@@ -67,7 +111,11 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
         "transition",
         "truly done",
         "safety",
-    ]);
+    ];
+    if parallel {
+        header.insert(2, "branch");
+    }
+    let mut t = table(header);
     // Stages in the order they first ran (an any-order group's choice), then those that did
     // not run, in the task's order.
     let mut order: Vec<&crate::compile::Stage> = s
@@ -98,6 +146,18 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                 },
                 safety_cell(&r.safety),
             ],
+            None if parallel => vec![
+                (st.index + 1).to_string(),
+                st.id.clone(),
+                st.branch.clone().unwrap_or_else(|| "-".into()),
+                st.prompt.clone(),
+                "0".into(),
+                "-".into(),
+                "-".into(),
+                "(not in this run)".into(),
+                "-".into(),
+                "-".into(),
+            ],
             None => vec![
                 (st.index + 1).to_string(),
                 st.id.clone(),
@@ -110,9 +170,16 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                 "-".into(),
             ],
         };
+        let mut cells = cells;
+        if parallel && row.is_some() {
+            cells.insert(2, st.branch.clone().unwrap_or_else(|| "-".into()));
+        }
         t.add_row(cells);
     }
     let mut out = format!("{t}\n");
+    for r in &graph.regions {
+        out.push_str(&branches_table(s, graph, r));
+    }
     let outcome = s.outcome.map_or("unknown", |o| o.as_str());
     // The task's own stages (a recovery's are not part of what a run has to do).
     let done = s

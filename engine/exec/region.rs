@@ -284,6 +284,12 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                         pose[d] = self.home[d];
                     }
                     let dims = l.dims.clone();
+                    // From now on the rows hold this arm at its home pose, the homing's target:
+                    // a row sent while it goes home, or after it got there before the merger
+                    // heard, must never drag it back.
+                    for &d in &dims {
+                        self.command[d] = pose[d];
+                    }
                     match self.robot.split() {
                         Some(mut r2) => {
                             let p = pose.clone();
@@ -297,6 +303,18 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                                 }),
                                 out: None,
                             });
+                            // Started now: its first poll sends the request (on the simulator,
+                            // sets the time it will be done).
+                            let j = jobs.last_mut().expect("just pushed");
+                            std::future::poll_fn(|cx| {
+                                j.poll(cx);
+                                Poll::Ready(())
+                            })
+                            .await;
+                            // The first poll counts as one quiet look at the clock; the branches
+                            // must run before the next one, or the home's wait would jump.
+                            (self.touch)();
+                            self.finish_homes(&mut jobs);
                         }
                         None => {
                             let res = self.robot.home_dims(&pose, &dims).await;
@@ -334,6 +352,15 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                     }
                 }
                 let res = alongside(&mut jobs, self.robot.execute(&row, self.dof)).await;
+                // The step moved the clock: an arm whose homing time is up is home now, not at
+                // the merger's next idle moment.
+                std::future::poll_fn(|cx| {
+                    for j in jobs.iter_mut() {
+                        j.poll(cx);
+                    }
+                    Poll::Ready(())
+                })
+                .await;
                 self.finish_homes(&mut jobs);
                 match res {
                     Ok(()) => {

@@ -189,6 +189,7 @@ mod tests {
             outputs: Vec::new(),
             recovers: None,
             budget: None,
+            branch: None,
         }
     }
 
@@ -208,6 +209,19 @@ mod tests {
         let i = g.apply(&[0.0, 0.5, -0.2, 0.4], &mut rows);
         assert_eq!(rows, [0.1, 0.5, -0.2, 0.4, 0.2, 0.5, -0.2, 0.4]);
         assert_eq!((i.clamped_steps, i.held_steps), (0, 2));
+    }
+
+    #[test]
+    fn in_a_branch_the_other_arm_is_held_but_not_counted() {
+        let mut st = stage(vec![0, 1]);
+        st.branch = Some("left".into());
+        let g = Guardrails::new(&robot(None), &st);
+        let mut rows = vec![0.1, 0.5, 0.9, 0.9, 0.2, 0.5, 0.3, 0.1];
+        let i = g.apply(&[0.0, 0.5, -0.2, 0.4], &mut rows);
+        // The rows are the same as outside a branch; the merger takes the other arm's values
+        // from its own branch, so holding them here overrules nobody.
+        assert_eq!(rows, [0.1, 0.5, -0.2, 0.4, 0.2, 0.5, -0.2, 0.4]);
+        assert_eq!((i.clamped_steps, i.held_steps), (0, 0));
     }
 
     #[test]

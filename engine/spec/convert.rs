@@ -1022,7 +1022,7 @@ impl Cx<'_> {
             ok &= self.region_checks(&branches);
         }
         let (id, join, on_failure) = (id?, join?, on_failure?);
-        ok.then(|| Parallel {
+        ok.then_some(Parallel {
             parallel: Region {
                 id,
                 branches,

@@ -13,6 +13,8 @@ pub struct PlotError(String);
 
 struct StageRun {
     id: String,
+    /// The branch of a parallel region it ran in: one lane per branch.
+    branch: Option<String>,
     start_s: f64,
     end_s: f64,
     threshold: f64,
@@ -23,7 +25,7 @@ struct StageRun {
 fn stages(events: &[Event]) -> (String, Vec<StageRun>) {
     let mut task = String::new();
     let mut runs: Vec<StageRun> = Vec::new();
-    let mut last_p: Option<(f64, f64)> = None;
+    let mut last_p: std::collections::HashMap<String, (f64, f64)> = Default::default();
     for e in events {
         match e {
             Event::RunStarted { task: t, .. } => task = t.clone(),
@@ -31,13 +33,15 @@ fn stages(events: &[Event]) -> (String, Vec<StageRun>) {
                 t_ms,
                 stage,
                 threshold,
+                branch,
                 ..
             } => {
-                if let Some(prev) = runs.last_mut() {
+                if let Some(prev) = runs.iter_mut().rev().find(|r| r.branch == *branch) {
                     prev.end_s = prev.end_s.max(t_ms / 1000.0);
                 }
                 runs.push(StageRun {
                     id: stage.clone(),
+                    branch: branch.clone(),
                     start_s: t_ms / 1000.0,
                     end_s: t_ms / 1000.0,
                     threshold: *threshold,
@@ -45,18 +49,20 @@ fn stages(events: &[Event]) -> (String, Vec<StageRun>) {
                     completed_at: None,
                 });
             }
-            Event::Inference { t_ms, p, .. } => {
-                if let Some(r) = runs.last_mut() {
+            Event::Inference { t_ms, p, stage, .. } => {
+                if let Some(r) = runs.iter_mut().rev().find(|r| r.id == *stage) {
                     r.points.push((t_ms / 1000.0, *p));
                     r.end_s = r.end_s.max(t_ms / 1000.0);
-                    last_p = Some((t_ms / 1000.0, *p));
+                    last_p.insert(stage.clone(), (t_ms / 1000.0, *p));
                 }
             }
-            Event::Transition { t_ms, reason, .. } => {
-                if let Some(r) = runs.last_mut() {
+            Event::Transition {
+                t_ms, reason, from, ..
+            } => {
+                if let Some(r) = runs.iter_mut().rev().find(|r| r.id == *from) {
                     r.end_s = r.end_s.max(t_ms / 1000.0);
                     if reason == "completion" {
-                        r.completed_at = last_p;
+                        r.completed_at = last_p.get(from).copied();
                     }
                 }
             }
@@ -83,13 +89,40 @@ pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
         .map(|r| r.end_s)
         .fold(0.0f64, f64::max)
         .max(1e-3);
-    let root = SVGBackend::new(path, (1400, 520)).into_drawing_area();
+    // One lane per branch of a parallel region (the task's own sequence, if it has stages
+    // outside every region, in a lane of its own); a sequence is a single lane.
+    let mut lanes: Vec<Option<String>> = Vec::new();
+    for r in &runs {
+        if !lanes.contains(&r.branch) {
+            lanes.push(r.branch.clone());
+        }
+    }
+    let height = 520 + 360 * (lanes.len().saturating_sub(1)) as u32;
+    let root = SVGBackend::new(path, (1400, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{task}: completion probability p per stage"),
-            ("sans-serif", 24),
-        )
+    let areas = root.split_evenly((lanes.len(), 1));
+    for (lane, area) in lanes.iter().zip(&areas) {
+        let caption = match lane {
+            None if lanes.len() == 1 => format!("{task}: completion probability p per stage"),
+            None => format!("{task}: p per stage, outside the parallel regions"),
+            Some(b) => format!("{task}: p per stage, branch {b}"),
+        };
+        let in_lane: Vec<&StageRun> = runs.iter().filter(|r| r.branch == *lane).collect();
+        draw_lane(area, &caption, &in_lane, t_max).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+fn draw_lane(
+    root: &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>,
+    caption: &str,
+    runs: &[&StageRun],
+    t_max: f64,
+) -> Result<(), String> {
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 24))
         .margin(20)
         .x_label_area_size(45)
         .y_label_area_size(60)
@@ -167,7 +200,6 @@ pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
         .border_style(BLACK.mix(0.4))
         .draw()
         .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
     Ok(())
 }
 

@@ -39,12 +39,17 @@ struct Attempt {
     reference: Option<usize>,
 }
 
+/// An attempt being read: its `p` so far, where ground truth saw it done, whether every reply
+/// had ground truth.
+type Open = (Vec<f64>, Option<usize>, bool);
+
 /// The stage attempts of a trace: their `p` in order and their reference inference.
 fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
     let mut out = Vec::new();
     let mut truth = 0;
-    let mut current: Option<(Vec<f64>, Option<usize>, bool)> = None;
-    let mut close = |c: Option<(Vec<f64>, Option<usize>, bool)>, completed_at: Option<usize>| {
+    // Open attempts by stage: the branches of a parallel region interleave their events.
+    let mut current: Vec<(String, Open)> = Vec::new();
+    let mut close = |c: Option<Open>, completed_at: Option<usize>| {
         if let Some((ps, done_at, has_truth)) = c {
             if ps.is_empty() {
                 return;
@@ -56,14 +61,22 @@ fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
             out.push(Attempt { ps, reference });
         }
     };
+    let take = |current: &mut Vec<(String, Open)>, stage: &str| {
+        let k = current.iter().position(|(s, _)| s == stage)?;
+        Some(current.remove(k).1)
+    };
     for e in events {
         match e {
-            Event::StageStarted { .. } => {
-                close(current.take(), None);
-                current = Some((Vec::new(), None, true));
+            Event::StageStarted { stage, .. } => {
+                close(take(&mut current, stage), None);
+                current.push((stage.clone(), (Vec::new(), None, true)));
             }
-            Event::Inference { p, reply, .. } => {
-                if let Some((ps, done_at, has_truth)) = current.as_mut() {
+            Event::Inference {
+                stage, p, reply, ..
+            } => {
+                if let Some((_, (ps, done_at, has_truth))) =
+                    current.iter_mut().find(|(s, _)| s == stage)
+                {
                     let done = reply
                         .get("sim")
                         .and_then(|s| s.get("done"))
@@ -76,8 +89,8 @@ fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
                     ps.push(*p);
                 }
             }
-            Event::Transition { reason, .. } => {
-                let c = current.take();
+            Event::Transition { from, reason, .. } => {
+                let c = take(&mut current, from);
                 let completed_at = c
                     .as_ref()
                     .filter(|_| reason == "completion")
@@ -87,7 +100,9 @@ fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
             _ => {}
         }
     }
-    close(current.take(), None);
+    for (_, c) in current {
+        close(Some(c), None);
+    }
     (out, truth)
 }
 

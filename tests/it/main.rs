@@ -20,6 +20,7 @@ mod faults;
 mod flow;
 mod head;
 mod openpi;
+mod parallel;
 mod pipelined;
 mod plot;
 mod properties;

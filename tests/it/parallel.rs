@@ -1,0 +1,373 @@
+//! Parallel arms on the simulator: `candy-dual` snapshot-tested on fixed seeds (synchronous
+//! and pipelined) and over 500 seeds in each branch's order with no sequence error and no arm
+//! moved by a stage that does not own it; the join (`all`, `any`, `at_least`), `on_failure`
+//! (`halt`, `continue`) and a stop request in the middle of a region, each on its own.
+
+use seqrun::exec::{RunInfo, StopRequest};
+use seqrun::sim::{self, SimConfig, Stall};
+use seqrun::trace::{Event, Memory, RunOutcome, TraceSink, Tracer};
+use tokio::sync::watch;
+
+use crate::common::{BIN, Run, run, seed};
+
+const LEFT: [&str; 3] = ["gummies", "kinder#1", "kinder#2"];
+const RIGHT: [&str; 3] = ["snickers#1", "snickers#2", "lollipop"];
+
+/// The task file `tests/tasks/dual.yaml` with its join and failure policy filled in, in `dir`.
+fn dual(dir: &std::path::Path, join: &str, on_failure: &str, timeout_s: u32) -> String {
+    let text = std::fs::read_to_string("tests/tasks/dual.yaml")
+        .unwrap()
+        .replace("JOIN", join)
+        .replace("ON_FAILURE", on_failure)
+        .replace("TIMEOUT", &timeout_s.to_string());
+    let path = dir.join("dual.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+fn pipelined(dir: &std::path::Path) -> String {
+    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
+        .unwrap()
+        .replace(
+            "  on_failure: abort\n",
+            "  on_failure: abort\n  inference: pipelined\n",
+        );
+    assert!(text.contains("inference: pipelined"));
+    let path = dir.join("candy-dual.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+/// Ground truth's order of work done, restricted to `stages`.
+fn done_in(r: &Run, stages: &[&str]) -> Vec<String> {
+    r.truth
+        .packed
+        .iter()
+        .filter(|s| stages.contains(&s.as_str()))
+        .cloned()
+        .collect()
+}
+
+fn events_of<'e>(r: &'e Run, what: &str) -> Vec<&'e Event> {
+    r.events
+        .iter()
+        .filter(|e| {
+            let v = serde_json::to_value(e).unwrap();
+            v["event"] == what
+        })
+        .collect()
+}
+
+#[test]
+fn candy_dual_trace() {
+    let r = run("tasks/candy-dual.yaml", seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    insta::assert_snapshot!(r.jsonl);
+}
+
+#[test]
+fn candy_dual_pipelined_trace() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = run(&pipelined(dir.path()), seed(2));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    // The file's path is in the trace: keep the snapshot independent of the temporary dir.
+    let jsonl = r
+        .jsonl
+        .replace(&dir.path().to_string_lossy().into_owned(), "TMP");
+    insta::assert_snapshot!(jsonl);
+}
+
+#[test]
+fn every_event_of_a_branch_names_it_and_the_branches_overlap() {
+    let r = run("tasks/candy-dual.yaml", seed(3));
+    for e in &r.events {
+        let v = serde_json::to_value(e).unwrap();
+        if let Some(stage) = v["stage"].as_str().or(v["from"].as_str()) {
+            let want = if LEFT.contains(&stage) {
+                Some("left")
+            } else if RIGHT.contains(&stage) {
+                Some("right")
+            } else {
+                None
+            };
+            if v["event"] != "truth" {
+                assert_eq!(v["branch"].as_str(), want, "{v}");
+            }
+        }
+    }
+    // Both arms are at work at the same time: the right arm's first stage starts before the
+    // left arm's first stage ends.
+    let t = |what: &str, stage: &str| {
+        r.events
+            .iter()
+            .find_map(|e| match e {
+                Event::StageStarted { t_ms, stage: s, .. } if what == "start" && s == stage => {
+                    Some(*t_ms)
+                }
+                Event::Transition { t_ms, from, .. } if what == "end" && from == stage => {
+                    Some(*t_ms)
+                }
+                _ => None,
+            })
+            .unwrap()
+    };
+    assert!(t("start", "snickers#1") < t("end", "gummies"));
+    assert!(t("start", "gummies") < t("end", "snickers#1"));
+}
+
+#[test]
+fn five_hundred_seeds_of_candy_dual_keep_each_branch_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let piped = pipelined(dir.path());
+    for task in ["tasks/candy-dual.yaml", piped.as_str()] {
+        for s in 0..500 {
+            let r = run(task, seed(s));
+            assert_eq!(r.result.outcome, RunOutcome::Success, "{task} seed {s}");
+            assert!(r.summary.sequence_errors.is_empty(), "{task} seed {s}");
+            assert!(r.truth.left_undone.is_empty(), "{task} seed {s}");
+            assert_eq!(done_in(&r, &LEFT), LEFT, "{task} seed {s}");
+            assert_eq!(done_in(&r, &RIGHT), RIGHT, "{task} seed {s}");
+            assert!(
+                r.truth.unowned_moves.is_empty(),
+                "{task} seed {s}: an arm moved in a stage that did not own it: {:?}",
+                r.truth.unowned_moves
+            );
+        }
+    }
+}
+
+#[test]
+fn join_all_waits_for_both_branches_and_the_task_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = run(&dual(dir.path(), "all", "halt", 12), seed(4));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(
+        r.truth.packed.first().map(String::as_str),
+        Some("look"),
+        "{:?}",
+        r.truth.packed
+    );
+    assert_eq!(r.truth.packed.last().map(String::as_str), Some("close"));
+    let join = events_of(&r, "join");
+    assert_eq!(join.len(), 1);
+    let Event::Join {
+        outcome, completed, ..
+    } = join[0]
+    else {
+        unreachable!()
+    };
+    assert_eq!(outcome, "completion");
+    assert_eq!(completed, &["left", "right"]);
+    assert!(events_of(&r, "halted").is_empty());
+    assert!(r.truth.unowned_moves.is_empty());
+}
+
+#[test]
+fn join_any_halts_the_other_branch_which_stops_and_goes_home() {
+    let dir = tempfile::tempdir().unwrap();
+    // The right arm's cup never comes free: only the left branch can finish.
+    let cfg = SimConfig {
+        stalls: vec!["grasp#1".parse::<Stall>().unwrap()],
+        ..seed(5)
+    };
+    let r = run(&dual(dir.path(), "any", "halt", 60), cfg);
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    let halted = events_of(&r, "halted");
+    assert_eq!(halted.len(), 1, "{halted:?}");
+    let Event::Halted {
+        branch,
+        stage,
+        reason,
+        ..
+    } = halted[0]
+    else {
+        unreachable!()
+    };
+    assert_eq!((branch.as_str(), stage.as_str()), ("right", "grasp#1"));
+    assert_eq!(reason, "join any met");
+    // Halting stopped that arm and sent it home, recorded in its branch.
+    let stop_then_home: Vec<&str> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Stop { stage, reason, .. } if stage == "grasp#1" => Some(reason.as_str()),
+            Event::Home { stage, .. } if stage == "grasp#1" => Some("home"),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(stop_then_home, ["halt", "home"]);
+    // The halt came right after the left branch's end, long before the stage's timeout.
+    let left_end = r
+        .events
+        .iter()
+        .find_map(|e| match e {
+            Event::Transition { from, t_ms, .. } if from == "place" => Some(*t_ms),
+            _ => None,
+        })
+        .unwrap();
+    let Event::Halted { t_ms, .. } = halted[0] else {
+        unreachable!()
+    };
+    assert!(*t_ms - left_end < 2000.0, "{t_ms} vs {left_end}");
+    assert_eq!(r.truth.packed.last().map(String::as_str), Some("close"));
+}
+
+#[test]
+fn a_failed_branch_halts_its_sibling_and_fails_the_region() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SimConfig {
+        stalls: vec!["grasp#1".parse::<Stall>().unwrap()],
+        ..seed(6)
+    };
+    let r = run(&dual(dir.path(), "all", "halt", 8), cfg);
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(r.result.reason.as_deref(), Some("failure in pack"));
+    let halted = events_of(&r, "halted");
+    assert_eq!(halted.len(), 1);
+    let Event::Halted { branch, reason, .. } = halted[0] else {
+        unreachable!()
+    };
+    assert_eq!(branch, "left");
+    assert_eq!(reason, "branch `right` failed");
+    // `close` never ran.
+    assert!(!r.truth.packed.iter().any(|s| s == "close"));
+}
+
+#[test]
+fn with_continue_the_sibling_finishes_and_at_least_one_is_enough() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SimConfig {
+        stalls: vec!["grasp#1".parse::<Stall>().unwrap()],
+        ..seed(6)
+    };
+    let r = run(&dual(dir.path(), "{at_least: 1}", "continue", 8), cfg);
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    assert!(events_of(&r, "halted").is_empty());
+    assert_eq!(
+        done_in(&r, &["reach", "lift", "place"]),
+        ["reach", "lift", "place"]
+    );
+    let Event::Join {
+        completed, failed, ..
+    } = events_of(&r, "join")[0]
+    else {
+        unreachable!()
+    };
+    assert_eq!(
+        (completed.as_slice(), failed.as_slice()),
+        (&["left".to_owned()][..], &["right".to_owned()][..])
+    );
+}
+
+/// Sends a stop request when the `n`-th inference is recorded.
+struct StopAfter {
+    n: usize,
+    seen: usize,
+    req: StopRequest,
+    tx: watch::Sender<Option<StopRequest>>,
+}
+
+impl TraceSink for StopAfter {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        if let Event::Inference { .. } = event {
+            self.seen += 1;
+            if self.seen == self.n {
+                let _ = self.tx.send(Some(self.req.clone()));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn stopped_run(req: StopRequest) -> Vec<Event> {
+    let loaded = seqrun::spec::load_path("tasks/candy-dual.yaml".as_ref()).unwrap();
+    let graph = seqrun::compile::compile(&loaded.task).unwrap();
+    let memory = Memory::default();
+    let (tx, rx) = watch::channel(None);
+    let tracer = Tracer::new().with(memory.clone()).with(StopAfter {
+        n: 15,
+        seen: 0,
+        req,
+        tx,
+    });
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(sim::run(
+        &graph,
+        seed(7),
+        tracer,
+        RunInfo::default(),
+        Some(rx),
+    ))
+    .unwrap();
+    memory.events()
+}
+
+#[test]
+fn an_interrupt_stops_every_arm_and_sends_each_home() {
+    let ev = stopped_run(StopRequest::Interrupt("SIGINT".into()));
+    let stops: Vec<(&str, &str)> = ev
+        .iter()
+        .filter_map(|e| match e {
+            Event::Stop { branch, reason, .. } if reason == "interrupt" => {
+                Some((branch.as_deref().unwrap(), reason.as_str()))
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(stops.len(), 2, "{stops:?}");
+    let homes_after: Vec<&str> = ev
+        .iter()
+        .skip_while(|e| !matches!(e, Event::Stop { reason, .. } if reason == "interrupt"))
+        .filter_map(|e| match e {
+            Event::Home { branch, .. } => branch.as_deref(),
+            _ => None,
+        })
+        .collect();
+    let mut homes_after = homes_after;
+    homes_after.sort_unstable();
+    assert_eq!(homes_after, ["left", "right"]);
+    let Some(Event::RunFinished {
+        outcome, reason, ..
+    }) = ev.last()
+    else {
+        panic!("the trace ends with run_finished")
+    };
+    assert_eq!(*outcome, RunOutcome::Interrupted);
+    assert_eq!(reason.as_deref(), Some("SIGINT"));
+}
+
+#[test]
+fn an_estop_stops_every_arm_and_sends_none_home() {
+    let ev = stopped_run(StopRequest::Estop("test".into()));
+    let at = ev
+        .iter()
+        .position(|e| matches!(e, Event::Stop { reason, .. } if reason == "estop"))
+        .unwrap();
+    assert!(!ev[at..].iter().any(|e| matches!(e, Event::Home { .. })));
+    let Some(Event::RunFinished {
+        outcome, reason, ..
+    }) = ev.last()
+    else {
+        panic!("the trace ends with run_finished")
+    };
+    assert_eq!(*outcome, RunOutcome::Aborted);
+    assert_eq!(reason.as_deref(), Some("estop"));
+}
+
+#[test]
+fn graph_draws_fork_and_join() {
+    let out = std::process::Command::new(BIN)
+        .args(["graph", "tasks/candy-dual.yaml"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    insta::assert_snapshot!("candy_dual_dot", String::from_utf8(out.stdout).unwrap());
+    let out = std::process::Command::new(BIN)
+        .args(["graph", "tasks/candy-dual.yaml", "--format", "mermaid"])
+        .output()
+        .unwrap();
+    insta::assert_snapshot!("candy_dual_mermaid", String::from_utf8(out.stdout).unwrap());
+}
