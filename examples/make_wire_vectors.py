@@ -134,6 +134,20 @@ def main():
     for name, obj, field in bad:
         vector(name, obj, kind="bad_reply", field=field)
 
+    # Robot homing: the whole pose (v1), or one arm (`dims`, optional: a driver that does not
+    # know it homes the whole pose, which holds the other arm where it was).
+    pose = state()
+    vector("home.msgpack", {"pose": pose}, kind="home", pose=[float(x) for x in pose], dims=None)
+    vector("home_dims.msgpack", {"pose": pose, "dims": list(range(7, 14))}, kind="home",
+           pose=[float(x) for x in pose], dims=list(range(7, 14)))
+    for name, obj, field in [
+        ("bad_home_dims_out_of_range.msgpack", {"pose": pose, "dims": [0, 14]}, "dims"),
+        ("bad_home_dims_negative.msgpack", {"pose": pose, "dims": [-1]}, "dims"),
+        ("bad_home_dims_not_a_list.msgpack", {"pose": pose, "dims": "left"}, "dims"),
+        ("bad_home_missing_pose.msgpack", {"dims": [0, 1]}, "pose"),
+    ]:
+        vector(name, obj, kind="bad_home", field=field)
+
     (OUT / "vectors.json").write_text(json.dumps(vectors, indent=1) + "\n")
     print(f"wrote {len(vectors)} vectors to {OUT}")
 

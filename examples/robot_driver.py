@@ -5,6 +5,10 @@ Answers the engine on `<prefix>/robot/{observe,execute,stop,home}` (seqrun wire 
 see schema/wire.schema.json). Replace the three marked functions with calls into your robot's
 SDK (for ALOHA: read the joint states and the three cameras; command joint positions at 50 Hz).
 
+Per-arm homing (parallel regions): a home request with `dims` sends only those dimensions home,
+beside the other arm's actions, which keep coming; until it is done, the homing arm's values
+in those actions are ignored.
+
     python3 examples/robot_driver.py --listen tcp/127.0.0.1:7448 --dof 14
 
 Needs: pip install eclipse-zenoh msgpack numpy
@@ -45,11 +49,19 @@ def unpackb(data):
 class Robot:
     """Replace read_state, read_images and command with your robot's SDK."""
 
-    def __init__(self, dof, image_shape, hz):
+    def __init__(self, dof, image_shape, hz, home_s=0.0, log=None):
         self.state = np.zeros(dof, dtype=np.float32)
         self.image_shape = image_shape
         self.period = 1.0 / hz if hz > 0 else 0.0
+        self.home_s = home_s
         self.stopping = threading.Event()
+        self.lock = threading.Lock()
+        self.homing = set()  # dimensions going home: actions do not move them meanwhile
+        self.log = open(log, "a", buffering=1) if log else None
+
+    def record(self, **entry):
+        if self.log:
+            self.log.write(json.dumps(entry) + "\n")
 
     def read_state(self):  # <- joint positions from the robot
         return self.state.copy()
@@ -58,7 +70,33 @@ class Robot:
         return {name: np.zeros(self.image_shape, dtype=np.uint8) for name in ("cam_high", "cam_left_wrist", "cam_right_wrist")}
 
     def command(self, joints):  # <- send one joint-position target
-        self.state = np.asarray(joints, dtype=np.float32)
+        with self.lock:
+            target = np.asarray(joints, dtype=np.float32).copy()
+            for d in self.homing:
+                target[d] = self.state[d]
+            self.state = target
+            self.record(op="step", state=[float(x) for x in target])
+
+    def home(self, pose, dims=None):
+        """The whole pose, or only `dims` (the other dimensions keep what they are doing)."""
+        pose = np.asarray(pose, dtype=np.float32)
+        if dims is None:
+            self.record(op="home", dims=None)
+            if self.home_s:
+                time.sleep(self.home_s)
+            with self.lock:
+                self.state = pose.copy()
+            return
+        with self.lock:
+            self.homing |= set(dims)
+        self.record(op="home", dims=list(dims))
+        if self.home_s:
+            time.sleep(self.home_s)
+        with self.lock:
+            for d in dims:
+                self.state[d] = pose[d]
+            self.homing -= set(dims)
+        self.record(op="homed", dims=list(dims))
 
     def execute(self, actions):
         """Runs the actions at the control rate; a stop request ends it between two steps."""
@@ -94,9 +132,11 @@ def main():
     ap.add_argument("--dof", type=int, default=14)
     ap.add_argument("--image", default="3x224x224", help="image shape, such as 3x224x224 or 480x640x3")
     ap.add_argument("--hz", type=float, default=50.0, help="control rate (0: as fast as possible)")
+    ap.add_argument("--home-s", type=float, default=0.0, help="seconds going home takes")
+    ap.add_argument("--log", help="append every commanded step and home as JSON lines (testing)")
     args = ap.parse_args()
 
-    robot = Robot(args.dof, tuple(int(x) for x in args.image.split("x")), args.hz)
+    robot = Robot(args.dof, tuple(int(x) for x in args.image.split("x")), args.hz, args.home_s, args.log)
     ok = packb({"ok": True})
 
     def guarded(handler):
@@ -124,13 +164,24 @@ def main():
         return ok
 
     def home(msg):
-        robot.command(np.asarray(msg["pose"]))
+        dims = msg.get("dims")
+        if dims is not None and not all(isinstance(d, int) and 0 <= d < args.dof for d in dims):
+            raise ValueError(f"dims: expected dimensions 0 to {args.dof - 1}, got {dims}")
+        robot.home(msg["pose"], dims)
         return ok
+
+    def on_home(query):
+        # An arm going home takes its time while the other arm's actions keep coming: answered
+        # from a thread of its own.
+        threading.Thread(target=guarded(home), args=(query,), daemon=True).start()
+
+    def on_execute(query):
+        threading.Thread(target=guarded(execute), args=(query,), daemon=True).start()
 
     session = zenoh.open(zenoh_config(args))
     p = args.prefix.rstrip("/")
-    handlers = {"observe": observe, "execute": execute, "stop": stop, "home": home}
-    queryables = [session.declare_queryable(f"{p}/robot/{name}", guarded(h)) for name, h in handlers.items()]
+    handlers = {"observe": guarded(observe), "execute": on_execute, "stop": guarded(stop), "home": on_home}
+    queryables = [session.declare_queryable(f"{p}/robot/{name}", h) for name, h in handlers.items()]
     print(f"robot_driver: answering on {p}/robot/*, listening on {args.listen or 'the configured endpoints'}", flush=True)
 
     done = threading.Event()

@@ -25,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+import zlib
 
 import msgpack
 import numpy as np
@@ -66,22 +67,36 @@ class ScriptedPolicy:
     with every reply (the named outputs a task file's `next` rules and any-order groups read).
     """
 
-    def __init__(self, schedule, horizon, dtype, outputs=None):
+    def __init__(self, schedule, horizon, dtype, outputs=None, per_prompt=False, signature=False):
         self.schedule = schedule
         self.horizon = horizon
         self.dtype = dtype
         self.outputs = outputs or {}
-        self.step = 0
+        self.per_prompt = per_prompt
+        self.signature = signature
+        self.steps = {}
 
     def infer(self, obs):
-        p = self.schedule[min(self.step, len(self.schedule) - 1)]
-        self.step = 0 if self.step + 1 >= len(self.schedule) else self.step + 1
+        # One schedule for all prompts, or one per prompt (parallel branches ask at once).
+        key = obs.get("prompt", "") if self.per_prompt else ""
+        step = self.steps.get(key, 0)
+        p = self.schedule[min(step, len(self.schedule) - 1)]
+        self.steps[key] = 0 if step + 1 >= len(self.schedule) else step + 1
         state = np.asarray(obs["state"], dtype=np.float64)
+        if self.signature:
+            # Every value of the chunk names the prompt it answers: a driver's log shows which
+            # branch each dimension of each executed step came from.
+            state = np.full_like(state, prompt_signature(obs.get("prompt", "")))
         actions = np.tile(state, (self.horizon, 1)).astype(self.dtype)
         reply = {"actions": actions, "p": float(p), "policy_timing": {"infer_ms": 0.0}}
         if self.outputs:
             reply["outputs"] = dict(self.outputs)
         return reply
+
+
+def prompt_signature(prompt):
+    """A value in [0.01, 0.1) that tells prompts apart (what `--signature` actions hold)."""
+    return 0.01 + (zlib.crc32(prompt.encode()) % 900) / 10000.0
 
 
 def parse_outputs(text):
@@ -164,6 +179,11 @@ def main():
     ap.add_argument("--outputs", default="", help="named outputs the stand-in sends beside p, such as missing=0.9")
     ap.add_argument("--delay", type=float, default=0.0, help="seconds each inference takes")
     ap.add_argument("--malform", choices=MALFORMED + ["cycle"], help="send broken replies (testing)")
+    ap.add_argument("--concurrent", action="store_true",
+                    help="answer requests at the same time (parallel branches), each prompt on its own "
+                         "schedule; replies say how many requests were in flight (`server.in_flight`)")
+    ap.add_argument("--signature", action="store_true",
+                    help="the stand-in's actions hold a value that names the prompt (testing)")
     args = ap.parse_args()
 
     if args.openpi_config:
@@ -174,27 +194,46 @@ def main():
             args.horizon,
             {"f4": np.float32, "f8": np.float64}[args.dtype],
             parse_outputs(args.outputs),
+            per_prompt=args.concurrent,
+            signature=args.signature,
         )
 
     lock = threading.Lock()  # one inference at a time, in arrival order
+    policy_lock = threading.Lock()
     served = [0]
+    in_flight = [0]
 
     def on_query(query):
-        with lock:
-            try:
-                obs = unpackb(query.payload.to_bytes())
-                if args.delay:
-                    time.sleep(args.delay)
+        if args.concurrent:
+            threading.Thread(target=answer, args=(query,), daemon=True).start()
+        else:
+            with lock:
+                answer(query)
+
+    def answer(query):
+        with policy_lock:
+            in_flight[0] += 1
+            now = in_flight[0]
+        try:
+            obs = unpackb(query.payload.to_bytes())
+            if args.delay:
+                time.sleep(args.delay)
+            with policy_lock:
                 reply = policy.infer(obs)
-                if args.malform:
-                    mode = MALFORMED[served[0] % len(MALFORMED)] if args.malform == "cycle" else args.malform
-                    payload = malform(mode, reply)
-                else:
-                    payload = packb(reply)
-                served[0] += 1
-                query.reply(query.key_expr, payload)
-            except Exception as e:  # report to the engine instead of going silent
-                query.reply_err(packb({"error": str(e), "kind": type(e).__name__}))
+            if args.concurrent:
+                reply["server"] = {"in_flight": now}
+            if args.malform:
+                mode = MALFORMED[served[0] % len(MALFORMED)] if args.malform == "cycle" else args.malform
+                payload = malform(mode, reply)
+            else:
+                payload = packb(reply)
+            served[0] += 1
+            query.reply(query.key_expr, payload)
+        except Exception as e:  # report to the engine instead of going silent
+            query.reply_err(packb({"error": str(e), "kind": type(e).__name__}))
+        finally:
+            with policy_lock:
+                in_flight[0] -= 1
 
     session = zenoh.open(zenoh_config(args))
     key = f"{args.prefix.rstrip('/')}/vla/infer"

@@ -165,6 +165,13 @@ impl Vla for PeerVla {
             PeerVla::Openpi(v) => v.infer(obs, prompt).await,
         }
     }
+
+    fn another(&self) -> Option<Self> {
+        match self {
+            PeerVla::Zenoh(v) => v.another().map(PeerVla::Zenoh),
+            PeerVla::Openpi(v) => v.another().map(|v| PeerVla::Openpi(Box::new(v))),
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -711,6 +718,10 @@ fn launch(a: Launch) -> u8 {
                 eprintln!("error: --record-fps must be a positive number");
                 return EXIT_INVALID;
             }
+            if !graph.regions.is_empty() {
+                eprintln!("error: {}", RECORD_PARALLEL);
+                return EXIT_INVALID;
+            }
             // Ground truth labels the frames only when the robot is the simulator's.
             let truth = backends.1 == Backend::Sim;
             match crate::record::Recorder::create(
@@ -1030,6 +1041,10 @@ pub struct RecordArgs {
     sim: SimArgs,
 }
 
+/// Why `--record` refuses a task with parallel regions.
+const RECORD_PARALLEL: &str = "--record cannot record a task with parallel regions yet: a LeRobot \
+episode has one prompt, and a merged control step serves one prompt per arm";
+
 /// `seqrun sim record`: features and ground-truth labels of simulated episodes.
 pub fn record(a: RecordArgs) -> u8 {
     let Ok((_, graph)) = load_and_compile(&a.task, Format::Full) else {
@@ -1077,6 +1092,10 @@ pub fn record(a: RecordArgs) -> u8 {
 /// `seqrun sim record --lerobot DIR`: simulated episodes (seeds SEED, SEED+1, ...) with
 /// features, every executed step recorded.
 fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::path::Path) -> u8 {
+    if !graph.regions.is_empty() {
+        eprintln!("error: {}", RECORD_PARALLEL);
+        return EXIT_INVALID;
+    }
     let rec = match crate::record::Recorder::create(
         dir,
         cfg.control_hz,

@@ -208,6 +208,20 @@ impl Vla for OpenpiVla {
             }
         }
     }
+
+    /// A connection of its own (opened at the first request): lock-step frames carry no
+    /// request id, so concurrent requests need one connection each.
+    fn another(&self) -> Option<Self> {
+        Some(OpenpiVla {
+            opts: self.opts.clone(),
+            host: self.host.clone(),
+            port: self.port,
+            dof: self.dof,
+            socket: None,
+            metadata: self.metadata.clone(),
+            connections: 0,
+        })
+    }
 }
 
 /// The observation with HWC camera images made CHW, as openpi's ALOHA example sends them;

@@ -25,6 +25,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use bytes::Bytes;
 use tokio::sync::{mpsc, watch};
@@ -237,12 +239,13 @@ struct Outstanding {
 
 /// The VLA, queried on `<prefix>/vla/infer`.
 pub struct ZenohVla {
-    infer: Querier<'static>,
+    /// Shared by [`Vla::another`]'s handles: each request has its own reply channel.
+    infer: Arc<Querier<'static>>,
     dof: usize,
     timeout: Duration,
     tracer: Tracer,
     clock: WallClock,
-    requests: u64,
+    requests: Arc<AtomicU64>,
     /// Requests given up on by the engine (its reply timeout) that zenoh still waits for: a
     /// reply that comes now is late, ignored and counted.
     outstanding: VecDeque<Outstanding>,
@@ -265,12 +268,12 @@ impl ZenohVla {
         let deadline = tokio::time::Instant::now() + opts.connect_timeout;
         wait_for(session, &q, "VLA server", deadline, opts.connect_timeout).await?;
         Ok(ZenohVla {
-            infer: q,
+            infer: Arc::new(q),
             dof,
             timeout: opts.request_timeout,
             tracer,
             clock,
-            requests: 0,
+            requests: Arc::new(AtomicU64::new(0)),
             outstanding: VecDeque::new(),
         })
     }
@@ -305,9 +308,9 @@ impl Vla for ZenohVla {
             .payload(payload)
             .await
             .map_err(|e| VlaError::new("disconnected", e.to_string()))?;
-        self.requests += 1;
+        let request = self.requests.fetch_add(1, Ordering::Relaxed) + 1;
         self.outstanding.push_back(Outstanding {
-            request: self.requests,
+            request,
             replies,
             sent: self.clock.now(),
         });
@@ -339,14 +342,29 @@ impl Vla for ZenohVla {
             },
         }
     }
+
+    /// A handle on the same querier: its requests are in flight beside this one's, each with
+    /// its own reply channel; request numbers stay unique across the handles.
+    fn another(&self) -> Option<Self> {
+        Some(ZenohVla {
+            infer: self.infer.clone(),
+            dof: self.dof,
+            timeout: self.timeout,
+            tracer: self.tracer.clone(),
+            clock: self.clock.clone(),
+            requests: self.requests.clone(),
+            outstanding: VecDeque::new(),
+        })
+    }
 }
 
 /// The robot driver, queried on `<prefix>/robot/{observe,execute,stop,home}`.
+#[derive(Clone)]
 pub struct ZenohRobot {
-    observe: Querier<'static>,
-    execute: Querier<'static>,
-    stop: Querier<'static>,
-    home: Querier<'static>,
+    observe: Arc<Querier<'static>>,
+    execute: Arc<Querier<'static>>,
+    stop: Arc<Querier<'static>>,
+    home: Arc<Querier<'static>>,
     timeout: Duration,
     tracer: Tracer,
 }
@@ -360,15 +378,15 @@ impl ZenohRobot {
         let t = opts.request_timeout;
         let p = &opts.prefix;
         let robot = ZenohRobot {
-            observe: querier(session, key(p, "robot/observe"), t).await?,
-            execute: querier(session, key(p, "robot/execute"), t).await?,
-            stop: querier(session, key(p, "robot/stop"), t).await?,
-            home: querier(session, key(p, "robot/home"), t).await?,
+            observe: Arc::new(querier(session, key(p, "robot/observe"), t).await?),
+            execute: Arc::new(querier(session, key(p, "robot/execute"), t).await?),
+            stop: Arc::new(querier(session, key(p, "robot/stop"), t).await?),
+            home: Arc::new(querier(session, key(p, "robot/home"), t).await?),
             timeout: t,
             tracer,
         };
         let deadline = tokio::time::Instant::now() + opts.connect_timeout;
-        for q in [&robot.observe, &robot.execute, &robot.stop, &robot.home] {
+        for q in [&*robot.observe, &*robot.execute, &*robot.stop, &*robot.home] {
             wait_for(session, q, "robot driver", deadline, opts.connect_timeout).await?;
         }
         Ok(robot)
@@ -421,6 +439,17 @@ impl Robot for ZenohRobot {
 
     async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
         self.acked(&self.home, wire::encode_home(pose)).await
+    }
+
+    async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
+        self.acked(&self.home, wire::encode_home_dims(pose, dims))
+            .await
+    }
+
+    /// Every request has its own reply channel, so one arm's home can be in flight beside the
+    /// other's actions; a driver that serves one request at a time makes them wait in turn.
+    fn split(&self) -> Option<Self> {
+        Some(self.clone())
     }
 }
 

@@ -144,10 +144,16 @@ pub async fn serve(
                 Ok(q) = home.recv_async() => {
                     let r = match wire::decode_home(&payload(&q)) {
                         Err(e) => Err(bad(e)),
-                        Ok(wire::Command::Home { pose }) => match robot.home(&pose).await {
-                            Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                            Err(e) => Err((e.kind, e.message)),
-                        },
+                        Ok(wire::Command::Home { pose, dims }) => {
+                            let homed = match dims {
+                                Some(dims) => robot.home_dims(&pose, &dims).await,
+                                None => robot.home(&pose).await,
+                            };
+                            match homed {
+                                Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                                Err(e) => Err((e.kind, e.message)),
+                            }
+                        }
                         Ok(_) => Err(("malformed".into(), "pose: missing".into())),
                     };
                     answer(&q, r).await;

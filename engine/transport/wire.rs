@@ -685,6 +685,23 @@ pub fn encode_home(pose: &[f32]) -> Vec<u8> {
     buf
 }
 
+/// Per-arm homing: `{"pose": f32[dof], "dims": [int, ...]}`. Only `dims` go home; the pose
+/// holds every other dimension where it was commanded last, so a driver that does not know
+/// `dims` (an optional field: wire-compatible) homes the whole pose and still leaves the other
+/// arm where it is.
+pub fn encode_home_dims(pose: &[f32], dims: &[usize]) -> Vec<u8> {
+    let mut buf = Vec::with_capacity(pose.len() * 4 + dims.len() * 2 + 64);
+    write_map_len(&mut buf, 2);
+    write_str(&mut buf, "pose");
+    write_f32_array(&mut buf, &[pose.len()], pose);
+    write_str(&mut buf, "dims");
+    write_json(
+        &mut buf,
+        &serde_json::Value::Array(dims.iter().map(|&d| d.into()).collect()),
+    );
+    buf
+}
+
 pub fn encode_empty() -> Vec<u8> {
     vec![0x80]
 }
@@ -692,8 +709,15 @@ pub fn encode_empty() -> Vec<u8> {
 /// A robot command as the driver receives it.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Command {
-    Execute { actions: Vec<f32>, dof: usize },
-    Home { pose: Vec<f32> },
+    Execute {
+        actions: Vec<f32>,
+        dof: usize,
+    },
+    /// `dims`: only these dimensions go home (per-arm homing); `None`: the whole pose.
+    Home {
+        pose: Vec<f32>,
+        dims: Option<Vec<usize>>,
+    },
 }
 
 pub fn decode_execute(payload: &[u8]) -> Result<Command, WireError> {
@@ -722,9 +746,40 @@ pub fn decode_home(payload: &[u8]) -> Result<Command, WireError> {
         get(map, "pose").ok_or_else(|| err("pose", "missing"))?,
         "pose",
     )?;
-    Ok(Command::Home {
-        pose: a.to_f32("pose")?,
-    })
+    let pose = a.to_f32("pose")?;
+    let dims = match get(map, "dims") {
+        None | Some(ValueRef::Nil) => None,
+        Some(ValueRef::Array(items)) => {
+            let mut dims = Vec::with_capacity(items.len());
+            for (i, item) in items.iter().enumerate() {
+                let d = match item {
+                    ValueRef::Integer(n) => n.as_u64().map(|n| n as usize),
+                    _ => None,
+                };
+                match d {
+                    Some(d) if d < pose.len() => dims.push(d),
+                    _ => {
+                        return Err(err(
+                            "dims",
+                            format!(
+                                "dims[{i}] must be a dimension of the pose (0 to {}), found {}",
+                                pose.len().saturating_sub(1),
+                                to_json(item)
+                            ),
+                        ));
+                    }
+                }
+            }
+            Some(dims)
+        }
+        Some(other) => {
+            return Err(err(
+                "dims",
+                format!("expected a list of dimensions, found {}", to_json(other)),
+            ));
+        }
+    };
+    Ok(Command::Home { pose, dims })
 }
 
 /// A robot driver's acknowledgement: `{"ok": true}` plus optional events.

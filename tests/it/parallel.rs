@@ -371,3 +371,158 @@ fn graph_draws_fork_and_join() {
         .unwrap();
     insta::assert_snapshot!("candy_dual_mermaid", String::from_utf8(out.stdout).unwrap());
 }
+
+/// The value `examples/vla_server.py --signature` fills a chunk with for a prompt.
+fn signature(prompt: &str) -> f32 {
+    0.01 + (crc32fast_like(prompt.as_bytes()) % 900) as f32 / 10000.0
+}
+
+/// zlib's CRC-32, as Python's `zlib.crc32`.
+fn crc32fast_like(data: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in data {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+#[test]
+fn over_zenoh_both_branches_ask_at_once_and_each_arm_takes_its_own_branch() {
+    let dir = tempfile::tempdir().unwrap();
+    let (vla_port, robot_port) = (crate::common::free_port(), crate::common::free_port());
+    // Each chunk names its prompt in every value; each inference takes 50 ms, and the server
+    // answers requests at the same time and says how many were in flight.
+    let _vla = crate::common::python_vla(
+        vla_port,
+        &[
+            "--schedule",
+            "0.9*3,0.1",
+            "--concurrent",
+            "--signature",
+            "--delay",
+            "0.05",
+        ],
+    );
+    let log = dir.path().join("robot.jsonl");
+    let _robot = crate::common::python_robot(
+        robot_port,
+        &[
+            "--hz",
+            "200",
+            "--image",
+            "3x8x8",
+            "--home-s",
+            "0.2",
+            "--log",
+            log.to_str().unwrap(),
+        ],
+    );
+    let trace = dir.path().join("t.jsonl");
+    let o = crate::common::engine(&[
+        "run",
+        "tasks/candy-dual.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "zenoh",
+        "--connect",
+        &format!("tcp/127.0.0.1:{vla_port}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{robot_port}"),
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = crate::common::events(&trace);
+    // Two requests in flight at once: the server saw a second one arrive during the first.
+    let overlapping = ev
+        .iter()
+        .filter(|e| e["event"] == "inference" && e["reply"]["server"]["in_flight"] == 2)
+        .count();
+    assert!(
+        overlapping > 0,
+        "no two requests were ever in flight together"
+    );
+    // Each arm's dimensions of every executed step are its own branch's, or held.
+    let left: Vec<f32> = ["Pick up the gummies", "Pick up the kinder"]
+        .map(signature)
+        .to_vec();
+    let right: Vec<f32> = ["Pick up the snickers", "Pick up the lollipop"]
+        .map(signature)
+        .to_vec();
+    let home: Vec<f32> = vec![0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.5];
+    let steps: Vec<Vec<f32>> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|e| e["op"] == "step")
+        .map(|e| {
+            e["state"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+                .collect()
+        })
+        .collect();
+    assert!(!steps.is_empty());
+    let mut both_moving = 0;
+    let mut prev = vec![0.0f32; 14];
+    for (k, row) in steps.iter().enumerate() {
+        let arm = |r: &[f32], lo: usize| r[lo..lo + 7].to_vec();
+        let mut moving = 0;
+        for (lo, own) in [(0, &left), (7, &right)] {
+            let now = arm(row, lo);
+            if now == arm(&prev, lo) {
+                continue;
+            }
+            // The driver holds a homing arm where it was; it only ever takes its own branch's
+            // values (all seven the same signature) or home.
+            let own_signature = own.iter().any(|s| now.iter().all(|v| (v - s).abs() < 1e-6));
+            assert!(
+                own_signature || now == home,
+                "step {k}: arm at {lo} took {now:?}, not its own branch's"
+            );
+            moving += 1;
+        }
+        if moving == 2 {
+            both_moving += 1;
+        }
+        prev.clone_from(row);
+    }
+    // Merged: in some control steps both arms moved, each to its own branch's values.
+    assert!(both_moving > 0, "the arms never moved in the same step");
+    // Per-arm homing went over the wire with its dimensions.
+    let homes: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|e| e["op"] == "home")
+        .collect();
+    assert_eq!(homes.len(), 6, "{homes:?}");
+    for h in &homes {
+        let dims: Vec<u64> = h["dims"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_u64().unwrap())
+            .collect();
+        assert!(
+            dims == (0..7).collect::<Vec<_>>() || dims == (7..14).collect::<Vec<_>>(),
+            "{h}"
+        );
+    }
+}

@@ -24,7 +24,10 @@ fn of_kind(kind: &str) -> Vec<serde_json::Value> {
 
 #[test]
 fn every_valid_message_reencodes_byte_for_byte() {
-    for v in vectors().iter().filter(|v| v["kind"] != "bad_reply") {
+    for v in vectors()
+        .iter()
+        .filter(|v| v["kind"] != "bad_reply" && v["kind"] != "bad_home")
+    {
         let b = bytes(v);
         let parsed = wire::parse(&b).unwrap();
         let mut out = Vec::new();
@@ -207,8 +210,57 @@ fn the_wire_schema_describes_the_vectors() {
     assert!(validator("ExecuteCommand").is_valid(&schema_json(&wire::parse(&exec).unwrap())));
     let home = wire::encode_home(&[0.0; 14]);
     assert!(validator("HomeCommand").is_valid(&schema_json(&wire::parse(&home).unwrap())));
+    let home = validator("HomeCommand");
+    for v in of_kind("home") {
+        let json = schema_json(&wire::parse(&bytes(&v)).unwrap());
+        assert!(home.is_valid(&json), "{}", v["file"]);
+    }
+    for file in [
+        "bad_home_dims_negative",
+        "bad_home_dims_not_a_list",
+        "bad_home_missing_pose",
+    ] {
+        let b = std::fs::read(format!("tests/wire/{file}.msgpack")).unwrap();
+        let json = schema_json(&wire::parse(&b).unwrap());
+        assert!(!home.is_valid(&json), "the schema accepts {file}");
+    }
     let ack = wire::encode_ack(&[]);
     assert!(validator("Ack").is_valid(&schema_json(&wire::parse(&ack).unwrap())));
     let stop = wire::encode_empty();
     assert!(validator("StopCommand").is_valid(&schema_json(&wire::parse(&stop).unwrap())));
+}
+
+#[test]
+fn homing_commands_decode_and_encode_like_python() {
+    for v in of_kind("home") {
+        let b = bytes(&v);
+        let wire::Command::Home { pose, dims } = wire::decode_home(&b).unwrap() else {
+            panic!("{}: not a home command", v["file"])
+        };
+        let want: Vec<f32> = v["pose"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(pose, want, "{}", v["file"]);
+        let want_dims: Option<Vec<usize>> = v["dims"]
+            .as_array()
+            .map(|d| d.iter().map(|x| x.as_u64().unwrap() as usize).collect());
+        assert_eq!(dims, want_dims, "{}", v["file"]);
+        // The engine writes what Python writes, byte for byte.
+        let ours = match &dims {
+            Some(d) => wire::encode_home_dims(&pose, d),
+            None => wire::encode_home(&pose),
+        };
+        assert!(ours == b[..], "{}", v["file"]);
+    }
+}
+
+#[test]
+fn bad_homing_commands_are_refused_naming_the_field() {
+    for v in of_kind("bad_home") {
+        let e = wire::decode_home(&bytes(&v)).unwrap_err();
+        assert_eq!(e.field, v["field"].as_str().unwrap(), "{}: {e}", v["file"]);
+    }
 }
