@@ -24,6 +24,25 @@ pub enum BenchCmd {
     /// Control flow under failures and blocked items: the salad with and without recovery,
     /// the candy in listed order against `select: state`.
     Flow(FlowArgs),
+    /// Parallel arms: a task with parallel regions against its sequential counterpart,
+    /// synchronous and pipelined: makespan, order and ground truth over many seeds.
+    Parallel(ParallelArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ParallelArgs {
+    /// The task with parallel regions.
+    #[arg(default_value = "tasks/candy-dual.yaml")]
+    task: PathBuf,
+    /// The sequential task that does the same work.
+    #[arg(long, default_value = "tasks/candy.yaml")]
+    against: PathBuf,
+    /// Seeds 0..N.
+    #[arg(long, default_value_t = 500)]
+    seeds: u64,
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -156,7 +175,114 @@ pub fn bench(cmd: BenchCmd) -> u8 {
         BenchCmd::Stop(a) => stop(a),
         BenchCmd::Accuracy(a) => accuracy(a),
         BenchCmd::Flow(a) => flow(a),
+        BenchCmd::Parallel(a) => parallel(a),
     }
+}
+
+#[derive(Serialize)]
+struct ParallelRow {
+    task: String,
+    inference: &'static str,
+    #[serde(flatten)]
+    outcome: study::FlowOutcome,
+    /// Median makespan against the sequential task's, in the same inference mode.
+    makespan_ratio: f64,
+}
+
+fn parallel(a: ParallelArgs) -> u8 {
+    if a.seeds == 0 {
+        eprintln!("error: --seeds must be at least 1");
+        return EXIT_INVALID;
+    }
+    let Ok((dual, _)) = load_and_compile(&a.task, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    let Ok((seq, _)) = load_and_compile(&a.against, Format::Full) else {
+        return EXIT_INVALID;
+    };
+    let rt = match tokio::runtime::Builder::new_current_thread().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let cfg = base();
+    let mut rows: Vec<ParallelRow> = Vec::new();
+    for (mode, inference) in [
+        ("synchronous", crate::spec::Inference::Synchronous),
+        ("pipelined", crate::spec::Inference::Pipelined),
+    ] {
+        let mut baseline = None;
+        for (path, task) in [(&a.against, &seq.task), (&a.task, &dual.task)] {
+            let mut t = task.clone();
+            t.defaults.inference = inference;
+            t.for_each_subtask_mut(|s| s.inference = None);
+            let name = path.display().to_string();
+            let outcome = match rt.block_on(study::evaluate_flow(&name, &t, &cfg, 0..a.seeds, true))
+            {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return EXIT_INVALID;
+                }
+            };
+            let base_median = *baseline.get_or_insert(outcome.makespan_median_s);
+            rows.push(ParallelRow {
+                task: name,
+                inference: mode,
+                makespan_ratio: if base_median > 0.0 {
+                    outcome.makespan_median_s / base_median
+                } else {
+                    0.0
+                },
+                outcome,
+            });
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows).expect("JSON"));
+        return EXIT_OK;
+    }
+    let mut t = report::table(vec![
+        "task",
+        "inference",
+        "completed",
+        "truly done",
+        "sequence errors",
+        "order errors",
+        "unowned moves",
+        "makespan median (s)",
+        "p95 (s)",
+        "× sequential",
+    ]);
+    for r in &rows {
+        let o = &r.outcome;
+        t.add_row(vec![
+            r.task.clone(),
+            r.inference.to_owned(),
+            format!("{}/{}", o.completed, o.episodes),
+            format!("{}/{}", o.truly_done, o.episodes),
+            o.sequence_errors.to_string(),
+            o.order_errors.to_string(),
+            o.unowned_moves.to_string(),
+            format!("{:.1}", o.makespan_median_s),
+            format!("{:.1}", o.makespan_p95_s),
+            format!("{:.2}", r.makespan_ratio),
+        ]);
+    }
+    println!(
+        "parallel arms, seeds 0..{}, default simulator settings",
+        a.seeds
+    );
+    println!("{t}");
+    println!(
+        "order errors: runs whose work was truly done out of the task's order (each branch's own \
+         order in a parallel region); unowned moves: control steps that moved an arm no stage \
+         being worked on owned; × sequential: median makespan against the sequential task's in \
+         the same inference mode"
+    );
+    EXIT_OK
 }
 
 #[derive(Serialize)]
@@ -230,7 +356,7 @@ fn flow(a: FlowArgs) -> u8 {
     for (what, cfg, rows) in studies {
         let mut done = Vec::new();
         for (name, task) in rows {
-            match rt.block_on(study::evaluate_flow(name, task, cfg, 0..a.seeds)) {
+            match rt.block_on(study::evaluate_flow(name, task, cfg, 0..a.seeds, false)) {
                 Ok(r) => done.push(r),
                 Err(e) => {
                     eprintln!("error: {e}");

@@ -252,6 +252,10 @@ pub struct ServeArgs {
     /// `virtual` (every query answered at once).
     #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
     sim_pace: Pace,
+    /// Serve both halves, or only the robot (beside a real VLA server on the same prefix) or
+    /// only the VLA (beside a real robot driver).
+    #[arg(long, value_enum, default_value_t = sim_serve::Serving::Both)]
+    only: sim_serve::Serving,
     #[command(flatten)]
     peers: PeerArgs,
 }
@@ -856,8 +860,13 @@ pub fn serve(a: ServeArgs) -> u8 {
             let _ = rx.wait_for(Option::is_some).await;
         };
         let ready = || {
+            let what = match a.only {
+                sim_serve::Serving::Both => "VLA and robot",
+                sim_serve::Serving::Robot => "robot",
+                sim_serve::Serving::Vla => "VLA",
+            };
             println!(
-                "seqrun {}: serving the simulated VLA and robot for `{}` under `{}/` on {endpoints}, seed {seed}",
+                "seqrun {}: serving the simulated {what} for `{}` under `{}/` on {endpoints}, seed {seed}",
                 env!("CARGO_PKG_VERSION"),
                 loaded.task.task,
                 opts.prefix,
@@ -865,7 +874,7 @@ pub fn serve(a: ServeArgs) -> u8 {
             use std::io::Write;
             let _ = std::io::stdout().flush();
         };
-        sim_serve::serve(&graph, cfg, a.sim_pace, &opts, ready, shutdown).await
+        sim_serve::serve(&graph, cfg, a.sim_pace, &opts, a.only, ready, shutdown).await
     });
     match result {
         Ok(()) => EXIT_OK,

@@ -220,6 +220,48 @@ pub struct FlowOutcome {
     pub makespan_p95_s: f64,
     pub completed_makespan_median_s: f64,
     pub completed_makespan_mean_s: f64,
+    /// Runs whose work was truly done out of the order the task fixes (each branch's order
+    /// in a parallel region), when asked for.
+    pub order_errors: u64,
+    /// Control steps that moved an arm no stage being worked on owned (parallel regions).
+    pub unowned_moves: u64,
+}
+
+/// The orders a run must keep: each branch's stages, and the stages outside parallel regions
+/// (recoveries left out). Not for tasks with any-order groups, whose order is chosen at run
+/// time.
+pub fn required_orders(graph: &crate::compile::TaskGraph) -> Vec<Vec<String>> {
+    let ids = |nodes: &[petgraph::graph::NodeIndex]| -> Vec<String> {
+        nodes
+            .iter()
+            .filter_map(|&n| match &graph.graph[n] {
+                crate::compile::Node::Stage(s) if s.recovers.is_none() => Some(s.id.clone()),
+                _ => None,
+            })
+            .collect()
+    };
+    let mut orders: Vec<Vec<String>> = graph
+        .regions
+        .iter()
+        .flat_map(|r| r.branches.iter().map(|b| ids(&b.stages)))
+        .collect();
+    let outside: Vec<petgraph::graph::NodeIndex> = graph
+        .stages
+        .iter()
+        .copied()
+        .filter(|&n| graph.region_of(n).is_none())
+        .collect();
+    orders.push(ids(&outside));
+    orders.retain(|o| !o.is_empty());
+    orders
+}
+
+/// Whether `packed` (ground truth's order of work done) keeps each of `orders`.
+pub fn keeps_orders(packed: &[String], orders: &[Vec<String>]) -> bool {
+    orders.iter().all(|order| {
+        let done: Vec<&String> = packed.iter().filter(|p| order.contains(p)).collect();
+        done.iter().zip(order.iter()).all(|(d, o)| *d == o)
+    })
 }
 
 /// Keeps the events of one run (no serialisation) for its summary.
@@ -246,8 +288,14 @@ pub async fn evaluate_flow(
     task: &TaskFile,
     cfg: &SimConfig,
     seeds: Range<u64>,
+    check_order: bool,
 ) -> Result<FlowOutcome, StudyError> {
     let graph = compile(task)?;
+    let orders = if check_order {
+        required_orders(&graph)
+    } else {
+        Vec::new()
+    };
     // The items a run must truly do: every stage that is not part of a recovery.
     let items = graph.stage_list().filter(|s| s.recovers.is_none()).count();
     let mut out = FlowOutcome {
@@ -266,6 +314,8 @@ pub async fn evaluate_flow(
         makespan_p95_s: 0.0,
         completed_makespan_median_s: 0.0,
         completed_makespan_mean_s: 0.0,
+        order_errors: 0,
+        unowned_moves: 0,
     };
     let (mut all, mut done) = (Vec::new(), Vec::new());
     for seed in seeds {
@@ -291,6 +341,8 @@ pub async fn evaluate_flow(
             })
             .collect();
         out.truly_done += u64::from(packed.len() == items);
+        out.order_errors += u64::from(!keeps_orders(&truth.packed, &orders));
+        out.unowned_moves += truth.unowned_moves.len() as u64;
         out.sequence_errors += s.sequence_errors.len() as u64;
         out.timeouts += ev
             .iter()

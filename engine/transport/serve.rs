@@ -57,35 +57,55 @@ fn bad(e: wire::WireError) -> (String, String) {
 }
 
 /// Serves until `shutdown` resolves. `ready` is called once every queryable is declared.
+/// Which half of the simulator `serve` answers for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Serving {
+    /// The VLA and the robot.
+    #[default]
+    Both,
+    /// The robot only (beside a real VLA server on the same prefix).
+    Robot,
+    /// The VLA only (beside a real robot driver).
+    Vla,
+}
+
+#[allow(clippy::too_many_arguments)]
 pub async fn serve(
     graph: &TaskGraph,
     cfg: SimConfig,
     pace: Pace,
     opts: &PeerOptions,
+    serving: Serving,
     ready: impl FnOnce(),
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), PeerError> {
     let session = open(opts).await?;
     let zerr = |e: zenoh::Error| PeerError::Zenoh(e.to_string());
     let p = &opts.prefix;
+    // The keys of the half that is not served get no queryable (another peer answers them).
+    let (vla_key, robot_key) = match serving {
+        Serving::Both => ("vla/infer", "robot"),
+        Serving::Robot => ("vla/infer-not-served", "robot"),
+        Serving::Vla => ("vla/infer", "robot-not-served"),
+    };
     let infer = session
-        .declare_queryable(key(p, "vla/infer"))
+        .declare_queryable(key(p, vla_key))
         .await
         .map_err(zerr)?;
     let observe = session
-        .declare_queryable(key(p, "robot/observe"))
+        .declare_queryable(key(p, &format!("{robot_key}/observe")))
         .await
         .map_err(zerr)?;
     let execute = session
-        .declare_queryable(key(p, "robot/execute"))
+        .declare_queryable(key(p, &format!("{robot_key}/execute")))
         .await
         .map_err(zerr)?;
     let stop = session
-        .declare_queryable(key(p, "robot/stop"))
+        .declare_queryable(key(p, &format!("{robot_key}/stop")))
         .await
         .map_err(zerr)?;
     let home = session
-        .declare_queryable(key(p, "robot/home"))
+        .declare_queryable(key(p, &format!("{robot_key}/home")))
         .await
         .map_err(zerr)?;
     let pending = Pending::default();
@@ -142,21 +162,26 @@ pub async fn serve(
                     answer(&q, r).await;
                 }
                 Ok(q) = home.recv_async() => {
-                    let r = match wire::decode_home(&payload(&q)) {
-                        Err(e) => Err(bad(e)),
-                        Ok(wire::Command::Home { pose, dims }) => {
-                            let homed = match dims {
-                                Some(dims) => robot.home_dims(&pose, &dims).await,
-                                None => robot.home(&pose).await,
-                            };
-                            match homed {
-                                Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                                Err(e) => Err((e.kind, e.message)),
+                    // Going home takes its time on its own task: an arm homes while the other
+                    // arm's actions keep coming (per-arm homing in a parallel region).
+                    let (mut robot, pending) = (robot.clone(), pending.clone());
+                    tokio::spawn(async move {
+                        let r = match wire::decode_home(&payload(&q)) {
+                            Err(e) => Err(bad(e)),
+                            Ok(wire::Command::Home { pose, dims }) => {
+                                let homed = match dims {
+                                    Some(dims) => robot.home_dims(&pose, &dims).await,
+                                    None => robot.home(&pose).await,
+                                };
+                                match homed {
+                                    Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                                    Err(e) => Err((e.kind, e.message)),
+                                }
                             }
-                        }
-                        Ok(_) => Err(("malformed".into(), "pose: missing".into())),
-                    };
-                    answer(&q, r).await;
+                            Ok(_) => Err(("malformed".into(), "pose: missing".into())),
+                        };
+                        answer(&q, r).await;
+                    });
                 }
                 else => break,
             }

@@ -88,11 +88,7 @@ pub fn sim_serve_task(task: &str, port: u16, extra: &[&str]) -> Peer {
         &format!("tcp/127.0.0.1:{port}"),
     ])
     .args(extra);
-    start(
-        cmd,
-        "seqrun sim serve",
-        "serving the simulated VLA and robot",
-    )
+    start(cmd, "seqrun sim serve", "serving the simulated")
 }
 
 pub fn python() -> String {

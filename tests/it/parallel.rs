@@ -526,3 +526,65 @@ fn over_zenoh_both_branches_ask_at_once_and_each_arm_takes_its_own_branch() {
         );
     }
 }
+
+#[test]
+fn over_zenoh_the_python_vla_and_sim_serve_run_both_branches_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (vla_port, robot_port) = (crate::common::free_port(), crate::common::free_port());
+    let _vla = crate::common::python_vla(
+        vla_port,
+        &["--schedule", "0.9*3,0.1", "--concurrent", "--delay", "0.02"],
+    );
+    let _robot = crate::common::sim_serve_task(
+        "tasks/candy-dual.yaml",
+        robot_port,
+        &["--only", "robot", "--sim-image", "8x8"],
+    );
+    let trace = dir.path().join("t.jsonl");
+    let o = crate::common::engine(&[
+        "run",
+        "tasks/candy-dual.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "zenoh",
+        "--connect",
+        &format!("tcp/127.0.0.1:{vla_port}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{robot_port}"),
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = crate::common::events(&trace);
+    // Requests of the two branches overlapped in time, seen from the engine: an inference of
+    // one branch was sent before one of the other came back.
+    let spans = |b: &str| -> Vec<(f64, f64)> {
+        ev.iter()
+            .filter(|e| e["event"] == "inference" && e["branch"] == b)
+            .map(|e| {
+                let t = e["t_ms"].as_f64().unwrap();
+                (t - e["latency_ms"].as_f64().unwrap(), t)
+            })
+            .collect()
+    };
+    let (l, r) = (spans("left"), spans("right"));
+    let overlaps = l
+        .iter()
+        .filter(|a| r.iter().any(|b| a.0 < b.1 && b.0 < a.1))
+        .count();
+    assert!(
+        overlaps > 0,
+        "no request of one branch overlapped one of the other"
+    );
+    assert!(ev.iter().any(|e| e["reply"]["server"]["in_flight"] == 2));
+    // Both arms went home on their own, each stage once.
+    let homes = ev.iter().filter(|e| e["event"] == "home").count();
+    assert_eq!(homes, 6);
+}
