@@ -153,11 +153,117 @@ def flow_section(flow, seeds):
     return out
 
 
+def parallel_zenoh(seqrun):
+    """One candy-dual run over zenoh: the Python reference VLA server (answering requests at
+    the same time, 86 ms each) and `seqrun sim serve --only robot`, at real time. The trace
+    says how often the two branches' requests were in flight together."""
+    import socket
+    import tempfile
+    import time
+
+    def port():
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    vla_port, robot_port = port(), port()
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [sys.executable, "examples/vla_server.py", "--listen", f"tcp/127.0.0.1:{vla_port}",
+             "--schedule", "0.95*12,0.05", "--concurrent", "--delay", "0.086"],
+            cwd=ROOT, stdout=subprocess.PIPE, text=True))
+        procs.append(subprocess.Popen(
+            [seqrun, "sim", "serve", "tasks/candy-dual.yaml", "--only", "robot",
+             "--listen", f"tcp/127.0.0.1:{robot_port}", "--sim-image", "224x224"],
+            cwd=ROOT, stdout=subprocess.PIPE, text=True))
+        for p in procs:
+            p.stdout.readline()  # its ready line
+        with tempfile.TemporaryDirectory() as d:
+            trace = os.path.join(d, "t.jsonl")
+            t0 = time.monotonic()
+            run([seqrun, "run", "tasks/candy-dual.yaml", "--vla", "zenoh", "--robot", "zenoh",
+                 "--connect", f"tcp/127.0.0.1:{vla_port}", "--connect", f"tcp/127.0.0.1:{robot_port}",
+                 "-q", "--trace", trace], stdout=subprocess.DEVNULL)
+            wall = time.monotonic() - t0
+            with open(trace) as f:
+                ev = [json.loads(line) for line in f]
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(timeout=10)
+    spans = {b: [(e["t_ms"] - e["latency_ms"], e["t_ms"]) for e in ev
+                 if e["event"] == "inference" and e.get("branch") == b] for b in ("left", "right")}
+    overlapping = sum(1 for a in spans["left"]
+                      if any(a[0] < b[1] and b[0] < a[1] for b in spans["right"]))
+    server = sum(1 for e in ev if e["event"] == "inference"
+                 and e.get("reply", {}).get("server", {}).get("in_flight", 0) >= 2)
+    finished = [e for e in ev if e["event"] == "run_finished"][0]
+    return {"left": len(spans["left"]), "right": len(spans["right"]), "overlapping": overlapping,
+            "server_saw_two": server, "outcome": finished["outcome"],
+            "makespan_s": finished["t_ms"] / 1000.0, "wall_s": wall}
+
+
+def parallel_section(rows, z):
+    """The parallel-arms study (`seqrun bench parallel --json`) and the zenoh run."""
+    out = ["## Parallel arms on the simulator\n",
+           "Command: `seqrun bench parallel tasks/candy-dual.yaml --against tasks/candy.yaml` "
+           "(seeds 0..%d, default simulator settings, every stage synchronous or every stage "
+           "pipelined). Order errors: runs whose work was truly done out of the task's order "
+           "(each branch's own order in candy-dual). Unowned moves: control steps that moved an "
+           "arm no stage being worked on owned. × sequential: median makespan against candy's "
+           "in the same mode; the target is at most 0.6.\n" % rows[0]["episodes"]]
+    out.append("| task | inference | completed | truly done | sequence errors | order errors | "
+               "unowned moves | makespan median | p95 | × sequential |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        n = r["episodes"]
+        out.append(f"| {r['task']} | {r['inference']} | {r['completed']}/{n} | {r['truly_done']}/{n} | "
+                   f"{r['sequence_errors']} | {r['order_errors']} | {r['unowned_moves']} | "
+                   f"{r['makespan_median_s']:.1f} s | {r['makespan_p95_s']:.1f} s | "
+                   f"{r['makespan_ratio']:.2f} |")
+    out.append("")
+    out.append("**Over zenoh**, one run of candy-dual against `examples/vla_server.py --concurrent "
+               "--delay 0.086` and `seqrun sim serve --only robot` at real time, on loopback: "
+               f"outcome {z['outcome']}, {z['makespan_s']:.1f} s. Of the left arm's {z['left']} "
+               f"requests, {z['overlapping']} were in flight while one of the right arm's "
+               f"({z['right']}) was; the server answered {z['server_saw_two']} requests while "
+               "another was being answered.\n")
+    return out
+
+
+def splice(path, title, lines):
+    """Replaces the section `title` of the Markdown file at `path` (or appends it)."""
+    with open(path) as f:
+        text = f.read()
+    head = "## " + title
+    start = text.find(head)
+    section = "\n".join(lines)
+    if start < 0:
+        text = text.rstrip("\n") + "\n\n" + section
+    else:
+        end = text.find("\n## ", start + len(head))
+        text = text[:start] + section + ("" if end < 0 else text[end:])
+    with open(path, "w") as f:
+        f.write(text.rstrip("\n") + "\n")
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--only", choices=["parallel"],
+                    help="run one study and replace its section of the file, keeping the rest")
     ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
     ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
     args = ap.parse_args()
+
+    if args.only == "parallel":
+        run(["cargo", "build", "--release", "--locked"])
+        seqrun = os.path.join(ROOT, "target", "release", "seqrun")
+        rows = json.loads(run([seqrun, "bench", "parallel", "--seeds", "500", "--json"],
+                              capture_output=True, text=True).stdout)
+        splice(args.out, "Parallel arms on the simulator", parallel_section(rows, parallel_zenoh(seqrun)))
+        print(f"updated {args.out}", file=sys.stderr)
+        return
 
     if os.path.exists(FIGURES):
         os.remove(FIGURES)
@@ -176,6 +282,10 @@ def main():
     flow = json.loads(
         run([seqrun, "bench", "flow", "--seeds", "500", "--json"],
             capture_output=True, text=True).stdout)
+    parallel = json.loads(
+        run([seqrun, "bench", "parallel", "--seeds", "500", "--json"],
+            capture_output=True, text=True).stdout)
+    parallel_z = parallel_zenoh(seqrun)
     f = load_figures()
     m = machine()
 
@@ -191,7 +301,7 @@ def main():
     w("```sh\npython3 benches/report.py\n```\n")
     w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
       "transport`, `cargo bench --bench transport --features shm`, `seqrun bench stop "
-      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`. The cargo benchmarks use "
+      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`, `seqrun bench parallel`. The cargo benchmarks use "
       "criterion for their estimates and then time each iteration on its own for the median "
       "and 99th percentile below.\n")
 
@@ -311,6 +421,7 @@ def main():
               f"{r['late_p95_ms']:.0f} ms | {stalls} |")
         w("")
     out.extend(flow_section(flow, 500))
+    out.extend(parallel_section(parallel, parallel_z))
     with open(args.out, "w") as fh:
         fh.write("\n".join(out))
     print(f"wrote {args.out}", file=sys.stderr)
