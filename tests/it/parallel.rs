@@ -588,3 +588,133 @@ fn over_zenoh_the_python_vla_and_sim_serve_run_both_branches_at_once() {
     let homes = ev.iter().filter(|e| e["event"] == "home").count();
     assert_eq!(homes, 6);
 }
+
+fn seqrun(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(BIN)
+        .args(args)
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_summary_shows_the_branches_side_by_side_and_plot_draws_a_lane_each() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let o = seqrun(&["tasks/candy-dual.yaml", "-q", "--seed", "2", "--trace", trace.to_str().unwrap()]);
+    assert!(o.status.success());
+    let out = String::from_utf8(o.stdout).unwrap();
+    let cells = |l: &str| -> Vec<String> {
+        l.trim_matches('│')
+            .split('┆')
+            .map(|c| c.trim().to_owned())
+            .collect()
+    };
+    let tables: Vec<Vec<Vec<String>>> = out
+        .split("\n┌")
+        .skip(1)
+        .map(|t| t.lines().filter(|l| l.starts_with('│')).map(cells).collect())
+        .collect();
+    assert_eq!(tables.len(), 2, "{out}");
+    // The stage table has a branch column; every row as many cells as the header.
+    assert_eq!(tables[0][0][2], "branch", "{out}");
+    for t in &tables {
+        assert!(t[0].iter().all(|h| !h.is_empty()), "{:?}", t[0]);
+        assert!(t.iter().all(|r| r.len() == t[0].len()), "{out}");
+    }
+    // The region's table: a column per branch, its stages in order.
+    assert!(out.contains("region pack (join all):"), "{out}");
+    assert_eq!(tables[1][0], ["branch left", "branch right"]);
+    let column = |k: usize| -> Vec<String> {
+        tables[1][1..]
+            .iter()
+            .map(|r| r[k].split(' ').next().unwrap().to_owned())
+            .collect()
+    };
+    assert_eq!(column(0), LEFT);
+    assert_eq!(column(1), RIGHT);
+    let svg = dir.path().join("p.svg");
+    let o = seqrun(&["plot", trace.to_str().unwrap(), "-o", svg.to_str().unwrap()]);
+    assert!(o.status.success());
+    let text = std::fs::read_to_string(&svg).unwrap();
+    for label in ["branch left", "branch right", "gummies", "lollipop"] {
+        assert!(text.contains(label), "no `{label}` in the plot");
+    }
+}
+
+#[test]
+fn bench_parallel_finds_candy_dual_at_most_six_tenths_of_candy() {
+    let o = seqrun(&["bench", "parallel", "--seeds", "20", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(rows.len(), 4);
+    for r in &rows {
+        assert_eq!(r["completed"], 20, "{r}");
+        assert_eq!(r["sequence_errors"], 0, "{r}");
+        assert_eq!(r["order_errors"], 0, "{r}");
+        assert_eq!(r["unowned_moves"], 0, "{r}");
+        // Makespan is virtual time on the simulator: a property of the run, not of the machine.
+        if r["task"].as_str().unwrap().ends_with("candy-dual.yaml") {
+            assert!(r["makespan_ratio"].as_f64().unwrap() <= 0.6, "{r}");
+        } else {
+            assert_eq!(r["makespan_ratio"], 1.0);
+        }
+    }
+}
+
+#[test]
+fn a_run_interrupted_in_a_region_resumes_it_and_completes() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = dir.path().join("candy-dual.yaml");
+    std::fs::copy("tasks/candy-dual.yaml", &task).unwrap();
+    let loaded = seqrun::spec::load_path(&task).unwrap();
+    let graph = seqrun::compile::compile(&loaded.task).unwrap();
+    let first = dir.path().join("first.jsonl");
+    let (tx, rx) = watch::channel(None);
+    let tracer = Tracer::new()
+        .with(seqrun::trace::JsonlFile::create(&first).unwrap())
+        .with(StopAfter {
+            n: 40,
+            seen: 0,
+            req: StopRequest::Interrupt("SIGINT".into()),
+            tx,
+        });
+    let info = RunInfo {
+        file: task.to_string_lossy().into_owned(),
+        file_hash: loaded.hash.clone(),
+        vla: "sim".into(),
+        robot: "sim".into(),
+        ..RunInfo::default()
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(sim::run(&graph, seed(8), tracer, info, Some(rx)))
+        .unwrap();
+    let ev = crate::common::events(&first);
+    assert_eq!(ev.last().unwrap()["outcome"], "interrupted");
+    let second = dir.path().join("second.jsonl");
+    let o = seqrun(&["resume", first.to_str().unwrap(), "--trace", second.to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ev2 = crate::common::events(&second);
+    assert!(ev2.iter().any(|e| e["event"] == "fork"), "the region runs again");
+    let last = ev2.last().unwrap();
+    assert_eq!(last["outcome"], "success");
+    assert_eq!(last["completed"], 6);
+}
+
+#[test]
+fn record_refuses_a_task_with_parallel_regions() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = seqrun(&[
+        "tasks/candy-dual.yaml",
+        "-q",
+        "--trace",
+        dir.path().join("t.jsonl").to_str().unwrap(),
+        "--record",
+        dir.path().join("rec").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("parallel regions"));
+}
