@@ -601,7 +601,14 @@ fn seqrun(args: &[&str]) -> std::process::Output {
 fn the_summary_shows_the_branches_side_by_side_and_plot_draws_a_lane_each() {
     let dir = tempfile::tempdir().unwrap();
     let trace = dir.path().join("t.jsonl");
-    let o = seqrun(&["tasks/candy-dual.yaml", "-q", "--seed", "2", "--trace", trace.to_str().unwrap()]);
+    let o = seqrun(&[
+        "tasks/candy-dual.yaml",
+        "-q",
+        "--seed",
+        "2",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
     let out = String::from_utf8(o.stdout).unwrap();
     let cells = |l: &str| -> Vec<String> {
@@ -613,7 +620,12 @@ fn the_summary_shows_the_branches_side_by_side_and_plot_draws_a_lane_each() {
     let tables: Vec<Vec<Vec<String>>> = out
         .split("\n┌")
         .skip(1)
-        .map(|t| t.lines().filter(|l| l.starts_with('│')).map(cells).collect())
+        .map(|t| {
+            t.lines()
+                .filter(|l| l.starts_with('│'))
+                .map(cells)
+                .collect()
+        })
         .collect();
     assert_eq!(tables.len(), 2, "{out}");
     // The stage table has a branch column; every row as many cells as the header.
@@ -695,10 +707,19 @@ fn a_run_interrupted_in_a_region_resumes_it_and_completes() {
     let ev = crate::common::events(&first);
     assert_eq!(ev.last().unwrap()["outcome"], "interrupted");
     let second = dir.path().join("second.jsonl");
-    let o = seqrun(&["resume", first.to_str().unwrap(), "--trace", second.to_str().unwrap(), "-q"]);
+    let o = seqrun(&[
+        "resume",
+        first.to_str().unwrap(),
+        "--trace",
+        second.to_str().unwrap(),
+        "-q",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let ev2 = crate::common::events(&second);
-    assert!(ev2.iter().any(|e| e["event"] == "fork"), "the region runs again");
+    assert!(
+        ev2.iter().any(|e| e["event"] == "fork"),
+        "the region runs again"
+    );
     let last = ev2.last().unwrap();
     assert_eq!(last["outcome"], "success");
     assert_eq!(last["completed"], 6);
@@ -717,4 +738,47 @@ fn record_refuses_a_task_with_parallel_regions() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("parallel regions"));
+}
+
+#[test]
+fn a_region_inside_a_repeated_group_runs_once_per_repetition() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = std::fs::read_to_string("tasks/candy-dual.yaml").unwrap();
+    let head = &src[..src.find("subtasks:").unwrap()];
+    let task = dir.path().join("boxes.yaml");
+    std::fs::write(
+        &task,
+        format!(
+            "{head}subtasks:
+  - group: box
+    repeat: 2
+    subtasks:
+      - parallel:
+          branches:
+            - - {{id: gummies, prompt: Pick up the gummies, arm: left}}
+            - - {{id: snickers, prompt: Pick up the snickers, arm: right}}
+      - {{id: close, prompt: Close the box, arm: both}}
+"
+        ),
+    )
+    .unwrap();
+    let r = run(task.to_str().unwrap(), seed(9));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    let forks: Vec<&str> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fork { region, .. } => Some(region.as_str()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(forks, ["box#1/parallel", "box#2/parallel"]);
+    // Each box is packed by both arms before it is closed.
+    let p = &r.truth.packed;
+    let at = |s: &str| p.iter().position(|x| x == s).unwrap();
+    for k in 1..=2 {
+        assert!(at(&format!("box#{k}/gummies")) < at(&format!("box#{k}/close")));
+        assert!(at(&format!("box#{k}/snickers")) < at(&format!("box#{k}/close")));
+    }
+    assert!(at("box#1/close") < at("box#2/gummies"));
 }
