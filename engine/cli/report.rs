@@ -146,18 +146,6 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
                 },
                 safety_cell(&r.safety),
             ],
-            None if parallel => vec![
-                (st.index + 1).to_string(),
-                st.id.clone(),
-                st.branch.clone().unwrap_or_else(|| "-".into()),
-                st.prompt.clone(),
-                "0".into(),
-                "-".into(),
-                "-".into(),
-                "(not in this run)".into(),
-                "-".into(),
-                "-".into(),
-            ],
             None => vec![
                 (st.index + 1).to_string(),
                 st.id.clone(),
@@ -171,7 +159,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
             ],
         };
         let mut cells = cells;
-        if parallel && row.is_some() {
+        if parallel {
             cells.insert(2, st.branch.clone().unwrap_or_else(|| "-".into()));
         }
         t.add_row(cells);

@@ -284,42 +284,39 @@ pub enum Event {
     },
 }
 
+/// The events about a stage, which carry its branch in a parallel region: `$body` with
+/// `$b` bound to the event's `branch` field, `$other` for every other event.
+macro_rules! stage_branch {
+    ($event:expr, $b:ident => $body:expr, _ => $other:expr) => {
+        match $event {
+            Event::StageStarted { branch: $b, .. }
+            | Event::Inference { branch: $b, .. }
+            | Event::Actions { branch: $b, .. }
+            | Event::Stop { branch: $b, .. }
+            | Event::Dropped { branch: $b, .. }
+            | Event::Home { branch: $b, .. }
+            | Event::Transition { branch: $b, .. }
+            | Event::Decision { branch: $b, .. }
+            | Event::Fault { branch: $b, .. }
+            | Event::Hold { branch: $b, .. }
+            | Event::Truth { branch: $b, .. } => $body,
+            _ => $other,
+        }
+    };
+}
+
 impl Event {
     /// Tags an event about a stage with its branch.
     pub fn set_branch(&mut self, name: Option<&str>) {
         let Some(name) = name else { return };
-        match self {
-            Event::StageStarted { branch, .. }
-            | Event::Inference { branch, .. }
-            | Event::Actions { branch, .. }
-            | Event::Stop { branch, .. }
-            | Event::Dropped { branch, .. }
-            | Event::Home { branch, .. }
-            | Event::Transition { branch, .. }
-            | Event::Decision { branch, .. }
-            | Event::Fault { branch, .. }
-            | Event::Hold { branch, .. }
-            | Event::Truth { branch, .. } => *branch = Some(name.to_owned()),
-            _ => {}
-        }
+        stage_branch!(self, branch => *branch = Some(name.to_owned()), _ => {});
     }
 
     /// The branch an event belongs to, if any.
     pub fn branch(&self) -> Option<&str> {
         match self {
-            Event::StageStarted { branch, .. }
-            | Event::Inference { branch, .. }
-            | Event::Actions { branch, .. }
-            | Event::Stop { branch, .. }
-            | Event::Dropped { branch, .. }
-            | Event::Home { branch, .. }
-            | Event::Transition { branch, .. }
-            | Event::Decision { branch, .. }
-            | Event::Fault { branch, .. }
-            | Event::Hold { branch, .. }
-            | Event::Truth { branch, .. } => branch.as_deref(),
             Event::Halted { branch, .. } | Event::BranchFinished { branch, .. } => Some(branch),
-            _ => None,
+            other => stage_branch!(other, branch => branch.as_deref(), _ => None),
         }
     }
 }

@@ -372,6 +372,38 @@ fn graph_draws_fork_and_join() {
     insta::assert_snapshot!("candy_dual_mermaid", String::from_utf8(out.stdout).unwrap());
 }
 
+/// Runs candy-dual against the VLA and the robot driver at these loopback ports; it must
+/// succeed. The trace's events.
+fn candy_dual_over_zenoh(
+    dir: &std::path::Path,
+    vla_port: u16,
+    robot_port: u16,
+) -> Vec<serde_json::Value> {
+    let trace = dir.join("t.jsonl");
+    let o = crate::common::engine(&[
+        "run",
+        "tasks/candy-dual.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "zenoh",
+        "--connect",
+        &format!("tcp/127.0.0.1:{vla_port}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{robot_port}"),
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    crate::common::events(&trace)
+}
+
 /// The value `examples/vla_server.py --signature` fills a chunk with for a prompt.
 fn signature(prompt: &str) -> f32 {
     0.01 + (crc32fast_like(prompt.as_bytes()) % 900) as f32 / 10000.0
@@ -424,29 +456,7 @@ fn over_zenoh_both_branches_ask_at_once_and_each_arm_takes_its_own_branch() {
             log.to_str().unwrap(),
         ],
     );
-    let trace = dir.path().join("t.jsonl");
-    let o = crate::common::engine(&[
-        "run",
-        "tasks/candy-dual.yaml",
-        "--vla",
-        "zenoh",
-        "--robot",
-        "zenoh",
-        "--connect",
-        &format!("tcp/127.0.0.1:{vla_port}"),
-        "--connect",
-        &format!("tcp/127.0.0.1:{robot_port}"),
-        "-q",
-        "--trace",
-        trace.to_str().unwrap(),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let ev = crate::common::events(&trace);
+    let ev = candy_dual_over_zenoh(dir.path(), vla_port, robot_port);
     // Two requests in flight at once: the server saw a second one arrive during the first.
     let overlapping = ev
         .iter()
@@ -540,29 +550,7 @@ fn over_zenoh_the_python_vla_and_sim_serve_run_both_branches_at_once() {
         robot_port,
         &["--only", "robot", "--sim-image", "8x8"],
     );
-    let trace = dir.path().join("t.jsonl");
-    let o = crate::common::engine(&[
-        "run",
-        "tasks/candy-dual.yaml",
-        "--vla",
-        "zenoh",
-        "--robot",
-        "zenoh",
-        "--connect",
-        &format!("tcp/127.0.0.1:{vla_port}"),
-        "--connect",
-        &format!("tcp/127.0.0.1:{robot_port}"),
-        "-q",
-        "--trace",
-        trace.to_str().unwrap(),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let ev = crate::common::events(&trace);
+    let ev = candy_dual_over_zenoh(dir.path(), vla_port, robot_port);
     // Requests of the two branches overlapped in time, seen from the engine: an inference of
     // one branch was sent before one of the other came back.
     let spans = |b: &str| -> Vec<(f64, f64)> {
