@@ -1,5 +1,6 @@
 //! The live progress line of `seqrun run`: stage i/N, prompt, latest p against the threshold,
-//! elapsed (run) time. A trace sink, so it shows exactly what the trace records.
+//! elapsed (run) time; in a parallel region one part per branch (`left kinder#1 p=0.950 ≥
+//! τ=0.2 | right snickers#2 ...`). A trace sink, so it shows exactly what the trace records.
 
 use std::io;
 
@@ -13,6 +14,9 @@ pub struct Progress {
     stage: String,
     prompt: String,
     threshold: f64,
+    /// In a parallel region, by branch: its stage, threshold and latest `p`.
+    branches: Vec<(String, String, f64, Option<f64>)>,
+    done: u64,
 }
 
 impl Progress {
@@ -28,7 +32,27 @@ impl Progress {
             stage: String::new(),
             prompt: String::new(),
             threshold: 0.0,
+            branches: Vec::new(),
+            done: 0,
         }
+    }
+
+    /// The line of a parallel region: each branch's stage and latest `p`.
+    fn show_branches(&self, t_ms: f64) {
+        let parts: Vec<String> = self
+            .branches
+            .iter()
+            .map(|(b, stage, tau, p)| match p {
+                Some(p) => {
+                    let mark = if *p < *tau { "<" } else { "≥" };
+                    format!("{b} {stage} p={p:.3} {mark} τ={tau}")
+                }
+                None => format!("{b} {stage}"),
+            })
+            .collect();
+        self.bar.set_prefix("parallel");
+        self.bar
+            .set_message(format!("{} · t={:.1}s", parts.join(" | "), t_ms / 1000.0));
     }
 
     pub fn finish(&self) {
@@ -45,6 +69,40 @@ impl TraceSink for Progress {
         match event {
             Event::StageStarted {
                 stage,
+                threshold,
+                t_ms,
+                branch: Some(b),
+                ..
+            } => {
+                let entry = (b.clone(), stage.clone(), *threshold, None);
+                match self.branches.iter_mut().find(|e| e.0 == *b) {
+                    Some(e) => *e = entry,
+                    None => self.branches.push(entry),
+                }
+                self.show_branches(*t_ms);
+            }
+            Event::Inference {
+                p,
+                t_ms,
+                branch: Some(b),
+                ..
+            } => {
+                if let Some(e) = self.branches.iter_mut().find(|e| e.0 == *b) {
+                    e.3 = Some(*p);
+                }
+                self.show_branches(*t_ms);
+            }
+            Event::Transition {
+                branch: Some(_),
+                reason,
+                ..
+            } if reason == "completion" => {
+                self.done += 1;
+                self.bar.set_position(self.done);
+            }
+            Event::Join { .. } => self.branches.clear(),
+            Event::StageStarted {
+                stage,
                 index,
                 prompt,
                 threshold,
@@ -54,6 +112,7 @@ impl TraceSink for Progress {
                 self.stage = stage.clone();
                 self.prompt = prompt.clone();
                 self.threshold = *threshold;
+                self.done = self.done.max(*index as u64 - 1);
                 self.bar.set_position(*index as u64 - 1);
                 self.bar.set_prefix(stage.clone());
                 self.bar

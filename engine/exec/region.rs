@@ -377,6 +377,10 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                         }
                     }
                     Err(e) => {
+                        // A fault of the robot stops every arm at once; the branches whose
+                        // rows were in the step hear of it (their stages fail), the others go
+                        // on with their next chunk.
+                        let _ = self.robot.stop().await;
                         for &l in &busy {
                             let lane = &mut self.lanes[l];
                             lane.rows.clear();

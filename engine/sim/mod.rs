@@ -510,6 +510,8 @@ struct Item {
     blocked_until: Option<Duration>,
     /// Its lane: 0 for the task's sequence, one per branch of a parallel region after that.
     lane: usize,
+    /// The branch its stage runs in, for its ground truth.
+    branch: Option<String>,
 }
 
 impl Item {
@@ -634,6 +636,7 @@ impl World {
                     fresh: true,
                     blocked_until,
                     lane: lanes.iter().position(|l| *l == s.branch).unwrap_or(0),
+                    branch: s.branch.clone(),
                 }
             })
             .collect();
@@ -684,7 +687,7 @@ impl WorldState {
             let item = &self.items[i];
             // Ground truth is best effort: a failing trace is reported by the executor.
             let _ = t.emit(Event::Truth {
-                branch: None,
+                branch: item.branch.clone(),
                 t_ms: ms(self.clock.now()),
                 stage: item.stage.clone(),
                 what: what.into(),

@@ -90,9 +90,7 @@ fn every_event_of_a_branch_names_it_and_the_branches_overlap() {
             } else {
                 None
             };
-            if v["event"] != "truth" {
-                assert_eq!(v["branch"].as_str(), want, "{v}");
-            }
+            assert_eq!(v["branch"].as_str(), want, "{v}");
         }
     }
     // Both arms are at work at the same time: the right arm's first stage starts before the
