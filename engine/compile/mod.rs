@@ -63,6 +63,8 @@ pub struct Stage {
     pub budget: Option<Duration>,
     /// The branch of a parallel region the stage runs in (named after its arms).
     pub branch: Option<String>,
+    /// `gate: {kind: evidence, ...}`: the evidence gate instead of threshold and debounce.
+    pub evidence: Option<crate::spec::EvidenceGate>,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.
@@ -570,6 +572,15 @@ impl Builder<'_, '_> {
             outputs: sub.outputs.clone(),
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
             branch: self.branch.clone(),
+            evidence: match sub
+                .gate
+                .clone()
+                .or_else(|| settings.iter().find_map(|s| s.gate.clone()))
+                .or_else(|| d.gate.clone())
+            {
+                Some(crate::spec::GateSpec::Evidence(e)) => Some(e),
+                _ => None,
+            },
             budget: sub
                 .completion
                 .or_else(|| settings.iter().find_map(|s| s.completion))

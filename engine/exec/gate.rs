@@ -5,51 +5,152 @@
 //! counting only inferences made after `min_stage_time`. A low `p` that does not complete the
 //! stage yet (debounce) is a *hold*: its chunk is not executed, since the model believes the
 //! subtask is done. A low `p` before `min_stage_time` is ignored: the chunk is executed.
+//!
+//! The evidence gate (`gate: {kind: evidence}`) weighs every reply instead of counting low
+//! ones: a CUSUM of the log-likelihood ratio of `p` between a phase model of work done and one
+//! of work in progress, completing at `ln(horizon / early)` (see [`EvidenceGate`]).
 
 use std::time::Duration;
 
+use crate::spec::EvidenceGate;
 use crate::trace::GateDecision;
 
 #[derive(Debug, Clone)]
 pub struct Gate {
-    threshold: f64,
-    debounce: u32,
     min_time: Duration,
-    below: u32,
+    rule: Rule,
+}
+
+#[derive(Debug, Clone)]
+enum Rule {
+    Threshold {
+        threshold: f64,
+        debounce: u32,
+        below: u32,
+    },
+    Evidence(Evidence),
+}
+
+/// The evidence gate's state: the log-likelihood ratio of each bin of `p`, the boundary and
+/// the CUSUM so far (see [`EvidenceGate`] for the model).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evidence {
+    llr: Vec<f64>,
+    boundary: f64,
+    sum: f64,
+}
+
+/// Weight below which a bin counts as this much (a bin never seen in a phase would otherwise
+/// give an infinite ratio).
+const FLOOR: f64 = 1e-6;
+
+impl Evidence {
+    pub fn new(spec: &EvidenceGate) -> Self {
+        let norm = |v: &[f64]| -> Vec<f64> {
+            let total: f64 = v.iter().sum();
+            v.iter().map(|x| (x / total).max(FLOOR)).collect()
+        };
+        let (prog, done) = (norm(&spec.progress), norm(&spec.done));
+        Evidence {
+            llr: done.iter().zip(&prog).map(|(d, p)| (d / p).ln()).collect(),
+            boundary: (f64::from(spec.horizon.max(1)) / spec.early).ln().max(0.0),
+            sum: 0.0,
+        }
+    }
+
+    /// `ln(horizon / early)`: the sum at which the stage completes.
+    pub fn boundary(&self) -> f64 {
+        self.boundary
+    }
+
+    /// The evidence one reply of this `p` adds: `ln(done / progress)` of its bin.
+    pub fn llr(&self, p: f64) -> f64 {
+        let k = self.llr.len();
+        let bin = ((p.clamp(0.0, 1.0) * k as f64) as usize).min(k - 1);
+        self.llr[bin]
+    }
+
+    /// Replies of a constant `p` after which the stage completes, from no evidence: the bound
+    /// the gate states for a stream that is done. `None`: such a stream never completes it.
+    pub fn replies_to_complete(&self, p: f64) -> Option<u32> {
+        let l = self.llr(p);
+        (l > 0.0).then(|| (self.boundary / l).ceil().max(1.0) as u32)
+    }
+
+    /// The CUSUM after one more reply; whether it reached the boundary.
+    fn add(&mut self, p: f64) -> (f64, bool) {
+        let l = self.llr(p);
+        self.sum = (self.sum + l).max(0.0);
+        (l, self.sum >= self.boundary)
+    }
 }
 
 impl Gate {
     pub fn new(threshold: f64, debounce: u32, min_time: Duration) -> Self {
         Gate {
-            threshold,
-            debounce: debounce.max(1),
             min_time,
-            below: 0,
+            rule: Rule::Threshold {
+                threshold,
+                debounce: debounce.max(1),
+                below: 0,
+            },
+        }
+    }
+
+    /// An evidence gate (see [`EvidenceGate`]).
+    pub fn evidence(spec: &EvidenceGate, min_time: Duration) -> Self {
+        Gate {
+            min_time,
+            rule: Rule::Evidence(Evidence::new(spec)),
         }
     }
 
     /// The gate of a stage: on a time budget (`completion: {budget_s}`) `p` never completes
     /// it, since the budget does.
     pub fn for_stage(stage: &crate::compile::Stage) -> Self {
-        let threshold = if stage.budget.is_some() {
-            0.0
-        } else {
-            stage.threshold
-        };
-        Gate::new(threshold, stage.debounce, stage.min_stage_time)
+        match (&stage.evidence, stage.budget) {
+            (Some(e), None) => Gate::evidence(e, stage.min_stage_time),
+            (_, Some(_)) => Gate::new(0.0, stage.debounce, stage.min_stage_time),
+            (None, None) => Gate::new(stage.threshold, stage.debounce, stage.min_stage_time),
+        }
+    }
+
+    /// The evidence gathered so far, for an evidence gate.
+    pub fn sum(&self) -> Option<f64> {
+        match &self.rule {
+            Rule::Evidence(e) => Some(e.sum),
+            Rule::Threshold { .. } => None,
+        }
     }
 
     /// Decides on one inference's `p`, made `elapsed` into the stage.
     pub fn observe(&mut self, p: f64, elapsed: Duration) -> GateDecision {
-        if p >= self.threshold || elapsed < self.min_time {
-            self.below = 0;
-            return GateDecision::Continue;
-        }
-        self.below += 1;
-        if self.below >= self.debounce {
-            GateDecision::Complete
-        } else {
-            GateDecision::Hold
+        let early = elapsed < self.min_time;
+        match &mut self.rule {
+            Rule::Threshold {
+                threshold,
+                debounce,
+                below,
+            } => {
+                if p >= *threshold || early {
+                    *below = 0;
+                    return GateDecision::Continue;
+                }
+                *below += 1;
+                if *below >= *debounce {
+                    GateDecision::Complete
+                } else {
+                    GateDecision::Hold
+                }
+            }
+            // Before the minimum stage time no evidence is gathered.
+            Rule::Evidence(_) if early => GateDecision::Continue,
+            Rule::Evidence(e) => match e.add(p) {
+                (_, true) => GateDecision::Complete,
+                // This reply says done, the evidence is not yet enough: hold.
+                (l, false) if l > 0.0 => GateDecision::Hold,
+                _ => GateDecision::Continue,
+            },
         }
     }
 }
@@ -94,5 +195,57 @@ mod tests {
         let mut g = Gate::new(0.2, 1, Duration::from_secs(2));
         assert_eq!(g.observe(0.05, Duration::from_secs(1)), Continue);
         assert_eq!(g.observe(0.05, Duration::from_secs(2)), Complete);
+    }
+
+    /// Ten bins: in progress `p` is high (a few dips near 0), done it is low.
+    fn spec() -> EvidenceGate {
+        EvidenceGate {
+            early: 0.001,
+            horizon: 250,
+            progress: vec![5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 5.0, 20.0, 63.0],
+            done: vec![70.0, 20.0, 5.0, 2.0, 1.0, 1.0, 0.5, 0.25, 0.125, 0.125],
+        }
+    }
+
+    #[test]
+    fn evidence_completes_when_the_sum_reaches_the_boundary_it_states() {
+        let e = Evidence::new(&spec());
+        assert!((e.boundary() - (250.0f64 / 0.001).ln()).abs() < 1e-12);
+        // A reply in the lowest bin adds ln(0.7 / 0.05).
+        assert!((e.llr(0.03) - (0.70f64 / 0.05).ln()).abs() < 1e-9);
+        let n = e.replies_to_complete(0.03).unwrap();
+        assert_eq!(n, (e.boundary() / e.llr(0.03)).ceil() as u32);
+        let mut g = Gate::evidence(&spec(), Duration::ZERO);
+        let got: Vec<GateDecision> = (0..n).map(|_| g.observe(0.03, Duration::from_secs(1))).collect();
+        assert!(got[..n as usize - 1].iter().all(|d| *d == Hold), "{got:?}");
+        assert_eq!(got[n as usize - 1], Complete);
+        assert_eq!(e.replies_to_complete(0.97), None);
+    }
+
+    #[test]
+    fn evidence_of_a_dip_is_held_and_undone_by_the_replies_after_it() {
+        let mut g = Gate::evidence(&spec(), Duration::ZERO);
+        let t = Duration::from_secs(1);
+        assert_eq!(g.observe(0.97, t), Continue);
+        assert_eq!(g.sum(), Some(0.0), "the sum never goes below 0");
+        assert_eq!(g.observe(0.02, t), Hold);
+        assert!(g.sum().unwrap() > 0.0);
+        assert_eq!(g.observe(0.95, t), Continue);
+        assert_eq!(g.observe(0.96, t), Continue);
+        assert_eq!(g.sum(), Some(0.0));
+    }
+
+    #[test]
+    fn no_evidence_is_gathered_before_the_minimum_stage_time() {
+        let mut g = Gate::evidence(&spec(), Duration::from_secs(2));
+        for _ in 0..50 {
+            assert_eq!(g.observe(0.01, Duration::from_secs(1)), Continue);
+        }
+        assert_eq!(g.sum(), Some(0.0));
+    }
+
+    #[test]
+    fn a_threshold_gate_has_no_evidence() {
+        assert_eq!(Gate::new(0.2, 1, Duration::ZERO).sum(), None);
     }
 }

@@ -1055,6 +1055,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             gate: decision,
             reply: std::mem::take(&mut reply.extra),
             outputs: std::mem::take(&mut reply.outputs),
+            evidence: gate.sum().map(|s| (s * 1e6).round() / 1e6),
         })?;
         Ok(decision)
     }

@@ -190,6 +190,7 @@ mod tests {
             recovers: None,
             budget: None,
             branch: None,
+            evidence: None,
         }
     }
 

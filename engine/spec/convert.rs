@@ -10,7 +10,7 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
+    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond, EvidenceGate, GateSpec,
     Defaults, FORMAT_VERSION, Faults, FileRef, FinalPolicy, Group, Inference, Item, Join, JoinWord,
     NotCond, OnLimit, Order, OutcomeCond, OutcomeName, OutputCond, Parallel, Policy, Recover,
     Region, RetryPolicy, RobotSpec, Rule, Select, Settings, Subtask, TaskFile, fields,
@@ -503,6 +503,7 @@ impl Cx<'_> {
             faults: o.faults?.unwrap_or_default(),
             head: o.head?,
             completion: o.completion?,
+            gate: o.gate?,
         })
     }
 
@@ -535,6 +536,7 @@ impl Cx<'_> {
             on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
             faults: opt(f.get("faults"), |n| self.faults(n)),
             completion: opt(f.get("completion"), |n| self.completion(n)),
+            gate: opt(f.get("gate"), |n| self.gate(n)),
             head: opt(f.get("head"), |n| {
                 let name = self.string(n, "head")?;
                 self.files.push(FileRef {
@@ -1139,7 +1141,108 @@ impl Cx<'_> {
             faults: o.faults?,
             head: o.head?,
             completion: o.completion?,
+            gate: o.gate?,
         })
+    }
+
+    /// `gate: {kind: threshold}` or `{kind: evidence, early, horizon, progress, done}`.
+    fn gate(&mut self, node: &Node) -> Option<GateSpec> {
+        let f = self.fields(node, "`gate`", fields::GATE)?;
+        #[derive(Clone, Copy)]
+        enum Kind {
+            Threshold,
+            Evidence,
+        }
+        let kind = f.require(self, "kind").and_then(|n| {
+            self.keyword(
+                n,
+                "kind",
+                &[("threshold", Kind::Threshold), ("evidence", Kind::Evidence)],
+            )
+        })?;
+        if let Kind::Threshold = kind {
+            let extra: Vec<&str> = ["early", "horizon", "progress", "done"]
+                .into_iter()
+                .filter(|k| f.get(k).is_some())
+                .collect();
+            if let Some(k) = extra.first() {
+                let n = f.get(k).expect("present");
+                self.err_help(
+                    "unknown-field",
+                    format!("`{k}` is a setting of the evidence gate, not of `kind: threshold`"),
+                    n,
+                    "not for this gate",
+                    "the threshold gate reads `threshold` and `debounce`; write `kind: evidence` \
+                     for an evidence gate"
+                        .into(),
+                );
+                return None;
+            }
+            return Some(GateSpec::Threshold);
+        }
+        let early = f
+            .require(self, "early")
+            .and_then(|n| self.number_in(n, "early", 1e-12, Some(0.5)));
+        let horizon = match f.get("horizon") {
+            None => Some(500),
+            Some(n) => self.integer_in(n, "horizon", 1, 1_000_000),
+        };
+        let progress = f
+            .require(self, "progress")
+            .and_then(|n| self.histogram(n, "progress"));
+        let done = f
+            .require(self, "done")
+            .and_then(|n| self.histogram(n, "done"));
+        let (early, horizon, progress, done) = (early?, horizon?, progress?, done?);
+        if progress.len() != done.len() {
+            let n = f.get("done").expect("required above");
+            self.err_help(
+                "length-mismatch",
+                format!(
+                    "`done` has {} bins and `progress` {}: they must be the same bins",
+                    done.len(),
+                    progress.len()
+                ),
+                n,
+                "other bins",
+                "`seqrun sweep --fit-gate TRACE...` writes both from recorded traces".into(),
+            );
+            return None;
+        }
+        Some(GateSpec::Evidence(EvidenceGate {
+            early,
+            horizon,
+            progress,
+            done,
+        }))
+    }
+
+    /// A histogram: 2 to 200 weights, none negative, not all zero.
+    fn histogram(&mut self, node: &Node, field: &str) -> Option<Vec<f64>> {
+        let items = self.seq(node, field)?;
+        if !(2..=200).contains(&items.len()) {
+            self.err(
+                "out-of-range",
+                format!("`{field}` must have 2 to 200 bins, found {}", items.len()),
+                node,
+                "2 to 200 bins",
+            );
+            return None;
+        }
+        let mut out = Vec::with_capacity(items.len());
+        for item in items {
+            out.push(self.number_in(item, field, 0.0, None)?);
+        }
+        if out.iter().sum::<f64>() <= 0.0 {
+            self.err(
+                "out-of-range",
+                format!("`{field}` has no weight: every bin is 0"),
+                node,
+                "all zero",
+            );
+            return None;
+        }
+        Some(out)
     }
 
     /// `completion: {budget_s: S}`.
@@ -1549,6 +1652,7 @@ impl Cx<'_> {
             faults: o.faults?,
             head: o.head?,
             completion: o.completion?,
+            gate: o.gate?,
             outputs: outputs?,
             next: next?,
             recover: recover?,
@@ -1615,6 +1719,7 @@ struct Overrides {
     faults: Option<Option<Faults>>,
     head: Option<Option<String>>,
     completion: Option<Option<Completion>>,
+    gate: Option<Option<GateSpec>>,
 }
 
 /// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.

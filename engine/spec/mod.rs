@@ -330,6 +330,8 @@ pub struct Settings {
     pub head: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub completion: Option<Completion>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateSpec>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
@@ -537,6 +539,52 @@ pub struct Defaults {
     /// whatever `p` says (naive chaining, the baseline of a VLA without a completion head).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub completion: Option<Completion>,
+    /// How the completion gate weighs `p`: `{kind: threshold}` (the default: `threshold` and
+    /// `debounce`) or `{kind: evidence, early: 0.001, progress: [...], done: [...]}`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateSpec>,
+}
+
+/// How a stage decides that it is complete from `p`: by `threshold` (the default: `p <
+/// threshold` for `debounce` replies in a row) or by the `evidence` the replies accumulate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GateSpec {
+    /// `threshold` and `debounce`, as they are set.
+    Threshold,
+    /// A CUSUM of log-likelihood ratios of `p`: complete once the evidence that the work is
+    /// done outweighs the chance of an early transition (`early`).
+    Evidence(EvidenceGate),
+}
+
+/// The evidence gate. The model: in each phase (work in progress, work done) the replies' `p`
+/// are independent draws from that phase's histogram (`progress`, `done`: weights of equal
+/// bins over [0, 1], as `seqrun sweep --fit-gate` estimates them from traces). Each reply adds
+/// `ln(done[b] / progress[b])` of its bin `b` to a sum that never goes below 0 (CUSUM); the
+/// stage completes when the sum reaches `ln(horizon / early)`, which bounds the probability
+/// of completing within `horizon` replies of work in progress by `early` (Lorden). A reply
+/// whose own evidence says done (a positive term) but leaves the sum below the boundary is a
+/// hold: its chunk is not executed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EvidenceGate {
+    /// Largest probability that a stage is left while its work is in progress.
+    #[schemars(range(min = 0.0, max = 0.5))]
+    pub early: f64,
+    /// Replies a stage may see while its work is in progress, for the boundary [default: 500].
+    #[serde(default = "default_horizon")]
+    #[schemars(range(min = 1, max = 1000000))]
+    pub horizon: u32,
+    /// Histogram of `p` while the work is in progress: weights of equal bins over [0, 1].
+    #[schemars(length(min = 2, max = 200))]
+    pub progress: Vec<f64>,
+    /// Histogram of `p` once the work is done, over the same bins.
+    #[schemars(length(min = 2, max = 200))]
+    pub done: Vec<f64>,
+}
+
+fn default_horizon() -> u32 {
+    500
 }
 
 /// A stage that completes on a fixed time budget instead of `p`.
@@ -627,6 +675,7 @@ impl Default for Defaults {
             faults: Faults::default(),
             head: None,
             completion: None,
+            gate: None,
         }
     }
 }
@@ -763,6 +812,8 @@ pub struct Subtask {
     pub head: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub completion: Option<Completion>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateSpec>,
     /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outputs: Vec<String>,
@@ -801,6 +852,7 @@ pub mod fields {
         "faults",
         "head",
         "completion",
+        "gate",
     ];
     pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
@@ -820,6 +872,7 @@ pub mod fields {
         "faults",
         "head",
         "completion",
+        "gate",
         "outputs",
         "next",
         "recover",
@@ -842,8 +895,10 @@ pub mod fields {
         "faults",
         "head",
         "completion",
+        "gate",
     ];
     pub const COMPLETION: &[&str] = &["budget_s"];
+    pub const GATE: &[&str] = &["kind", "early", "horizon", "progress", "done"];
     pub const RULE: &[&str] = &["when", "goto", "max"];
     pub const RECOVER: &[&str] = &["on", "retries", "with"];
     pub const CONDITION: &[&str] = &[

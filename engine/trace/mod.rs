@@ -111,6 +111,9 @@ pub enum Event {
         /// The reply's named outputs (`outputs: {bowl_full: 0.9}`), when it had any.
         #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
         outputs: std::collections::BTreeMap<String, f64>,
+        /// An evidence gate's sum after this reply (it completes at `ln(horizon / early)`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        evidence: Option<f64>,
     },
     Actions {
         t_ms: f64,
