@@ -94,6 +94,10 @@ pub struct AccuracyArgs {
     /// Debounce of the debounced gate.
     #[arg(long, default_value_t = 2)]
     debounce: u32,
+    /// The evidence gate's error rates (`early`), a row each; its model is fitted from 50
+    /// calibration runs on seeds 1000000 onwards, disjoint from the judged ones.
+    #[arg(long, value_delimiter = ',', default_value = "0.001,0.0001")]
+    early: Vec<f64>,
     /// JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -141,6 +145,7 @@ fn table(rows: &[Outcome], with_stalls: bool) -> Table {
         header.push("stalls");
     }
     header.push("episodes ok");
+    header.push("truly done");
     let mut t = report::table(header);
     for r in rows {
         let mut row = vec![
@@ -158,6 +163,7 @@ fn table(rows: &[Outcome], with_stalls: bool) -> Table {
             row.push(r.stalls.to_string());
         }
         row.push(format!("{}/{}", r.succeeded, r.episodes));
+        row.push(format!("{}/{}", r.truly_done, r.episodes));
         t.add_row(row);
     }
     t
@@ -477,15 +483,61 @@ fn accuracy(a: AccuracyArgs) -> u8 {
     let Ok((loaded, _)) = load_and_compile(&a.task, Format::Full) else {
         return EXIT_INVALID;
     };
-    if a.seeds == 0 || a.debounce == 0 || !(0.0..=1.0).contains(&a.threshold) {
-        eprintln!("error: --seeds and --debounce must be at least 1, --threshold in [0, 1]");
+    if a.seeds == 0
+        || a.debounce == 0
+        || !(0.0..=1.0).contains(&a.threshold)
+        || a.early.iter().any(|e| !(*e > 0.0 && *e <= 0.5))
+    {
+        eprintln!(
+            "error: --seeds and --debounce must be at least 1, --threshold in [0, 1], --early in \
+             (0, 0.5]"
+        );
         return EXIT_INVALID;
     }
     let default = base();
     let high = study::high_noise(&default);
     let mut columns = Vec::new();
+    let rt = match tokio::runtime::Builder::new_current_thread().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
     for (noise, cfg) in [("default", default), ("high", high)] {
-        let strategies = study::accuracy_strategies(&loaded.task, &cfg, a.threshold, a.debounce);
+        let mut strategies =
+            study::accuracy_strategies(&loaded.task, &cfg, a.threshold, a.debounce);
+        // The evidence gate, its model fitted per noise level and inference mode from runs
+        // on other seeds.
+        for (mode, inference) in [
+            ("", crate::spec::Inference::Synchronous),
+            (", pipelined", crate::spec::Inference::Pipelined),
+        ] {
+            let calibration = 1_000_000..1_000_050;
+            match rt.block_on(study::calibrate(
+                &loaded.task,
+                &cfg,
+                inference,
+                calibration,
+                20,
+            )) {
+                Ok(fit) => {
+                    for &early in &a.early {
+                        strategies.push((
+                            format!("evidence early={early}{mode}"),
+                            Strategy::Evidence {
+                                gate: fit.gate(early),
+                                inference,
+                            },
+                        ));
+                    }
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return EXIT_INVALID;
+                }
+            }
+        }
         match evaluate_all(&loaded.task, &strategies, &cfg, a.seeds) {
             Ok(rows) => columns.push(Column {
                 noise,

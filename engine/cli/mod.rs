@@ -153,6 +153,16 @@ struct SweepArgs {
     /// Also draw early, late and missed transitions against the threshold (SVG).
     #[arg(long, value_name = "FILE.svg")]
     plot: Option<PathBuf>,
+    /// Also fit the evidence gate's model from the traces, replay it at each `--early`, and
+    /// print the task file's `gate:` block for the recommended one.
+    #[arg(long)]
+    fit_gate: bool,
+    /// Bins of the evidence gate's histograms.
+    #[arg(long, default_value_t = 20)]
+    gate_bins: usize,
+    /// The evidence gate's error rates to replay.
+    #[arg(long, value_delimiter = ',', default_value = "0.01,0.001,0.0001")]
+    early: Vec<f64>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -191,6 +201,24 @@ fn sweep(a: SweepArgs) -> u8 {
         return EXIT_INVALID;
     };
     let result = crate::trace::sweep::sweep(&traces, &a.threshold.0, &a.debounce.0);
+    let fitted = if a.fit_gate {
+        if a.early.iter().any(|e| !(*e > 0.0 && *e <= 0.5)) {
+            eprintln!("error: --early values must be in (0, 0.5]");
+            return EXIT_INVALID;
+        }
+        match crate::trace::evidence::fit(&traces, a.gate_bins) {
+            Ok(f) => {
+                let rows = crate::trace::evidence::replay(&traces, &f, &a.early);
+                Some((f, rows))
+            }
+            Err(e) => {
+                eprintln!("error: cannot fit the evidence gate: {e}");
+                return EXIT_INVALID;
+            }
+        }
+    } else {
+        None
+    };
     if let Some(path) = &a.plot {
         if let Err(e) = crate::trace::plot::plot_sweep(&result, path) {
             eprintln!("error: {e}");
@@ -198,12 +226,21 @@ fn sweep(a: SweepArgs) -> u8 {
         }
     }
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&result).expect("a sweep is JSON")
-        );
+        let mut v = serde_json::to_value(&result).expect("a sweep is JSON");
+        if let Some((f, rows)) = &fitted {
+            v["evidence"] = serde_json::json!({"fit": f, "settings": rows});
+        }
+        println!("{}", serde_json::to_string_pretty(&v).expect("JSON"));
     } else {
         print!("{}", report::sweep_table(&result));
+        if let Some((f, rows)) = &fitted {
+            print!("{}", report::evidence_table(rows));
+            let pick = rows
+                .iter()
+                .find(|r| r.recommended)
+                .map_or(0.001, |r| r.early_setting);
+            println!("\n{}", f.yaml(pick));
+        }
     }
     EXIT_OK
 }

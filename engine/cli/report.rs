@@ -55,6 +55,39 @@ pub(super) fn table(header: Vec<&str>) -> Table {
     t
 }
 
+/// The evidence gate replayed at several error rates (`seqrun sweep --fit-gate`).
+pub fn evidence_table(rows: &[crate::trace::evidence::Replayed]) -> String {
+    let mut t = table(vec![
+        "evidence gate, early",
+        "boundary",
+        "replies when done",
+        "early",
+        "on time",
+        "late",
+        "mean late (inferences)",
+        "never",
+        "",
+    ]);
+    for r in rows {
+        t.add_row(vec![
+            format!("{}", r.early_setting),
+            format!("{:.2}", r.boundary),
+            r.replies_when_done.map_or("-".into(), |n| n.to_string()),
+            r.early.to_string(),
+            r.on_time.to_string(),
+            r.late.to_string(),
+            format!("{:.2}", r.mean_late),
+            r.never.to_string(),
+            if r.recommended {
+                "← recommended".into()
+            } else {
+                String::new()
+            },
+        ]);
+    }
+    format!("{t}\n")
+}
+
 /// A parallel region's branches side by side: each column a branch, each row the next stage
 /// it ran, with its time and how it ended.
 fn branches_table(s: &Summary, graph: &TaskGraph, r: &crate::compile::Region) -> String {

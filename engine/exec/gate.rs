@@ -216,7 +216,9 @@ mod tests {
         let n = e.replies_to_complete(0.03).unwrap();
         assert_eq!(n, (e.boundary() / e.llr(0.03)).ceil() as u32);
         let mut g = Gate::evidence(&spec(), Duration::ZERO);
-        let got: Vec<GateDecision> = (0..n).map(|_| g.observe(0.03, Duration::from_secs(1))).collect();
+        let got: Vec<GateDecision> = (0..n)
+            .map(|_| g.observe(0.03, Duration::from_secs(1)))
+            .collect();
         assert!(got[..n as usize - 1].iter().all(|d| *d == Hold), "{got:?}");
         assert_eq!(got[n as usize - 1], Complete);
         assert_eq!(e.replies_to_complete(0.97), None);

@@ -24,6 +24,11 @@ pub enum Strategy {
     /// Each stage runs for a fixed time and then completes, whatever the VLA says: what people
     /// do without a completion signal (naive chaining).
     FixedBudget { seconds: f64 },
+    /// The evidence gate (`gate: {kind: evidence}`), its model calibrated from other runs.
+    Evidence {
+        gate: crate::spec::EvidenceGate,
+        inference: Inference,
+    },
     /// The completion gate on the VLA's `p`.
     Gate {
         threshold: f64,
@@ -38,6 +43,19 @@ impl Strategy {
     /// The task with every stage set up for this strategy.
     pub fn apply(&self, task: &TaskFile) -> TaskFile {
         let mut t = task.clone();
+        if let Strategy::Evidence { gate, inference } = self {
+            t.defaults.gate = Some(crate::spec::GateSpec::Evidence(gate.clone()));
+            t.defaults.inference = *inference;
+            t.for_each_subtask_mut(|s| {
+                s.gate = None;
+                s.inference = None;
+            });
+            t.for_each_group_defaults_mut(|s| {
+                s.gate = None;
+                s.inference = None;
+            });
+            return t;
+        }
         match *self {
             Strategy::FixedBudget { seconds } => {
                 // Every stage completes on its budget, whatever `p` says (`completion:
@@ -46,6 +64,7 @@ impl Strategy {
                 t.for_each_subtask_mut(|s| s.completion = None);
                 t.for_each_group_defaults_mut(|s| s.completion = None);
             }
+            Strategy::Evidence { .. } => unreachable!("handled above"),
             Strategy::Gate {
                 threshold,
                 debounce,
@@ -88,6 +107,9 @@ pub struct Outcome {
     pub episodes: u64,
     /// Episodes that ended in `success`.
     pub succeeded: u64,
+    /// Episodes whose every item was truly done, in the task's order (ground truth): what the
+    /// paper counts as a task done, whatever the run's outcome said.
+    pub truly_done: u64,
     /// Stage attempts started.
     pub stages: u64,
     /// Stages left before their work was done: sequence errors.
@@ -106,6 +128,8 @@ pub enum StudyError {
     Compile(#[from] CompileError),
     #[error(transparent)]
     Exec(#[from] ExecError),
+    #[error("cannot fit the evidence gate: {0}")]
+    Fit(String),
 }
 
 /// Counts stage starts and timeouts without serialising anything.
@@ -151,6 +175,7 @@ pub async fn evaluate(
         strategy: strategy.clone(),
         episodes: 0,
         succeeded: 0,
+        truly_done: 0,
         stages: 0,
         early: 0,
         stalls: 0,
@@ -161,6 +186,11 @@ pub async fn evaluate(
     };
     // Stop latency of every stage whose work was done, in milliseconds.
     let mut latencies = Vec::new();
+    let order: Vec<String> = graph
+        .stage_list()
+        .filter(|s| s.recovers.is_none())
+        .map(|s| s.id.clone())
+        .collect();
     for seed in seeds {
         let counts = Counts::default();
         let tracer = Tracer::new().with(counts.clone());
@@ -175,6 +205,7 @@ pub async fn evaluate(
         out.stages += stages;
         out.stalls += stalls;
         out.early += truth.left_undone.len() as u64;
+        out.truly_done += u64::from(truth.left_undone.is_empty() && truth.packed == order);
         latencies.extend(
             truth
                 .stop_latency
@@ -191,6 +222,47 @@ pub async fn evaluate(
     out.late_p95_ms = percentile(l, 0.95);
     out.late_max_ms = l.last().copied().unwrap_or(0.0);
     Ok(out)
+}
+
+/// Fits the evidence gate's model from simulated runs of `task` on `seeds` (disjoint from the
+/// ones it is judged on): every stage on a fixed budget as long as the longest stage, so that
+/// each runs on after its work is done and both phases are seen, in the given inference mode
+/// (which sets how many replies a stage sees: the horizon).
+pub async fn calibrate(
+    task: &TaskFile,
+    cfg: &SimConfig,
+    inference: Inference,
+    seeds: Range<u64>,
+    bins: usize,
+) -> Result<crate::trace::evidence::Fit, StudyError> {
+    // The longest stage's budget, and a quarter more, so that even it runs on once done.
+    let longest = accuracy_strategies(task, cfg, 0.2, 1)
+        .into_iter()
+        .filter_map(|(_, s)| match s {
+            Strategy::FixedBudget { seconds } => Some(seconds),
+            _ => None,
+        })
+        .fold(1.0f64, f64::max)
+        * 1.25;
+    let mut t = Strategy::FixedBudget { seconds: longest }.apply(task);
+    t.defaults.inference = inference;
+    t.for_each_subtask_mut(|s| s.inference = None);
+    t.for_each_group_defaults_mut(|s| s.inference = None);
+    let graph = compile(&t)?;
+    let mut traces = Vec::new();
+    for seed in seeds {
+        let events = Events::default();
+        let tracer = Tracer::new().with(events.clone());
+        let cfg = SimConfig {
+            seed,
+            ..cfg.clone()
+        };
+        super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        traces.push(std::mem::take(
+            &mut *events.0.lock().unwrap_or_else(|p| p.into_inner()),
+        ));
+    }
+    crate::trace::evidence::fit(&traces, bins).map_err(StudyError::Fit)
 }
 
 /// A task under control-flow stress (`seqrun bench flow`): what ground truth says of its

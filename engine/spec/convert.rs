@@ -10,10 +10,11 @@ use std::collections::{BTreeMap, HashMap};
 use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
-    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond, EvidenceGate, GateSpec,
-    Defaults, FORMAT_VERSION, Faults, FileRef, FinalPolicy, Group, Inference, Item, Join, JoinWord,
-    NotCond, OnLimit, Order, OutcomeCond, OutcomeName, OutputCond, Parallel, Policy, Recover,
-    Region, RetryPolicy, RobotSpec, Rule, Select, Settings, Subtask, TaskFile, fields,
+    AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
+    Defaults, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec, Group,
+    Inference, Item, Join, JoinWord, NotCond, OnLimit, Order, OutcomeCond, OutcomeName, OutputCond,
+    Parallel, Policy, Recover, Region, RetryPolicy, RobotSpec, Rule, Select, Settings, Subtask,
+    TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files

@@ -10,6 +10,7 @@
 //! the trace byte for byte. Sinks never see a partially serialised event.
 
 pub mod analyze;
+pub mod evidence;
 pub mod plot;
 pub mod summary;
 pub mod sweep;

@@ -1,0 +1,256 @@
+//! Calibrating the evidence gate from recorded traces (`seqrun sweep --fit-gate`).
+//!
+//! The evidence gate's model (see [`crate::spec::EvidenceGate`]) is one histogram of `p` per
+//! phase: replies while the work is in progress, and replies once it is done. Here both are
+//! counted from traces: with ground truth (`reply.sim.done`, the simulator's) each reply goes to
+//! its true phase; without it, a stage attempt's replies before the one that completed it count
+//! as in progress and that one as done (a robot's traces: the operator's or the recorded
+//! transition's word stands in for the truth). Counts get half a count per bin (Jeffreys), so
+//! a bin never seen in a phase has a small weight rather than none. The horizon is the longest
+//! run of in-progress replies of one attempt in the traces.
+//!
+//! Replies after the first done one of an attempt are what says how fast a gate can be: a
+//! recording whose stages ended at the first low `p` holds few of them. Record the traces to
+//! fit from with a lenient gate or fixed budgets (`--completion budget=S`) so that each stage
+//! runs on after its work is done.
+
+use serde::Serialize;
+
+use super::Event;
+use crate::exec::gate::Evidence;
+use crate::spec::EvidenceGate;
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Fit {
+    pub bins: usize,
+    /// Replies counted in each phase.
+    pub progress_replies: u64,
+    pub done_replies: u64,
+    /// Whether the phases came from ground truth (else from the recorded transitions).
+    pub from_truth: bool,
+    /// The longest run of in-progress replies in one stage attempt.
+    pub longest_progress: u32,
+    /// The histograms, normalised, six decimals.
+    pub progress: Vec<f64>,
+    pub done: Vec<f64>,
+}
+
+impl Fit {
+    /// The task file's gate for this model and error rate.
+    pub fn gate(&self, early: f64) -> EvidenceGate {
+        EvidenceGate {
+            early,
+            horizon: self.longest_progress.max(1),
+            progress: self.progress.clone(),
+            done: self.done.clone(),
+        }
+    }
+
+    /// The `gate:` block for a task file.
+    pub fn yaml(&self, early: f64) -> String {
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let g = self.gate(early);
+        format!(
+            "gate:\n  kind: evidence\n  early: {early}\n  horizon: {}\n  # {} replies in progress, {} done ({}); {} bins over [0, 1]\n  progress: [{}]\n  done: [{}]\n",
+            g.horizon,
+            self.progress_replies,
+            self.done_replies,
+            if self.from_truth {
+                "phases from ground truth"
+            } else {
+                "phases from the recorded transitions"
+            },
+            self.bins,
+            list(&g.progress),
+            list(&g.done)
+        )
+    }
+}
+
+/// One stage attempt's replies: `p` and its phase (`Some(true)`: done; `None`: not known).
+type Replies = Vec<(f64, Option<bool>)>;
+
+/// The replies of each stage attempt, in order.
+fn attempts(events: &[Event]) -> Vec<Replies> {
+    let mut out = Vec::new();
+    let mut open: Vec<(String, Replies)> = Vec::new();
+    for e in events {
+        match e {
+            Event::StageStarted { stage, .. } => {
+                if let Some(k) = open.iter().position(|(s, _)| s == stage) {
+                    out.push(open.remove(k).1);
+                }
+                open.push((stage.clone(), Vec::new()));
+            }
+            Event::Inference {
+                stage, p, reply, ..
+            } => {
+                let done = reply
+                    .get("sim")
+                    .and_then(|s| s.get("done"))
+                    .and_then(|d| d.as_bool());
+                if let Some((_, a)) = open.iter_mut().find(|(s, _)| s == stage) {
+                    a.push((*p, done));
+                }
+            }
+            Event::Transition { from, reason, .. } => {
+                if let Some(k) = open.iter().position(|(s, _)| s == from) {
+                    let mut a = open.remove(k).1;
+                    // Without ground truth the completing reply stands for the done phase.
+                    if reason == "completion" {
+                        if let Some(last) = a.last_mut().filter(|l| l.1.is_none()) {
+                            last.1 = Some(true);
+                        }
+                    }
+                    out.push(a);
+                }
+            }
+            _ => {}
+        }
+    }
+    out.extend(open.into_iter().map(|(_, a)| a));
+    out
+}
+
+fn bin(p: f64, bins: usize) -> usize {
+    ((p.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1)
+}
+
+/// Fits the two histograms from traces.
+pub fn fit(traces: &[Vec<Event>], bins: usize) -> Result<Fit, String> {
+    if !(2..=200).contains(&bins) {
+        return Err(format!("--bins must be 2 to 200, got {bins}"));
+    }
+    let mut prog = vec![0u64; bins];
+    let mut done = vec![0u64; bins];
+    let mut truth = true;
+    let mut longest = 0u32;
+    for t in traces {
+        for a in attempts(t) {
+            let mut run = 0u32;
+            for (p, phase) in a {
+                if phase.is_none() {
+                    truth = false;
+                }
+                if phase == Some(true) {
+                    done[bin(p, bins)] += 1;
+                } else {
+                    prog[bin(p, bins)] += 1;
+                    run += 1;
+                    longest = longest.max(run);
+                }
+            }
+        }
+    }
+    let (np, nd): (u64, u64) = (prog.iter().sum(), done.iter().sum());
+    if np == 0 || nd == 0 {
+        return Err(format!(
+            "the traces hold {np} replies of work in progress and {nd} of work done: \
+             both phases are needed"
+        ));
+    }
+    let norm = |c: &[u64]| -> Vec<f64> {
+        let total = c.iter().sum::<u64>() as f64 + 0.5 * bins as f64;
+        c.iter()
+            .map(|&x| ((x as f64 + 0.5) / total * 1e6).round() / 1e6)
+            .collect()
+    };
+    Ok(Fit {
+        bins,
+        progress_replies: np,
+        done_replies: nd,
+        from_truth: truth,
+        longest_progress: longest,
+        progress: norm(&prog),
+        done: norm(&done),
+    })
+}
+
+/// One evidence setting replayed over the recorded attempts.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Replayed {
+    pub early_setting: f64,
+    pub boundary: f64,
+    /// Replies of a steady done `p` (the done histogram's most likely bin) to complete.
+    pub replies_when_done: Option<u32>,
+    pub early: u32,
+    pub on_time: u32,
+    pub late: u32,
+    pub mean_late: f64,
+    pub never: u32,
+    pub recommended: bool,
+}
+
+/// Replays the evidence gate of `fit` at each `early` setting over the traces' attempts,
+/// judged like the threshold sweep (early before the first done reply, late after it, never
+/// within the recording); the fastest setting with no early transition is recommended.
+pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64]) -> Vec<Replayed> {
+    let all: Vec<Replies> = traces.iter().flat_map(|t| attempts(t)).collect();
+    let mut rows: Vec<Replayed> = settings
+        .iter()
+        .map(|&early| {
+            let spec = fit.gate(early);
+            let probe = Evidence::new(&spec);
+            let peak = fit
+                .done
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .map_or(0, |(i, _)| i);
+            let mut r = Replayed {
+                early_setting: early,
+                boundary: probe.boundary(),
+                replies_when_done: probe.replies_to_complete((peak as f64 + 0.5) / fit.bins as f64),
+                early: 0,
+                on_time: 0,
+                late: 0,
+                mean_late: 0.0,
+                never: 0,
+                recommended: false,
+            };
+            let mut lateness = 0usize;
+            for a in &all {
+                let mut g = crate::exec::Gate::evidence(&spec, std::time::Duration::ZERO);
+                let at = a.iter().position(|(p, _)| {
+                    g.observe(*p, std::time::Duration::from_secs(1))
+                        == crate::trace::GateDecision::Complete
+                });
+                let reference = a.iter().position(|(_, d)| *d == Some(true));
+                match (at, reference) {
+                    (None, _) => r.never += 1,
+                    (Some(_), None) => r.early += 1,
+                    (Some(t), Some(x)) if t < x => r.early += 1,
+                    (Some(t), Some(x)) if t == x => r.on_time += 1,
+                    (Some(t), Some(x)) => {
+                        r.late += 1;
+                        lateness += t - x;
+                    }
+                }
+            }
+            if r.late > 0 {
+                r.mean_late = lateness as f64 / f64::from(r.late);
+            }
+            r
+        })
+        .collect();
+    let best = rows
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.early == 0)
+        .min_by(|(_, a), (_, b)| {
+            let cost = |r: &Replayed| (r.never, r.mean_late * f64::from(r.late));
+            cost(a)
+                .partial_cmp(&cost(b))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        })
+        .map(|(i, _)| i);
+    if let Some(i) = best {
+        rows[i].recommended = true;
+    }
+    rows
+}
