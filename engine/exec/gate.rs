@@ -36,6 +36,8 @@ enum Rule {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Evidence {
     llr: Vec<f64>,
+    /// The done histogram, normalised: what the model says replies look like once done.
+    done: Vec<f64>,
     boundary: f64,
     sum: f64,
 }
@@ -53,6 +55,7 @@ impl Evidence {
         let (prog, done) = (norm(&spec.progress), norm(&spec.done));
         Evidence {
             llr: done.iter().zip(&prog).map(|(d, p)| (d / p).ln()).collect(),
+            done: done.clone(),
             boundary: (f64::from(spec.horizon.max(1)) / spec.early).ln().max(0.0),
             sum: 0.0,
         }
@@ -75,6 +78,27 @@ impl Evidence {
     pub fn replies_to_complete(&self, p: f64) -> Option<u32> {
         let l = self.llr(p);
         (l > 0.0).then(|| (self.boundary / l).ceil().max(1.0) as u32)
+    }
+
+    /// The bound the gate states for work that is done, under its own model: the mean number
+    /// of replies to complete is at most `(boundary + largest term) / mean term` (Wald's
+    /// identity; the CUSUM stops no later than the plain sum would). `None` when done replies
+    /// do not gather evidence on average (a model that cannot tell the phases apart).
+    pub fn done_replies_bound(&self) -> Option<f64> {
+        let total: f64 = self.done.iter().sum();
+        let mean: f64 = self
+            .done
+            .iter()
+            .zip(&self.llr)
+            .map(|(q, l)| q / total * l)
+            .sum();
+        let top = self.llr.iter().copied().fold(0.0f64, f64::max);
+        (mean > 0.0).then(|| (self.boundary + top) / mean)
+    }
+
+    /// The probability of each bin once the work is done (the model's).
+    pub fn done_bins(&self) -> &[f64] {
+        &self.done
     }
 
     /// The CUSUM after one more reply; whether it reached the boundary.

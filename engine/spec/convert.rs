@@ -1181,9 +1181,22 @@ impl Cx<'_> {
             }
             return Some(GateSpec::Threshold);
         }
-        let early = f
-            .require(self, "early")
-            .and_then(|n| self.number_in(n, "early", 1e-12, Some(0.5)));
+        let early = f.require(self, "early").and_then(|n| {
+            let v = self.number(n, "early")?;
+            if v > 0.0 && v <= 0.5 {
+                return Some(v);
+            }
+            self.err_help(
+                "out-of-range",
+                format!("`early` must be more than 0 and at most 0.5, found {v}"),
+                n,
+                "must be in (0, 0.5]",
+                "the probability that a stage is left while its work is in progress, such as \
+                 0.001"
+                    .into(),
+            );
+            None
+        });
         let horizon = match f.get("horizon") {
             None => Some(500),
             Some(n) => self.integer_in(n, "horizon", 1, 1_000_000),
@@ -1194,8 +1207,8 @@ impl Cx<'_> {
         let done = f
             .require(self, "done")
             .and_then(|n| self.histogram(n, "done"));
-        let (early, horizon, progress, done) = (early?, horizon?, progress?, done?);
-        if progress.len() != done.len() {
+        let mismatch = matches!((&progress, &done), (Some(p), Some(d)) if p.len() != d.len());
+        if let (true, Some(progress), Some(done)) = (mismatch, &progress, &done) {
             let n = f.get("done").expect("required above");
             self.err_help(
                 "length-mismatch",
@@ -1210,6 +1223,7 @@ impl Cx<'_> {
             );
             return None;
         }
+        let (early, horizon, progress, done) = (early?, horizon?, progress?, done?);
         Some(GateSpec::Evidence(EvidenceGate {
             early,
             horizon,

@@ -15,6 +15,7 @@ mod analyze;
 mod build;
 mod cli;
 mod diagnostics;
+mod evidence;
 mod executor;
 mod faults;
 mod flow;

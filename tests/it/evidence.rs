@@ -1,0 +1,216 @@
+//! The evidence gate: its model fitted from simulated traces, its stated error rate and bound
+//! checked on streams drawn from that model (seeded), and the whole path a user takes: record
+//! runs that go on past done, `seqrun sweep --fit-gate`, paste the block, run.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use seqrun::exec::Gate;
+use seqrun::exec::gate::Evidence;
+use seqrun::sim::{SimConfig, study};
+use seqrun::spec::{EvidenceGate, Inference, load_path};
+use seqrun::trace::GateDecision;
+use seqrun::trace::evidence::Fit;
+
+use crate::common::BIN;
+
+/// The high-noise simulator of `bench accuracy`.
+fn high() -> SimConfig {
+    study::high_noise(&SimConfig {
+        image_height: 8,
+        image_width: 8,
+        ..SimConfig::default()
+    })
+}
+
+/// The model `bench accuracy` fits for pipelined inference at high noise, on its seeds.
+fn fitted() -> Fit {
+    let task = load_path("tasks/candy.yaml".as_ref()).unwrap().task;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    rt.block_on(study::calibrate(
+        &task,
+        &high(),
+        Inference::Pipelined,
+        1_000_000..1_000_020,
+        20,
+    ))
+    .unwrap()
+}
+
+/// A `p` drawn from a histogram: a bin by its weight, then uniform within it.
+fn draw(rng: &mut ChaCha8Rng, hist: &[f64]) -> f64 {
+    let total: f64 = hist.iter().sum();
+    let mut u = rng.random::<f64>() * total;
+    for (k, w) in hist.iter().enumerate() {
+        if u < *w {
+            return (k as f64 + rng.random::<f64>()) / hist.len() as f64;
+        }
+        u -= w;
+    }
+    1.0 - 1e-9
+}
+
+fn replies_to_complete(gate: &EvidenceGate, stream: impl Iterator<Item = f64>) -> Option<usize> {
+    let mut g = Gate::evidence(gate, std::time::Duration::ZERO);
+    stream
+        .enumerate()
+        .find(|(_, p)| g.observe(*p, std::time::Duration::from_secs(1)) == GateDecision::Complete)
+        .map(|(i, _)| i + 1)
+}
+
+#[test]
+fn work_in_progress_completes_within_the_horizon_no_more_often_than_early_says() {
+    let fit = fitted();
+    assert!(fit.from_truth);
+    for early in [0.05, 0.01] {
+        let gate = fit.gate(early);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let streams = 20_000;
+        let completed = (0..streams)
+            .filter(|_| {
+                let ps: Vec<f64> = (0..gate.horizon)
+                    .map(|_| draw(&mut rng, &gate.progress))
+                    .collect();
+                replies_to_complete(&gate, ps.into_iter()).is_some()
+            })
+            .count();
+        // Lorden: at most `early` of them; three standard deviations of slack for the draw.
+        let bound = early * streams as f64;
+        let slack = 3.0 * (bound * (1.0 - early)).sqrt();
+        assert!(
+            completed as f64 <= bound + slack,
+            "early {early}: {completed} of {streams} streams in progress completed"
+        );
+    }
+}
+
+#[test]
+fn done_work_completes_within_the_bound_the_gate_states() {
+    let fit = fitted();
+    let gate = fit.gate(0.001);
+    let e = Evidence::new(&gate);
+    let bound = e.done_replies_bound().expect("the phases differ");
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let n = 5_000;
+    let mut total = 0usize;
+    for _ in 0..n {
+        let stream = std::iter::repeat_with(|| draw(&mut rng, &gate.done)).take(10_000);
+        total += replies_to_complete(&gate, stream).expect("done work completes");
+    }
+    let mean = total as f64 / n as f64;
+    assert!(mean <= bound, "mean {mean} replies, stated bound {bound}");
+    // A steady done `p` completes in exactly the replies the gate says.
+    let steady = 0.01;
+    let want = e.replies_to_complete(steady).unwrap() as usize;
+    assert_eq!(
+        replies_to_complete(&gate, std::iter::repeat_n(steady, 100)),
+        Some(want)
+    );
+    // A steady in-progress `p` never does.
+    assert_eq!(
+        replies_to_complete(&gate, std::iter::repeat_n(0.97, 100_000)),
+        None
+    );
+}
+
+#[test]
+fn fit_gate_from_recorded_runs_gives_a_block_a_task_file_takes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut traces = Vec::new();
+    for seed in 0..4 {
+        let trace = dir.path().join(format!("cal{seed}.jsonl"));
+        let o = std::process::Command::new(BIN)
+            .args([
+                "tasks/candy.yaml",
+                "-q",
+                "--completion",
+                "budget=8",
+                "--sim-noise",
+                "0.15",
+                "--sim-dip-rate",
+                "0.05",
+                "--seed",
+                &(100 + seed).to_string(),
+                "--trace",
+                trace.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        traces.push(trace.to_str().unwrap().to_owned());
+    }
+    let mut args = vec!["sweep".to_owned(), "--fit-gate".to_owned()];
+    args.extend(traces.iter().cloned());
+    let o = std::process::Command::new(BIN)
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8(o.stdout).unwrap();
+    assert!(out.contains("← recommended"), "{out}");
+    let block = &out[out.find("gate:\n").expect("a gate block")..];
+    assert!(
+        block.starts_with("gate:\n  kind: evidence\n  early: "),
+        "{block}"
+    );
+    // Into the defaults of a copy of candy: it loads and runs.
+    let indented: String = block.lines().map(|l| format!("  {l}\n")).collect();
+    let task = crate::common::candy_with(dir.path(), indented.trim_end());
+    let o = std::process::Command::new(BIN)
+        .args(["check", &task])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let trace = dir.path().join("run.jsonl");
+    let o = std::process::Command::new(BIN)
+        .args([
+            &task,
+            "-q",
+            "--sim-noise",
+            "0.15",
+            "--sim-dip-rate",
+            "0.05",
+            "--seed",
+            "3",
+            "--trace",
+            trace.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ev = crate::common::events(&trace);
+    // Every inference says the evidence; a stage completes on a reply whose evidence reached
+    // the boundary, never before.
+    let gate = match load_path(task.as_ref()).unwrap().task.defaults.gate {
+        Some(seqrun::spec::GateSpec::Evidence(g)) => g,
+        other => panic!("{other:?}"),
+    };
+    let boundary = Evidence::new(&gate).boundary();
+    for e in ev.iter().filter(|e| e["event"] == "inference") {
+        let s = e["evidence"].as_f64().expect("evidence on every inference");
+        assert_eq!(e["gate"] == "complete", s >= boundary - 1e-6, "{e}");
+    }
+    assert_eq!(ev.last().unwrap()["outcome"], "success");
+}
+
+#[test]
+fn a_bad_gate_is_located() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = crate::common::candy_with(
+        dir.path(),
+        "  gate: {kind: evidence, early: 0.7, progress: [1, 2], done: [1, 2, 3]}",
+    );
+    let o = std::process::Command::new(BIN)
+        .args(["check", &task, "--format", "short"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("{task}:10:")), "{err}");
+    assert!(
+        err.contains("`early` must be more than 0 and at most 0.5"),
+        "{err}"
+    );
+    assert!(err.contains("`done` has 3 bins and `progress` 2"), "{err}");
+}
