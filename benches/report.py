@@ -153,6 +153,34 @@ def flow_section(flow, seeds):
     return out
 
 
+def accuracy_section(accuracy):
+    """The transition-accuracy study (`seqrun bench accuracy --json`) as Markdown lines."""
+    out = ["## Transition accuracy on the simulator\n",
+           "Same seeds for every strategy; command: `seqrun bench accuracy tasks/candy.yaml`. "
+           "Early: stages left before their work was done (sequence errors), of all stage attempts. "
+           "Late: from done to the robot's stop. Stalls: stages that ran into their timeout. A fixed "
+           "budget ends every stage by its timeout, so its stalls are not counted. Episodes ok: runs "
+           "that ended in success; truly done: runs whose every item was done, in order, by ground "
+           "truth (the paper's measure). The evidence gate's model is fitted for each noise level "
+           "and inference mode from 50 runs on other seeds (1000000 onwards) with every stage on "
+           "a budget 25 % longer than the longest stage, so that each runs on past done.\n"]
+    for col in accuracy:
+        c = col["sim"]
+        out.append(f"**{col['noise']} noise** (σ = {c['noise']}, spurious dips "
+                   f"{c['dip_rate'] * 100:.0f}% of inferences), 1,000 seeds\n")
+        out.append("| strategy | early | late mean | late p95 | stalls | episodes ok | truly done |")
+        out.append("|---|---|---|---|---|---|---|")
+        for r in col["strategies"]:
+            fixed = r["strategy"]["kind"] == "fixed_budget"
+            early = f"{r['early']} ({100 * r['early'] / max(r['stages'], 1):.2f}%)"
+            stalls = "—" if fixed else str(r["stalls"])
+            out.append(f"| {r['name']} | {early} | {r['late_mean_ms']:.0f} ms | "
+                       f"{r['late_p95_ms']:.0f} ms | {stalls} | {r['succeeded']}/{r['episodes']} | "
+                       f"{r['truly_done']}/{r['episodes']} |")
+        out.append("")
+    return out
+
+
 def parallel_zenoh(seqrun):
     """One candy-dual run over zenoh: the Python reference VLA server (answering requests at
     the same time, 86 ms each) and `seqrun sim serve --only robot`, at real time. The trace
@@ -250,7 +278,7 @@ def splice(path, title, lines):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--only", choices=["parallel"],
+    ap.add_argument("--only", choices=["parallel", "accuracy"],
                     help="run one study and replace its section of the file, keeping the rest")
     ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
     ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
@@ -262,6 +290,14 @@ def main():
         rows = json.loads(run([seqrun, "bench", "parallel", "--seeds", "500", "--json"],
                               capture_output=True, text=True).stdout)
         splice(args.out, "Parallel arms on the simulator", parallel_section(rows, parallel_zenoh(seqrun)))
+        print(f"updated {args.out}", file=sys.stderr)
+        return
+    if args.only == "accuracy":
+        run(["cargo", "build", "--release", "--locked"])
+        seqrun = os.path.join(ROOT, "target", "release", "seqrun")
+        accuracy = json.loads(run([seqrun, "bench", "accuracy", "tasks/candy.yaml", "--seeds", "1000",
+                                   "--json"], capture_output=True, text=True).stdout)
+        splice(args.out, "Transition accuracy on the simulator", accuracy_section(accuracy))
         print(f"updated {args.out}", file=sys.stderr)
         return
 
@@ -403,23 +439,7 @@ def main():
     w("")
 
     # Accuracy.
-    w("## Transition accuracy on the simulator\n")
-    w("Same seeds for every strategy; command: `seqrun bench accuracy tasks/candy.yaml`. "
-      "Early: stages left before their work was done (sequence errors), of all stage attempts. "
-      "Late: from done to the robot's stop. Stalls: stages that ran into their timeout. A fixed "
-      "budget ends every stage by its timeout, so its stalls are not counted.\n")
-    for col in accuracy:
-        c = col["sim"]
-        w(f"**{col['noise']} noise** (σ = {c['noise']}, spurious dips {c['dip_rate'] * 100:.0f}% "
-          f"of inferences), 1,000 seeds\n")
-        w("| strategy | early | late mean | late p95 | stalls |\n|---|---|---|---|---|")
-        for r in col["strategies"]:
-            fixed = r["strategy"]["kind"] == "fixed_budget"
-            early = f"{r['early']} ({100 * r['early'] / max(r['stages'], 1):.1f}%)"
-            stalls = "—" if fixed else str(r["stalls"])
-            w(f"| {r['name']} | {early} | {r['late_mean_ms']:.0f} ms | "
-              f"{r['late_p95_ms']:.0f} ms | {stalls} |")
-        w("")
+    out.extend(accuracy_section(accuracy))
     out.extend(flow_section(flow, 500))
     out.extend(parallel_section(parallel, parallel_z))
     with open(args.out, "w") as fh:

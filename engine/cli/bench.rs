@@ -151,7 +151,7 @@ fn table(rows: &[Outcome], with_stalls: bool) -> Table {
         let mut row = vec![
             r.name.clone(),
             format!(
-                "{} ({:.1}%)",
+                "{} ({:.2}%)",
                 r.early,
                 100.0 * r.early as f64 / r.stages.max(1) as f64
             ),
