@@ -504,7 +504,13 @@ fn accuracy(a: AccuracyArgs) -> u8 {
             return EXIT_INVALID;
         }
     };
-    for (noise, cfg) in [("default", default), ("high", high)] {
+    // The paper's own signal quality: `p` as SeqVLA-J's head gives it (Table I).
+    let paper = SimConfig {
+        p_models: crate::sim::preset("seqvla-j").expect("a built-in preset"),
+        preset: Some("seqvla-j".into()),
+        ..default.clone()
+    };
+    for (noise, cfg) in [("default", default), ("high", high), ("seqvla-j", paper)] {
         let mut strategies =
             study::accuracy_strategies(&loaded.task, &cfg, a.threshold, a.debounce);
         // The evidence gate, its model fitted per noise level and inference mode from runs
@@ -555,8 +561,11 @@ fn accuracy(a: AccuracyArgs) -> u8 {
         return EXIT_OK;
     }
     for c in &columns {
+        let preset = c.sim.preset.as_ref().map_or(String::new(), |p| {
+            format!(", `p` as the {p} preset models it")
+        });
         println!(
-            "transition accuracy, `{}`, {} noise (σ = {}, spurious dips {}%), seeds 0..{}",
+            "transition accuracy, `{}`, {} noise (σ = {}, spurious dips {}%{preset}), seeds 0..{}",
             loaded.task.task,
             c.noise,
             c.sim.noise,

@@ -28,6 +28,10 @@ pub struct SimArgs {
     /// Simulator seed: the same seed gives the same trace, byte for byte.
     #[arg(long, default_value_t = 0, value_name = "N")]
     seed: u64,
+    /// A simulator model of `p` calibrated to a real head: `seqvla-j`, the paper's Table I
+    /// (per-stage entropy and KS of SeqVLA-J's `p`).
+    #[arg(long, value_name = "NAME")]
+    sim_preset: Option<String>,
     /// Standard deviation of the noise on the simulated p.
     #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().noise)]
     sim_noise: f64,
@@ -291,6 +295,12 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
         output_noise: a.sim_output_noise,
         ..SimConfig::default()
     };
+    let mut cfg = cfg;
+    if let Some(name) = &a.sim_preset {
+        cfg.p_models = crate::sim::preset(name)
+            .ok_or_else(|| format!("--sim-preset: no preset `{name}` (there is: seqvla-j)"))?;
+        cfg.preset = Some(name.clone());
+    }
     let rates = [cfg.dip_rate, cfg.fault_rate, cfg.fail_rate, cfg.block_rate];
     if rates.iter().any(|r| !(0.0..=1.0).contains(r))
         || !(cfg.noise >= 0.0 && cfg.output_noise >= 0.0 && cfg.block_s >= 0.0)

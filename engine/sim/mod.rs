@@ -121,7 +121,58 @@ pub struct SimConfig {
     /// Standard deviation of the Gaussian noise on named outputs.
     #[serde(skip_serializing_if = "is_default_output_noise")]
     pub output_noise: f64,
+    /// The model of `p` per subtask id (a stage's subtask, repetitions stripped; `*` for the
+    /// others), instead of the built-in one: what `--sim-preset` sets.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub p_models: BTreeMap<String, PModel>,
+    /// The preset the models come from, for the trace.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
 }
+
+/// How a stage's simulated `p` behaves: over the last `ramp` of the work it falls from 0.97
+/// towards 0.37, and once the work is done each reply still says "in progress" (about 0.97)
+/// with probability `lag`, until one says done (a head that notices late).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PModel {
+    pub ramp: f64,
+    pub lag: f64,
+}
+
+/// `--sim-preset seqvla-j`: `p` models fitted so that `seqrun analyze` of simulated candy and
+/// salad traces gives the entropy (10 bins, bits) and the KS statistic between the phases that
+/// the paper's Table I measured for its SeqVLA-J head, per stage: gummies 0.64 / 0.52, kinder
+/// 0.79 / 0.72, snickers 0.67 / 0.85, lollipop 0.67 / 0.80; the salad's items 0.76 / 0.75
+/// (its overall figures). The fit: `lag` sets KS (about `1 - lag`, the completion phase being
+/// the late replies and the one that ends the stage), `ramp` the entropy (BENCHMARKS.md shows
+/// the check, and a test keeps it within ±0.05).
+pub fn preset(name: &str) -> Option<BTreeMap<String, PModel>> {
+    let m = |ramp, lag| PModel { ramp, lag };
+    match name {
+        "seqvla-j" => Some(
+            [
+                ("gummies", m(PRESET[0].0, PRESET[0].1)),
+                ("kinder", m(PRESET[1].0, PRESET[1].1)),
+                ("snickers", m(PRESET[2].0, PRESET[2].1)),
+                ("lollipop", m(PRESET[3].0, PRESET[3].1)),
+                ("*", m(PRESET[4].0, PRESET[4].1)),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
+            .collect(),
+        ),
+        _ => None,
+    }
+}
+
+/// `(ramp, lag)` of gummies, kinder, snickers, lollipop and every other stage (the salad's).
+const PRESET: [(f64, f64); 5] = [
+    (0.028, 0.52),
+    (0.05, 0.26),
+    (0.026, 0.15),
+    (0.028, 0.20),
+    (0.04, 0.26),
+];
 
 // New settings are left out of `run_started` at their defaults, so traces of runs that do
 // not use them stay byte for byte what they were.
@@ -163,6 +214,8 @@ impl Default for SimConfig {
             block_rate: 0.0,
             block_s: DEFAULT_BLOCK_S,
             output_noise: DEFAULT_OUTPUT_NOISE,
+            p_models: BTreeMap::new(),
+            preset: None,
         }
     }
 }
@@ -512,6 +565,10 @@ struct Item {
     lane: usize,
     /// The branch its stage runs in, for its ground truth.
     branch: Option<String>,
+    /// Its model of `p`, when the configuration gives one.
+    p_model: Option<PModel>,
+    /// Replies after its work was done that still say "in progress" (a late head), once drawn.
+    lag_left: Option<u32>,
 }
 
 impl Item {
@@ -637,6 +694,12 @@ impl World {
                     blocked_until,
                     lane: lanes.iter().position(|l| *l == s.branch).unwrap_or(0),
                     branch: s.branch.clone(),
+                    p_model: cfg
+                        .p_models
+                        .get(s.subtask.as_str())
+                        .or_else(|| cfg.p_models.get("*"))
+                        .copied(),
+                    lag_left: None,
                 }
             })
             .collect();
@@ -897,6 +960,22 @@ impl WorldState {
             // A prompt about nothing in the scene: the model keeps trying.
             return (0.9 + noise).clamp(0.0, 1.0);
         };
+        let model = self.items[i].p_model;
+        if let (Some(m), true) = (model, self.items[i].done) {
+            // A late head: each reply after done says "in progress" with probability `lag`
+            // (drawn once per item, when the first reply after done comes).
+            if self.items[i].lag_left.is_none() {
+                let mut k = 0u32;
+                while k < 1000 && self.rng.random_bool(m.lag.clamp(0.0, 0.999)) {
+                    k += 1;
+                }
+                self.items[i].lag_left = Some(k);
+            }
+            if let Some(left) = self.items[i].lag_left.filter(|&l| l > 0) {
+                self.items[i].lag_left = Some(left - 1);
+                return (0.97 + noise).clamp(0.0, 1.0);
+            }
+        }
         let item = &self.items[i];
         let base = if item.done {
             0.03
@@ -905,10 +984,14 @@ impl WorldState {
         } else {
             // Confident while working, less so near the end, but above 0.35 until done.
             let x = item.progress();
-            if x < 0.85 {
+            let (start, len) = match model {
+                Some(m) => (1.0 - m.ramp, m.ramp.max(1e-9)),
+                None => (0.85, 0.15),
+            };
+            if x < start {
                 0.97
             } else {
-                0.97 - (x - 0.85) / 0.15 * 0.6
+                0.97 - (x - start) / len * 0.6
             }
         };
         (base + noise).clamp(0.0, 1.0)

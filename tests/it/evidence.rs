@@ -214,3 +214,67 @@ fn a_bad_gate_is_located() {
     );
     assert!(err.contains("`done` has 3 bins and `progress` 2"), "{err}");
 }
+
+/// Runs a shipped task on the simulator with the `seqvla-j` preset on seeds 1..=n and
+/// analyses the traces as `seqrun analyze` does.
+fn preset_analysis(task: &str, n: u64) -> seqrun::trace::analyze::Analysis {
+    let graph = seqrun::compile::compile(&load_path(task.as_ref()).unwrap().task).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let traces: Vec<Vec<seqrun::trace::Event>> = (1..=n)
+        .map(|seed| {
+            let memory = seqrun::trace::Memory::default();
+            let tracer = seqrun::trace::Tracer::new().with(memory.clone());
+            let cfg = SimConfig {
+                seed,
+                p_models: seqrun::sim::preset("seqvla-j").unwrap(),
+                preset: Some("seqvla-j".into()),
+                ..SimConfig::default()
+            };
+            rt.block_on(seqrun::sim::run(
+                &graph,
+                cfg,
+                tracer,
+                seqrun::exec::RunInfo::default(),
+                None,
+            ))
+            .unwrap();
+            memory.events()
+        })
+        .collect();
+    seqrun::trace::analyze::analyze(&traces, seqrun::trace::analyze::Options::default())
+}
+
+#[test]
+fn the_seqvla_j_preset_reproduces_table_i_per_stage() {
+    // Table I of the paper, SeqVLA-J: entropy of `p` (10 bins, bits) and KS between the
+    // execution and completion phases.
+    let table = [
+        ("gummies", 0.64, 0.52),
+        ("kinder", 0.79, 0.72),
+        ("snickers", 0.67, 0.85),
+        ("lollipop", 0.67, 0.80),
+    ];
+    let a = preset_analysis("tasks/candy.yaml", 300);
+    assert_eq!(a.stages.len(), 6);
+    for s in &a.stages {
+        let name = s.stage.split('#').next().unwrap();
+        let (_, entropy, ks) = table.iter().find(|t| t.0 == name).unwrap();
+        let got_ks = s.ks.unwrap();
+        assert!(
+            (s.entropy - entropy).abs() <= 0.05 && (got_ks - ks).abs() <= 0.05,
+            "{}: entropy {:.3} (paper {entropy}), KS {got_ks:.3} (paper {ks})",
+            s.stage,
+            s.entropy
+        );
+    }
+    let salad = preset_analysis("tasks/salad.yaml", 300);
+    let o = &salad.overall;
+    assert!(
+        (o.entropy - 0.76).abs() <= 0.05 && (o.ks.unwrap() - 0.75).abs() <= 0.05,
+        "salad overall: entropy {:.3} (paper 0.76), KS {:.3} (paper 0.75)",
+        o.entropy,
+        o.ks.unwrap()
+    );
+}
