@@ -166,8 +166,9 @@ def accuracy_section(accuracy):
            "a budget 25 % longer than the longest stage, so that each runs on past done.\n"]
     for col in accuracy:
         c = col["sim"]
+        preset = f", `p` as the `{c['preset']}` preset models it" if c.get("preset") else ""
         out.append(f"**{col['noise']} noise** (σ = {c['noise']}, spurious dips "
-                   f"{c['dip_rate'] * 100:.0f}% of inferences), 1,000 seeds\n")
+                   f"{c['dip_rate'] * 100:.0f}% of inferences{preset}), 1,000 seeds\n")
         out.append("| strategy | early | late mean | late p95 | stalls | episodes ok | truly done |")
         out.append("|---|---|---|---|---|---|---|")
         for r in col["strategies"]:
