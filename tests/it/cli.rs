@@ -280,7 +280,7 @@ fn bench_stop_compares_synchronous_and_pipelined_stop_latency() {
 }
 
 #[test]
-fn bench_accuracy_prints_both_noise_levels_and_rejects_bad_arguments() {
+fn bench_accuracy_prints_every_noise_level_and_rejects_bad_arguments() {
     let o = seqrun(&[
         "bench",
         "accuracy",
@@ -292,11 +292,9 @@ fn bench_accuracy_prints_both_noise_levels_and_rejects_bad_arguments() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     let cols = v.as_array().unwrap();
-    assert_eq!(cols.len(), 2);
-    assert_eq!(
-        (cols[0]["noise"].as_str(), cols[1]["noise"].as_str()),
-        (Some("default"), Some("high"))
-    );
+    let noises: Vec<&str> = cols.iter().map(|c| c["noise"].as_str().unwrap()).collect();
+    assert_eq!(noises, ["default", "high", "seqvla-j"]);
+    assert_eq!(cols[2]["sim"]["preset"], "seqvla-j");
     for c in cols {
         let kinds: Vec<&str> = c["strategies"]
             .as_array()
@@ -306,6 +304,8 @@ fn bench_accuracy_prints_both_noise_levels_and_rejects_bad_arguments() {
             .collect();
         assert_eq!(kinds.iter().filter(|k| **k == "fixed_budget").count(), 2);
         assert_eq!(kinds.iter().filter(|k| **k == "gate").count(), 4);
+        // The evidence gate at the two default error rates, synchronous and pipelined.
+        assert_eq!(kinds.iter().filter(|k| **k == "evidence").count(), 4);
     }
     let o = seqrun(&["bench", "accuracy", "tasks/candy.yaml", "--threshold", "2"]);
     assert_eq!(code(&o), 2);
