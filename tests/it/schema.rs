@@ -98,3 +98,26 @@ fn converter_field_lists_match_the_schema() {
     assert_eq!(props(&defs["Parallel"]), set(fields::PARALLEL));
     assert_eq!(props(&defs["Region"]), set(fields::REGION));
 }
+
+#[test]
+fn an_evidence_gate_reads_the_same_through_serde_and_validates() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = crate::common::candy_with(
+        dir.path(),
+        "  gate:\n    kind: evidence\n    early: 0.001\n    progress: [0.1, 0.9]\n    done: [0.9, 0.1]",
+    );
+    let loaded = spec::load_path(task.as_ref()).unwrap();
+    assert!(matches!(
+        loaded.task.defaults.gate,
+        Some(spec::GateSpec::Evidence(ref g)) if g.horizon == 500 && g.early == 0.001
+    ));
+    let json = task_json(&task);
+    let via_serde: TaskFile = serde_json::from_value(json.clone()).unwrap();
+    assert_eq!(via_serde, loaded.task);
+    let validator = jsonschema::validator_for(&spec::json_schema()).unwrap();
+    assert!(validator.is_valid(&json));
+    // The schema knows the gate's fields too.
+    let mut bad = json;
+    bad["defaults"]["gate"]["earyl"] = serde_json::json!(0.1);
+    assert!(!validator.is_valid(&bad));
+}
