@@ -83,11 +83,14 @@ class ScriptedPolicy:
         p = self.schedule[min(step, len(self.schedule) - 1)]
         self.steps[key] = 0 if step + 1 >= len(self.schedule) else step + 1
         state = np.asarray(obs["state"], dtype=np.float64)
+        actions = np.tile(state, (self.horizon, 1))
         if self.signature:
-            # Every value of the chunk names the prompt it answers: a driver's log shows which
-            # branch each dimension of each executed step came from.
-            state = np.full_like(state, prompt_signature(obs.get("prompt", "")))
-        actions = np.tile(state, (self.horizon, 1)).astype(self.dtype)
+            # Every value of the chunk names the prompt it answers (plus a millionth per row,
+            # so that every row moves the arm): a driver's log shows which branch each
+            # dimension of each executed step came from.
+            rows = np.arange(self.horizon, dtype=np.float64)[:, None] * 1e-6
+            actions = prompt_signature(obs.get("prompt", "")) + rows + 0.0 * actions
+        actions = actions.astype(self.dtype)
         reply = {"actions": actions, "p": float(p), "policy_timing": {"infer_ms": 0.0}}
         if self.outputs:
             reply["outputs"] = dict(self.outputs)

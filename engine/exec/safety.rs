@@ -51,6 +51,9 @@ pub struct Guardrails {
     /// of a parallel region, where the other dimensions are the other branches' and the merger
     /// fills them in whatever the VLA sent.
     count_held: bool,
+    /// The dimensions held, and the owned ones with `[lower, upper]` and step limit.
+    held_dims: Vec<usize>,
+    owned_dims: Vec<(usize, f32, f32, f32)>,
 }
 
 impl Guardrails {
@@ -84,7 +87,22 @@ impl Guardrails {
                 .map(|m| m.unwrap_or(f32::INFINITY))
                 .collect(),
             count_held: stage.branch.is_none(),
+            held_dims: Vec::new(),
+            owned_dims: Vec::new(),
         }
+        .indexed()
+    }
+
+    fn indexed(mut self) -> Self {
+        for d in 0..self.owned.len() {
+            if self.owned[d] {
+                let [lo, hi] = self.limits[d];
+                self.owned_dims.push((d, lo, hi, self.max_step[d]));
+            } else {
+                self.held_dims.push(d);
+            }
+        }
+        self
     }
 
     /// Applies the rules in place to `rows` (row-major, `current.len()` values per row);
@@ -92,37 +110,39 @@ impl Guardrails {
     pub fn apply(&self, current: &[f32], rows: &mut [f32]) -> Interventions {
         let dof = current.len();
         let mut out = Interventions::default();
-        let mut prev = current.to_vec();
-        let rules = self
-            .owned
-            .iter()
-            .zip(&self.limits)
-            .zip(&self.max_step)
-            .zip(current);
+        // Dimensions in ascending order: a row narrower than the robot (never sent: replies are
+        // checked for `[H, dof]` first) is checked as far as it goes.
+        let held_dims = || self.held_dims.iter().take_while(move |&&d| d < dof);
+        let owned_dims = || self.owned_dims.iter().take_while(move |o| o.0 < dof);
+        // The step limit needs the previous row's value, kept only where there is one.
+        let stepped = owned_dims().any(|o| o.3.is_finite());
+        let mut prev: Vec<f32> = if stepped {
+            current.to_vec()
+        } else {
+            Vec::new()
+        };
         for row in rows.chunks_exact_mut(dof) {
             let (mut clamped, mut held) = (false, false);
-            for ((((&owned, &[lo, hi]), &ms), &now), (v, prev)) in
-                rules.clone().zip(row.iter_mut().zip(prev.iter_mut()))
-            {
-                let asked = *v;
-                let safe = if !owned {
-                    held |= now != asked;
-                    now
+            for &d in held_dims() {
+                held |= current[d] != row[d];
+                row[d] = current[d];
+            }
+            for &(d, lo, hi, ms) in owned_dims() {
+                let asked = row[d];
+                let limited = asked.clamp(lo, hi);
+                let safe = if ms.is_finite() {
+                    prev[d] + (limited - prev[d]).clamp(-ms, ms)
                 } else {
-                    let limited = asked.clamp(lo, hi);
-                    let safe = if ms.is_finite() {
-                        *prev + (limited - *prev).clamp(-ms, ms)
-                    } else {
-                        limited
-                    };
-                    if safe != asked {
-                        clamped = true;
-                        out.max_clamp = out.max_clamp.max(f64::from((safe - asked).abs()));
-                    }
-                    safe
+                    limited
                 };
-                *v = safe;
-                *prev = safe;
+                if safe != asked {
+                    clamped = true;
+                    out.max_clamp = out.max_clamp.max(f64::from((safe - asked).abs()));
+                }
+                row[d] = safe;
+                if stepped {
+                    prev[d] = safe;
+                }
             }
             out.clamped_steps += u32::from(clamped);
             out.held_steps += u32::from(held && self.count_held);

@@ -498,8 +498,11 @@ fn over_zenoh_both_branches_ask_at_once_and_each_arm_takes_its_own_branch() {
                 continue;
             }
             // The driver holds a homing arm where it was; it only ever takes its own branch's
-            // values (all seven the same signature) or home.
-            let own_signature = own.iter().any(|s| now.iter().all(|v| (v - s).abs() < 1e-6));
+            // values (its prompt's signature on all seven) or home.
+            // (The server adds a millionth per row of the chunk, 50 rows at most.)
+            let own_signature = own
+                .iter()
+                .any(|s| now.iter().all(|v| *v >= s - 1e-6 && *v <= s + 1e-4));
             assert!(
                 own_signature || now == home,
                 "step {k}: arm at {lo} took {now:?}, not its own branch's"
