@@ -213,28 +213,17 @@ pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64]) -> Vec<Replaye
                 never: 0,
                 recommended: false,
             };
-            let mut lateness = 0usize;
+            let mut j = super::sweep::Judged::default();
             for a in &all {
                 let mut g = crate::exec::Gate::evidence(&spec, std::time::Duration::ZERO);
                 let at = a.iter().position(|(p, _)| {
                     g.observe(*p, std::time::Duration::from_secs(1))
                         == crate::trace::GateDecision::Complete
                 });
-                let reference = a.iter().position(|(_, d)| *d == Some(true));
-                match (at, reference) {
-                    (None, _) => r.never += 1,
-                    (Some(_), None) => r.early += 1,
-                    (Some(t), Some(x)) if t < x => r.early += 1,
-                    (Some(t), Some(x)) if t == x => r.on_time += 1,
-                    (Some(t), Some(x)) => {
-                        r.late += 1;
-                        lateness += t - x;
-                    }
-                }
+                j.add(at, a.iter().position(|(_, d)| *d == Some(true)));
             }
-            if r.late > 0 {
-                r.mean_late = lateness as f64 / f64::from(r.late);
-            }
+            (r.early, r.on_time, r.late, r.never) = (j.early, j.on_time, j.late, j.never);
+            r.mean_late = j.mean_late();
             r
         })
         .collect();

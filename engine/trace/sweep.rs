@@ -106,6 +106,43 @@ fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
     (out, truth)
 }
 
+/// Counts replayed transitions against their reference inference, as every replay judges
+/// them: early (before the work was done, or with no reference at all), on time, late (by how
+/// many inferences) or never (within what was recorded).
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct Judged {
+    pub early: u32,
+    pub on_time: u32,
+    pub late: u32,
+    pub never: u32,
+    lateness: usize,
+}
+
+impl Judged {
+    pub fn add(&mut self, at: Option<usize>, reference: Option<usize>) {
+        match (at, reference) {
+            (None, _) => self.never += 1,
+            // Left before the work was ever done.
+            (Some(_), None) => self.early += 1,
+            (Some(t), Some(r)) if t < r => self.early += 1,
+            (Some(t), Some(r)) if t == r => self.on_time += 1,
+            (Some(t), Some(r)) => {
+                self.late += 1;
+                self.lateness += t - r;
+            }
+        }
+    }
+
+    /// Mean lateness of the late transitions, in inferences.
+    pub fn mean_late(&self) -> f64 {
+        if self.late == 0 {
+            0.0
+        } else {
+            self.lateness as f64 / f64::from(self.late)
+        }
+    }
+}
+
 /// Where `(τ, k)` would transition in `ps`.
 fn transition_at(ps: &[f64], threshold: f64, debounce: u32) -> Option<usize> {
     let mut run = 0;
@@ -139,23 +176,12 @@ pub fn sweep(traces: &[Vec<Event>], thresholds: &[f64], debounces: &[u32]) -> Sw
                 on_time: 0,
                 recommended: false,
             };
-            let mut lateness = 0usize;
+            let mut j = Judged::default();
             for a in &all {
-                match (transition_at(&a.ps, tau, k), a.reference) {
-                    (None, _) => s.never += 1,
-                    // Left before the work was ever done.
-                    (Some(_), None) => s.early += 1,
-                    (Some(t), Some(r)) if t < r => s.early += 1,
-                    (Some(t), Some(r)) if t == r => s.on_time += 1,
-                    (Some(t), Some(r)) => {
-                        s.late += 1;
-                        lateness += t - r;
-                    }
-                }
+                j.add(transition_at(&a.ps, tau, k), a.reference);
             }
-            if s.late > 0 {
-                s.mean_late = lateness as f64 / f64::from(s.late);
-            }
+            (s.early, s.on_time, s.late, s.never) = (j.early, j.on_time, j.late, j.never);
+            s.mean_late = j.mean_late();
             settings.push(s);
         }
     }
