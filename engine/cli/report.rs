@@ -55,6 +55,15 @@ pub(super) fn table(header: Vec<&str>) -> Table {
     t
 }
 
+/// The last cell of a replay table's row.
+fn recommended(yes: bool) -> String {
+    if yes {
+        "← recommended".into()
+    } else {
+        String::new()
+    }
+}
+
 /// The evidence gate replayed at several error rates (`seqrun sweep --fit-gate`).
 pub fn evidence_table(rows: &[crate::trace::evidence::Replayed]) -> String {
     let mut t = table(vec![
@@ -78,11 +87,7 @@ pub fn evidence_table(rows: &[crate::trace::evidence::Replayed]) -> String {
             r.late.to_string(),
             format!("{:.2}", r.mean_late),
             r.never.to_string(),
-            if r.recommended {
-                "← recommended".into()
-            } else {
-                String::new()
-            },
+            recommended(r.recommended),
         ]);
     }
     format!("{t}\n")
@@ -331,11 +336,7 @@ pub fn sweep_table(s: &crate::trace::sweep::Sweep) -> String {
             r.late.to_string(),
             format!("{:.2}", r.mean_late),
             r.never.to_string(),
-            if r.recommended {
-                "← recommended".into()
-            } else {
-                String::new()
-            },
+            recommended(r.recommended),
         ]);
     }
     let mut out = format!(

@@ -20,8 +20,9 @@
 //! Invariants: every row the robot executes in a region was checked by the safety rules of
 //! the stage whose branch owns those dimensions (each branch's stage loop applies them to its
 //! chunk before handing it over; the merger only chooses, per dimension, whose row applies);
-//! a dimension is only ever moved by the branch that owns it; a stop request (interrupt,
-//! e-stop) stops the whole robot at once, before the branches hear of it.
+//! a dimension is only ever moved by the branch that owns it; after a stop request (interrupt,
+//! e-stop) the robot's first command is the whole-robot stop, the branches' own stops and
+//! homes queued behind it.
 
 use std::collections::VecDeque;
 use std::future::Future;
@@ -177,6 +178,8 @@ struct Merger<'r, R: Robot, C> {
     lanes: Vec<Lane>,
     /// The last commanded position of every dimension.
     command: Vec<f32>,
+    /// The buffer the next row is built in (no allocation per control step).
+    scratch: Vec<f32>,
     calls: mpsc::UnboundedReceiver<(usize, ArmCall)>,
     observers: Vec<oneshot::Sender<Result<Observation, RobotError>>>,
     homes: VecDeque<(usize, oneshot::Sender<Result<(), RobotError>>)>,
@@ -343,7 +346,8 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                 .filter(|&l| self.lanes[l].pending(self.dof))
                 .collect();
             if !busy.is_empty() {
-                let mut row = self.command.clone();
+                let mut row = std::mem::take(&mut self.scratch);
+                row.clone_from(&self.command);
                 for &l in &busy {
                     let lane = &self.lanes[l];
                     let k = lane.next * self.dof;
@@ -364,7 +368,8 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                 self.finish_homes(&mut jobs);
                 match res {
                     Ok(()) => {
-                        self.command = row;
+                        // The row just sent is the new command; the old one is the next buffer.
+                        self.scratch = std::mem::replace(&mut self.command, row);
                         for &l in &busy {
                             let lane = &mut self.lanes[l];
                             lane.next += 1;
@@ -377,6 +382,7 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                         }
                     }
                     Err(e) => {
+                        self.scratch = row;
                         // A fault of the robot stops every arm at once; the branches whose
                         // rows were in the step hear of it (their stages fail), the others go
                         // on with their next chunk.
@@ -558,6 +564,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 })
                 .collect(),
             command: start,
+            scratch: Vec::new(),
             calls: calls_rx,
             observers: Vec::new(),
             homes: VecDeque::new(),
