@@ -137,6 +137,11 @@ pub trait Guard: fmt::Debug + Send + Sync {
         Vec::new()
     }
     /// How `seqrun graph` draws the edge.
+    /// The operator's confirmation taking this edge asks for (`confirm: operator`).
+    fn confirm(&self) -> Option<super::Confirmation> {
+        None
+    }
+
     fn style(&self) -> EdgeStyle {
         EdgeStyle::Plain
     }
@@ -364,6 +369,8 @@ pub struct Rule {
     pub max: Option<u32>,
     /// The target as written, for labels.
     pub goto: String,
+    /// `confirm: operator`: the operator confirms the choice before it is taken.
+    pub confirm: Option<super::Confirmation>,
 }
 
 impl Rule {
@@ -426,6 +433,9 @@ impl Rule {
 impl Guard for Rule {
     fn fires(&self, ctx: &GuardContext<'_>) -> bool {
         self.when.as_ref().is_none_or(|c| Rule::holds(c, ctx))
+    }
+    fn confirm(&self) -> Option<super::Confirmation> {
+        self.confirm
     }
     fn reason(&self) -> &str {
         "rule"

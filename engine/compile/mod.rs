@@ -26,9 +26,32 @@ pub use guard::{EdgeStyle, Guard, GuardContext, OnOutcome, Outcome, Retry, never
 
 use crate::spec::flow::{Plan, Target};
 use crate::spec::{
-    BOTH, Faults, FinalPolicy, Group, Inference, Item, OnLimit, Order, Policy, Select, Settings,
-    Subtask, TaskFile,
+    BOTH, ConfirmBy, Faults, FinalPolicy, Group, IfNoOperator, Inference, Item, OnLimit, Order,
+    Policy, Select, Settings, Subtask, TaskFile,
 };
+
+/// A confirmation the operator must give (`confirm: operator`), and what happens without one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Confirmation {
+    pub timeout: Duration,
+    pub if_no_operator: IfNoOperator,
+}
+
+impl Confirmation {
+    /// The default wait for an operator's answer.
+    pub const TIMEOUT: Duration = Duration::from_secs(60);
+
+    fn resolve(
+        confirm: Option<ConfirmBy>,
+        timeout_s: Option<f64>,
+        if_no_operator: Option<IfNoOperator>,
+    ) -> Option<Confirmation> {
+        confirm.map(|ConfirmBy::Operator| Confirmation {
+            timeout: timeout_s.map_or(Self::TIMEOUT, Duration::from_secs_f64),
+            if_no_operator: if_no_operator.unwrap_or_default(),
+        })
+    }
+}
 
 /// One stage of the run: a subtask, or one repetition of it.
 #[derive(Debug, Clone, PartialEq)]
@@ -61,6 +84,8 @@ pub struct Stage {
     pub recovers: Option<String>,
     /// `completion: {budget_s}`: the stage completes after this long, whatever `p` says.
     pub budget: Option<Duration>,
+    /// `confirm: operator`: the operator confirms the completion before the run goes on.
+    pub confirm: Option<Confirmation>,
     /// The branch of a parallel region the stage runs in (named after its arms).
     pub branch: Option<String>,
     /// `gate: {kind: evidence, ...}`: the evidence gate instead of threshold and debounce.
@@ -581,6 +606,17 @@ impl Builder<'_, '_> {
                 Some(crate::spec::GateSpec::Evidence(e)) => Some(e),
                 _ => None,
             },
+            confirm: Confirmation::resolve(
+                sub.confirm
+                    .or_else(|| settings.iter().find_map(|s| s.confirm))
+                    .or(d.confirm),
+                sub.confirm_timeout_s
+                    .or_else(|| settings.iter().find_map(|s| s.confirm_timeout_s))
+                    .or(d.confirm_timeout_s),
+                sub.if_no_operator
+                    .or_else(|| settings.iter().find_map(|s| s.if_no_operator))
+                    .or(d.if_no_operator),
+            ),
             budget: sub
                 .completion
                 .or_else(|| settings.iter().find_map(|s| s.completion))
@@ -840,6 +876,11 @@ impl Builder<'_, '_> {
                     when: r.when,
                     max: r.max,
                     goto: r.goto,
+                    confirm: Confirmation::resolve(
+                        r.confirm,
+                        r.confirm_timeout_s,
+                        r.if_no_operator,
+                    ),
                 }),
                 -1000 + k as i32,
             );

@@ -14,6 +14,7 @@
 //! been sent `stop` and, when it is safe, `home`, and `run_finished` is the last event.
 
 pub mod gate;
+pub mod operator;
 mod pipeline;
 mod region;
 pub mod safety;
@@ -28,6 +29,8 @@ use petgraph::graph::{EdgeIndex, NodeIndex};
 use tokio::sync::watch;
 
 pub use gate::Gate;
+pub use operator::{Ack, Action, OperatorHandle, Request, Requests};
+use operator::{Operated, Phase};
 
 use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
 use crate::head::Head;
@@ -236,33 +239,178 @@ pub enum StopRequest {
     /// One branch of a parallel region is stopped (its `join` was met, a sibling failed): its
     /// arm stops and goes home, and the branch ends `halted` with this reason.
     Halt(String),
+    /// An operator's action, accepted (and acknowledged) where the stage loop read it.
+    Operator(Operated),
 }
 
-/// Awaits `fut` unless a stop request comes first; in-flight requests are dropped then.
-async fn race<F: Future>(
-    stop: Option<&mut watch::Receiver<Option<StopRequest>>>,
-    fut: F,
-) -> Result<F::Output, StopRequest> {
-    let Some(rx) = stop else {
-        return Ok(fut.await);
+/// The stop channel and the operator's requests, which every wait of a stage loop races;
+/// and what a refused or accepted request is recorded with.
+struct Ctl<'g> {
+    stop: Option<watch::Receiver<Option<StopRequest>>>,
+    op: Option<Requests>,
+    /// Where the lane is, as requests see it.
+    phase: Phase,
+    graph: &'g TaskGraph,
+    tracer: Tracer,
+    branch: Option<String>,
+    now: Arc<dyn Fn() -> Duration + Send + Sync>,
+    /// An action accepted while nothing could carry it out (an abort while going home): the
+    /// next race returns it.
+    pending: Option<Operated>,
+}
+
+impl<'g> Ctl<'g> {
+    fn new<C: Clock>(
+        graph: &'g TaskGraph,
+        tracer: &Tracer,
+        clock: &C,
+        branch: Option<String>,
+    ) -> Self {
+        let clock = clock.clone();
+        Ctl {
+            stop: None,
+            op: None,
+            phase: Phase::Idle,
+            graph,
+            tracer: tracer.clone(),
+            branch,
+            now: Arc::new(move || clock.now()),
+            pending: None,
+        }
+    }
+
+    fn stop_requested(&self) -> Option<StopRequest> {
+        self.stop.as_ref().and_then(|rx| rx.borrow().clone())
+    }
+
+    /// Answers a request: accepted (`Some`, to be carried out) or refused, and recorded either
+    /// way. A trace that fails here fails at the executor's next event.
+    fn take(&mut self, mut r: Request) -> Option<Operated> {
+        let admitted = if r.branch.is_some() && self.branch.is_none() {
+            Err("no parallel region is running: leave out the branch".to_owned())
+        } else {
+            self.phase.admit(&r, self.graph, self.branch.as_deref())
+        };
+        let stage = self.phase.stage().map(str::to_owned).or(r.stage.clone());
+        let (ok, state, error) = match &admitted {
+            Ok(state) => (true, *state, None),
+            Err(e) => (false, self.phase.state(), Some(e.clone())),
+        };
+        let _ = self.tracer.emit(Event::Operator {
+            t_ms: ms((self.now)()),
+            action: r.action.name().into(),
+            origin: r.origin.clone(),
+            branch: self.branch.clone(),
+            stage: stage.clone(),
+            target: r.action.target().map(str::to_owned),
+            accepted: ok,
+            state: Some(state.into()),
+            error: error.clone(),
+        });
+        r.answer(Ack {
+            ok,
+            action: r.action.name().into(),
+            state: Some(state.into()),
+            stage,
+            branch: self.branch.clone(),
+            error,
+        });
+        ok.then_some(Operated {
+            action: r.action,
+            origin: r.origin,
+        })
+    }
+
+    /// Awaits `fut`, answering every request meanwhile as `phase` says (none is carried out:
+    /// going home is not interrupted).
+    async fn serve<F: Future>(&mut self, phase: Phase, fut: F) -> F::Output {
+        let before = std::mem::replace(&mut self.phase, phase);
+        tokio::pin!(fut);
+        let out = loop {
+            let woke = tokio::select! {
+                biased;
+                r = next_request(&mut self.op) => Woke::Op(r),
+                out = &mut fut => Woke::Done(out),
+            };
+            match woke {
+                Woke::Done(out) => break out,
+                Woke::Op(Some(r)) => {
+                    // Homing refuses everything but an abort, which waits until home.
+                    if let Some(op) = self.take(r) {
+                        self.pending = Some(op);
+                    }
+                }
+                Woke::Op(None) => self.op = None,
+                Woke::Stop(_) => unreachable!("the stop channel is not watched here"),
+            }
+        };
+        self.phase = before;
+        out
+    }
+}
+
+enum Woke<T> {
+    Stop(Option<StopRequest>),
+    Op(Option<Request>),
+    Done(T),
+}
+
+/// The next stop request; pending for ever when there is no channel or no sender left.
+async fn next_stop(rx: &mut Option<watch::Receiver<Option<StopRequest>>>) -> Option<StopRequest> {
+    let Some(rx) = rx else {
+        return std::future::pending().await;
     };
-    if let Some(req) = rx.borrow_and_update().clone() {
-        return Err(req);
+    loop {
+        if rx.changed().await.is_err() {
+            return std::future::pending().await;
+        }
+        if let Some(req) = rx.borrow_and_update().clone() {
+            return Some(req);
+        }
+    }
+}
+
+/// The next operator request; `None` once every sender is gone.
+async fn next_request(rx: &mut Option<Requests>) -> Option<Request> {
+    match rx {
+        None => std::future::pending().await,
+        Some(rx) => rx.recv().await,
+    }
+}
+
+/// Awaits `fut` unless a stop request or an accepted operator action comes first; in-flight
+/// requests are dropped then. Operator requests that do not fit are answered and recorded
+/// without disturbing `fut`.
+async fn race<F: Future>(ctl: &mut Ctl<'_>, fut: F) -> Result<F::Output, StopRequest> {
+    if ctl.stop.is_none() && ctl.op.is_none() {
+        return Ok(fut.await);
+    }
+    if let Some(rx) = ctl.stop.as_mut() {
+        if let Some(req) = rx.borrow_and_update().clone() {
+            return Err(req);
+        }
+    }
+    if let Some(op) = ctl.pending.take() {
+        return Err(StopRequest::Operator(op));
     }
     tokio::pin!(fut);
     loop {
-        tokio::select! {
+        let woke = tokio::select! {
             biased;
-            changed = rx.changed() => match changed {
-                Ok(()) => {
-                    if let Some(req) = rx.borrow_and_update().clone() {
-                        return Err(req);
-                    }
+            r = next_stop(&mut ctl.stop) => Woke::Stop(r),
+            r = next_request(&mut ctl.op) => Woke::Op(r),
+            out = &mut fut => Woke::Done(out),
+        };
+        match woke {
+            Woke::Stop(Some(req)) => return Err(req),
+            Woke::Stop(None) => {}
+            Woke::Op(Some(r)) => {
+                if let Some(op) = ctl.take(r) {
+                    return Err(StopRequest::Operator(op));
                 }
-                // Nobody can send a stop any more.
-                Err(_) => return Ok(fut.await),
-            },
-            out = &mut fut => return Ok(out),
+            }
+            Woke::Op(None) => ctl.op = None,
+            Woke::Done(out) => return Ok(out),
         }
     }
 }
@@ -319,7 +467,8 @@ struct Io<'g, R, C> {
     robot: R,
     clock: C,
     tracer: Tracer,
-    stop: Option<watch::Receiver<Option<StopRequest>>>,
+    /// The stop channel and the operator's requests.
+    ctl: Ctl<'g>,
     /// The branch of a parallel region this stage loop runs, which tags its events.
     branch: Option<String>,
 }
@@ -332,6 +481,35 @@ enum StageEnd {
         elapsed: Duration,
     },
     Stopped(StopRequest),
+    /// The operator ended the attempt (skip, redo, goto, done, abort); the robot is stopped.
+    Operated {
+        op: Operated,
+        tally: Tally,
+        elapsed: Duration,
+    },
+}
+
+/// How a stage's end was decided, for the transition that follows.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum By {
+    /// The stage's own gate, timeout or fault.
+    Stage,
+    /// The operator's `done` (or a confirmation's `done`): completed, reason `operator`.
+    Done,
+    /// The operator's `skip`: on as after a completion, the stage left undone.
+    Skip,
+}
+
+/// What the operator's answer to a confirmation leads to.
+enum Answer {
+    /// Confirmed (or no operator, `proceed`): on as decided.
+    Go,
+    /// An action other than confirm: carried out as from the stage.
+    Op(Operated),
+    /// A stop request while waiting.
+    Stopped(StopRequest),
+    /// No operator: the run ends.
+    Over(RunOutcome, String),
 }
 
 impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
@@ -341,10 +519,10 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             vla,
             io: Io {
                 graph,
+                ctl: Ctl::new(graph, &tracer, &clock, None),
                 robot,
                 clock,
                 tracer,
-                stop: None,
                 branch: None,
             },
             inferences: 0,
@@ -360,7 +538,13 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
     /// Lets a [`StopRequest`] sent on this channel end the run.
     pub fn with_stop(mut self, stop: watch::Receiver<Option<StopRequest>>) -> Self {
-        self.io.stop = Some(stop);
+        self.io.ctl.stop = Some(stop);
+        self
+    }
+
+    /// Lets the operator's requests sent on this channel act on the run.
+    pub fn with_operator(mut self, requests: Requests) -> Self {
+        self.io.ctl.op = Some(requests);
         self
     }
 
@@ -429,6 +613,12 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     StopRequest::Interrupt(why) | StopRequest::Halt(why),
                 ) => {
                     break (RunOutcome::Interrupted, Some(why));
+                }
+                region::RegionEnd::Stopped(StopRequest::Operator(op)) => {
+                    break (
+                        RunOutcome::Aborted,
+                        Some(format!("operator abort ({})", op.origin)),
+                    );
                 }
                 region::RegionEnd::Done { outcome, elapsed } => (outcome, elapsed),
             };
@@ -504,7 +694,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     let names: Vec<String> = w
                         .skipped
                         .iter()
-                        .map(|(id, o)| format!("{id} ({})", o.as_str()))
+                        .map(|(id, how)| format!("{id} ({how})"))
                         .collect();
                     return Ok(Reached::Over(
                         RunOutcome::Failed,
@@ -535,36 +725,74 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 threshold: stage.threshold,
                 attempt,
             })?;
-            let (outcome, tally, elapsed) = match self.run_stage(stage).await? {
-                StageEnd::Stopped(StopRequest::Interrupt(why)) => {
-                    self.io.go_home(stage).await?;
-                    return Ok(Reached::Over(RunOutcome::Interrupted, Some(why)));
+            self.io.ctl.phase = Phase::Running(stage.id.clone());
+            let end = self.run_stage(stage).await?;
+            self.io.ctl.phase = Phase::Idle;
+            let (outcome, tally, elapsed, mut by) = match end {
+                StageEnd::Stopped(StopRequest::Operator(op)) => {
+                    // An abort that reached a branch through its stop channel.
+                    let tally = Tally::default();
+                    match self
+                        .operated(node, stage, attempt, op, &tally, Duration::ZERO, w, true)
+                        .await?
+                    {
+                        Ok((to, a)) => {
+                            (node, attempt) = (to, a);
+                            continue;
+                        }
+                        Err(reached) => return Ok(reached),
+                    }
                 }
-                // No home after an e-stop: whoever pressed it decides what moves next.
-                StageEnd::Stopped(StopRequest::Estop(_)) => {
-                    return Ok(Reached::Over(RunOutcome::Aborted, Some("estop".into())));
-                }
-                StageEnd::Stopped(StopRequest::Halt(why)) => {
-                    self.io.go_home(stage).await?;
-                    self.io.emit(Event::Halted {
-                        t_ms: self.io.t(),
-                        branch: self.io.branch.clone().unwrap_or_default(),
-                        stage: stage.id.clone(),
-                        reason: why.clone(),
-                    })?;
-                    return Ok(Reached::Halted(why));
+                StageEnd::Stopped(req) => return self.stopped_walk(stage, req, true).await,
+                StageEnd::Operated { op, tally, elapsed } => {
+                    let by = match op.action {
+                        Action::Done => By::Done,
+                        Action::Skip => By::Skip,
+                        _ => match self
+                            .operated(node, stage, attempt, op, &tally, elapsed, w, true)
+                            .await?
+                        {
+                            Ok((to, a)) => {
+                                (node, attempt) = (to, a);
+                                continue;
+                            }
+                            Err(reached) => return Ok(reached),
+                        },
+                    };
+                    (Outcome::Completed, tally, elapsed, by)
                 }
                 StageEnd::Done {
                     outcome,
                     tally,
                     elapsed,
-                } => (outcome, tally, elapsed),
+                } => (outcome, tally, elapsed, By::Stage),
             };
             if !self.io.go_home(stage).await? {
                 return Ok(Reached::Over(
                     RunOutcome::Aborted,
                     Some(format!("robot could not go home after {}", stage.id)),
                 ));
+            }
+            // A completion the operator must confirm (not one the operator declared).
+            if let (Outcome::Completed, By::Stage, Some(c)) = (outcome, by, stage.confirm) {
+                match self.io.confirm(stage, &c, None).await? {
+                    Answer::Go => {}
+                    Answer::Op(op) if op.action == Action::Skip => by = By::Skip,
+                    Answer::Op(op) => {
+                        match self
+                            .operated(node, stage, attempt, op, &tally, elapsed, w, false)
+                            .await?
+                        {
+                            Ok((to, a)) => {
+                                (node, attempt) = (to, a);
+                                continue;
+                            }
+                            Err(reached) => return Ok(reached),
+                        }
+                    }
+                    Answer::Stopped(req) => return self.stopped_walk(stage, req, false).await,
+                    Answer::Over(o, why) => return Ok(Reached::Over(o, Some(why))),
+                }
             }
             let ended = Ended {
                 stage,
@@ -578,6 +806,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 again,
                 reason: first_reason,
                 rule,
+                confirm,
             }) = lock(flow).follow(g, &self.io, node, &ended)?
             else {
                 return Ok(Reached::Over(
@@ -585,16 +814,42 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     Some(format!("{} in {}", outcome.as_str(), stage.id)),
                 ));
             };
-            if outcome == Outcome::Completed {
+            // A rule whose choice the operator must confirm.
+            if let (By::Stage, Some(c)) = (by, confirm) {
+                match self.io.confirm(stage, &c, rule.as_deref()).await? {
+                    Answer::Go => {}
+                    Answer::Op(op) if op.action == Action::Skip => by = By::Skip,
+                    Answer::Op(op) => {
+                        match self
+                            .operated(node, stage, attempt, op, &tally, elapsed, w, false)
+                            .await?
+                        {
+                            Ok((to, a)) => {
+                                (node, attempt) = (to, a);
+                                continue;
+                            }
+                            Err(reached) => return Ok(reached),
+                        }
+                    }
+                    Answer::Stopped(req) => return self.stopped_walk(stage, req, false).await,
+                    Answer::Over(o, why) => return Ok(Reached::Over(o, Some(why))),
+                }
+            }
+            if outcome == Outcome::Completed && by != By::Skip {
                 if stage.recovers.is_none() {
                     w.completed.insert(node);
                 }
                 w.skipped.retain(|(id, _)| *id != stage.id);
-            } else if to != node {
+            } else if to != node || by == By::Skip {
                 // Left again after a loop back: the latest way it ended counts.
+                let how = if by == By::Skip {
+                    "skipped by the operator"
+                } else {
+                    outcome.as_str()
+                };
                 match w.skipped.iter_mut().find(|(id, _)| *id == stage.id) {
-                    Some(entry) => entry.1 = outcome,
-                    None => w.skipped.push((stage.id.clone(), outcome)),
+                    Some(entry) => entry.1 = how,
+                    None => w.skipped.push((stage.id.clone(), how)),
                 }
             }
             if matches!(g.graph[to], Node::Abort) {
@@ -605,7 +860,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 from: stage.id.clone(),
                 to: g.name(to),
                 branch: None,
-                reason: first_reason,
+                reason: if by == By::Stage {
+                    first_reason
+                } else {
+                    "operator".into()
+                },
                 inferences: tally.inferences,
                 duration_ms: ms(elapsed),
                 rule,
@@ -619,6 +878,96 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         }
     }
 
+    /// How a walk ends on a stop request; `home`: the robot has not gone home yet.
+    async fn stopped_walk(
+        &mut self,
+        stage: &Stage,
+        req: StopRequest,
+        home: bool,
+    ) -> Result<Reached, TraceError> {
+        match req {
+            StopRequest::Interrupt(why) => {
+                if home {
+                    self.io.go_home(stage).await?;
+                }
+                Ok(Reached::Over(RunOutcome::Interrupted, Some(why)))
+            }
+            // No home after an e-stop: whoever pressed it decides what moves next.
+            StopRequest::Estop(_) => Ok(Reached::Over(RunOutcome::Aborted, Some("estop".into()))),
+            StopRequest::Halt(why) => {
+                if home {
+                    self.io.go_home(stage).await?;
+                }
+                self.io.emit(Event::Halted {
+                    t_ms: self.io.t(),
+                    branch: self.io.branch.clone().unwrap_or_default(),
+                    stage: stage.id.clone(),
+                    reason: why.clone(),
+                })?;
+                Ok(Reached::Halted(why))
+            }
+            StopRequest::Operator(op) => {
+                let w = &mut Walker::default();
+                let node = self.graph.node_by_id(&stage.id).unwrap_or(self.graph.end);
+                let tally = Tally::default();
+                match self
+                    .operated(node, stage, 1, op, &tally, Duration::ZERO, w, home)
+                    .await?
+                {
+                    Ok(_) => unreachable!("only an abort reaches a stage as a stop request"),
+                    Err(reached) => Ok(reached),
+                }
+            }
+        }
+    }
+
+    /// Carries out the operator's redo, goto or abort of `stage` (the robot stopped, perhaps
+    /// home): `Ok` with the stage to run next and its attempt, `Err` with how the walk ends.
+    #[allow(clippy::too_many_arguments)]
+    async fn operated(
+        &mut self,
+        node: NodeIndex,
+        stage: &Stage,
+        attempt: u32,
+        op: Operated,
+        tally: &Tally,
+        elapsed: Duration,
+        w: &mut Walker,
+        home: bool,
+    ) -> Result<Result<(NodeIndex, u32), Reached>, TraceError> {
+        let g = self.graph;
+        if home {
+            self.io.go_home(stage).await?;
+        }
+        let to = match &op.action {
+            Action::Abort => {
+                return Ok(Err(Reached::Over(
+                    RunOutcome::Aborted,
+                    Some(format!("operator abort ({})", op.origin)),
+                )));
+            }
+            Action::Goto(t) => g.node_by_id(t).unwrap_or(node),
+            // Redo, and a confirmation's reject.
+            _ => node,
+        };
+        let attempt = if to == node {
+            attempt + 1
+        } else {
+            w.attempts.get(&to).copied().unwrap_or(0) + 1
+        };
+        self.io.emit(Event::Transition {
+            t_ms: self.io.t(),
+            from: stage.id.clone(),
+            to: g.name(to),
+            branch: None,
+            reason: "operator".into(),
+            inferences: tally.inferences,
+            duration_ms: ms(elapsed),
+            rule: None,
+        })?;
+        Ok(Ok((to, attempt)))
+    }
+
     async fn run_stage(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
         match stage.inference {
             Inference::Synchronous => self.run_stage_synchronous(stage).await,
@@ -628,7 +977,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
     /// Observe, infer, gate, execute the chunk's first `actions_per_chunk` actions, repeat.
     async fn run_stage_synchronous(&mut self, stage: &Stage) -> Result<StageEnd, TraceError> {
-        let t0 = self.io.clock.now();
+        let mut t0 = self.io.clock.now();
         let mut gate = Gate::for_stage(stage);
         let guard = safety::Guardrails::new(&self.graph.robot, stage);
         let faults = stage.faults;
@@ -639,8 +988,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             if let Some(end) = self.io.checkpoint(stage, t0, &tally).await? {
                 return Ok(end);
             }
-            let obs = match race(self.io.stop.as_mut(), self.io.robot.observe()).await {
-                Err(req) => return self.io.stopped(stage, req).await,
+            let obs = match race(&mut self.io.ctl, self.io.robot.observe()).await {
+                Err(req) => match self.io.interrupted(stage, req, &mut t0, &tally).await? {
+                    Some(end) => return Ok(end),
+                    None => continue,
+                },
                 Ok(Ok(o)) => o,
                 Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
             };
@@ -649,8 +1001,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 self.io.clock.sleep(faults.reply_timeout),
                 self.vla.infer(&obs, &stage.prompt),
             );
-            let raw = match race(self.io.stop.as_mut(), asked).await {
-                Err(req) => return self.io.stopped(stage, req).await,
+            let raw = match race(&mut self.io.ctl, asked).await {
+                Err(req) => match self.io.interrupted(stage, req, &mut t0, &tally).await? {
+                    Some(end) => return Ok(end),
+                    None => continue,
+                },
                 Ok(raw) => raw,
             };
             let now = self.io.clock.now();
@@ -658,7 +1013,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             let (mut reply, gated) =
                 match accept(raw, now.saturating_sub(t_req), &faults, dof, head) {
                     Ok(r) => r,
-                    Err(e) => match self.io.vla_fault(stage, e, t0, &mut tally).await? {
+                    Err(e) => match self.io.vla_fault(stage, e, &mut t0, &mut tally).await? {
                         Some(end) => return Ok(end),
                         None => continue,
                     },
@@ -685,9 +1040,12 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     };
                     let interventions = guard.apply(current, &mut command);
                     let executed =
-                        race(self.io.stop.as_mut(), self.io.robot.execute(&command, dof)).await;
+                        race(&mut self.io.ctl, self.io.robot.execute(&command, dof)).await;
                     match executed {
-                        Err(req) => return self.io.stopped(stage, req).await,
+                        Err(req) => match self.io.interrupted(stage, req, &mut t0, &tally).await? {
+                            Some(end) => return Ok(end),
+                            None => continue,
+                        },
                         Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
                         Ok(Ok(())) => {}
                     }
@@ -714,7 +1072,7 @@ struct Walker {
     attempts: HashMap<NodeIndex, u32>,
     /// Stages left without completing and not completed since: the walk reaches its end but
     /// does not succeed.
-    skipped: Vec<(String, Outcome)>,
+    skipped: Vec<(String, &'static str)>,
     abort_rule: Option<String>,
 }
 
@@ -752,6 +1110,8 @@ struct Walk {
     reason: String,
     /// The first rule that chose the way, if any.
     rule: Option<String>,
+    /// The operator's confirmation a rule taken asks for.
+    confirm: Option<crate::compile::Confirmation>,
 }
 
 /// The run's counters the graph's guards depend on.
@@ -777,6 +1137,7 @@ impl Flow {
         let mut at = from;
         let mut reason: Option<String> = None;
         let mut rule: Option<String> = None;
+        let mut confirm = None;
         // Junction cycles contain bounded edges (the graph was validated); the cap only
         // guards a graph changed by hand.
         for _ in 0..1_000_000 {
@@ -815,6 +1176,7 @@ impl Flow {
                 return Ok(None);
             };
             reason.get_or_insert_with(|| edge.guard.transition_reason(&ctx).to_owned());
+            confirm = confirm.or(edge.guard.confirm());
             let again = edge.guard.again();
             *self.taken.entry(id).or_insert(0) += 1;
             self.step += 1;
@@ -825,6 +1187,7 @@ impl Flow {
                     again,
                     reason: reason.unwrap_or_default(),
                     rule,
+                    confirm,
                 }));
             }
             at = to;
@@ -865,7 +1228,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
     }
 
     fn stop_requested(&self) -> Option<StopRequest> {
-        self.stop.as_ref().and_then(|rx| rx.borrow().clone())
+        self.ctl.stop_requested()
     }
 
     async fn stop_robot(&mut self, stage: &Stage, reason: &str) -> Result<(), TraceError> {
@@ -883,7 +1246,12 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
     /// Sends the robot home; `false` if it could not.
     async fn go_home(&mut self, stage: &Stage) -> Result<bool, TraceError> {
         let t0 = self.clock.now();
-        match self.robot.home(&self.graph.robot.home).await {
+        let homing = Phase::Homing(stage.id.clone());
+        match self
+            .ctl
+            .serve(homing, self.robot.home(&self.graph.robot.home))
+            .await
+        {
             Ok(()) => {
                 let now = self.clock.now();
                 self.emit(Event::Home {
@@ -920,9 +1288,131 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             StopRequest::Interrupt(_) => "interrupt",
             StopRequest::Estop(_) => "estop",
             StopRequest::Halt(_) => "halt",
+            StopRequest::Operator(_) => "operator",
         };
         self.stop_robot(stage, reason).await?;
         Ok(StageEnd::Stopped(req))
+    }
+
+    /// A stop request or an operator's action reached a stage loop's wait. `None`: the stage
+    /// goes on (a pause that was resumed: `t0` moved by the time paused, so paused time is not
+    /// stage time); else how the attempt ends.
+    async fn interrupted(
+        &mut self,
+        stage: &Stage,
+        req: StopRequest,
+        t0: &mut Duration,
+        tally: &Tally,
+    ) -> Result<Option<StageEnd>, TraceError> {
+        let op = match req {
+            StopRequest::Operator(op) => op,
+            other => return self.stopped(stage, other).await.map(Some),
+        };
+        if op.action != Action::Pause {
+            self.stop_robot(stage, "operator").await?;
+            let elapsed = self.clock.now().saturating_sub(*t0);
+            return Ok(Some(StageEnd::Operated {
+                op,
+                tally: tally.clone(),
+                elapsed,
+            }));
+        }
+        // Paused: the robot holds where it is, no home; the attempt and its gate wait.
+        self.stop_robot(stage, "pause").await?;
+        let paused_at = self.clock.now();
+        self.ctl.phase = Phase::Paused(stage.id.clone());
+        let next = race(&mut self.ctl, std::future::pending::<()>()).await;
+        self.ctl.phase = Phase::Running(stage.id.clone());
+        let next = match next {
+            Err(r) => r,
+            Ok(()) => unreachable!("a pending future never completes"),
+        };
+        let now = self.clock.now();
+        match next {
+            StopRequest::Operator(op) if op.action == Action::Resume => {
+                *t0 += now.saturating_sub(paused_at);
+                Ok(None)
+            }
+            StopRequest::Operator(op) => Ok(Some(StageEnd::Operated {
+                op,
+                tally: tally.clone(),
+                elapsed: paused_at.saturating_sub(*t0),
+            })),
+            // Already stopped.
+            other => Ok(Some(StageEnd::Stopped(other))),
+        }
+    }
+
+    /// Waits for the operator's answer to a confirmation of `stage` (the robot home).
+    async fn confirm(
+        &mut self,
+        stage: &Stage,
+        c: &crate::compile::Confirmation,
+        rule: Option<&str>,
+    ) -> Result<Answer, TraceError> {
+        use crate::spec::IfNoOperator;
+        let policy = match c.if_no_operator {
+            IfNoOperator::Proceed => "proceed",
+            IfNoOperator::Hold => "hold",
+            IfNoOperator::Abort => "abort",
+        };
+        self.emit(Event::Confirmation {
+            t_ms: self.t(),
+            stage: stage.id.clone(),
+            branch: None,
+            rule: rule.map(str::to_owned),
+            timeout_ms: ms(c.timeout),
+            if_no_operator: policy.into(),
+        })?;
+        self.ctl.phase = Phase::Confirming(stage.id.clone());
+        let answered = if self.ctl.op.is_some() {
+            race(&mut self.ctl, self.clock.sleep(c.timeout)).await.err()
+        } else {
+            None
+        };
+        let answered = match answered {
+            Some(r) => Some(r),
+            None => {
+                let reason = if self.ctl.op.is_some() {
+                    "timeout"
+                } else {
+                    "no operator channel"
+                };
+                self.emit(Event::NoOperator {
+                    t_ms: self.t(),
+                    stage: stage.id.clone(),
+                    branch: None,
+                    then: policy.into(),
+                    reason: reason.into(),
+                })?;
+                match c.if_no_operator {
+                    IfNoOperator::Proceed => {
+                        self.ctl.phase = Phase::Idle;
+                        return Ok(Answer::Go);
+                    }
+                    IfNoOperator::Hold if self.ctl.op.is_some() => {
+                        race(&mut self.ctl, std::future::pending::<()>())
+                            .await
+                            .err()
+                    }
+                    IfNoOperator::Hold | IfNoOperator::Abort => None,
+                }
+            }
+        };
+        self.ctl.phase = Phase::Idle;
+        Ok(match answered {
+            None => Answer::Over(
+                RunOutcome::Aborted,
+                format!("no operator confirmed `{}`", stage.id),
+            ),
+            Some(StopRequest::Operator(op))
+                if matches!(op.action, Action::Confirm | Action::Done) =>
+            {
+                Answer::Go
+            }
+            Some(StopRequest::Operator(op)) => Answer::Op(op),
+            Some(other) => Answer::Stopped(other),
+        })
     }
 
     /// Whether a stop request or the stage's timeout will end the stage at the next checkpoint.
@@ -941,7 +1431,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         t0: Duration,
         tally: &Tally,
     ) -> Result<Option<StageEnd>, TraceError> {
-        if self.stop.is_some() {
+        if self.ctl.stop.is_some() || self.ctl.op.is_some() {
             // Lets the process's signal handlers run even when every future below is ready
             // at once, as on the simulator; the stage is not waiting meanwhile.
             self.clock.touch();
@@ -983,7 +1473,7 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         &mut self,
         stage: &Stage,
         e: VlaError,
-        t0: Duration,
+        t0: &mut Duration,
         tally: &mut Tally,
     ) -> Result<Option<StageEnd>, TraceError> {
         let faults = stage.faults;
@@ -1016,10 +1506,10 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             }
             faults.backoff_max
         } else {
-            return Ok(Some(tally.end(Outcome::Failed, now.saturating_sub(t0))));
+            return Ok(Some(tally.end(Outcome::Failed, now.saturating_sub(*t0))));
         };
-        if let Err(req) = race(self.stop.as_mut(), self.clock.sleep(wait)).await {
-            return self.stopped(stage, req).await.map(Some);
+        if let Err(req) = race(&mut self.ctl, self.clock.sleep(wait)).await {
+            return self.interrupted(stage, req, t0, tally).await;
         }
         Ok(None)
     }

@@ -19,8 +19,8 @@ use std::task::Poll;
 use std::time::Duration;
 
 use super::{
-    Clock, Event, Executor, GateDecision, Io, Outcome, Reply, Robot, Stage, StageEnd, Tally,
-    TraceError, Vla, VlaError, accept, ms, race, safety, with_timeout,
+    Clock, Event, Executor, GateDecision, Io, Outcome, Reply, Robot, Stage, StageEnd, StopRequest,
+    Tally, TraceError, Vla, VlaError, accept, ms, race, safety, with_timeout,
 };
 use crate::exec::Gate;
 use crate::exec::safety::Interventions;
@@ -123,7 +123,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
         let faults = stage.faults;
         let io = &mut self.io;
         let vla = &mut self.vla;
-        let t0 = io.clock.now();
+        let mut t0 = io.clock.now();
         let mut gate = Gate::for_stage(stage);
         let guard = safety::Guardrails::new(&graph.robot, stage);
         let mut tally = Tally::default();
@@ -150,12 +150,35 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 return Ok(end);
             }};
         }
-        loop {
+        // A stop request ends the attempt as above; an operator's action is carried out
+        // (a pause that was resumed starts again from a fresh observation).
+        macro_rules! on_stop {
+            ($req:expr, $in_flight:expr, $attempt:lifetime) => {{
+                let req: StopRequest = $req;
+                if !matches!(req, StopRequest::Operator(_)) {
+                    finish!(io.stopped(stage, req).await?, $in_flight)
+                }
+                seg.close(io, stage)?;
+                if $in_flight {
+                    io.emit(Event::Dropped {
+                        branch: None,
+                        t_ms: io.t(),
+                        stage: stage.id.clone(),
+                        waited_ms: ms(io.clock.now().saturating_sub(sent.0)),
+                    })?;
+                }
+                match io.interrupted(stage, req, &mut t0, &tally).await? {
+                    Some(end) => return Ok(end),
+                    None => continue $attempt,
+                }
+            }};
+        }
+        'attempt: loop {
             if let Some(end) = io.checkpoint(stage, t0, &tally).await? {
                 finish!(end, false);
             }
-            let obs = match race(io.stop.as_mut(), io.robot.observe()).await {
-                Err(req) => finish!(io.stopped(stage, req).await?, false),
+            let obs = match race(&mut io.ctl, io.robot.observe()).await {
+                Err(req) => on_stop!(req, false, 'attempt),
                 Ok(Ok(o)) => o,
                 Ok(Err(e)) => finish!(io.robot_failed(stage, &e, t0, &tally).await?, false),
             };
@@ -168,8 +191,8 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 if seg.remaining(dof) == 0 {
                     // Nothing left to execute: the robot holds still until the reply.
                     let timer = io.clock.sleep(deadline.saturating_sub(io.clock.now()));
-                    match race(io.stop.as_mut(), with_timeout(timer, fut.as_mut())).await {
-                        Err(req) => finish!(io.stopped(stage, req).await?, true),
+                    match race(&mut io.ctl, with_timeout(timer, fut.as_mut())).await {
+                        Err(req) => on_stop!(req, true, 'attempt),
                         Ok(a) => break a,
                     }
                 }
@@ -179,7 +202,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 let mut slot = None;
                 let timer = io.clock.sleep(deadline.saturating_sub(io.clock.now()));
                 let done = race(
-                    io.stop.as_mut(),
+                    &mut io.ctl,
                     drive(
                         seg.next > 0,
                         io.robot.execute(row, dof),
@@ -191,8 +214,10 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 .await;
                 match done {
                     Err(req) => {
-                        seg.close(io, stage)?;
-                        finish!(io.stopped(stage, req).await?, true)
+                        if !matches!(req, StopRequest::Operator(_)) {
+                            seg.close(io, stage)?;
+                        }
+                        on_stop!(req, true, 'attempt)
                     }
                     Ok(None) => {}
                     Ok(Some(Err(e))) => {
@@ -225,7 +250,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                     Err(e) => {
                         // The robot stops at the first fault: its chunk is abandoned.
                         seg.close(io, stage)?;
-                        match io.vla_fault(stage, e, t0, &mut tally).await? {
+                        match io.vla_fault(stage, e, &mut t0, &mut tally).await? {
                             Some(end) => finish!(end, false),
                             None => continue,
                         }

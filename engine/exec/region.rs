@@ -32,9 +32,10 @@ use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot, watch};
 
+use super::operator::{Ack, Action, Operated, Request};
 use super::{
-    Clock, Event, ExecError, Executor, Flow, Io, Observation, Reached, Reply, Robot, RobotError,
-    StopRequest, Vla, VlaError, Walker,
+    Clock, Ctl, Event, ExecError, Executor, Flow, Io, Observation, Reached, Reply, Robot,
+    RobotError, StopRequest, Vla, VlaError, Walker,
 };
 use crate::compile::Outcome;
 use crate::spec::BranchFailure;
@@ -514,9 +515,19 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         };
         let mut halts = Vec::new();
         let mut branches = Vec::new();
+        // The run's operator requests, routed to the branches by name.
+        let mut op_rx = io.ctl.op.take();
+        let mut op_txs = Vec::new();
         for (lane, b) in region.branches.iter().enumerate() {
             let (tx, rx) = watch::channel(None);
             halts.push(tx);
+            let mut ctl = Ctl::new(g, &io.tracer, &io.clock, Some(b.name.clone()));
+            ctl.stop = Some(rx);
+            if op_rx.is_some() {
+                let (otx, orx) = mpsc::unbounded_channel();
+                ctl.op = Some(orx);
+                op_txs.push(Some(otx));
+            }
             branches.push(Executor {
                 graph: g,
                 vla: vlas.pop_front().expect("one model handle per branch"),
@@ -529,7 +540,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     },
                     clock: io.clock.clone(),
                     tracer: io.tracer.clone(),
-                    stop: Some(rx),
+                    ctl,
                     branch: Some(b.name.clone()),
                 },
                 inferences: 0,
@@ -545,7 +556,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             Ok(o) if o.state.len() == dof => o.state,
             _ => g.robot.home.clone(),
         };
-        let global = io.stop.clone();
+        let global = io.ctl.stop.clone();
         let tracer = io.tracer.clone();
         let clock = io.clock.clone();
         let merger = Merger {
@@ -604,6 +615,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             });
             let mut halted = vec![false; n];
             let mut closed = false;
+            type Fanout = (Request, Vec<(oneshot::Receiver<Ack>, Option<Option<Ack>>)>);
+            let mut fanouts: Vec<Fanout> = Vec::new();
             std::future::poll_fn(|cx| {
                 if stopped.is_none() {
                     if let Poll::Ready(req) = watch_stop.as_mut().poll(cx) {
@@ -615,6 +628,104 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                         stopped = Some(req);
                     }
                 }
+                // The operator's requests: to their branch, or to every running branch.
+                while let Some(rx) = op_rx.as_mut() {
+                    let Poll::Ready(r) = rx.poll_recv(cx) else {
+                        break;
+                    };
+                    let Some(mut req) = r else {
+                        op_rx = None;
+                        break;
+                    };
+                    let running: Vec<bool> = futs.iter().map(Option::is_some).collect();
+                    if req.action == Action::Abort {
+                        if stopped.is_some() {
+                            refuse(&tracer, &clock, req, "the run is already stopping");
+                            continue;
+                        }
+                        answer(&tracer, &clock, &mut req, "aborting");
+                        let op = StopRequest::Operator(Operated {
+                            action: Action::Abort,
+                            origin: req.origin,
+                        });
+                        let _ = stop_calls.send((0, ArmCall::StopAll));
+                        for h in &halts {
+                            let _ = h.send(Some(op.clone()));
+                        }
+                        stopped = Some(op);
+                        continue;
+                    }
+                    let names: Vec<&str> =
+                        region.branches.iter().map(|b| b.name.as_str()).collect();
+                    let asked = req.branch.clone();
+                    let targets: Vec<usize> = match asked.as_deref() {
+                        Some(b) => match names.iter().position(|n| *n == b) {
+                            Some(k) if running[k] => vec![k],
+                            Some(_) => {
+                                refuse(&tracer, &clock, req, &format!("branch `{b}` has ended"));
+                                continue;
+                            }
+                            None => {
+                                let why = format!(
+                                    "no branch `{b}` in `{}`; its branches are {}",
+                                    region.id,
+                                    names.join(", ")
+                                );
+                                refuse(&tracer, &clock, req, &why);
+                                continue;
+                            }
+                        },
+                        None => {
+                            let live: Vec<usize> = (0..n).filter(|&k| running[k]).collect();
+                            let everywhere = matches!(req.action, Action::Pause | Action::Resume);
+                            if live.len() == 1 || everywhere {
+                                live
+                            } else {
+                                let why = format!(
+                                    "`{}` runs branches {}: name one (--branch)",
+                                    region.id,
+                                    names.join(", ")
+                                );
+                                refuse(&tracer, &clock, req, &why);
+                                continue;
+                            }
+                        }
+                    };
+                    let mut replies = Vec::new();
+                    for k in targets {
+                        let (tx, rx) = oneshot::channel();
+                        let copy = Request {
+                            action: req.action.clone(),
+                            branch: Some(names[k].to_owned()),
+                            stage: req.stage.clone(),
+                            origin: req.origin.clone(),
+                            reply: Some(tx),
+                        };
+                        if let Some(Some(otx)) = op_txs.get(k) {
+                            let _ = otx.send(copy);
+                        }
+                        replies.push((rx, None));
+                    }
+                    fanouts.push((req, replies));
+                }
+                // Answers from the branches, combined once all came.
+                fanouts.retain_mut(|(req, replies)| {
+                    for (rx, got) in replies.iter_mut() {
+                        if got.is_none() {
+                            if let Poll::Ready(a) = Pin::new(rx).poll(cx) {
+                                *got = Some(a.ok());
+                            }
+                        }
+                    }
+                    if replies.iter().any(|(_, got)| got.is_none()) {
+                        return true;
+                    }
+                    req.answer(combine(
+                        req,
+                        replies.iter().map(|(_, got)| got.clone().flatten()),
+                    ));
+                    false
+                });
                 if !merger_done && merger.as_mut().poll(cx).is_ready() {
                     merger_done = true;
                 }
@@ -682,6 +793,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             })
             .await;
         }
+        io.ctl.op = op_rx;
         let mut completed = Vec::new();
         let mut halted = Vec::new();
         let mut failed = Vec::new();
@@ -739,5 +851,77 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             outcome,
             elapsed: clock.now().saturating_sub(t0),
         })
+    }
+}
+
+/// Answers a request the region itself carried out (an abort), and records it.
+fn answer<C: Clock>(tracer: &crate::trace::Tracer, clock: &C, req: &mut Request, state: &str) {
+    let _ = tracer.emit(Event::Operator {
+        t_ms: crate::trace::ms(clock.now()),
+        action: req.action.name().into(),
+        origin: req.origin.clone(),
+        branch: req.branch.clone(),
+        stage: req.stage.clone(),
+        target: req.action.target().map(str::to_owned),
+        accepted: true,
+        state: Some(state.into()),
+        error: None,
+    });
+    req.answer(Ack {
+        ok: true,
+        action: req.action.name().into(),
+        state: Some(state.into()),
+        stage: req.stage.clone(),
+        branch: req.branch.clone(),
+        error: None,
+    });
+}
+
+/// Refuses a request that names no running branch, and records it.
+fn refuse<C: Clock>(tracer: &crate::trace::Tracer, clock: &C, mut req: Request, why: &str) {
+    let _ = tracer.emit(Event::Operator {
+        t_ms: crate::trace::ms(clock.now()),
+        action: req.action.name().into(),
+        origin: req.origin.clone(),
+        branch: req.branch.clone(),
+        stage: req.stage.clone(),
+        target: req.action.target().map(str::to_owned),
+        accepted: false,
+        state: None,
+        error: Some(why.into()),
+    });
+    req.answer(Ack {
+        ok: false,
+        action: req.action.name().into(),
+        state: None,
+        stage: req.stage.clone(),
+        branch: req.branch.clone(),
+        error: Some(why.into()),
+    });
+}
+
+/// One answer for a request sent to several branches: accepted if any branch accepted it,
+/// each branch's state (and any refusal) named.
+fn combine(req: &Request, acks: impl Iterator<Item = Option<Ack>>) -> Ack {
+    let mut ok = false;
+    let mut states = Vec::new();
+    let mut errors = Vec::new();
+    for a in acks.flatten() {
+        ok |= a.ok;
+        let b = a.branch.unwrap_or_default();
+        if let Some(s) = a.state {
+            states.push(format!("{b}: {s}"));
+        }
+        if let Some(e) = a.error {
+            errors.push(format!("{b}: {e}"));
+        }
+    }
+    Ack {
+        ok,
+        action: req.action.name().into(),
+        state: (!states.is_empty()).then(|| states.join(", ")),
+        stage: None,
+        branch: req.branch.clone(),
+        error: (!errors.is_empty()).then(|| errors.join("; ")),
     }
 }

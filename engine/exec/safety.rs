@@ -211,6 +211,7 @@ mod tests {
             budget: None,
             branch: None,
             evidence: None,
+            confirm: None,
         }
     }
 

@@ -11,10 +11,10 @@ use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
     AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
-    Defaults, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec, Group,
-    Inference, Item, Join, JoinWord, NotCond, OnLimit, Order, OutcomeCond, OutcomeName, OutputCond,
-    Parallel, Policy, Recover, Region, RetryPolicy, RobotSpec, Rule, Select, Settings, Subtask,
-    TaskFile, fields,
+    ConfirmBy, Defaults, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec,
+    Group, IfNoOperator, Inference, Item, Join, JoinWord, NotCond, OnLimit, Order, OutcomeCond,
+    OutcomeName, OutputCond, Parallel, Policy, Recover, Region, RetryPolicy, RobotSpec, Rule,
+    Select, Settings, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
@@ -399,6 +399,70 @@ impl Cx<'_> {
         })
     }
 
+    /// `confirm: operator`, `confirm_timeout_s`, `if_no_operator`.
+    fn confirmation(&mut self, f: &Fields<'_>) -> Confirmation {
+        let confirm = match f.get("confirm") {
+            None => Some(None),
+            Some(n) => match &n.kind {
+                NodeKind::Scalar(s) if s.text == "operator" => Some(Some(ConfirmBy::Operator)),
+                _ => {
+                    let found = n.type_name();
+                    self.err_help(
+                        "unknown-confirm",
+                        format!("`confirm` must be `operator`, found {found}"),
+                        n,
+                        "expected operator",
+                        "`confirm: operator` waits at the stage's completion for the operator's \
+                         `confirm` or `reject`"
+                            .into(),
+                    );
+                    None
+                }
+            },
+        };
+        let timeout = match f.get("confirm_timeout_s") {
+            None => Some(None),
+            Some(n) => self.number_in(n, "confirm_timeout_s", 0.0, None).map(Some),
+        };
+        let if_no_operator = match f.get("if_no_operator") {
+            None => Some(None),
+            Some(n) => {
+                let words = ["proceed", "hold", "abort"];
+                let text = match &n.kind {
+                    NodeKind::Scalar(s) => Some(s.text.as_str()),
+                    _ => None,
+                };
+                match text {
+                    Some("proceed") => Some(Some(IfNoOperator::Proceed)),
+                    Some("hold") => Some(Some(IfNoOperator::Hold)),
+                    Some("abort") => Some(Some(IfNoOperator::Abort)),
+                    _ => {
+                        let found = n.type_name();
+                        let mut d = Diagnostic::new(
+                            "unknown-if-no-operator",
+                            format!(
+                                "`if_no_operator` must be {}, found {found}",
+                                or_list(&words)
+                            ),
+                            n.span,
+                            "unknown choice",
+                        );
+                        if let Some(s) = text.and_then(|t| did_you_mean(t, &words)) {
+                            d = d.with_help(format!("did you mean `{s}`?"));
+                        }
+                        self.diags.push(d);
+                        None
+                    }
+                }
+            }
+        };
+        Confirmation {
+            confirm,
+            timeout,
+            if_no_operator,
+        }
+    }
+
     fn inference(&mut self, n: &Node) -> Option<Inference> {
         match &n.kind {
             NodeKind::Scalar(s) if s.text == "synchronous" => Some(Inference::Synchronous),
@@ -505,6 +569,9 @@ impl Cx<'_> {
             head: o.head?,
             completion: o.completion?,
             gate: o.gate?,
+            confirm: o.confirm.confirm?,
+            confirm_timeout_s: o.confirm.timeout?,
+            if_no_operator: o.confirm.if_no_operator?,
         })
     }
 
@@ -538,6 +605,7 @@ impl Cx<'_> {
             faults: opt(f.get("faults"), |n| self.faults(n)),
             completion: opt(f.get("completion"), |n| self.completion(n)),
             gate: opt(f.get("gate"), |n| self.gate(n)),
+            confirm: self.confirmation(f),
             head: opt(f.get("head"), |n| {
                 let name = self.string(n, "head")?;
                 self.files.push(FileRef {
@@ -1143,6 +1211,9 @@ impl Cx<'_> {
             head: o.head?,
             completion: o.completion?,
             gate: o.gate?,
+            confirm: o.confirm.confirm?,
+            confirm_timeout_s: o.confirm.timeout?,
+            if_no_operator: o.confirm.if_no_operator?,
         })
     }
 
@@ -1324,10 +1395,14 @@ impl Cx<'_> {
             None => Some(None),
             Some(n) => self.integer_in(n, "max", 1, 1000).map(Some),
         };
+        let c = self.confirmation(&f);
         Some(Rule {
             when: when?,
             goto: goto?,
             max: max?,
+            confirm: c.confirm?,
+            confirm_timeout_s: c.timeout?,
+            if_no_operator: c.if_no_operator?,
             at: At(node.span),
             goto_at: At(goto_node.map_or(node.span, |n| n.span)),
         })
@@ -1668,6 +1743,9 @@ impl Cx<'_> {
             head: o.head?,
             completion: o.completion?,
             gate: o.gate?,
+            confirm: o.confirm.confirm?,
+            confirm_timeout_s: o.confirm.timeout?,
+            if_no_operator: o.confirm.if_no_operator?,
             outputs: outputs?,
             next: next?,
             recover: recover?,
@@ -1735,6 +1813,14 @@ struct Overrides {
     head: Option<Option<String>>,
     completion: Option<Option<Completion>>,
     gate: Option<Option<GateSpec>>,
+    confirm: Confirmation,
+}
+
+/// `confirm`, `confirm_timeout_s` and `if_no_operator`, each optional; outer `None`: invalid.
+struct Confirmation {
+    confirm: Option<Option<ConfirmBy>>,
+    timeout: Option<Option<f64>>,
+    if_no_operator: Option<Option<IfNoOperator>>,
 }
 
 /// The arm names a `robot` mapping defines, if its `arms` is a mapping at all.

@@ -332,6 +332,17 @@ pub struct Settings {
     pub completion: Option<Completion>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateSpec>,
+    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
+    /// for the operator's `confirm` (go on) or `reject` (the stage again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<ConfirmBy>,
+    /// Seconds a confirmation waits for the operator [default: 60].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub confirm_timeout_s: Option<f64>,
+    /// What a confirmation does when no operator answers in time [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub if_no_operator: Option<IfNoOperator>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
@@ -363,6 +374,16 @@ pub struct Rule {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schemars(range(min = 1, max = 1000))]
     pub max: Option<u32>,
+    /// `confirm: operator`: when this rule is chosen the run waits, the robot at home, for the operator's `confirm` (go on) or `reject` (the stage again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<ConfirmBy>,
+    /// Seconds a confirmation waits for the operator [default: 60].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub confirm_timeout_s: Option<f64>,
+    /// What a confirmation does when no operator answers in time [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub if_no_operator: Option<IfNoOperator>,
     #[serde(skip)]
     pub at: At,
     #[serde(skip)]
@@ -543,6 +564,17 @@ pub struct Defaults {
     /// `debounce`) or `{kind: evidence, early: 0.001, progress: [...], done: [...]}`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateSpec>,
+    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
+    /// for the operator's `confirm` (go on) or `reject` (the stage again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<ConfirmBy>,
+    /// Seconds a confirmation waits for the operator [default: 60].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub confirm_timeout_s: Option<f64>,
+    /// What a confirmation does when no operator answers in time [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub if_no_operator: Option<IfNoOperator>,
 }
 
 /// How a stage decides that it is complete from `p`: by `threshold` (the default: `p <
@@ -555,6 +587,29 @@ pub enum GateSpec {
     /// A CUSUM of log-likelihood ratios of `p`: complete once the evidence that the work is
     /// done outweighs the chance of an early transition (`early`).
     Evidence(EvidenceGate),
+}
+
+/// Who must confirm a stage's completion (or a rule's choice) before the run goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ConfirmBy {
+    /// The operator: `confirm` goes on, `reject` runs the stage again from home.
+    Operator,
+}
+
+/// What a confirmation does when no operator answered within `confirm_timeout_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum IfNoOperator {
+    /// Go on as if confirmed.
+    Proceed,
+    /// Keep waiting, without a time limit (only where an operator can answer: a run with no
+    /// operator channel ends `aborted` instead).
+    Hold,
+    /// End the run `aborted` (the default: an unattended run never waits for ever, and never
+    /// goes on unchecked).
+    #[default]
+    Abort,
 }
 
 /// The evidence gate. The model: in each phase (work in progress, work done) the replies' `p`
@@ -676,6 +731,9 @@ impl Default for Defaults {
             head: None,
             completion: None,
             gate: None,
+            confirm: None,
+            confirm_timeout_s: None,
+            if_no_operator: None,
         }
     }
 }
@@ -814,6 +872,17 @@ pub struct Subtask {
     pub completion: Option<Completion>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateSpec>,
+    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
+    /// for the operator's `confirm` (go on) or `reject` (the stage again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<ConfirmBy>,
+    /// Seconds a confirmation waits for the operator [default: 60].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub confirm_timeout_s: Option<f64>,
+    /// What a confirmation does when no operator answers in time [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub if_no_operator: Option<IfNoOperator>,
     /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outputs: Vec<String>,
@@ -853,6 +922,9 @@ pub mod fields {
         "head",
         "completion",
         "gate",
+        "confirm",
+        "confirm_timeout_s",
+        "if_no_operator",
     ];
     pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
@@ -873,6 +945,9 @@ pub mod fields {
         "head",
         "completion",
         "gate",
+        "confirm",
+        "confirm_timeout_s",
+        "if_no_operator",
         "outputs",
         "next",
         "recover",
@@ -896,10 +971,20 @@ pub mod fields {
         "head",
         "completion",
         "gate",
+        "confirm",
+        "confirm_timeout_s",
+        "if_no_operator",
     ];
     pub const COMPLETION: &[&str] = &["budget_s"];
     pub const GATE: &[&str] = &["kind", "early", "horizon", "progress", "done"];
-    pub const RULE: &[&str] = &["when", "goto", "max"];
+    pub const RULE: &[&str] = &[
+        "when",
+        "goto",
+        "max",
+        "confirm",
+        "confirm_timeout_s",
+        "if_no_operator",
+    ];
     pub const RECOVER: &[&str] = &["on", "retries", "with"];
     pub const CONDITION: &[&str] = &[
         "outcome", "attempt", "output", "above", "below", "all", "any", "not",

@@ -277,6 +277,56 @@ pub enum Event {
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         failed: Vec<String>,
     },
+    /// An operator's request (`seqrun ctl`, the console, `<prefix>/operator`): what was asked,
+    /// by whom, and what came of it. A refused request changes nothing.
+    Operator {
+        t_ms: f64,
+        /// `pause`, `resume`, `skip`, `redo`, `goto`, `done`, `abort`, `confirm` or `reject`.
+        action: String,
+        /// Where the request came from: `zenoh`, `console 127.0.0.1:50514`, with the
+        /// sender's name if it gave one.
+        origin: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
+        /// The stage it acted on (or named).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        stage: Option<String>,
+        /// `goto`'s target.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        target: Option<String>,
+        accepted: bool,
+        /// The state that results: `running`, `paused`, `homing`, `confirming`, `aborting`.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        state: Option<String>,
+        /// Why a request was refused.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        error: Option<String>,
+    },
+    /// A stage with `confirm: operator` completed: the robot is home and the run waits for
+    /// the operator's `confirm` or `reject`.
+    Confirmation {
+        t_ms: f64,
+        stage: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
+        /// The `next` rule whose choice is to be confirmed, when a rule asked.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        rule: Option<String>,
+        timeout_ms: f64,
+        /// `proceed`, `hold` or `abort`.
+        if_no_operator: String,
+    },
+    /// No operator answered a confirmation in time (or none can answer: no operator channel).
+    NoOperator {
+        t_ms: f64,
+        stage: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        branch: Option<String>,
+        /// What follows: `proceed`, `hold` or `abort`.
+        then: String,
+        /// `timeout`, or `no operator channel`.
+        reason: String,
+    },
     RunFinished {
         t_ms: f64,
         outcome: RunOutcome,
@@ -303,7 +353,10 @@ macro_rules! stage_branch {
             | Event::Decision { branch: $b, .. }
             | Event::Fault { branch: $b, .. }
             | Event::Hold { branch: $b, .. }
-            | Event::Truth { branch: $b, .. } => $body,
+            | Event::Truth { branch: $b, .. }
+            | Event::Operator { branch: $b, .. }
+            | Event::Confirmation { branch: $b, .. }
+            | Event::NoOperator { branch: $b, .. } => $body,
             _ => $other,
         }
     };

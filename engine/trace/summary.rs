@@ -52,6 +52,11 @@ pub struct Summary {
     pub dropped: Vec<String>,
     pub recovered: Vec<String>,
     pub prompted_blocked: Vec<String>,
+    /// Operator requests carried out, and refused.
+    pub operator_actions: u32,
+    pub operator_refused: u32,
+    /// Confirmations no operator answered in time.
+    pub unanswered_confirmations: u32,
 }
 
 /// `reply.sim.outputs` of an inference: the true values of its named outputs.
@@ -228,6 +233,14 @@ impl Summary {
                         row.safety.add(i);
                     }
                 }
+                Event::Operator { accepted, .. } => {
+                    if *accepted {
+                        s.operator_actions += 1;
+                    } else {
+                        s.operator_refused += 1;
+                    }
+                }
+                Event::NoOperator { .. } => s.unanswered_confirmations += 1,
                 Event::Halted { stage, .. } => {
                     if let Some(row) = s.stages.iter_mut().find(|r| &r.stage == stage) {
                         row.reason = Some("halted".into());
@@ -239,7 +252,8 @@ impl Summary {
                 | Event::Home { .. }
                 | Event::Fork { .. }
                 | Event::BranchFinished { .. }
-                | Event::Join { .. } => {}
+                | Event::Join { .. }
+                | Event::Confirmation { .. } => {}
             }
         }
         s

@@ -21,6 +21,7 @@ mod faults;
 mod flow;
 mod head;
 mod openpi;
+mod operator;
 mod parallel;
 mod pipelined;
 mod plot;

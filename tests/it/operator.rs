@@ -1,0 +1,631 @@
+//! The operator in the loop on the simulator, in this process: pause and resume (the gate
+//! state kept, paused time not stage time), skip, redo, goto, done (handover), abort,
+//! confirmations with and without an operator, requests that do not fit the state, and the
+//! same per branch in a parallel region. Requests are sent by a trace sink when a given event
+//! is recorded, or by a script on the simulator's clock, so every run is deterministic.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use seqrun::compile::compile;
+use seqrun::exec::operator::{self, Ack, Action, OperatorHandle, Request};
+use seqrun::exec::{Clock, Executor, RunInfo, RunResult};
+use seqrun::sim::{Sim, SimConfig};
+use seqrun::spec::load_path;
+use seqrun::trace::{Event, Memory, RunOutcome, Summary, TraceSink, Tracer};
+use tokio::sync::oneshot;
+
+use crate::common::seed;
+
+type Trigger = Box<dyn Fn(&Event) -> bool + Send>;
+/// A request to send, taken when sent.
+type Pending = Option<(Action, Option<String>)>;
+
+/// Sends a request the first time an event matches; keeps the answers.
+struct OnEvent {
+    rules: Vec<(Trigger, Pending)>,
+    handle: OperatorHandle,
+    acks: Arc<Mutex<Vec<oneshot::Receiver<Ack>>>>,
+}
+
+impl TraceSink for OnEvent {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        for (when, what) in &mut self.rules {
+            if what.is_some() && when(event) {
+                let (action, branch) = what.take().unwrap();
+                let (mut req, rx) = Request::new(action, "test");
+                req.branch = branch;
+                let _ = self.handle.send(req);
+                self.acks.lock().unwrap().push(rx);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The `n`-th inference of `stage`.
+fn nth_inference(stage: &'static str, n: u32) -> Trigger {
+    Box::new(move |e| matches!(e, Event::Inference { stage: s, n: k, .. } if s == stage && *k == n))
+}
+
+fn started(stage: &'static str) -> Trigger {
+    Box::new(move |e| matches!(e, Event::StageStarted { stage: s, .. } if s == stage))
+}
+
+fn confirmation(stage: &'static str) -> Trigger {
+    Box::new(move |e| matches!(e, Event::Confirmation { stage: s, .. } if s == stage))
+}
+
+struct Operated {
+    events: Vec<Event>,
+    result: RunResult,
+    summary: Summary,
+    acks: Vec<Ack>,
+}
+
+/// Runs `task` on the simulator with these requests; `script` may also send some on the
+/// simulator's clock.
+fn operated<F, Fut>(
+    task: &str,
+    cfg: SimConfig,
+    rules: Vec<(Trigger, Action, Option<&str>)>,
+    script: F,
+) -> Operated
+where
+    F: FnOnce(OperatorHandle, seqrun::sim::SimClock, Memory) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    let loaded = load_path(task.as_ref()).unwrap();
+    let graph = compile(&loaded.task).unwrap();
+    let memory = Memory::default();
+    let (handle, requests) = operator::channel();
+    let acks = Arc::new(Mutex::new(Vec::new()));
+    let tracer = Tracer::new().with(memory.clone()).with(OnEvent {
+        rules: rules
+            .into_iter()
+            .map(|(t, a, b)| (t, Some((a, b.map(str::to_owned)))))
+            .collect(),
+        handle: handle.clone(),
+        acks: acks.clone(),
+    });
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let sim = Sim::new(&graph, cfg, Some(tracer.clone()));
+    let clock = sim.clock.clone();
+    let result = rt.block_on(async {
+        let mut ex =
+            Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer).with_operator(requests);
+        let script = script(handle, clock, memory.clone());
+        let run = ex.run(RunInfo::default());
+        tokio::pin!(run);
+        tokio::pin!(script);
+        // The script may end first; the run goes on alone.
+        let mut script_done = false;
+        loop {
+            tokio::select! {
+                biased;
+                r = &mut run => break r.unwrap(),
+                () = &mut script, if !script_done => script_done = true,
+            }
+        }
+    });
+    let events = memory.events();
+    let acks = acks
+        .lock()
+        .unwrap()
+        .drain(..)
+        .map(|mut rx| rx.try_recv().expect("every request was answered"))
+        .collect();
+    Operated {
+        summary: Summary::from_events(&events),
+        events,
+        result,
+        acks,
+    }
+}
+
+fn no_script(_: OperatorHandle, _: seqrun::sim::SimClock, _: Memory) -> std::future::Ready<()> {
+    std::future::ready(())
+}
+
+fn transitions(r: &Operated) -> Vec<(String, String, String)> {
+    r.events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Transition {
+                from, to, reason, ..
+            } => Some((from.clone(), to.clone(), reason.clone())),
+            _ => None,
+        })
+        .collect()
+}
+
+fn operator_events(r: &Operated) -> Vec<(String, bool, Option<String>)> {
+    r.events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Operator {
+                action,
+                accepted,
+                state,
+                error,
+                ..
+            } => Some((action.clone(), *accepted, error.clone().or(state.clone()))),
+            _ => None,
+        })
+        .collect()
+}
+
+fn t(s: &str) -> (String, String, String) {
+    let mut p = s.split(' ');
+    let (a, b, c) = (p.next().unwrap(), p.next().unwrap(), p.next().unwrap());
+    (a.into(), b.into(), c.into())
+}
+
+#[test]
+fn done_hands_a_stage_over_and_the_run_completes() {
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(1),
+        vec![(nth_inference("kinder#1", 2), Action::Done, None)],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    let tr = transitions(&r);
+    assert_eq!(tr[1], t("kinder#1 kinder#2 operator"), "{tr:?}");
+    assert_eq!(tr[0].2, "completion");
+    assert_eq!(r.acks[0].state.as_deref(), Some("homing"));
+    assert!(r.acks[0].ok);
+    // The robot stopped for the operator, then went home, before the transition.
+    let k = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "done"))
+        .unwrap();
+    assert!(
+        matches!(&r.events[k + 1], Event::Stop { reason, stage, .. } if reason == "operator" && stage == "kinder#1")
+    );
+    assert!(matches!(&r.events[k + 2], Event::Home { .. }));
+    // Handed over: it counts as done.
+    assert_eq!(r.result.completed, 6);
+}
+
+#[test]
+fn pause_stops_at_once_keeps_the_gate_and_paused_time_is_not_stage_time() {
+    // Paused at gummies' second reply, resumed 30 s later (the stage's timeout is 60 s).
+    let paused = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
+        loop {
+            clock.sleep(Duration::from_millis(10)).await;
+            let ev = memory.events();
+            if ev
+                .iter()
+                .any(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
+            {
+                break;
+            }
+        }
+        clock.sleep(Duration::from_secs(30)).await;
+        let (req, _ack) = Request::new(Action::Resume, "script");
+        handle.send(req).unwrap();
+        // Keep the answer alive until it came.
+        let _ = _ack.await;
+    };
+    let base = operated("tasks/candy.yaml", seed(1), vec![], no_script);
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(1),
+        vec![(nth_inference("gummies", 2), Action::Pause, None)],
+        paused,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    let ops = operator_events(&r);
+    assert_eq!(
+        ops,
+        [
+            ("pause".into(), true, Some("paused".into())),
+            ("resume".into(), true, Some("running".into()))
+        ]
+    );
+    let k = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "pause"))
+        .unwrap();
+    // Stopped at once, no home.
+    assert!(matches!(&r.events[k + 1], Event::Stop { reason, .. } if reason == "pause"));
+    let resumed = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "resume"))
+        .unwrap();
+    assert!(
+        !r.events[k..resumed].iter().any(|e| matches!(
+            e,
+            Event::Home { .. } | Event::Inference { .. } | Event::Actions { .. }
+        )),
+        "nothing moved or was asked while paused"
+    );
+    let t_of = |i: usize| match &r.events[i] {
+        Event::Operator { t_ms, .. } => *t_ms,
+        _ => unreachable!(),
+    };
+    assert!(t_of(resumed) - t_of(k) >= 30_000.0);
+    // The same attempt: inference numbers go on, no second stage_started.
+    let gummies_starts = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::StageStarted { stage, .. } if stage == "gummies"))
+        .count();
+    assert_eq!(gummies_starts, 1);
+    assert!(matches!(
+        &r.events[resumed + 1..]
+            .iter()
+            .find(|e| matches!(e, Event::Inference { .. })),
+        Some(Event::Inference { n: 3, .. })
+    ));
+    // Paused time is not stage time: gummies' transition is about as long as without the pause.
+    let dur = |o: &Operated| {
+        o.events
+            .iter()
+            .find_map(|e| match e {
+                Event::Transition {
+                    from, duration_ms, ..
+                } if from == "gummies" => Some(*duration_ms),
+                _ => None,
+            })
+            .unwrap()
+    };
+    assert!(
+        (dur(&r) - dur(&base)).abs() < 2_000.0,
+        "{} vs {}",
+        dur(&r),
+        dur(&base)
+    );
+    assert!(r.summary.operator_actions == 2 && r.summary.operator_refused == 0);
+}
+
+#[test]
+fn skip_goes_on_but_the_run_does_not_succeed() {
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(2),
+        vec![(nth_inference("snickers#1", 1), Action::Skip, None)],
+        no_script,
+    );
+    let tr = transitions(&r);
+    assert!(tr.contains(&t("snickers#1 snickers#2 operator")), "{tr:?}");
+    assert_eq!(r.result.outcome, RunOutcome::Failed);
+    assert_eq!(
+        r.result.reason.as_deref(),
+        Some("stages skipped: snickers#1 (skipped by the operator)")
+    );
+    assert_eq!(r.result.completed, 5);
+}
+
+#[test]
+fn redo_runs_the_stage_again_from_home_as_its_next_attempt() {
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(3),
+        vec![(nth_inference("gummies", 3), Action::Redo, None)],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(transitions(&r)[0], t("gummies gummies operator"));
+    let attempts: Vec<u32> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::StageStarted { stage, attempt, .. } if stage == "gummies" => Some(*attempt),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(attempts, [1, 2]);
+}
+
+#[test]
+fn goto_jumps_to_a_stage_and_an_unknown_one_is_refused_with_a_suggestion() {
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(4),
+        vec![
+            (
+                nth_inference("gummies", 1),
+                Action::Goto("snicker#1".into()),
+                None,
+            ),
+            (
+                nth_inference("gummies", 2),
+                Action::Goto("snickers#1".into()),
+                None,
+            ),
+        ],
+        no_script,
+    );
+    let ops = operator_events(&r);
+    assert_eq!(ops[0].0, "goto");
+    assert!(!ops[0].1);
+    assert_eq!(
+        ops[0].2.as_deref(),
+        Some("no stage `snicker#1`; did you mean `snickers#1`?")
+    );
+    assert!(!r.acks[0].ok && r.acks[0].error.as_deref().unwrap().contains("snickers#1"));
+    // The refused request changed nothing: gummies went on to its second reply.
+    assert!(ops[1].1);
+    assert_eq!(transitions(&r)[0], t("gummies snickers#1 operator"));
+    // Like a rule's jump: the stages jumped over are not run, and the run reaches its end.
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(r.result.completed, 3);
+    assert!(
+        !r.events
+            .iter()
+            .any(|e| matches!(e, Event::StageStarted { stage, .. } if stage.starts_with("kinder")))
+    );
+}
+
+#[test]
+fn abort_stops_sends_home_and_ends_the_run_aborted() {
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(5),
+        vec![(nth_inference("kinder#2", 2), Action::Abort, None)],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(r.result.reason.as_deref(), Some("operator abort (test)"));
+    let n = r.events.len();
+    assert!(matches!(&r.events[n - 2], Event::Home { stage, .. } if stage == "kinder#2"));
+    assert!(matches!(&r.events[n - 1], Event::RunFinished { .. }));
+}
+
+#[test]
+fn requests_that_do_not_fit_are_refused_and_change_nothing() {
+    let base = operated("tasks/candy.yaml", seed(6), vec![], no_script);
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(6),
+        vec![
+            (nth_inference("gummies", 1), Action::Resume, None),
+            (nth_inference("gummies", 2), Action::Confirm, None),
+            (nth_inference("kinder#1", 1), Action::Reject, Some("left")),
+        ],
+        no_script,
+    );
+    let ops = operator_events(&r);
+    assert_eq!(
+        ops,
+        [
+            (
+                "resume".into(),
+                false,
+                Some("`gummies` is not paused".into())
+            ),
+            (
+                "confirm".into(),
+                false,
+                Some("`gummies` is not waiting for a confirmation".into())
+            ),
+            (
+                "reject".into(),
+                false,
+                Some("no parallel region is running: leave out the branch".into())
+            ),
+        ]
+    );
+    assert!(r.acks.iter().all(|a| !a.ok && a.error.is_some()));
+    // Apart from the refusals, the run is the one without them, event for event.
+    let rest: Vec<&Event> = r
+        .events
+        .iter()
+        .filter(|e| !matches!(e, Event::Operator { .. }))
+        .collect();
+    assert_eq!(rest.len(), base.events.len());
+    for (a, b) in rest.iter().zip(&base.events) {
+        assert_eq!(*a, b);
+    }
+}
+
+/// Candy whose kinder stages ask the operator to confirm, with these extra settings.
+fn candy_confirming(dir: &std::path::Path, extra: &str) -> String {
+    let text = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace(
+            "    arm: left\n    repeat: 2\n",
+            &format!("    arm: left\n    repeat: 2\n    confirm: operator\n{extra}"),
+        );
+    assert!(text.contains("confirm: operator"));
+    let path = dir.join("candy.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn without_an_operator_a_confirmation_aborts_by_default_and_proceeds_if_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_confirming(dir.path(), "");
+    // No operator channel at all: the simulator run of `seqrun run` without a console.
+    let r = crate::common::run(&task, seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(
+        r.result.reason.as_deref(),
+        Some("no operator confirmed `kinder#1`")
+    );
+    assert!(r.events.iter().any(|e| matches!(e, Event::NoOperator { then, reason, .. } if then == "abort" && reason == "no operator channel")));
+    // An operator channel nobody answers: the timeout, then `proceed`.
+    let task = candy_confirming(
+        dir.path(),
+        "    confirm_timeout_s: 5\n    if_no_operator: proceed\n",
+    );
+    let r = operated(&task, seed(1), vec![], no_script);
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    let waits: Vec<(f64, f64)> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Confirmation {
+                t_ms, timeout_ms, ..
+            } => Some((*t_ms, *timeout_ms)),
+            _ => None,
+        })
+        .collect();
+    let timeouts: Vec<f64> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::NoOperator {
+                t_ms, then, reason, ..
+            } => {
+                assert_eq!((then.as_str(), reason.as_str()), ("proceed", "timeout"));
+                Some(*t_ms)
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(waits.len(), 2);
+    assert_eq!(timeouts.len(), 2);
+    for ((t0, timeout), t1) in waits.iter().zip(&timeouts) {
+        assert_eq!(*timeout, 5000.0);
+        assert!((t1 - t0 - 5000.0).abs() < 1.0);
+    }
+    assert_eq!(r.summary.unanswered_confirmations, 2);
+}
+
+#[test]
+fn an_operator_confirms_one_stage_and_rejects_the_other_which_runs_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_confirming(dir.path(), "");
+    let r = operated(
+        &task,
+        seed(1),
+        vec![
+            (confirmation("kinder#1"), Action::Confirm, None),
+            (confirmation("kinder#2"), Action::Reject, None),
+            (started("snickers#1"), Action::Pause, None),
+        ],
+        |handle, clock, memory| async move {
+            // The second confirmation of kinder#2 (after the reject) is confirmed later.
+            loop {
+                clock.sleep(Duration::from_millis(10)).await;
+                let n = memory
+                    .events()
+                    .iter()
+                    .filter(
+                        |e| matches!(e, Event::Confirmation { stage, .. } if stage == "kinder#2"),
+                    )
+                    .count();
+                if n == 2 {
+                    break;
+                }
+            }
+            clock.sleep(Duration::from_secs(2)).await;
+            let (req, ack) = Request::new(Action::Confirm, "script");
+            handle.send(req).unwrap();
+            assert!(ack.await.unwrap().ok);
+            // Resume the pause of snickers#1.
+            clock.sleep(Duration::from_secs(1)).await;
+            let (req, ack) = Request::new(Action::Resume, "script");
+            handle.send(req).unwrap();
+            assert!(ack.await.unwrap().ok);
+        },
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    let tr = transitions(&r);
+    assert_eq!(tr[1], t("kinder#1 kinder#2 completion"));
+    assert_eq!(tr[2], t("kinder#2 kinder#2 operator"));
+    assert_eq!(tr[3], t("kinder#2 snickers#1 completion"));
+    // Waiting for a confirmation, the robot is home: home comes before it.
+    let k = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Confirmation { .. }))
+        .unwrap();
+    assert!(matches!(&r.events[k - 1], Event::Home { stage, .. } if stage == "kinder#1"));
+}
+
+/// Candy-dual with the operator acting on its branches.
+#[test]
+fn in_a_region_pause_reaches_every_branch_and_done_names_its_branch() {
+    let r = operated(
+        "tasks/candy-dual.yaml",
+        seed(7),
+        vec![
+            // Without a branch, done is ambiguous in a region of two running branches.
+            (nth_inference("kinder#1", 1), Action::Done, None),
+            (nth_inference("kinder#1", 2), Action::Done, Some("left")),
+            // Without a branch, pause and resume reach every running branch.
+            (nth_inference("snickers#2", 1), Action::Pause, None),
+        ],
+        |handle, clock, memory| async move {
+            loop {
+                clock.sleep(Duration::from_millis(10)).await;
+                let paused = memory
+                    .events()
+                    .iter()
+                    .filter(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
+                    .count();
+                if paused == 2 {
+                    break;
+                }
+            }
+            clock.sleep(Duration::from_secs(3)).await;
+            let (req, ack) = Request::new(Action::Resume, "script");
+            handle.send(req).unwrap();
+            let ack = ack.await.unwrap();
+            assert!(ack.ok);
+            assert_eq!(ack.state.as_deref(), Some("left: running, right: running"));
+        },
+    );
+    let ops: Vec<(String, Option<String>, bool)> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Operator {
+                action,
+                branch,
+                accepted,
+                ..
+            } => Some((action.clone(), branch.clone(), *accepted)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(ops[0], ("done".into(), None, false));
+    assert!(ops.contains(&("done".into(), Some("left".into()), true)));
+    assert!(r.acks[0].error.as_deref().unwrap().contains("name one"));
+    let ack = |a: &str| r.acks.iter().find(|k| k.action == a && k.ok).unwrap();
+    assert_eq!(ack("done").state.as_deref(), Some("left: homing"));
+    let tr: Vec<_> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Transition {
+                from,
+                reason,
+                branch,
+                ..
+            } if from == "kinder#1" => Some((reason.clone(), branch.clone())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(tr, [("operator".to_owned(), Some("left".to_owned()))]);
+    let paused: Vec<&Option<String>> = ops
+        .iter()
+        .filter(|(a, _, ok)| a == "pause" && *ok)
+        .map(|(_, b, _)| b)
+        .collect();
+    assert_eq!(paused.len(), 2);
+    assert!(paused.contains(&&Some("left".into())) && paused.contains(&&Some("right".into())));
+    assert_eq!(
+        ack("pause").state.as_deref(),
+        Some("left: paused, right: paused")
+    );
+    // Both arms stopped, each in its own branch, and nothing moved until the resume.
+    let stops = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::Stop { reason, .. } if reason == "pause"))
+        .count();
+    assert_eq!(stops, 2);
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+}
