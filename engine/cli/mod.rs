@@ -5,6 +5,7 @@
 //! be reached, 130 interrupted by SIGINT, 143 by SIGTERM. Library errors are rendered here and nowhere else.
 
 mod bench;
+mod ctl;
 mod progress;
 mod report;
 mod run;
@@ -66,6 +67,9 @@ enum Cmd {
     /// Studies on the simulator: stop latency, transition accuracy.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
+    /// An operator's action for a running engine: pause, resume, skip, redo, goto, done,
+    /// abort, confirm, reject (or estop).
+    Ctl(ctl::CtlArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -284,7 +288,7 @@ enum GraphFormat {
 
 const VERBS: &[&str] = &[
     "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot",
-    "bench", "help",
+    "bench", "ctl", "report", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -321,6 +325,7 @@ pub fn main() -> ExitCode {
         Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
         Cmd::Check(a) => check(a),
         Cmd::Bench(c) => bench::bench(c),
+        Cmd::Ctl(a) => ctl::ctl(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {
             print!("{}", spec::json_schema_text());

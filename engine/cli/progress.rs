@@ -96,7 +96,7 @@ impl TraceSink for Progress {
                 branch: Some(_),
                 reason,
                 ..
-            } if reason == "completion" => {
+            } if reason == "completion" || reason == "operator" => {
                 self.done += 1;
                 self.bar.set_position(self.done);
             }

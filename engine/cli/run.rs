@@ -14,6 +14,7 @@ use super::{
     Format, load_and_compile, progress, report,
 };
 use crate::compile::TaskGraph;
+use crate::console::Console;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
 use crate::head::Head;
 use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
@@ -211,6 +212,14 @@ pub struct RunArgs {
     /// Frames per second of the recording: the robot's control rate.
     #[arg(long, value_name = "HZ", default_value_t = 50.0)]
     record_fps: f64,
+    /// Serve the operator's console (a web page: stages, live p, cameras, the operator's
+    /// buttons and the e-stop) at this address, such as 127.0.0.1:8080. A run on the
+    /// simulator alone then runs at `--sim-pace`, so that there is time to watch it.
+    #[arg(long, value_name = "ADDR")]
+    console: Option<std::net::SocketAddr>,
+    /// The token the console asks of every request (required off loopback).
+    #[arg(long, value_name = "TOKEN")]
+    console_token: Option<String>,
     /// No progress display.
     #[arg(long, short)]
     quiet: bool,
@@ -402,6 +411,13 @@ struct Wiring<'a> {
     stop: watch::Receiver<Option<StopRequest>>,
     heads: &'a Heads,
     record: Option<crate::record::Recorder>,
+    /// The operator's requests, when a console or `<prefix>/operator` can send them.
+    operator: Option<crate::exec::Requests>,
+}
+
+/// The robot as the console sees it, if there is one.
+fn tap<R: Robot>(console: Option<&Console>, robot: R) -> crate::console::Tap<R> {
+    crate::console::Tap::new(robot, console)
 }
 
 /// Runs the executor, recording every executed step when a recorder is given.
@@ -426,6 +442,9 @@ async fn drive_with<V: Vla, R: Robot, C: Clock>(
     let mut ex = Executor::new(w.graph, vla, robot, clock, w.tracer)
         .with_stop(w.stop)
         .with_heads(w.heads.clone());
+    if let Some(op) = w.operator {
+        ex = ex.with_operator(op);
+    }
     ex.run(w.info)
         .await
         .map_err(|e| Failure::Other(format!("{e}; the robot was stopped and sent home")))
@@ -449,6 +468,7 @@ struct Plan<'a> {
     done: &'a [String],
     heads: &'a Heads,
     record: Option<crate::record::Recorder>,
+    console: Option<(std::net::SocketAddr, Option<String>)>,
 }
 
 /// Picks the VLA and the robot and runs the executor over them.
@@ -467,9 +487,33 @@ async fn execute(
         done,
         heads,
         record,
+        console,
     } = plan;
     let (tx, rx) = watch::channel(None);
     watch_signals(tx.clone());
+    // Operator requests come from the console and from `<prefix>/operator`.
+    let (op_handle, op_requests) = crate::exec::operator::channel();
+    let operator = (console.is_some() || opts.is_some()).then_some(op_requests);
+    let console = match console {
+        None => None,
+        Some((addr, token)) => {
+            match Console::start(addr, token, graph, op_handle.clone(), tx.clone()).await {
+                Ok(c) => {
+                    println!("console: http://{}/", c.addr);
+                    Some(c)
+                }
+                Err(e) => {
+                    let m = e.to_string();
+                    let _ = crate::exec::record_unstarted(graph, &tracer, info, &m);
+                    return Err(Failure::Invalid(m));
+                }
+            }
+        }
+    };
+    let tracer = match &console {
+        Some(c) => tracer.with(c.sink()),
+        None => tracer,
+    };
     let needs_sim = backends.0 == Backend::Sim || backends.1 == Backend::Sim;
     if needs_sim {
         info.seed = Some(cfg.seed);
@@ -481,16 +525,24 @@ async fn execute(
         .max()
         .unwrap_or(25) as u32;
     let Some(opts) = opts else {
-        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
-        sim.world.assume_done(done);
         let w = Wiring {
             graph,
-            tracer,
+            tracer: tracer.clone(),
             info,
             stop: rx,
             heads,
             record,
+            operator,
         };
+        if let Some(c) = &console {
+            // Watched, the simulator keeps the wall clock's time (at its pace).
+            let clock = SimClock::for_pace(pace, WallClock::default().origin());
+            let sim = Sim::with_clock(graph, cfg, Some(tracer), clock);
+            sim.world.assume_done(done);
+            return drive(w, sim.vla, c.tap(sim.robot), sim.clock).await;
+        }
+        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+        sim.world.assume_done(done);
         return drive(w, sim.vla, sim.robot, sim.clock).await;
     };
     // A run that cannot reach its peers still leaves a complete trace.
@@ -514,6 +566,7 @@ async fn execute(
     let (publisher, _publishing) = EventPublisher::start(&session, &opts.prefix).await?;
     let tracer = tracer.with(publisher);
     let _estop = peer::watch_estop(&session, &opts.prefix, tx).await?;
+    let serving = peer::serve_operator(&session, &opts.prefix, op_handle.clone()).await?;
     let dof = graph.robot.dof;
     let clock = WallClock::default();
     // Beside a real peer, the simulated half keeps the peer's time: the wall clock.
@@ -567,13 +620,18 @@ async fn execute(
         stop: rx,
         heads,
         record,
+        operator,
     };
+    let c = console.as_ref();
     let result = match (vla, robot) {
-        (None, None) => drive(w, sim.vla, sim.robot, sim.clock).await,
-        (Some(vla), None) => drive(w, vla, sim.robot, clock).await,
-        (None, Some(robot)) => drive(w, sim.vla.open_loop(horizon_guess), robot, clock).await,
-        (Some(vla), Some(robot)) => drive(w, vla, robot, clock).await,
+        (None, None) => drive(w, sim.vla, tap(c, sim.robot), sim.clock).await,
+        (Some(vla), None) => drive(w, vla, tap(c, sim.robot), clock).await,
+        (None, Some(robot)) => {
+            drive(w, sim.vla.open_loop(horizon_guess), tap(c, robot), clock).await
+        }
+        (Some(vla), Some(robot)) => drive(w, vla, tap(c, robot), clock).await,
     };
+    serving.abort();
     // Let the last live events go out before the session closes.
     tokio::time::sleep(Duration::from_millis(50)).await;
     let _ = session.close().await;
@@ -630,6 +688,7 @@ pub fn run(a: RunArgs) -> u8 {
         done: Vec::new(),
         completion: a.completion.map(|c| c.to_string()),
         record: a.record.map(|d| (d, a.record_fps)),
+        console: a.console.map(|addr| (addr, a.console_token)),
     })
 }
 
@@ -651,6 +710,8 @@ struct Launch {
     completion: Option<String>,
     /// `--record DIR` and its frame rate.
     record: Option<(PathBuf, f64)>,
+    /// `--console ADDR` and its token.
+    console: Option<(std::net::SocketAddr, Option<String>)>,
 }
 
 fn launch(a: Launch) -> u8 {
@@ -695,6 +756,12 @@ fn launch(a: Launch) -> u8 {
             }
         }
     };
+    if let Some((addr, None)) = &a.console {
+        if !addr.ip().is_loopback() {
+            eprintln!("error: {}", crate::console::ConsoleError::NeedsToken(*addr));
+            return EXIT_INVALID;
+        }
+    }
     let trace_path = a
         .trace
         .clone()
@@ -796,6 +863,7 @@ fn launch(a: Launch) -> u8 {
         done: &a.done,
         heads: &heads,
         record,
+        console: a.console.clone(),
     };
     let result = rt.block_on(execute(graph, plan, tracer, info));
     if let Some(p) = &progress {
@@ -1040,6 +1108,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         graph,
         completion,
         record: None,
+        console: None,
     })
 }
 

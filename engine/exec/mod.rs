@@ -860,10 +860,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 from: stage.id.clone(),
                 to: g.name(to),
                 branch: None,
-                reason: if by == By::Stage {
-                    first_reason
-                } else {
-                    "operator".into()
+                reason: match by {
+                    By::Stage => first_reason,
+                    // Handed over: the operator declared the stage done.
+                    By::Done => "operator".into(),
+                    By::Skip => "skipped".into(),
                 },
                 inferences: tally.inferences,
                 duration_ms: ms(elapsed),
@@ -960,7 +961,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             from: stage.id.clone(),
             to: g.name(to),
             branch: None,
-            reason: "operator".into(),
+            reason: if matches!(op.action, Action::Goto(_)) {
+                "goto".into()
+            } else {
+                "redo".into()
+            },
             inferences: tally.inferences,
             duration_ms: ms(elapsed),
             rule: None,

@@ -40,6 +40,9 @@ pub enum Action {
     Confirm,
     /// A confirmation is refused: the stage again, from home.
     Reject,
+    /// A request that could not be read (unknown action, a field of the wrong type): refused
+    /// with this error wherever it arrives, so that it is recorded like any other.
+    Invalid { name: String, error: String },
 }
 
 /// Every action's name, as requests and the trace spell them.
@@ -48,8 +51,9 @@ pub const ACTIONS: &[&str] = &[
 ];
 
 impl Action {
-    pub fn name(&self) -> &'static str {
+    pub fn name(&self) -> &str {
         match self {
+            Action::Invalid { name, .. } => name,
             Action::Pause => "pause",
             Action::Resume => "resume",
             Action::Skip => "skip",
@@ -93,6 +97,63 @@ impl Action {
             Action::Goto(t) => Some(t),
             _ => None,
         }
+    }
+}
+
+impl Request {
+    /// Reads a request as the operator protocol sends it: a JSON object `{"action": "goto",
+    /// "target": "kinder#2", "branch": "left", "stage": "gummies", "who": "ana"}` (all but
+    /// `action` optional). A request that cannot be read is still a request, of the action
+    /// [`Action::Invalid`], so that the run refuses and records it; its error names the field.
+    pub fn from_json(bytes: &[u8], channel: &str) -> (Request, oneshot::Receiver<Ack>) {
+        // The action with its branch, stage and sender; or the action's name and the error.
+        type Read = (Action, Option<String>, Option<String>, Option<String>);
+        let read = || -> Result<Read, (String, String)> {
+            let v: serde_json::Value = serde_json::from_slice(bytes)
+                .map_err(|e| ("?".to_owned(), format!("not a JSON object: {e}")))?;
+            let obj = v
+                .as_object()
+                .ok_or_else(|| ("?".to_owned(), "not a JSON object".to_owned()))?;
+            let text = |k: &str| -> Result<Option<String>, String> {
+                match obj.get(k) {
+                    None | Some(serde_json::Value::Null) => Ok(None),
+                    Some(serde_json::Value::String(s)) => Ok(Some(s.clone())),
+                    Some(other) => Err(format!("`{k}`: must be a string, found {other}")),
+                }
+            };
+            let name = text("action")
+                .map_err(|e| ("?".to_owned(), e))?
+                .ok_or_else(|| ("?".to_owned(), "`action`: missing".to_owned()))?;
+            let fail = |e: String| (name.clone(), e);
+            for k in obj.keys() {
+                if !["action", "target", "branch", "stage", "who"].contains(&k.as_str()) {
+                    return Err(fail(format!(
+                        "`{k}`: unknown field (the fields are action, target, branch, stage, who)"
+                    )));
+                }
+            }
+            let target = text("target").map_err(fail)?;
+            let action = Action::parse(&name, target.as_deref())
+                .map_err(|e| fail(format!("`action`: {e}")))?;
+            Ok((
+                action,
+                text("branch").map_err(fail)?,
+                text("stage").map_err(fail)?,
+                text("who").map_err(fail)?,
+            ))
+        };
+        let (action, branch, stage, who) = match read() {
+            Ok(r) => r,
+            Err((name, error)) => (Action::Invalid { name, error }, None, None, None),
+        };
+        let origin = match who {
+            Some(w) => format!("{channel} ({w})"),
+            None => channel.to_owned(),
+        };
+        let (mut req, rx) = Request::new(action, origin);
+        req.branch = branch;
+        req.stage = stage;
+        (req, rx)
     }
 }
 
@@ -164,11 +225,17 @@ pub struct Ack {
 pub struct OperatorHandle(mpsc::UnboundedSender<Request>);
 
 impl OperatorHandle {
-    /// Sends a request; `Err` gives it back when the run has ended.
-    pub fn send(&self, r: Request) -> Result<(), Request> {
-        self.0.send(r).map_err(|e| e.0)
+    /// Sends a request; `Err` when the run has ended (the request is dropped: its sender
+    /// sees no answer).
+    pub fn send(&self, r: Request) -> Result<(), RunEnded> {
+        self.0.send(r).map_err(|_| RunEnded)
     }
 }
+
+/// The run a request was sent to has ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the run has ended")]
+pub struct RunEnded;
 
 /// The receiving half, for [`crate::exec::Executor::with_operator`].
 pub type Requests = mpsc::UnboundedReceiver<Request>;
@@ -217,6 +284,9 @@ impl Phase {
         graph: &TaskGraph,
         branch: Option<&str>,
     ) -> Result<&'static str, String> {
+        if let Action::Invalid { error, .. } = &r.action {
+            return Err(error.clone());
+        }
         let here = self.stage().unwrap_or_default();
         if let Some(s) = r.stage.as_deref().filter(|s| *s != here) {
             return Err(match self.stage() {
@@ -248,6 +318,7 @@ impl Phase {
             (Phase::Running(s) | Phase::Paused(s), Action::Confirm | Action::Reject) => {
                 Err(format!("`{s}` is not waiting for a confirmation"))
             }
+            (_, Action::Invalid { error, .. }) => Err(error.clone()),
             (Phase::Confirming(s), _) => Err(format!(
                 "`{s}` is waiting for a confirmation: confirm, reject, skip, goto or abort"
             )),

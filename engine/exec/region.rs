@@ -638,6 +638,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                         break;
                     };
                     let running: Vec<bool> = futs.iter().map(Option::is_some).collect();
+                    if let Action::Invalid { error, .. } = &req.action {
+                        let error = error.clone();
+                        refuse(&tracer, &clock, req, &error);
+                        continue;
+                    }
                     if req.action == Action::Abort {
                         if stopped.is_some() {
                             refuse(&tracer, &clock, req, "the run is already stopping");

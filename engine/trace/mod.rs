@@ -160,6 +160,8 @@ pub enum Event {
         to: String,
         #[serde(default, skip_serializing_if = "Option::is_none")]
         branch: Option<String>,
+        /// Why: the edge's reason (`completion`, `timeout`, `failure`, `retry`, `rule`, ...),
+        /// or the operator's: `operator` (declared done), `skipped`, `redo`, `goto`.
         reason: String,
         /// Inferences and time spent in the stage attempt that ended.
         inferences: u32,

@@ -259,11 +259,12 @@ impl Summary {
         s
     }
 
-    /// Ids of the stages that ended by completion, in order.
+    /// Ids of the stages that ended by completion (or that the operator declared done), in
+    /// order.
     pub fn completed(&self) -> Vec<&str> {
         self.stages
             .iter()
-            .filter(|r| r.reason.as_deref() == Some("completion"))
+            .filter(|r| matches!(r.reason.as_deref(), Some("completion" | "operator")))
             .map(|r| r.stage.as_str())
             .collect()
     }

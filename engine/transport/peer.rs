@@ -12,6 +12,7 @@
 //! | `<prefix>/robot/home` | robot driver (queryable) | `{pose: f32[dof]}` → `{ok: true}` once home |
 //! | `<prefix>/events` | engine (publisher) | every trace line, JSON |
 //! | `<prefix>/estop` | anyone (put) | the engine stops at once, no home |
+//! | `<prefix>/operator` | engine (queryable) | `{action, target?, branch?, stage?, who?}` → the [`Ack`], JSON (`reply_err` when refused) |
 //!
 //! A peer answers an error with `reply_err({"error": str, "kind": str})`.
 //!
@@ -505,4 +506,105 @@ pub async fn watch_estop(
         })
         .await
         .map_err(|e| PeerError::Zenoh(e.to_string()))
+}
+
+/// How long an operator request waits for the run's answer.
+const OPERATOR_ANSWER: Duration = Duration::from_secs(10);
+
+/// Serves `<prefix>/operator`: each query is an operator request for the run, answered with
+/// its acknowledgement (a refusal as `reply_err`, with the reason).
+pub async fn serve_operator(
+    session: &Session,
+    prefix: &str,
+    handle: crate::exec::OperatorHandle,
+) -> Result<tokio::task::JoinHandle<()>, PeerError> {
+    let q = session
+        .declare_queryable(key(prefix, "operator"))
+        .await
+        .map_err(|e| PeerError::Zenoh(e.to_string()))?;
+    Ok(tokio::spawn(async move {
+        while let Ok(query) = q.recv_async().await {
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
+            let (req, rx) = crate::exec::Request::from_json(&bytes, "zenoh");
+            let ack = ask_run(&handle, req, rx).await;
+            let json = serde_json::to_vec(&ack).unwrap_or_default();
+            let _ = if ack.ok {
+                query.reply(query.key_expr().clone(), json).await
+            } else {
+                query.reply_err(json).await
+            };
+        }
+    }))
+}
+
+/// Sends a request to the run and waits for its answer (bounded).
+pub async fn ask_run(
+    handle: &crate::exec::OperatorHandle,
+    req: crate::exec::Request,
+    rx: tokio::sync::oneshot::Receiver<crate::exec::Ack>,
+) -> crate::exec::Ack {
+    let action = req.action.name().to_owned();
+    let refused = |error: &str| crate::exec::Ack {
+        ok: false,
+        action: action.clone(),
+        state: None,
+        stage: None,
+        branch: None,
+        error: Some(error.into()),
+    };
+    if handle.send(req).is_err() {
+        return refused("the run has ended");
+    }
+    match tokio::time::timeout(OPERATOR_ANSWER, rx).await {
+        Ok(Ok(ack)) => ack,
+        Ok(Err(_)) => refused("the run ended before it read the request"),
+        Err(_) => refused("the run did not answer within 10 s"),
+    }
+}
+
+/// What the engine answered an operator request.
+pub enum OperatorAnswer {
+    Accepted(crate::exec::Ack),
+    Refused(crate::exec::Ack),
+}
+
+/// Sends one operator request (`seqrun ctl`): waits for the engine's `<prefix>/operator`, then
+/// for its answer, each up to `timeout`.
+pub async fn operator_request(
+    session: &Session,
+    prefix: &str,
+    request: &serde_json::Value,
+    timeout: Duration,
+) -> Result<OperatorAnswer, PeerError> {
+    let q = querier(session, key(prefix, "operator"), timeout).await?;
+    wait_for(
+        session,
+        &q,
+        "engine",
+        tokio::time::Instant::now() + timeout,
+        timeout,
+    )
+    .await?;
+    let payload = serde_json::to_vec(request).expect("a JSON value");
+    let no_answer = || PeerError::NoPeer {
+        what: "engine".into(),
+        key: q.key_expr().to_string(),
+        secs: timeout.as_secs_f64(),
+        peers: "an engine that did not answer".into(),
+    };
+    let decode = |b: &[u8]| {
+        serde_json::from_slice::<crate::exec::Ack>(b).map_err(|e| {
+            PeerError::Zenoh(format!(
+                "the engine's answer is not an acknowledgement: {e}"
+            ))
+        })
+    };
+    match ask(&q, payload).await.map_err(PeerError::Zenoh)? {
+        Some(Answer::Ok(b)) => Ok(OperatorAnswer::Accepted(decode(&b)?)),
+        Some(Answer::Err(b)) => Ok(OperatorAnswer::Refused(decode(&b)?)),
+        None => Err(no_answer()),
+    }
 }

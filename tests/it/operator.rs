@@ -295,7 +295,7 @@ fn skip_goes_on_but_the_run_does_not_succeed() {
         no_script,
     );
     let tr = transitions(&r);
-    assert!(tr.contains(&t("snickers#1 snickers#2 operator")), "{tr:?}");
+    assert!(tr.contains(&t("snickers#1 snickers#2 skipped")), "{tr:?}");
     assert_eq!(r.result.outcome, RunOutcome::Failed);
     assert_eq!(
         r.result.reason.as_deref(),
@@ -313,7 +313,7 @@ fn redo_runs_the_stage_again_from_home_as_its_next_attempt() {
         no_script,
     );
     assert_eq!(r.result.outcome, RunOutcome::Success);
-    assert_eq!(transitions(&r)[0], t("gummies gummies operator"));
+    assert_eq!(transitions(&r)[0], t("gummies gummies redo"));
     let attempts: Vec<u32> = r
         .events
         .iter()
@@ -354,7 +354,7 @@ fn goto_jumps_to_a_stage_and_an_unknown_one_is_refused_with_a_suggestion() {
     assert!(!r.acks[0].ok && r.acks[0].error.as_deref().unwrap().contains("snickers#1"));
     // The refused request changed nothing: gummies went on to its second reply.
     assert!(ops[1].1);
-    assert_eq!(transitions(&r)[0], t("gummies snickers#1 operator"));
+    assert_eq!(transitions(&r)[0], t("gummies snickers#1 goto"));
     // Like a rule's jump: the stages jumped over are not run, and the run reaches its end.
     assert_eq!(r.result.outcome, RunOutcome::Success);
     assert_eq!(r.result.completed, 3);
@@ -533,7 +533,7 @@ fn an_operator_confirms_one_stage_and_rejects_the_other_which_runs_again() {
     assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
     let tr = transitions(&r);
     assert_eq!(tr[1], t("kinder#1 kinder#2 completion"));
-    assert_eq!(tr[2], t("kinder#2 kinder#2 operator"));
+    assert_eq!(tr[2], t("kinder#2 kinder#2 redo"));
     assert_eq!(tr[3], t("kinder#2 snickers#1 completion"));
     // Waiting for a confirmation, the robot is home: home comes before it.
     let k = r
