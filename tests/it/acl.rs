@@ -141,3 +141,80 @@ fn without_the_right_credentials_no_peer_moves_the_robot_or_stops_the_engine() {
         "a rogue e-stop was obeyed"
     );
 }
+
+/// `seqrun ctl` as a role of the lab deployment: its exit code and stderr.
+fn ctl_as(role: &str, port: u16, action: &str) -> (i32, String) {
+    let out = Command::new(BIN)
+        .args(["ctl", action, "--zenoh-config"])
+        .arg(format!("examples/acl/{role}.json5"))
+        .args([
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--timeout",
+            "3",
+            "--who",
+            role,
+        ])
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn only_the_operator_role_may_pause_or_skip() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let trace = dir.path().join("t.jsonl");
+    let mut engine = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--vla",
+            "sim",
+            "--robot",
+            "sim",
+            "--sim-pace",
+            "4x",
+            "--zenoh-config",
+            "examples/acl/engine.json5",
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "-q",
+            "--trace",
+            trace.to_str().unwrap(),
+        ])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_lines(&trace, 5);
+    // The robot driver's credentials: the engine's operator queryable is not even visible.
+    let (code, err) = ctl_as("robot", port, "pause");
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("operator role"), "{err}");
+    let (code, err) = ctl_as("operator", port, "pause");
+    assert_eq!(code, 0, "{err}");
+    let (code, err) = ctl_as("vla", port, "skip");
+    assert_eq!(code, 3, "{err}");
+    let (code, err) = ctl_as("operator", port, "resume");
+    assert_eq!(code, 0, "{err}");
+    let status = wait_exit(&mut engine, 60);
+    assert_eq!(status.code(), Some(0));
+    let ev = events(&trace);
+    let ops: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["event"] == "operator")
+        .map(|e| (e["action"].as_str().unwrap(), e["origin"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        ops,
+        [
+            ("pause", "zenoh (operator)"),
+            ("resume", "zenoh (operator)")
+        ]
+    );
+    assert!(!ev.iter().any(|e| e["reason"] == "skipped"));
+    assert_eq!(ev.last().unwrap()["outcome"], "success");
+}

@@ -629,3 +629,327 @@ fn in_a_region_pause_reaches_every_branch_and_done_names_its_branch() {
     assert_eq!(stops, 2);
     assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
 }
+
+// --- From outside the process: `seqrun ctl` over zenoh, the console over HTTP. ---
+
+use crate::common::{BIN, Peer, events, free_port, wait_exit};
+use std::process::{Command, Stdio};
+
+/// `seqrun ctl ...`: its exit code, stdout and stderr.
+fn ctl(port: u16, args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(BIN)
+        .arg("ctl")
+        .args(args)
+        .args([
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--timeout",
+            "5",
+        ])
+        .env("USER", "ana")
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Waits until the trace has an event for which `f` holds.
+fn wait_for(trace: &std::path::Path, what: &str, f: impl Fn(&serde_json::Value) -> bool) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let text = std::fs::read_to_string(trace).unwrap_or_default();
+        if text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .any(|e| f(&e))
+        {
+            return;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no {what} in the trace"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The engine on the simulator at 4x, with `extra` (zenoh or the console).
+fn engine_at_pace(trace: &std::path::Path, extra: &[&str]) -> Peer {
+    let child = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--sim-pace",
+            "4x",
+            "-q",
+            "--trace",
+        ])
+        .arg(trace)
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    Peer {
+        child,
+        name: "engine".into(),
+    }
+}
+
+#[test]
+fn over_zenoh_ctl_pauses_resumes_hands_over_and_bad_requests_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let mut engine = engine_at_pace(
+        &trace,
+        &["--vla", "sim", "--robot", "sim", "--listen", &listen],
+    );
+    wait_for(&trace, "gummies", |e| e["event"] == "inference");
+
+    // Unknown actions are refused before anything is sent.
+    let (code, _, err) = ctl(port, &["pase"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("did you mean `pause`"), "{err}");
+
+    let (code, out, err) = ctl(port, &["pause"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out.trim(), "pause: paused (stage gummies)");
+    let (code, _, err) = ctl(port, &["pause"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("refused: pause: `gummies` is already paused"),
+        "{err}"
+    );
+    let (code, _, err) = ctl(port, &["goto", "snicker#2"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("did you mean `snickers#2`?"), "{err}");
+    let (code, _, err) = ctl(port, &["done", "--stage", "kinder#1"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("stage `kinder#1` is not the current stage (`gummies` is)"),
+        "{err}"
+    );
+
+    // A malformed request on the wire: refused with the field, as reply_err.
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (refused, ack) = rt.block_on(async {
+        let mut cfg = zenoh::Config::default();
+        cfg.insert_json5("mode", r#""client""#).unwrap();
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        cfg.insert_json5("connect/endpoints", &format!(r#"["{listen}"]"#))
+            .unwrap();
+        let s = zenoh::open(cfg).await.unwrap();
+        let replies = s
+            .get("seqrun/operator")
+            .payload(r#"{"action": 7}"#)
+            .timeout(Duration::from_secs(5))
+            .await
+            .unwrap();
+        let reply = replies.recv_async().await.unwrap();
+        let out = match reply.result() {
+            Ok(_) => (false, String::new()),
+            Err(e) => (true, e.payload().try_to_string().unwrap().into_owned()),
+        };
+        let _ = s.close().await;
+        out
+    });
+    assert!(refused);
+    let ack: serde_json::Value = serde_json::from_str(&ack).unwrap();
+    assert_eq!(ack["ok"], false);
+    assert_eq!(ack["error"], "`action`: must be a string, found 7");
+
+    // Paused all along: the robot stopped, nothing asked.
+    let ev = events(&trace);
+    let paused = ev
+        .iter()
+        .position(|e| e["event"] == "operator" && e["action"] == "pause")
+        .unwrap();
+    assert_eq!(ev[paused]["origin"], "zenoh (ana)");
+    assert_eq!(ev[paused + 1]["event"], "stop");
+    assert_eq!(ev[paused + 1]["reason"], "pause");
+    assert!(!ev[paused..].iter().any(|e| e["event"] == "inference"));
+
+    let (code, out, err) = ctl(port, &["resume", "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let ack: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(ack["state"], "running");
+    wait_for(&trace, "kinder#1", |e| {
+        e["event"] == "inference" && e["stage"] == "kinder#1"
+    });
+    let (code, out, err) = ctl(port, &["done"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.starts_with("done: homing (stage kinder#1"), "{out}");
+
+    let status = wait_exit(&mut engine.child, 60);
+    assert_eq!(status.code(), Some(0));
+    let ev = events(&trace);
+    let handed: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition" && e["reason"] == "operator")
+        .collect();
+    assert_eq!(handed.len(), 1);
+    assert_eq!(handed[0]["from"], "kinder#1");
+    let refused: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "operator" && e["accepted"] == false)
+        .map(|e| e["action"].as_str().unwrap())
+        .collect();
+    assert_eq!(refused, ["pause", "goto", "done", "?"]);
+    assert_eq!(ev.last().unwrap()["outcome"], "success");
+    // No engine: exit 3.
+    let (code, _, err) = ctl(free_port(), &["pause"]);
+    assert_eq!(code, 3, "{err}");
+}
+
+/// One HTTP/1.1 request to the console: status and body.
+fn http(port: u16, method: &str, path: &str, headers: &[&str], body: &str) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for h in headers {
+        req.push_str(h);
+        req.push_str("\r\n");
+    }
+    req.push_str("\r\n");
+    req.push_str(body);
+    s.write_all(req.as_bytes()).unwrap();
+    let mut raw = Vec::new();
+    let _ = s.read_to_end(&mut raw);
+    let out = String::from_utf8_lossy(&raw);
+    let status = out[9..12].parse().unwrap();
+    let body = out.split_once("\r\n\r\n").map_or("", |(_, b)| b).to_owned();
+    (status, body)
+}
+
+#[test]
+fn the_console_asks_for_its_token_survives_a_dropped_stream_and_acts_on_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let port = free_port();
+    let addr = format!("127.0.0.1:{port}");
+    // Off loopback, a token is required.
+    let out = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--console",
+            "0.0.0.0:0",
+            "-q",
+            "--trace",
+        ])
+        .arg(dir.path().join("refused.jsonl"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--console-token"));
+
+    let mut engine = engine_at_pace(&trace, &["--console", &addr, "--console-token", "s3cret"]);
+    wait_for(&trace, "gummies", |e| e["event"] == "inference");
+    assert_eq!(http(port, "GET", "/", &[], "").0, 401);
+    assert_eq!(
+        http(
+            port,
+            "GET",
+            "/api/task",
+            &["Authorization: Bearer wrong"],
+            ""
+        )
+        .0,
+        401
+    );
+    let (code, page) = http(port, "GET", "/?token=s3cret", &[], "");
+    assert_eq!(code, 200);
+    assert!(page.contains("<title>seqrun console</title>"));
+    let pause = r#"{"action": "pause"}"#;
+    assert_eq!(http(port, "POST", "/api/operator", &[], pause).0, 401);
+
+    // A stream dropped in the middle changes nothing.
+    {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.write_all(b"GET /events?token=s3cret HTTP/1.1\r\nHost: x\r\n\r\n")
+            .unwrap();
+        let mut buf = [0u8; 4096];
+        let n = s.read(&mut buf).unwrap();
+        assert!(String::from_utf8_lossy(&buf[..n]).contains("text/event-stream"));
+    }
+    let auth = "Authorization: Bearer s3cret";
+    let (code, body) = http(port, "POST", "/api/operator", &[auth], pause);
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains(r#""state":"paused""#), "{body}");
+    let (code, body) = http(
+        port,
+        "POST",
+        "/api/operator",
+        &[auth],
+        r#"{"action": "resume", "bogus": 1}"#,
+    );
+    assert_eq!(code, 400);
+    assert!(body.contains("`bogus`: unknown field"), "{body}");
+    let (code, _) = http(
+        port,
+        "POST",
+        "/api/operator",
+        &[auth],
+        r#"{"action": "confirm"}"#,
+    );
+    assert_eq!(code, 409);
+    let (code, body) = http(
+        port,
+        "POST",
+        "/api/operator",
+        &[auth],
+        r#"{"action": "resume"}"#,
+    );
+    assert_eq!(code, 200, "{body}");
+    let (code, cams) = http(port, "GET", "/api/images", &[auth], "");
+    assert_eq!(code, 200);
+    let cams: serde_json::Value = serde_json::from_str(&cams).unwrap();
+    let cam = cams[0]["name"].as_str().unwrap().to_owned();
+    let (code, png) = http(port, "GET", &format!("/image/{cam}?token=s3cret"), &[], "");
+    assert_eq!(code, 200);
+    assert!(png[..8].contains("PNG"), "not a PNG");
+
+    let status = wait_exit(&mut engine.child, 60);
+    assert_eq!(status.code(), Some(0));
+    let ev = events(&trace);
+    let ops: Vec<(&str, bool)> = ev
+        .iter()
+        .filter(|e| e["event"] == "operator")
+        .map(|e| {
+            (
+                e["action"].as_str().unwrap(),
+                e["accepted"].as_bool().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        ops,
+        [
+            ("pause", true),
+            ("resume", false),
+            ("confirm", false),
+            ("resume", true)
+        ]
+    );
+    assert!(ev.iter().filter(|e| e["event"] == "operator").all(|e| {
+        e["origin"]
+            .as_str()
+            .unwrap()
+            .starts_with("console 127.0.0.1:")
+    }));
+}
