@@ -56,6 +56,9 @@ enum Cmd {
     Sweep(SweepArgs),
     /// Plot p over time, with the thresholds, stage boundaries and transitions (SVG).
     Plot(PlotArgs),
+    /// A finished run as one self-contained HTML file: timeline, p per stage, transitions,
+    /// faults, operator actions.
+    Report(ReportArgs),
     /// Continue a run from the first stage its trace did not complete.
     Resume(run::ResumeArgs),
     /// The simulator as a separate process, and recording its episodes.
@@ -194,6 +197,34 @@ fn plot(a: PlotArgs) -> u8 {
     }
 }
 
+#[derive(Debug, clap::Args)]
+struct ReportArgs {
+    /// The trace.
+    trace: PathBuf,
+    /// The HTML file to write.
+    #[arg(short, long, value_name = "FILE.html")]
+    output: PathBuf,
+}
+
+fn html_report(a: ReportArgs) -> u8 {
+    let Some(traces) = read_traces(std::slice::from_ref(&a.trace)) else {
+        return EXIT_INVALID;
+    };
+    // A run that never asked the VLA has no p to draw; the rest of the report stands.
+    let plot = crate::trace::plot::plot_svg(&traces[0]).ok();
+    let html = crate::trace::html::report(&traces[0], plot.as_deref());
+    match std::fs::write(&a.output, html) {
+        Ok(()) => {
+            println!("wrote {}", a.output.display());
+            EXIT_OK
+        }
+        Err(e) => {
+            eprintln!("error: cannot write {}: {e}", a.output.display());
+            EXIT_INVALID
+        }
+    }
+}
+
 // One argument, many values: clap needs them wrapped.
 #[derive(Debug, Clone)]
 struct Thresholds(Vec<f64>);
@@ -326,6 +357,7 @@ pub fn main() -> ExitCode {
         Cmd::Check(a) => check(a),
         Cmd::Bench(c) => bench::bench(c),
         Cmd::Ctl(a) => ctl::ctl(a),
+        Cmd::Report(a) => html_report(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema => {
             print!("{}", spec::json_schema_text());

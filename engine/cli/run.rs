@@ -539,7 +539,9 @@ async fn execute(
             let clock = SimClock::for_pace(pace, WallClock::default().origin());
             let sim = Sim::with_clock(graph, cfg, Some(tracer), clock);
             sim.world.assume_done(done);
-            return drive(w, sim.vla, c.tap(sim.robot), sim.clock).await;
+            let result = drive(w, sim.vla, c.tap(sim.robot), sim.clock).await;
+            c.drain().await;
+            return result;
         }
         let sim = Sim::new(graph, cfg, Some(tracer.clone()));
         sim.world.assume_done(done);
@@ -632,6 +634,9 @@ async fn execute(
         (Some(vla), Some(robot)) => drive(w, vla, tap(c, robot), clock).await,
     };
     serving.abort();
+    if let Some(c) = &console {
+        c.drain().await;
+    }
     // Let the last live events go out before the session closes.
     tokio::time::sleep(Duration::from_millis(50)).await;
     let _ = session.close().await;

@@ -129,6 +129,24 @@ impl Console {
         })
     }
 
+    /// Once the run has ended: waits (up to 3 s) until every open page was sent every line,
+    /// so that the page shows how the run ended before the process exits.
+    pub async fn drain(&self) {
+        let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(3);
+        loop {
+            let behind = {
+                let l = self.shared.lines.lock().unwrap_or_else(|p| p.into_inner());
+                l.1.len()
+            };
+            if behind == 0 || tokio::time::Instant::now() >= deadline {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+        // The last write leaves the socket.
+        tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+    }
+
     /// The trace sink that feeds the page.
     pub fn sink(&self) -> impl TraceSink + 'static {
         Feed(self.shared.clone())

@@ -11,6 +11,7 @@
 
 pub mod analyze;
 pub mod evidence;
+pub mod html;
 pub mod plot;
 pub mod summary;
 pub mod sweep;

@@ -79,6 +79,18 @@ fn stages(events: &[Event]) -> (String, Vec<StageRun>) {
 
 /// Draws the trace's `p` into an SVG file.
 pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
+    let svg = plot_svg(events)?;
+    std::fs::write(path, svg).map_err(|e| PlotError(format!("{}: {e}", path.display())))
+}
+
+/// The trace's `p` as an SVG document.
+pub fn plot_svg(events: &[Event]) -> Result<String, PlotError> {
+    let mut svg = String::new();
+    draw(events, &mut svg)?;
+    Ok(svg)
+}
+
+fn draw(events: &[Event], out: &mut String) -> Result<(), PlotError> {
     let err = |e: &dyn std::fmt::Display| PlotError(e.to_string());
     let (task, runs) = stages(events);
     if runs.iter().all(|r| r.points.is_empty()) {
@@ -98,7 +110,7 @@ pub fn plot(events: &[Event], path: &Path) -> Result<(), PlotError> {
         }
     }
     let height = 520 + 360 * (lanes.len().saturating_sub(1)) as u32;
-    let root = SVGBackend::new(path, (1400, height)).into_drawing_area();
+    let root = SVGBackend::with_string(out, (1400, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let areas = root.split_evenly((lanes.len(), 1));
     for (lane, area) in lanes.iter().zip(&areas) {
