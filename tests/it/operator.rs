@@ -953,3 +953,180 @@ fn the_console_asks_for_its_token_survives_a_dropped_stream_and_acts_on_the_run(
             .starts_with("console 127.0.0.1:")
     }));
 }
+
+#[derive(Clone, Copy, Debug)]
+enum Via {
+    Ctl,
+    Console,
+}
+
+/// Every stage of candy asks for confirmation; each answer, by `a` or `b` in turn, is one of
+/// the operator's actions. Returns the run's trace.
+fn answered_by(a: Via, b: Via) -> Vec<serde_json::Value> {
+    let dir = tempfile::tempdir().unwrap();
+    let task = crate::common::candy_with(dir.path(), "  confirm: operator");
+    let trace = dir.path().join("t.jsonl");
+    let (zport, hport) = (free_port(), free_port());
+    let listen = format!("tcp/127.0.0.1:{zport}");
+    let console = format!("127.0.0.1:{hport}");
+    let child = Command::new(BIN)
+        .args([
+            "run",
+            &task,
+            "--sim-pace",
+            "4x",
+            "-q",
+            "--vla",
+            "sim",
+            "--robot",
+            "sim",
+        ])
+        .args(["--listen", &listen, "--console", &console, "--trace"])
+        .arg(&trace)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut engine = Peer {
+        child,
+        name: "engine".into(),
+    };
+    let act = |via: Via, action: &str, target: Option<&str>| match via {
+        Via::Ctl => {
+            let mut args = vec![action];
+            args.extend(target);
+            let (code, _, err) = ctl(zport, &args);
+            assert_eq!(code, 0, "ctl {action}: {err}");
+        }
+        Via::Console => {
+            let body = match target {
+                Some(t) => format!(r#"{{"action": "{action}", "target": "{t}"}}"#),
+                None => format!(r#"{{"action": "{action}"}}"#),
+            };
+            let (code, ack) = http(hport, "POST", "/api/operator", &[], &body);
+            assert_eq!(code, 200, "console {action}: {ack}");
+        }
+    };
+    let mut asked = 0;
+    let mut wait_confirmation = |stage: &str| {
+        asked += 1;
+        let n = asked;
+        wait_for(&trace, &format!("confirmation {n} ({stage})"), |e| {
+            e["event"] == "confirmation" && e["stage"] == stage && {
+                let text = std::fs::read_to_string(&trace).unwrap();
+                text.matches(r#""event":"confirmation""#).count() >= n
+            }
+        });
+    };
+    wait_confirmation("gummies");
+    act(a, "redo", None);
+    wait_confirmation("gummies");
+    act(b, "confirm", None);
+    wait_confirmation("kinder#1");
+    act(a, "reject", None);
+    wait_confirmation("kinder#1");
+    act(b, "skip", None);
+    wait_confirmation("kinder#2");
+    act(a, "goto", Some("snickers#2"));
+    wait_confirmation("snickers#2");
+    act(b, "done", None);
+    wait_confirmation("lollipop");
+    act(a, "abort", None);
+    let status = wait_exit(&mut engine.child, 60);
+    assert_eq!(status.code(), Some(1));
+    events(&trace)
+}
+
+fn check_answered(ev: &[serde_json::Value], a: &str, b: &str) {
+    let ops: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["event"] == "operator")
+        .map(|e| {
+            assert_eq!(e["accepted"], true, "{e}");
+            let origin = e["origin"].as_str().unwrap();
+            (
+                e["action"].as_str().unwrap(),
+                if origin.starts_with("zenoh") {
+                    "ctl"
+                } else {
+                    "console"
+                },
+            )
+        })
+        .collect();
+    assert_eq!(
+        ops,
+        [
+            ("redo", a),
+            ("confirm", b),
+            ("reject", a),
+            ("skip", b),
+            ("goto", a),
+            ("done", b),
+            ("abort", a)
+        ]
+    );
+    let moves: Vec<String> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| {
+            format!(
+                "{} {} {}",
+                e["from"].as_str().unwrap(),
+                e["to"].as_str().unwrap(),
+                e["reason"].as_str().unwrap()
+            )
+        })
+        .collect();
+    assert_eq!(
+        moves,
+        [
+            "gummies gummies redo",
+            "gummies kinder#1 completion",
+            "kinder#1 kinder#1 redo",
+            "kinder#1 kinder#2 skipped",
+            "kinder#2 snickers#2 goto",
+            "snickers#2 lollipop completion",
+        ]
+    );
+    let last = ev.last().unwrap();
+    assert_eq!(last["outcome"], "aborted");
+    assert!(
+        last["reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("operator abort (zenoh")
+            == (a == "ctl")
+    );
+}
+
+#[test]
+fn every_answer_to_a_confirmation_works_from_ctl_and_from_the_console() {
+    let ev = answered_by(Via::Ctl, Via::Console);
+    check_answered(&ev, "ctl", "console");
+    let ev = answered_by(Via::Console, Via::Ctl);
+    check_answered(&ev, "console", "ctl");
+}
+
+#[test]
+fn done_while_going_home_is_refused_and_the_next_stage_is_not_touched() {
+    let stopped_for_completion: Trigger = Box::new(
+        |e| matches!(e, Event::Stop { stage, reason, .. } if stage == "gummies" && reason == "completion"),
+    );
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(9),
+        vec![(stopped_for_completion, Action::Done, None)],
+        no_script,
+    );
+    assert_eq!(
+        operator_events(&r),
+        [(
+            "done".into(),
+            false,
+            Some("`gummies` is going home; ask again once it is home".into())
+        )]
+    );
+    assert_eq!(r.acks[0].state.as_deref(), Some("homing"));
+    assert!(!transitions(&r).iter().any(|t| t.2 == "operator"));
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+}
