@@ -1130,3 +1130,76 @@ fn done_while_going_home_is_refused_and_the_next_stage_is_not_touched() {
     assert!(!transitions(&r).iter().any(|t| t.2 == "operator"));
     assert_eq!(r.result.outcome, RunOutcome::Success);
 }
+
+#[test]
+fn the_gate_keeps_its_count_across_a_pause() {
+    // Debounce 3: gummies completes at its third low reply in a row. Paused at the first one
+    // (the gate holds), resumed 2 s later: the two low replies after the pause complete it.
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace("  debounce: 1 ", "  debounce: 3 ");
+    let task = dir.path().join("candy.yaml");
+    std::fs::write(&task, text).unwrap();
+    let task = task.to_str().unwrap();
+    let first_hold: Trigger = Box::new(
+        |e| matches!(e, Event::Inference { stage, gate: seqrun::trace::GateDecision::Hold, .. } if stage == "gummies"),
+    );
+    let resume_later = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
+        loop {
+            clock.sleep(Duration::from_millis(10)).await;
+            if memory
+                .events()
+                .iter()
+                .any(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
+            {
+                break;
+            }
+        }
+        clock.sleep(Duration::from_secs(2)).await;
+        let (req, ack) = Request::new(Action::Resume, "script");
+        handle.send(req).unwrap();
+        let _ = ack.await;
+    };
+    let r = operated(
+        task,
+        seed(1),
+        vec![(first_hold, Action::Pause, None)],
+        resume_later,
+    );
+    let gates: Vec<String> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Inference { stage, gate, .. } if stage == "gummies" => {
+                Some(format!("{gate:?}").to_lowercase())
+            }
+            Event::Operator { action, .. } => Some(action.clone()),
+            _ => None,
+        })
+        .skip_while(|g| g != "hold")
+        .collect();
+    assert_eq!(gates, ["hold", "pause", "resume", "hold", "complete"]);
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+}
+
+#[test]
+fn the_consoles_estop_stops_the_run_without_sending_the_robot_home() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let port = free_port();
+    let mut engine = engine_at_pace(&trace, &["--console", &format!("127.0.0.1:{port}")]);
+    wait_for(&trace, "kinder#1", |e| {
+        e["event"] == "inference" && e["stage"] == "kinder#1"
+    });
+    let (code, body) = http(port, "POST", "/api/estop", &[], "");
+    assert_eq!(code, 200, "{body}");
+    let status = wait_exit(&mut engine.child, 30);
+    assert_eq!(status.code(), Some(1));
+    let ev = events(&trace);
+    let n = ev.len();
+    assert_eq!(ev[n - 1]["outcome"], "aborted");
+    assert_eq!(ev[n - 1]["reason"], "estop");
+    assert_eq!(ev[n - 2]["event"], "stop");
+    assert_eq!(ev[n - 2]["reason"], "estop");
+}
