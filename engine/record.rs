@@ -9,8 +9,9 @@
 //! after the safety rules), `timestamp` (`frame_index / fps`), `frame_index`, `episode_index`,
 //! `index`, `task_index`, `subtask.in_progress` (1 while the subtask is in progress, 0 once it
 //! is done: the paper's 1…1 0…0) and `subtask.label_source`: `truth` where the simulator says
-//! when the work was done, else `transition` (every executed frame of an attempt was in
-//! progress: the stage had not completed when it was executed). With `features` in the replies,
+//! when the work was done, `operator` where the operator said how the attempt ended (`done`,
+//! or the answer to a confirmation), else `transition` (every executed frame of an attempt was
+//! in progress: the stage had not completed when it was executed). With `features` in the replies,
 //! `observation.vla_features` holds them (the reply whose chunk the frame executes), which
 //! `seqrun head fit` reads.
 //!
@@ -75,6 +76,20 @@ struct Episode {
     done: bool,
     /// Labelled by ground truth (the robot is simulated).
     truth: bool,
+    /// The operator said how the attempt ended (`done`, `confirm` or `reject`).
+    operator: bool,
+}
+
+impl Episode {
+    fn label_source(&self) -> &'static str {
+        if self.truth {
+            "truth"
+        } else if self.operator {
+            "operator"
+        } else {
+            "transition"
+        }
+    }
 }
 
 struct Frame {
@@ -255,8 +270,21 @@ impl TraceSink for Recorder {
                     frames: Vec::new(),
                     done: false,
                     truth,
+                    operator: false,
                 });
                 s.features = None;
+            }
+            Event::Operator {
+                action,
+                stage: Some(stage),
+                accepted: true,
+                ..
+            } if matches!(action.as_str(), "done" | "confirm" | "reject") => {
+                if let Some(ep) = self.lock().current.as_mut() {
+                    if &ep.stage == stage {
+                        ep.operator = true;
+                    }
+                }
             }
             Event::Truth { stage, what, .. } if what == "complete" => {
                 if let Some(ep) = self.lock().current.as_mut() {
@@ -296,7 +324,7 @@ impl State {
             task: self.tasks[ep.task_index].clone(),
             length: ep.frames.len(),
             from,
-            label_source: if ep.truth { "truth" } else { "transition" },
+            label_source: ep.label_source(),
         });
         self.write_meta()
     }
@@ -374,7 +402,7 @@ impl State {
             "subtask.in_progress",
             ints(&|i| i64::from(ep.frames[i].in_progress)),
         );
-        let source = if ep.truth { "truth" } else { "transition" };
+        let source = ep.label_source();
         add(
             "subtask.label_source",
             Arc::new(StringArray::from(vec![source; n])),

@@ -312,3 +312,76 @@ fn on_a_robot_without_ground_truth_the_labels_come_from_the_transitions() {
         .sum();
     assert_eq!(rows as u64, steps);
 }
+
+#[test]
+fn on_a_robot_the_operators_answers_label_the_attempts_they_end() {
+    // Every stage asks for confirmation; each is confirmed with `seqrun ctl`, so every episode's
+    // labels come from the operator.
+    let dir = tempfile::tempdir().unwrap();
+    let task = crate::common::candy_with(dir.path(), "  confirm: operator");
+    let port = crate::common::free_port();
+    let engine_port = crate::common::free_port();
+    let _robot = crate::common::python_robot(port, &["--hz", "1000", "--image", "3x24x32"]);
+    let dataset = dir.path().join("ds");
+    let trace = dir.path().join("t.jsonl");
+    let mut child = Command::new(crate::common::BIN)
+        .args([
+            "run",
+            &task,
+            "--vla",
+            "sim",
+            "--robot",
+            "zenoh",
+            "--sim-pace",
+            PACE,
+        ])
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+        .args(["--listen", &format!("tcp/127.0.0.1:{engine_port}"), "-q"])
+        .arg("--record")
+        .arg(&dataset)
+        .arg("--trace")
+        .arg(&trace)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    for n in 1..=6 {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while std::fs::read_to_string(&trace)
+            .unwrap_or_default()
+            .matches(r#""event":"confirmation""#)
+            .count()
+            < n
+        {
+            assert!(std::time::Instant::now() < deadline, "no confirmation {n}");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let out = Command::new(crate::common::BIN)
+            .args(["ctl", "confirm", "--connect"])
+            .arg(format!("tcp/127.0.0.1:{engine_port}"))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let status = crate::common::wait_exit(&mut child, 60);
+    assert_eq!(status.code(), Some(0));
+    let script = format!(
+        "import pyarrow.dataset as ds, pyarrow.parquet as pq, glob\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table()\n\
+         assert set(t.column('subtask.label_source').to_pylist()) == {{'operator'}}\n\
+         print(t.num_rows)",
+        d = dataset.display()
+    );
+    let out = Command::new(python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
