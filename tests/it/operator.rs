@@ -1203,3 +1203,63 @@ fn the_consoles_estop_stops_the_run_without_sending_the_robot_home() {
     assert_eq!(ev[n - 2]["event"], "stop");
     assert_eq!(ev[n - 2]["reason"], "estop");
 }
+
+#[test]
+fn pipelined_a_pause_drops_the_request_in_flight_and_resumes_from_a_fresh_observation() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = crate::common::candy_with(dir.path(), "  inference: pipelined");
+    // At 1.23 s gummies is executing its chunk with the next request in flight.
+    let pause_then_resume = |handle: OperatorHandle, clock: seqrun::sim::SimClock, _: Memory| async move {
+        clock.sleep(Duration::from_millis(1230)).await;
+        let (req, ack) = Request::new(Action::Pause, "script");
+        handle.send(req).unwrap();
+        assert!(ack.await.unwrap().ok);
+        clock.sleep(Duration::from_secs(1)).await;
+        let (req, ack) = Request::new(Action::Resume, "script");
+        handle.send(req).unwrap();
+        let _ = ack.await;
+    };
+    let r = operated(
+        &task,
+        seed(2),
+        vec![(nth_inference("kinder#1", 3), Action::Done, None)],
+        pause_then_resume,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    let k = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "pause"))
+        .unwrap();
+    // The actions executed so far, the request in flight dropped, then the stop.
+    let after: Vec<&str> = r.events[k + 1..]
+        .iter()
+        .take_while(|e| !matches!(e, Event::Operator { .. }))
+        .map(|e| match e {
+            Event::Actions { .. } => "actions",
+            Event::Dropped { .. } => "dropped",
+            Event::Stop { reason, .. } if reason == "pause" => "stop",
+            _ => "other",
+        })
+        .collect();
+    assert!(after.ends_with(&["dropped", "stop"]), "{after:?}");
+    let resumed = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "resume"))
+        .unwrap();
+    // The same attempt goes on: the next reply is the next of gummies.
+    let n_before = r.events[..k]
+        .iter()
+        .filter(|e| matches!(e, Event::Inference { .. }))
+        .count() as u32;
+    let next = r.events[resumed + 1..]
+        .iter()
+        .find_map(|e| match e {
+            Event::Inference { n, stage, .. } => Some((stage.as_str(), *n)),
+            _ => None,
+        })
+        .unwrap();
+    assert_eq!(next, ("gummies", n_before + 1));
+    assert!(transitions(&r).contains(&t("kinder#1 kinder#2 operator")));
+}
