@@ -235,6 +235,13 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
             s.faults, s.late_replies
         );
     }
+    if s.operator_actions > 0 || s.operator_refused > 0 || s.unanswered_confirmations > 0 {
+        let _ = writeln!(
+            out,
+            "operator: {} actions, {} refused, {} confirmations unanswered",
+            s.operator_actions, s.operator_refused, s.unanswered_confirmations
+        );
+    }
     if !s.packed.is_empty() || !s.left_undone.is_empty() {
         let _ = writeln!(out, "ground truth: done in order: {}", s.packed.join(", "));
         let errors = if s.sequence_errors.is_empty() {

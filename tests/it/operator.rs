@@ -689,7 +689,7 @@ fn engine_at_pace(trace: &std::path::Path, extra: &[&str]) -> Peer {
         ])
         .arg(trace)
         .args(extra)
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -805,6 +805,19 @@ fn over_zenoh_ctl_pauses_resumes_hands_over_and_bad_requests_are_refused() {
         .map(|e| e["action"].as_str().unwrap())
         .collect();
     assert_eq!(refused, ["pause", "goto", "done", "?"]);
+    let mut out = String::new();
+    use std::io::Read;
+    engine
+        .child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(
+        out.contains("operator: 3 actions, 4 refused, 0 confirmations unanswered"),
+        "{out}"
+    );
     assert_eq!(ev.last().unwrap()["outcome"], "success");
     // No engine: exit 3.
     let (code, _, err) = ctl(free_port(), &["pause"]);
