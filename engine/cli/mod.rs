@@ -48,8 +48,8 @@ enum Cmd {
     Check(CheckArgs),
     /// Print the compiled stage graph.
     Graph(GraphArgs),
-    /// Print the JSON Schema of task files.
-    Schema,
+    /// Print the JSON Schema of task files (or of the operator protocol's messages).
+    Schema(SchemaArgs),
     /// Per-stage statistics of p from traces: entropy, KS between the phases.
     Analyze(AnalyzeArgs),
     /// Replay recorded p under other thresholds and debounce settings.
@@ -87,6 +87,14 @@ enum SimCmd {
 enum HeadCmd {
     /// Fit a completion head by binary cross-entropy on recorded features.
     Fit(run::FitArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SchemaArgs {
+    /// The operator protocol's messages (`<prefix>/operator`, the console's `/api/operator`)
+    /// instead of task files.
+    #[arg(long)]
+    operator: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -359,8 +367,12 @@ pub fn main() -> ExitCode {
         Cmd::Ctl(a) => ctl::ctl(a),
         Cmd::Report(a) => html_report(a),
         Cmd::Graph(a) => graph(a),
-        Cmd::Schema => {
-            print!("{}", spec::json_schema_text());
+        Cmd::Schema(a) => {
+            if a.operator {
+                print!("{}", crate::exec::operator::json_schema_text());
+            } else {
+                print!("{}", spec::json_schema_text());
+            }
             EXIT_OK
         }
     })

@@ -130,6 +130,27 @@ impl TraceSink for Progress {
             Event::Transition { to, .. } if to == "end" => {
                 self.bar.set_position(self.bar.length().unwrap_or(0));
             }
+            // The person next to the robot sees what the run waits for.
+            Event::Stop {
+                reason,
+                stage,
+                t_ms,
+                branch,
+            } if reason == "pause" => {
+                let who = branch
+                    .as_deref()
+                    .map_or(String::new(), |b| format!(" [{b}]"));
+                self.bar.set_message(format!(
+                    "{stage}{who} paused by the operator · t={:.1}s",
+                    t_ms / 1000.0
+                ));
+            }
+            Event::Confirmation { stage, t_ms, .. } => {
+                self.bar.set_message(format!(
+                    "{stage} waits for the operator's confirm or reject · t={:.1}s",
+                    t_ms / 1000.0
+                ));
+            }
             _ => {}
         }
         Ok(())

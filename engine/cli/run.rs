@@ -212,17 +212,30 @@ pub struct RunArgs {
     /// Frames per second of the recording: the robot's control rate.
     #[arg(long, value_name = "HZ", default_value_t = 50.0)]
     record_fps: f64,
+    #[command(flatten)]
+    console: ConsoleArgs,
+    /// No progress display.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+/// The operator's console of a run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConsoleArgs {
     /// Serve the operator's console (a web page: stages, live p, cameras, the operator's
     /// buttons and the e-stop) at this address, such as 127.0.0.1:8080. A run on the
     /// simulator alone then runs at `--sim-pace`, so that there is time to watch it.
     #[arg(long, value_name = "ADDR")]
     console: Option<std::net::SocketAddr>,
     /// The token the console asks of every request (required off loopback).
-    #[arg(long, value_name = "TOKEN")]
+    #[arg(long, value_name = "TOKEN", requires = "console")]
     console_token: Option<String>,
-    /// No progress display.
-    #[arg(long, short)]
-    quiet: bool,
+}
+
+impl ConsoleArgs {
+    fn get(self) -> Option<(std::net::SocketAddr, Option<String>)> {
+        self.console.map(|addr| (addr, self.console_token))
+    }
 }
 
 /// `--completion budget[=S]`.
@@ -693,7 +706,7 @@ pub fn run(a: RunArgs) -> u8 {
         done: Vec::new(),
         completion: a.completion.map(|c| c.to_string()),
         record: a.record.map(|d| (d, a.record_fps)),
-        console: a.console.map(|addr| (addr, a.console_token)),
+        console: a.console.get(),
     })
 }
 
@@ -990,6 +1003,8 @@ pub struct ResumeArgs {
     sim_pace: Pace,
     #[command(flatten)]
     peers: PeerArgs,
+    #[command(flatten)]
+    console: ConsoleArgs,
     #[arg(long, short)]
     quiet: bool,
 }
@@ -1113,7 +1128,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         graph,
         completion,
         record: None,
-        console: None,
+        console: a.console.get(),
     })
 }
 

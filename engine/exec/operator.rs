@@ -202,8 +202,64 @@ impl Request {
     }
 }
 
+/// An action's name on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionName {
+    Pause,
+    Resume,
+    Skip,
+    Redo,
+    Goto,
+    Done,
+    Abort,
+    Confirm,
+    Reject,
+}
+
+/// A request on `<prefix>/operator` (and the console's `POST /api/operator`), JSON. This is the
+/// shape the schema describes; [`Request::from_json`] reads it field by field, so that its
+/// errors name the field.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RequestMessage {
+    pub action: ActionName,
+    /// The stage of `goto` (required there).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<String>,
+    /// The branch of a parallel region.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub branch: Option<String>,
+    /// Refused unless this stage is the one running.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<String>,
+    /// The sender's name, recorded in the trace.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub who: Option<String>,
+}
+
+/// What travels on `<prefix>/operator`: a request, or the answer to one.
+#[derive(schemars::JsonSchema)]
+#[serde(untagged)]
+#[allow(dead_code)]
+enum OperatorMessage {
+    Request(RequestMessage),
+    Ack(Ack),
+}
+
+/// The JSON Schema of the operator protocol's messages, as `schema/operator.schema.json` holds
+/// it (pretty, with a final newline).
+pub fn json_schema_text() -> String {
+    let schema = schemars::generate::SchemaSettings::draft2020_12()
+        .into_generator()
+        .into_root_schema_for::<OperatorMessage>();
+    let mut s = serde_json::to_string_pretty(&schema).expect("a schema is JSON");
+    s.push('\n');
+    s
+}
+
 /// The answer to a request: JSON on the wire.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Ack {
     pub ok: bool,
     pub action: String,

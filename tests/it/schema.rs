@@ -121,3 +121,55 @@ fn an_evidence_gate_reads_the_same_through_serde_and_validates() {
     bad["defaults"]["gate"]["earyl"] = serde_json::json!(0.1);
     assert!(!validator.is_valid(&bad));
 }
+
+#[test]
+fn the_operator_schema_is_current_and_agrees_with_the_engines_reading() {
+    use seqrun::exec::operator::{Action, Request, RequestMessage, json_schema_text};
+    let on_disk = std::fs::read_to_string("schema/operator.schema.json").unwrap();
+    assert!(
+        on_disk == json_schema_text(),
+        "schema/operator.schema.json is stale: run `cargo run -- schema --operator > schema/operator.schema.json`"
+    );
+    let schema: serde_json::Value = serde_json::from_str(&on_disk).unwrap();
+    let validator = jsonschema::validator_for(&schema).unwrap();
+    // What `seqrun ctl` and the console send, what the engine answers, and what it refuses.
+    let good = [
+        r#"{"action": "pause"}"#,
+        r#"{"action": "goto", "target": "kinder#2", "branch": "left", "stage": "gummies", "who": "ana"}"#,
+        r#"{"ok": true, "action": "pause", "state": "paused", "stage": "gummies"}"#,
+        r#"{"ok": false, "action": "resume", "state": "running", "stage": "gummies", "error": "`gummies` is not paused"}"#,
+    ];
+    let bad_requests = [
+        r#"{"action": "pase"}"#,
+        r#"{"action": 7}"#,
+        r#"{"action": "pause", "bogus": 1}"#,
+        r#"{"target": "kinder#2"}"#,
+        r#"{"action": "pause", "branch": 3}"#,
+    ];
+    for m in good {
+        let v: serde_json::Value = serde_json::from_str(m).unwrap();
+        assert!(validator.is_valid(&v), "{m}");
+    }
+    for m in good.iter().take(2) {
+        let serde_ok = serde_json::from_str::<RequestMessage>(m).is_ok();
+        let (req, _) = Request::from_json(m.as_bytes(), "test");
+        assert!(
+            serde_ok && !matches!(req.action, Action::Invalid { .. }),
+            "{m}"
+        );
+    }
+    for m in bad_requests {
+        let v: serde_json::Value = serde_json::from_str(m).unwrap();
+        assert!(!validator.is_valid(&v), "the schema took {m}");
+        assert!(
+            serde_json::from_str::<RequestMessage>(m).is_err(),
+            "serde took {m}"
+        );
+        let (req, _) = Request::from_json(m.as_bytes(), "test");
+        assert!(
+            matches!(&req.action, Action::Invalid { error, .. } if error.starts_with('`')),
+            "{m}: {:?}",
+            req.action
+        );
+    }
+}
