@@ -646,7 +646,7 @@ async fn execute(
         }
         (Some(vla), Some(robot)) => drive(w, vla, tap(c, robot), clock).await,
     };
-    serving.abort();
+    serving.close().await;
     if let Some(c) = &console {
         c.drain().await;
     }

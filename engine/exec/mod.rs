@@ -292,29 +292,15 @@ impl<'g> Ctl<'g> {
             self.phase.admit(&r, self.graph, self.branch.as_deref())
         };
         let stage = self.phase.stage().map(str::to_owned).or(r.stage.clone());
-        let (ok, state, error) = match &admitted {
-            Ok(state) => (true, *state, None),
-            Err(e) => (false, self.phase.state(), Some(e.clone())),
-        };
-        let _ = self.tracer.emit(Event::Operator {
-            t_ms: ms((self.now)()),
-            action: r.action.name().into(),
-            origin: r.origin.clone(),
-            branch: self.branch.clone(),
-            stage: stage.clone(),
-            target: r.action.target().map(str::to_owned),
-            accepted: ok,
-            state: Some(state.into()),
-            error: error.clone(),
-        });
-        r.answer(Ack {
-            ok,
-            action: r.action.name().into(),
-            state: Some(state.into()),
+        let ok = admitted.is_ok();
+        let result = admitted.map_err(|why| (Some(self.phase.state()), why));
+        r.settle(
+            &self.tracer,
+            ms((self.now)()),
+            self.branch.clone(),
             stage,
-            branch: self.branch.clone(),
-            error,
-        });
+            result,
+        );
         ok.then_some(Operated {
             action: r.action,
             origin: r.origin,
@@ -498,6 +484,15 @@ enum By {
     Done,
     /// The operator's `skip`: on as after a completion, the stage left undone.
     Skip,
+}
+
+/// What the walk does after a confirmation.
+enum Confirmed {
+    /// On as decided (or as after a skip).
+    Go(By),
+    /// To this stage, as this attempt.
+    Jump(NodeIndex, u32),
+    End(Reached),
 }
 
 /// What the operator's answer to a confirmation leads to.
@@ -775,23 +770,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             }
             // A completion the operator must confirm (not one the operator declared).
             if let (Outcome::Completed, By::Stage, Some(c)) = (outcome, by, stage.confirm) {
-                match self.io.confirm(stage, &c, None).await? {
-                    Answer::Go => {}
-                    Answer::Op(op) if op.action == Action::Skip => by = By::Skip,
-                    Answer::Op(op) => {
-                        match self
-                            .operated(node, stage, attempt, op, &tally, elapsed, w, false)
-                            .await?
-                        {
-                            Ok((to, a)) => {
-                                (node, attempt) = (to, a);
-                                continue;
-                            }
-                            Err(reached) => return Ok(reached),
-                        }
+                let at = (node, attempt, &tally, elapsed);
+                match self.confirmed(stage, &c, None, at, w).await? {
+                    Confirmed::Go(b) => by = b,
+                    Confirmed::Jump(to, a) => {
+                        (node, attempt) = (to, a);
+                        continue;
                     }
-                    Answer::Stopped(req) => return self.stopped_walk(stage, req, false).await,
-                    Answer::Over(o, why) => return Ok(Reached::Over(o, Some(why))),
+                    Confirmed::End(reached) => return Ok(reached),
                 }
             }
             let ended = Ended {
@@ -816,23 +802,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             };
             // A rule whose choice the operator must confirm.
             if let (By::Stage, Some(c)) = (by, confirm) {
-                match self.io.confirm(stage, &c, rule.as_deref()).await? {
-                    Answer::Go => {}
-                    Answer::Op(op) if op.action == Action::Skip => by = By::Skip,
-                    Answer::Op(op) => {
-                        match self
-                            .operated(node, stage, attempt, op, &tally, elapsed, w, false)
-                            .await?
-                        {
-                            Ok((to, a)) => {
-                                (node, attempt) = (to, a);
-                                continue;
-                            }
-                            Err(reached) => return Ok(reached),
-                        }
+                let at = (node, attempt, &tally, elapsed);
+                match self.confirmed(stage, &c, rule.as_deref(), at, w).await? {
+                    Confirmed::Go(b) => by = b,
+                    Confirmed::Jump(to, a) => {
+                        (node, attempt) = (to, a);
+                        continue;
                     }
-                    Answer::Stopped(req) => return self.stopped_walk(stage, req, false).await,
-                    Answer::Over(o, why) => return Ok(Reached::Over(o, Some(why))),
+                    Confirmed::End(reached) => return Ok(reached),
                 }
             }
             if outcome == Outcome::Completed && by != By::Skip {
@@ -877,6 +854,34 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             };
             node = to;
         }
+    }
+
+    /// Waits for the operator's answer to a confirmation of `stage` (the robot home) and says
+    /// what the walk does next. `at`: the stage's node, attempt, tally and time.
+    async fn confirmed(
+        &mut self,
+        stage: &Stage,
+        c: &crate::compile::Confirmation,
+        rule: Option<&str>,
+        at: (NodeIndex, u32, &Tally, Duration),
+        w: &mut Walker,
+    ) -> Result<Confirmed, TraceError> {
+        let (node, attempt, tally, elapsed) = at;
+        Ok(match self.io.confirm(stage, c, rule).await? {
+            Answer::Go => Confirmed::Go(By::Stage),
+            Answer::Op(op) if op.action == Action::Skip => Confirmed::Go(By::Skip),
+            Answer::Op(op) => {
+                match self
+                    .operated(node, stage, attempt, op, tally, elapsed, w, false)
+                    .await?
+                {
+                    Ok((to, a)) => Confirmed::Jump(to, a),
+                    Err(reached) => Confirmed::End(reached),
+                }
+            }
+            Answer::Stopped(req) => Confirmed::End(self.stopped_walk(stage, req, false).await?),
+            Answer::Over(o, why) => Confirmed::End(Reached::Over(o, Some(why))),
+        })
     }
 
     /// How a walk ends on a stop request; `home`: the robot has not gone home yet.

@@ -200,6 +200,43 @@ impl Request {
             let _ = tx.send(ack);
         }
     }
+
+    /// Records the request as an `operator` event and answers it: `Ok(state)` accepted, with
+    /// the state that results, `Err((state, why))` refused. A trace that fails here fails at
+    /// the executor's next event.
+    pub(crate) fn settle(
+        &mut self,
+        tracer: &crate::trace::Tracer,
+        t_ms: f64,
+        branch: Option<String>,
+        stage: Option<String>,
+        result: Result<&str, (Option<&str>, String)>,
+    ) {
+        let (ok, state, error) = match result {
+            Ok(state) => (true, Some(state.to_owned()), None),
+            Err((state, why)) => (false, state.map(str::to_owned), Some(why)),
+        };
+        let _ = tracer.emit(crate::trace::Event::Operator {
+            t_ms,
+            action: self.action.name().into(),
+            origin: self.origin.clone(),
+            branch: branch.clone(),
+            stage: stage.clone(),
+            target: self.action.target().map(str::to_owned),
+            accepted: ok,
+            state: state.clone(),
+            error: error.clone(),
+        });
+        let ack = Ack {
+            ok,
+            action: self.action.name().into(),
+            state,
+            stage,
+            branch,
+            error,
+        };
+        self.answer(ack);
+    }
 }
 
 /// An action's name on the wire.

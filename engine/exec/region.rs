@@ -861,48 +861,21 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
 
 /// Answers a request the region itself carried out (an abort), and records it.
 fn answer<C: Clock>(tracer: &crate::trace::Tracer, clock: &C, req: &mut Request, state: &str) {
-    let _ = tracer.emit(Event::Operator {
-        t_ms: crate::trace::ms(clock.now()),
-        action: req.action.name().into(),
-        origin: req.origin.clone(),
-        branch: req.branch.clone(),
-        stage: req.stage.clone(),
-        target: req.action.target().map(str::to_owned),
-        accepted: true,
-        state: Some(state.into()),
-        error: None,
-    });
-    req.answer(Ack {
-        ok: true,
-        action: req.action.name().into(),
-        state: Some(state.into()),
-        stage: req.stage.clone(),
-        branch: req.branch.clone(),
-        error: None,
-    });
+    let (branch, stage) = (req.branch.clone(), req.stage.clone());
+    req.settle(
+        tracer,
+        crate::trace::ms(clock.now()),
+        branch,
+        stage,
+        Ok(state),
+    );
 }
 
 /// Refuses a request that names no running branch, and records it.
 fn refuse<C: Clock>(tracer: &crate::trace::Tracer, clock: &C, mut req: Request, why: &str) {
-    let _ = tracer.emit(Event::Operator {
-        t_ms: crate::trace::ms(clock.now()),
-        action: req.action.name().into(),
-        origin: req.origin.clone(),
-        branch: req.branch.clone(),
-        stage: req.stage.clone(),
-        target: req.action.target().map(str::to_owned),
-        accepted: false,
-        state: None,
-        error: Some(why.into()),
-    });
-    req.answer(Ack {
-        ok: false,
-        action: req.action.name().into(),
-        state: None,
-        stage: req.stage.clone(),
-        branch: req.branch.clone(),
-        error: Some(why.into()),
-    });
+    let (branch, stage) = (req.branch.clone(), req.stage.clone());
+    let t = crate::trace::ms(clock.now());
+    req.settle(tracer, t, branch, stage, Err((None, why.to_owned())));
 }
 
 /// One answer for a request sent to several branches: accepted if any branch accepted it,

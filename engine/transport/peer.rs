@@ -511,19 +511,44 @@ pub async fn watch_estop(
 /// How long an operator request waits for the run's answer.
 const OPERATOR_ANSWER: Duration = Duration::from_secs(10);
 
+/// The `<prefix>/operator` queryable of a run.
+pub struct OperatorServer {
+    task: tokio::task::JoinHandle<()>,
+    stop: tokio::sync::oneshot::Sender<()>,
+}
+
+impl OperatorServer {
+    /// Stops serving once the query being answered (if any) has its reply, so that an
+    /// operator whose request ended the run still hears back.
+    pub async fn close(self) {
+        let _ = self.stop.send(());
+        let _ = tokio::time::timeout(Duration::from_secs(2), self.task).await;
+    }
+}
+
 /// Serves `<prefix>/operator`: each query is an operator request for the run, answered with
 /// its acknowledgement (a refusal as `reply_err`, with the reason).
 pub async fn serve_operator(
     session: &Session,
     prefix: &str,
     handle: crate::exec::OperatorHandle,
-) -> Result<tokio::task::JoinHandle<()>, PeerError> {
+) -> Result<OperatorServer, PeerError> {
     let q = session
         .declare_queryable(key(prefix, "operator"))
         .await
         .map_err(|e| PeerError::Zenoh(e.to_string()))?;
-    Ok(tokio::spawn(async move {
-        while let Ok(query) = q.recv_async().await {
+    let (stop, mut stopped) = tokio::sync::oneshot::channel();
+    let task = tokio::spawn(async move {
+        loop {
+            // Queries already here are answered first; only the wait for the next one is cut.
+            let query = tokio::select! {
+                biased;
+                q = q.recv_async() => match q {
+                    Ok(q) => q,
+                    Err(_) => break,
+                },
+                _ = &mut stopped => break,
+            };
             let bytes = query
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
@@ -537,7 +562,8 @@ pub async fn serve_operator(
                 query.reply_err(json).await
             };
         }
-    }))
+    });
+    Ok(OperatorServer { task, stop })
 }
 
 /// Sends a request to the run and waits for its answer (bounded).
