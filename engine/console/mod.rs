@@ -277,6 +277,24 @@ async fn authorise(
     if bearer == Some(token.as_str()) || query == Some(token.as_str()) {
         next.run(req).await
     } else {
+        // An action refused for want of the token is still recorded, by the run itself.
+        let action = match req.uri().path() {
+            "/api/operator" => Some("?"),
+            "/api/estop" => Some("estop"),
+            _ => None,
+        };
+        if let Some(name) = action {
+            let peer = req
+                .extensions()
+                .get::<ConnectInfo<SocketAddr>>()
+                .map_or("?".to_owned(), |c| c.0.to_string());
+            let invalid = crate::exec::Action::Invalid {
+                name: name.into(),
+                error: "no valid console token (HTTP 401)".into(),
+            };
+            let (r, _) = crate::exec::Request::new(invalid, format!("console {peer}"));
+            let _ = s.operator.send(r);
+        }
         (
             StatusCode::UNAUTHORIZED,
             [(header::WWW_AUTHENTICATE, "Bearer")],

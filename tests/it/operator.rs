@@ -953,12 +953,16 @@ fn the_console_asks_for_its_token_survives_a_dropped_stream_and_acts_on_the_run(
     assert_eq!(
         ops,
         [
+            // The POST without the token, refused (401) and recorded by the run.
+            ("?", false),
             ("pause", true),
             ("resume", false),
             ("confirm", false),
             ("resume", true)
         ]
     );
+    let unauthorised = ev.iter().find(|e| e["event"] == "operator").unwrap();
+    assert_eq!(unauthorised["error"], "no valid console token (HTTP 401)");
     assert!(ev.iter().filter(|e| e["event"] == "operator").all(|e| {
         e["origin"]
             .as_str()
