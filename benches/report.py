@@ -103,7 +103,15 @@ chunk (about 16 %), the simulated VLA's reply — a fresh 50×14 chunk, its `p` 
 ground-truth fields (about 14 %), the executor's own loop (about 14 %), the allocator (about
 13 %: each reply, observation and event allocates), checking the reply (about 4 %). No single
 part would get the figure to the target; it would take fewer allocations per inference
-throughout.""",
+throughout. The simulator alone is
+below the target too: `target/release/examples/episodes 20000 synchronous floor` makes the
+executor's calls (observe, infer, execute the chunk's first rows) in a bare loop, with no
+executor, gate, safety rules or events, and ran 9,172 and 9,307 episodes/s (1.72 µs per
+inference) on 2026-12-14, against 5,523 and 5,635 for the whole engine in the same minutes. So
+10,000/s needs a cheaper simulator as well as a cheaper engine (whose share is about 1.1 µs per
+inference); two attempts at the safety rules' loop (runs of neighbouring dimensions without
+index checks, min/max instead of clamp) gave the same rows and no measurable gain, and were not
+kept.""",
     "stop_latency": """With one inference in flight at a time, a pipelined stop needs, after the
 stage is truly done, the next observation (on average half an inference period later), one
 inference (86 ms) and the end of the action under way (up to 20 ms): at best a median of about

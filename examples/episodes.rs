@@ -1,6 +1,10 @@
 //! Runs simulated candy episodes back to back on one thread, for profiling the engine and the
 //! simulator together: `cargo build --release --example episodes` and then
 //! `perf record -g target/release/examples/episodes 20000 pipelined`.
+//!
+//! `episodes N synchronous floor` measures the simulator alone: the same calls the executor
+//! makes per inference (observe, infer, execute the chunk's first rows), in a loop with no
+//! executor, gate, safety rules or events. What an episode costs above that is the engine's.
 
 use seqrun::compile::compile;
 use seqrun::exec::RunInfo;
@@ -23,6 +27,9 @@ fn main() {
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()
         .expect("a runtime");
+    if args.next().as_deref() == Some("floor") {
+        return floor(&graph, &rt, n);
+    }
     let t = std::time::Instant::now();
     let mut inferences = 0;
     for seed in 0..n {
@@ -46,6 +53,49 @@ fn main() {
     let s = t.elapsed().as_secs_f64();
     println!(
         "{n} {inference} episodes in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference",
+        n as f64 / s,
+        s * 1e6 / inferences as f64
+    );
+}
+
+/// The simulator alone, driven like the synchronous stage loop: per stage, observe → infer →
+/// execute until the simulated `p` falls below the threshold.
+fn floor(graph: &seqrun::compile::TaskGraph, rt: &tokio::runtime::Runtime, n: u64) {
+    use seqrun::exec::{Robot, Vla};
+    let t = std::time::Instant::now();
+    let mut inferences = 0u64;
+    for seed in 0..n {
+        let cfg = SimConfig {
+            seed,
+            image_height: 8,
+            image_width: 8,
+            ..SimConfig::default()
+        };
+        let sim = sim::Sim::new(graph, cfg, Some(Tracer::new()));
+        let (mut vla, mut robot) = (sim.vla, sim.robot);
+        rt.block_on(async {
+            for stage in graph.stage_list() {
+                for _ in 0..200 {
+                    let obs = robot.observe().await.expect("an observation");
+                    let reply = vla.infer(&obs, &stage.prompt).await.expect("a reply");
+                    inferences += 1;
+                    if reply.p.unwrap_or(1.0) < stage.threshold {
+                        break;
+                    }
+                    let rows = stage.actions_per_chunk.min(reply.actions.horizon);
+                    robot
+                        .execute(reply.actions.first(rows), reply.actions.dof)
+                        .await
+                        .expect("executed");
+                }
+                robot.stop().await.expect("stopped");
+                robot.home(&graph.robot.home).await.expect("home");
+            }
+        });
+    }
+    let s = t.elapsed().as_secs_f64();
+    println!(
+        "{n} episodes of the simulator alone in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference",
         n as f64 / s,
         s * 1e6 / inferences as f64
     );
