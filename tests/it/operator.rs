@@ -75,6 +75,38 @@ where
     F: FnOnce(OperatorHandle, seqrun::sim::SimClock, Memory) -> Fut,
     Fut: std::future::Future<Output = ()>,
 {
+    operated_and_stopped(task, cfg, rules, Vec::new(), script)
+}
+
+/// Sends a stop request (Ctrl-C, e-stop) the first time an event matches.
+struct StopOn {
+    rules: Vec<(Trigger, Option<seqrun::exec::StopRequest>)>,
+    tx: tokio::sync::watch::Sender<Option<seqrun::exec::StopRequest>>,
+}
+
+impl TraceSink for StopOn {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        for (when, req) in &mut self.rules {
+            if req.is_some() && when(event) {
+                let _ = self.tx.send(req.take());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// As [`operated`], with stop requests sent on events too.
+fn operated_and_stopped<F, Fut>(
+    task: &str,
+    cfg: SimConfig,
+    rules: Vec<(Trigger, Action, Option<&str>)>,
+    stops: Vec<(Trigger, seqrun::exec::StopRequest)>,
+    script: F,
+) -> Operated
+where
+    F: FnOnce(OperatorHandle, seqrun::sim::SimClock, Memory) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
     let loaded = load_path(task.as_ref()).unwrap();
     let graph = compile(&loaded.task).unwrap();
     let memory = Memory::default();
@@ -88,6 +120,11 @@ where
         handle: handle.clone(),
         acks: acks.clone(),
     });
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(None);
+    let tracer = tracer.with(StopOn {
+        rules: stops.into_iter().map(|(t, r)| (t, Some(r))).collect(),
+        tx: stop_tx,
+    });
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -95,8 +132,9 @@ where
     let sim = Sim::new(&graph, cfg, Some(tracer.clone()));
     let clock = sim.clock.clone();
     let result = rt.block_on(async {
-        let mut ex =
-            Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer).with_operator(requests);
+        let mut ex = Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer)
+            .with_operator(requests)
+            .with_stop(stop_rx);
         let script = script(handle, clock, memory.clone());
         let run = ex.run(RunInfo::default());
         tokio::pin!(run);
@@ -1279,4 +1317,91 @@ fn pipelined_a_pause_drops_the_request_in_flight_and_resumes_from_a_fresh_observ
         .unwrap();
     assert_eq!(next, ("gummies", n_before + 1));
     assert!(transitions(&r).contains(&t("kinder#1 kinder#2 operator")));
+}
+
+#[test]
+fn ctrl_c_while_paused_sends_the_robot_home_and_an_estop_while_confirming_does_not() {
+    use seqrun::exec::StopRequest;
+    let paused: Trigger = Box::new(
+        |e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"),
+    );
+    let r = operated_and_stopped(
+        "tasks/candy.yaml",
+        seed(1),
+        vec![(nth_inference("kinder#1", 2), Action::Pause, None)],
+        vec![(paused, StopRequest::Interrupt("SIGINT".into()))],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Interrupted);
+    let n = r.events.len();
+    assert!(matches!(&r.events[n - 2], Event::Home { stage, .. } if stage == "kinder#1"));
+    // Stopped once, for the pause: the interrupt found the robot stopped already.
+    let stops = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::Stop { stage, .. } if stage == "kinder#1"))
+        .count();
+    assert_eq!(stops, 1);
+
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_confirming(dir.path(), "");
+    let r = operated_and_stopped(
+        &task,
+        seed(1),
+        vec![],
+        vec![(confirmation("kinder#1"), StopRequest::Estop("test".into()))],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(r.result.reason.as_deref(), Some("estop"));
+    // Home before the confirmation, and nothing after it but the end.
+    let n = r.events.len();
+    assert!(matches!(&r.events[n - 2], Event::Confirmation { .. }));
+}
+
+#[test]
+fn in_a_region_an_abort_stops_both_arms_and_ends_the_run_and_goto_stays_in_its_branch() {
+    let r = operated(
+        "tasks/candy-dual.yaml",
+        seed(3),
+        vec![
+            (
+                nth_inference("gummies", 2),
+                Action::Goto("lollipop".into()),
+                Some("left"),
+            ),
+            (
+                nth_inference("gummies", 3),
+                Action::Goto("kinder#2".into()),
+                Some("left"),
+            ),
+            (nth_inference("snickers#2", 1), Action::Abort, None),
+        ],
+        no_script,
+    );
+    let ops = operator_events(&r);
+    assert_eq!(ops[0].0, "goto");
+    assert!(!ops[0].1);
+    assert_eq!(
+        ops[0].2.as_deref(),
+        Some("`lollipop` is not a stage of branch `left`: a branch's goto stays in its branch")
+    );
+    assert!(ops.iter().any(|o| o.0 == "goto" && o.1));
+    assert!(transitions(&r).contains(&t("gummies kinder#2 goto")));
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(r.result.reason.as_deref(), Some("operator abort (test)"));
+    // Both arms went home after the abort.
+    let k = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::Operator { action, .. } if action == "abort"))
+        .unwrap();
+    let homes: Vec<Option<&str>> = r.events[k..]
+        .iter()
+        .filter_map(|e| match e {
+            Event::Home { branch, .. } => Some(branch.as_deref()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(homes.len(), 2, "{homes:?}");
 }
