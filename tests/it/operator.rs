@@ -1405,3 +1405,56 @@ fn in_a_region_an_abort_stops_both_arms_and_ends_the_run_and_goto_stays_in_its_b
         .collect();
     assert_eq!(homes.len(), 2, "{homes:?}");
 }
+
+#[test]
+fn hold_waits_past_the_timeout_for_an_operator_and_aborts_without_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = candy_confirming(
+        dir.path(),
+        "    confirm_timeout_s: 2\n    if_no_operator: hold\n",
+    );
+    // An operator who answers late: 10 s after each confirmation was asked.
+    let late = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
+        for n in 1..=2 {
+            loop {
+                clock.sleep(Duration::from_millis(10)).await;
+                let asked = memory
+                    .events()
+                    .iter()
+                    .filter(|e| matches!(e, Event::Confirmation { .. }))
+                    .count();
+                if asked == n {
+                    break;
+                }
+            }
+            clock.sleep(Duration::from_secs(10)).await;
+            let (req, ack) = Request::new(Action::Confirm, "script");
+            handle.send(req).unwrap();
+            assert!(ack.await.unwrap().ok);
+        }
+    };
+    let r = operated(&task, seed(1), vec![], late);
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    let seen: Vec<String> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Confirmation { t_ms, .. } => Some(format!("asked {t_ms}")),
+            Event::NoOperator { t_ms, then, .. } => Some(format!("{then} {t_ms}")),
+            Event::Operator { t_ms, action, .. } => Some(format!("{action} {t_ms}")),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(seen.len(), 6, "{seen:?}");
+    let t = |k: usize| seen[k].rsplit(' ').next().unwrap().parse::<f64>().unwrap();
+    for k in [0, 3] {
+        assert!(seen[k].starts_with("asked") && seen[k + 1].starts_with("hold"));
+        assert!(seen[k + 2].starts_with("confirm"));
+        assert!((t(k + 1) - t(k) - 2000.0).abs() < 1.0, "{seen:?}");
+        assert!(t(k + 2) - t(k) >= 10_000.0, "{seen:?}");
+    }
+    // No operator channel at all: hold cannot be answered, so the run ends.
+    let r = crate::common::run(&task, seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert!(r.events.iter().any(|e| matches!(e, Event::NoOperator { then, reason, .. } if then == "hold" && reason == "no operator channel")));
+}
