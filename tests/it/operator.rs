@@ -1458,3 +1458,25 @@ fn hold_waits_past_the_timeout_for_an_operator_and_aborts_without_one() {
     assert_eq!(r.result.outcome, RunOutcome::Aborted);
     assert!(r.events.iter().any(|e| matches!(e, Event::NoOperator { then, reason, .. } if then == "hold" && reason == "no operator channel")));
 }
+
+#[test]
+fn ctl_estop_stops_the_engine_over_zenoh() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let mut engine = engine_at_pace(
+        &trace,
+        &["--vla", "sim", "--robot", "sim", "--listen", &listen],
+    );
+    wait_for(&trace, "an inference", |e| e["event"] == "inference");
+    let (code, out, err) = ctl(port, &["estop"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out.trim(), "estop: sent");
+    let status = wait_exit(&mut engine.child, 30);
+    assert_eq!(status.code(), Some(1));
+    let ev = events(&trace);
+    let last = ev.last().unwrap();
+    assert_eq!(last["outcome"], "aborted");
+    assert_eq!(last["reason"], "estop");
+}
