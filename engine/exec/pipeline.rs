@@ -134,18 +134,24 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
         let mut last_row: Option<Vec<f32>> = None;
         // When the request in flight was sent, and the rows executed by then.
         let mut sent = (Duration::ZERO, 0usize);
+        // Records that the request in flight was dropped.
+        macro_rules! dropped {
+            () => {
+                io.emit(Event::Dropped {
+                    branch: None,
+                    t_ms: io.t(),
+                    stage: stage.id.clone(),
+                    waited_ms: ms(io.clock.now().saturating_sub(sent.0)),
+                })?
+            };
+        }
         // Ends the attempt; a request still in flight is dropped and recorded as such.
         macro_rules! finish {
             ($end:expr, $in_flight:expr) => {{
                 let end: StageEnd = $end;
                 seg.close(io, stage)?;
                 if $in_flight {
-                    io.emit(Event::Dropped {
-                        branch: None,
-                        t_ms: io.t(),
-                        stage: stage.id.clone(),
-                        waited_ms: ms(io.clock.now().saturating_sub(sent.0)),
-                    })?;
+                    dropped!();
                 }
                 return Ok(end);
             }};
@@ -160,12 +166,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 }
                 seg.close(io, stage)?;
                 if $in_flight {
-                    io.emit(Event::Dropped {
-                        branch: None,
-                        t_ms: io.t(),
-                        stage: stage.id.clone(),
-                        waited_ms: ms(io.clock.now().saturating_sub(sent.0)),
-                    })?;
+                    dropped!();
                 }
                 match io.interrupted(stage, req, &mut t0, &tally).await? {
                     Some(end) => return Ok(end),

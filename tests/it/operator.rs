@@ -737,17 +737,25 @@ fn engine_at_pace(trace: &std::path::Path, extra: &[&str]) -> Peer {
     }
 }
 
+/// The engine on the simulator at 4x with a zenoh session on loopback (so `<prefix>/operator`
+/// is served), and its port.
+fn engine_over_zenoh(trace: &std::path::Path) -> (Peer, u16) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let engine = engine_at_pace(
+        trace,
+        &["--vla", "sim", "--robot", "sim", "--listen", &listen],
+    );
+    wait_for(trace, "an inference", |e| e["event"] == "inference");
+    (engine, port)
+}
+
 #[test]
 fn over_zenoh_ctl_pauses_resumes_hands_over_and_bad_requests_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let trace = dir.path().join("t.jsonl");
-    let port = free_port();
+    let (mut engine, port) = engine_over_zenoh(&trace);
     let listen = format!("tcp/127.0.0.1:{port}");
-    let mut engine = engine_at_pace(
-        &trace,
-        &["--vla", "sim", "--robot", "sim", "--listen", &listen],
-    );
-    wait_for(&trace, "gummies", |e| e["event"] == "inference");
 
     // Unknown actions are refused before anything is sent.
     let (code, _, err) = ctl(port, &["pase"]);
@@ -1463,13 +1471,7 @@ fn hold_waits_past_the_timeout_for_an_operator_and_aborts_without_one() {
 fn ctl_estop_stops_the_engine_over_zenoh() {
     let dir = tempfile::tempdir().unwrap();
     let trace = dir.path().join("t.jsonl");
-    let port = free_port();
-    let listen = format!("tcp/127.0.0.1:{port}");
-    let mut engine = engine_at_pace(
-        &trace,
-        &["--vla", "sim", "--robot", "sim", "--listen", &listen],
-    );
-    wait_for(&trace, "an inference", |e| e["event"] == "inference");
+    let (mut engine, port) = engine_over_zenoh(&trace);
     let (code, out, err) = ctl(port, &["estop"]);
     assert_eq!(code, 0, "{err}");
     assert_eq!(out.trim(), "estop: sent");
