@@ -6,7 +6,10 @@
 //! That is `inference: synchronous`; with `inference: pipelined` the stage runs in
 //! `pipeline.rs` instead, the next inference in flight while the chunk executes. A stage past
 //! its timeout, or whose VLA or robot reports an error, ends with that outcome and the graph's
-//! guards decide what follows (retry, skip, or no edge: abort).
+//! guards decide what follows (retry, skip, or no edge: abort). An operator's request
+//! (`operator.rs`) is read wherever a stage loop waits, like a stop request, and answered
+//! there: a pause holds the attempt where it is, the other actions end it or the wait for a
+//! confirmation.
 //!
 //! Invariants: the executor is generic over [`Vla`], [`Robot`] and [`Clock`] and does no I/O of
 //! its own; every step is a trace event; a chunk that came with a low `p` or with a fault is
