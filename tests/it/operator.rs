@@ -1482,3 +1482,35 @@ fn ctl_estop_stops_the_engine_over_zenoh() {
     assert_eq!(last["outcome"], "aborted");
     assert_eq!(last["reason"], "estop");
 }
+
+#[test]
+fn ctl_and_report_refuse_bad_arguments_with_exit_2() {
+    let run = |args: &[&str]| {
+        let out = Command::new(BIN).args(args).output().unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = run(&["ctl", "pause"]);
+    assert_eq!(code, Some(2));
+    assert!(
+        err.contains("--connect ENDPOINT or --zenoh-config FILE"),
+        "{err}"
+    );
+    let (code, err) = run(&["ctl", "goto", "--connect", "tcp/127.0.0.1:1"]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("`goto` needs a `target` stage"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.jsonl");
+    std::fs::write(&bad, "{not json\n").unwrap();
+    let html = dir.path().join("r.html");
+    let (code, _) = run(&[
+        "report",
+        bad.to_str().unwrap(),
+        "-o",
+        html.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(2));
+    assert!(!html.exists());
+}
