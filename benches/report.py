@@ -111,7 +111,10 @@ inference) on 2026-12-14, against 5,523 and 5,635 for the whole engine in the sa
 10,000/s needs a cheaper simulator as well as a cheaper engine (whose share is about 1.1 µs per
 inference); two attempts at the safety rules' loop (runs of neighbouring dimensions without
 index checks, min/max instead of clamp) gave the same rows and no measurable gain, and were not
-kept.""",
+kept; nor did the same treatment of the simulated reply's chunk loop (its hottest loop by the
+profile). The profile's per-instruction attribution does not point at a loop whose rewrite
+pays; what the figures suggest is the number of allocations and the data touched per
+inference.""",
     "stop_latency": """With one inference in flight at a time, a pipelined stop needs, after the
 stage is truly done, the next observation (on average half an inference period later), one
 inference (86 ms) and the end of the action under way (up to 20 ms): at best a median of about
