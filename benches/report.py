@@ -114,7 +114,9 @@ index checks, min/max instead of clamp) gave the same rows and no measurable gai
 kept; nor did the same treatment of the simulated reply's chunk loop (its hottest loop by the
 profile). The profile's per-instruction attribution does not point at a loop whose rewrite
 pays; what the figures suggest is the number of allocations and the data touched per
-inference.""",
+inference. With mimalloc as the global allocator (tried in the example only, not kept), the
+simulator alone went to 10,471 and 10,576 episodes/s and the whole engine to 6,174 and 6,069:
+allocation is about a tenth of the time, not the half that would be needed.""",
     "stop_latency": """With one inference in flight at a time, a pipelined stop needs, after the
 stage is truly done, the next observation (on average half an inference period later), one
 inference (86 ms) and the end of the action under way (up to 20 ms): at best a median of about
