@@ -552,7 +552,7 @@ async fn execute(
             let clock = SimClock::for_pace(pace, WallClock::default().origin());
             let sim = Sim::with_clock(graph, cfg, Some(tracer), clock);
             sim.world.assume_done(done);
-            let result = drive(w, sim.vla, c.tap(sim.robot), sim.clock).await;
+            let result = drive(w, sim.vla, tap(Some(c), sim.robot), sim.clock).await;
             c.drain().await;
             return result;
         }

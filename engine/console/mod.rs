@@ -151,11 +151,6 @@ impl Console {
     pub fn sink(&self) -> impl TraceSink + 'static {
         Feed(self.shared.clone())
     }
-
-    /// `robot`, its observations' images shown on the page.
-    pub fn tap<R: Robot>(&self, robot: R) -> Tap<R> {
-        Tap::new(robot, Some(self))
-    }
 }
 
 impl Drop for Console {

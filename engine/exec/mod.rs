@@ -318,19 +318,18 @@ impl<'g> Ctl<'g> {
         let out = loop {
             let woke = tokio::select! {
                 biased;
-                r = next_request(&mut self.op) => Woke::Op(r),
-                out = &mut fut => Woke::Done(out),
+                r = next_request(&mut self.op) => Err(r),
+                out = &mut fut => Ok(out),
             };
             match woke {
-                Woke::Done(out) => break out,
-                Woke::Op(Some(r)) => {
+                Ok(out) => break out,
+                Err(Some(r)) => {
                     // Homing refuses everything but an abort, which waits until home.
                     if let Some(op) = self.take(r) {
                         self.pending = Some(op);
                     }
                 }
-                Woke::Op(None) => self.op = None,
-                Woke::Stop(_) => unreachable!("the stop channel is not watched here"),
+                Err(None) => self.op = None,
             }
         };
         self.phase = before;
@@ -338,14 +337,15 @@ impl<'g> Ctl<'g> {
     }
 }
 
+/// What woke a race.
 enum Woke<T> {
-    Stop(Option<StopRequest>),
+    Stop(StopRequest),
     Op(Option<Request>),
     Done(T),
 }
 
 /// The next stop request; pending for ever when there is no channel or no sender left.
-async fn next_stop(rx: &mut Option<watch::Receiver<Option<StopRequest>>>) -> Option<StopRequest> {
+async fn next_stop(rx: &mut Option<watch::Receiver<Option<StopRequest>>>) -> StopRequest {
     let Some(rx) = rx else {
         return std::future::pending().await;
     };
@@ -354,7 +354,7 @@ async fn next_stop(rx: &mut Option<watch::Receiver<Option<StopRequest>>>) -> Opt
             return std::future::pending().await;
         }
         if let Some(req) = rx.borrow_and_update().clone() {
-            return Some(req);
+            return req;
         }
     }
 }
@@ -391,8 +391,7 @@ async fn race<F: Future>(ctl: &mut Ctl<'_>, fut: F) -> Result<F::Output, StopReq
             out = &mut fut => Woke::Done(out),
         };
         match woke {
-            Woke::Stop(Some(req)) => return Err(req),
-            Woke::Stop(None) => {}
+            Woke::Stop(req) => return Err(req),
             Woke::Op(Some(r)) => {
                 if let Some(op) = ctl.take(r) {
                     return Err(StopRequest::Operator(op));
