@@ -5,9 +5,9 @@
 //! or the console sends it) and is answered as soon as the stage loop reads it: accepted with
 //! the state that results, or refused with the reason. The stage loop reads requests wherever
 //! it waits (observation, inference, execution, a backoff, a pause, a confirmation, going
-//! home), so a request never waits behind the robot. What a request may do depends on the
-//! [`Phase`] of the lane it reaches (a run, or one branch of a parallel region); one that does
-//! not fit changes nothing.
+//! home), so a request waits at most for a stop command or a transition between stages. What a
+//! request may do depends on the [`Phase`] of the lane it reaches (a run, or one branch of a
+//! parallel region); one that does not fit changes nothing.
 //!
 //! Invariants: every request is answered exactly once (a dropped reply sender answers nothing,
 //! which the sender sees as the run having ended); every request, accepted or refused, is an
