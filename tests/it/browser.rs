@@ -4,7 +4,7 @@
 //! trace), resume, done hands a stage over, the run completes; then the report of that run.
 //! Screenshots go to `target/screenshots/`.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 use crate::common::*;
 
@@ -35,25 +35,7 @@ fn the_console_in_a_browser_pauses_resumes_and_hands_over_then_the_report_shows_
     let trace = dir.path().join("t.jsonl");
     let port = free_port();
     let addr = format!("127.0.0.1:{port}");
-    let child = Command::new(BIN)
-        .args([
-            "run",
-            "tasks/candy.yaml",
-            "--sim-pace",
-            "2x",
-            "-q",
-            "--console",
-            &addr,
-        ])
-        .arg("--trace")
-        .arg(&trace)
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut engine = Peer {
-        child,
-        name: "engine".into(),
-    };
+    let mut engine = paced_candy(&trace, "2x", &["--console", &addr]);
     wait_lines(&trace, 2);
     check(&[
         "console",

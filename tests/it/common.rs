@@ -269,3 +269,27 @@ pub fn assert_candy_ends_on_the_sixth_reply(ev: &[serde_json::Value]) {
         assert_eq!(e["gate"] == "complete", low, "{e}");
     }
 }
+
+/// `seqrun run tasks/candy.yaml` on the simulator at `pace` on the wall clock, with `extra`
+/// (zenoh, the console); its stdout and stderr piped.
+pub fn paced_candy(trace: &Path, pace: &str, extra: &[&str]) -> Peer {
+    let child = Command::new(BIN)
+        .args([
+            "run",
+            "tasks/candy.yaml",
+            "--sim-pace",
+            pace,
+            "-q",
+            "--trace",
+        ])
+        .arg(trace)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    Peer {
+        child,
+        name: "engine".into(),
+    }
+}

@@ -164,6 +164,33 @@ where
     }
 }
 
+/// Waits on the simulator's clock until the trace holds `n` events for which `f` holds.
+async fn seen(
+    clock: &seqrun::sim::SimClock,
+    memory: &Memory,
+    n: usize,
+    f: impl Fn(&Event) -> bool,
+) {
+    loop {
+        clock.sleep(Duration::from_millis(10)).await;
+        if memory.events().iter().filter(|e| f(e)).count() >= n {
+            return;
+        }
+    }
+}
+
+/// An accepted request for `action`.
+fn accepted(action: &'static str) -> impl Fn(&Event) -> bool {
+    move |e| matches!(e, Event::Operator { action: a, accepted: true, .. } if a == action)
+}
+
+/// Sends `action` from a script and waits for its answer.
+async fn ask(handle: &OperatorHandle, action: Action) -> Ack {
+    let (req, ack) = Request::new(action, "script");
+    handle.send(req).unwrap();
+    ack.await.unwrap()
+}
+
 fn no_script(_: OperatorHandle, _: seqrun::sim::SimClock, _: Memory) -> std::future::Ready<()> {
     std::future::ready(())
 }
@@ -234,21 +261,9 @@ fn done_hands_a_stage_over_and_the_run_completes() {
 fn pause_stops_at_once_keeps_the_gate_and_paused_time_is_not_stage_time() {
     // Paused at gummies' second reply, resumed 30 s later (the stage's timeout is 60 s).
     let paused = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
-        loop {
-            clock.sleep(Duration::from_millis(10)).await;
-            let ev = memory.events();
-            if ev
-                .iter()
-                .any(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
-            {
-                break;
-            }
-        }
+        seen(&clock, &memory, 1, accepted("pause")).await;
         clock.sleep(Duration::from_secs(30)).await;
-        let (req, _ack) = Request::new(Action::Resume, "script");
-        handle.send(req).unwrap();
-        // Keep the answer alive until it came.
-        let _ = _ack.await;
+        ask(&handle, Action::Resume).await;
     };
     let base = operated("tasks/candy.yaml", seed(1), vec![], no_script);
     let r = operated(
@@ -544,28 +559,12 @@ fn an_operator_confirms_one_stage_and_rejects_the_other_which_runs_again() {
         ],
         |handle, clock, memory| async move {
             // The second confirmation of kinder#2 (after the reject) is confirmed later.
-            loop {
-                clock.sleep(Duration::from_millis(10)).await;
-                let n = memory
-                    .events()
-                    .iter()
-                    .filter(
-                        |e| matches!(e, Event::Confirmation { stage, .. } if stage == "kinder#2"),
-                    )
-                    .count();
-                if n == 2 {
-                    break;
-                }
-            }
+            seen(&clock, &memory, 2, confirmation("kinder#2")).await;
             clock.sleep(Duration::from_secs(2)).await;
-            let (req, ack) = Request::new(Action::Confirm, "script");
-            handle.send(req).unwrap();
-            assert!(ack.await.unwrap().ok);
+            assert!(ask(&handle, Action::Confirm).await.ok);
             // Resume the pause of snickers#1.
             clock.sleep(Duration::from_secs(1)).await;
-            let (req, ack) = Request::new(Action::Resume, "script");
-            handle.send(req).unwrap();
-            assert!(ack.await.unwrap().ok);
+            assert!(ask(&handle, Action::Resume).await.ok);
         },
     );
     assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
@@ -596,21 +595,9 @@ fn in_a_region_pause_reaches_every_branch_and_done_names_its_branch() {
             (nth_inference("snickers#2", 1), Action::Pause, None),
         ],
         |handle, clock, memory| async move {
-            loop {
-                clock.sleep(Duration::from_millis(10)).await;
-                let paused = memory
-                    .events()
-                    .iter()
-                    .filter(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
-                    .count();
-                if paused == 2 {
-                    break;
-                }
-            }
+            seen(&clock, &memory, 2, accepted("pause")).await;
             clock.sleep(Duration::from_secs(3)).await;
-            let (req, ack) = Request::new(Action::Resume, "script");
-            handle.send(req).unwrap();
-            let ack = ack.await.unwrap();
+            let ack = ask(&handle, Action::Resume).await;
             assert!(ack.ok);
             assert_eq!(ack.state.as_deref(), Some("left: running, right: running"));
         },
@@ -716,25 +703,7 @@ fn wait_for(trace: &std::path::Path, what: &str, f: impl Fn(&serde_json::Value) 
 
 /// The engine on the simulator at 4x, with `extra` (zenoh or the console).
 fn engine_at_pace(trace: &std::path::Path, extra: &[&str]) -> Peer {
-    let child = Command::new(BIN)
-        .args([
-            "run",
-            "tasks/candy.yaml",
-            "--sim-pace",
-            "4x",
-            "-q",
-            "--trace",
-        ])
-        .arg(trace)
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    Peer {
-        child,
-        name: "engine".into(),
-    }
+    crate::common::paced_candy(trace, "4x", extra)
 }
 
 /// The engine on the simulator at 4x with a zenoh session on loopback (so `<prefix>/operator`
@@ -1209,20 +1178,9 @@ fn the_gate_keeps_its_count_across_a_pause() {
         |e| matches!(e, Event::Inference { stage, gate: seqrun::trace::GateDecision::Hold, .. } if stage == "gummies"),
     );
     let resume_later = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
-        loop {
-            clock.sleep(Duration::from_millis(10)).await;
-            if memory
-                .events()
-                .iter()
-                .any(|e| matches!(e, Event::Operator { action, accepted: true, .. } if action == "pause"))
-            {
-                break;
-            }
-        }
+        seen(&clock, &memory, 1, accepted("pause")).await;
         clock.sleep(Duration::from_secs(2)).await;
-        let (req, ack) = Request::new(Action::Resume, "script");
-        handle.send(req).unwrap();
-        let _ = ack.await;
+        ask(&handle, Action::Resume).await;
     };
     let r = operated(
         task,
@@ -1274,13 +1232,9 @@ fn pipelined_a_pause_drops_the_request_in_flight_and_resumes_from_a_fresh_observ
     // At 1.23 s gummies is executing its chunk with the next request in flight.
     let pause_then_resume = |handle: OperatorHandle, clock: seqrun::sim::SimClock, _: Memory| async move {
         clock.sleep(Duration::from_millis(1230)).await;
-        let (req, ack) = Request::new(Action::Pause, "script");
-        handle.send(req).unwrap();
-        assert!(ack.await.unwrap().ok);
+        assert!(ask(&handle, Action::Pause).await.ok);
         clock.sleep(Duration::from_secs(1)).await;
-        let (req, ack) = Request::new(Action::Resume, "script");
-        handle.send(req).unwrap();
-        let _ = ack.await;
+        ask(&handle, Action::Resume).await;
     };
     let r = operated(
         &task,
@@ -1424,21 +1378,12 @@ fn hold_waits_past_the_timeout_for_an_operator_and_aborts_without_one() {
     // An operator who answers late: 10 s after each confirmation was asked.
     let late = |handle: OperatorHandle, clock: seqrun::sim::SimClock, memory: Memory| async move {
         for n in 1..=2 {
-            loop {
-                clock.sleep(Duration::from_millis(10)).await;
-                let asked = memory
-                    .events()
-                    .iter()
-                    .filter(|e| matches!(e, Event::Confirmation { .. }))
-                    .count();
-                if asked == n {
-                    break;
-                }
-            }
+            seen(&clock, &memory, n, |e| {
+                matches!(e, Event::Confirmation { .. })
+            })
+            .await;
             clock.sleep(Duration::from_secs(10)).await;
-            let (req, ack) = Request::new(Action::Confirm, "script");
-            handle.send(req).unwrap();
-            assert!(ack.await.unwrap().ok);
+            assert!(ask(&handle, Action::Confirm).await.ok);
         }
     };
     let r = operated(&task, seed(1), vec![], late);
