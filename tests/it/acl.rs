@@ -168,27 +168,15 @@ fn only_the_operator_role_may_pause_or_skip() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let trace = dir.path().join("t.jsonl");
-    let mut engine = Command::new(BIN)
-        .args([
-            "run",
-            "tasks/candy.yaml",
-            "--vla",
-            "sim",
-            "--robot",
-            "sim",
-            "--sim-pace",
-            "4x",
-            "--zenoh-config",
-            "examples/acl/engine.json5",
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-            "-q",
-            "--trace",
-            trace.to_str().unwrap(),
-        ])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let acl = [
+        "--zenoh-config",
+        "examples/acl/engine.json5",
+        "--listen",
+        &listen,
+    ];
+    let sim = ["--vla", "sim", "--robot", "sim"];
+    let mut engine = paced_candy(&trace, "4x", &[&sim[..], &acl[..]].concat());
     wait_lines(&trace, 5);
     // The robot driver's credentials: the engine's operator queryable is not even visible.
     let (code, err) = ctl_as("robot", port, "pause");
@@ -200,7 +188,7 @@ fn only_the_operator_role_may_pause_or_skip() {
     assert_eq!(code, 3, "{err}");
     let (code, err) = ctl_as("operator", port, "resume");
     assert_eq!(code, 0, "{err}");
-    let status = wait_exit(&mut engine, 60);
+    let status = wait_exit(&mut engine.child, 60);
     assert_eq!(status.code(), Some(0));
     let ev = events(&trace);
     let ops: Vec<(&str, &str)> = ev
