@@ -14,6 +14,7 @@ pub mod console;
 pub mod exec;
 pub mod head;
 pub mod record;
+pub mod scenario;
 pub mod sim;
 pub mod spec;
 pub mod trace;

@@ -9,6 +9,7 @@ mod ctl;
 mod progress;
 mod report;
 mod run;
+mod test;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -48,7 +49,8 @@ enum Cmd {
     Check(CheckArgs),
     /// Print the compiled stage graph.
     Graph(GraphArgs),
-    /// Print the JSON Schema of task files (or of the operator protocol's messages).
+    /// Print the JSON Schema of task files (or of scenarios, or of the operator protocol's
+    /// messages).
     Schema(SchemaArgs),
     /// Per-stage statistics of p from traces: entropy, KS between the phases.
     Analyze(AnalyzeArgs),
@@ -70,6 +72,9 @@ enum Cmd {
     /// Studies on the simulator: stop latency, transition accuracy.
     #[command(subcommand)]
     Bench(bench::BenchCmd),
+    /// Run scenarios (`*.scenario.yaml`) on the simulator and compare each trace with its
+    /// snapshot.
+    Test(test::TestArgs),
     /// An operator's action for a running engine: pause, resume, skip, redo, goto, done,
     /// abort, confirm, reject (or estop).
     Ctl(ctl::CtlArgs),
@@ -93,8 +98,11 @@ enum HeadCmd {
 struct SchemaArgs {
     /// The operator protocol's messages (`<prefix>/operator`, the console's `/api/operator`)
     /// instead of task files.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "scenario")]
     operator: bool,
+    /// Scenario files (`seqrun test`) instead of task files.
+    #[arg(long)]
+    scenario: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -327,7 +335,7 @@ enum GraphFormat {
 
 const VERBS: &[&str] = &[
     "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot",
-    "bench", "ctl", "report", "help",
+    "bench", "ctl", "report", "test", "help",
 ];
 
 /// `seqrun TASK ...` means `seqrun run TASK ...`.
@@ -365,11 +373,14 @@ pub fn main() -> ExitCode {
         Cmd::Check(a) => check(a),
         Cmd::Bench(c) => bench::bench(c),
         Cmd::Ctl(a) => ctl::ctl(a),
+        Cmd::Test(a) => test::test(a),
         Cmd::Report(a) => html_report(a),
         Cmd::Graph(a) => graph(a),
         Cmd::Schema(a) => {
             if a.operator {
                 print!("{}", crate::exec::operator::json_schema_text());
+            } else if a.scenario {
+                print!("{}", crate::scenario::json_schema_text());
             } else {
                 print!("{}", spec::json_schema_text());
             }

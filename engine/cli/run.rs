@@ -62,7 +62,7 @@ pub struct SimArgs {
     #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().output_noise)]
     sim_output_noise: f64,
     /// Simulated camera image size.
-    #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = parse_size)]
+    #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = crate::sim::parse_image_size)]
     sim_image: (usize, usize),
     /// Simulated camera image layout.
     #[arg(long, value_enum, default_value_t = Layout::Chw)]
@@ -76,15 +76,6 @@ pub struct SimArgs {
 enum Layout {
     Chw,
     Hwc,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("`{s}`: expected HEIGHTxWIDTH, such as 224x224"))?;
-    let h = h.parse().map_err(|_| format!("`{h}` is not a height"))?;
-    let w = w.parse().map_err(|_| format!("`{w}` is not a width"))?;
-    Ok((h, w))
 }
 
 #[derive(Debug, clap::Args)]
@@ -337,21 +328,6 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
 }
 
 type Heads = HashMap<String, Arc<Head>>;
-
-/// The completion heads the stages name, each file loaded once, by stage id.
-fn load_heads(
-    loaded: &LoadedTask,
-    graph: &TaskGraph,
-) -> Result<Heads, Box<crate::spec::TaskFileErrors>> {
-    let files = crate::head::load_named(loaded)?;
-    let mut heads = Heads::new();
-    for stage in graph.stage_list() {
-        if let Some(h) = stage.head.as_ref().and_then(|name| files.get(name)) {
-            heads.insert(stage.id.clone(), h.clone());
-        }
-    }
-    Ok(heads)
-}
 
 fn default_trace_path(task: &str) -> PathBuf {
     let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
@@ -737,7 +713,7 @@ fn launch(a: Launch) -> u8 {
         loaded, graph, cfg, ..
     } = &a;
     let (loaded, graph, cfg) = (loaded, graph, cfg.clone());
-    let heads = match load_heads(loaded, graph) {
+    let heads = match crate::head::by_stage(loaded, graph) {
         Ok(h) => h,
         Err(errs) => {
             super::print_errors(&errs, super::Format::Full);

@@ -257,6 +257,21 @@ pub fn decode_names(t: &Tensor) -> Result<Vec<String>, String> {
     Ok(text.split('\n').map(str::to_owned).collect())
 }
 
+/// The completion heads the stages name, by stage id (each file loaded once).
+pub fn by_stage(
+    loaded: &crate::spec::LoadedTask,
+    graph: &crate::compile::TaskGraph,
+) -> Result<HashMap<String, Arc<Head>>, Box<crate::spec::TaskFileErrors>> {
+    let files = load_named(loaded)?;
+    Ok(graph
+        .stage_list()
+        .filter_map(|s| {
+            let h = files.get(s.head.as_ref()?)?;
+            Some((s.id.clone(), h.clone()))
+        })
+        .collect())
+}
+
 /// The heads a task file names, by the name written in it (relative to the task file), each
 /// file loaded once. A file that is missing or not a head is a diagnostic at the `head:` value
 /// that names it, every such value reported at once.

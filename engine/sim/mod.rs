@@ -74,6 +74,16 @@ impl std::str::FromStr for Stall {
     }
 }
 
+/// A camera image size, `HEIGHTxWIDTH` (`--sim-image`, a scenario's `image`).
+pub fn parse_image_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected HEIGHTxWIDTH, such as 224x224"))?;
+    let h = h.parse().map_err(|_| format!("`{h}` is not a height"))?;
+    let w = w.parse().map_err(|_| format!("`{w}` is not a width"))?;
+    Ok((h, w))
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct SimConfig {

@@ -48,14 +48,25 @@ pub fn convert(text: &str) -> (Option<TaskFile>, Vec<Diagnostic>, Vec<FileRef>) 
     }
 }
 
-struct Cx<'t> {
+pub(crate) struct Cx<'t> {
     text: &'t str,
-    diags: Vec<Diagnostic>,
+    pub(crate) diags: Vec<Diagnostic>,
     files: Vec<FileRef>,
 }
 
+impl<'t> Cx<'t> {
+    /// A reader of another file kind built on the same spanned tree (scenarios).
+    pub(crate) fn new(text: &'t str) -> Self {
+        Cx {
+            text,
+            diags: Vec::new(),
+            files: Vec::new(),
+        }
+    }
+}
+
 /// The entries of a mapping whose keys were checked against the allowed field names.
-struct Fields<'a> {
+pub(crate) struct Fields<'a> {
     node: &'a Node,
     what: &'static str,
     entries: Vec<(&'a str, &'a Node)>,
@@ -64,14 +75,14 @@ struct Fields<'a> {
 }
 
 impl<'a> Fields<'a> {
-    fn get(&self, name: &str) -> Option<&'a Node> {
+    pub(crate) fn get(&self, name: &str) -> Option<&'a Node> {
         self.entries
             .iter()
             .find(|(k, _)| *k == name)
             .map(|(_, v)| *v)
     }
 
-    fn require(&self, cx: &mut Cx<'_>, name: &str) -> Option<&'a Node> {
+    pub(crate) fn require(&self, cx: &mut Cx<'_>, name: &str) -> Option<&'a Node> {
         let found = self.get(name);
         if found.is_none() && !self.suggested.contains(&name) {
             cx.diags.push(
@@ -93,12 +104,12 @@ fn short_what(what: &str) -> &str {
 }
 
 impl Cx<'_> {
-    fn err(&mut self, code: &'static str, message: String, node: &Node, label: &str) {
+    pub(crate) fn err(&mut self, code: &'static str, message: String, node: &Node, label: &str) {
         self.diags
             .push(Diagnostic::new(code, message, node.span, label));
     }
 
-    fn err_help(
+    pub(crate) fn err_help(
         &mut self,
         code: &'static str,
         message: String,
@@ -110,7 +121,7 @@ impl Cx<'_> {
             .push(Diagnostic::new(code, message, node.span, label).with_help(help));
     }
 
-    fn wrong_type(&mut self, node: &Node, field: &str, expected: &str) {
+    pub(crate) fn wrong_type(&mut self, node: &Node, field: &str, expected: &str) {
         self.err(
             "wrong-type",
             format!("`{field}` must be {expected}, found {}", node.type_name()),
@@ -119,7 +130,7 @@ impl Cx<'_> {
         );
     }
 
-    fn fields<'a>(
+    pub(crate) fn fields<'a>(
         &mut self,
         node: &'a Node,
         what: &'static str,
@@ -186,7 +197,7 @@ impl Cx<'_> {
         Some(out)
     }
 
-    fn string(&mut self, node: &Node, field: &str) -> Option<String> {
+    pub(crate) fn string(&mut self, node: &Node, field: &str) -> Option<String> {
         match &node.kind {
             NodeKind::Scalar(s) => match s.resolve() {
                 Value::Str(t) if t.trim().is_empty() => {
@@ -217,7 +228,7 @@ impl Cx<'_> {
         }
     }
 
-    fn number(&mut self, node: &Node, field: &str) -> Option<f64> {
+    pub(crate) fn number(&mut self, node: &Node, field: &str) -> Option<f64> {
         if let NodeKind::Scalar(s) = &node.kind {
             match s.resolve() {
                 Value::Int(i) => return Some(i as f64),
@@ -238,7 +249,13 @@ impl Cx<'_> {
         None
     }
 
-    fn number_in(&mut self, node: &Node, field: &str, min: f64, max: Option<f64>) -> Option<f64> {
+    pub(crate) fn number_in(
+        &mut self,
+        node: &Node,
+        field: &str,
+        min: f64,
+        max: Option<f64>,
+    ) -> Option<f64> {
         let v = self.number(node, field)?;
         let ok = v >= min && max.is_none_or(|m| v <= m);
         if !ok {
@@ -257,7 +274,13 @@ impl Cx<'_> {
         Some(v)
     }
 
-    fn integer_in(&mut self, node: &Node, field: &str, min: i64, max: i64) -> Option<u32> {
+    pub(crate) fn integer_in(
+        &mut self,
+        node: &Node,
+        field: &str,
+        min: i64,
+        max: i64,
+    ) -> Option<u32> {
         let i = match &node.kind {
             NodeKind::Scalar(s) => match s.resolve() {
                 Value::Int(i) => Some(i),
@@ -281,7 +304,7 @@ impl Cx<'_> {
         u32::try_from(i).ok()
     }
 
-    fn seq<'a>(&mut self, node: &'a Node, field: &str) -> Option<&'a [Node]> {
+    pub(crate) fn seq<'a>(&mut self, node: &'a Node, field: &str) -> Option<&'a [Node]> {
         match &node.kind {
             NodeKind::Seq(items) => Some(items),
             _ => {
@@ -1341,7 +1364,12 @@ impl Cx<'_> {
     }
 
     /// One of a few words.
-    fn keyword<T: Copy>(&mut self, node: &Node, field: &str, words: &[(&str, T)]) -> Option<T> {
+    pub(crate) fn keyword<T: Copy>(
+        &mut self,
+        node: &Node,
+        field: &str,
+        words: &[(&str, T)],
+    ) -> Option<T> {
         if let NodeKind::Scalar(s) = &node.kind {
             if let Some((_, v)) = words.iter().find(|(w, _)| *w == s.text) {
                 return Some(*v);

@@ -4,7 +4,7 @@
 //! Layout: `common` has the helpers for tests that run real processes (peers killed when
 //! dropped, free loopback ports, bounded waits); snapshots are under `snapshots/`, named
 //! `it__<module>__<test>.snap`; data files the tests read are beside this directory
-//! (`tests/invalid/`, `tests/tasks/`, `tests/wire/`, `tests/analyze/`). Paths are relative to
+//! (`tests/invalid/`, `tests/invalid-scenarios/`, `tests/tasks/`, `tests/wire/`, `tests/analyze/`). Paths are relative to
 //! the package root, where `cargo test` runs them.
 
 mod common;
@@ -29,6 +29,7 @@ mod plot;
 mod properties;
 mod record;
 mod resume;
+mod scenario;
 mod schema;
 mod sweep;
 mod traces;

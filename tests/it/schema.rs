@@ -173,3 +173,55 @@ fn the_operator_schema_is_current_and_agrees_with_the_engines_reading() {
         );
     }
 }
+
+/// The scenarios shipped beside the tasks.
+fn shipped_scenarios() -> Vec<std::path::PathBuf> {
+    seqrun::scenario::discover("tasks".as_ref()).unwrap()
+}
+
+#[test]
+fn the_scenario_schema_is_current_and_agrees_with_the_reader() {
+    use seqrun::scenario::{self, ScenarioFile};
+    let on_disk = std::fs::read_to_string("schema/scenario.schema.json").unwrap();
+    assert!(
+        on_disk == scenario::json_schema_text(),
+        "schema/scenario.schema.json is stale: run `cargo run -- schema --scenario > schema/scenario.schema.json`"
+    );
+    let schema: serde_json::Value = serde_json::from_str(&on_disk).unwrap();
+    let validator = jsonschema::validator_for(&schema).unwrap();
+    let files = shipped_scenarios();
+    assert!(files.len() >= 6, "{files:?}");
+    for path in &files {
+        let text = std::fs::read_to_string(path).unwrap();
+        assert!(
+            text.starts_with("# yaml-language-server: $schema=../schema/scenario.schema.json\n"),
+            "{}",
+            path.display()
+        );
+        let json = yaml::parse(&text).unwrap().unwrap().to_json();
+        let errors: Vec<String> = validator
+            .iter_errors(&json)
+            .map(|e| format!("{} at {}", e, e.instance_path))
+            .collect();
+        assert!(errors.is_empty(), "{}: {errors:?}", path.display());
+        let via_serde: ScenarioFile = serde_json::from_value(json).unwrap();
+        assert_eq!(
+            via_serde,
+            scenario::load(path).unwrap().file,
+            "{}",
+            path.display()
+        );
+    }
+    for bad in ["unknown-field", "bad-values", "missing-task"] {
+        let text = std::fs::read_to_string(format!("tests/invalid-scenarios/{bad}.scenario.yaml"))
+            .unwrap();
+        let json = yaml::parse(&text).unwrap().unwrap().to_json();
+        assert!(!validator.is_valid(&json), "the schema accepts {bad}");
+    }
+    let defs = &schema["$defs"];
+    let set = |f: &[&str]| f.iter().map(|s| s.to_string()).collect::<BTreeSet<_>>();
+    let [(_, top), (_, sim), (_, expect)] = scenario::fields();
+    assert_eq!(props(&schema), set(top));
+    assert_eq!(props(&defs["SimSettings"]), set(sim));
+    assert_eq!(props(&defs["Expect"]), set(expect));
+}

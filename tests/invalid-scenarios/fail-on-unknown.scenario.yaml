@@ -1,0 +1,4 @@
+task: ../../tasks/salad-recovery.yaml
+sim:
+  fail_rate: 0.3
+  fail_on: [right_itmes]

@@ -1,0 +1,3 @@
+seeds: [1]
+expect:
+  outcome: success

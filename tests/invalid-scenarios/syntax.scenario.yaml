@@ -1,0 +1,2 @@
+task: ../../tasks/candy.yaml
+expect: {outcome: success

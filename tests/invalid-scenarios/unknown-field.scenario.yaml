@@ -1,0 +1,4 @@
+task: ../../tasks/candy.yaml
+seed: 1
+sim:
+  nosie: 0.1
