@@ -79,6 +79,9 @@ pub fn test(a: TestArgs) -> u8 {
             }
         }
     }
+    // Overlapping paths name a scenario once.
+    files.sort();
+    files.dedup();
     for f in &files {
         if !f.to_string_lossy().ends_with(scenario::SUFFIX) {
             eprintln!(

@@ -209,50 +209,58 @@ fn verb(reason: &str) -> String {
     }
 }
 
-/// The order of stage attempts, and how each ended.
+/// The order of stage attempts, and how each ended: per branch, since two branches' attempts
+/// interleave by time and a change of timing alone reorders them.
 fn attempts(a: &View, b: &View, out: &mut Vec<String>) {
+    let mut branches: Vec<Option<&str>> = Vec::new();
+    for x in b.attempts.iter().chain(&a.attempts) {
+        if !branches.contains(&x.branch.as_deref()) {
+            branches.push(x.branch.as_deref());
+        }
+    }
+    for branch in branches {
+        sequence(&of_branch(a, branch), &of_branch(b, branch), out);
+    }
+}
+
+fn of_branch<'v>(v: &'v View, branch: Option<&str>) -> Vec<&'v Attempt> {
+    v.attempts
+        .iter()
+        .filter(|x| x.branch.as_deref() == branch)
+        .collect()
+}
+
+/// One branch's (or the run's) attempts, old against new.
+fn sequence(a: &[&Attempt], b: &[&Attempt], out: &mut Vec<String>) {
     let same = |x: &Attempt, y: &Attempt| {
         x.stage == y.stage && x.branch == y.branch && x.attempt == y.attempt
     };
-    let n = a.attempts.len().min(b.attempts.len());
+    let names = |v: &[&Attempt]| v.iter().map(|x| name(x)).collect::<Vec<_>>().join(", ");
+    let n = a.len().min(b.len());
     for i in 0..n {
-        let (x, y) = (&a.attempts[i], &b.attempts[i]);
+        let (x, y) = (a[i], b[i]);
         if !same(x, y) {
-            let at = match i.checked_sub(1).map(|p| &b.attempts[p]) {
+            let at = match i.checked_sub(1).map(|p| b[p]) {
                 Some(prev) => format!("after {}, the run went to", name(prev)),
                 None => "the run started with".into(),
             };
             out.push(format!("{at} {}, was {}", name(y), name(x)));
-            let rest = |v: &View| {
-                v.attempts[i..]
-                    .iter()
-                    .map(name)
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            };
             out.push(format!(
                 "  from there it ran [{}], was [{}]",
-                rest(b),
-                rest(a)
+                names(&b[i..]),
+                names(&a[i..])
             ));
             return;
         }
         attempt(x, y, out);
     }
-    let extra = |v: &View| {
-        v.attempts[n..]
-            .iter()
-            .map(name)
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
-    if b.attempts.len() > n {
+    if b.len() > n {
         out.push(format!(
             "the run went on to [{}], which it did not before",
-            extra(b)
+            names(&b[n..])
         ));
-    } else if a.attempts.len() > n {
-        out.push(format!("the run no longer reaches [{}]", extra(a)));
+    } else if a.len() > n {
+        out.push(format!("the run no longer reaches [{}]", names(&a[n..])));
     }
 }
 
@@ -495,6 +503,36 @@ mod tests {
         assert_eq!(
             diff(&old, &new),
             ["event 2 (inference 1 of a): p 0.8, was 0.9"]
+        );
+    }
+
+    fn in_branch(e: String, b: &str) -> String {
+        e.replacen("{", &format!("{{\"branch\":\"{b}\","), 1)
+    }
+
+    #[test]
+    fn branches_are_compared_each_in_its_own_order() {
+        // The right arm's stage now ends before the left arm's: the same runs, interleaved
+        // otherwise, and one attempt that took longer.
+        let l = |e| in_branch(e, "left");
+        let r = |e| in_branch(e, "right");
+        let old = [
+            l(started("a", 0.2)),
+            r(started("x", 0.2)),
+            l(ended("a", "join", "completion", 3)),
+            r(ended("x", "join", "completion", 5)),
+        ]
+        .join("\n");
+        let new = [
+            r(started("x", 0.2)),
+            l(started("a", 0.2)),
+            r(ended("x", "join", "completion", 2)),
+            l(ended("a", "join", "completion", 3)),
+        ]
+        .join("\n");
+        assert_eq!(
+            diff(&old, &new),
+            ["x [right] completed at inference 2, was 5"]
         );
     }
 

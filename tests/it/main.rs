@@ -4,8 +4,8 @@
 //! Layout: `common` has the helpers for tests that run real processes (peers killed when
 //! dropped, free loopback ports, bounded waits); snapshots are under `snapshots/`, named
 //! `it__<module>__<test>.snap`; data files the tests read are beside this directory
-//! (`tests/invalid/`, `tests/invalid-scenarios/`, `tests/tasks/`, `tests/wire/`, `tests/analyze/`). Paths are relative to
-//! the package root, where `cargo test` runs them.
+//! (`tests/invalid/`, `tests/invalid-scenarios/`, `tests/tasks/`, `tests/wire/`,
+//! `tests/analyze/`). Paths are relative to the package root, where `cargo test` runs them.
 
 mod common;
 

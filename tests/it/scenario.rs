@@ -320,7 +320,7 @@ fn a_task_file_is_not_taken_for_a_scenario() {
 
 #[test]
 fn every_invalid_scenario_gets_located_diagnostics() {
-    insta::glob!("..", "invalid-scenarios/*.scenario.yaml", |path| {
+    insta::glob!("..", "invalid-scenarios/*.yaml", |path| {
         let name = format!(
             "tests/invalid-scenarios/{}",
             path.file_name().unwrap().to_string_lossy()

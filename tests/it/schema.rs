@@ -213,8 +213,7 @@ fn the_scenario_schema_is_current_and_agrees_with_the_reader() {
         );
     }
     for bad in ["unknown-field", "bad-values", "missing-task"] {
-        let text = std::fs::read_to_string(format!("tests/invalid-scenarios/{bad}.scenario.yaml"))
-            .unwrap();
+        let text = std::fs::read_to_string(format!("tests/invalid-scenarios/{bad}.yaml")).unwrap();
         let json = yaml::parse(&text).unwrap().unwrap().to_json();
         assert!(!validator.is_valid(&json), "the schema accepts {bad}");
     }
