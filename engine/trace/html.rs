@@ -28,8 +28,8 @@ fn at(e: &Event) -> Option<f64> {
     }
 }
 
-/// Escapes text for HTML.
-fn esc(s: &str) -> String {
+/// Escapes text for HTML, and for XML (`&#39;` is both).
+pub(crate) fn esc(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
         match c {

@@ -3,15 +3,7 @@
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
-const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
-
-fn seqrun(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env("NO_COLOR", "1")
-        .output()
-        .unwrap()
-}
+use crate::common::{BIN, seqrun};
 
 fn code(o: &Output) -> i32 {
     o.status.code().unwrap()

@@ -16,6 +16,15 @@ use seqrun::trace::{Event, Memory, Summary, Tracer};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 
+/// Runs the seqrun binary to its end, colours off.
+pub fn seqrun(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap()
+}
+
 /// A child process that is killed when dropped.
 pub struct Peer {
     pub child: Child,

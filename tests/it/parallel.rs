@@ -8,7 +8,7 @@ use seqrun::sim::{self, SimConfig, Stall};
 use seqrun::trace::{Event, Memory, RunOutcome, TraceSink, Tracer};
 use tokio::sync::watch;
 
-use crate::common::{BIN, Run, run, seed};
+use crate::common::{BIN, Run, run, seed, seqrun};
 
 const LEFT: [&str; 3] = ["gummies", "kinder#1", "kinder#2"];
 const RIGHT: [&str; 3] = ["snickers#1", "snickers#2", "lollipop"];
@@ -576,14 +576,6 @@ fn over_zenoh_the_python_vla_and_sim_serve_run_both_branches_at_once() {
     // Both arms went home on their own, each stage once.
     let homes = ev.iter().filter(|e| e["event"] == "home").count();
     assert_eq!(homes, 6);
-}
-
-fn seqrun(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(BIN)
-        .args(args)
-        .env("NO_COLOR", "1")
-        .output()
-        .unwrap()
 }
 
 #[test]

@@ -4,17 +4,9 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use crate::common::{BIN, run, seed};
+use crate::common::{run, seed, seqrun};
 use seqrun::cli::render_diagnostics;
 use seqrun::scenario::{self, ScenarioError};
-
-fn seqrun(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env("NO_COLOR", "1")
-        .output()
-        .unwrap()
-}
 
 fn out(o: &Output) -> String {
     format!(
