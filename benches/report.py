@@ -74,15 +74,20 @@ def verdict(ok):
 
 
 MISSES = {
-    "zenoh_vs_raw": """Across four runs on this machine the ratio was 1.2× to 1.45× (and 0.93× in
-one run whose floor used `session.get` instead of a declared querier). What the engine step adds
-to the raw query/reply, measured apart: the executor's own step (the executor figures, about
-2 µs), encoding the observation (the wire figures, about 10 µs for 452 KB), and on the server
-copying the received payload — which zenoh delivers as 64 KB fragments — into one buffer to
-decode it, a fresh 452 KB allocation per step with its page faults and unmapping (the raw
-server never reads the payload). The copy is the part that moves most with the machine's load.
-Decoding in place, without the copy, is the next thing to try; seqrun's wire decoder
-needs one contiguous buffer today.""",
+    "zenoh_vs_raw": """What the step adds to the raw query/reply, measured apart (2026-12-14): the row
+`engine step, zenoh, server not reading it` is the same step against a server that answers
+without decoding, so it is the engine's side alone — the executor's own step (about 2 µs), the
+observation's headers (its camera images are appended to the zenoh payload as their own
+buffers, without a copy, since 2026-12-14) and decoding the reply. That side was 1.08× to 1.11×
+the floor in three runs. The rest is the server's decoding: seqrun's decoder, like a model,
+needs each image in one piece, and zenoh delivers a large payload as 64 KB fragments, so the
+server gathers them into one buffer — one copy of the observation, about 40 µs for 452 KB
+here. Decoding from zenoh's slices would not remove it: a 150 KB image spans three fragments,
+so it is copied to be whole whichever way it is read (only shared memory, below, delivers it in
+one piece). The floor shares one buffer from query to query; until 2026-12-14 it cloned the
+bytes for each query, a copy the engine does not make any more, and against that floor the same
+runs gave 1.03× and 1.04×. The ratio against the floor as it is now moved between 1.13× and
+1.24× across runs with the machine's load.""",
     "zenoh_vs_websocket": """On TCP loopback, zenoh is slower than a plain websocket for messages
 of several hundred KB on this 2-core machine. A profile of the transport benchmark (`perf record
 -g -- target/release/deps/transport-* --bench`, which follows the server processes too) puts
@@ -411,9 +416,13 @@ def main():
       "(no model), then gates the reply, traces it and executes it on the null robot. The "
       "websocket row is openpi's transport (one binary websocket message each way, the same "
       "MessagePack messages; tokio-tungstenite on both sides). Raw zenoh is one query/reply of "
-      "the same bytes with no encoding or decoding: the floor.\n")
+      "the same bytes, one buffer shared from query to query, with no encoding or decoding: the "
+      "floor. The step against a server that does not read the observation (it answers the "
+      "same chunk without decoding) splits the step's cost between the engine and the server's "
+      "decoding.\n")
     w("| | 452 KB median | p99 | 2.76 MB median | p99 |\n|---|---|---|---|---|")
-    for what in ["raw zenoh query/reply", "engine step, zenoh", "engine step, websocket (openpi)",
+    for what in ["raw zenoh query/reply", "engine step, zenoh",
+                 "engine step, zenoh, server not reading it", "engine step, websocket (openpi)",
                  "raw zenoh query/reply, shared memory", "engine step, zenoh, shared memory"]:
         a = fig("transport", f"{what} 452 KB")
         b = fig("transport", f"{what} 2.76 MB")

@@ -5,9 +5,11 @@
 //! same bytes: the floor.
 //!
 //! The server is this same executable, started again with `SEQRUN_BENCH_PEER` set: a zenoh
-//! peer with two queryables (`bench/vla/infer` decodes the observation and answers a 50×14
-//! chunk, like a VLA server without its model; `bench/raw` answers a reply of the same size
-//! without looking at the query) and a websocket server that does what the first one does.
+//! peer with three queryables (`bench/vla/infer` decodes the observation and answers a 50×14
+//! chunk, like a VLA server without its model; `blind/vla/infer` answers the same chunk
+//! without reading the observation, which splits the engine step's cost between the engine
+//! and the server's decoding; `bench/raw` answers a reply of the same size without looking at
+//! the query) and a websocket server that does what the first one does.
 //!
 //! `cargo bench --bench transport`; figures go to `target/seqrun-bench.jsonl`.
 
@@ -73,6 +75,10 @@ async fn zenoh_server(port: u16) {
         .declare_queryable("bench/raw")
         .await
         .expect("a queryable");
+    let blind = session
+        .declare_queryable("blind/vla/infer")
+        .await
+        .expect("a queryable");
     let answer = reply();
     let fixed = vec![7u8; answer.len()];
     println!("ready");
@@ -89,6 +95,9 @@ async fn zenoh_server(port: u16) {
             }
             Ok(q) = raw.recv_async() => {
                 let _ = q.reply(q.key_expr().clone(), fixed.clone()).await;
+            }
+            Ok(q) = blind.recv_async() => {
+                let _ = q.reply(q.key_expr().clone(), answer.clone()).await;
             }
         }
     }
@@ -255,8 +264,9 @@ fn main() {
         let session = peer::open(&opts).await.expect("a zenoh session");
         for (label, shape) in [("452 KB", [3, 224, 224]), ("2.76 MB", [480, 640, 3])] {
             let obs = observation(shape);
-            // The floor: the same bytes as one zenoh query, a reply of the engine's size.
-            let bytes = wire::encode_observation(&obs, Some(PROMPT));
+            // The floor: the same bytes as one zenoh query, a reply of the engine's size. The
+            // bytes are shared, not copied, from query to query: zenoh's own cost alone.
+            let bytes = Bytes::from(wire::encode_observation(&obs, Some(PROMPT)));
             let n = if common::measuring() { 2_000 } else { 5 };
             let mut raw = Vec::with_capacity(n);
             // A declared querier, as the engine's VLA adapter uses.
@@ -285,6 +295,24 @@ fn main() {
             record(
                 "transport",
                 &format!("{} {label}", zenoh_label("engine step, zenoh")),
+                figures(steps),
+            );
+            // The same step against a server that does not read the observation: what the
+            // engine's side costs, apart from the server's decoding.
+            let blind = PeerOptions {
+                prefix: "blind".into(),
+                ..opts.clone()
+            };
+            let vla = ZenohVla::connect(&session, &blind, 14, Tracer::new(), WallClock::default())
+                .await
+                .expect("the zenoh VLA");
+            let steps = engine_steps(vla, &obs, secs).await;
+            record(
+                "transport",
+                &format!(
+                    "{} {label}",
+                    zenoh_label("engine step, zenoh, server not reading it")
+                ),
                 figures(steps),
             );
             if cfg!(feature = "shm") {

@@ -41,6 +41,20 @@ use crate::exec::{
 };
 use crate::trace::{Event, TraceSink, Tracer, ms};
 
+/// An observation as a zenoh payload: the message's own bytes, with the large camera images
+/// appended as the observation's buffers rather than copied into one (zenoh copies each into
+/// its batches anyway).
+pub fn observation_payload(obs: &Observation, prompt: Option<&str>) -> zenoh::bytes::ZBytes {
+    let mut w = zenoh::bytes::ZBytes::writer();
+    for piece in wire::observation_pieces(obs, prompt) {
+        match piece {
+            wire::Piece::Written(v) => w.append(v.into()),
+            wire::Piece::Shared(b) => w.append(b.into()),
+        }
+    }
+    w.finish()
+}
+
 /// How to reach the peers.
 #[derive(Debug, Clone)]
 pub struct PeerOptions {
@@ -302,7 +316,7 @@ impl ZenohVla {
 impl Vla for ZenohVla {
     async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
         self.collect_late();
-        let payload = wire::encode_observation(obs, Some(prompt));
+        let payload = observation_payload(obs, Some(prompt));
         let replies = self
             .infer
             .get()

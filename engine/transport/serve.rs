@@ -44,7 +44,7 @@ fn payload(q: &Query) -> Bytes {
         .unwrap_or_default()
 }
 
-async fn answer(q: &Query, result: Result<Vec<u8>, (String, String)>) {
+async fn answer<B: Into<zenoh::bytes::ZBytes>>(q: &Query, result: Result<B, (String, String)>) {
     // A peer that went away cannot be answered; the next query goes on.
     let _ = match result {
         Ok(bytes) => q.reply(q.key_expr().clone(), bytes).await,
@@ -136,7 +136,7 @@ pub async fn serve(
             tokio::select! {
                 Ok(q) = observe.recv_async() => {
                     let r = match robot.observe().await {
-                        Ok(obs) => Ok(wire::encode_observation(&obs, None)),
+                        Ok(obs) => Ok(super::peer::observation_payload(&obs, None)),
                         Err(e) => Err((e.kind, e.message)),
                     };
                     answer(&q, r).await;

@@ -445,11 +445,25 @@ pub fn write_bool(buf: &mut Vec<u8>, b: bool) {
 
 /// Writes an ndarray exactly as `msgpack_numpy.pack_array` does.
 pub fn write_ndarray(buf: &mut Vec<u8>, dtype: Dtype, shape: &[usize], data: &[u8]) {
+    write_ndarray_with(buf, dtype, shape, data.len(), |buf| {
+        buf.extend_from_slice(data)
+    });
+}
+
+/// An ndarray whose `len` data bytes `data` writes (or shares) after their length.
+fn write_ndarray_with(
+    buf: &mut Vec<u8>,
+    dtype: Dtype,
+    shape: &[usize],
+    len: usize,
+    data: impl FnOnce(&mut Vec<u8>),
+) {
     write_map_len(buf, 4);
     let _ = rmp::encode::write_bin(buf, b"__ndarray__");
     write_bool(buf, true);
     let _ = rmp::encode::write_bin(buf, b"data");
-    let _ = rmp::encode::write_bin(buf, data);
+    let _ = rmp::encode::write_bin_len(buf, len as u32);
+    data(buf);
     let _ = rmp::encode::write_bin(buf, b"dtype");
     write_str(buf, dtype.as_str());
     let _ = rmp::encode::write_bin(buf, b"shape");
@@ -477,20 +491,67 @@ pub fn write_value(buf: &mut Vec<u8>, v: &ValueRef<'_>) {
 pub fn encode_observation(obs: &Observation, prompt: Option<&str>) -> Vec<u8> {
     let image_bytes: usize = obs.images.iter().map(|i| i.data.len() + 64).sum();
     let mut buf = Vec::with_capacity(image_bytes + 256);
-    write_map_len(&mut buf, if prompt.is_some() { 3 } else { 2 });
-    write_str(&mut buf, "state");
-    write_f32_array(&mut buf, &[obs.state.len()], &obs.state);
-    write_str(&mut buf, "images");
-    write_map_len(&mut buf, obs.images.len());
+    write_observation(obs, prompt, &mut buf, &mut |buf, data| {
+        buf.extend_from_slice(data)
+    });
+    buf
+}
+
+/// A piece of an encoded message: bytes written for it, or a buffer it shares.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Piece {
+    Written(Vec<u8>),
+    Shared(Bytes),
+}
+
+/// Images at least this large are shared rather than copied by [`observation_pieces`]: below
+/// it, a copy costs less than one more buffer to send.
+pub const SHARE_FROM: usize = 16 * 1024;
+
+/// The bytes of [`encode_observation`], in pieces: the camera images of at least
+/// [`SHARE_FROM`] bytes are the observation's own buffers, not copies, for a transport that
+/// sends several buffers as one message (zenoh's `ZBytes`).
+pub fn observation_pieces(obs: &Observation, prompt: Option<&str>) -> Vec<Piece> {
+    let mut pieces = Vec::with_capacity(2 * obs.images.len() + 1);
+    let mut buf = Vec::with_capacity(256);
+    let shared = |buf: &mut Vec<u8>, data: &Bytes| {
+        if data.len() < SHARE_FROM {
+            buf.extend_from_slice(data);
+        } else {
+            pieces.push(Piece::Written(std::mem::take(buf)));
+            pieces.push(Piece::Shared(data.clone()));
+        }
+    };
+    let mut shared = shared;
+    write_observation(obs, prompt, &mut buf, &mut shared);
+    if !buf.is_empty() {
+        pieces.push(Piece::Written(buf));
+    }
+    pieces
+}
+
+/// The one encoder of observations: `image` writes each image's data after its length.
+fn write_observation(
+    obs: &Observation,
+    prompt: Option<&str>,
+    buf: &mut Vec<u8>,
+    image: &mut dyn FnMut(&mut Vec<u8>, &Bytes),
+) {
+    write_map_len(buf, if prompt.is_some() { 3 } else { 2 });
+    write_str(buf, "state");
+    write_f32_array(buf, &[obs.state.len()], &obs.state);
+    write_str(buf, "images");
+    write_map_len(buf, obs.images.len());
     for img in &obs.images {
-        write_str(&mut buf, &img.name);
-        write_ndarray(&mut buf, Dtype::U1, &img.shape, &img.data);
+        write_str(buf, &img.name);
+        write_ndarray_with(buf, Dtype::U1, &img.shape, img.data.len(), |buf| {
+            image(buf, &img.data)
+        });
     }
     if let Some(p) = prompt {
-        write_str(&mut buf, "prompt");
-        write_str(&mut buf, p);
+        write_str(buf, "prompt");
+        write_str(buf, p);
     }
-    buf
 }
 
 /// Decodes an observation; image bytes are slices of `payload`, not copies.

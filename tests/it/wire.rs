@@ -72,6 +72,38 @@ fn observations_decode_and_encode_like_python() {
             "{}: typed encoding differs from Python's",
             v["file"]
         );
+        // In pieces, the same bytes; the large images are the observation's own buffers.
+        let pieces = wire::observation_pieces(&obs, prompt.as_deref());
+        let mut joined = Vec::new();
+        for p in &pieces {
+            match p {
+                wire::Piece::Written(w) => joined.extend_from_slice(w),
+                wire::Piece::Shared(s) => {
+                    assert!(s.len() >= wire::SHARE_FROM);
+                    assert!(
+                        obs.images.iter().any(|i| i.data.as_ptr() == s.as_ptr()),
+                        "a shared piece that is a copy"
+                    );
+                    joined.extend_from_slice(s);
+                }
+            }
+        }
+        assert!(joined == b[..], "{}: the pieces differ", v["file"]);
+        let large = obs
+            .images
+            .iter()
+            .filter(|i| i.data.len() >= wire::SHARE_FROM);
+        let shared = pieces
+            .iter()
+            .filter(|p| matches!(p, wire::Piece::Shared(_)));
+        assert_eq!(shared.count(), large.count(), "{}", v["file"]);
+        // And as a zenoh payload, the same bytes again.
+        let z = seqrun::transport::peer::observation_payload(&obs, prompt.as_deref());
+        assert!(
+            z.to_bytes()[..] == b[..],
+            "{}: the zenoh payload differs",
+            v["file"]
+        );
     }
 }
 
@@ -262,5 +294,51 @@ fn bad_homing_commands_are_refused_naming_the_field() {
     for v in of_kind("bad_home") {
         let e = wire::decode_home(&bytes(&v)).unwrap_err();
         assert_eq!(e.field, v["field"].as_str().unwrap(), "{}: {e}", v["file"]);
+    }
+}
+
+#[test]
+fn large_images_go_into_the_zenoh_payload_without_a_copy_and_decode_the_same() {
+    let image = |name: &str, side: usize, level: u8| seqrun::exec::Image {
+        name: name.into(),
+        shape: vec![3, side, side],
+        data: (0..3 * side * side)
+            .map(|i| (i % 251) as u8 ^ level)
+            .collect::<Vec<_>>()
+            .into(),
+    };
+    let obs = seqrun::exec::Observation {
+        state: vec![0.5; 14],
+        images: vec![
+            image("cam_high", 224, 0),
+            image("cam_left_wrist", 224, 7),
+            image("tiny", 8, 9),
+        ],
+    };
+    let whole = wire::encode_observation(&obs, Some("Pick up the kinder"));
+    let pieces = wire::observation_pieces(&obs, Some("Pick up the kinder"));
+    let shared: Vec<&Bytes> = pieces
+        .iter()
+        .filter_map(|p| match p {
+            wire::Piece::Shared(b) => Some(b),
+            wire::Piece::Written(_) => None,
+        })
+        .collect();
+    // The two large images are shared, the small one written inline.
+    assert_eq!(shared.len(), 2);
+    assert_eq!(shared[0].as_ptr(), obs.images[0].data.as_ptr());
+    assert_eq!(shared[1].as_ptr(), obs.images[1].data.as_ptr());
+    let z = seqrun::transport::peer::observation_payload(&obs, Some("Pick up the kinder"));
+    assert!(
+        z.slices().count() >= 4,
+        "one buffer: the images were copied"
+    );
+    let bytes = Bytes::from(z.to_bytes().into_owned());
+    assert!(bytes[..] == whole[..]);
+    let (back, prompt) = wire::decode_observation(&bytes).unwrap();
+    assert_eq!(prompt.as_deref(), Some("Pick up the kinder"));
+    assert_eq!(back.state, obs.state);
+    for (a, b) in back.images.iter().zip(&obs.images) {
+        assert_eq!((&a.name, &a.shape, &a.data), (&b.name, &b.shape, &b.data));
     }
 }
