@@ -82,7 +82,8 @@ buffers, without a copy, since 2026-12-14) and decoding the reply. That side was
 the floor in three runs. The rest is the server's decoding: seqrun's decoder, like a model,
 needs each image in one piece, and zenoh delivers a large payload as 64 KB fragments, so the
 server gathers them into one buffer — one copy of the observation, about 40 µs for 452 KB
-here. Decoding from zenoh's slices would not remove it: a 150 KB image spans three fragments,
+here (a buffer kept from step to step instead of a fresh allocation changed nothing measurable,
+A/B on 2026-12-14). Decoding from zenoh's slices would not remove it: a 150 KB image spans three fragments,
 so it is copied to be whole whichever way it is read (only shared memory, below, delivers it in
 one piece). The floor shares one buffer from query to query; until 2026-12-14 it cloned the
 bytes for each query, a copy the engine does not make any more, and against that floor the same
@@ -132,9 +133,10 @@ queueing; seqrun keeps one in flight.""",
     "shm": """This is zenoh's implicit shared-memory transport (`transport_optimization`, on
 by default in a build with `shared-memory`): zenoh copies large queries and replies into a
 shared-memory pool and hands them over without the socket. That removes the socket copies, not
-the others: the engine encodes the images into one MessagePack buffer (the wire figures), zenoh
-copies that buffer into shared memory, and the server copies the received payload out to decode
-it, with zenoh's thread hand-offs on both sides. Reaching 0.5 ms would need the engine to encode
+the others: zenoh copies the payload into shared memory (the engine's camera images go into it
+as their own buffers, since 2026-12-14, so the engine makes no copy of its own first), and the
+server copies the received payload out to decode it, with zenoh's thread hand-offs on both
+sides. Reaching 0.5 ms would need the engine to encode
 straight into a buffer allocated from zenoh's `ShmProvider` and the server to decode in place;
 seqrun does not do that. The `shm` feature stays available since it lowers the large step.""",
 }
