@@ -122,7 +122,12 @@ profile). The profile's per-instruction attribution does not point at a loop who
 pays; what the figures suggest is the number of allocations and the data touched per
 inference. With mimalloc as the global allocator (tried in the example only, not kept), the
 simulator alone went to 10,471 and 10,576 episodes/s and the whole engine to 6,174 and 6,069:
-allocation is about a tenth of the time, not the half that would be needed.""",
+allocation is about a tenth of the time, not the half that would be needed. The example counts
+allocations too (2026-12-14): 31.9 per inference for the whole engine, 26.8 of them the
+simulator's (its observation's image names, shapes and state, its reply's chunk and `sim`
+JSON object, the images redrawn as the work progresses); the engine's own share is about 5.
+Where the allocations are is therefore mostly the simulator's, and what they cost together is
+what mimalloc's faster allocator saved: about 0.3 µs of the 2.8 µs per inference.""",
     "stop_latency": """With one inference in flight at a time, a pipelined stop needs, after the
 stage is truly done, the next observation (on average half an inference period later), one
 inference (86 ms) and the end of the action under way (up to 20 ms): at best a median of about

@@ -5,12 +5,45 @@
 //! `episodes N synchronous floor` measures the simulator alone: the same calls the executor
 //! makes per inference (observe, infer, execute the chunk's first rows), in a loop with no
 //! executor, gate, safety rules or events. What an episode costs above that is the engine's.
+//!
+//! Every run also counts the heap allocations (a counting global allocator around the
+//! system's) and prints them per inference.
 
 use seqrun::compile::compile;
 use seqrun::exec::RunInfo;
 use seqrun::sim::{self, SimConfig};
 use seqrun::spec::load_bytes;
 use seqrun::trace::Tracer;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// The system allocator, counting allocations.
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call is passed on to the system allocator unchanged.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
 
 fn main() {
     let mut args = std::env::args().skip(1);
@@ -31,6 +64,7 @@ fn main() {
         return floor(&graph, &rt, n);
     }
     let t = std::time::Instant::now();
+    let a0 = allocations();
     let mut inferences = 0;
     for seed in 0..n {
         let cfg = SimConfig {
@@ -52,9 +86,11 @@ fn main() {
     }
     let s = t.elapsed().as_secs_f64();
     println!(
-        "{n} {inference} episodes in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference",
+        "{n} {inference} episodes in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference, {:.1} \
+         allocations per inference",
         n as f64 / s,
-        s * 1e6 / inferences as f64
+        s * 1e6 / inferences as f64,
+        (allocations() - a0) as f64 / inferences as f64
     );
 }
 
@@ -63,6 +99,7 @@ fn main() {
 fn floor(graph: &seqrun::compile::TaskGraph, rt: &tokio::runtime::Runtime, n: u64) {
     use seqrun::exec::{Robot, Vla};
     let t = std::time::Instant::now();
+    let a0 = allocations();
     let mut inferences = 0u64;
     for seed in 0..n {
         let cfg = SimConfig {
@@ -95,8 +132,10 @@ fn floor(graph: &seqrun::compile::TaskGraph, rt: &tokio::runtime::Runtime, n: u6
     }
     let s = t.elapsed().as_secs_f64();
     println!(
-        "{n} episodes of the simulator alone in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference",
+        "{n} episodes of the simulator alone in {s:.3} s: {:.0} episodes/s, {:.2} µs per \
+         inference, {:.1} allocations per inference",
         n as f64 / s,
-        s * 1e6 / inferences as f64
+        s * 1e6 / inferences as f64,
+        (allocations() - a0) as f64 / inferences as f64
     );
 }
