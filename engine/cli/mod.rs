@@ -107,7 +107,7 @@ struct SchemaArgs {
 
 #[derive(Debug, clap::Args)]
 struct CheckArgs {
-    /// Task files to check.
+    /// Task files to check (and scenario files, `*.scenario.yaml`, with the task each names).
     #[arg(required = true)]
     tasks: Vec<PathBuf>,
     /// `full`: snippets and help; `short`: one `path:line:column: message` line per error.
@@ -425,6 +425,27 @@ fn load_and_compile(path: &Path, format: Format) -> Result<(LoadedTask, TaskGrap
 fn check(a: CheckArgs) -> u8 {
     let mut bad = 0;
     for path in &a.tasks {
+        if path.to_string_lossy().ends_with(crate::scenario::SUFFIX) {
+            // A scenario is checked with the task it names.
+            match crate::scenario::load(path) {
+                Ok(s) => println!(
+                    "ok: {} (scenario of `{}`, {} seed{})",
+                    path.display(),
+                    s.task.task.task,
+                    s.file.seeds.len(),
+                    if s.file.seeds.len() == 1 { "" } else { "s" }
+                ),
+                Err(crate::scenario::ScenarioError::Invalid(errs)) => {
+                    print_errors(&errs, a.format);
+                    bad += 1;
+                }
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    bad += 1;
+                }
+            }
+            continue;
+        }
         let loaded = load_and_compile(path, a.format).and_then(|(l, g)| {
             // The files the task names must be there and readable, as `run` will need them.
             match crate::head::load_named(&l) {

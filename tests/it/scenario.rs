@@ -330,3 +330,31 @@ fn every_invalid_scenario_gets_located_diagnostics() {
         ));
     });
 }
+
+#[test]
+fn seqrun_check_checks_scenarios_with_their_task() {
+    let o = seqrun(&[
+        "check",
+        "tasks/candy.scenario.yaml",
+        "tasks/salad.scenario.yaml",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", out(&o));
+    assert!(
+        out(&o).contains("ok: tasks/candy.scenario.yaml (scenario of `candy`, 3 seeds)"),
+        "{}",
+        out(&o)
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.scenario.yaml");
+    std::fs::copy("tasks/candy.yaml", dir.path().join("candy.yaml")).unwrap();
+    std::fs::write(&bad, "task: candy.yaml\nexpect: {visits: [snikers#1]}\n").unwrap();
+    let o = seqrun(&["check", "--format", "short", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        String::from_utf8_lossy(&o.stderr).lines().next().unwrap(),
+        format!(
+            "{}:2:19: error: `visits` names `snikers#1`, which is not a stage of the task",
+            bad.display()
+        )
+    );
+}
