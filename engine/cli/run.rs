@@ -756,6 +756,17 @@ fn launch(a: Launch) -> u8 {
             return EXIT_INVALID;
         }
     }
+    // What `--record` refuses is refused before the trace file exists, so none is left empty.
+    if let Some((_, fps)) = &a.record {
+        if !(fps.is_finite() && *fps > 0.0) {
+            eprintln!("error: --record-fps must be a positive number");
+            return EXIT_INVALID;
+        }
+        if !graph.regions.is_empty() {
+            eprintln!("error: {}", RECORD_PARALLEL);
+            return EXIT_INVALID;
+        }
+    }
     let trace_path = a
         .trace
         .clone()
@@ -789,14 +800,6 @@ fn launch(a: Launch) -> u8 {
     let record = match &a.record {
         None => None,
         Some((dir, fps)) => {
-            if !(fps.is_finite() && *fps > 0.0) {
-                eprintln!("error: --record-fps must be a positive number");
-                return EXIT_INVALID;
-            }
-            if !graph.regions.is_empty() {
-                eprintln!("error: {}", RECORD_PARALLEL);
-                return EXIT_INVALID;
-            }
             // Ground truth labels the frames only when the robot is the simulator's.
             let truth = backends.1 == Backend::Sim;
             match crate::record::Recorder::create(
@@ -808,7 +811,16 @@ fn launch(a: Launch) -> u8 {
             ) {
                 Ok(r) => Some(r),
                 Err(e) => {
-                    eprintln!("error: cannot record into {}: {e}", dir.display());
+                    let m = format!("cannot record into {}: {e}", dir.display());
+                    eprintln!("error: {m}");
+                    // The trace says why the run never started.
+                    let info = RunInfo {
+                        file: loaded.path.clone(),
+                        file_hash: loaded.hash.clone(),
+                        ..RunInfo::default()
+                    };
+                    let _ =
+                        crate::exec::record_unstarted(graph, &Tracer::new().with(file), info, &m);
                     return EXIT_INVALID;
                 }
             }

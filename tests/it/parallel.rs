@@ -719,6 +719,8 @@ fn record_refuses_a_task_with_parallel_regions() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("parallel regions"));
+    // Refused before anything was written: no empty trace is left behind.
+    assert!(!dir.path().join("t.jsonl").exists());
 }
 
 #[test]

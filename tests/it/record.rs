@@ -189,14 +189,26 @@ fn a_write_error_stops_the_run_with_the_robot_at_home() {
     let dir = tempfile::tempdir().unwrap();
     let (o, dataset) = record("tasks/candy.yaml", dir.path(), &[]);
     assert_eq!(o.status.code(), Some(0));
+    let again_trace = dir.path().join("again.jsonl");
     let again = engine(&[
         "run",
         "tasks/candy.yaml",
         "-q",
+        "--trace",
+        again_trace.to_str().unwrap(),
         "--record",
         dataset.to_str().unwrap(),
     ]);
     assert_eq!(again.status.code(), Some(2));
+    // The trace of the run that never started says why.
+    let ev = crate::common::events(&again_trace);
+    assert_eq!(ev.len(), 2, "{ev:?}");
+    assert_eq!(ev[1]["outcome"], "aborted");
+    assert!(
+        ev[1]["reason"].as_str().unwrap().starts_with("cannot record into"),
+        "{}",
+        ev[1]
+    );
 }
 
 #[test]
