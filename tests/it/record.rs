@@ -205,7 +205,10 @@ fn a_write_error_stops_the_run_with_the_robot_at_home() {
     assert_eq!(ev.len(), 2, "{ev:?}");
     assert_eq!(ev[1]["outcome"], "aborted");
     assert!(
-        ev[1]["reason"].as_str().unwrap().starts_with("cannot record into"),
+        ev[1]["reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("cannot record into"),
         "{}",
         ev[1]
     );
