@@ -434,12 +434,8 @@ impl Refs {
             out.push(d);
         }
         for (id, span) in &self.items {
-            let names = |s: &str| -> Vec<String> {
-                s.split('/')
-                    .map(|seg| seg.split('#').next().unwrap_or(seg).to_owned())
-                    .collect()
-            };
-            if !ids.iter().any(|s| names(s).contains(id)) {
+            // The simulator's own matching, so that an id accepted here is one that slips.
+            if !ids.iter().any(|s| crate::sim::item_names(s).contains(id)) {
                 out.push(
                     Diagnostic::new(
                         "unknown-item",

@@ -597,6 +597,15 @@ impl Item {
     }
 }
 
+/// The subtask and group ids a stage path is under, repetitions stripped: `dish#2/spinach`
+/// is under `dish` and `spinach`. What `fail_on` and named outputs match against.
+pub fn item_names(stage: &str) -> Vec<String> {
+    stage
+        .split('/')
+        .map(|seg| seg.split('#').next().unwrap_or(seg).to_owned())
+        .collect()
+}
+
 /// Whether the stage path `stage` is the main part `main` or inside it.
 fn is_under(stage: &str, main: &str) -> bool {
     stage == main
@@ -693,11 +702,7 @@ impl World {
                     index: i,
                     recovers: s.recovers.clone(),
                     outputs: s.outputs.clone(),
-                    names: s
-                        .id
-                        .split('/')
-                        .map(|seg| seg.split('#').next().unwrap_or(seg).to_owned())
-                        .collect(),
+                    names: item_names(&s.id),
                     dropped: false,
                     drop_at: None,
                     fresh: true,
