@@ -63,20 +63,13 @@ fn main() {
     if args.next().as_deref() == Some("floor") {
         return floor(&graph, &rt, n);
     }
-    let t = std::time::Instant::now();
-    let a0 = allocations();
+    let start = Start::now();
     let mut inferences = 0;
     for seed in 0..n {
-        let cfg = SimConfig {
-            seed,
-            image_height: 8,
-            image_width: 8,
-            ..SimConfig::default()
-        };
         let (r, _) = rt
             .block_on(sim::run(
                 &graph,
-                cfg,
+                config(seed),
                 Tracer::new(),
                 RunInfo::default(),
                 None,
@@ -84,31 +77,47 @@ fn main() {
             .expect("a run");
         inferences += r.inferences;
     }
-    let s = t.elapsed().as_secs_f64();
-    println!(
-        "{n} {inference} episodes in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference, {:.1} \
-         allocations per inference",
-        n as f64 / s,
-        s * 1e6 / inferences as f64,
-        (allocations() - a0) as f64 / inferences as f64
-    );
+    start.report(&format!("{n} {inference} episodes"), n, inferences);
+}
+
+/// The simulator of one episode: 8×8 images, as the benchmark's target says.
+fn config(seed: u64) -> SimConfig {
+    SimConfig {
+        seed,
+        image_height: 8,
+        image_width: 8,
+        ..SimConfig::default()
+    }
+}
+
+/// When a measurement started, in time and allocations.
+struct Start(std::time::Instant, u64);
+
+impl Start {
+    fn now() -> Self {
+        Start(std::time::Instant::now(), allocations())
+    }
+
+    fn report(&self, what: &str, episodes: u64, inferences: u64) {
+        let s = self.0.elapsed().as_secs_f64();
+        println!(
+            "{what} in {s:.3} s: {:.0} episodes/s, {:.2} µs per inference, {:.1} allocations \
+             per inference",
+            episodes as f64 / s,
+            s * 1e6 / inferences as f64,
+            (allocations() - self.1) as f64 / inferences as f64
+        );
+    }
 }
 
 /// The simulator alone, driven like the synchronous stage loop: per stage, observe → infer →
 /// execute until the simulated `p` falls below the threshold.
 fn floor(graph: &seqrun::compile::TaskGraph, rt: &tokio::runtime::Runtime, n: u64) {
     use seqrun::exec::{Robot, Vla};
-    let t = std::time::Instant::now();
-    let a0 = allocations();
+    let start = Start::now();
     let mut inferences = 0u64;
     for seed in 0..n {
-        let cfg = SimConfig {
-            seed,
-            image_height: 8,
-            image_width: 8,
-            ..SimConfig::default()
-        };
-        let sim = sim::Sim::new(graph, cfg, Some(Tracer::new()));
+        let sim = sim::Sim::new(graph, config(seed), Some(Tracer::new()));
         let (mut vla, mut robot) = (sim.vla, sim.robot);
         rt.block_on(async {
             for stage in graph.stage_list() {
@@ -130,12 +139,9 @@ fn floor(graph: &seqrun::compile::TaskGraph, rt: &tokio::runtime::Runtime, n: u6
             }
         });
     }
-    let s = t.elapsed().as_secs_f64();
-    println!(
-        "{n} episodes of the simulator alone in {s:.3} s: {:.0} episodes/s, {:.2} µs per \
-         inference, {:.1} allocations per inference",
-        n as f64 / s,
-        s * 1e6 / inferences as f64,
-        (allocations() - a0) as f64 / inferences as f64
+    start.report(
+        &format!("{n} episodes of the simulator alone"),
+        n,
+        inferences,
     );
 }

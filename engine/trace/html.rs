@@ -28,6 +28,22 @@ fn at(e: &Event) -> Option<f64> {
     }
 }
 
+/// A table of `rows` (each a `<tr>...</tr>`) under these headers, or a paragraph saying
+/// `empty` when there are none.
+fn table_or(h: &mut String, id: &str, headers: &[&str], rows: &[String], empty: &str) {
+    if rows.is_empty() {
+        h.push_str(&format!("<p id=\"{id}\">{empty}</p>"));
+        return;
+    }
+    h.push_str(&format!("<table id=\"{id}\"><tr>"));
+    for th in headers {
+        h.push_str(&format!("<th>{th}</th>"));
+    }
+    h.push_str("</tr>");
+    rows.iter().for_each(|r| h.push_str(r));
+    h.push_str("</table>");
+}
+
 /// Escapes text for HTML, and for XML (`&#39;` is both).
 pub(crate) fn esc(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
@@ -202,13 +218,13 @@ pub fn report(events: &[Event], plot: Option<&str>) -> String {
             _ => None,
         })
         .collect();
-    if faults.is_empty() {
-        h.push_str("<p id=\"faults\">none</p>");
-    } else {
-        h.push_str("<table id=\"faults\"><tr><th>t</th><th>stage</th><th>source</th><th>kind</th><th>field</th><th>message</th></tr>");
-        faults.iter().for_each(|r| h.push_str(r));
-        h.push_str("</table>");
-    }
+    table_or(
+        &mut h,
+        "faults",
+        &["t", "stage", "source", "kind", "field", "message"],
+        &faults,
+        "none",
+    );
     h.push_str("<h2>Operator</h2>");
     let ops: Vec<String> = events
         .iter()
@@ -272,13 +288,13 @@ pub fn report(events: &[Event], plot: Option<&str>) -> String {
             _ => None,
         })
         .collect();
-    if ops.is_empty() {
-        h.push_str("<p id=\"operator\">no operator action</p>");
-    } else {
-        h.push_str("<table id=\"operator\"><tr><th>t</th><th>action</th><th>stage</th><th>branch</th><th>origin</th><th>result</th></tr>");
-        ops.iter().for_each(|r| h.push_str(r));
-        h.push_str("</table>");
-    }
+    table_or(
+        &mut h,
+        "operator",
+        &["t", "action", "stage", "branch", "origin", "result"],
+        &ops,
+        "no operator action",
+    );
     h.push_str("</body></html>\n");
     h
 }

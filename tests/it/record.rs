@@ -25,6 +25,20 @@ fn check(dataset: &Path, trace: &Path, partial: bool) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// Runs a Python script (pyarrow's view of a dataset) that must succeed; its output.
+fn python_script(script: &str) -> String {
+    let out = Command::new(python())
+        .args(["-c", script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 fn record(task: &str, dir: &Path, extra: &[&str]) -> (std::process::Output, std::path::PathBuf) {
     let dataset = dir.join("ds");
     let trace = dir.join("t.jsonl");
@@ -310,16 +324,7 @@ fn on_a_robot_without_ground_truth_the_labels_come_from_the_transitions() {
          assert set(t.column('subtask.in_progress').to_pylist()) == {{1}}\nprint(t.num_rows)",
         dataset.display()
     );
-    let out = Command::new(python())
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let rows: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    let rows: usize = python_script(&script).trim().parse().unwrap();
     let steps: u64 = crate::common::events(&trace)
         .iter()
         .filter(|e| e["event"] == "actions")
@@ -390,13 +395,5 @@ fn on_a_robot_the_operators_answers_label_the_attempts_they_end() {
          print(t.num_rows)",
         d = dataset.display()
     );
-    let out = Command::new(python())
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    python_script(&script);
 }
