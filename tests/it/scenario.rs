@@ -358,3 +358,35 @@ fn seqrun_check_checks_scenarios_with_their_task() {
         )
     );
 }
+
+#[test]
+fn a_stage_left_before_its_work_was_done_breaks_no_sequence_error() {
+    // The shipped noisy candy, with the expectation its noise cannot keep.
+    let lab = lab();
+    std::fs::write(
+        lab.path().join("noisy.scenario.yaml"),
+        "task: candy.yaml\nseeds: [1, 2]\n\
+         sim: {noise: 0.15, dip_rate: 0.05, fault_rate: 0.02, image: 8x8}\n\
+         expect: {no_sequence_error: true}\n",
+    )
+    .unwrap();
+    let o = seqrun(&[
+        "test",
+        lab.path().join("noisy.scenario.yaml").to_str().unwrap(),
+    ]);
+    let text = out(&o);
+    assert_eq!(o.status.code(), Some(1), "{text}");
+    let broken: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| l.starts_with("no_sequence_error:"))
+        .collect();
+    assert_eq!(
+        broken,
+        [
+            "no_sequence_error: `gummies`, `lollipop` completed before the work was done (by ground truth)",
+            "no_sequence_error: `kinder#1` completed before the work was done (by ground truth)",
+        ],
+        "{text}"
+    );
+}
