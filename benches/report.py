@@ -187,8 +187,11 @@ def accuracy_section(accuracy):
            "budget ends every stage by its timeout, so its stalls are not counted. Episodes ok: runs "
            "that ended in success; truly done: runs whose every item was done, in order, by ground "
            "truth (the paper's measure). The evidence gate's model is fitted for each noise level "
-           "and inference mode from 50 runs on other seeds (1000000 onwards) with every stage on "
-           "a budget 25 % longer than the longest stage, so that each runs on past done.\n"]
+           "and inference mode from 500 runs on other seeds (1000000 onwards) with every stage on "
+           "a budget 25 % longer than the longest stage, so that each runs on past done; "
+           "`evidence+onset` rows add its onset model (when the work gets done, and `p` along "
+           "the work).\n"]
+    out.extend(accuracy_target(accuracy))
     for col in accuracy:
         c = col["sim"]
         preset = f", `p` as the `{c['preset']}` preset models it" if c.get("preset") else ""
@@ -205,6 +208,27 @@ def accuracy_section(accuracy):
                        f"{r['truly_done']}/{r['episodes']} |")
         out.append("")
     return out
+
+
+def accuracy_target(accuracy):
+    """The evidence gate's target at high noise: at most 0.1 % early with a mean lateness of at
+    most 300 ms pipelined, and better than debounce 2 synchronous on both counts."""
+    high = next(c for c in accuracy if c["noise"] == "high")
+    rows = {r["name"]: r for r in high["strategies"]}
+    rate = lambda r: r["early"] / max(r["stages"], 1)
+    d2 = next(r for n, r in rows.items() if n.endswith("debounce 2"))
+    met = [r for n, r in rows.items()
+           if n.startswith("evidence") and n.endswith(", pipelined")
+           and rate(r) <= 0.001 and r["late_mean_ms"] <= 300
+           and rate(r) < rate(d2) and r["late_mean_ms"] < d2["late_mean_ms"]]
+    head = ("**Target** (σ = 0.15 with 5 % dips, 1,000 seeds: an evidence gate with at most 0.1 % "
+            "early transitions and a mean lateness of at most 300 ms pipelined, better than "
+            f"debounce 2 synchronous on both counts, {100 * rate(d2):.2f}% and "
+            f"{d2['late_mean_ms']:.0f} ms): ")
+    if not met:
+        return [head + "**missed** by every row.\n"]
+    names = "; ".join(f"`{r['name']}`: {100 * rate(r):.2f}%, {r['late_mean_ms']:.0f} ms" for r in met)
+    return [head + f"met by {names}.\n"]
 
 
 def parallel_zenoh(seqrun):

@@ -94,10 +94,14 @@ pub struct AccuracyArgs {
     /// Debounce of the debounced gate.
     #[arg(long, default_value_t = 2)]
     debounce: u32,
-    /// The evidence gate's error rates (`early`), a row each; its model is fitted from 50
-    /// calibration runs on seeds 1000000 onwards, disjoint from the judged ones.
-    #[arg(long, value_delimiter = ',', default_value = "0.001,0.0001")]
+    /// The evidence gate's error rates (`early`), a row each, without and with its onset
+    /// model; the model is fitted from `--calibration-runs` runs on seeds 1000000 onwards,
+    /// disjoint from the judged ones.
+    #[arg(long, value_delimiter = ',', default_value = "0.003,0.001,0.0001")]
     early: Vec<f64>,
+    /// Runs the evidence gate's model is fitted from, per noise level and inference mode.
+    #[arg(long, default_value_t = 500)]
+    calibration_runs: u64,
     /// JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -484,13 +488,14 @@ fn accuracy(a: AccuracyArgs) -> u8 {
         return EXIT_INVALID;
     };
     if a.seeds == 0
+        || a.calibration_runs == 0
         || a.debounce == 0
         || !(0.0..=1.0).contains(&a.threshold)
         || a.early.iter().any(|e| !(*e > 0.0 && *e <= 0.5))
     {
         eprintln!(
-            "error: --seeds and --debounce must be at least 1, --threshold in [0, 1], --early in \
-             (0, 0.5]"
+            "error: --seeds, --calibration-runs and --debounce must be at least 1, --threshold in \
+             [0, 1], --early in (0, 0.5]"
         );
         return EXIT_INVALID;
     }
@@ -519,7 +524,7 @@ fn accuracy(a: AccuracyArgs) -> u8 {
             ("", crate::spec::Inference::Synchronous),
             (", pipelined", crate::spec::Inference::Pipelined),
         ] {
-            let calibration = 1_000_000..1_000_050;
+            let calibration = 1_000_000..1_000_000 + a.calibration_runs;
             match rt.block_on(study::calibrate(
                 &loaded.task,
                 &cfg,
@@ -533,6 +538,15 @@ fn accuracy(a: AccuracyArgs) -> u8 {
                             format!("evidence early={early}{mode}"),
                             Strategy::Evidence {
                                 gate: fit.gate(early),
+                                inference,
+                            },
+                        ));
+                    }
+                    for &early in &a.early {
+                        strategies.push((
+                            format!("evidence+onset early={early}{mode}"),
+                            Strategy::Evidence {
+                                gate: fit.onset_gate(early),
                                 inference,
                             },
                         ));

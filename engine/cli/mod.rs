@@ -180,6 +180,11 @@ struct SweepArgs {
     /// print the task file's `gate:` block for the recommended one.
     #[arg(long)]
     fit_gate: bool,
+    /// With --fit-gate: also fit when the work gets done (the onset model), so that the gate
+    /// is a change-point detector that weighs the time into the stage and how `p` falls
+    /// before done (see the README).
+    #[arg(long, requires = "fit_gate")]
+    onset: bool,
     /// Bins of the evidence gate's histograms.
     #[arg(long, default_value_t = 20)]
     gate_bins: usize,
@@ -259,7 +264,7 @@ fn sweep(a: SweepArgs) -> u8 {
         }
         match crate::trace::evidence::fit(&traces, a.gate_bins) {
             Ok(f) => {
-                let rows = crate::trace::evidence::replay(&traces, &f, &a.early);
+                let rows = crate::trace::evidence::replay(&traces, &f, &a.early, a.onset);
                 Some((f, rows))
             }
             Err(e) => {
@@ -290,7 +295,7 @@ fn sweep(a: SweepArgs) -> u8 {
                 .iter()
                 .find(|r| r.recommended)
                 .map_or(0.001, |r| r.early_setting);
-            println!("\n{}", f.yaml(pick));
+            println!("\n{}", f.yaml(pick, a.onset));
         }
     }
     EXIT_OK

@@ -1317,24 +1317,93 @@ impl Cx<'_> {
             );
             return None;
         }
+        let onset = match f.get("onset") {
+            None => Some(Vec::new()),
+            Some(n) => self.weights(n, "onset", 100_000),
+        };
+        let parts = match (f.get("parts"), &done) {
+            (None, _) => Some(Vec::new()),
+            (Some(n), done) => self.parts(n, done.as_ref().map(Vec::len)),
+        };
+        if let (Some(n), None) = (f.get("parts"), f.get("onset")) {
+            self.err_help(
+                "missing-field",
+                "`parts` needs `onset`: it says how `p` looks along the work, `onset` when the \
+                 work gets done"
+                    .into(),
+                n,
+                "without `onset`",
+                "`seqrun sweep --fit-gate TRACE... --onset` writes both".into(),
+            );
+            return None;
+        }
         let (early, horizon, progress, done) = (early?, horizon?, progress?, done?);
         Some(GateSpec::Evidence(EvidenceGate {
             early,
             horizon,
             progress,
             done,
+            onset: onset?,
+            parts: parts?,
         }))
+    }
+
+    /// `parts`: 1 to 100 histograms, over the bins of `done`.
+    fn parts(&mut self, node: &Node, bins: Option<usize>) -> Option<Vec<Vec<f64>>> {
+        let items = self.seq(node, "parts")?;
+        if !(1..=100).contains(&items.len()) {
+            self.err(
+                "out-of-range",
+                format!(
+                    "`parts` must have 1 to 100 histograms, found {}",
+                    items.len()
+                ),
+                node,
+                "1 to 100 histograms",
+            );
+            return None;
+        }
+        let mut out = Vec::with_capacity(items.len());
+        let mut ok = true;
+        for item in items {
+            let Some(h) = self.histogram(item, "parts") else {
+                ok = false;
+                continue;
+            };
+            if let Some(b) = bins.filter(|&b| b != h.len()) {
+                self.err_help(
+                    "length-mismatch",
+                    format!(
+                        "this `parts` histogram has {} bins and `done` {b}: they must be the \
+                         same bins",
+                        h.len()
+                    ),
+                    item,
+                    "other bins",
+                    "`seqrun sweep --fit-gate TRACE... --onset` writes them from recorded traces"
+                        .into(),
+                );
+                ok = false;
+            }
+            out.push(h);
+        }
+        ok.then_some(out)
     }
 
     /// A histogram: 2 to 200 weights, none negative, not all zero.
     fn histogram(&mut self, node: &Node, field: &str) -> Option<Vec<f64>> {
+        self.weights(node, field, 200)
+    }
+
+    /// 2 to `max` weights, none negative, not all zero.
+    fn weights(&mut self, node: &Node, field: &str, max: usize) -> Option<Vec<f64>> {
         let items = self.seq(node, field)?;
-        if !(2..=200).contains(&items.len()) {
+        if !(2..=max).contains(&items.len()) {
             self.err(
                 "out-of-range",
-                format!("`{field}` must have 2 to 200 bins, found {}", items.len()),
+                format!("`{field}` must have 2 to {max} bins, found {}", items.len()),
                 node,
-                "2 to 200 bins",
+                &format!("2 to {max} bins"),
             );
             return None;
         }

@@ -636,6 +636,20 @@ pub struct EvidenceGate {
     /// Histogram of `p` once the work is done, over the same bins.
     #[schemars(length(min = 2, max = 200))]
     pub done: Vec<f64>,
+    /// When the work gets done: weights of the number of replies of work in progress before
+    /// the first done one (0, 1, 2, ...; the last weight: that many or more). With it the gate
+    /// is a change-point detector (see [`crate::exec::gate::Onset`]): the stage completes when
+    /// the posterior probability that its work is still in progress is at most `early`, and
+    /// `horizon` is not used.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schemars(length(min = 2, max = 100000))]
+    pub onset: Vec<f64>,
+    /// With `onset`: histograms of `p` in equal parts of the work before done (a reply `n`
+    /// of an attempt whose first done reply is `D` is in part `n * parts / D`), over the bins
+    /// of `done`. Without it every reply of work in progress is drawn from `progress`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schemars(length(min = 1, max = 100))]
+    pub parts: Vec<Vec<f64>>,
 }
 
 fn default_horizon() -> u32 {
@@ -976,7 +990,9 @@ pub mod fields {
         "if_no_operator",
     ];
     pub const COMPLETION: &[&str] = &["budget_s"];
-    pub const GATE: &[&str] = &["kind", "early", "horizon", "progress", "done"];
+    pub const GATE: &[&str] = &[
+        "kind", "early", "horizon", "progress", "done", "onset", "parts",
+    ];
     pub const RULE: &[&str] = &[
         "when",
         "goto",

@@ -33,6 +33,12 @@ pub struct Fit {
     /// The histograms, normalised, six decimals.
     pub progress: Vec<f64>,
     pub done: Vec<f64>,
+    /// The onset model (see [`crate::exec::gate::Onset`]): how many replies the robot worked
+    /// on came before the first done one in each attempt that got done (the last bin: more
+    /// than any seen), and `p` in each of [`PARTS`] equal parts of the work before done,
+    /// normalised, six decimals.
+    pub onset: Vec<f64>,
+    pub parts: Vec<Vec<f64>>,
 }
 
 impl Fit {
@@ -43,19 +49,35 @@ impl Fit {
             horizon: self.longest_progress.max(1),
             progress: self.progress.clone(),
             done: self.done.clone(),
+            onset: Vec::new(),
+            parts: Vec::new(),
         }
     }
 
-    /// The `gate:` block for a task file.
-    pub fn yaml(&self, early: f64) -> String {
+    /// The gate with its onset model: a change-point detector (see
+    /// [`crate::exec::gate::Onset`]).
+    pub fn onset_gate(&self, early: f64) -> EvidenceGate {
+        EvidenceGate {
+            onset: self.onset.clone(),
+            parts: self.parts.clone(),
+            ..self.gate(early)
+        }
+    }
+
+    /// The `gate:` block for a task file, with the onset model or without it.
+    pub fn yaml(&self, early: f64, with_onset: bool) -> String {
         let list = |v: &[f64]| {
             v.iter()
                 .map(|x| format!("{x}"))
                 .collect::<Vec<_>>()
                 .join(", ")
         };
-        let g = self.gate(early);
-        format!(
+        let g = if with_onset {
+            self.onset_gate(early)
+        } else {
+            self.gate(early)
+        };
+        let mut out = format!(
             "gate:\n  kind: evidence\n  early: {early}\n  horizon: {}\n  # {} replies in progress, {} done ({}); {} bins over [0, 1]\n  progress: [{}]\n  done: [{}]\n",
             g.horizon,
             self.progress_replies,
@@ -68,24 +90,40 @@ impl Fit {
             self.bins,
             list(&g.progress),
             list(&g.done)
-        )
+        );
+        if with_onset {
+            out.push_str(&format!(
+                "  # replies worked on before the first done one: 0, 1, ... {}, more\n  onset: [{}]\n  # p in {} equal parts of the work before done\n  parts:\n",
+                g.onset.len().saturating_sub(2),
+                list(&g.onset),
+                g.parts.len()
+            ));
+            for h in &g.parts {
+                out.push_str(&format!("    - [{}]\n", list(h)));
+            }
+        }
+        out
     }
 }
 
-/// One stage attempt's replies: `p` and its phase (`Some(true)`: done; `None`: not known).
-type Replies = Vec<(f64, Option<bool>)>;
+/// One stage attempt's replies: `p`, its phase (`Some(true)`: done; `None`: not known) and
+/// whether the robot worked (an `actions` event) between the reply before and this one, so
+/// between their observations: in either inference mode the actions recorded after a reply
+/// ran before the next observation.
+type Replies = Vec<(f64, Option<bool>, bool)>;
 
 /// The replies of each stage attempt, in order.
 fn attempts(events: &[Event]) -> Vec<Replies> {
     let mut out = Vec::new();
-    let mut open: Vec<(String, Replies)> = Vec::new();
+    // Each open attempt: its stage, its replies, whether the robot worked since the last one.
+    let mut open: Vec<(String, Replies, bool)> = Vec::new();
     for e in events {
         match e {
             Event::StageStarted { stage, .. } => {
-                if let Some(k) = open.iter().position(|(s, _)| s == stage) {
+                if let Some(k) = open.iter().position(|o| &o.0 == stage) {
                     out.push(open.remove(k).1);
                 }
-                open.push((stage.clone(), Vec::new()));
+                open.push((stage.clone(), Vec::new(), false));
             }
             Event::Inference {
                 stage, p, reply, ..
@@ -94,12 +132,18 @@ fn attempts(events: &[Event]) -> Vec<Replies> {
                     .get("sim")
                     .and_then(|s| s.get("done"))
                     .and_then(|d| d.as_bool());
-                if let Some((_, a)) = open.iter_mut().find(|(s, _)| s == stage) {
-                    a.push((*p, done));
+                if let Some(o) = open.iter_mut().find(|o| &o.0 == stage) {
+                    let worked = std::mem::take(&mut o.2);
+                    o.1.push((*p, done, worked));
+                }
+            }
+            Event::Actions { stage, steps, .. } if *steps > 0 => {
+                if let Some(o) = open.iter_mut().find(|o| &o.0 == stage) {
+                    o.2 = true;
                 }
             }
             Event::Transition { from, reason, .. } => {
-                if let Some(k) = open.iter().position(|(s, _)| s == from) {
+                if let Some(k) = open.iter().position(|o| &o.0 == from) {
                     let mut a = open.remove(k).1;
                     // Without ground truth the completing reply stands for the done phase.
                     if reason == "completion" {
@@ -113,9 +157,12 @@ fn attempts(events: &[Event]) -> Vec<Replies> {
             _ => {}
         }
     }
-    out.extend(open.into_iter().map(|(_, a)| a));
+    out.extend(open.into_iter().map(|o| o.1));
     out
 }
+
+/// Parts of the work the onset model's histograms of `p` are fitted for.
+pub const PARTS: usize = 20;
 
 fn bin(p: f64, bins: usize) -> usize {
     ((p.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1)
@@ -128,12 +175,31 @@ pub fn fit(traces: &[Vec<Event>], bins: usize) -> Result<Fit, String> {
     }
     let mut prog = vec![0u64; bins];
     let mut done = vec![0u64; bins];
+    let mut parts = vec![vec![0u64; bins]; PARTS];
+    // Replies of attempts never done: of no known part, so in `progress` only.
+    let mut onsets: Vec<usize> = Vec::new();
     let mut truth = true;
     let mut longest = 0u32;
     for t in traces {
         for a in attempts(t) {
+            // The onset counts the replies whose observation came after the robot worked
+            // since the one before (not after a hold), as the gate does.
+            let mut worked = Vec::with_capacity(a.len());
+            let mut count = 0usize;
+            for r in &a {
+                count += usize::from(r.2);
+                worked.push(count);
+            }
+            let first_done = a.iter().position(|r| r.1 == Some(true));
+            onsets.extend(first_done.map(|d| worked[d]));
+            if let Some(d) = first_done {
+                for (n, (p, ..)) in a.iter().enumerate().take(d) {
+                    let part = (worked[n] * PARTS / worked[d].max(1)).min(PARTS - 1);
+                    parts[part][bin(*p, bins)] += 1;
+                }
+            }
             let mut run = 0u32;
-            for (p, phase) in a {
+            for (p, phase, _) in a {
                 if phase.is_none() {
                     truth = false;
                 }
@@ -155,11 +221,16 @@ pub fn fit(traces: &[Vec<Event>], bins: usize) -> Result<Fit, String> {
         ));
     }
     let norm = |c: &[u64]| -> Vec<f64> {
-        let total = c.iter().sum::<u64>() as f64 + 0.5 * bins as f64;
+        let total = c.iter().sum::<u64>() as f64 + 0.5 * c.len() as f64;
         c.iter()
             .map(|&x| ((x as f64 + 0.5) / total * 1e6).round() / 1e6)
             .collect()
     };
+    // Bins 0 to the latest onset seen, and one for later ones.
+    let mut onset = vec![0u64; onsets.iter().max().map_or(0, |&m| m + 1) + 1];
+    for d in onsets {
+        onset[d] += 1;
+    }
     Ok(Fit {
         bins,
         progress_replies: np,
@@ -168,6 +239,8 @@ pub fn fit(traces: &[Vec<Event>], bins: usize) -> Result<Fit, String> {
         longest_progress: longest,
         progress: norm(&prog),
         done: norm(&done),
+        onset: norm(&onset),
+        parts: parts.iter().map(|h| norm(h)).collect(),
     })
 }
 
@@ -189,12 +262,16 @@ pub struct Replayed {
 /// Replays the evidence gate of `fit` at each `early` setting over the traces' attempts,
 /// judged like the threshold sweep (early before the first done reply, late after it, never
 /// within the recording); the fastest setting with no early transition is recommended.
-pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64]) -> Vec<Replayed> {
+pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64], onset: bool) -> Vec<Replayed> {
     let all: Vec<Replies> = traces.iter().flat_map(|t| attempts(t)).collect();
     let mut rows: Vec<Replayed> = settings
         .iter()
         .map(|&early| {
-            let spec = fit.gate(early);
+            let spec = if onset {
+                fit.onset_gate(early)
+            } else {
+                fit.gate(early)
+            };
             let probe = Evidence::new(&spec);
             let peak = fit
                 .done
@@ -205,7 +282,7 @@ pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64]) -> Vec<Replaye
             let mut r = Replayed {
                 early_setting: early,
                 boundary: probe.boundary(),
-                replies_when_done: probe.replies_to_complete((peak as f64 + 0.5) / fit.bins as f64),
+                replies_when_done: probe.replies_when_done((peak as f64 + 0.5) / fit.bins as f64),
                 early: 0,
                 on_time: 0,
                 late: 0,
@@ -216,11 +293,11 @@ pub fn replay(traces: &[Vec<Event>], fit: &Fit, settings: &[f64]) -> Vec<Replaye
             let mut j = super::sweep::Judged::default();
             for a in &all {
                 let mut g = crate::exec::Gate::evidence(&spec, std::time::Duration::ZERO);
-                let at = a.iter().position(|(p, _)| {
-                    g.observe(*p, std::time::Duration::from_secs(1))
+                let at = a.iter().position(|(p, _, worked)| {
+                    g.replay(*p, std::time::Duration::from_secs(1), *worked)
                         == crate::trace::GateDecision::Complete
                 });
-                j.add(at, a.iter().position(|(_, d)| *d == Some(true)));
+                j.add(at, a.iter().position(|r| r.1 == Some(true)));
             }
             (r.early, r.on_time, r.late, r.never) = (j.early, j.on_time, j.late, j.never);
             r.mean_late = j.mean_late();

@@ -279,6 +279,8 @@ fn bench_accuracy_prints_every_noise_level_and_rejects_bad_arguments() {
         "tasks/candy.yaml",
         "--seeds",
         "3",
+        "--calibration-runs",
+        "10",
         "--json",
     ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
@@ -296,8 +298,16 @@ fn bench_accuracy_prints_every_noise_level_and_rejects_bad_arguments() {
             .collect();
         assert_eq!(kinds.iter().filter(|k| **k == "fixed_budget").count(), 2);
         assert_eq!(kinds.iter().filter(|k| **k == "gate").count(), 4);
-        // The evidence gate at the two default error rates, synchronous and pipelined.
-        assert_eq!(kinds.iter().filter(|k| **k == "evidence").count(), 4);
+        // The evidence gate at the three default error rates, synchronous and pipelined,
+        // without and with its onset model.
+        assert_eq!(kinds.iter().filter(|k| **k == "evidence").count(), 12);
+        let with_onset = c["strategies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|s| s["strategy"]["gate"]["onset"].is_array())
+            .count();
+        assert_eq!(with_onset, 6);
     }
     let o = seqrun(&["bench", "accuracy", "tasks/candy.yaml", "--threshold", "2"]);
     assert_eq!(code(&o), 2);

@@ -114,6 +114,97 @@ fn done_work_completes_within_the_bound_the_gate_states() {
     );
 }
 
+/// A stream drawn from an onset model itself: `D` from `onset` (its last weight spread with
+/// the geometric tail the gate assumes, then "later"), replies before it from the part of the
+/// work they are in, after it from `done`; the robot works after every reply. The replies,
+/// and `D`.
+fn onset_stream(rng: &mut ChaCha8Rng, gate: &EvidenceGate) -> (Vec<f64>, usize) {
+    let len = gate.onset.len();
+    let total: f64 = gate.onset.iter().sum();
+    let mut u = rng.random::<f64>() * total;
+    let mut d = gate.onset.iter().position(|w| {
+        u -= w;
+        u < 0.0
+    });
+    if d.is_none_or(|d| d == len - 1) {
+        // The tail: hazard 1 / len for len replies, then later than the model looks.
+        d = (0..len)
+            .find(|_| rng.random::<f64>() < 1.0 / len as f64)
+            .map(|k| len - 1 + k);
+    }
+    let k = gate.parts.len();
+    let n_total = d.map_or(3 * len, |d| d + 200);
+    let ps = (0..n_total)
+        .map(|n| match d {
+            Some(d) if n >= d => draw(rng, &gate.done),
+            Some(d) => draw(rng, &gate.parts[(n * k / d).min(k - 1)]),
+            None => draw(rng, &gate.progress),
+        })
+        .collect();
+    (ps, d.unwrap_or(usize::MAX))
+}
+
+#[test]
+fn onset_gate_on_streams_of_its_model_is_early_no_more_often_than_early_says() {
+    let fit = fitted();
+    assert_eq!(fit.parts.len(), seqrun::trace::evidence::PARTS);
+    for early in [0.05, 0.01] {
+        let gate = fit.onset_gate(early);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let streams = 4_000;
+        let mut completed_early = 0;
+        for _ in 0..streams {
+            let (ps, d) = onset_stream(&mut rng, &gate);
+            let mut g = Gate::evidence(&gate, std::time::Duration::ZERO);
+            let t = std::time::Duration::from_secs(1);
+            // Reply n's observation follows n worked replies, as in synchronous mode; the
+            // first one is of the start.
+            let at = ps
+                .iter()
+                .enumerate()
+                .position(|(n, p)| g.replay(*p, t, n > 0) == GateDecision::Complete);
+            if at.is_some_and(|n| n < d) {
+                completed_early += 1;
+            }
+        }
+        // At each completion the posterior of work in progress is at most `early`, so early
+        // completions are at most `early` of the streams; three standard deviations of slack.
+        let bound = early * streams as f64;
+        let slack = 3.0 * (bound * (1.0 - early)).sqrt();
+        assert!(
+            completed_early as f64 <= bound + slack,
+            "early {early}: {completed_early} of {streams} streams completed before done"
+        );
+    }
+}
+
+#[test]
+fn onset_gate_completes_done_work_within_the_bound_it_states() {
+    let fit = fitted();
+    let gate = fit.onset_gate(0.001);
+    let e = Evidence::new(&gate);
+    let bound = e.done_replies_bound().expect("the phases differ");
+    let (prefix, far) = e.onset_prefix();
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let n = 2_000;
+    let mut total = 0usize;
+    for _ in 0..n {
+        let mut g = prefix.clone();
+        let got = (1..=10_000).find(|_| g.observe(draw(&mut rng, &gate.done)));
+        total += got.expect("done work completes") as usize;
+    }
+    let mean = total as f64 / n as f64;
+    assert!(mean <= bound, "mean {mean} replies, stated bound {bound}");
+    // A steady done `p` after the prefix completes in exactly the replies the gate states,
+    // and a stream that stays far from done never completes.
+    let steady = 0.01;
+    let want = e.replies_when_done(steady).unwrap();
+    let mut g = prefix.clone();
+    assert_eq!((1..=100).find(|_| g.observe(steady)), Some(want));
+    let mut g = prefix;
+    assert!((0..2_000).all(|_| !g.observe(far)));
+}
+
 #[test]
 fn fit_gate_from_recorded_runs_gives_a_block_a_task_file_takes() {
     let dir = tempfile::tempdir().unwrap();
@@ -140,58 +231,67 @@ fn fit_gate_from_recorded_runs_gives_a_block_a_task_file_takes() {
         assert!(o.status.success());
         traces.push(trace.to_str().unwrap().to_owned());
     }
-    let mut args = vec!["sweep".to_owned(), "--fit-gate".to_owned()];
-    args.extend(traces.iter().cloned());
-    let o = std::process::Command::new(BIN)
-        .args(&args)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let out = String::from_utf8(o.stdout).unwrap();
-    assert!(out.contains("← recommended"), "{out}");
-    let block = &out[out.find("gate:\n").expect("a gate block")..];
-    assert!(
-        block.starts_with("gate:\n  kind: evidence\n  early: "),
-        "{block}"
-    );
-    // Into the defaults of a copy of candy: it loads and runs.
-    let indented: String = block.lines().map(|l| format!("  {l}\n")).collect();
-    let task = crate::common::candy_with(dir.path(), indented.trim_end());
-    let o = std::process::Command::new(BIN)
-        .args(["check", &task])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let trace = dir.path().join("run.jsonl");
-    let o = std::process::Command::new(BIN)
-        .args([
-            &task,
-            "-q",
-            "--sim-noise",
-            "0.15",
-            "--sim-dip-rate",
-            "0.05",
-            "--seed",
-            "3",
-            "--trace",
-            trace.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let ev = crate::common::events(&trace);
-    // Every inference says the evidence; a stage completes on a reply whose evidence reached
-    // the boundary, never before.
-    let gate = match load_path(task.as_ref()).unwrap().task.defaults.gate {
-        Some(seqrun::spec::GateSpec::Evidence(g)) => g,
-        other => panic!("{other:?}"),
-    };
-    let boundary = Evidence::new(&gate).boundary();
-    for e in ev.iter().filter(|e| e["event"] == "inference") {
-        let s = e["evidence"].as_f64().expect("evidence on every inference");
-        assert_eq!(e["gate"] == "complete", s >= boundary - 1e-6, "{e}");
+    // Without and with the onset model.
+    for onset in [false, true] {
+        let mut args = vec!["sweep".to_owned(), "--fit-gate".to_owned()];
+        if onset {
+            args.push("--onset".to_owned());
+        }
+        args.extend(traces.iter().cloned());
+        let o = std::process::Command::new(BIN)
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = String::from_utf8(o.stdout).unwrap();
+        assert!(out.contains("← recommended"), "{out}");
+        let block = &out[out.find("gate:\n").expect("a gate block")..];
+        assert!(
+            block.starts_with("gate:\n  kind: evidence\n  early: "),
+            "{block}"
+        );
+        assert_eq!(block.contains("\n  onset: ["), onset, "{block}");
+        assert_eq!(block.contains("\n  parts:\n    - ["), onset, "{block}");
+        // Into the defaults of a copy of candy: it loads and runs.
+        let indented: String = block.lines().map(|l| format!("  {l}\n")).collect();
+        let task = crate::common::candy_with(dir.path(), indented.trim_end());
+        let o = std::process::Command::new(BIN)
+            .args(["check", &task])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let trace = dir.path().join("run.jsonl");
+        let o = std::process::Command::new(BIN)
+            .args([
+                &task,
+                "-q",
+                "--sim-noise",
+                "0.15",
+                "--sim-dip-rate",
+                "0.05",
+                "--seed",
+                "3",
+                "--trace",
+                trace.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let ev = crate::common::events(&trace);
+        // Every inference says the evidence (with the onset model: the log-odds of done); a
+        // stage completes on a reply whose evidence reached the boundary, never before.
+        let gate = match load_path(task.as_ref()).unwrap().task.defaults.gate {
+            Some(seqrun::spec::GateSpec::Evidence(g)) => g,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(gate.onset.is_empty(), !onset);
+        let boundary = Evidence::new(&gate).boundary();
+        for e in ev.iter().filter(|e| e["event"] == "inference") {
+            let s = e["evidence"].as_f64().expect("evidence on every inference");
+            assert_eq!(e["gate"] == "complete", s >= boundary - 1e-5, "{e}");
+        }
+        assert_eq!(ev.last().unwrap()["outcome"], "success");
     }
-    assert_eq!(ev.last().unwrap()["outcome"], "success");
 }
 
 #[test]
@@ -213,6 +313,33 @@ fn a_bad_gate_is_located() {
         "{err}"
     );
     assert!(err.contains("`done` has 3 bins and `progress` 2"), "{err}");
+    let task = crate::common::candy_with(
+        dir.path(),
+        "  gate: {kind: evidence, early: 0.01, progress: [1, 2], done: [2, 1], parts: [[1, 2]]}",
+    );
+    let o = std::process::Command::new(BIN)
+        .args(["check", &task, "--format", "short"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("{task}:10:")), "{err}");
+    assert!(err.contains("`parts` needs `onset`"), "{err}");
+    let task = crate::common::candy_with(
+        dir.path(),
+        "  gate: {kind: evidence, early: 0.01, progress: [1, 2], done: [2, 1], onset: [1, 1], \
+         parts: [[1, 2], [1, 2, 3]]}",
+    );
+    let o = std::process::Command::new(BIN)
+        .args(["check", &task, "--format", "short"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("this `parts` histogram has 3 bins and `done` 2"),
+        "{err}"
+    );
 }
 
 /// Runs a shipped task on the simulator with the `seqvla-j` preset on seeds 1..=n and
