@@ -1256,7 +1256,7 @@ impl Cx<'_> {
             )
         })?;
         if let Kind::Threshold = kind {
-            let extra: Vec<&str> = ["early", "horizon", "progress", "done"]
+            let extra: Vec<&str> = ["early", "horizon", "progress", "done", "onset", "parts"]
                 .into_iter()
                 .filter(|k| f.get(k).is_some())
                 .collect();
