@@ -135,6 +135,14 @@ inference (86 ms) and the end of the action under way (up to 20 ms): at best a m
 best possible ratio is about 2.6×. A 3× lower median needs a second inference in flight, which
 only a VLA server that computes two at once (two GPUs, or batching) could answer without
 queueing; seqrun keeps one in flight.""",
+    "accuracy": """With one inference in flight a reply comes every 86 ms, so a gate that
+needs k done-looking replies stops on average about 43 + 86 k ms after done. A gate that treats
+replies as independent evidence of their phase (the CUSUM rows) needs about four at 0.1 % early,
+since a spurious dip (5 % of replies) looks like done: about 390 ms. The onset model, fitted from
+the calibration runs, also weighs when the work usually gets done and how `p` falls before it,
+and needs two to three; on 2026-12-16 it gave 0.08 % early and 276 ms at early 0.003, 0.03 % and
+309 ms at early 0.001. Five early transitions in 6,000 attempts is a small count: a run of other
+seeds can fall either side of 0.1 %.""",
     "shm": """This is zenoh's implicit shared-memory transport (`transport_optimization`, on
 by default in a build with `shared-memory`): zenoh copies large queries and replies into a
 shared-memory pool and hands them over without the socket. That removes the socket copies, not
@@ -210,24 +218,35 @@ def accuracy_section(accuracy):
     return out
 
 
-def accuracy_target(accuracy):
-    """The evidence gate's target at high noise: at most 0.1 % early with a mean lateness of at
-    most 300 ms pipelined, and better than debounce 2 synchronous on both counts."""
+def accuracy_met(accuracy):
+    """The evidence gate's target at high noise: the pipelined evidence rows with at most 0.1 %
+    early transitions and a mean lateness of at most 300 ms that are also better than debounce 2
+    synchronous on both counts; and that debounce 2 row."""
     high = next(c for c in accuracy if c["noise"] == "high")
     rows = {r["name"]: r for r in high["strategies"]}
-    rate = lambda r: r["early"] / max(r["stages"], 1)
     d2 = next(r for n, r in rows.items() if n.endswith("debounce 2"))
     met = [r for n, r in rows.items()
            if n.startswith("evidence") and n.endswith(", pipelined")
-           and rate(r) <= 0.001 and r["late_mean_ms"] <= 300
-           and rate(r) < rate(d2) and r["late_mean_ms"] < d2["late_mean_ms"]]
+           and early_rate(r) <= 0.001 and r["late_mean_ms"] <= 300
+           and early_rate(r) < early_rate(d2) and r["late_mean_ms"] < d2["late_mean_ms"]]
+    return met, d2
+
+
+def early_rate(r):
+    return r["early"] / max(r["stages"], 1)
+
+
+def accuracy_target(accuracy):
+    """The target's line for the accuracy section."""
+    met, d2 = accuracy_met(accuracy)
     head = ("**Target** (σ = 0.15 with 5 % dips, 1,000 seeds: an evidence gate with at most 0.1 % "
             "early transitions and a mean lateness of at most 300 ms pipelined, better than "
-            f"debounce 2 synchronous on both counts, {100 * rate(d2):.2f}% and "
+            f"debounce 2 synchronous on both counts, {100 * early_rate(d2):.2f}% and "
             f"{d2['late_mean_ms']:.0f} ms): ")
     if not met:
         return [head + "**missed** by every row.\n"]
-    names = "; ".join(f"`{r['name']}`: {100 * rate(r):.2f}%, {r['late_mean_ms']:.0f} ms" for r in met)
+    names = "; ".join(f"`{r['name']}`: {100 * early_rate(r):.2f}%, {r['late_mean_ms']:.0f} ms"
+                      for r in met)
     return [head + f"met by {names}.\n"]
 
 
@@ -423,6 +442,12 @@ def main():
                     ratio >= 3, "stop_latency"))
     targets.append(("stop latency: no more sequence errors with pipelining",
                     f"{p['early']} vs {s['early']}", p["early"] <= s["early"], None))
+    met, _ = accuracy_met(accuracy)
+    best = min(met, key=lambda r: r["late_mean_ms"], default=None)
+    targets.append(("evidence gate, σ = 0.15 with 5 % dips: ≤ 0.1 % early, mean lateness ≤ 300 ms "
+                    "pipelined",
+                    f"{100 * early_rate(best):.2f}%, {best['late_mean_ms']:.0f} ms "
+                    f"({best['name']})" if best else "no row", bool(met), "accuracy"))
     shm = fig("transport", "engine step, zenoh, shared memory 2.76 MB")
     if shm:
         targets.append(("same host, shared memory: 2.76 MB per step ≤ 0.5 ms",
