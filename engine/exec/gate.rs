@@ -8,7 +8,10 @@
 //!
 //! The evidence gate (`gate: {kind: evidence}`) weighs every reply instead of counting low
 //! ones: a CUSUM of the log-likelihood ratio of `p` between a phase model of work done and one
-//! of work in progress, completing at `ln(horizon / early)` (see [`EvidenceGate`]).
+//! of work in progress, completing at `ln(horizon / early)` (see [`EvidenceGate`]). With an
+//! onset model (`onset`, `parts`) it is a change-point detector instead: the posterior over
+//! when the work gets done, completing when the work is in progress with probability at most
+//! `early` (see [`Onset`]).
 
 use std::time::Duration;
 

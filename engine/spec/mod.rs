@@ -619,7 +619,8 @@ pub enum IfNoOperator {
 /// stage completes when the sum reaches `ln(horizon / early)`, which bounds the probability
 /// of completing within `horizon` replies of work in progress by `early` (Lorden). A reply
 /// whose own evidence says done (a positive term) but leaves the sum below the boundary is a
-/// hold: its chunk is not executed.
+/// hold: its chunk is not executed. With `onset` (and `parts`) the decision is a change-point
+/// detector's instead (see `crate::exec::gate::Onset`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EvidenceGate {

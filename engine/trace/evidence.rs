@@ -9,6 +9,10 @@
 //! a bin never seen in a phase has a small weight rather than none. The horizon is the longest
 //! run of in-progress replies of one attempt in the traces.
 //!
+//! The onset model (`--onset`) is counted from the same attempts: the first done reply's
+//! place (counting only replies after which the robot worked: an `actions` event between them)
+//! and each earlier reply's `p` in its part of the work.
+//!
 //! Replies after the first done one of an attempt are what says how fast a gate can be: a
 //! recording whose stages ended at the first low `p` holds few of them. Record the traces to
 //! fit from with a lenient gate or fixed budgets (`--completion budget=S`) so that each stage

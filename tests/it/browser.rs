@@ -1,7 +1,8 @@
 //! The console and the report in a real browser: Debian's headless Chromium, driven by
 //! Playwright (`tests/browser/check.py`; both installed by `tests/run`). The console of a
-//! simulator job at twice real time: the stage advances, pause stops the robot (in the
-//! trace), resume, done hands a stage over, the run completes; then the report of that run.
+//! simulator job at twice real time: the stage runs (its item stalled, so that it waits for the
+//! operator whatever the machine's speed), pause stops the robot (in the trace), resume, done
+//! hands the stage over, the run completes; then the report of that run.
 //! Screenshots go to `target/screenshots/`.
 
 use std::process::Command;
@@ -35,7 +36,13 @@ fn the_console_in_a_browser_pauses_resumes_and_hands_over_then_the_report_shows_
     let trace = dir.path().join("t.jsonl");
     let port = free_port();
     let addr = format!("127.0.0.1:{port}");
-    let mut engine = paced_candy(&trace, "2x", &["--console", &addr]);
+    // Gummies is stalled, so that it is still running whenever the browser gets there (on a
+    // loaded machine that can take seconds); the operator's `done` hands it over.
+    let mut engine = paced_candy(
+        &trace,
+        "2x",
+        &["--console", &addr, "--sim-stall", "gummies"],
+    );
     wait_lines(&trace, 2);
     check(&[
         "console",
