@@ -51,6 +51,17 @@ fn draw(rng: &mut ChaCha8Rng, hist: &[f64]) -> f64 {
     1.0 - 1e-9
 }
 
+/// `count` of `streams` is at most the fraction `early` of them, with three standard
+/// deviations of slack for the draw.
+fn at_most_early(count: usize, streams: usize, early: f64, what: &str) {
+    let bound = early * streams as f64;
+    let slack = 3.0 * (bound * (1.0 - early)).sqrt();
+    assert!(
+        count as f64 <= bound + slack,
+        "early {early}: {count} of {streams} {what}"
+    );
+}
+
 fn replies_to_complete(gate: &EvidenceGate, stream: impl Iterator<Item = f64>) -> Option<usize> {
     let mut g = Gate::evidence(gate, std::time::Duration::ZERO);
     stream
@@ -75,13 +86,8 @@ fn work_in_progress_completes_within_the_horizon_no_more_often_than_early_says()
                 replies_to_complete(&gate, ps.into_iter()).is_some()
             })
             .count();
-        // Lorden: at most `early` of them; three standard deviations of slack for the draw.
-        let bound = early * streams as f64;
-        let slack = 3.0 * (bound * (1.0 - early)).sqrt();
-        assert!(
-            completed as f64 <= bound + slack,
-            "early {early}: {completed} of {streams} streams in progress completed"
-        );
+        // Lorden: at most `early` of them.
+        at_most_early(completed, streams, early, "streams in progress completed");
     }
 }
 
@@ -168,12 +174,12 @@ fn onset_gate_on_streams_of_its_model_is_early_no_more_often_than_early_says() {
             }
         }
         // At each completion the posterior of work in progress is at most `early`, so early
-        // completions are at most `early` of the streams; three standard deviations of slack.
-        let bound = early * streams as f64;
-        let slack = 3.0 * (bound * (1.0 - early)).sqrt();
-        assert!(
-            completed_early as f64 <= bound + slack,
-            "early {early}: {completed_early} of {streams} streams completed before done"
+        // completions are at most `early` of the streams.
+        at_most_early(
+            completed_early,
+            streams,
+            early,
+            "streams completed before done",
         );
     }
 }
