@@ -300,6 +300,16 @@ fn fit_gate_from_recorded_runs_gives_a_block_a_task_file_takes() {
     }
 }
 
+/// `seqrun check TASK --format short` rejects the task (exit 2): its diagnostics.
+fn check_fails(task: &str) -> String {
+    let o = std::process::Command::new(BIN)
+        .args(["check", task, "--format", "short"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
 #[test]
 fn a_bad_gate_is_located() {
     let dir = tempfile::tempdir().unwrap();
@@ -307,12 +317,7 @@ fn a_bad_gate_is_located() {
         dir.path(),
         "  gate: {kind: evidence, early: 0.7, progress: [1, 2], done: [1, 2, 3]}",
     );
-    let o = std::process::Command::new(BIN)
-        .args(["check", &task, "--format", "short"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = check_fails(&task);
     assert!(err.contains(&format!("{task}:10:")), "{err}");
     assert!(
         err.contains("`early` must be more than 0 and at most 0.5"),
@@ -323,12 +328,7 @@ fn a_bad_gate_is_located() {
         dir.path(),
         "  gate: {kind: evidence, early: 0.01, progress: [1, 2], done: [2, 1], parts: [[1, 2]]}",
     );
-    let o = std::process::Command::new(BIN)
-        .args(["check", &task, "--format", "short"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = check_fails(&task);
     assert!(err.contains(&format!("{task}:10:")), "{err}");
     assert!(err.contains("`parts` needs `onset`"), "{err}");
     let task = crate::common::candy_with(
@@ -336,12 +336,7 @@ fn a_bad_gate_is_located() {
         "  gate: {kind: evidence, early: 0.01, progress: [1, 2], done: [2, 1], onset: [1, 1], \
          parts: [[1, 2], [1, 2, 3]]}",
     );
-    let o = std::process::Command::new(BIN)
-        .args(["check", &task, "--format", "short"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = check_fails(&task);
     assert!(
         err.contains("this `parts` histogram has 3 bins and `done` 2"),
         "{err}"
