@@ -15,6 +15,7 @@ pub mod exec;
 pub mod head;
 pub mod record;
 pub mod scenario;
+pub mod signal;
 pub mod sim;
 pub mod spec;
 pub mod trace;

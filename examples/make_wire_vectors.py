@@ -101,6 +101,10 @@ def main():
            kind="reply", p=0.6, horizon=4, first=[float(x) for x in actions(4)[0]],
            extra={"policy_timing": {"infer_ms": 12.0}}, outputs={"missing": 0.25, "snickers": 1.0})
 
+    # Actions only, as openpi's servers answer: `p` comes from a detector in the engine.
+    vector("reply_actions_only.msgpack", {"actions": actions(3)}, kind="reply", p=None, horizon=3,
+           first=[float(x) for x in actions(3)[0]], extra={})
+
     nan = actions(5)
     nan[2, 3] = np.nan
     inf = actions(5)
@@ -117,7 +121,6 @@ def main():
         ("bad_p_negative.msgpack", {"actions": actions(2), "p": -0.1}, "p"),
         ("bad_p_nan.msgpack", {"actions": actions(2), "p": float("nan")}, "p"),
         ("bad_p_string.msgpack", {"actions": actions(2), "p": "0.5"}, "p"),
-        ("bad_missing_p.msgpack", {"actions": actions(2)}, "p"),
         ("bad_missing_actions.msgpack", {"p": 0.5}, "actions"),
         ("bad_wrong_dof.msgpack", {"actions": actions(3, dof=7), "p": 0.5}, "actions.shape"),
         ("bad_one_dimension.msgpack", {"actions": actions(2).reshape(-1), "p": 0.5}, "actions.shape"),

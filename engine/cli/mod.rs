@@ -452,8 +452,9 @@ fn check(a: CheckArgs) -> u8 {
             continue;
         }
         let loaded = load_and_compile(path, a.format).and_then(|(l, g)| {
-            // The files the task names must be there and readable, as `run` will need them.
-            match crate::head::load_named(&l) {
+            // The files the task names must be there, readable and fit for the stages that use
+            // them, as `run` will need them.
+            match crate::signal::by_stage(&l, &g) {
                 Ok(_) => Ok((l, g)),
                 Err(errs) => {
                     print_errors(&errs, a.format);

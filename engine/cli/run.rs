@@ -1,9 +1,7 @@
 //! `seqrun run` and `seqrun sim serve`: choosing the VLA and the robot (simulator or zenoh
 //! peers), wiring the trace sinks, signals and e-stop, and mapping the outcome to an exit code.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Duration;
 
 use clap::ValueEnum;
@@ -16,7 +14,6 @@ use super::{
 use crate::compile::TaskGraph;
 use crate::console::Console;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
-use crate::head::Head;
 use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
@@ -327,7 +324,7 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
     Ok(cfg)
 }
 
-type Heads = HashMap<String, Arc<Head>>;
+type Heads = crate::signal::Signals;
 
 fn default_trace_path(task: &str) -> PathBuf {
     let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
@@ -430,7 +427,7 @@ async fn drive_with<V: Vla, R: Robot, C: Clock>(
 ) -> Result<RunResult, Failure> {
     let mut ex = Executor::new(w.graph, vla, robot, clock, w.tracer)
         .with_stop(w.stop)
-        .with_heads(w.heads.clone());
+        .with_signals(w.heads.clone());
     if let Some(op) = w.operator {
         ex = ex.with_operator(op);
     }
@@ -713,7 +710,7 @@ fn launch(a: Launch) -> u8 {
         loaded, graph, cfg, ..
     } = &a;
     let (loaded, graph, cfg) = (loaded, graph, cfg.clone());
-    let heads = match crate::head::by_stage(loaded, graph) {
+    let heads = match crate::signal::by_stage(loaded, graph) {
         Ok(h) => h,
         Err(errs) => {
             super::print_errors(&errs, super::Format::Full);
@@ -1244,27 +1241,65 @@ fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::p
 pub struct FitArgs {
     /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]; or `labels`
     /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`), or a
-    /// LeRobot dataset directory (`observation.vla_features`, `subtask.in_progress`).
+    /// LeRobot dataset directory (`observation.vla_features`, `subtask.in_progress`; with
+    /// `--detector`, the camera images, `observation.state`, `subtask.in_progress` and the tasks).
     data: PathBuf,
     /// Where to write the head (safetensors: `weight` [D], `bias` [1]; with several label
-    /// columns `weight` [K, D], `bias` [K] and `names`).
+    /// columns `weight` [K, D], `bias` [K] and `names`), or the detector.
     #[arg(short, long, value_name = "PATH")]
     output: PathBuf,
-    #[arg(long, default_value_t = 300)]
-    epochs: usize,
-    #[arg(long, default_value_t = 0.5)]
-    learning_rate: f64,
-    /// Fraction of the episodes held out for evaluation.
+    /// Fit a completion detector over the cameras and the state (DATA is a LeRobot dataset)
+    /// instead of a head over the VLA's features.
+    #[arg(long)]
+    detector: bool,
+    /// Passes over the training data [default: 300 for a head, 15 for a detector].
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// [default: 0.5 for a head (gradient descent), 0.002 for a detector (AdamW)]
+    #[arg(long)]
+    learning_rate: Option<f64>,
+    /// Fraction of the episodes held out for evaluation (the last ones).
     #[arg(long, default_value_t = 0.2)]
     holdout: f64,
+    /// Detector: the size each camera is downscaled to inside the detector, HEIGHTxWIDTH.
+    #[arg(
+        long,
+        default_value = "24x32",
+        value_name = "HxW",
+        requires = "detector"
+    )]
+    image: String,
+    /// Detector: only these cameras (repeatable) [default: every camera of the dataset].
+    #[arg(long = "camera", value_name = "NAME", requires = "detector")]
+    cameras: Vec<String>,
+    /// Detector: read the cameras only, not the state (where the state says nothing about the
+    /// work, as on the built-in simulator, where the arm only drifts).
+    #[arg(long, requires = "detector")]
+    no_state: bool,
+    /// Detector: frames per minibatch.
+    #[arg(long, default_value_t = 64, requires = "detector")]
+    batch: usize,
+    /// Detector: the seed of the initial weights and of the minibatches' order; the same seed
+    /// and data give the same detector.
+    #[arg(long, default_value_t = 0, requires = "detector")]
+    seed: u64,
 }
 
 /// `seqrun head fit`.
 pub fn fit(a: FitArgs) -> u8 {
     use crate::head::fit;
-    if !(0.0..1.0).contains(&a.holdout) || !a.learning_rate.is_finite() || a.learning_rate <= 0.0 {
-        eprintln!("error: --holdout must be in [0, 1) and --learning-rate positive");
+    if !(0.0..1.0).contains(&a.holdout)
+        || a.learning_rate.is_some_and(|l| !l.is_finite() || l <= 0.0)
+        || a.epochs == Some(0)
+        || a.batch == 0
+    {
+        eprintln!(
+            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1"
+        );
         return EXIT_INVALID;
+    }
+    if a.detector {
+        return fit_detector(&a);
     }
     // A directory is a LeRobot dataset (`--record`, `sim record --lerobot`).
     let loaded = if a.data.is_dir() {
@@ -1279,16 +1314,17 @@ pub fn fit(a: FitArgs) -> u8 {
             return EXIT_INVALID;
         }
     };
+    let defaults = fit::FitOptions::default();
+    let opts = fit::FitOptions {
+        epochs: a.epochs.unwrap_or(defaults.epochs),
+        learning_rate: a.learning_rate.unwrap_or(defaults.learning_rate),
+        holdout: a.holdout,
+        ..defaults
+    };
     let bar = indicatif::ProgressBar::with_draw_target(
-        Some(a.epochs as u64),
+        Some(opts.epochs as u64),
         indicatif::ProgressDrawTarget::stderr(),
     );
-    let opts = fit::FitOptions {
-        epochs: a.epochs,
-        learning_rate: a.learning_rate,
-        holdout: a.holdout,
-        ..fit::FitOptions::default()
-    };
     let result = fit::fit(&data, &opts, |epoch, loss| {
         bar.set_position(epoch as u64);
         bar.set_message(format!("loss {loss:.4}"));
@@ -1331,5 +1367,180 @@ pub fn fit(a: FitArgs) -> u8 {
         println!("output `{name}`: accuracy {train:.4} train, {held} held-out");
     }
     println!("head written to {}", a.output.display());
+    EXIT_OK
+}
+
+/// `seqrun head fit DATASET --detector`: reads the dataset's frames, fits, prints the paper's
+/// Table I figures per prompt for the training and the held-out episodes, writes the detector.
+fn fit_detector(a: &FitArgs) -> u8 {
+    use crate::signal::detector::ImageRef;
+    use crate::signal::fit::{self, Examples};
+    let input = match crate::sim::parse_image_size(&a.image) {
+        Ok((h, w)) => [h, w],
+        Err(e) => {
+            eprintln!("error: --image: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    if !a.data.is_dir() {
+        eprintln!(
+            "error: {}: a detector is fitted from a LeRobot dataset directory (`seqrun run ... --record DIR`)",
+            a.data.display()
+        );
+        return EXIT_INVALID;
+    }
+    let info = match crate::record::dataset_info(&a.data) {
+        Ok(i) => i,
+        Err(e) => {
+            eprintln!("error: {}: {e}", a.data.display());
+            return EXIT_INVALID;
+        }
+    };
+    let cameras = if a.cameras.is_empty() {
+        info.cameras.clone()
+    } else {
+        if let Some(c) = a.cameras.iter().find(|c| !info.cameras.contains(c)) {
+            eprintln!(
+                "error: --camera {c}: the dataset has {}",
+                info.cameras.join(", ")
+            );
+            return EXIT_INVALID;
+        }
+        a.cameras.clone()
+    };
+    let state_dim = if a.no_state { 0 } else { info.state_dim };
+    let mut ex = Examples::new(input, cameras, state_dim);
+    let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
+    let read = crate::record::for_each_frame(&a.data, |f| {
+        let images: Vec<ImageRef<'_>> = f
+            .images
+            .iter()
+            .map(|i| ImageRef {
+                name: &i.camera,
+                shape: &i.shape,
+                data: &i.rgb,
+            })
+            .collect();
+        if ex.len() % 500 == 0 {
+            reading.set_message(format!("reading frames: {}", ex.len()));
+            reading.tick();
+        }
+        let state = if a.no_state { &[][..] } else { f.state };
+        ex.push(f.episode, f.task, state, &images, f.in_progress)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
+    });
+    reading.finish_and_clear();
+    let info = match read {
+        Ok(i) => i,
+        Err(e) => {
+            eprintln!("error: {}: {e}", a.data.display());
+            return EXIT_INVALID;
+        }
+    };
+    let sources: Vec<String> = info
+        .label_sources
+        .iter()
+        .map(|(k, n)| format!("{n} {k}"))
+        .collect();
+    println!(
+        "{} frames of {} prompts, cameras {} at {}x{}, {} state values; labels: {}",
+        ex.len(),
+        ex.prompts.len(),
+        if ex.cameras.is_empty() {
+            "none".to_owned()
+        } else {
+            ex.cameras.join(", ")
+        },
+        input[0],
+        input[1],
+        ex.state_dim,
+        if sources.is_empty() {
+            "unknown source".to_owned()
+        } else {
+            sources.join(", ")
+        }
+    );
+    let defaults = fit::FitOptions::default();
+    let opts = fit::FitOptions {
+        epochs: a.epochs.unwrap_or(defaults.epochs),
+        learning_rate: a.learning_rate.unwrap_or(defaults.learning_rate),
+        holdout: a.holdout,
+        batch: a.batch,
+        seed: a.seed,
+        ..defaults
+    };
+    let bar =
+        indicatif::ProgressBar::with_draw_target(None, indicatif::ProgressDrawTarget::stderr());
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} epoch {msg} {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let started = std::time::Instant::now();
+    let result = fit::fit(&ex, &opts, &mut |epoch, batch, batches, loss| {
+        let total = (opts.epochs * batches) as u64;
+        bar.set_length(total);
+        bar.set_position(((epoch - 1) * batches + batch) as u64);
+        bar.set_message(format!("{epoch}/{}, loss {loss:.4}", opts.epochs));
+    });
+    bar.finish_and_clear();
+    let (det, report) = match result {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    if let Err(e) = det.save(&a.output) {
+        eprintln!("error: cannot write {}: {e}", a.output.display());
+        return EXIT_INVALID;
+    }
+    let mut table = comfy_table::Table::new();
+    table.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
+    table.set_header([
+        "split",
+        "prompt",
+        "frames",
+        "loss",
+        "accuracy",
+        "entropy (bits)",
+        "KS",
+    ]);
+    let mut rows = |name: &str, split: &fit::Split| {
+        let row = |prompt: &str, frames: String, m: &crate::head::fit::Metrics| {
+            vec![
+                name.to_owned(),
+                prompt.to_owned(),
+                frames,
+                format!("{:.4}", m.loss),
+                format!("{:.4}", m.accuracy),
+                format!("{:.4}", m.entropy_bits),
+                format!("{:.4}", m.ks),
+            ]
+        };
+        for (prompt, m) in report.prompts.iter().zip(&split.per_prompt) {
+            if let Some((frames, m)) = m {
+                table.add_row(row(prompt, frames.to_string(), m));
+            }
+        }
+        table.add_row(row(
+            "overall",
+            format!("{} ({} episodes)", split.rows, split.episodes),
+            &split.overall,
+        ));
+    };
+    rows("train", &report.train);
+    if let Some(h) = &report.held_out {
+        rows("held-out", h);
+    }
+    println!("{table}");
+    if report.held_out.is_none() {
+        println!("held-out: none (too few episodes)");
+    }
+    println!(
+        "detector written to {} (fitted in {:.1} s, seed {})",
+        a.output.display(),
+        started.elapsed().as_secs_f64(),
+        a.seed
+    );
     EXIT_OK
 }

@@ -75,6 +75,8 @@ pub struct Stage {
     pub faults: FaultHandling,
     /// The completion head file, as the task file names it (relative to the task file).
     pub head: Option<String>,
+    /// The completion detector file, as the task file names it (relative to the task file).
+    pub detector: Option<String>,
     pub on_timeout: Policy,
     pub on_failure: Policy,
     /// Named outputs its replies are expected to carry: those it declares and those the
@@ -577,6 +579,11 @@ impl Builder<'_, '_> {
             .clone()
             .or_else(|| settings.iter().find_map(|s| s.head.clone()))
             .or_else(|| d.head.clone());
+        let detector = sub
+            .detector
+            .clone()
+            .or_else(|| settings.iter().find_map(|s| s.detector.clone()))
+            .or_else(|| d.detector.clone());
         Stage {
             id: inst.path.clone(),
             subtask: sub.id.clone(),
@@ -592,6 +599,7 @@ impl Builder<'_, '_> {
             inference: pick!(inference, d.inference),
             faults: FaultHandling::resolve(faults),
             head,
+            detector,
             on_timeout: pick!(on_timeout, d.on_timeout),
             on_failure: pick!(on_failure, d.on_failure),
             outputs: sub.outputs.clone(),

@@ -37,6 +37,7 @@ use operator::{Operated, Phase};
 
 use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
 use crate::head::Head;
+use crate::signal::{DetectorError, Scored, Signal, Signals};
 use crate::spec::Inference;
 use crate::trace::{self, Event, GateDecision, RunOutcome, TraceError, Tracer, ms};
 
@@ -445,8 +446,8 @@ pub struct Executor<'g, V, R, C> {
     /// Everything but the VLA, so that an inference can be in flight while the robot moves.
     io: Io<'g, R, C>,
     inferences: u64,
-    /// Completion heads by stage id.
-    heads: HashMap<String, Arc<Head>>,
+    /// What gates each stage when not the reply's `p`, by stage id.
+    signals: Signals,
 }
 
 /// The robot, the clock, the trace and the stop channel.
@@ -523,13 +524,23 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 branch: None,
             },
             inferences: 0,
-            heads: HashMap::new(),
+            signals: Signals::new(),
         }
+    }
+
+    /// Takes `p` from these signals (by stage id): a completion head when a reply carries
+    /// features, a detector from every observation.
+    pub fn with_signals(mut self, signals: Signals) -> Self {
+        self.signals = signals;
+        self
     }
 
     /// Computes `p` with these completion heads (by stage id) when a reply carries features.
     pub fn with_heads(mut self, heads: HashMap<String, Arc<Head>>) -> Self {
-        self.heads = heads;
+        self.signals = heads
+            .into_iter()
+            .map(|(k, h)| (k, Signal::Head(h)))
+            .collect();
         self
     }
 
@@ -996,6 +1007,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let mut command: Vec<f32> = Vec::new();
         let mut tally = Tally::default();
         let dof = self.graph.robot.dof;
+        let signal = self.signals.get(&stage.id).cloned();
         loop {
             if let Some(end) = self.io.checkpoint(stage, t0, &tally).await? {
                 return Ok(end);
@@ -1008,6 +1020,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 Ok(Ok(o)) => o,
                 Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
             };
+            let scored = detect(signal.as_ref(), &obs, &stage.prompt);
             let t_req = self.io.clock.now();
             let asked = with_timeout(
                 self.io.clock.sleep(faults.reply_timeout),
@@ -1021,15 +1034,20 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 Ok(raw) => raw,
             };
             let now = self.io.clock.now();
-            let head = self.heads.get(&stage.id).map(|h| h.as_ref());
-            let (mut reply, gated) =
-                match accept(raw, now.saturating_sub(t_req), &faults, dof, head) {
-                    Ok(r) => r,
-                    Err(e) => match self.io.vla_fault(stage, e, &mut t0, &mut tally).await? {
-                        Some(end) => return Ok(end),
-                        None => continue,
-                    },
-                };
+            let (mut reply, gated) = match accept(
+                raw,
+                now.saturating_sub(t_req),
+                &faults,
+                dof,
+                signal.as_ref(),
+                scored,
+            ) {
+                Ok(r) => r,
+                Err(e) => match self.io.vla_fault(stage, e, &mut t0, &mut tally).await? {
+                    Some(end) => return Ok(end),
+                    None => continue,
+                },
+            };
             self.inferences += 1;
             let decision = self
                 .io
@@ -1550,8 +1568,12 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             stage: stage.id.clone(),
             n: tally.inferences,
             p: gated.p,
-            p_source: gated.from_head.then(|| "head".to_owned()),
-            p_reply: if gated.from_head { reply.p } else { None },
+            p_source: gated.source.map(str::to_owned),
+            p_reply: if gated.source.is_some() {
+                reply.p
+            } else {
+                None
+            },
             latency_ms: ms(now.saturating_sub(t_req)),
             chunk: reply.actions.horizon,
             gate: decision,
@@ -1614,13 +1636,15 @@ pub fn record_unstarted(
     })
 }
 
-/// A reply the gate may see: in time, well-formed, with a `p` (its own or its head's).
+/// A reply the gate may see: in time, well-formed, with a `p` (its own, its head's, or the
+/// detector's for the observation it answers).
 fn accept(
     raw: Option<Result<Reply, VlaError>>,
     latency: Duration,
     faults: &crate::compile::FaultHandling,
     dof: usize,
-    head: Option<&Head>,
+    signal: Option<&Signal>,
+    scored: Option<Result<Scored, VlaError>>,
 ) -> Result<(Reply, Gated), VlaError> {
     let Some(r) = raw else {
         return Err(VlaError::new(
@@ -1644,47 +1668,87 @@ fn accept(
         ));
     }
     let mut r = check_reply(r, dof)?;
-    let g = gated_p(&mut r, head)?;
+    let g = gated_p(&mut r, signal, scored)?;
     Ok((r, g))
 }
 
-/// The `p` the gate sees and where it came from.
+/// The `p` the gate sees and where it came from (`head`, `detector`; `None`: the reply).
 struct Gated {
     p: f64,
-    from_head: bool,
+    source: Option<&'static str>,
 }
 
-/// With a head and features, the head's `p` (and a multi-output head's named outputs, which
-/// take the place of the reply's of the same names); else the reply's.
-fn gated_p(r: &mut Reply, head: Option<&Head>) -> Result<Gated, VlaError> {
-    match (head, &r.features) {
+/// The detector's score of the observation the VLA is asked with, when the stage's signal is
+/// a detector. A detector that cannot read the observation is a fault of that inference,
+/// naming the observation's field.
+fn detect(
+    signal: Option<&Signal>,
+    obs: &Observation,
+    prompt: &str,
+) -> Option<Result<Scored, VlaError>> {
+    let d = signal?.detector()?;
+    let images: Vec<crate::signal::detector::ImageRef<'_>> = obs
+        .images
+        .iter()
+        .map(|i| crate::signal::detector::ImageRef {
+            name: &i.name,
+            shape: &i.shape,
+            data: &i.data,
+        })
+        .collect();
+    Some(d.score(&obs.state, &images, prompt).map_err(|e| match e {
+        DetectorError::Input { field, message } => VlaError {
+            kind: "detector".into(),
+            field: Some(field),
+            message,
+        },
+        other => VlaError::new("detector", other.to_string()),
+    }))
+}
+
+/// With a detector, its `p` for the observation (and its named outputs, which take the place
+/// of the reply's of the same names); with a head and features, the head's; else the reply's.
+fn gated_p(
+    r: &mut Reply,
+    signal: Option<&Signal>,
+    scored: Option<Result<Scored, VlaError>>,
+) -> Result<Gated, VlaError> {
+    if let Some(s) = scored {
+        let s = s?;
+        r.outputs.extend(s.outputs);
+        return Ok(Gated {
+            p: s.p,
+            source: Some("detector"),
+        });
+    }
+    match (signal.and_then(Signal::head), &r.features) {
         (Some(h), Some(f)) if h.has_outputs() => {
             let (p, outputs) = h
                 .outputs(f)
                 .map_err(|e| VlaError::malformed("features", e.to_string()))?;
             r.outputs.extend(outputs);
-            Ok(Gated { p, from_head: true })
+            Ok(Gated {
+                p,
+                source: Some("head"),
+            })
         }
         (Some(h), Some(f)) => h
             .p(f)
-            .map(|p| Gated { p, from_head: true })
-            .map_err(|e| VlaError::malformed("features", e.to_string())),
-        _ => {
-            r.p.map(|p| Gated {
+            .map(|p| Gated {
                 p,
-                from_head: false,
+                source: Some("head"),
             })
-            .ok_or_else(|| {
-                VlaError::malformed(
-                    "p",
-                    if r.features.is_some() {
-                        "missing, and the stage has no completion head for the features"
-                    } else {
-                        "missing"
-                    },
-                )
-            })
-        }
+            .map_err(|e| VlaError::malformed("features", e.to_string())),
+        _ => r.p.map(|p| Gated { p, source: None }).ok_or_else(|| {
+            VlaError::malformed(
+                "p",
+                if r.features.is_some() {
+                    "missing, and the stage has no completion head for the features"
+                } else {
+                    "missing"
+                },
+            )
+        }),
     }
 }
 

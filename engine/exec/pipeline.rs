@@ -20,7 +20,7 @@ use std::time::Duration;
 
 use super::{
     Clock, Event, Executor, GateDecision, Io, Outcome, Reply, Robot, Stage, StageEnd, StopRequest,
-    Tally, TraceError, Vla, VlaError, accept, ms, race, safety, with_timeout,
+    Tally, TraceError, Vla, VlaError, accept, detect, ms, race, safety, with_timeout,
 };
 use crate::exec::Gate;
 use crate::exec::safety::Interventions;
@@ -121,6 +121,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
         let graph = self.graph;
         let dof = graph.robot.dof;
         let faults = stage.faults;
+        let signal = self.signals.get(&stage.id).cloned();
         let io = &mut self.io;
         let vla = &mut self.vla;
         let mut t0 = io.clock.now();
@@ -185,6 +186,8 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
             };
             sent = (io.clock.now(), rows);
             let observed = (obs.state.len() == dof).then(|| obs.state.clone());
+            // The detector scores the observation this request answers.
+            let scored = detect(signal.as_ref(), &obs, &stage.prompt);
             let deadline = sent.0 + faults.reply_timeout;
             let fut = ask(&mut *vla, obs, &stage.prompt);
             tokio::pin!(fut);
@@ -244,19 +247,24 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 }
             };
             let now = io.clock.now();
-            let head = self.heads.get(&stage.id).map(|h| h.as_ref());
-            let (mut reply, gated) =
-                match accept(arrived, now.saturating_sub(sent.0), &faults, dof, head) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        // The robot stops at the first fault: its chunk is abandoned.
-                        seg.close(io, stage)?;
-                        match io.vla_fault(stage, e, &mut t0, &mut tally).await? {
-                            Some(end) => finish!(end, false),
-                            None => continue,
-                        }
+            let (mut reply, gated) = match accept(
+                arrived,
+                now.saturating_sub(sent.0),
+                &faults,
+                dof,
+                signal.as_ref(),
+                scored,
+            ) {
+                Ok(r) => r,
+                Err(e) => {
+                    // The robot stops at the first fault: its chunk is abandoned.
+                    seg.close(io, stage)?;
+                    match io.vla_fault(stage, e, &mut t0, &mut tally).await? {
+                        Some(end) => finish!(end, false),
+                        None => continue,
                     }
-                };
+                }
+            };
             self.inferences += 1;
             let decision =
                 io.inference(stage, &mut gate, &mut tally, &mut reply, &gated, t0, sent.0)?;

@@ -496,7 +496,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let Executor {
             vla,
             io,
-            heads,
+            signals,
             inferences,
             ..
         } = self;
@@ -544,7 +544,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     branch: Some(b.name.clone()),
                 },
                 inferences: 0,
-                heads: heads.clone(),
+                signals: signals.clone(),
             });
         }
         // The run's stop requests go to the merger (the whole robot stops) and to every branch.

@@ -204,6 +204,7 @@ mod tests {
                 hold_at_limit: false,
             },
             head: None,
+            detector: None,
             on_timeout: Default::default(),
             on_failure: Default::default(),
             outputs: Vec::new(),

@@ -17,7 +17,6 @@ pub mod fit;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 
@@ -255,74 +254,6 @@ pub fn decode_names(t: &Tensor) -> Result<Vec<String>, String> {
     let bytes = t.to_vec1::<u8>().map_err(|e| e.to_string())?;
     let text = String::from_utf8(bytes).map_err(|_| "`names` is not UTF-8".to_owned())?;
     Ok(text.split('\n').map(str::to_owned).collect())
-}
-
-/// The completion heads the stages name, by stage id (each file loaded once).
-pub fn by_stage(
-    loaded: &crate::spec::LoadedTask,
-    graph: &crate::compile::TaskGraph,
-) -> Result<HashMap<String, Arc<Head>>, Box<crate::spec::TaskFileErrors>> {
-    let files = load_named(loaded)?;
-    Ok(graph
-        .stage_list()
-        .filter_map(|s| {
-            let h = files.get(s.head.as_ref()?)?;
-            Some((s.id.clone(), h.clone()))
-        })
-        .collect())
-}
-
-/// The heads a task file names, by the name written in it (relative to the task file), each
-/// file loaded once. A file that is missing or not a head is a diagnostic at the `head:` value
-/// that names it, every such value reported at once.
-pub fn load_named(
-    loaded: &crate::spec::LoadedTask,
-) -> Result<HashMap<String, Arc<Head>>, Box<crate::spec::TaskFileErrors>> {
-    let mut heads = HashMap::new();
-    let mut diagnostics = Vec::new();
-    for r in loaded.files.iter().filter(|r| r.field == "head") {
-        if heads.contains_key(&r.value) {
-            continue;
-        }
-        let path = loaded.resolve(&r.value);
-        match Head::load(&path) {
-            Ok(h) => {
-                heads.insert(r.value.clone(), Arc::new(h));
-            }
-            Err(e) => {
-                let (message, label) = if path.exists() {
-                    let why = match &e {
-                        HeadError::Load { message, .. } => message.clone(),
-                        other => other.to_string(),
-                    };
-                    (
-                        format!(
-                            "cannot load the completion head `{}`: {why}",
-                            path.display()
-                        ),
-                        "not a completion head",
-                    )
-                } else {
-                    (
-                        format!("the completion head `{}` does not exist", path.display()),
-                        "no such file",
-                    )
-                };
-                diagnostics.push(
-                    crate::spec::Diagnostic::new("head-unreadable", message, r.span, label)
-                        .with_help(
-                            "`head:` is a safetensors file with `weight` and `bias`, relative to \
-                             the task file; `seqrun head fit` writes one",
-                        ),
-                );
-            }
-        }
-    }
-    if diagnostics.is_empty() {
-        Ok(heads)
-    } else {
-        Err(Box::new(loaded.errors(diagnostics)))
-    }
 }
 
 pub fn sigmoid(x: f64) -> f64 {

@@ -18,7 +18,7 @@ pub mod diff;
 pub mod expect;
 pub mod snapshot;
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -27,7 +27,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::compile::TaskGraph;
 use crate::exec::{Executor, RunInfo, RunResult};
-use crate::head::Head;
 use crate::sim::{Sim, SimConfig, Stall, Truth};
 use crate::spec::convert::Cx;
 use crate::spec::diag::{Diagnostic, did_you_mean};
@@ -207,7 +206,7 @@ pub struct Scenario {
     pub task_path: String,
     pub task: LoadedTask,
     pub graph: TaskGraph,
-    heads: HashMap<String, Arc<Head>>,
+    heads: crate::signal::Signals,
 }
 
 impl Scenario {
@@ -277,7 +276,7 @@ impl Scenario {
         let sim = Sim::new(&self.graph, cfg, Some(tracer.clone()));
         let world = sim.world.clone();
         let mut ex = Executor::new(&self.graph, sim.vla, sim.robot, sim.clock, tracer)
-            .with_heads(self.heads.clone());
+            .with_signals(self.heads.clone());
         let result = rt.block_on(ex.run(info))?;
         let events = memory.events();
         Ok(Case {
@@ -368,7 +367,7 @@ pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
         path: task.path.clone(),
         message: e.to_string(),
     })?;
-    let heads = crate::head::by_stage(&task, &graph).map_err(ScenarioError::Invalid)?;
+    let heads = crate::signal::by_stage(&task, &graph).map_err(ScenarioError::Invalid)?;
     let diags = refs.check(&graph);
     if !diags.is_empty() {
         return Err(invalid(text, diags));

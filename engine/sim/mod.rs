@@ -1193,7 +1193,14 @@ impl Robot for SimRobot {
     async fn observe(&mut self) -> Result<Observation, RobotError> {
         let mut guard = self.0.lock();
         let w = &mut *guard;
-        let level = w.active[0].map_or(0, |i| (w.items[i].progress() * 255.0) as u8);
+        // The cameras see the item being worked on: its brightness grows with the work done
+        // (up to 200), and jumps to 255 once it is done (the item is in the box). Once the
+        // robot went home after it, nothing is in hand until the next item is prompted.
+        let level = match w.active[0] {
+            Some(i) if !w.released[0] && w.items[i].done => 255,
+            Some(i) if !w.released[0] => (w.items[i].progress() * 200.0) as u8,
+            _ => 0,
+        };
         let (h, wd) = (w.cfg.image_height, w.cfg.image_width);
         let shape = match w.cfg.image_layout {
             ImageLayout::Chw => vec![3, h, wd],

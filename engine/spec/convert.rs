@@ -590,6 +590,7 @@ impl Cx<'_> {
             on_failure: o.on_failure?.unwrap_or(d.on_failure),
             faults: o.faults?.unwrap_or_default(),
             head: o.head?,
+            detector: o.detector?,
             completion: o.completion?,
             gate: o.gate?,
             confirm: o.confirm.confirm?,
@@ -629,16 +630,21 @@ impl Cx<'_> {
             completion: opt(f.get("completion"), |n| self.completion(n)),
             gate: opt(f.get("gate"), |n| self.gate(n)),
             confirm: self.confirmation(f),
-            head: opt(f.get("head"), |n| {
-                let name = self.string(n, "head")?;
-                self.files.push(FileRef {
-                    field: "head",
-                    value: name.clone(),
-                    span: n.span,
-                });
-                Some(name)
-            }),
+            head: opt(f.get("head"), |n| self.file(n, "head")),
+            detector: opt(f.get("detector"), |n| self.file(n, "detector")),
         }
+    }
+
+    /// A file the task names (`head:`, `detector:`): recorded with where it is written, so
+    /// that a file that cannot be used is reported there.
+    fn file(&mut self, n: &Node, field: &'static str) -> Option<String> {
+        let name = self.string(n, field)?;
+        self.files.push(FileRef {
+            field,
+            value: name.clone(),
+            span: n.span,
+        });
+        Some(name)
     }
 
     fn robot(&mut self, node: &Node) -> Option<RobotSpec> {
@@ -655,12 +661,14 @@ impl Cx<'_> {
         let home_node = f.require(self, "home");
         let home = home_node.and_then(|n| self.home(n, dof, arms.as_ref()));
         let max_step = self.max_step(&f);
+        let cameras = self.cameras(f.get("cameras"));
         Some(RobotSpec {
             name: name?,
             dof: dof?,
             arms: arms?,
             home: home?,
             max_step: max_step?,
+            cameras: cameras?,
         })
     }
 
@@ -1232,6 +1240,7 @@ impl Cx<'_> {
             on_failure: o.on_failure?,
             faults: o.faults?,
             head: o.head?,
+            detector: o.detector?,
             completion: o.completion?,
             gate: o.gate?,
             confirm: o.confirm.confirm?,
@@ -1702,6 +1711,32 @@ impl Cx<'_> {
         Some(name)
     }
 
+    /// `robot.cameras`: names, each once.
+    fn cameras(&mut self, node: Option<&Node>) -> Option<Vec<String>> {
+        let Some(node) = node else {
+            return Some(Vec::new());
+        };
+        let items = self.seq(node, "cameras")?;
+        let mut out: Vec<String> = Vec::new();
+        let mut ok = true;
+        for i in items {
+            match self.string(i, "camera") {
+                Some(n) if out.contains(&n) => {
+                    self.err(
+                        "duplicate-id",
+                        format!("camera `{n}` is listed twice"),
+                        i,
+                        "second listing",
+                    );
+                    ok = false;
+                }
+                Some(n) => out.push(n),
+                None => ok = false,
+            }
+        }
+        ok.then_some(out)
+    }
+
     fn outputs(&mut self, node: Option<&Node>) -> Option<Vec<String>> {
         let Some(node) = node else {
             return Some(Vec::new());
@@ -1838,6 +1873,7 @@ impl Cx<'_> {
             on_failure: o.on_failure?,
             faults: o.faults?,
             head: o.head?,
+            detector: o.detector?,
             completion: o.completion?,
             gate: o.gate?,
             confirm: o.confirm.confirm?,
@@ -1908,6 +1944,7 @@ struct Overrides {
     on_failure: Option<Option<Policy>>,
     faults: Option<Option<Faults>>,
     head: Option<Option<String>>,
+    detector: Option<Option<String>>,
     completion: Option<Option<Completion>>,
     gate: Option<Option<GateSpec>>,
     confirm: Confirmation,

@@ -329,6 +329,8 @@ pub struct Settings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub completion: Option<Completion>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateSpec>,
@@ -556,6 +558,12 @@ pub struct Defaults {
     /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
+    /// A completion detector (safetensors, `seqrun head fit --detector` writes one), relative
+    /// to the task file: the engine computes `p` from each observation it sends the VLA (the
+    /// cameras and the state), for VLAs whose replies carry no `p`; where a reply has one too,
+    /// the detector gates and the reply's is kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<String>,
     /// How a stage completes when not by `p`: `{budget_s: S}` completes it after S seconds,
     /// whatever `p` says (naive chaining, the baseline of a VLA without a completion head).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -744,6 +752,7 @@ impl Default for Defaults {
             on_failure: Policy::default(),
             faults: Faults::default(),
             head: None,
+            detector: None,
             completion: None,
             gate: None,
             confirm: None,
@@ -822,6 +831,10 @@ pub struct RobotSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schemars(range(min = 0.000001))]
     pub max_step: Option<f64>,
+    /// The cameras the robot sends (`cam_high`, `cam_left_wrist`, ...): when given, `check`
+    /// says at its line that a detector reads a camera the robot does not have.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
 }
 
 /// One arm: the action dimensions it owns and their limits.
@@ -884,6 +897,8 @@ pub struct Subtask {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub completion: Option<Completion>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateSpec>,
@@ -935,13 +950,14 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "detector",
         "completion",
         "gate",
         "confirm",
         "confirm_timeout_s",
         "if_no_operator",
     ];
-    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step"];
+    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step", "cameras"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
     pub const SUBTASK: &[&str] = &[
         "id",
@@ -958,6 +974,7 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "detector",
         "completion",
         "gate",
         "confirm",
@@ -984,6 +1001,7 @@ pub mod fields {
         "on_failure",
         "faults",
         "head",
+        "detector",
         "completion",
         "gate",
         "confirm",
@@ -1028,7 +1046,7 @@ pub struct LoadedTask {
     /// SHA-256 of the file's bytes, hex; recorded in traces.
     pub hash: String,
     pub task: TaskFile,
-    /// The files the task names (`head:`), where it names them.
+    /// The files the task names (`head:`, `detector:`), where it names them.
     pub files: Vec<FileRef>,
 }
 

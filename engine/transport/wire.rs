@@ -641,11 +641,12 @@ pub fn decode_reply(
             Some(a.to_f32("features")?)
         }
     };
-    // Without `p` the engine needs features for its completion head.
+    // Without `p`, the stage's signal in the engine gives it (a completion head over the
+    // features, a detector over the observation); a stage without one refuses the reply then,
+    // naming `p` as missing.
     let p = match get(map, "p") {
         Some(p_v) => Some(probability(p_v, "p")?),
-        None if features.is_some() => None,
-        None => return Err(err("p", "missing")),
+        None => None,
     };
     let outputs = match get(map, "outputs") {
         None => BTreeMap::new(),

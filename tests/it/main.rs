@@ -15,6 +15,7 @@ mod analyze;
 mod browser;
 mod build;
 mod cli;
+mod detector;
 mod diagnostics;
 mod evidence;
 mod executor;

@@ -227,7 +227,6 @@ fn the_wire_schema_describes_the_vectors() {
     let reply = validator("VlaReply");
     for file in [
         "bad_p_above_one",
-        "bad_missing_p",
         "bad_int_dtype",
         "bad_p_string",
         "bad_output_string",

@@ -1,0 +1,731 @@
+//! The completion detector: `p` (and named outputs) from the observation the engine sends the
+//! VLA — its cameras and its state — for VLA servers that return actions only.
+//!
+//! The network (`conv3-mlp`, version 1): each camera is downscaled inside the detector to
+//! `input` (height × width) by area averaging, then goes through one shared tower of three
+//! 3×3 convolutions with stride 2 and ReLU; the towers' feature maps of all cameras, flattened
+//! (so where things are in each view is kept), and the normalised state go through a hidden
+//! layer with ReLU to one logit per (prompt, output): column `prompt · |outputs| + output`.
+//! Conditioning by one output per prompt rather than an embedding of the prompt: a task's
+//! prompts are a closed set, each subtask's "done" looks different, no text encoder is needed,
+//! and `seqrun check` can say at the task file's line that a stage's prompt is unknown. A new
+//! prompt needs a refit. The inputs are the observation alone: no time in the stage, no step
+//! count.
+//!
+//! The file is safetensors: the weights (`conv1.weight` `[c1, 3, 3, 3]`, `conv1.bias`, …,
+//! `fc2.bias`, f32, torch's layout) and, in the file's metadata under `seqrun.detector`, the
+//! [`Config`] as JSON: architecture and version, input size, cameras, state dimensions, the
+//! prompts and outputs, the normalisation.
+//!
+//! Invariants: loading checks the configuration, every tensor's name, dtype and shape, and says
+//! which is wrong; [`Detector::score`] names the observation's field at fault (a camera that is
+//! missing or of another shape, a state of the wrong length) instead of producing a number; the
+//! same preprocessing ([`downscale`]) feeds fitting and inference.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// One camera image as the robot sent it: RGB, `[3, H, W]` or `[H, W, 3]`, u8.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageRef<'a> {
+    pub name: &'a str,
+    pub shape: &'a [usize],
+    pub data: &'a [u8],
+}
+
+/// The metadata key of the configuration.
+pub const META_KEY: &str = "seqrun.detector";
+/// The architecture this module implements.
+pub const ARCHITECTURE: &str = "conv3-mlp";
+pub const VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DetectorError {
+    #[error("{path}: {message}")]
+    Load { path: String, message: String },
+    /// The observation does not fit the detector; `field` names what (`images.cam_high`,
+    /// `state`).
+    #[error("{field}: {message}")]
+    Input { field: String, message: String },
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+fn input_err(field: impl Into<String>, message: impl Into<String>) -> DetectorError {
+    DetectorError::Input {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// What a detector file says about itself (the safetensors metadata).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub architecture: String,
+    pub version: u32,
+    /// Height and width each camera is downscaled to.
+    pub input: [usize; 2],
+    /// The cameras it reads, in order (`cam_high`, `cam_left_wrist`, …).
+    pub cameras: Vec<String>,
+    /// Values of the state it reads.
+    pub state_dim: usize,
+    /// The prompts it knows: one set of outputs each.
+    pub prompts: Vec<String>,
+    /// Its outputs per prompt, `p` first.
+    pub outputs: Vec<String>,
+    /// Channels of the three convolutions.
+    pub channels: [usize; 3],
+    /// Width of the hidden layer.
+    pub hidden: usize,
+    /// The state is normalised as `(x - mean) / std`, per value.
+    pub state_mean: Vec<f32>,
+    pub state_std: Vec<f32>,
+    /// Pixels (0–255 scaled to 0–1) are normalised as `(x - mean) / std`.
+    pub image_mean: f32,
+    pub image_std: f32,
+}
+
+impl Config {
+    /// A configuration with the default network size, for fitting.
+    pub fn new(
+        input: [usize; 2],
+        cameras: Vec<String>,
+        state_dim: usize,
+        prompts: Vec<String>,
+        outputs: Vec<String>,
+    ) -> Config {
+        Config {
+            architecture: ARCHITECTURE.into(),
+            version: VERSION,
+            input,
+            cameras,
+            state_dim,
+            prompts,
+            outputs,
+            channels: [16, 32, 16],
+            hidden: 64,
+            state_mean: vec![0.0; state_dim],
+            state_std: vec![1.0; state_dim],
+            image_mean: 0.5,
+            image_std: 0.25,
+        }
+    }
+
+    /// The feature map's height and width after the three stride-2 convolutions.
+    pub fn map(&self) -> [usize; 2] {
+        let down = |x: usize| (0..3).fold(x, |x, _| x.div_ceil(2));
+        [down(self.input[0]), down(self.input[1])]
+    }
+
+    /// Columns of the last layer: one per prompt and output.
+    pub fn columns(&self) -> usize {
+        self.prompts.len() * self.outputs.len()
+    }
+
+    /// The tensors a detector of this configuration holds, with their shapes.
+    pub fn tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
+        let [c1, c2, c3] = self.channels;
+        let [mh, mw] = self.map();
+        let flat = self.cameras.len() * c3 * mh * mw + self.state_dim;
+        vec![
+            ("conv1.weight", vec![c1, 3, 3, 3]),
+            ("conv1.bias", vec![c1]),
+            ("conv2.weight", vec![c2, c1, 3, 3]),
+            ("conv2.bias", vec![c2]),
+            ("conv3.weight", vec![c3, c2, 3, 3]),
+            ("conv3.bias", vec![c3]),
+            ("fc1.weight", vec![self.hidden, flat]),
+            ("fc1.bias", vec![self.hidden]),
+            ("fc2.weight", vec![self.columns(), self.hidden]),
+            ("fc2.bias", vec![self.columns()]),
+        ]
+    }
+
+    /// What makes a configuration unusable, said once.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.architecture != ARCHITECTURE || self.version != VERSION {
+            return Err(format!(
+                "architecture `{}` version {} is not known to this seqrun (it reads `{ARCHITECTURE}` version {VERSION})",
+                self.architecture, self.version
+            ));
+        }
+        if self.input.iter().any(|&x| x == 0 || x > 512) {
+            return Err(format!(
+                "`input` must be between 1 and 512 pixels each way, found {:?}",
+                self.input
+            ));
+        }
+        if self.cameras.is_empty() && self.state_dim == 0 {
+            return Err("it reads neither cameras nor state".into());
+        }
+        if self.prompts.is_empty() {
+            return Err("it knows no prompt".into());
+        }
+        if self.outputs.first().map(String::as_str) != Some(crate::head::P) {
+            return Err(format!(
+                "its first output must be `p`, found {:?}",
+                self.outputs
+            ));
+        }
+        for (what, list) in [("camera", &self.cameras), ("output", &self.outputs)] {
+            for (i, n) in list.iter().enumerate() {
+                if list[..i].contains(n) {
+                    return Err(format!("{what} `{n}` is named twice"));
+                }
+            }
+        }
+        if self.state_mean.len() != self.state_dim || self.state_std.len() != self.state_dim {
+            return Err(format!(
+                "`state_mean` and `state_std` must have {} values, found {} and {}",
+                self.state_dim,
+                self.state_mean.len(),
+                self.state_std.len()
+            ));
+        }
+        let deviation = |s: f32| s.is_finite() && s > 0.0;
+        let usable = self.state_mean.iter().all(|m| m.is_finite())
+            && self.state_std.iter().copied().all(deviation)
+            && self.image_mean.is_finite()
+            && deviation(self.image_std);
+        if !usable {
+            return Err("the normalisation must be finite, with positive deviations".into());
+        }
+        if self.channels.contains(&0) || self.hidden == 0 {
+            return Err("`channels` and `hidden` must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// The network's weights, in [`Config::tensors`]'s order.
+#[derive(Debug, Clone)]
+pub struct Net {
+    pub params: Vec<Tensor>,
+}
+
+impl Net {
+    /// Logits `[B, columns]` for `images` `[B·cameras, 3, h, w]` and `state` `[B, state_dim]`,
+    /// both normalised.
+    pub fn forward(
+        &self,
+        cfg: &Config,
+        images: &Tensor,
+        state: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let p = &self.params;
+        let b = state.dims()[0];
+        let mut parts = Vec::with_capacity(2);
+        if !cfg.cameras.is_empty() {
+            let mut x = images.clone();
+            for k in 0..3 {
+                let (w, bias) = (&p[2 * k], &p[2 * k + 1]);
+                let c = bias.dims()[0];
+                x = x
+                    .conv2d(w, 1, 2, 1, 1)?
+                    .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
+                    .relu()?;
+            }
+            parts.push(x.reshape((b, ()))?);
+        }
+        if cfg.state_dim > 0 {
+            parts.push(state.clone());
+        }
+        let x = Tensor::cat(&parts, 1)?;
+        let x = x.matmul(&p[6].t()?)?.broadcast_add(&p[7])?.relu()?;
+        x.matmul(&p[8].t()?)?.broadcast_add(&p[9])
+    }
+}
+
+/// A loaded completion detector.
+#[derive(Debug, Clone)]
+pub struct Detector {
+    cfg: Config,
+    net: Net,
+    pub path: PathBuf,
+}
+
+/// `p` and the other outputs of one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scored {
+    pub p: f64,
+    pub outputs: BTreeMap<String, f64>,
+}
+
+impl Detector {
+    pub fn new(cfg: Config, net: Net) -> Result<Detector, DetectorError> {
+        cfg.validate().map_err(|m| input_err("config", m))?;
+        check_tensors(&cfg, &net.params).map_err(|m| input_err("weights", m))?;
+        Ok(Detector {
+            cfg,
+            net,
+            path: PathBuf::new(),
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    pub fn net(&self) -> &Net {
+        &self.net
+    }
+
+    pub fn knows_prompt(&self, prompt: &str) -> bool {
+        self.cfg.prompts.iter().any(|p| p == prompt)
+    }
+
+    pub fn load(path: &Path) -> Result<Detector, DetectorError> {
+        let bad = |message: String| DetectorError::Load {
+            path: path.display().to_string(),
+            message,
+        };
+        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+        let text = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(META_KEY))
+            .ok_or_else(|| {
+                bad(format!(
+                    "no `{META_KEY}` configuration in its metadata (a completion head is named with `head:`, not `detector:`)"
+                ))
+            })?;
+        let cfg: Config = serde_json::from_str(text)
+            .map_err(|e| bad(format!("its `{META_KEY}` configuration: {e}")))?;
+        cfg.validate().map_err(bad)?;
+        let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| bad(e.to_string()))?;
+        let mut params = Vec::new();
+        for (name, _) in cfg.tensors() {
+            params.push(
+                tensors
+                    .remove(name)
+                    .ok_or_else(|| bad(format!("no tensor `{name}`")))?,
+            );
+        }
+        check_tensors(&cfg, &params).map_err(bad)?;
+        Ok(Detector {
+            cfg,
+            net: Net { params },
+            path: path.to_owned(),
+        })
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), DetectorError> {
+        let meta = HashMap::from([(
+            META_KEY.to_owned(),
+            serde_json::to_string(&self.cfg).expect("a config is JSON"),
+        )]);
+        let named: Vec<(&str, &Tensor)> = self
+            .cfg
+            .tensors()
+            .into_iter()
+            .map(|(n, _)| n)
+            .zip(&self.net.params)
+            .collect();
+        safetensors::serialize_to_file(named, Some(meta), path).map_err(|e| DetectorError::Load {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
+    }
+
+    /// `p` and the named outputs for one observation (its state and camera images) and the
+    /// stage's prompt.
+    pub fn score(
+        &self,
+        state: &[f32],
+        images: &[ImageRef<'_>],
+        prompt: &str,
+    ) -> Result<Scored, DetectorError> {
+        let row = self
+            .cfg
+            .prompts
+            .iter()
+            .position(|p| p == prompt)
+            .ok_or_else(|| {
+                input_err(
+                    "prompt",
+                    format!("`{prompt}` is not one of the detector's prompts"),
+                )
+            })?;
+        let (images, state) = self.inputs(state, images)?;
+        let logits = self
+            .net
+            .forward(&self.cfg, &images, &state)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let o = self.cfg.outputs.len();
+        let mut outputs = BTreeMap::new();
+        for (k, name) in self.cfg.outputs.iter().enumerate().skip(1) {
+            outputs.insert(
+                name.clone(),
+                crate::head::sigmoid(f64::from(logits[row * o + k])),
+            );
+        }
+        Ok(Scored {
+            p: crate::head::sigmoid(f64::from(logits[row * o])),
+            outputs,
+        })
+    }
+
+    /// The observation as the network's input tensors (a batch of one).
+    fn inputs(
+        &self,
+        state: &[f32],
+        images: &[ImageRef<'_>],
+    ) -> Result<(Tensor, Tensor), DetectorError> {
+        let cfg = &self.cfg;
+        let [h, w] = cfg.input;
+        let mut pixels = vec![0u8; cfg.cameras.len() * 3 * h * w];
+        for (k, cam) in cfg.cameras.iter().enumerate() {
+            let img = images.iter().find(|i| i.name == cam).ok_or_else(|| {
+                input_err(
+                    format!("images.{cam}"),
+                    "missing: the detector reads this camera",
+                )
+            })?;
+            let src = Layout::of(img)?;
+            downscale(
+                img.data,
+                src,
+                [h, w],
+                &mut pixels[k * 3 * h * w..(k + 1) * 3 * h * w],
+            );
+        }
+        if state.len() < cfg.state_dim {
+            return Err(input_err(
+                "state",
+                format!(
+                    "the detector reads {} values, found {}",
+                    cfg.state_dim,
+                    state.len()
+                ),
+            ));
+        }
+        if let Some(i) = state[..cfg.state_dim].iter().position(|v| !v.is_finite()) {
+            return Err(input_err(format!("state[{i}]"), "not finite"));
+        }
+        let images = image_tensor(cfg, &pixels, 1)?;
+        let state = state_tensor(cfg, &state[..cfg.state_dim], 1)?;
+        Ok((images, state))
+    }
+}
+
+/// Checks that the weights have the names' dtypes and shapes.
+fn check_tensors(cfg: &Config, params: &[Tensor]) -> Result<(), String> {
+    let want = cfg.tensors();
+    if params.len() != want.len() {
+        return Err(format!("{} tensors, expected {}", params.len(), want.len()));
+    }
+    for ((name, shape), t) in want.iter().zip(params) {
+        if t.dtype() != DType::F32 {
+            return Err(format!("`{name}` must be f32, found {:?}", t.dtype()));
+        }
+        if t.dims() != shape.as_slice() {
+            return Err(format!(
+                "`{name}` must have shape {shape:?} for this configuration, found {:?}",
+                t.dims()
+            ));
+        }
+        let ok = t
+            .flatten_all()
+            .and_then(|f| f.to_vec1::<f32>())
+            .map(|v| v.iter().all(|x| x.is_finite()))
+            .unwrap_or(false);
+        if !ok {
+            return Err(format!("`{name}` holds values that are not finite"));
+        }
+    }
+    Ok(())
+}
+
+/// How an image's bytes are laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    pub height: usize,
+    pub width: usize,
+    /// Channels first (`[3, H, W]`) or last (`[H, W, 3]`).
+    pub chw: bool,
+}
+
+impl Layout {
+    pub fn of(img: &ImageRef<'_>) -> Result<Layout, DetectorError> {
+        let field = || format!("images.{}", img.name);
+        let l = match img.shape[..] {
+            [3, h, w] => Layout {
+                height: h,
+                width: w,
+                chw: true,
+            },
+            [h, w, 3] => Layout {
+                height: h,
+                width: w,
+                chw: false,
+            },
+            _ => {
+                return Err(input_err(
+                    field(),
+                    format!(
+                        "shape {:?}: the detector reads RGB images, [3, H, W] or [H, W, 3]",
+                        img.shape
+                    ),
+                ));
+            }
+        };
+        if l.height == 0 || l.width == 0 || img.data.len() != 3 * l.height * l.width {
+            return Err(input_err(
+                field(),
+                format!("{} bytes for shape {:?}", img.data.len(), img.shape),
+            ));
+        }
+        Ok(l)
+    }
+}
+
+/// Area-averages an RGB image to `[3, h, w]` (channels first) into `out`: each output pixel is
+/// the mean of the source pixels its area covers (at least one). Fitting and inference both
+/// go through here, so a detector sees what it was fitted on.
+pub fn downscale(src: &[u8], from: Layout, [h, w]: [usize; 2], out: &mut [u8]) {
+    let (sh, sw) = (from.height, from.width);
+    let at = |c: usize, y: usize, x: usize| -> u32 {
+        let i = if from.chw {
+            (c * sh + y) * sw + x
+        } else {
+            (y * sw + x) * 3 + c
+        };
+        u32::from(src[i])
+    };
+    for oy in 0..h {
+        let y0 = oy * sh / h;
+        let y1 = ((oy + 1) * sh / h).max(y0 + 1);
+        for ox in 0..w {
+            let x0 = ox * sw / w;
+            let x1 = ((ox + 1) * sw / w).max(x0 + 1);
+            let n = ((y1 - y0) * (x1 - x0)) as u32;
+            for c in 0..3 {
+                let mut sum = 0u32;
+                for y in y0..y1 {
+                    for x in x0..x1 {
+                        sum += at(c, y, x);
+                    }
+                }
+                out[(c * h + oy) * w + ox] = ((sum + n / 2) / n) as u8;
+            }
+        }
+    }
+}
+
+/// `b` frames of downscaled pixels (`[b, cameras, 3, h, w]`, u8) as the network's normalised
+/// input `[b·cameras, 3, h, w]`.
+pub fn image_tensor(cfg: &Config, pixels: &[u8], b: usize) -> candle_core::Result<Tensor> {
+    let [h, w] = cfg.input;
+    let (m, s) = (cfg.image_mean, cfg.image_std);
+    let v: Vec<f32> = pixels
+        .iter()
+        .map(|&x| (f32::from(x) / 255.0 - m) / s)
+        .collect();
+    Tensor::from_vec(v, (b * cfg.cameras.len(), 3, h, w), &Device::Cpu)
+}
+
+/// `b` states (`[b, state_dim]`) normalised.
+pub fn state_tensor(cfg: &Config, state: &[f32], b: usize) -> candle_core::Result<Tensor> {
+    let d = cfg.state_dim;
+    let v: Vec<f32> = state
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| (x - cfg.state_mean[i % d.max(1)]) / cfg.state_std[i % d.max(1)])
+        .collect();
+    Tensor::from_vec(v, (b, d), &Device::Cpu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Obs {
+        state: Vec<f32>,
+        images: Vec<(String, Vec<usize>, Vec<u8>)>,
+    }
+
+    impl Detector {
+        fn score_obs(&self, o: &Obs, prompt: &str) -> Result<Scored, DetectorError> {
+            let images: Vec<ImageRef<'_>> = o
+                .images
+                .iter()
+                .map(|(name, shape, data)| ImageRef { name, shape, data })
+                .collect();
+            self.score(&o.state, &images, prompt)
+        }
+    }
+
+    fn cfg() -> Config {
+        Config::new(
+            [8, 12],
+            vec!["cam_high".into(), "cam_left_wrist".into()],
+            4,
+            vec!["Pick up the cube".into(), "Hand it over".into()],
+            vec!["p".into(), "lifted".into()],
+        )
+    }
+
+    /// Weights with a pattern (not random: the test needs no seed).
+    fn net(cfg: &Config) -> Net {
+        Net {
+            params: cfg
+                .tensors()
+                .into_iter()
+                .map(|(_, shape)| {
+                    let n: usize = shape.iter().product();
+                    let v: Vec<f32> = (0..n)
+                        .map(|i| ((i * 37 % 101) as f32 - 50.0) / 500.0)
+                        .collect();
+                    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+                })
+                .collect(),
+        }
+    }
+
+    fn obs(level: u8) -> Obs {
+        let image = |name: &str| (name.to_owned(), vec![3, 16, 24], vec![level; 3 * 16 * 24]);
+        Obs {
+            state: vec![0.1, 0.2, 0.3, 0.4, 9.0],
+            images: vec![
+                image("cam_high"),
+                image("cam_left_wrist"),
+                image("cam_right_wrist"),
+            ],
+        }
+    }
+
+    #[test]
+    fn downscaling_averages_areas_in_either_layout() {
+        // 2×4 → 1×2: each output pixel averages a 2×2 block, per channel.
+        let chw: Vec<u8> = (0..24).map(|i| i as u8 * 10).collect();
+        let mut out = vec![0; 6];
+        let l = Layout {
+            height: 2,
+            width: 4,
+            chw: true,
+        };
+        downscale(&chw, l, [1, 2], &mut out);
+        // Channel 0 holds 0..8 (×10): blocks {0,1,4,5} and {2,3,6,7}.
+        assert_eq!(out[..2], [25, 45]);
+        // The same image channels-last gives the same result.
+        let mut hwc = vec![0u8; 24];
+        for c in 0..3 {
+            for i in 0..8 {
+                hwc[i * 3 + c] = chw[c * 8 + i];
+            }
+        }
+        let mut out2 = vec![0; 6];
+        downscale(&hwc, Layout { chw: false, ..l }, [1, 2], &mut out2);
+        assert_eq!(out, out2);
+        // Upscaling repeats pixels.
+        let mut big = vec![0; 3 * 4 * 8];
+        downscale(&chw, l, [4, 8], &mut big);
+        assert_eq!(big[0], 0);
+        assert_eq!(big[8 * 4 - 1], 70);
+    }
+
+    #[test]
+    fn a_detector_round_trips_with_its_configuration_and_scores_per_prompt() {
+        let c = cfg();
+        let d = Detector::new(c.clone(), net(&c)).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("det.safetensors");
+        d.save(&path).unwrap();
+        let back = Detector::load(&path).unwrap();
+        assert_eq!(back.config(), &c);
+        let a = d.score_obs(&obs(200), "Pick up the cube").unwrap();
+        assert_eq!(back.score_obs(&obs(200), "Pick up the cube").unwrap(), a);
+        assert!((0.0..=1.0).contains(&a.p));
+        assert_eq!(a.outputs.keys().collect::<Vec<_>>(), ["lifted"]);
+        // Another prompt reads other columns; other pixels give another p.
+        let b = d.score_obs(&obs(200), "Hand it over").unwrap();
+        assert_ne!(a.p, b.p);
+        assert_ne!(d.score_obs(&obs(10), "Pick up the cube").unwrap().p, a.p);
+    }
+
+    #[test]
+    fn observations_that_do_not_fit_name_the_field() {
+        let c = cfg();
+        let d = Detector::new(c.clone(), net(&c)).unwrap();
+        let err = |o: &Obs, prompt: &str| match d.score_obs(o, prompt).unwrap_err() {
+            DetectorError::Input { field, message } => format!("{field}: {message}"),
+            other => panic!("{other}"),
+        };
+        assert_eq!(
+            err(&obs(1), "Pour"),
+            "prompt: `Pour` is not one of the detector's prompts"
+        );
+        let mut o = obs(1);
+        o.images.remove(1);
+        assert!(err(&o, "Hand it over").starts_with("images.cam_left_wrist: missing"));
+        let mut o = obs(1);
+        o.images[0].1 = vec![16, 24];
+        assert!(err(&o, "Hand it over").starts_with("images.cam_high: shape [16, 24]"));
+        let mut o = obs(1);
+        o.images[0].2 = vec![0; 5];
+        assert!(err(&o, "Hand it over").starts_with("images.cam_high: 5 bytes"));
+        let mut o = obs(1);
+        o.state.truncate(2);
+        assert_eq!(
+            err(&o, "Hand it over"),
+            "state: the detector reads 4 values, found 2"
+        );
+    }
+
+    #[test]
+    fn bad_files_say_what_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.safetensors");
+        let load = |p: &Path| Detector::load(p).unwrap_err().to_string();
+        std::fs::write(&path, b"garbage").unwrap();
+        assert!(
+            load(&path).contains("not a safetensors file"),
+            "{}",
+            load(&path)
+        );
+        // A completion head has no configuration.
+        crate::head::Head::new(&[0.5; 4], 0.0)
+            .unwrap()
+            .save(&path)
+            .unwrap();
+        assert!(load(&path).contains("no `seqrun.detector` configuration"));
+        // A configuration that does not match the weights.
+        let c = cfg();
+        let d = Detector::new(c.clone(), net(&c)).unwrap();
+        let mut other = c.clone();
+        other.hidden = 32;
+        let wrong = Detector {
+            cfg: other,
+            net: d.net.clone(),
+            path: PathBuf::new(),
+        };
+        wrong.save(&path).unwrap();
+        assert!(
+            load(&path).contains("`fc1.weight` must have shape [32,"),
+            "{}",
+            load(&path)
+        );
+        // An unknown architecture.
+        let mut other = c.clone();
+        other.version = 9;
+        let wrong = Detector {
+            cfg: other,
+            net: d.net.clone(),
+            path: PathBuf::new(),
+        };
+        wrong.save(&path).unwrap();
+        assert!(
+            load(&path).contains("version 9 is not known"),
+            "{}",
+            load(&path)
+        );
+    }
+}

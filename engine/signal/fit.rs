@@ -1,0 +1,550 @@
+//! Fitting a completion detector: binary cross-entropy on labelled frames (the paper's 1…1 0…0
+//! per episode), minimised with AdamW by candle's autograd on the CPU, in shuffled minibatches.
+//!
+//! [`Examples`] holds the frames, already downscaled to the detector's input size by
+//! [`super::detector::downscale`] (so fitting sees exactly what inference will); the caller
+//! fills it from a dataset (`seqrun head fit DATASET --detector` reads a LeRobot dataset
+//! through `crate::record`). The last `holdout` fraction of the episodes (by index) is held out.
+//! Each frame's loss is on its own prompt's column only. Everything that draws a random number
+//! — the weights' initialisation, the order of the minibatches — draws it from one ChaCha8
+//! generator seeded with `seed`, so a fit is deterministic for a seed.
+
+use std::collections::BTreeSet;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::Optimizer;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::detector::{
+    Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor, state_tensor,
+};
+use crate::head::fit::Metrics;
+use crate::trace::analyze::{entropy, ks_statistic};
+
+/// Labelled frames, downscaled.
+pub struct Examples {
+    /// Height and width the images are downscaled to.
+    pub input: [usize; 2],
+    pub cameras: Vec<String>,
+    pub state_dim: usize,
+    /// The prompts in order of first appearance.
+    pub prompts: Vec<String>,
+    /// `[n, cameras, 3, h, w]`.
+    pixels: Vec<u8>,
+    /// `[n, state_dim]`.
+    state: Vec<f32>,
+    /// 1 in progress, 0 done.
+    labels: Vec<f32>,
+    prompt: Vec<usize>,
+    episode: Vec<u32>,
+}
+
+impl Examples {
+    pub fn new(input: [usize; 2], cameras: Vec<String>, state_dim: usize) -> Examples {
+        Examples {
+            input,
+            cameras,
+            state_dim,
+            prompts: Vec::new(),
+            pixels: Vec::new(),
+            state: Vec::new(),
+            labels: Vec::new(),
+            prompt: Vec::new(),
+            episode: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+
+    /// Adds one frame: its episode, prompt, state, camera images (each by name; every camera
+    /// of [`Examples::cameras`] must be there) and whether the subtask is still in progress.
+    pub fn push(
+        &mut self,
+        episode: u32,
+        prompt: &str,
+        state: &[f32],
+        images: &[ImageRef<'_>],
+        in_progress: bool,
+    ) -> Result<(), DetectorError> {
+        let bad = |field: String, message: String| DetectorError::Input { field, message };
+        if state.len() != self.state_dim {
+            return Err(bad(
+                "observation.state".into(),
+                format!("{} values, expected {}", state.len(), self.state_dim),
+            ));
+        }
+        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!("observation.state[{i}]"), "not finite".into()));
+        }
+        let [h, w] = self.input;
+        let at = self.pixels.len();
+        self.pixels.resize(at + self.cameras.len() * 3 * h * w, 0);
+        for (k, cam) in self.cameras.iter().enumerate() {
+            let img = images
+                .iter()
+                .find(|i| i.name == cam)
+                .ok_or_else(|| bad(format!("observation.images.{cam}"), "missing".into()))?;
+            let from = Layout::of(img)?;
+            let o = at + k * 3 * h * w;
+            downscale(img.data, from, [h, w], &mut self.pixels[o..o + 3 * h * w]);
+        }
+        let p = match self.prompts.iter().position(|p| p == prompt) {
+            Some(p) => p,
+            None => {
+                self.prompts.push(prompt.to_owned());
+                self.prompts.len() - 1
+            }
+        };
+        self.state.extend_from_slice(state);
+        self.labels.push(if in_progress { 1.0 } else { 0.0 });
+        self.prompt.push(p);
+        self.episode.push(episode);
+        Ok(())
+    }
+
+    fn frame_pixels(&self, i: usize) -> &[u8] {
+        let n = self.cameras.len() * 3 * self.input[0] * self.input[1];
+        &self.pixels[i * n..(i + 1) * n]
+    }
+
+    fn frame_state(&self, i: usize) -> &[f32] {
+        &self.state[i * self.state_dim..(i + 1) * self.state_dim]
+    }
+}
+
+pub struct FitOptions {
+    pub epochs: usize,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub holdout: f64,
+    pub seed: u64,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            epochs: 15,
+            batch: 64,
+            learning_rate: 2e-3,
+            weight_decay: 1e-4,
+            holdout: 0.2,
+            seed: 0,
+        }
+    }
+}
+
+/// The paper's Table I figures and the loss and accuracy, for one set of frames.
+pub struct Split {
+    pub rows: usize,
+    pub episodes: usize,
+    pub overall: Metrics,
+    /// Per prompt, in [`Examples::prompts`]' order, its frames and figures; `None` where the
+    /// split has no frame of it.
+    pub per_prompt: Vec<Option<(usize, Metrics)>>,
+}
+
+pub struct FitReport {
+    pub prompts: Vec<String>,
+    pub train: Split,
+    pub held_out: Option<Split>,
+}
+
+/// Progress: after each minibatch, `(epoch, batch, batches per epoch, the batch's loss)`.
+pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize, f64);
+
+/// Fits a detector on the training split and reports on both splits.
+pub fn fit(
+    ex: &Examples,
+    opts: &FitOptions,
+    progress: Progress<'_>,
+) -> Result<(Detector, FitReport), DetectorError> {
+    let bad = |m: String| DetectorError::Input {
+        field: "dataset".into(),
+        message: m,
+    };
+    if ex.is_empty() {
+        return Err(bad("no frames to fit".into()));
+    }
+    let episodes: Vec<u32> = ex
+        .episode
+        .iter()
+        .copied()
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let held = (((episodes.len() as f64) * opts.holdout).round() as usize)
+        .min(episodes.len().saturating_sub(1));
+    let cut = episodes[episodes.len() - held..].first().copied();
+    let is_held = |i: usize| cut.is_some_and(|c| ex.episode[i] >= c);
+    let train: Vec<usize> = (0..ex.len()).filter(|&i| !is_held(i)).collect();
+    let test: Vec<usize> = (0..ex.len()).filter(|&i| is_held(i)).collect();
+    // Every prompt needs both phases in the training split, or its column learns nothing.
+    for (k, prompt) in ex.prompts.iter().enumerate() {
+        let count = |label: f32| {
+            train
+                .iter()
+                .filter(|&&i| ex.prompt[i] == k && ex.labels[i] == label)
+                .count()
+        };
+        if count(1.0) == 0 || count(0.0) == 0 {
+            return Err(bad(format!(
+                "the training episodes of `{prompt}` have {} frames in progress and {} done: \
+                 a detector needs both (record with ground-truth or operator labels, and let \
+                 the robot go on for a while after the work is done)",
+                count(1.0),
+                count(0.0)
+            )));
+        }
+    }
+
+    trainable(ex.input).map_err(bad)?;
+    let mut cfg = Config::new(
+        ex.input,
+        ex.cameras.clone(),
+        ex.state_dim,
+        ex.prompts.clone(),
+        vec![crate::head::P.to_owned()],
+    );
+    // The state's normalisation, from the training frames.
+    let d = ex.state_dim;
+    let n = train.len() as f64;
+    for j in 0..d {
+        let mean = train
+            .iter()
+            .map(|&i| f64::from(ex.frame_state(i)[j]))
+            .sum::<f64>()
+            / n;
+        let var = train
+            .iter()
+            .map(|&i| (f64::from(ex.frame_state(i)[j]) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        cfg.state_mean[j] = mean as f32;
+        cfg.state_std[j] = var.sqrt().max(1e-3) as f32;
+    }
+
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let vars = init(&cfg, &mut rng)?;
+    let net = Net {
+        params: vars.iter().map(|v| v.as_tensor().clone()).collect(),
+    };
+    let mut opt = candle_nn::AdamW::new(
+        vars.clone(),
+        candle_nn::ParamsAdamW {
+            lr: opts.learning_rate,
+            weight_decay: opts.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let k = cfg.columns();
+    let o = cfg.outputs.len();
+    let batch = opts.batch.max(1);
+    let batches = train.len().div_ceil(batch);
+    let mut order = train.clone();
+    for epoch in 0..opts.epochs {
+        // Fisher–Yates with the fit's own generator.
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.random_range(0..=i));
+        }
+        for (b, idx) in order.chunks(batch).enumerate() {
+            let (images, state) = inputs(ex, &cfg, idx)?;
+            let mut y = vec![0f32; idx.len() * k];
+            let mut m = vec![0f32; idx.len() * k];
+            for (r, &i) in idx.iter().enumerate() {
+                let c = r * k + ex.prompt[i] * o;
+                y[c] = ex.labels[i];
+                m[c] = 1.0;
+            }
+            let y = Tensor::from_vec(y, (idx.len(), k), &Device::Cpu)?;
+            let m = Tensor::from_vec(m, (idx.len(), k), &Device::Cpu)?;
+            let logits = net.forward(&cfg, &images, &state)?;
+            let loss = (masked_bce(&logits, &y, &m)? / idx.len() as f64)?;
+            opt.backward_step(&loss)?;
+            progress(
+                epoch + 1,
+                b + 1,
+                batches,
+                f64::from(loss.to_scalar::<f32>()?),
+            );
+        }
+    }
+    let fitted = Net {
+        params: vars.iter().map(|v| v.as_tensor().detach()).collect(),
+    };
+    let detector = Detector::new(cfg, fitted)?;
+    let train_split = split(ex, &detector, &train)?;
+    let held_split = if test.is_empty() {
+        None
+    } else {
+        Some(split(ex, &detector, &test)?)
+    };
+    let report = FitReport {
+        prompts: ex.prompts.clone(),
+        train: train_split,
+        held_out: held_split,
+    };
+    Ok((detector, report))
+}
+
+/// candle's gradient of a strided convolution recovers its input's width with the padding it
+/// computes from the height, so at the second and third convolutions the height and the width
+/// must have the same parity (24×32 and 48×64 do; 12×16 does not).
+fn trainable(input: [usize; 2]) -> Result<(), String> {
+    let mut hw = input;
+    for level in 0..2 {
+        hw = hw.map(|x| x.div_ceil(2));
+        if hw[0] % 2 != hw[1] % 2 {
+            return Err(format!(
+                "an input of {}x{} cannot be fitted: after {} halvings it is {}x{}, and the height \
+                 and the width must be both even or both odd there (try 24x32 or 48x64)",
+                input[0],
+                input[1],
+                level + 1,
+                hw[0],
+                hw[1]
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// He-uniform weights (for ReLU), zero biases.
+fn init(cfg: &Config, rng: &mut ChaCha8Rng) -> Result<Vec<Var>, DetectorError> {
+    let mut vars = Vec::new();
+    for (name, shape) in cfg.tensors() {
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = if name.ends_with(".bias") {
+            vec![0.0; n]
+        } else {
+            let fan_in: usize = shape[1..].iter().product();
+            let bound = (6.0 / fan_in as f64).sqrt() as f32;
+            (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+        };
+        vars.push(Var::from_tensor(&Tensor::from_vec(
+            values,
+            shape,
+            &Device::Cpu,
+        )?)?);
+    }
+    Ok(vars)
+}
+
+/// The network's inputs for these frames.
+fn inputs(ex: &Examples, cfg: &Config, idx: &[usize]) -> candle_core::Result<(Tensor, Tensor)> {
+    let mut pixels = Vec::with_capacity(idx.len() * ex.frame_pixels(0).len());
+    let mut state = Vec::with_capacity(idx.len() * ex.state_dim);
+    for &i in idx {
+        pixels.extend_from_slice(ex.frame_pixels(i));
+        state.extend_from_slice(ex.frame_state(i));
+    }
+    Ok((
+        image_tensor(cfg, &pixels, idx.len())?,
+        state_tensor(cfg, &state, idx.len())?,
+    ))
+}
+
+/// `Σ m · (max(x, 0) − x·y + log(1 + e^−|x|))`: binary cross-entropy with logits, the
+/// numerically stable form, over the masked columns.
+fn masked_bce(x: &Tensor, y: &Tensor, m: &Tensor) -> candle_core::Result<Tensor> {
+    let softplus = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    (((x.relu()? - (x * y)?)? + softplus)? * m)?.sum_all()
+}
+
+/// `p` of the frames, by the fitted detector, in batches.
+fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, DetectorError> {
+    let cfg = det.config();
+    let o = cfg.outputs.len();
+    let mut out = Vec::with_capacity(idx.len());
+    for chunk in idx.chunks(256) {
+        let (images, state) = inputs(ex, cfg, chunk)?;
+        let logits = det.net().forward(cfg, &images, &state)?;
+        let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        for (r, &i) in rows.iter().zip(chunk) {
+            out.push(crate::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
+        }
+    }
+    Ok(out)
+}
+
+fn split(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Split, DetectorError> {
+    let p = predict(ex, det, idx)?;
+    let labels: Vec<f32> = idx.iter().map(|&i| ex.labels[i]).collect();
+    let per_prompt = (0..ex.prompts.len())
+        .map(|k| {
+            let keep: Vec<usize> = (0..idx.len()).filter(|&r| ex.prompt[idx[r]] == k).collect();
+            (!keep.is_empty()).then(|| {
+                let m = metrics(
+                    &keep.iter().map(|&r| p[r]).collect::<Vec<_>>(),
+                    &keep.iter().map(|&r| labels[r]).collect::<Vec<_>>(),
+                );
+                (keep.len(), m)
+            })
+        })
+        .collect();
+    Ok(Split {
+        rows: idx.len(),
+        episodes: idx
+            .iter()
+            .map(|&i| ex.episode[i])
+            .collect::<BTreeSet<_>>()
+            .len(),
+        overall: metrics(&p, &labels),
+        per_prompt,
+    })
+}
+
+/// Loss, accuracy at 0.5, entropy of `p` (10 bins, bits) and KS between the in-progress and
+/// the done frames' `p`.
+pub fn metrics(p: &[f64], labels: &[f32]) -> Metrics {
+    let mut loss = 0.0;
+    let mut correct = 0usize;
+    let (mut going, mut done) = (Vec::new(), Vec::new());
+    for (&p, &y) in p.iter().zip(labels) {
+        let y = f64::from(y);
+        let pc = p.clamp(1e-12, 1.0 - 1e-12);
+        loss -= y * pc.ln() + (1.0 - y) * (1.0 - pc).ln();
+        correct += usize::from((p >= 0.5) == (y == 1.0));
+        if y == 1.0 {
+            going.push(p);
+        } else {
+            done.push(p);
+        }
+    }
+    let n = p.len().max(1) as f64;
+    Metrics {
+        loss: loss / n,
+        accuracy: correct as f64 / n,
+        entropy_bits: entropy(p, 10, 2.0),
+        ks: if going.is_empty() || done.is_empty() {
+            0.0
+        } else {
+            ks_statistic(&going, &done)
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Frames of two prompts whose "done" shows in the top camera's brightness (dark in
+    /// progress, bright once done), with some texture, and a state that says nothing.
+    fn examples(episodes: u32) -> Examples {
+        let mut ex = Examples::new([8, 8], vec!["cam_high".into(), "cam_wrist".into()], 3);
+        for e in 0..episodes {
+            let prompt = if e % 2 == 0 { "Pick" } else { "Place" };
+            for f in 0..40u32 {
+                let going = f < 25;
+                let base: u8 = if going { 40 } else { 200 };
+                let top: Vec<u8> = (0..3 * 16 * 16)
+                    .map(|i| base.wrapping_add(((i as u32 * 7 + f + e) % 23) as u8))
+                    .collect();
+                let wrist: Vec<u8> = (0..3 * 16 * 16)
+                    .map(|i| ((i as u32 + e) % 251) as u8)
+                    .collect();
+                let shape = [3usize, 16, 16];
+                let images = [
+                    ImageRef {
+                        name: "cam_high",
+                        shape: &shape,
+                        data: &top,
+                    },
+                    ImageRef {
+                        name: "cam_wrist",
+                        shape: &shape,
+                        data: &wrist,
+                    },
+                ];
+                let state = [0.1 * (e as f32), 0.5, -(f as f32) * 0.0];
+                ex.push(e, prompt, &state, &images, going).unwrap();
+            }
+        }
+        ex
+    }
+
+    fn opts() -> FitOptions {
+        FitOptions {
+            epochs: 8,
+            batch: 32,
+            ..FitOptions::default()
+        }
+    }
+
+    #[test]
+    fn a_fit_separates_the_phases_on_held_out_episodes_and_reports_each_prompt() {
+        let ex = examples(10);
+        let mut steps = 0;
+        let (det, report) = fit(&ex, &opts(), &mut |_, _, _, _| steps += 1).unwrap();
+        // 8 training episodes of 40 frames in batches of 32, 8 epochs.
+        assert_eq!(steps, 8 * 10);
+        assert_eq!(report.prompts, ["Pick", "Place"]);
+        let held = report.held_out.unwrap();
+        assert_eq!((held.episodes, held.rows), (2, 80));
+        assert_eq!(held.overall.ks, 1.0, "{:?}", held.overall.ks);
+        assert_eq!(held.overall.accuracy, 1.0);
+        for (_, m) in held.per_prompt.iter().map(|m| m.unwrap()) {
+            assert_eq!(m.ks, 1.0);
+        }
+        assert_eq!(det.config().prompts, ["Pick", "Place"]);
+    }
+
+    #[test]
+    fn a_fit_is_deterministic_for_a_seed_and_another_seed_gives_other_weights() {
+        let ex = examples(6);
+        let weights = |seed: u64| {
+            let (det, _) = fit(
+                &ex,
+                &FitOptions {
+                    seed,
+                    epochs: 2,
+                    ..opts()
+                },
+                &mut |_, _, _, _| {},
+            )
+            .unwrap();
+            det.net()
+                .params
+                .iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect::<Vec<f32>>()
+        };
+        let a = weights(3);
+        assert_eq!(a, weights(3));
+        assert_ne!(a, weights(4));
+    }
+
+    #[test]
+    fn input_sizes_that_candle_cannot_fit_are_refused_before_fitting() {
+        assert!(trainable([24, 32]).is_ok());
+        assert!(trainable([48, 64]).is_ok());
+        assert!(trainable([8, 8]).is_ok());
+        let err = trainable([12, 16]).unwrap_err();
+        assert!(err.contains("after 2 halvings it is 3x4"), "{err}");
+    }
+
+    #[test]
+    fn a_prompt_without_done_frames_is_refused() {
+        let mut ex = Examples::new([4, 4], vec![], 1);
+        for e in 0..5 {
+            for f in 0..10 {
+                ex.push(e, "Pick", &[f as f32], &[], true).unwrap();
+            }
+        }
+        let err = fit(&ex, &opts(), &mut |_, _, _, _| {})
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("`Pick` have 40 frames in progress and 0 done"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,342 @@
+//! The completion detector on the simulator, end to end with no robot: record simulated
+//! episodes as a LeRobot dataset → `head fit --detector` → candy gated by the detector on
+//! seeds it was not fitted on, synchronous and pipelined; the fit is deterministic for a seed;
+//! `check` reports every detector file that cannot serve a stage, at the line naming it.
+
+use std::path::{Path, PathBuf};
+
+use crate::common::{candy_with, events, seqrun};
+
+/// A dataset of 5 simulated candy runs (seeds 100–104) at 8×8 pixels, and a detector fitted on
+/// it, shared by the tests of this module (fitted once).
+fn fitted() -> &'static (tempfile::TempDir, String) {
+    static FITTED: std::sync::OnceLock<(tempfile::TempDir, String)> = std::sync::OnceLock::new();
+    FITTED.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dir.path().join("ds");
+        let o = seqrun(&[
+            "sim",
+            "record",
+            "tasks/candy.yaml",
+            "--episodes",
+            "5",
+            "--seed",
+            "100",
+            "--sim-image",
+            "8x8",
+            "--lerobot",
+            ds.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report = fit(&ds, &dir.path().join("det.safetensors"), "7");
+        (dir, report)
+    })
+}
+
+fn fit(ds: &Path, out: &Path, seed: &str) -> String {
+    let o = seqrun(&[
+        "head",
+        "fit",
+        ds.to_str().unwrap(),
+        "--detector",
+        "--image",
+        "8x8",
+        "--epochs",
+        "6",
+        "--seed",
+        seed,
+        // The simulated arm only drifts: its state says nothing about the work.
+        "--no-state",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn detector_path() -> PathBuf {
+    fitted().0.path().join("det.safetensors")
+}
+
+#[test]
+fn the_fit_reports_table_i_per_prompt_on_held_out_episodes_and_is_deterministic() {
+    let (dir, report) = fitted();
+    // Every prompt of candy, for the training and the held-out episodes, and overall.
+    for prompt in [
+        "Pick up the gummies",
+        "Pick up the kinder",
+        "Pick up the snickers",
+        "Pick up the lollipop",
+    ] {
+        for split in ["train", "held-out"] {
+            assert!(
+                report
+                    .lines()
+                    .any(|l| l.contains(split) && l.contains(prompt)),
+                "{split} {prompt}: {report}"
+            );
+        }
+    }
+    let held = report
+        .lines()
+        .find(|l| l.contains("held-out") && l.contains("overall"))
+        .expect("a held-out overall row");
+    // The columns: split, prompt, frames, loss, accuracy, entropy, KS.
+    let cells: Vec<&str> = held.split(['│', '┆']).map(str::trim).collect();
+    let ks: f64 = cells[cells.len() - 2].parse().unwrap();
+    assert!(ks >= 0.9, "held-out KS {ks}: {report}");
+    assert!(report.contains("labels: "), "{report}");
+    // The same data and seed give the same file, byte for byte; another seed another one.
+    let again = dir.path().join("again.safetensors");
+    fit(&dir.path().join("ds"), &again, "7");
+    let a = std::fs::read(detector_path()).unwrap();
+    assert!(
+        a == std::fs::read(&again).unwrap(),
+        "the fit is not deterministic"
+    );
+    let other = dir.path().join("other.safetensors");
+    fit(&dir.path().join("ds"), &other, "8");
+    assert!(a != std::fs::read(&other).unwrap());
+}
+
+#[test]
+fn the_detector_gates_candy_on_unseen_seeds_without_a_sequence_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let det = detector_path();
+    for (mode, extra) in [("synchronous", ""), ("pipelined", "  inference: pipelined")] {
+        let task = candy_with(
+            tmp.path(),
+            &format!("  detector: {}\n{extra}", det.display()),
+        );
+        let o = seqrun(&["check", &task]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for seed in 0..4 {
+            let trace = tmp.path().join(format!("{mode}-{seed}.jsonl"));
+            let o = seqrun(&[
+                "run",
+                &task,
+                "--seed",
+                &seed.to_string(),
+                "--sim-image",
+                "8x8",
+                "-q",
+                "--trace",
+                trace.to_str().unwrap(),
+            ]);
+            let out = String::from_utf8_lossy(&o.stdout);
+            assert_eq!(o.status.code(), Some(0), "{mode} seed {seed}: {out}");
+            let ev = events(&trace);
+            let inferences: Vec<&serde_json::Value> =
+                ev.iter().filter(|e| e["event"] == "inference").collect();
+            // Every reply was gated on the detector's p, and the simulated VLA's own p is kept.
+            for e in &inferences {
+                assert_eq!(e["p_source"], "detector", "{e}");
+                assert!(e["p_reply"].is_f64(), "{e}");
+            }
+            // The detector, not the reply, decided: somewhere the two disagree on the gate.
+            assert!(
+                inferences
+                    .iter()
+                    .any(|e| e["p"].as_f64() != e["p_reply"].as_f64()),
+                "{mode} seed {seed}"
+            );
+            let early = ev
+                .iter()
+                .filter(|e| e["event"] == "truth" && e["what"] == "left_undone")
+                .count();
+            assert_eq!(early, 0, "{mode} seed {seed}: {out}");
+            assert!(
+                out.contains("sequence errors (left by completion before done): none"),
+                "{mode} seed {seed}: {out}"
+            );
+        }
+    }
+}
+
+/// The simulated VLA, answering actions only (as openpi's servers do): its `p` is dropped.
+struct ActionsOnly(seqrun::sim::SimVla);
+
+impl seqrun::exec::Vla for ActionsOnly {
+    async fn infer(
+        &mut self,
+        obs: &seqrun::exec::Observation,
+        prompt: &str,
+    ) -> Result<seqrun::exec::Reply, seqrun::exec::VlaError> {
+        let mut r = self.0.infer(obs, prompt).await?;
+        r.p = None;
+        Ok(r)
+    }
+}
+
+/// Candy (with `defaults` extra) on the simulator at 8×8 pixels, its VLA sending no `p`.
+fn run_actions_only(task: &str, seed: u64) -> (seqrun::exec::RunResult, Vec<serde_json::Value>) {
+    use seqrun::trace::{Memory, Tracer};
+    let loaded = seqrun::spec::load_path(task.as_ref()).unwrap();
+    let graph = seqrun::compile::compile(&loaded.task).unwrap();
+    let signals = seqrun::signal::by_stage(&loaded, &graph).unwrap();
+    let memory = Memory::default();
+    let tracer = Tracer::new().with(memory.clone());
+    let cfg = seqrun::sim::SimConfig {
+        seed,
+        image_height: 8,
+        image_width: 8,
+        ..seqrun::sim::SimConfig::default()
+    };
+    let sim = seqrun::sim::Sim::new(&graph, cfg, Some(tracer.clone()));
+    let mut ex =
+        seqrun::exec::Executor::new(&graph, ActionsOnly(sim.vla), sim.robot, sim.clock, tracer)
+            .with_signals(signals);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .unwrap();
+    let result = rt
+        .block_on(ex.run(seqrun::exec::RunInfo::default()))
+        .unwrap();
+    let events = memory
+        .jsonl()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    (result, events)
+}
+
+#[test]
+fn replies_without_p_are_gated_by_the_detector_and_refused_without_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let task = candy_with(
+        tmp.path(),
+        &format!("  detector: {}", detector_path().display()),
+    );
+    let (result, ev) = run_actions_only(&task, 11);
+    assert_eq!(result.outcome, seqrun::trace::RunOutcome::Success);
+    let inferences: Vec<&serde_json::Value> =
+        ev.iter().filter(|e| e["event"] == "inference").collect();
+    assert!(inferences.len() > 6);
+    for e in &inferences {
+        assert_eq!(e["p_source"], "detector", "{e}");
+        assert!(e.get("p_reply").is_none(), "{e}");
+    }
+    assert!(
+        !ev.iter()
+            .any(|e| e["event"] == "truth" && e["what"] == "left_undone")
+    );
+    // Without a detector the same replies are faults naming `p`, and none is executed.
+    let (result, ev) = run_actions_only("tasks/candy.yaml", 11);
+    assert_eq!(result.outcome, seqrun::trace::RunOutcome::Aborted);
+    let faults: Vec<&serde_json::Value> = ev.iter().filter(|e| e["event"] == "fault").collect();
+    assert_eq!(faults.len(), 3);
+    for f in faults {
+        assert_eq!(
+            (f["field"].as_str(), f["message"].as_str()),
+            (Some("p"), Some("missing"))
+        );
+    }
+    assert!(!ev.iter().any(|e| e["event"] == "actions"));
+}
+
+/// `seqrun check --format short` of a task, its exit code and output.
+fn check(task: &str) -> (Option<i32>, String) {
+    let o = seqrun(&["check", "--format", "short", task]);
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr),
+    )
+}
+
+#[test]
+fn check_reports_detectors_that_cannot_serve_a_stage_at_the_line_naming_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let det = detector_path();
+    let write = |name: &str, text: &str| {
+        let p = tmp.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_owned()
+    };
+    // Missing, garbage, and a completion head given as a detector: each at its line.
+    write("garbage.safetensors", "not a detector");
+    let head = tmp.path().join("head.safetensors");
+    seqrun::head::Head::new(&[0.5; 4], 0.0)
+        .unwrap()
+        .save(&head)
+        .unwrap();
+    let task = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace(
+            "defaults:\n",
+            "defaults:\n  detector: missing.safetensors\n",
+        )
+        .replace(
+            "    prompt: Pick up the gummies\n",
+            "    prompt: Pick up the gummies\n    detector: garbage.safetensors\n",
+        )
+        .replace(
+            "    prompt: Pick up the lollipop\n",
+            "    prompt: Pick up the lollipop\n    detector: head.safetensors\n",
+        );
+    assert!(task.contains("detector: garbage") && task.contains("detector: head"));
+    let path = write("bad.yaml", &task);
+    let (code, out) = check(&path);
+    assert_eq!(code, Some(2), "{out}");
+    let line = |needle: &str| {
+        let (n, _) = task
+            .lines()
+            .enumerate()
+            .find(|(_, l)| l.contains(needle))
+            .unwrap();
+        format!("bad.yaml:{}:", n + 1)
+    };
+    for (needle, message) in [
+        ("detector: missing", "does not exist"),
+        ("detector: garbage", "not a safetensors file"),
+        ("detector: head", "no `seqrun.detector` configuration"),
+    ] {
+        assert!(
+            out.lines()
+                .any(|l| l.contains(&line(needle)) && l.contains(message)),
+            "{needle}: {out}"
+        );
+    }
+    // A detector fitted on candy does not know the salad's prompts: one error per prompt, at
+    // the line that names the detector.
+    let salad = std::fs::read_to_string("tasks/salad.yaml")
+        .unwrap()
+        .replace(
+            "defaults:\n",
+            &format!("defaults:\n  detector: {}\n", det.display()),
+        );
+    let path = write("salad.yaml", &salad);
+    let (code, out) = check(&path);
+    assert_eq!(code, Some(2), "{out}");
+    let at = format!(
+        "salad.yaml:{}:",
+        salad.lines().position(|l| l.contains("detector:")).unwrap() + 1
+    );
+    let unknown: Vec<&str> = out
+        .lines()
+        .filter(|l| l.contains(&at) && l.contains("does not know the prompt"))
+        .collect();
+    assert_eq!(unknown.len(), 7, "{out}");
+    assert!(unknown[0].contains("`Pick up the spinach`"), "{out}");
+    // A robot that lists its cameras: a detector reading another one is refused.
+    let candy = std::fs::read_to_string("tasks/candy.yaml")
+        .unwrap()
+        .replace(
+            "defaults:\n",
+            &format!("defaults:\n  detector: {}\n", det.display()),
+        )
+        .replace(
+            "  dof: 14\n",
+            "  dof: 14\n  cameras: [cam_high, cam_wrist]\n",
+        );
+    let path = write("cams.yaml", &candy);
+    let (code, out) = check(&path);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(
+        out.contains("reads camera `cam_left_wrist`, which `robot.cameras` does not list"),
+        "{out}"
+    );
+    assert!(out.contains("reads camera `cam_right_wrist`"), "{out}");
+    // And `run` refuses the same files before anything moves.
+    let o = seqrun(&["run", &path, "-q"]);
+    assert_eq!(o.status.code(), Some(2));
+}
