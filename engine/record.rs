@@ -50,7 +50,12 @@ pub struct Recorder(Arc<Mutex<State>>);
 
 struct State {
     dir: PathBuf,
+    /// The dataset's frame rate: the control rate over `every`.
     fps: f64,
+    /// Every `every`th executed row of an episode is a frame.
+    every: usize,
+    /// Rows the robot executed in the current episode so far.
+    rows: usize,
     robot_type: Option<String>,
     dof: usize,
     tasks: Vec<String>,
@@ -109,11 +114,13 @@ struct EpisodeMeta {
 }
 
 impl Recorder {
-    /// A recording into `dir` (created; it must not hold a dataset already). `truth`: the
-    /// robot is the simulator's, whose ground truth (`truth` events) labels the frames.
+    /// A recording into `dir` (created; it must not hold a dataset already) of every
+    /// `every`th row the robot executes at `control_hz`. `truth`: the robot is the simulator's,
+    /// whose ground truth (`truth` events) labels the frames.
     pub fn create(
         dir: &Path,
-        fps: f64,
+        control_hz: f64,
+        every: usize,
         dof: usize,
         robot_type: Option<String>,
         truth: bool,
@@ -125,9 +132,12 @@ impl Recorder {
             ));
         }
         std::fs::create_dir_all(dir.join("meta"))?;
+        let every = every.max(1);
         Ok(Recorder(Arc::new(Mutex::new(State {
             dir: dir.to_owned(),
-            fps,
+            fps: control_hz / every as f64,
+            every,
+            rows: 0,
             robot_type,
             dof,
             tasks: Vec::new(),
@@ -167,14 +177,30 @@ impl Recorder {
         }
     }
 
-    /// The frame of one action row, executed from `obs`: labelled by what is known before it
-    /// is executed. `None` outside an episode.
-    fn frame(&self, obs: &Observation, action: &[f32]) -> io::Result<Option<Frame>> {
+    /// The stage id and prompt of the episode being recorded.
+    fn current(&self) -> Option<(String, String)> {
+        let s = self.lock();
+        let ep = s.current.as_ref()?;
+        Some((ep.stage.clone(), s.tasks[ep.task_index].clone()))
+    }
+
+    /// The frame of one action row, executed from `obs`: labelled by the robot's own ground
+    /// truth where it gave one (`truth`), else by what is known before it is executed. `None`
+    /// outside an episode.
+    fn frame(
+        &self,
+        obs: &Observation,
+        action: &[f32],
+        truth: Option<bool>,
+    ) -> io::Result<Option<Frame>> {
         let mut s = self.lock();
         let s = &mut *s;
-        let Some(ep) = s.current.as_ref() else {
+        let Some(ep) = s.current.as_mut() else {
             return Ok(None);
         };
+        if truth.is_some() {
+            ep.truth = true;
+        }
         if s.cameras.is_empty() {
             s.cameras = obs
                 .images
@@ -191,14 +217,22 @@ impl Recorder {
             state: obs.state.clone(),
             images,
             action: action.to_vec(),
-            in_progress: !(ep.truth && ep.done),
+            in_progress: truth.unwrap_or(!(ep.truth && ep.done)),
             features: s.features.clone(),
         }))
     }
 
-    /// Adds the frames of a chunk the robot executed whole.
-    fn commit(&self, frames: Vec<Frame>) {
-        if let Some(ep) = self.lock().current.as_mut() {
+    /// Which of a chunk's `rows` rows are frames: every `every`th of the episode's.
+    fn frame_rows(&self, rows: usize) -> Vec<usize> {
+        let s = self.lock();
+        (0..rows).filter(|i| (s.rows + i) % s.every == 0).collect()
+    }
+
+    /// Adds the frames of a chunk of `rows` rows the robot executed whole.
+    fn commit(&self, frames: Vec<Frame>, rows: usize) {
+        let mut s = self.lock();
+        s.rows += rows;
+        if let Some(ep) = s.current.as_mut() {
             ep.frames.extend(frames);
         }
     }
@@ -273,6 +307,7 @@ impl TraceSink for Recorder {
                     operator: false,
                 });
                 s.features = None;
+                s.rows = 0;
             }
             Event::Operator {
                 action,
@@ -565,8 +600,10 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> io::Result<()> {
     std::fs::rename(&tmp, path)
 }
 
-/// The robot, with every executed step recorded: each action row is executed on its own, with
-/// the observation it was executed from (the first row's is the observation the chunk was
+/// The robot, with every executed step recorded, each row with the observation it was executed
+/// from. A robot that [`Robot::records_frames`] (a zenoh driver: it renders as it steps) returns
+/// them with the chunk's execution, labelled by its own ground truth where it has one; any
+/// other executes each row on its own (the first row's observation is the one the chunk was
 /// asked with; each later one is observed just before its row). The frames of a chunk are kept
 /// once it was executed whole, as the trace counts executed steps.
 pub struct RecordingRobot<R> {
@@ -583,22 +620,49 @@ impl<R: Robot + Send> Robot for RecordingRobot<R> {
     }
 
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
+        let record = |rec: &Recorder, obs: &Observation, row: &[f32], truth| {
+            rec.frame(obs, row, truth)
+                .map_err(|e| RobotError::new("record", e.to_string()))
+        };
         // Kept only when the whole chunk was executed: a chunk cut short (a fault, a stop)
         // is not in the trace's count of executed steps either.
-        let mut frames = Vec::new();
-        for row in actions.chunks_exact(dof.max(1)) {
-            let obs = match self.last.take() {
-                Some(o) => o,
-                None => self.inner.observe().await?,
+        let rows = actions.len() / dof.max(1);
+        let keep = self.recorder.frame_rows(rows);
+        if self.inner.records_frames() {
+            // The driver renders as it steps: the frames come with the execution, and
+            // recording costs the run no round trip.
+            let Some((stage, prompt)) = self.recorder.current() else {
+                return self.inner.execute(actions, dof).await;
             };
-            let frame = self
-                .recorder
-                .frame(&obs, row)
-                .map_err(|e| RobotError::new("record", e.to_string()))?;
-            self.inner.execute(row, dof).await?;
-            frames.extend(frame);
+            self.last = None;
+            let recording = crate::exec::Recording {
+                stage: &stage,
+                prompt: &prompt,
+                rows: &keep,
+            };
+            let got = self.inner.execute_recorded(actions, dof, recording).await?;
+            let mut frames = Vec::with_capacity(got.len());
+            for (f, &i) in got.iter().zip(&keep) {
+                let row = &actions[i * dof..(i + 1) * dof];
+                frames.extend(record(&self.recorder, &f.obs, row, f.in_progress)?);
+            }
+            self.recorder.commit(frames, rows);
+            return Ok(());
         }
-        self.recorder.commit(frames);
+        let mut frames = Vec::new();
+        for (i, row) in actions.chunks_exact(dof.max(1)).enumerate() {
+            if keep.contains(&i) {
+                let obs = match self.last.take() {
+                    Some(o) => o,
+                    None => self.inner.observe().await?,
+                };
+                frames.extend(record(&self.recorder, &obs, row, None)?);
+            } else {
+                self.last = None;
+            }
+            self.inner.execute(row, dof).await?;
+        }
+        self.recorder.commit(frames, rows);
         Ok(())
     }
 

@@ -50,7 +50,7 @@ fn main() {
             "224×224 CHW (openpi's ALOHA layout)",
         ),
         ([24, 32], vec![480, 640, 3], "480×640 HWC (ALOHA's cameras)"),
-        ([48, 64], vec![3, 224, 224], "224×224 CHW, input 48×64"),
+        ([48, 64], vec![3, 224, 224], "224×224 CHW"),
     ] {
         let det = detector(input);
         let n: usize = shape.iter().product();

@@ -98,12 +98,16 @@ class Robot:
             self.homing -= set(dims)
         self.record(op="homed", dims=list(dims))
 
-    def execute(self, actions):
-        """Runs the actions at the control rate; a stop request ends it between two steps."""
+    def execute(self, actions, frames=None, rows=()):
+        """Runs the actions at the control rate; a stop request ends it between two steps.
+        With `frames` (a list), the observation just before each row of `rows` is appended:
+        what a recording engine asks for (`frames: true`), in the same round trip."""
         self.stopping.clear()
-        for row in actions:
+        for i, row in enumerate(actions):
             if self.stopping.is_set():
                 return
+            if frames is not None and i in rows:
+                frames.append({"state": self.read_state(), "images": self.read_images()})
             self.command(row)
             if self.period:
                 time.sleep(self.period)
@@ -156,6 +160,11 @@ def main():
         actions = np.asarray(msg["actions"])
         if actions.ndim != 2 or actions.shape[1] != args.dof:
             raise ValueError(f"actions: expected [N, {args.dof}], got {list(actions.shape)}")
+        if msg.get("frames"):
+            # A recording engine: a frame per executed row, observed just before it.
+            frames = []
+            robot.execute(actions, frames, set(msg.get("frame_rows", range(len(actions)))))
+            return packb({"ok": True, "frames": frames})
         robot.execute(actions)
         return ok
 

@@ -197,9 +197,13 @@ pub struct RunArgs {
     /// Record every executed step as a LeRobot dataset (v3.0) in this directory.
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
-    /// Frames per second of the recording: the robot's control rate.
+    /// The robot's control rate: one executed row per 1/HZ seconds.
     #[arg(long, value_name = "HZ", default_value_t = 50.0)]
     record_fps: f64,
+    /// Record every Nth executed row (the dataset's frame rate is then --record-fps / N): for a
+    /// robot whose cameras cannot render at the control rate.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    record_every: u32,
     #[command(flatten)]
     console: ConsoleArgs,
     /// No progress display.
@@ -678,7 +682,7 @@ pub fn run(a: RunArgs) -> u8 {
         resume: None,
         done: Vec::new(),
         completion: a.completion.map(|c| c.to_string()),
-        record: a.record.map(|d| (d, a.record_fps)),
+        record: a.record.map(|d| (d, a.record_fps, a.record_every)),
         console: a.console.get(),
     })
 }
@@ -700,7 +704,7 @@ struct Launch {
     /// `--completion`, as given.
     completion: Option<String>,
     /// `--record DIR` and its frame rate.
-    record: Option<(PathBuf, f64)>,
+    record: Option<(PathBuf, f64, u32)>,
     /// `--console ADDR` and its token.
     console: Option<(std::net::SocketAddr, Option<String>)>,
 }
@@ -754,9 +758,11 @@ fn launch(a: Launch) -> u8 {
         }
     }
     // What `--record` refuses is refused before the trace file exists, so none is left empty.
-    if let Some((_, fps)) = &a.record {
-        if !(fps.is_finite() && *fps > 0.0) {
-            eprintln!("error: --record-fps must be a positive number");
+    if let Some((_, fps, every)) = &a.record {
+        if !(fps.is_finite() && *fps > 0.0) || *every == 0 {
+            eprintln!(
+                "error: --record-fps must be a positive number and --record-every at least 1"
+            );
             return EXIT_INVALID;
         }
         if !graph.regions.is_empty() {
@@ -796,12 +802,14 @@ fn launch(a: Launch) -> u8 {
     println!("trace: {}", trace_path.display());
     let record = match &a.record {
         None => None,
-        Some((dir, fps)) => {
-            // Ground truth labels the frames only when the robot is the simulator's.
+        Some((dir, fps, every)) => {
+            // Ground truth labels the frames only when the robot is the simulator's (or the
+            // driver's frames carry its own).
             let truth = backends.1 == Backend::Sim;
             match crate::record::Recorder::create(
                 dir,
                 *fps,
+                *every as usize,
                 graph.robot.dof,
                 graph.robot.name.clone(),
                 truth,
@@ -1192,6 +1200,7 @@ fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::p
     let rec = match crate::record::Recorder::create(
         dir,
         cfg.control_hz,
+        1,
         graph.robot.dof,
         graph.robot.name.clone(),
         true,
@@ -1242,8 +1251,10 @@ pub struct FitArgs {
     /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]; or `labels`
     /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`), or a
     /// LeRobot dataset directory (`observation.vla_features`, `subtask.in_progress`; with
-    /// `--detector`, the camera images, `observation.state`, `subtask.in_progress` and the tasks).
-    data: PathBuf,
+    /// `--detector`, the camera images, `observation.state`, `subtask.in_progress` and the tasks;
+    /// several datasets may be given, whose episodes are pooled, the last ones held out).
+    #[arg(required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
     /// Where to write the head (safetensors: `weight` [D], `bias` [1]; with several label
     /// columns `weight` [K, D], `bias` [K] and `names`), or the detector.
     #[arg(short, long, value_name = "PATH")]
@@ -1301,11 +1312,17 @@ pub fn fit(a: FitArgs) -> u8 {
     if a.detector {
         return fit_detector(&a);
     }
+    let [data] = &a.data[..] else {
+        eprintln!(
+            "error: a head is fitted from one data file or dataset (several datasets: --detector)"
+        );
+        return EXIT_INVALID;
+    };
     // A directory is a LeRobot dataset (`--record`, `sim record --lerobot`).
-    let loaded = if a.data.is_dir() {
-        crate::record::read_for_fit(&a.data).map_err(|e| format!("{}: {e}", a.data.display()))
+    let loaded = if data.is_dir() {
+        crate::record::read_for_fit(data).map_err(|e| format!("{}: {e}", data.display()))
     } else {
-        fit::Data::load(&a.data).map_err(|e| e.to_string())
+        fit::Data::load(data).map_err(|e| e.to_string())
     };
     let data = match loaded {
         Ok(d) => d,
@@ -1382,17 +1399,18 @@ fn fit_detector(a: &FitArgs) -> u8 {
             return EXIT_INVALID;
         }
     };
-    if !a.data.is_dir() {
+    if let Some(d) = a.data.iter().find(|d| !d.is_dir()) {
         eprintln!(
-            "error: {}: a detector is fitted from a LeRobot dataset directory (`seqrun run ... --record DIR`)",
-            a.data.display()
+            "error: {}: a detector is fitted from LeRobot dataset directories (`seqrun run ... --record DIR`)",
+            d.display()
         );
         return EXIT_INVALID;
     }
-    let info = match crate::record::dataset_info(&a.data) {
+    // The first dataset says which cameras and state there are; the others must have them.
+    let info = match crate::record::dataset_info(&a.data[0]) {
         Ok(i) => i,
         Err(e) => {
-            eprintln!("error: {}: {e}", a.data.display());
+            eprintln!("error: {}: {e}", a.data[0].display());
             return EXIT_INVALID;
         }
     };
@@ -1411,37 +1429,51 @@ fn fit_detector(a: &FitArgs) -> u8 {
     let state_dim = if a.no_state { 0 } else { info.state_dim };
     let mut ex = Examples::new(input, cameras, state_dim);
     let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
-    let read = crate::record::for_each_frame(&a.data, |f| {
-        let images: Vec<ImageRef<'_>> = f
-            .images
-            .iter()
-            .map(|i| ImageRef {
-                name: &i.camera,
-                shape: &i.shape,
-                data: &i.rgb,
-            })
-            .collect();
-        if ex.len() % 500 == 0 {
-            reading.set_message(format!("reading frames: {}", ex.len()));
-            reading.tick();
-        }
-        let state = if a.no_state { &[][..] } else { f.state };
-        ex.push(f.episode, f.task, state, &images, f.in_progress)
+    let mut sources: std::collections::BTreeMap<String, usize> = Default::default();
+    for (k, dir) in a.data.iter().enumerate() {
+        // Episodes of different datasets stay apart: the later datasets' are held out first.
+        let offset = u32::try_from(k)
+            .unwrap_or(u32::MAX)
+            .saturating_mul(1_000_000);
+        let read = crate::record::for_each_frame(dir, |f| {
+            let images: Vec<ImageRef<'_>> = f
+                .images
+                .iter()
+                .map(|i| ImageRef {
+                    name: &i.camera,
+                    shape: &i.shape,
+                    data: &i.rgb,
+                })
+                .collect();
+            if ex.len() % 500 == 0 {
+                reading.set_message(format!("reading frames: {}", ex.len()));
+                reading.tick();
+            }
+            let state = if a.no_state { &[][..] } else { f.state };
+            ex.push(
+                offset.saturating_add(f.episode),
+                f.task,
+                state,
+                &images,
+                f.in_progress,
+            )
             .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
-    });
-    reading.finish_and_clear();
-    let info = match read {
-        Ok(i) => i,
-        Err(e) => {
-            eprintln!("error: {}: {e}", a.data.display());
-            return EXIT_INVALID;
+        });
+        match read {
+            Ok(info) => {
+                for (k, n) in info.label_sources {
+                    *sources.entry(k).or_default() += n;
+                }
+            }
+            Err(e) => {
+                reading.finish_and_clear();
+                eprintln!("error: {}: {e}", dir.display());
+                return EXIT_INVALID;
+            }
         }
-    };
-    let sources: Vec<String> = info
-        .label_sources
-        .iter()
-        .map(|(k, n)| format!("{n} {k}"))
-        .collect();
+    }
+    reading.finish_and_clear();
+    let sources: Vec<String> = sources.iter().map(|(k, n)| format!("{n} {k}")).collect();
     println!(
         "{} frames of {} prompts, cameras {} at {}x{}, {} state values; labels: {}",
         ex.len(),

@@ -247,6 +247,19 @@ impl<R: Robot> Robot for Tap<R> {
             shared: self.shared.clone(),
         })
     }
+
+    fn records_frames(&self) -> bool {
+        self.inner.records_frames()
+    }
+
+    async fn execute_recorded(
+        &mut self,
+        actions: &[f32],
+        dof: usize,
+        recording: crate::exec::Recording<'_>,
+    ) -> Result<Vec<crate::exec::Frame>, RobotError> {
+        self.inner.execute_recorded(actions, dof, recording).await
+    }
 }
 
 /// With a token, every request must carry it.

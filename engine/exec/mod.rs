@@ -150,6 +150,24 @@ pub trait Vla: Send {
     }
 }
 
+/// One executed row as a recording saw it: the observation it was executed from, and, where
+/// the robot knows it (its own ground truth, such as a physics simulator's staged reward),
+/// whether the subtask was still in progress then.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub obs: Observation,
+    pub in_progress: Option<bool>,
+}
+
+/// What a recording asks of a chunk: the rows to take frames before (indices into the chunk,
+/// ascending), and the stage attempt it belongs to, for a robot that labels its frames.
+#[derive(Debug, Clone, Copy)]
+pub struct Recording<'a> {
+    pub stage: &'a str,
+    pub prompt: &'a str,
+    pub rows: &'a [usize],
+}
+
 /// The robot: observe, execute actions at its control rate, stop, go home.
 pub trait Robot: Send {
     fn observe(&mut self) -> impl Future<Output = Result<Observation, RobotError>> + Send;
@@ -183,6 +201,37 @@ pub trait Robot: Send {
         Self: Sized,
     {
         None
+    }
+
+    /// Whether [`Robot::execute_recorded`] returns the frames with the rows' execution (a
+    /// driver that renders its cameras as it steps), so that recording costs no round trip.
+    fn records_frames(&self) -> bool {
+        false
+    }
+
+    /// Executes the rows like [`Robot::execute`] and returns one [`Frame`] per row of
+    /// `recording.rows`: the observation just before it. The default observes before each of
+    /// them, one round trip each; a robot that [`Robot::records_frames`] returns them with its
+    /// answer.
+    fn execute_recorded(
+        &mut self,
+        actions: &[f32],
+        dof: usize,
+        recording: Recording<'_>,
+    ) -> impl Future<Output = Result<Vec<Frame>, RobotError>> + Send {
+        async move {
+            let mut frames = Vec::new();
+            for (i, row) in actions.chunks_exact(dof.max(1)).enumerate() {
+                if recording.rows.contains(&i) {
+                    frames.push(Frame {
+                        obs: self.observe().await?,
+                        in_progress: None,
+                    });
+                }
+                self.execute(row, dof).await?;
+            }
+            Ok(frames)
+        }
     }
 }
 

@@ -492,29 +492,72 @@ impl Layout {
 /// go through here, so a detector sees what it was fitted on.
 pub fn downscale(src: &[u8], from: Layout, [h, w]: [usize; 2], out: &mut [u8]) {
     let (sh, sw) = (from.height, from.width);
-    let at = |c: usize, y: usize, x: usize| -> u32 {
-        let i = if from.chw {
-            (c * sh + y) * sw + x
-        } else {
-            (y * sw + x) * 3 + c
-        };
-        u32::from(src[i])
+    let span = |o: usize, n: usize, s: usize| {
+        let a = o * s / n;
+        (a, ((o + 1) * s / n).max(a + 1))
     };
+    if sh < h || sw < w {
+        // Upscaling (rare): output pixels share source pixels, so each is summed on its own.
+        let at = |c: usize, y: usize, x: usize| -> u32 {
+            let i = if from.chw {
+                (c * sh + y) * sw + x
+            } else {
+                (y * sw + x) * 3 + c
+            };
+            u32::from(src[i])
+        };
+        for oy in 0..h {
+            let (y0, y1) = span(oy, h, sh);
+            for ox in 0..w {
+                let (x0, x1) = span(ox, w, sw);
+                let n = ((y1 - y0) * (x1 - x0)) as u32;
+                for c in 0..3 {
+                    let sum: u32 = (y0..y1)
+                        .flat_map(|y| (x0..x1).map(move |x| (y, x)))
+                        .map(|(y, x)| at(c, y, x))
+                        .sum();
+                    out[(c * h + oy) * w + ox] = ((sum + n / 2) / n) as u8;
+                }
+            }
+        }
+        return;
+    }
+    // Downscaling: the areas tile the image, so every source pixel is read once, in memory
+    // order, into its output column's sum (a 480×640 camera in about a millisecond).
+    let mut col = vec![0usize; sw];
+    let mut width = vec![0u32; w];
+    for (ox, n) in width.iter_mut().enumerate() {
+        let (x0, x1) = span(ox, w, sw);
+        col[x0..x1].fill(ox);
+        *n = (x1 - x0) as u32;
+    }
+    let mut acc = vec![0u32; 3 * w];
     for oy in 0..h {
-        let y0 = oy * sh / h;
-        let y1 = ((oy + 1) * sh / h).max(y0 + 1);
-        for ox in 0..w {
-            let x0 = ox * sw / w;
-            let x1 = ((ox + 1) * sw / w).max(x0 + 1);
-            let n = ((y1 - y0) * (x1 - x0)) as u32;
-            for c in 0..3 {
-                let mut sum = 0u32;
-                for y in y0..y1 {
-                    for x in x0..x1 {
-                        sum += at(c, y, x);
+        acc.fill(0);
+        let (y0, y1) = span(oy, h, sh);
+        for y in y0..y1 {
+            if from.chw {
+                for c in 0..3 {
+                    let row = &src[(c * sh + y) * sw..][..sw];
+                    let acc = &mut acc[c * w..(c + 1) * w];
+                    for (&v, &o) in row.iter().zip(&col) {
+                        acc[o] += u32::from(v);
                     }
                 }
-                out[(c * h + oy) * w + ox] = ((sum + n / 2) / n) as u8;
+            } else {
+                let row = &src[y * sw * 3..][..sw * 3];
+                for (px, &o) in row.chunks_exact(3).zip(&col) {
+                    acc[o] += u32::from(px[0]);
+                    acc[w + o] += u32::from(px[1]);
+                    acc[2 * w + o] += u32::from(px[2]);
+                }
+            }
+        }
+        let rows = (y1 - y0) as u32;
+        for c in 0..3 {
+            for ox in 0..w {
+                let n = rows * width[ox];
+                out[(c * h + oy) * w + ox] = ((acc[c * w + ox] + n / 2) / n) as u8;
             }
         }
     }
@@ -625,6 +668,39 @@ mod tests {
         let mut out2 = vec![0; 6];
         downscale(&hwc, Layout { chw: false, ..l }, [1, 2], &mut out2);
         assert_eq!(out, out2);
+        // Uneven areas, in both layouts, against the definition computed directly.
+        let (sh, sw, h, w) = (7, 10, 3, 4);
+        let src: Vec<u8> = (0..3 * sh * sw).map(|i| (i * 37 % 251) as u8).collect();
+        for chw in [true, false] {
+            let l = Layout {
+                height: sh,
+                width: sw,
+                chw,
+            };
+            let mut got = vec![0; 3 * h * w];
+            downscale(&src, l, [h, w], &mut got);
+            for c in 0..3 {
+                for oy in 0..h {
+                    for ox in 0..w {
+                        let (y0, y1) = (oy * sh / h, (oy + 1) * sh / h);
+                        let (x0, x1) = (ox * sw / w, (ox + 1) * sw / w);
+                        let mut sum = 0u32;
+                        for y in y0..y1 {
+                            for x in x0..x1 {
+                                let i = if chw {
+                                    (c * sh + y) * sw + x
+                                } else {
+                                    (y * sw + x) * 3 + c
+                                };
+                                sum += u32::from(src[i]);
+                            }
+                        }
+                        let n = ((y1 - y0) * (x1 - x0)) as u32;
+                        assert_eq!(got[(c * h + oy) * w + ox], ((sum + n / 2) / n) as u8);
+                    }
+                }
+            }
+        }
         // Upscaling repeats pixels.
         let mut big = vec![0; 3 * 4 * 8];
         downscale(&chw, l, [4, 8], &mut big);

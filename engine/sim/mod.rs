@@ -770,6 +770,7 @@ impl WorldState {
                 stage: item.stage.clone(),
                 what: what.into(),
                 progress: round6(item.progress()),
+                detail: None,
             });
         }
     }
@@ -1188,6 +1189,32 @@ impl SimVla {
 /// The simulated robot.
 #[derive(Clone)]
 pub struct SimRobot(pub World);
+
+impl SimRobot {
+    /// Executes the rows one at a time, with the frame each of `rows` was executed from and
+    /// whether the active item's work was still in progress then (the simulator's ground truth;
+    /// none without an active item): what the served simulator answers to a recorded chunk.
+    pub async fn execute_labelled(
+        &mut self,
+        actions: &[f32],
+        dof: usize,
+        rows: &[usize],
+    ) -> Result<Vec<crate::exec::Frame>, RobotError> {
+        let mut frames = Vec::new();
+        for (i, row) in actions.chunks_exact(dof.max(1)).enumerate() {
+            if rows.contains(&i) {
+                let obs = self.observe().await?;
+                let in_progress = {
+                    let w = self.0.lock();
+                    w.active[0].map(|i| !w.items[i].done)
+                };
+                frames.push(crate::exec::Frame { obs, in_progress });
+            }
+            self.execute(row, dof).await?;
+        }
+        Ok(frames)
+    }
+}
 
 impl Robot for SimRobot {
     async fn observe(&mut self) -> Result<Observation, RobotError> {

@@ -240,6 +240,10 @@ pub enum Event {
         /// `complete`: the stage's work is truly done; `left_undone`: the run moved on before.
         what: String,
         progress: f64,
+        /// What a robot driver's own ground truth adds, as it sent it (a physics simulator's
+        /// staged reward, the steps at which it was reached).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        detail: Option<serde_json::Value>,
     },
     /// A parallel region starts its branches.
     Fork {

@@ -37,7 +37,8 @@ use zenoh::query::Querier;
 
 use super::wire;
 use crate::exec::{
-    Clock, Observation, Reply, Robot, RobotError, StopRequest, Vla, VlaError, WallClock,
+    Clock, Frame, Observation, Recording, Reply, Robot, RobotError, StopRequest, Vla, VlaError,
+    WallClock,
 };
 use crate::trace::{Event, TraceSink, Tracer, ms};
 
@@ -465,6 +466,26 @@ impl Robot for ZenohRobot {
     /// other's actions; a driver that serves one request at a time makes them wait in turn.
     fn split(&self) -> Option<Self> {
         Some(self.clone())
+    }
+
+    /// The driver renders as it steps: `execute` with `frames: true` is answered with a frame
+    /// per row, in the same round trip.
+    fn records_frames(&self) -> bool {
+        true
+    }
+
+    async fn execute_recorded(
+        &mut self,
+        actions: &[f32],
+        dof: usize,
+        recording: Recording<'_>,
+    ) -> Result<Vec<Frame>, RobotError> {
+        let payload = wire::encode_execute_recorded(actions, dof, recording);
+        let b = self.command(&self.execute, payload).await?;
+        let (frames, events) = wire::decode_frames(&b, recording.rows.len())
+            .map_err(|e| RobotError::new("malformed", e.to_string()))?;
+        forward(&self.tracer, events);
+        Ok(frames)
     }
 }
 

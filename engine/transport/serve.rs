@@ -144,9 +144,17 @@ pub async fn serve(
                 Ok(q) = execute.recv_async() => {
                     let r = match wire::decode_execute(&payload(&q)) {
                         Err(e) => Err(bad(e)),
-                        Ok(wire::Command::Execute { actions, dof: d }) if d == dof => {
+                        Ok(wire::Command::Execute { actions, dof: d, frames: None }) if d == dof => {
                             match robot.execute(&actions, d).await {
                                 Ok(()) => Ok(wire::encode_ack(&pending.take())),
+                                Err(e) => Err((e.kind, e.message)),
+                            }
+                        }
+                        // Recorded: a frame per row, observed just before it, labelled by the
+                        // simulator's ground truth.
+                        Ok(wire::Command::Execute { actions, dof: d, frames: Some(rows) }) if d == dof => {
+                            match robot.execute_labelled(&actions, d, &rows).await {
+                                Ok(frames) => Ok(wire::encode_frames(&pending.take(), &frames)),
                                 Err(e) => Err((e.kind, e.message)),
                             }
                         }

@@ -435,6 +435,10 @@ pub fn write_map_len(buf: &mut Vec<u8>, n: usize) {
     let _ = rmp::encode::write_map_len(buf, n as u32);
 }
 
+pub fn write_array_len(buf: &mut Vec<u8>, n: usize) {
+    let _ = rmp::encode::write_array_len(buf, n as u32);
+}
+
 pub fn write_f64(buf: &mut Vec<u8>, x: f64) {
     let _ = rmp::encode::write_f64(buf, x);
 }
@@ -538,6 +542,19 @@ fn write_observation(
     image: &mut dyn FnMut(&mut Vec<u8>, &Bytes),
 ) {
     write_map_len(buf, if prompt.is_some() { 3 } else { 2 });
+    write_state_images(obs, buf, image);
+    if let Some(p) = prompt {
+        write_str(buf, "prompt");
+        write_str(buf, p);
+    }
+}
+
+/// An observation's `state` and `images` entries.
+fn write_state_images(
+    obs: &Observation,
+    buf: &mut Vec<u8>,
+    image: &mut dyn FnMut(&mut Vec<u8>, &Bytes),
+) {
     write_str(buf, "state");
     write_f32_array(buf, &[obs.state.len()], &obs.state);
     write_str(buf, "images");
@@ -548,30 +565,52 @@ fn write_observation(
             image(buf, &img.data)
         });
     }
-    if let Some(p) = prompt {
-        write_str(buf, "prompt");
-        write_str(buf, p);
-    }
 }
 
 /// Decodes an observation; image bytes are slices of `payload`, not copies.
 pub fn decode_observation(payload: &Bytes) -> Result<(Observation, Option<String>), WireError> {
     let v = parse(payload)?;
     let map = entries(&v, "$")?;
-    let state = get(map, "state").ok_or_else(|| err("state", "missing"))?;
-    let state_arr = ndarray(state, "state")?;
+    let obs = observation_of(map, payload, "")?;
+    let prompt = match get(map, "prompt") {
+        None => None,
+        Some(ValueRef::String(s)) => Some(
+            s.as_str()
+                .ok_or_else(|| err("prompt", "not UTF-8"))?
+                .to_owned(),
+        ),
+        Some(other) => {
+            return Err(err(
+                "prompt",
+                format!("expected a str, found {}", type_name(other)),
+            ));
+        }
+    };
+    Ok((obs, prompt))
+}
+
+/// The `state` and `images` of an observation's map (fields named under `at`, such as
+/// `frames[3].`); image bytes are slices of `payload`.
+fn observation_of(
+    map: &[(ValueRef<'_>, ValueRef<'_>)],
+    payload: &Bytes,
+    at: &str,
+) -> Result<Observation, WireError> {
+    let state = get(map, "state").ok_or_else(|| err(&format!("{at}state"), "missing"))?;
+    let state_arr = ndarray(state, &format!("{at}state"))?;
     if state_arr.shape.len() != 1 {
         return Err(err(
-            "state.shape",
+            &format!("{at}state.shape"),
             format!("expected one dimension, found {:?}", state_arr.shape),
         ));
     }
-    let state = state_arr.to_f32("state")?;
-    let images_v = get(map, "images").ok_or_else(|| err("images", "missing"))?;
+    let state = state_arr.to_f32(&format!("{at}state"))?;
+    let images_v = get(map, "images").ok_or_else(|| err(&format!("{at}images"), "missing"))?;
     let mut images = Vec::new();
-    for (k, v) in entries(images_v, "images")? {
-        let name = key_str(k).ok_or_else(|| err("images", "image names must be str"))?;
-        let field = format!("images.{name}");
+    for (k, v) in entries(images_v, &format!("{at}images"))? {
+        let name =
+            key_str(k).ok_or_else(|| err(&format!("{at}images"), "image names must be str"))?;
+        let field = format!("{at}images.{name}");
         let a = ndarray(v, &field)?;
         if a.dtype != Dtype::U1 {
             return Err(err(
@@ -591,21 +630,7 @@ pub fn decode_observation(payload: &Bytes) -> Result<(Observation, Option<String
             data: payload.slice_ref(a.data),
         });
     }
-    let prompt = match get(map, "prompt") {
-        None => None,
-        Some(ValueRef::String(s)) => Some(
-            s.as_str()
-                .ok_or_else(|| err("prompt", "not UTF-8"))?
-                .to_owned(),
-        ),
-        Some(other) => {
-            return Err(err(
-                "prompt",
-                format!("expected a str, found {}", type_name(other)),
-            ));
-        }
-    };
-    Ok((Observation { state, images }, prompt))
+    Ok(Observation { state, images })
 }
 
 /// Key in replies whose value is a list of trace events the peer adds to the engine's trace
@@ -739,6 +764,39 @@ pub fn encode_execute(actions: &[f32], dof: usize) -> Vec<u8> {
     buf
 }
 
+/// A recorded chunk: `{"actions": f32[N, dof], "frames": true, "stage": str, "prompt": str,
+/// "frame_rows": [int]}`. The driver answers with a frame per row of `frame_rows` (each taken
+/// just before that row; without the field, every row) ([`decode_frames`]); `stage` and
+/// `prompt` let it label the frames from its own ground truth. Optional fields: a driver that
+/// records nothing never sees them.
+pub fn encode_execute_recorded(
+    actions: &[f32],
+    dof: usize,
+    recording: crate::exec::Recording<'_>,
+) -> Vec<u8> {
+    let n = actions.len() / dof.max(1);
+    let every_row =
+        recording.rows.len() == n && recording.rows.iter().enumerate().all(|(i, &r)| i == r);
+    let mut buf = Vec::with_capacity(actions.len() * 4 + 128);
+    write_map_len(&mut buf, if every_row { 4 } else { 5 });
+    write_str(&mut buf, "actions");
+    write_f32_array(&mut buf, &[actions.len() / dof.max(1), dof], actions);
+    write_str(&mut buf, "frames");
+    write_bool(&mut buf, true);
+    write_str(&mut buf, "stage");
+    write_str(&mut buf, recording.stage);
+    write_str(&mut buf, "prompt");
+    write_str(&mut buf, recording.prompt);
+    if !every_row {
+        write_str(&mut buf, "frame_rows");
+        write_json(
+            &mut buf,
+            &serde_json::Value::Array(recording.rows.iter().map(|&r| r.into()).collect()),
+        );
+    }
+    buf
+}
+
 pub fn encode_home(pose: &[f32]) -> Vec<u8> {
     let mut buf = Vec::with_capacity(pose.len() * 4 + 64);
     write_map_len(&mut buf, 1);
@@ -774,6 +832,9 @@ pub enum Command {
     Execute {
         actions: Vec<f32>,
         dof: usize,
+        /// `frames: true`: answer with a frame before each of these rows (every row unless
+        /// `frame_rows` names some).
+        frames: Option<Vec<usize>>,
     },
     /// `dims`: only these dimensions go home (per-arm homing); `None`: the whole pose.
     Home {
@@ -795,9 +856,52 @@ pub fn decode_execute(payload: &[u8]) -> Result<Command, WireError> {
             format!("expected [N, dof], found {:?}", a.shape),
         ));
     }
+    let wanted = match get(map, "frames") {
+        None | Some(ValueRef::Nil) => false,
+        Some(ValueRef::Boolean(b)) => *b,
+        Some(other) => {
+            return Err(err(
+                "frames",
+                format!("expected a boolean, found {}", type_name(other)),
+            ));
+        }
+    };
+    let rows = a.shape[0];
+    let frames = match (wanted, get(map, "frame_rows")) {
+        (false, _) => None,
+        (true, None | Some(ValueRef::Nil)) => Some((0..rows).collect()),
+        (true, Some(ValueRef::Array(items))) => {
+            let mut out = Vec::with_capacity(items.len());
+            for (i, item) in items.iter().enumerate() {
+                match item {
+                    ValueRef::Integer(n) if n.as_u64().is_some_and(|r| (r as usize) < rows) => {
+                        out.push(n.as_u64().unwrap_or_default() as usize)
+                    }
+                    other => {
+                        return Err(err(
+                            "frame_rows",
+                            format!(
+                                "frame_rows[{i}] must be a row of the chunk (0 to {}), found {}",
+                                rows.saturating_sub(1),
+                                to_json(other)
+                            ),
+                        ));
+                    }
+                }
+            }
+            Some(out)
+        }
+        (true, Some(other)) => {
+            return Err(err(
+                "frame_rows",
+                format!("expected a list of rows, found {}", type_name(other)),
+            ));
+        }
+    };
     Ok(Command::Execute {
         actions: a.to_f32("actions")?,
         dof: a.shape[1],
+        frames,
     })
 }
 
@@ -860,7 +964,11 @@ pub fn encode_ack(events: &[serde_json::Value]) -> Vec<u8> {
 /// Checks an acknowledgement; returns the events it carries.
 pub fn decode_ack(payload: &[u8]) -> Result<Vec<serde_json::Value>, WireError> {
     let v = parse(payload)?;
-    let map = entries(&v, "$")?;
+    ack_events(entries(&v, "$")?)
+}
+
+/// The events of an acknowledgement's map, once its `ok` is checked.
+fn ack_events(map: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Vec<serde_json::Value>, WireError> {
     match get(map, "ok") {
         Some(ValueRef::Boolean(true)) => {}
         Some(other) => {
@@ -872,6 +980,81 @@ pub fn decode_ack(payload: &[u8]) -> Result<Vec<serde_json::Value>, WireError> {
         None => return Err(err("ok", "missing")),
     }
     Ok(get(map, EVENTS_KEY).map(events_of).unwrap_or_default())
+}
+
+/// A driver's answer to a recorded chunk: `{"ok": true, "frames": [{"state": f32[dof],
+/// "images": {...}, "in_progress": bool}, ...]}` (`in_progress` optional: the driver's own
+/// ground truth), plus optional events.
+pub fn encode_frames(events: &[serde_json::Value], frames: &[crate::exec::Frame]) -> Vec<u8> {
+    let mut buf = Vec::new();
+    write_map_len(&mut buf, if events.is_empty() { 2 } else { 3 });
+    write_str(&mut buf, "ok");
+    write_bool(&mut buf, true);
+    write_str(&mut buf, "frames");
+    write_array_len(&mut buf, frames.len());
+    for f in frames {
+        write_map_len(&mut buf, if f.in_progress.is_some() { 3 } else { 2 });
+        write_state_images(&f.obs, &mut buf, &mut |buf, data| {
+            buf.extend_from_slice(data)
+        });
+        if let Some(p) = f.in_progress {
+            write_str(&mut buf, "in_progress");
+            write_bool(&mut buf, p);
+        }
+    }
+    if !events.is_empty() {
+        write_str(&mut buf, EVENTS_KEY);
+        write_json(&mut buf, &serde_json::Value::Array(events.to_vec()));
+    }
+    buf
+}
+
+/// Checks a driver's answer to a recorded chunk that asked for `rows` frames: an
+/// acknowledgement with that many. Returns the frames (image bytes are slices of `payload`) and the events.
+pub fn decode_frames(
+    payload: &Bytes,
+    rows: usize,
+) -> Result<(Vec<crate::exec::Frame>, Vec<serde_json::Value>), WireError> {
+    let v = parse(payload)?;
+    let map = entries(&v, "$")?;
+    let events = ack_events(map)?;
+    let Some(list) = get(map, "frames") else {
+        return Err(err(
+            "frames",
+            "missing: recording asks the driver for a frame per executed row (`frames: true` in \
+             `execute`), and this driver sent none",
+        ));
+    };
+    let ValueRef::Array(items) = list else {
+        return Err(err(
+            "frames",
+            format!("expected a list, found {}", type_name(list)),
+        ));
+    };
+    if items.len() != rows {
+        return Err(err(
+            "frames",
+            format!("{} frames where {rows} were asked for", items.len()),
+        ));
+    }
+    let mut frames = Vec::with_capacity(rows);
+    for (i, item) in items.iter().enumerate() {
+        let at = format!("frames[{i}].");
+        let m = entries(item, &format!("frames[{i}]"))?;
+        let obs = observation_of(m, payload, &at)?;
+        let in_progress = match get(m, "in_progress") {
+            None | Some(ValueRef::Nil) => None,
+            Some(ValueRef::Boolean(b)) => Some(*b),
+            Some(other) => {
+                return Err(err(
+                    &format!("{at}in_progress"),
+                    format!("expected a boolean, found {}", type_name(other)),
+                ));
+            }
+        };
+        frames.push(crate::exec::Frame { obs, in_progress });
+    }
+    Ok((frames, events))
 }
 
 /// An error reply: `{"error": str, "kind": str}`.
@@ -921,6 +1104,57 @@ mod tests {
                 data: Bytes::from((0u8..12).collect::<Vec<_>>()),
             }],
         }
+    }
+
+    #[test]
+    fn recorded_chunks_ask_for_frames_and_the_answer_carries_one_per_row() {
+        let rec = |rows| crate::exec::Recording {
+            stage: "kinder#1",
+            prompt: "Pick up the kinder",
+            rows,
+        };
+        let frames_of = |b: Vec<u8>| match decode_execute(&b).unwrap() {
+            Command::Execute { frames, .. } => frames,
+            other => panic!("{other:?}"),
+        };
+        let every = encode_execute_recorded(&[0.5; 28], 14, rec(&[0, 1]));
+        assert_eq!(frames_of(every), Some(vec![0, 1]));
+        let some = encode_execute_recorded(&[0.5; 42], 14, rec(&[1]));
+        assert_eq!(frames_of(some), Some(vec![1]));
+        assert_eq!(frames_of(encode_execute(&[0.5; 14], 14)), None);
+        let frames = vec![
+            crate::exec::Frame {
+                obs: obs(),
+                in_progress: Some(true),
+            },
+            crate::exec::Frame {
+                obs: obs(),
+                in_progress: None,
+            },
+        ];
+        let event = serde_json::json!({"event": "truth", "what": "reached 2"});
+        let bytes = Bytes::from(encode_frames(std::slice::from_ref(&event), &frames));
+        let (back, events) = decode_frames(&bytes, 2).unwrap();
+        assert_eq!(back, frames);
+        assert_eq!(events, [event]);
+        // An acknowledgement is not enough, and the count must match the rows.
+        let field = |b: Vec<u8>, rows| decode_frames(&Bytes::from(b), rows).unwrap_err().field;
+        assert_eq!(field(encode_ack(&[]), 2), "frames");
+        let e = decode_frames(&bytes, 3).unwrap_err();
+        assert_eq!(e.message, "2 frames where 3 were asked for");
+        let mut bad = obs();
+        bad.state.clear();
+        let b = encode_frames(
+            &[],
+            &[crate::exec::Frame {
+                obs: Observation {
+                    images: vec![],
+                    ..bad
+                },
+                in_progress: None,
+            }],
+        );
+        assert!(decode_frames(&Bytes::from(b), 1).is_ok());
     }
 
     #[test]

@@ -1,19 +1,36 @@
 #!/usr/bin/env python3
-"""N episodes of the transfer-cube task on gym-aloha's MuJoCo ALOHA, end to end: for each
-seed, the driver and the expert as separate processes on loopback and `seqrun run` (the
-release binary) against them; one line per episode, then `success K/N` by the env's own
-success signal (its staged reward is 4: the cube is handed over to the left arm).
+"""Episodes of the transfer-cube task on gym-aloha's MuJoCo ALOHA, end to end: for each seed,
+the driver and the expert as separate processes on loopback and `seqrun run` (the release
+binary) against them; one line per episode, then per gate the figures of the run.
 
     cargo build --release
-    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --seeds 5
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --seeds 5                      # the oracle's p
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate budget --first-seed 100 --seeds 20
 
-Needs: pip install gym-aloha eclipse-zenoh msgpack; libosmesa for headless rendering.
+Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `detector` (the
+expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
+cameras and the state), `budget` (no `p`; each stage completes after `--budget` seconds, the
+naive chaining the paper compares against; the driver runs at the control rate on the wall
+clock, so that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
+openpi websocket policy server (actions only) instead of a zenoh peer.
+
+Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: the staged reward
+reached 4, the cube handed over), early transitions (a stage completed before the staged reward
+reached that stage's level in that attempt: 2, lifted, for the pick; 4 for the handover), mean
+and p95 lateness (from the reward reaching the level to the robot's stop, in simulated time),
+and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
+from the staged reward (`train.py` uses it).
+
+Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets for
+`--vla openpi`); libosmesa for headless rendering.
 """
 
 import argparse
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -23,6 +40,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, HERE)
 from common import unpackb, zenoh_session  # noqa: E402
+
+TASKS = {"transfer": os.path.join(HERE, "transfer.yaml")}
+# The staged reward at which each stage's work is done (scene.level, by stage id).
+LEVELS = {"pick": 2, "handover": 4}
+STEP_MS = 20.0
 
 
 def free_port():
@@ -44,59 +66,145 @@ def start(cmd, ready):
     raise RuntimeError(f"{cmd[1]} did not start")
 
 
+def stop(procs):
+    for p in procs:
+        p.terminate()
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def task_file(task, detector, tmp):
+    """The task file, or a copy of it that names the detector in its defaults."""
+    if detector is None:
+        return TASKS[task]
+    text = open(TASKS[task]).read().replace("defaults:\n", f"defaults:\n  detector: {os.path.abspath(detector)}\n", 1)
+    path = os.path.join(tmp, f"{task}-detector.yaml")
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
+def env_state(dport):
+    """The env's own signal, asked of the driver after the run."""
+    session = zenoh_session([], [f"tcp/127.0.0.1:{dport}"])
+    state = None
+    for _ in range(20):
+        for r in session.get("seqrun/aloha/state", timeout=2.0):
+            if r.ok is not None:
+                state = unpackb(r.ok.payload.to_bytes())
+        if state:
+            break
+        time.sleep(0.1)
+    session.close()
+    return state
+
+
+def judge(events):
+    """Per completed stage: (stage, early, lateness in ms or None), from the driver's summary
+    of each attempt (the `truth` event with `detail` at the homing that ends it)."""
+    out = []
+    summary = None
+    for e in events:
+        if e["event"] == "truth" and isinstance(e.get("detail"), dict):
+            summary = e["detail"]
+        if e["event"] == "transition" and e["reason"] == "completion":
+            stage = e["from"].split("#")[0]
+            level = LEVELS.get(stage, 4)
+            reached = (summary or {}).get("reached", {}).get(str(level))
+            stopped = (summary or {}).get("stopped")
+            if reached is None or stopped is None or reached > stopped:
+                out.append((e["from"], True, None))
+            else:
+                out.append((e["from"], False, (stopped - reached) * STEP_MS))
+            summary = None
+    return out
+
+
+def episode(args, seed, task, tmp):
+    dport, eport = free_port(), free_port()
+    driver_cmd = [sys.executable, os.path.join(HERE, "driver.py"), "--listen", f"tcp/127.0.0.1:{dport}",
+                  "--seed", str(seed), "--image", args.image]
+    if args.gate == "budget":
+        driver_cmd.append("--realtime")
+    driver = start(driver_cmd, "aloha driver: answering")
+    procs = [driver]
+    try:
+        expert_cmd = [sys.executable, os.path.join(HERE, "expert.py"), "--connect", f"tcp/127.0.0.1:{dport}"]
+        if args.gate != "oracle":
+            expert_cmd.append("--no-p")
+        if args.hold:
+            expert_cmd += ["--hold", str(args.hold)]
+        run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q"]
+        if args.vla == "openpi":
+            expert_cmd += ["--openpi", f"127.0.0.1:{eport}"]
+            procs.append(start(expert_cmd, "aloha expert: answering"))
+            run += ["--vla", "openpi", "--vla-url", f"ws://127.0.0.1:{eport}"]
+        else:
+            expert_cmd += ["--listen", f"tcp/127.0.0.1:{eport}"]
+            procs.append(start(expert_cmd, "aloha expert: answering"))
+            run += ["--vla", "zenoh", "--connect", f"tcp/127.0.0.1:{eport}"]
+        if args.gate == "budget":
+            run += ["--completion", f"budget={args.budget}"]
+        if args.record:
+            run += ["--record", os.path.join(args.record, f"seed-{seed}"), "--record-fps", "50",
+                    "--record-every", str(args.record_every)]
+        trace = os.path.join(tmp, f"t{seed}.jsonl")
+        t0 = time.time()
+        done = subprocess.run(run + ["--trace", trace], capture_output=True, text=True)
+        took = time.time() - t0
+        events = [json.loads(line) for line in open(trace) if line.strip()]
+        state = env_state(dport)
+    finally:
+        stop(reversed(procs))
+    return done, events, state, took
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", choices=sorted(TASKS), default="transfer")
+    ap.add_argument("--gate", choices=["oracle", "detector", "budget"], default="oracle")
+    ap.add_argument("--detector", default=os.path.join(HERE, "detectors", "transfer.safetensors"),
+                    help="the detector of --gate detector")
+    ap.add_argument("--budget", type=float, default=6.0, help="seconds per stage of --gate budget")
+    ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
+    ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
+    ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
+    ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
     ap.add_argument("--seqrun", default=os.path.join(ROOT, "target", "release", "seqrun"))
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
+    if args.gate == "detector" and not os.path.exists(args.detector):
+        sys.exit(f"{args.detector} not found: fit one with examples/aloha_sim/train.py")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
-    successes = 0
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
-        dport, eport = free_port(), free_port()
-        driver = start([sys.executable, os.path.join(HERE, "driver.py"), "--listen", f"tcp/127.0.0.1:{dport}",
-                        "--seed", str(seed)], "aloha driver: answering")
-        expert = start([sys.executable, os.path.join(HERE, "expert.py"), "--listen", f"tcp/127.0.0.1:{eport}",
-                        "--connect", f"tcp/127.0.0.1:{dport}"], "aloha expert: answering")
-        try:
-            with tempfile.TemporaryDirectory() as tmp:
-                trace = os.path.join(tmp, "t.jsonl")
-                t0 = time.time()
-                run = subprocess.run([args.seqrun, "run", os.path.join(HERE, "transfer.yaml"), "--vla", "zenoh",
-                                      "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}",
-                                      "--connect", f"tcp/127.0.0.1:{eport}", "-q", "--trace", trace],
-                                     capture_output=True, text=True)
-                took = time.time() - t0
-                events = [json.loads(line) for line in open(trace) if line.strip()]
-            # The env's own signal, asked of the driver after the run.
-            session = zenoh_session([], [f"tcp/127.0.0.1:{dport}"])
-            state = None
-            for _ in range(20):
-                for r in session.get("seqrun/aloha/state", timeout=2.0):
-                    if r.ok is not None:
-                        state = unpackb(r.ok.payload.to_bytes())
-                if state:
-                    break
-                time.sleep(0.1)
-            session.close()
-        finally:
-            for p in (expert, driver):
-                p.terminate()
-                try:
-                    p.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-        stages = [e for e in events if e["event"] == "transition"]
-        outcome = events[-1].get("outcome", "?") if events else "no trace"
-        success = bool(state and state["success"])
-        successes += success
-        path = " → ".join(f"{e['from']} ({e['reason']}, {e['inferences']} inferences)" for e in stages)
-        print(f"seed {seed}: seqrun {outcome} (exit {run.returncode}) in {took:.1f} s: {path}; "
-              f"env reward {state['reward'] if state else '?'}, {'success' if success else 'failure'}", flush=True)
-    print(f"success {successes}/{args.seeds}")
+    successes, early, late, times = 0, 0, [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        task = task_file(args.task, args.detector if args.gate == "detector" else None, tmp)
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            done, events, state, took = episode(args, seed, task, tmp)
+            stages = judge(events)
+            success = bool(state and state["success"])
+            successes += success
+            early += sum(1 for _, e, _ in stages if e)
+            late += [ms for _, e, ms in stages if not e]
+            times.append(took)
+            outcome = events[-1].get("outcome", "?") if events else "no trace"
+            path = "; ".join(f"{s} {'EARLY' if e else f'+{ms:.0f} ms'}" for s, e, ms in stages)
+            sources = {e.get("p_source", "reply") for e in events if e["event"] == "inference"}
+            print(f"seed {seed}: seqrun {outcome} (exit {done.returncode}) in {took:.1f} s, p from "
+                  f"{'/'.join(sorted(sources)) or '-'}: {path or 'no stage completed'}; env reward "
+                  f"{state['reward'] if state else '?'}, {'success' if success else 'failure'}", flush=True)
+    n = args.seeds
+    lateness = (f"mean {statistics.mean(late):.0f} ms, p95 {sorted(late)[int(0.95 * (len(late) - 1))]:.0f} ms"
+                if late else "none")
+    print(f"gate {args.gate}: success {successes}/{n}, early transitions {early}, lateness {lateness}, "
+          f"run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per episode)")
     return 0
 
 

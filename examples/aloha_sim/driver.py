@@ -7,8 +7,16 @@ seqrun did not write.
 takes the time on the wall clock), `observe` renders the three cameras (small by default:
 rendering is the slow part on a CPU), `home` moves both grippers to the pose in 50 steps,
 `stop` holds. Each stage the scene's staged reward reaches (1 touched, 2 lifted, 3 both touch,
-4 handed over: gym-aloha's `is_success`) goes back to the engine as a `truth` event, and the
-reward at every homing; `<prefix>/aloha/state` tells the expert the scene's true state.
+4 handed over: gym-aloha's `is_success`) goes back to the engine as a `truth` event, and at
+every homing a summary of the stage attempt it ends (`detail`: the step it started at, the step
+the robot stopped at, the step each reward was first reached); `<prefix>/aloha/state` tells
+the expert the scene's true state.
+
+Recording (`seqrun run ... --record DIR`): an `execute` with `frames: true` is answered with a
+frame per row it names (`frame_rows`; every row without it), rendered just before the row as the
+physics steps (no round trip per row; rendering three cameras costs about 50 ms here, so record
+every 5th row or so: `--record-every 5`), each labelled from the env's staged reward: in progress until the reward reached the
+stage's level (`scene.level`: 2 for the pick, 4 for the handover) in this stage attempt.
 
     MUJOCO_GL=osmesa python3 examples/aloha_sim/driver.py --listen tcp/127.0.0.1:7448 --seed 0
 
@@ -30,7 +38,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
-from scene import CAMERAS, DOF, Scene  # noqa: E402
+from scene import CAMERAS, DOF, Scene, level  # noqa: E402
 
 REWARDS = {0: "nothing held", 1: "right gripper touches the cube", 2: "cube lifted by the right arm",
            3: "left gripper touches the cube", 4: "cube handed over to the left arm"}
@@ -51,6 +59,12 @@ def main():
     lock = threading.Lock()
     stopping = threading.Event()
     homes = [0]
+    # The stage attempt under way: where it started, where the robot stopped, the step at which
+    # each staged reward was first reached; the stage and prompt a recording engine names.
+    attempt = {"start": 0, "stopped": None, "reached": {}, "stage": None, "prompt": None}
+
+    def new_attempt():
+        attempt.update(start=scene.steps, stopped=None, reached={}, stage=None, prompt=None)
 
     def truth(what):
         # Stamped with the scene's simulated time (20 ms a step): the driver has no share of
@@ -69,31 +83,55 @@ def main():
 
     def observe(_):
         with lock:
-            images = {name: np.ascontiguousarray(scene.render(cam, h, w).transpose(2, 0, 1)) for name, cam in CAMERAS.items()}
-            return packb({"state": scene.command.astype(np.float32), "images": images})
+            return packb(observation())
 
-    def run(rows):
+    def run(rows, frames=None, goal=None, frame_rows=()):
         events = []
         stopping.clear()
-        for row in rows:
+        for i, row in enumerate(rows):
             if stopping.is_set():
                 break
             with lock:
+                if frames is not None and i in frame_rows:
+                    # The observation this row is executed from, labelled by the env's reward.
+                    done = any(r >= goal for r in attempt["reached"])
+                    frames.append({**observation(), "in_progress": not done})
                 before = scene.max_reward
                 scene.step(row)
                 events += truth_events(before)
+                for r in range(1, scene.reward + 1):
+                    attempt["reached"].setdefault(r, scene.steps)
             if args.realtime:
                 time.sleep(0.02)
         return events
+
+    def observation():
+        images = {name: np.ascontiguousarray(scene.render(cam, h, w).transpose(2, 0, 1)) for name, cam in CAMERAS.items()}
+        return {"state": scene.command.astype(np.float32), "images": images}
 
     def execute(msg):
         actions = np.asarray(msg["actions"], dtype=np.float64)
         if actions.ndim != 2 or actions.shape[1] != DOF:
             raise ValueError(f"actions: expected [N, {DOF}], got {list(actions.shape)}")
-        return ack(run(actions))
+        if not msg.get("frames"):
+            return ack(run(actions))
+        # A recording engine: a frame per row, labelled for the stage it names.
+        stage, prompt = msg.get("stage"), msg.get("prompt", "")
+        with lock:
+            if attempt["stage"] not in (None, stage):
+                new_attempt()
+            attempt.update(stage=stage, prompt=prompt)
+        frames = []
+        events = run(actions, frames, level(prompt), set(msg.get("frame_rows", range(len(actions)))))
+        reply = {"ok": True, "frames": frames}
+        if events:
+            reply["seqrun_events"] = events
+        return packb(reply)
 
     def stop(_):
         stopping.set()
+        with lock:
+            attempt["stopped"] = scene.steps
         return ack([])
 
     def home(msg):
@@ -101,16 +139,22 @@ def main():
         if pose.shape != (DOF,):
             raise ValueError(f"pose: expected {DOF} values, got {list(pose.shape)}")
         start = scene.command.copy()
+        with lock:
+            stopped = scene.steps if attempt["stopped"] is None else attempt["stopped"]
+            summary = {"start": attempt["start"], "stopped": stopped,
+                       "reached": {str(r): k for r, k in sorted(attempt["reached"].items())}}
         events = run([start + (pose - start) * (k + 1) / 50 for k in range(50)])
         with lock:
             ok = "handed over" if scene.max_reward == 4 else "not handed over"
-            events.append(truth(f"at home: reward {scene.reward}, {ok}"))
+            events.append({**truth(f"at home: reward {scene.reward}, {ok}"), "detail": summary})
+            scene.homes += 1
+            new_attempt()
         if args.frames:
             from PIL import Image
 
             os.makedirs(args.frames, exist_ok=True)
             with lock:
-                Image.fromarray(scene.render("angle", 360, 480)).save(os.path.join(args.frames, f"home-{homes[0]}.png"))
+                Image.fromarray(scene.picture("angle", 360, 480)).save(os.path.join(args.frames, f"home-{homes[0]}.png"))
             homes[0] += 1
         return ack(events)
 

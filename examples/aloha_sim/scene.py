@@ -15,6 +15,8 @@ import collections
 
 import numpy as np
 from dm_control import mujoco
+from dm_control.mujoco.engine import Camera
+from dm_control.mujoco.wrapper.mjbindings import enums
 from dm_control.rl import control
 from gym_aloha.constants import ASSETS_DIR
 from gym_aloha.tasks.sim_end_effector import TransferCubeEndEffectorTask
@@ -70,6 +72,9 @@ class Scene:
             self.physics, _Task(random=seed), time_limit=1e9, control_timestep=0.02, n_sub_steps=None, flat_observation=False
         )
         self.env.reset()
+        # The observation cameras render without multisampling (see `render`).
+        self.physics.model.vis.quality.offsamples = 0
+        self.cameras = {}
         # The cube where this seed puts it (gym-aloha's own draw is not seeded).
         rng = np.random.RandomState(seed)
         cube = rng.uniform([0.0, 0.4, 0.05], [0.2, 0.6, 0.05])
@@ -79,6 +84,7 @@ class Scene:
         self.steps = 0
         self.reward = 0
         self.max_reward = 0
+        self.homes = 0
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -93,6 +99,19 @@ class Scene:
         return self.physics.data.qpos[16:19].copy()
 
     def render(self, camera, height, width):
+        """One camera's image, without shadows or multisampling: with them a software renderer
+        takes about 0.1 s a camera, without them about 15 ms (each camera is set up once)."""
+        key = (camera, height, width)
+        cam = self.cameras.get(key)
+        if cam is None:
+            cam = Camera(self.physics, height, width, camera_id=camera)
+            cam.scene.flags[enums.mjtRndFlag.mjRND_SHADOW] = 0
+            cam.scene.flags[enums.mjtRndFlag.mjRND_REFLECTION] = 0
+            self.cameras[key] = cam
+        return cam.render()
+
+    def picture(self, camera, height, width):
+        """A camera's image at full quality (shadows, multisampling), for people to look at."""
         return self.physics.render(height=height, width=width, camera_id=camera)
 
     def truth(self):
@@ -104,7 +123,20 @@ class Scene:
             "max_reward": self.max_reward,
             # gym-aloha's `is_success`: the staged reward reached its maximum (handed over).
             "success": self.max_reward == 4,
+            # Times the robot went home: a stage attempt starts after each.
+            "homes": self.homes,
         }
+
+
+def level(prompt):
+    """The staged reward at which a stage's work is done: the cube lifted (2) for the pick,
+    handed over (4) for the handover."""
+    text = prompt.lower()
+    if "pick" in text:
+        return 2
+    if "hand" in text:
+        return 4
+    return 4
 
 
 def _interp(waypoints, t):

@@ -19,8 +19,14 @@ fn driver(port: u16, seed: u32) -> Peer {
 }
 
 fn expert(port: u16, driver: u16) -> Peer {
+    expert_with(port, driver, &[])
+}
+
+fn expert_with(port: u16, driver: u16, extra: &[&str]) -> Peer {
     let mut cmd = Command::new(python());
-    cmd.args(["examples/aloha_sim/expert.py", "--listen"])
+    cmd.args(["examples/aloha_sim/expert.py"])
+        .args(extra)
+        .arg("--listen")
         .arg(format!("tcp/127.0.0.1:{port}"))
         .arg("--connect")
         .arg(format!("tcp/127.0.0.1:{driver}"));
@@ -109,4 +115,94 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         .sum();
     assert!(executed >= 500, "{executed}");
     assert_eq!(ev.last().unwrap()["outcome"], "success");
+}
+
+#[test]
+fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() {
+    // The oracle holds on a second after each step succeeded, so each episode has done frames;
+    // every 5th executed step is a frame, rendered by the driver as it steps.
+    let dir = tempfile::tempdir().unwrap();
+    let (dport, eport) = (free_port(), free_port());
+    let _driver = driver(dport, 0);
+    let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
+    let trace = dir.path().join("t.jsonl");
+    let ds = dir.path().join("ds");
+    let o = engine(&[
+        "run",
+        "examples/aloha_sim/transfer.yaml",
+        "--vla",
+        "zenoh",
+        "--robot",
+        "zenoh",
+        "--connect",
+        &format!("tcp/127.0.0.1:{dport}"),
+        "--connect",
+        &format!("tcp/127.0.0.1:{eport}"),
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+        "--record",
+        ds.to_str().unwrap(),
+        "--record-every",
+        "5",
+    ]);
+    // Recording does not change the run: it completes as unrecorded.
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let ev = events(&trace);
+    let steps: Vec<u64> = ["pick", "handover"]
+        .iter()
+        .map(|stage| {
+            ev.iter()
+                .filter(|e| e["event"] == "actions" && e["stage"] == *stage)
+                .map(|e| e["steps"].as_u64().unwrap())
+                .sum()
+        })
+        .collect();
+    // Each episode: the frames of every 5th step, labelled `truth`, in progress until the env's
+    // staged reward reached the stage's level, done from then on; the stage attempt's summary
+    // (the steps where each reward was reached) agrees.
+    let script = format!(
+        "import json, pyarrow.dataset as ds\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
+         info = json.load(open('{d}/meta/info.json'))\n\
+         out = {{'fps': info['fps'], 'sources': sorted(set(t['subtask.label_source']))}}\n\
+         for e in (0, 1):\n\
+         \x20   labels = [l for l, i in zip(t['subtask.in_progress'], t['episode_index']) if i == e]\n\
+         \x20   out[e] = [len(labels), labels.index(0), sum(labels)]\n\
+         print(json.dumps(out))",
+        d = ds.display()
+    );
+    let out = Command::new(python())
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["fps"], 10.0);
+    assert_eq!(got["sources"], serde_json::json!(["truth"]));
+    let summaries: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
+        .map(|e| &e["detail"])
+        .collect();
+    assert_eq!(summaries.len(), 2, "{summaries:?}");
+    for (e, level) in [(0usize, "2"), (1, "4")] {
+        let [frames, first_done, in_progress] =
+            [0, 1, 2].map(|k| got[e.to_string()][k].as_u64().unwrap());
+        assert_eq!(frames, steps[e].div_ceil(5), "episode {e}: {got}");
+        // The labels switch once, where the driver says the level was reached.
+        assert_eq!(in_progress, first_done, "episode {e}: {got}");
+        let d = summaries[e];
+        let reached = d["reached"][level].as_u64().unwrap() - d["start"].as_u64().unwrap();
+        assert_eq!(first_done, reached.div_ceil(5), "episode {e}: {d}");
+    }
 }

@@ -239,6 +239,13 @@ fn the_wire_schema_describes_the_vectors() {
     // The robot's messages, as the engine encodes them.
     let exec = wire::encode_execute(&[0.5; 28], 14);
     assert!(validator("ExecuteCommand").is_valid(&schema_json(&wire::parse(&exec).unwrap())));
+    let rec = seqrun::exec::Recording {
+        stage: "kinder#1",
+        prompt: "Pick up the kinder",
+        rows: &[1],
+    };
+    let exec = wire::encode_execute_recorded(&[0.5; 28], 14, rec);
+    assert!(validator("ExecuteCommand").is_valid(&schema_json(&wire::parse(&exec).unwrap())));
     let home = wire::encode_home(&[0.0; 14]);
     assert!(validator("HomeCommand").is_valid(&schema_json(&wire::parse(&home).unwrap())));
     let home = validator("HomeCommand");
@@ -256,6 +263,19 @@ fn the_wire_schema_describes_the_vectors() {
         assert!(!home.is_valid(&json), "the schema accepts {file}");
     }
     let ack = wire::encode_ack(&[]);
+    assert!(validator("Ack").is_valid(&schema_json(&wire::parse(&ack).unwrap())));
+    let frame = seqrun::exec::Frame {
+        obs: seqrun::exec::Observation {
+            state: vec![0.0; 14],
+            images: vec![seqrun::exec::Image {
+                name: "cam_high".into(),
+                shape: vec![3, 2, 2],
+                data: Bytes::from(vec![7u8; 12]),
+            }],
+        },
+        in_progress: Some(false),
+    };
+    let ack = wire::encode_frames(&[], &[frame]);
     assert!(validator("Ack").is_valid(&schema_json(&wire::parse(&ack).unwrap())));
     let stop = wire::encode_empty();
     assert!(validator("StopCommand").is_valid(&schema_json(&wire::parse(&stop).unwrap())));

@@ -1,0 +1,72 @@
+#!/usr/bin/env python3
+"""Fits a completion detector for the transfer-cube task on gym-aloha's MuJoCo ALOHA: records
+seeds with the oracle gate as LeRobot datasets (every executed step, labelled from the env's
+staged reward; the oracle holds on for `--hold` seconds after each step succeeded, so that
+both phases are well represented), then `seqrun head fit ... --detector` on them, written
+where `demo.py --gate detector` looks for it.
+
+    cargo build --release
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
+
+The fit holds out the last episodes (by seed) and prints the paper's Table I figures for the
+training and the held-out ones; the demo then gates seeds the detector never saw.
+
+Needs what demo.py needs.
+"""
+
+import argparse
+import glob
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import demo  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", choices=sorted(demo.TASKS), default="transfer")
+    ap.add_argument("--seeds", type=int, default=30)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--hold", type=float, default=1.0, help="seconds the oracle holds on after each step succeeded")
+    ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
+    ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
+    ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
+    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--fit-seed", type=int, default=0)
+    ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
+    ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
+    ap.add_argument("--seqrun", default=os.path.join(demo.ROOT, "target", "release", "seqrun"))
+    args = ap.parse_args()
+    if not os.path.exists(args.seqrun):
+        sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
+    os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
+    data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
+    try:
+        rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
+                                 image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None)
+        with tempfile.TemporaryDirectory() as tmp:
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
+                done, events, state, took = demo.episode(rec, seed, demo.TASKS[args.task], tmp)
+                success = bool(state and state["success"])
+                print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
+                      f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
+        datasets = sorted(glob.glob(os.path.join(data, "seed-*")), key=lambda d: int(d.rsplit("-", 1)[1]))
+        fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
+               "--epochs", str(args.epochs), "--seed", str(args.fit_seed), "-o", output]
+        print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]), flush=True)
+        return subprocess.run(fit).returncode
+    finally:
+        if not args.data:
+            shutil.rmtree(data, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
