@@ -1713,20 +1713,37 @@ impl Cx<'_> {
 
     /// `robot.cameras`: names, each once.
     fn cameras(&mut self, node: Option<&Node>) -> Option<Vec<String>> {
+        self.unique(
+            node,
+            "cameras",
+            ("camera", "listed", "second listing"),
+            |cx, n| cx.string(n, "camera"),
+        )
+    }
+
+    /// A list of names, each once (`outputs`, `robot.cameras`); absent is empty. `said`: what
+    /// a name is, how it was given, the label of a second one.
+    fn unique(
+        &mut self,
+        node: Option<&Node>,
+        field: &str,
+        (what, verb, label): (&str, &str, &str),
+        mut read: impl FnMut(&mut Self, &Node) -> Option<String>,
+    ) -> Option<Vec<String>> {
         let Some(node) = node else {
             return Some(Vec::new());
         };
-        let items = self.seq(node, "cameras")?;
+        let items = self.seq(node, field)?;
         let mut out: Vec<String> = Vec::new();
         let mut ok = true;
         for i in items {
-            match self.string(i, "camera") {
+            match read(self, i) {
                 Some(n) if out.contains(&n) => {
                     self.err(
                         "duplicate-id",
-                        format!("camera `{n}` is listed twice"),
+                        format!("{what} `{n}` is {verb} twice"),
                         i,
-                        "second listing",
+                        label,
                     );
                     ok = false;
                 }
@@ -1738,28 +1755,12 @@ impl Cx<'_> {
     }
 
     fn outputs(&mut self, node: Option<&Node>) -> Option<Vec<String>> {
-        let Some(node) = node else {
-            return Some(Vec::new());
-        };
-        let items = self.seq(node, "outputs")?;
-        let mut out: Vec<String> = Vec::new();
-        let mut ok = true;
-        for i in items {
-            match self.output_name(i) {
-                Some(n) if out.contains(&n) => {
-                    self.err(
-                        "duplicate-id",
-                        format!("output `{n}` is declared twice"),
-                        i,
-                        "second declaration",
-                    );
-                    ok = false;
-                }
-                Some(n) => out.push(n),
-                None => ok = false,
-            }
-        }
-        ok.then_some(out)
+        self.unique(
+            node,
+            "outputs",
+            ("output", "declared", "second declaration"),
+            |cx, n| cx.output_name(n),
+        )
     }
 
     fn recover(&mut self, node: Option<&Node>, arms: Option<&[String]>) -> Option<Option<Recover>> {

@@ -4,14 +4,22 @@ reads the simulation's true state from the driver (`<prefix>/aloha/state`) — a
 oracle, not a learned policy.
 
 For "Pick up the cube with the right arm" and "Hand the cube to the left arm" it plans
-waypoints from the scene as the stage starts and answers each inference with the next 50
-actions of the plan (end-effector space, 16 values: see scene.py), and a `p` from the true task
-stage: near 1 while its plan runs or the scene is not there yet, near 0 once the plan is done
-and the staged reward says the step succeeded (lifted; handed over).
+waypoints from the scene as each stage attempt starts (a new prompt, or a retry after the robot
+went home) and answers each inference with the next 50 actions of the plan (end-effector space,
+16 values: see scene.py; past its end the plan holds its last pose), and a `p` from the true
+task stage: near 1 while its plan runs or the scene is not there yet, near 0 once the plan is
+done and the staged reward says the step succeeded (lifted; handed over). `--no-p` answers with
+actions only, as openpi's servers do; `--hold S` keeps saying "in progress" S seconds longer.
+
+It answers on `<prefix>/vla/infer` over zenoh (`--listen`), or, with `--openpi HOST:PORT`, as an
+openpi websocket policy server (metadata frame first, then one msgpack_numpy frame each way,
+`GET /healthz`, a traceback as a text frame), so that `seqrun run --vla openpi` drives it as it
+would drive openpi's `serve_policy.py`. Either way it reads the true scene from the driver over
+zenoh (`--connect`).
 
     python3 examples/aloha_sim/expert.py --listen tcp/127.0.0.1:7449 --connect tcp/127.0.0.1:7448
 
-Needs: pip install gym-aloha eclipse-zenoh msgpack
+Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets for --openpi)
 """
 
 import argparse
@@ -20,10 +28,111 @@ import signal
 import sys
 import threading
 
-import numpy as np
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
+
+
+class Expert:
+    """The scripted policy: `infer(obs)` as openpi's policies have it."""
+
+    def __init__(self, session, prefix, horizon, no_p, hold_steps):
+        from scene import chunk, level, plan
+
+        self.chunk, self.level, self.plan = chunk, level, plan
+        self.session, self.prefix = session, prefix
+        self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
+        self.lock = threading.Lock()
+        self.current = {}  # the plan of the stage attempt in progress
+
+    def truth(self):
+        for r in self.session.get(f"{self.prefix}/aloha/state", timeout=5.0):
+            if r.ok is not None:
+                return unpackb(r.ok.payload.to_bytes())
+        raise RuntimeError("the driver does not answer on aloha/state")
+
+    def infer(self, obs):
+        with self.lock:
+            prompt = obs.get("prompt", "")
+            state = self.truth()
+            current = self.current
+            # A new plan from the scene for each stage attempt: a new prompt, or the same one
+            # again after the robot went home (a retry), or after the oracle said done.
+            if current.get("prompt") != prompt or current.get("homes") != state["homes"] or current.get("done"):
+                left, right, length = self.plan(prompt, state)
+                current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
+                               homes=state["homes"], done=False)
+            t = state["steps"] - current["start"]
+            finished = t >= current["length"] + self.hold_steps and state["reward"] >= self.level(prompt)
+            reply = {"actions": self.chunk(current["left"], current["right"], t, self.horizon),
+                     "oracle": {"plan_step": int(t), "reward": state["reward"],
+                                "cube": [round(c, 4) for c in state["cube"]]}}
+            if not self.no_p:
+                reply["p"] = 0.05 if finished else 0.95
+                current["done"] = finished
+            return reply
+
+
+def serve_zenoh(expert, session, prefix):
+    def on_query(query):
+        try:
+            query.reply(query.key_expr, packb(expert.infer(unpackb(query.payload.to_bytes()))))
+        except Exception as e:
+            query.reply_err(packb({"error": str(e), "kind": type(e).__name__}))
+
+    queryable = session.declare_queryable(f"{prefix}/vla/infer", on_query)
+    print(f"aloha expert: answering on {prefix}/vla/infer (a privileged oracle)", flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait()
+    queryable.undeclare()
+
+
+def serve_openpi(expert, address):
+    """openpi's websocket policy protocol, as its `WebsocketPolicyServer` speaks it."""
+    import asyncio
+    import http
+    import traceback
+
+    import websockets
+    import websockets.asyncio.server as ws_server
+    import websockets.frames
+    from openpi_client import msgpack_numpy
+
+    host, _, port = address.rpartition(":")
+    packer = msgpack_numpy.Packer()
+
+    def health(connection, request):
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        return None
+
+    async def handler(ws):
+        await ws.send(packer.pack({"policy": "aloha expert (a privileged oracle)", "action_horizon": expert.horizon}))
+        while True:
+            try:
+                obs = msgpack_numpy.unpackb(await ws.recv())
+                reply = await asyncio.to_thread(expert.infer, obs)
+                await ws.send(packer.pack(reply))
+            except websockets.ConnectionClosed:
+                break
+            except Exception:
+                await ws.send(traceback.format_exc())
+                await ws.close(code=websockets.frames.CloseCode.INTERNAL_ERROR, reason="Internal server error")
+                raise
+
+    async def main():
+        async with ws_server.serve(handler, host or "127.0.0.1", int(port), compression=None, max_size=None,
+                                   process_request=health) as server:
+            print(f"aloha expert: answering on ws://{address} (openpi's protocol; a privileged oracle)", flush=True)
+            loop = asyncio.get_running_loop()
+            stopping = loop.create_future()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, lambda: stopping.done() or stopping.set_result(None))
+            await stopping
+            server.close()
+
+    asyncio.run(main())
 
 
 def main():
@@ -32,52 +141,25 @@ def main():
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--prefix", default="seqrun")
     ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--openpi", metavar="HOST:PORT", help="serve openpi's websocket protocol here instead of zenoh")
+    ap.add_argument("--no-p", action="store_true",
+                    help="answer with actions only, as openpi's servers do: the engine's detector (or a budget) gates")
+    ap.add_argument("--hold", type=float, default=0.0,
+                    help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
+                         "(recording: so that done frames are well represented)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-    from scene import chunk, plan
-
     session = zenoh_session(args.listen, args.connect)
-    p = args.prefix.rstrip("/")
-    lock = threading.Lock()
-    current = {}  # the plan of the stage in progress
-
-    def truth():
-        for r in session.get(f"{p}/aloha/state", timeout=5.0):
-            if r.ok is not None:
-                return unpackb(r.ok.payload.to_bytes())
-        raise RuntimeError("the driver does not answer on aloha/state")
-
-    def on_query(query):
-        with lock:
-            try:
-                obs = unpackb(query.payload.to_bytes())
-                prompt = obs.get("prompt", "")
-                state = truth()
-                if current.get("prompt") != prompt or current.get("done"):
-                    left, right, length = plan(prompt, state)
-                    current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"], done=False)
-                t = state["steps"] - current["start"]
-                goal = 2 if "pick" in prompt.lower() else 4
-                finished = t >= current["length"] and state["reward"] >= goal
-                p_value = 0.05 if finished else 0.95
-                if finished:
-                    current["done"] = True
-                actions = chunk(current["left"], current["right"], t, args.horizon)
-                reply = {"actions": actions, "p": p_value,
-                         "oracle": {"plan_step": int(t), "reward": state["reward"], "cube": [round(c, 4) for c in state["cube"]]}}
-                query.reply(query.key_expr, packb(reply))
-            except Exception as e:
-                query.reply_err(packb({"error": str(e), "kind": type(e).__name__}))
-
-    queryable = session.declare_queryable(f"{p}/vla/infer", on_query)
-    print(f"aloha expert: answering on {p}/vla/infer (a privileged oracle)", flush=True)
-    done = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: done.set())
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    done.wait()
-    queryable.undeclare()
-    session.close()
+    prefix = args.prefix.rstrip("/")
+    expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)))
+    try:
+        if args.openpi:
+            serve_openpi(expert, args.openpi)
+        else:
+            serve_zenoh(expert, session, prefix)
+    finally:
+        session.close()
     return 0
 
 

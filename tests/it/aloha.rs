@@ -37,14 +37,18 @@ fn expert_with(port: u16, driver: u16, extra: &[&str]) -> Peer {
     )
 }
 
-#[test]
-fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over() {
-    let dir = tempfile::tempdir().unwrap();
-    let (dport, eport) = (free_port(), free_port());
-    let _driver = driver(dport, 0);
-    let _expert = expert(eport, dport);
-    let trace = dir.path().join("t.jsonl");
-    let o = engine(&[
+/// `seqrun run` of the transfer task against the driver and the expert on these ports.
+fn transfer(
+    dport: u16,
+    eport: u16,
+    trace: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let (d, e) = (
+        format!("tcp/127.0.0.1:{dport}"),
+        format!("tcp/127.0.0.1:{eport}"),
+    );
+    let mut args = vec![
         "run",
         "examples/aloha_sim/transfer.yaml",
         "--vla",
@@ -52,13 +56,25 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         "--robot",
         "zenoh",
         "--connect",
-        &format!("tcp/127.0.0.1:{dport}"),
+        &d,
         "--connect",
-        &format!("tcp/127.0.0.1:{eport}"),
+        &e,
         "-q",
         "--trace",
         trace.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    engine(&args)
+}
+
+#[test]
+fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dport, eport) = (free_port(), free_port());
+    let _driver = driver(dport, 0);
+    let _expert = expert(eport, dport);
+    let trace = dir.path().join("t.jsonl");
+    let o = transfer(dport, eport, &trace, &[]);
     assert_eq!(
         o.status.code(),
         Some(0),
@@ -127,25 +143,12 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
     let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
     let trace = dir.path().join("t.jsonl");
     let ds = dir.path().join("ds");
-    let o = engine(&[
-        "run",
-        "examples/aloha_sim/transfer.yaml",
-        "--vla",
-        "zenoh",
-        "--robot",
-        "zenoh",
-        "--connect",
-        &format!("tcp/127.0.0.1:{dport}"),
-        "--connect",
-        &format!("tcp/127.0.0.1:{eport}"),
-        "-q",
-        "--trace",
-        trace.to_str().unwrap(),
-        "--record",
-        ds.to_str().unwrap(),
-        "--record-every",
-        "5",
-    ]);
+    let o = transfer(
+        dport,
+        eport,
+        &trace,
+        &["--record", ds.to_str().unwrap(), "--record-every", "5"],
+    );
     // Recording does not change the run: it completes as unrecorded.
     assert_eq!(
         o.status.code(),
