@@ -93,6 +93,46 @@ fn a_simulated_run_is_a_dataset_with_every_step_and_labels_from_ground_truth() {
 }
 
 #[test]
+fn record_every_keeps_every_nth_executed_step_of_each_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let (o, dataset) = record(
+        "tasks/candy.yaml",
+        dir.path(),
+        &["--seed", "3", "--record-every", "5"],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = crate::common::events(&dir.path().join("t.jsonl"));
+    let mut steps: Vec<(String, u64)> = Vec::new();
+    for e in ev.iter().filter(|e| e["event"] == "actions") {
+        let stage = e["stage"].as_str().unwrap().to_owned();
+        let n = e["steps"].as_u64().unwrap();
+        match steps.last_mut() {
+            Some((s, total)) if *s == stage => *total += n,
+            _ => steps.push((stage, n)),
+        }
+    }
+    let script = format!(
+        "import json, collections, pyarrow.dataset as ds\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
+         c = collections.Counter(t['episode_index'])\n\
+         print(json.dumps([json.load(open('{d}/meta/info.json'))['fps']] + [c[e] for e in sorted(c)]))",
+        d = dataset.display()
+    );
+    let got: Vec<f64> = serde_json::from_str(python_script(&script).trim()).unwrap();
+    // 50 Hz control, every 5th step: 10 frames a second; per episode a frame for steps
+    // 0, 5, 10, ... of its executed steps.
+    assert_eq!(got[0], 10.0);
+    let frames: Vec<u64> = got[1..].iter().map(|&n| n as u64).collect();
+    let expected: Vec<u64> = steps.iter().map(|(_, n)| n.div_ceil(5)).collect();
+    assert_eq!(frames, expected, "{steps:?}");
+}
+
+#[test]
 fn pipelined_runs_record_every_step_too() {
     let dir = tempfile::tempdir().unwrap();
     let task = candy_with(dir.path(), "  inference: pipelined");
