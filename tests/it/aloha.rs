@@ -180,16 +180,8 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
          print(json.dumps(out))",
         d = ds.display()
     );
-    let out = Command::new(python())
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let got: serde_json::Value =
+        serde_json::from_str(crate::common::python_script(&script).trim()).unwrap();
     assert_eq!(got["fps"], 10.0);
     assert_eq!(got["sources"], serde_json::json!(["truth"]));
     let summaries: Vec<&serde_json::Value> = ev

@@ -16,6 +16,20 @@ use seqrun::trace::{Event, Memory, Summary, Tracer};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 
+/// Runs a Python script (`python -c`) to its end and returns what it printed; it must succeed.
+pub fn python_script(script: &str) -> String {
+    let out = Command::new(python())
+        .args(["-c", script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 /// Runs the seqrun binary to its end, colours off.
 pub fn seqrun(args: &[&str]) -> Output {
     Command::new(BIN)

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{BIN, PACE, candy_with, engine, python, wait_exit};
+use crate::common::{BIN, PACE, candy_with, engine, python, python_script, wait_exit};
 
 /// Checks the dataset against the trace with pyarrow; `partial` for a killed run.
 fn check(dataset: &Path, trace: &Path, partial: bool) -> String {
@@ -23,20 +23,6 @@ fn check(dataset: &Path, trace: &Path, partial: bool) -> String {
         String::from_utf8_lossy(&o.stderr)
     );
     String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// Runs a Python script (pyarrow's view of a dataset) that must succeed; its output.
-fn python_script(script: &str) -> String {
-    let out = Command::new(python())
-        .args(["-c", script])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 fn record(task: &str, dir: &Path, extra: &[&str]) -> (std::process::Output, std::path::PathBuf) {
