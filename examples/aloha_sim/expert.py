@@ -28,8 +28,15 @@ import signal
 import sys
 import threading
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
+
+
+# The handover's approach (scene.plan: the left gripper beside the cube by step 80) follows a
+# cube that moves, until this step.
+TRACK_UNTIL = 80
 
 
 class Expert:
@@ -62,6 +69,14 @@ class Expert:
                 current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
                                homes=state["homes"], done=False)
             t = state["steps"] - current["start"]
+            moved = float(np.linalg.norm(np.subtract(state["cube"], current.get("cube", state["cube"]))))
+            current["cube"] = state["cube"]
+            if "hand" in prompt.lower() and 0 < t < TRACK_UNTIL and moved > 0.005:
+                # While the cube still swings in the right gripper (the homing that ended the
+                # pick may have just carried it to the meeting point), the left gripper's
+                # approach follows it.
+                left, _, _ = self.plan(prompt, state)
+                current["left"] = [(t, np.asarray(state["command"][:8]))] + [(k, q) for k, q in left if k > t]
             finished = t >= current["length"] + self.hold_steps and state["reward"] >= self.level(prompt)
             reply = {"actions": self.chunk(current["left"], current["right"], t, self.horizon),
                      "oracle": {"plan_step": int(t), "reward": state["reward"],

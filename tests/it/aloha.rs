@@ -1,16 +1,22 @@
 //! seqrun on physics it did not write: gym-aloha's MuJoCo ALOHA behind the robot protocol
 //! (`examples/aloha_sim/driver.py`), a scripted expert as the VLA (`expert.py`, a privileged
-//! oracle), the transfer-cube task as two stages.
+//! oracle), the transfer-cube task as two stages; a recording labelled by the env; and a
+//! completion detector fitted on recorded episodes gating the task when the expert sends no
+//! `p`, over zenoh and over openpi's websocket protocol.
 
 use std::process::Command;
 
 use crate::common::{Peer, engine, events, free_port, python, start};
 
 fn driver(port: u16, seed: u32) -> Peer {
+    driver_sized(port, seed, "96x128")
+}
+
+fn driver_sized(port: u16, seed: u32, image: &str) -> Peer {
     let mut cmd = Command::new(python());
     cmd.args(["examples/aloha_sim/driver.py", "--listen"])
         .arg(format!("tcp/127.0.0.1:{port}"))
-        .args(["--seed", &seed.to_string()]);
+        .args(["--seed", &seed.to_string(), "--image", image]);
     start(
         cmd,
         "examples/aloha_sim/driver.py",
@@ -199,5 +205,155 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
         let d = summaries[e];
         let reached = d["reached"][level].as_u64().unwrap() - d["start"].as_u64().unwrap();
         assert_eq!(first_done, reached.div_ceil(5), "episode {e}: {d}");
+    }
+}
+
+#[test]
+fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_no_p() {
+    let dir = tempfile::tempdir().unwrap();
+    // Seeds 1-3 recorded with the oracle gate (holding on a second after each step succeeded),
+    // every 5th step, at a small image size, labelled by the env's staged reward.
+    let mut fit: Vec<String> = vec!["head".into(), "fit".into()];
+    for seed in [1, 2, 3] {
+        let (dport, eport) = (free_port(), free_port());
+        let _driver = driver_sized(dport, seed, "48x64");
+        let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
+        let ds = dir.path().join(format!("seed-{seed}"));
+        let o = transfer(
+            dport,
+            eport,
+            &dir.path().join(format!("rec-{seed}.jsonl")),
+            &["--record", ds.to_str().unwrap(), "--record-every", "5"],
+        );
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        fit.push(ds.to_str().unwrap().to_owned());
+    }
+    let det = dir.path().join("transfer.safetensors");
+    fit.extend(
+        [
+            "--detector",
+            "--image",
+            "24x32",
+            "-o",
+            det.to_str().unwrap(),
+        ]
+        .map(str::to_owned),
+    );
+    let args: Vec<&str> = fit.iter().map(String::as_str).collect();
+    let o = crate::common::seqrun(&args);
+    let report = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{report}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        report.contains(" truth") && !report.contains(" transition"),
+        "{report}"
+    );
+    let task = dir.path().join("transfer-detector.yaml");
+    std::fs::write(
+        &task,
+        std::fs::read_to_string("examples/aloha_sim/transfer.yaml")
+            .unwrap()
+            .replace(
+                "defaults:\n",
+                &format!("defaults:\n  detector: {}\n", det.display()),
+            ),
+    )
+    .unwrap();
+    // Seed 0, which the detector never saw; the expert sends actions only, over zenoh and as
+    // an openpi websocket policy server.
+    for openpi in [false, true] {
+        let (dport, port) = (free_port(), free_port());
+        let _driver = driver_sized(dport, 0, "48x64");
+        let mut cmd = Command::new(python());
+        cmd.args(["examples/aloha_sim/expert.py", "--no-p", "--connect"])
+            .arg(format!("tcp/127.0.0.1:{dport}"));
+        let vla = if openpi {
+            cmd.arg("--openpi").arg(format!("127.0.0.1:{port}"));
+            vec![
+                "--vla".to_owned(),
+                "openpi".into(),
+                "--vla-url".into(),
+                format!("ws://127.0.0.1:{port}"),
+            ]
+        } else {
+            cmd.arg("--listen").arg(format!("tcp/127.0.0.1:{port}"));
+            vec![
+                "--vla".to_owned(),
+                "zenoh".into(),
+                "--connect".into(),
+                format!("tcp/127.0.0.1:{port}"),
+            ]
+        };
+        let _expert = start(
+            cmd,
+            "examples/aloha_sim/expert.py",
+            "aloha expert: answering",
+        );
+        let trace = dir.path().join(format!("gated-{openpi}.jsonl"));
+        let d = format!("tcp/127.0.0.1:{dport}");
+        let mut args = vec![
+            "run",
+            task.to_str().unwrap(),
+            "--robot",
+            "zenoh",
+            "--connect",
+            &d,
+            "-q",
+            "--trace",
+            trace.to_str().unwrap(),
+        ];
+        args.extend(vla.iter().map(String::as_str));
+        let o = engine(&args);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "openpi {openpi}: {}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        let ev = events(&trace);
+        let inferences: Vec<&serde_json::Value> =
+            ev.iter().filter(|e| e["event"] == "inference").collect();
+        assert!(!inferences.is_empty());
+        for e in &inferences {
+            assert_eq!(e["p_source"], "detector", "{e}");
+            assert!(e.get("p_reply").is_none(), "the expert sent a p: {e}");
+        }
+        let transitions: Vec<(&str, &str)> = ev
+            .iter()
+            .filter(|e| e["event"] == "transition")
+            .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+            .collect();
+        assert_eq!(
+            transitions,
+            [("pick", "completion"), ("handover", "completion")]
+        );
+        // The env's own signal: the staged reward reached 4, the cube was handed over; and no
+        // stage was left before the reward reached its level (the driver's attempt summaries).
+        let summaries: Vec<&serde_json::Value> = ev
+            .iter()
+            .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
+            .map(|e| &e["detail"])
+            .collect();
+        assert!(
+            ev.iter()
+                .any(|e| e["event"] == "truth"
+                    && e["what"].as_str().unwrap().starts_with("reached 4")),
+            "openpi {openpi}: {summaries:?}"
+        );
+        for (d, level) in summaries.iter().zip(["2", "4"]) {
+            let reached = d["reached"][level].as_u64();
+            assert!(
+                reached.is_some_and(|r| r <= d["stopped"].as_u64().unwrap()),
+                "openpi {openpi}: left early: {d}"
+            );
+        }
     }
 }
