@@ -50,21 +50,28 @@ fn transfer(
     trace: &std::path::Path,
     extra: &[&str],
 ) -> std::process::Output {
-    let (d, e) = (
-        format!("tcp/127.0.0.1:{dport}"),
-        format!("tcp/127.0.0.1:{eport}"),
-    );
+    let e = format!("tcp/127.0.0.1:{eport}");
+    let mut vla = vec!["--vla", "zenoh", "--connect", &e];
+    vla.extend_from_slice(extra);
+    run_on_driver("examples/aloha_sim/transfer.yaml", dport, trace, &vla)
+}
+
+/// `seqrun run TASK` against the driver on `dport`, with the VLA (and anything else) `extra`
+/// names.
+fn run_on_driver(
+    task: &str,
+    dport: u16,
+    trace: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let d = format!("tcp/127.0.0.1:{dport}");
     let mut args = vec![
         "run",
-        "examples/aloha_sim/transfer.yaml",
-        "--vla",
-        "zenoh",
+        task,
         "--robot",
         "zenoh",
         "--connect",
         &d,
-        "--connect",
-        &e,
         "-q",
         "--trace",
         trace.to_str().unwrap(),
@@ -298,20 +305,8 @@ fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_n
             "aloha expert: answering",
         );
         let trace = dir.path().join(format!("gated-{openpi}.jsonl"));
-        let d = format!("tcp/127.0.0.1:{dport}");
-        let mut args = vec![
-            "run",
-            task.to_str().unwrap(),
-            "--robot",
-            "zenoh",
-            "--connect",
-            &d,
-            "-q",
-            "--trace",
-            trace.to_str().unwrap(),
-        ];
-        args.extend(vla.iter().map(String::as_str));
-        let o = engine(&args);
+        let vla: Vec<&str> = vla.iter().map(String::as_str).collect();
+        let o = run_on_driver(task.to_str().unwrap(), dport, &trace, &vla);
         assert_eq!(
             o.status.code(),
             Some(0),
