@@ -1089,6 +1089,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 &faults,
                 dof,
                 signal.as_ref(),
+                stage.budget.is_some(),
                 scored,
             ) {
                 Ok(r) => r,
@@ -1693,6 +1694,7 @@ fn accept(
     faults: &crate::compile::FaultHandling,
     dof: usize,
     signal: Option<&Signal>,
+    on_budget: bool,
     scored: Option<Result<Scored, VlaError>>,
 ) -> Result<(Reply, Gated), VlaError> {
     let Some(r) = raw else {
@@ -1717,7 +1719,7 @@ fn accept(
         ));
     }
     let mut r = check_reply(r, dof)?;
-    let g = gated_p(&mut r, signal, scored)?;
+    let g = gated_p(&mut r, signal, on_budget, scored)?;
     Ok((r, g))
 }
 
@@ -1757,9 +1759,12 @@ fn detect(
 
 /// With a detector, its `p` for the observation (and its named outputs, which take the place
 /// of the reply's of the same names); with a head and features, the head's; else the reply's.
+/// A stage on a time budget needs no `p` (the budget completes it): a reply without one is
+/// taken as in progress, `p` 1 with `p_source: budget`.
 fn gated_p(
     r: &mut Reply,
     signal: Option<&Signal>,
+    on_budget: bool,
     scored: Option<Result<Scored, VlaError>>,
 ) -> Result<Gated, VlaError> {
     if let Some(s) = scored {
@@ -1788,6 +1793,10 @@ fn gated_p(
                 source: Some("head"),
             })
             .map_err(|e| VlaError::malformed("features", e.to_string())),
+        _ if r.p.is_none() && on_budget => Ok(Gated {
+            p: 1.0,
+            source: Some("budget"),
+        }),
         _ => r.p.map(|p| Gated { p, source: None }).ok_or_else(|| {
             VlaError::malformed(
                 "p",

@@ -253,6 +253,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 &faults,
                 dof,
                 signal.as_ref(),
+                stage.budget.is_some(),
                 scored,
             ) {
                 Ok(r) => r,
