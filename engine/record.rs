@@ -781,6 +781,8 @@ pub struct DatasetInfo {
     /// The cameras (`observation.images.NAME`), in the data files' column order.
     pub cameras: Vec<String>,
     pub state_dim: usize,
+    /// Frames per second (`fps` of `meta/info.json`).
+    pub fps: f64,
     pub frames: usize,
     /// How the frames' labels were made (`truth`, `operator`, `transition`), with their counts.
     pub label_sources: BTreeMap<String, usize>,
@@ -812,9 +814,14 @@ pub fn dataset_info(dir: &Path) -> io::Result<DatasetInfo> {
                 path.display()
             ))
         })? as usize;
+    let fps = info["fps"]
+        .as_f64()
+        .filter(|f| f.is_finite() && *f > 0.0)
+        .ok_or_else(|| bad(format!("{}: no positive `fps`", path.display())))?;
     Ok(DatasetInfo {
         cameras,
         state_dim,
+        fps,
         frames: 0,
         label_sources: BTreeMap::new(),
     })

@@ -2,7 +2,8 @@
 //! the size the robot sends them and 14 state values, timed over many calls on this thread.
 //! The detector's weights are random (the cost does not depend on their values); each call
 //! downscales the three images inside the detector and runs the network, as the engine does.
-//! Prints the median and the 99th percentile per camera size.
+//! Prints the median and the 99th percentile per camera size, for the small network and for
+//! a frozen SigLIP encoder (the tests' tiny one, and one of SigLIP base/16's size).
 //!
 //! Run with `RAYON_NUM_THREADS=1 cargo run --release --example detector_cost` (one core: candle's
 //! CPU kernels use rayon's threads otherwise).
@@ -11,8 +12,23 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use seqrun::signal::detector::{Config, Detector, ImageRef, Net};
+use seqrun::signal::encoder;
 
 const CAMERAS: [&str; 3] = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
+
+/// Weights with a pattern (the cost does not depend on their values).
+fn pattern(cfg: &Config) -> Vec<Tensor> {
+    cfg.tensors()
+        .into_iter()
+        .map(|(_, shape)| {
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 500.0)
+                .collect();
+            Tensor::from_vec(v, shape, &Device::Cpu).expect("a tensor")
+        })
+        .collect()
+}
 
 fn detector(input: [usize; 2]) -> Detector {
     let cfg = Config::new(
@@ -22,69 +38,118 @@ fn detector(input: [usize; 2]) -> Detector {
         vec!["Pick up the cube".into(), "Hand it over".into()],
         vec!["p".into()],
     );
-    let params = cfg
-        .tensors()
-        .into_iter()
-        .map(|(_, shape)| {
-            let n: usize = shape.iter().product();
-            let v: Vec<f32> = (0..n)
-                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 500.0)
-                .collect();
-            Tensor::from_vec(v, shape, &Device::Cpu).expect("a tensor")
+    let params = pattern(&cfg);
+    Detector::new(
+        cfg,
+        Net {
+            params,
+            encoder: None,
+        },
+    )
+    .expect("a detector")
+}
+
+/// A detector over a randomly initialised SigLIP vision tower of these settings, loaded the
+/// way the fit loads a downloaded checkpoint.
+fn encoder_detector(enc: &encoder::EncoderConfig) -> Detector {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    encoder::write_random_checkpoint(dir.path(), enc, 1).expect("a checkpoint");
+    let tower = encoder::Encoder::from_checkpoint(dir.path()).expect("the checkpoint loads");
+    let cfg = Config::with_encoder(
+        enc.clone(),
+        CAMERAS.iter().map(|c| c.to_string()).collect(),
+        14,
+        vec!["Pick up the cube".into(), "Hand it over".into()],
+        vec!["p".into()],
+    );
+    let params = pattern(&cfg);
+    Detector::new(
+        cfg,
+        Net {
+            params,
+            encoder: Some(std::sync::Arc::new(tower)),
+        },
+    )
+    .expect("a detector")
+}
+
+/// Times `score` on three cameras of `shape`: `calls` calls after a few to warm up.
+fn time(det: &Detector, shape: &[usize], calls: usize, label: &str) {
+    let state: Vec<f32> = (0..14).map(|i| i as f32 / 14.0).collect();
+    let n: usize = shape.iter().product();
+    let images: Vec<Vec<u8>> = (0..3)
+        .map(|c| (0..n).map(|i| ((i * 7 + c * 31) % 251) as u8).collect())
+        .collect();
+    let refs: Vec<ImageRef<'_>> = CAMERAS
+        .iter()
+        .zip(&images)
+        .map(|(name, data)| ImageRef { name, shape, data })
+        .collect();
+    let mut sink = 0.0;
+    for _ in 0..(calls / 40).max(2) {
+        sink += det.score(&state, &refs, "Pick up the cube").expect("p").p;
+    }
+    let mut times: Vec<f64> = (0..calls)
+        .map(|_| {
+            let t = Instant::now();
+            sink += det.score(&state, &refs, "Pick up the cube").expect("p").p;
+            t.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    Detector::new(cfg, Net { params }).expect("a detector")
+    times.sort_by(f64::total_cmp);
+    let [h, w] = det.config().input;
+    println!(
+        "{label}, 3 cameras at {}, input {h}x{w}: median {:.3} ms, p99 {:.3} ms over {} calls ({sink:.1})",
+        shape_label(shape),
+        times[times.len() / 2],
+        times[(times.len() * 99 / 100).min(times.len() - 1)],
+        times.len()
+    );
+}
+
+fn shape_label(shape: &[usize]) -> String {
+    match shape {
+        [3, h, w] => format!("{h}×{w} CHW"),
+        [h, w, _] => format!("{h}×{w} HWC"),
+        _ => format!("{shape:?}"),
+    }
 }
 
 fn main() {
-    let state: Vec<f32> = (0..14).map(|i| i as f32 / 14.0).collect();
-    for (input, shape, label) in [
-        (
-            [24, 32],
-            vec![3, 96, 128],
-            "96×128 CHW (the MuJoCo driver's default)",
-        ),
-        (
-            [24, 32],
-            vec![3, 224, 224],
-            "224×224 CHW (openpi's ALOHA layout)",
-        ),
-        ([24, 32], vec![480, 640, 3], "480×640 HWC (ALOHA's cameras)"),
-        ([48, 64], vec![3, 224, 224], "224×224 CHW"),
+    for (input, shape) in [
+        ([24, 32], vec![3, 96, 128]),
+        ([24, 32], vec![3, 224, 224]),
+        ([24, 32], vec![480, 640, 3]),
+        ([48, 64], vec![3, 224, 224]),
     ] {
-        let det = detector(input);
-        let n: usize = shape.iter().product();
-        let images: Vec<Vec<u8>> = (0..3)
-            .map(|c| (0..n).map(|i| ((i * 7 + c * 31) % 251) as u8).collect())
-            .collect();
-        let refs: Vec<ImageRef<'_>> = CAMERAS
-            .iter()
-            .zip(&images)
-            .map(|(name, data)| ImageRef {
-                name,
-                shape: &shape,
-                data,
-            })
-            .collect();
-        let mut sink = 0.0;
-        for _ in 0..50 {
-            sink += det.score(&state, &refs, "Pick up the cube").expect("p").p;
-        }
-        let mut times: Vec<f64> = (0..2000)
-            .map(|_| {
-                let t = Instant::now();
-                sink += det.score(&state, &refs, "Pick up the cube").expect("p").p;
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .collect();
-        times.sort_by(f64::total_cmp);
-        println!(
-            "detector, 3 cameras at {label}, input {}x{}: median {:.3} ms, p99 {:.3} ms over {} calls ({sink:.1})",
-            input[0],
-            input[1],
-            times[times.len() / 2],
-            times[times.len() * 99 / 100],
-            times.len()
+        time(&detector(input), &shape, 2000, "small network");
+    }
+    let tiny = encoder_detector(&encoder::tiny());
+    for shape in [vec![3, 96, 128], vec![3, 224, 224]] {
+        time(
+            &tiny,
+            &shape,
+            2000,
+            "tiny SigLIP encoder (2 layers, width 32)",
+        );
+    }
+    // The real tower's size (SigLIP base/16 at 224 pixels, 86 M parameters), random weights:
+    // what a downloaded checkpoint costs per observation (`SEQRUN_BENCH_BASE=0` skips it).
+    if std::env::var("SEQRUN_BENCH_BASE").as_deref() != Ok("0") {
+        let base = encoder::EncoderConfig {
+            hidden_size: 768,
+            intermediate_size: 3072,
+            num_hidden_layers: 12,
+            num_attention_heads: 12,
+            image_size: 224,
+            patch_size: 16,
+            ..encoder::tiny()
+        };
+        time(
+            &encoder_detector(&base),
+            &[3, 224, 224],
+            10,
+            "SigLIP base/16 encoder",
         );
     }
 }

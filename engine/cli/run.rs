@@ -1280,6 +1280,29 @@ pub struct FitArgs {
         requires = "detector"
     )]
     image: String,
+    /// Detector: a frozen pretrained image encoder instead of the small network, a SigLIP
+    /// vision tower as Hugging Face lays a checkpoint out (a directory with `model.safetensors`
+    /// and `config.json`, or the safetensors file with `config.json` beside it). Each camera is
+    /// resized to the encoder's input; only the layers after it are fitted, and the detector
+    /// file keeps its own copy of the encoder.
+    #[arg(
+        long,
+        value_name = "PATH",
+        requires = "detector",
+        conflicts_with = "image"
+    )]
+    encoder: Option<PathBuf>,
+    /// Detector: a frame counts as done only once its label has said done for this many
+    /// seconds of its episode in a row (the first ones are fitted as in progress), so the
+    /// detector says done that much later and its errors near the boundary do not make it
+    /// early.
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        requires = "detector"
+    )]
+    settle: f64,
     /// Detector: only these cameras (repeatable) [default: every camera of the dataset].
     #[arg(long = "camera", value_name = "NAME", requires = "detector")]
     cameras: Vec<String>,
@@ -1303,9 +1326,10 @@ pub fn fit(a: FitArgs) -> u8 {
         || a.learning_rate.is_some_and(|l| !l.is_finite() || l <= 0.0)
         || a.epochs == Some(0)
         || a.batch == 0
+        || !(a.settle.is_finite() && a.settle >= 0.0)
     {
         eprintln!(
-            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1"
+            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1, --settle not negative"
         );
         return EXIT_INVALID;
     }
@@ -1427,7 +1451,23 @@ fn fit_detector(a: &FitArgs) -> u8 {
         a.cameras.clone()
     };
     let state_dim = if a.no_state { 0 } else { info.state_dim };
-    let mut ex = Examples::new(input, cameras, state_dim);
+    let mut ex = match &a.encoder {
+        None => Examples::new(input, cameras, state_dim),
+        Some(path) => {
+            if cameras.is_empty() {
+                eprintln!("error: --encoder: the dataset has no camera");
+                return EXIT_INVALID;
+            }
+            match crate::signal::encoder::Encoder::from_checkpoint(path) {
+                Ok(enc) => Examples::with_encoder(std::sync::Arc::new(enc), cameras, state_dim),
+                Err(e) => {
+                    eprintln!("error: --encoder: {e}");
+                    return EXIT_INVALID;
+                }
+            }
+        }
+    };
+    let input = ex.input;
     let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
     let mut sources: std::collections::BTreeMap<String, usize> = Default::default();
     for (k, dir) in a.data.iter().enumerate() {
@@ -1473,7 +1513,31 @@ fn fit_detector(a: &FitArgs) -> u8 {
         }
     }
     reading.finish_and_clear();
+    let settled = if a.settle > 0.0 {
+        let frames = (a.settle * info.fps).round() as usize;
+        let n = ex.settle(frames);
+        Some(format!(
+            "; settle {} s: the first {frames} done frames of each run of them fitted as in progress ({n} frames)",
+            a.settle
+        ))
+    } else {
+        None
+    };
     let sources: Vec<String> = sources.iter().map(|(k, n)| format!("{n} {k}")).collect();
+    if let Some(path) = &a.encoder
+        && let Some(enc) = ex.encoder()
+    {
+        let c = enc.config();
+        println!(
+            "through the frozen SigLIP encoder of {} ({} layers, width {}, {}x{} pixels in patches of {}); only the layers after it are fitted",
+            path.display(),
+            c.num_hidden_layers,
+            c.hidden_size,
+            c.image_size,
+            c.image_size,
+            c.patch_size
+        );
+    }
     println!(
         "{} frames of {} prompts, cameras {} at {}x{}, {} state values; labels: {}",
         ex.len(),
@@ -1490,7 +1554,7 @@ fn fit_detector(a: &FitArgs) -> u8 {
             "unknown source".to_owned()
         } else {
             sources.join(", ")
-        }
+        } + settled.as_deref().unwrap_or("")
     );
     let defaults = fit::FitOptions::default();
     let opts = fit::FitOptions {

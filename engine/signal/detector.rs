@@ -24,9 +24,12 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
+
+use super::encoder::{Encoder, EncoderConfig};
 
 /// One camera image as the robot sent it: RGB, `[3, H, W]` or `[H, W, 3]`, u8.
 #[derive(Debug, Clone, Copy)]
@@ -38,8 +41,10 @@ pub struct ImageRef<'a> {
 
 /// The metadata key of the configuration.
 pub const META_KEY: &str = "seqrun.detector";
-/// The architecture this module implements.
+/// The small network's architecture.
 pub const ARCHITECTURE: &str = "conv3-mlp";
+/// The architecture over a frozen pretrained encoder ([`super::encoder`]).
+pub const ENCODER_ARCHITECTURE: &str = "siglip-mlp";
 pub const VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
@@ -77,7 +82,7 @@ pub struct Config {
     pub prompts: Vec<String>,
     /// Its outputs per prompt, `p` first.
     pub outputs: Vec<String>,
-    /// Channels of the three convolutions.
+    /// Channels of the three convolutions (`conv3-mlp`; kept, unused, by `siglip-mlp`).
     pub channels: [usize; 3],
     /// Width of the hidden layer.
     pub hidden: usize,
@@ -87,6 +92,9 @@ pub struct Config {
     /// Pixels (0–255 scaled to 0–1) are normalised as `(x - mean) / std`.
     pub image_mean: f32,
     pub image_std: f32,
+    /// `siglip-mlp`: the frozen encoder each camera goes through instead of the convolutions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<EncoderConfig>,
 }
 
 impl Config {
@@ -112,6 +120,26 @@ impl Config {
             state_std: vec![1.0; state_dim],
             image_mean: 0.5,
             image_std: 0.25,
+            encoder: None,
+        }
+    }
+
+    /// A configuration over a frozen encoder: each camera resized to the encoder's square
+    /// input and normalised to [-1, 1], as SigLIP was trained.
+    pub fn with_encoder(
+        encoder: EncoderConfig,
+        cameras: Vec<String>,
+        state_dim: usize,
+        prompts: Vec<String>,
+        outputs: Vec<String>,
+    ) -> Config {
+        let s = encoder.image_size;
+        Config {
+            architecture: ENCODER_ARCHITECTURE.into(),
+            image_mean: 0.5,
+            image_std: 0.5,
+            encoder: Some(encoder),
+            ..Config::new([s, s], cameras, state_dim, prompts, outputs)
         }
     }
 
@@ -126,8 +154,20 @@ impl Config {
         self.prompts.len() * self.outputs.len()
     }
 
-    /// The tensors a detector of this configuration holds, with their shapes.
+    /// The fitted tensors a detector of this configuration holds, with their shapes (an
+    /// encoder's own tensors come beside them, under [`super::encoder::PREFIX`]).
     pub fn tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
+        let fc = |flat: usize| {
+            vec![
+                ("fc1.weight", vec![self.hidden, flat]),
+                ("fc1.bias", vec![self.hidden]),
+                ("fc2.weight", vec![self.columns(), self.hidden]),
+                ("fc2.bias", vec![self.columns()]),
+            ]
+        };
+        if let Some(enc) = &self.encoder {
+            return fc(self.cameras.len() * enc.width() + self.state_dim);
+        }
         let [c1, c2, c3] = self.channels;
         let [mh, mw] = self.map();
         let flat = self.cameras.len() * c3 * mh * mw + self.state_dim;
@@ -147,15 +187,33 @@ impl Config {
 
     /// What makes a configuration unusable, said once.
     pub fn validate(&self) -> Result<(), String> {
-        if self.architecture != ARCHITECTURE || self.version != VERSION {
+        let known = [ARCHITECTURE, ENCODER_ARCHITECTURE].contains(&self.architecture.as_str());
+        if !known || self.version != VERSION {
             return Err(format!(
-                "architecture `{}` version {} is not known to this seqrun (it reads `{ARCHITECTURE}` version {VERSION})",
+                "architecture `{}` version {} is not known to this seqrun (it reads `{ARCHITECTURE}` and `{ENCODER_ARCHITECTURE}` version {VERSION})",
                 self.architecture, self.version
             ));
         }
-        if self.input.iter().any(|&x| x == 0 || x > 512) {
+        match (&self.encoder, self.architecture == ENCODER_ARCHITECTURE) {
+            (Some(enc), true) => {
+                enc.validate()?;
+                if self.input != [enc.image_size, enc.image_size] {
+                    return Err(format!(
+                        "`input` must be the encoder's image size, {0}x{0}, found {1:?}",
+                        enc.image_size, self.input
+                    ));
+                }
+                if self.cameras.is_empty() {
+                    return Err("an encoder needs at least one camera".into());
+                }
+            }
+            (None, false) => {}
+            (Some(_), false) => return Err(format!("`{ARCHITECTURE}` has no encoder")),
+            (None, true) => return Err(format!("`{ENCODER_ARCHITECTURE}` names no encoder")),
+        }
+        if self.input.iter().any(|&x| x == 0 || x > 1024) {
             return Err(format!(
-                "`input` must be between 1 and 512 pixels each way, found {:?}",
+                "`input` must be between 1 and 1024 pixels each way, found {:?}",
                 self.input
             ));
         }
@@ -201,10 +259,12 @@ impl Config {
     }
 }
 
-/// The network's weights, in [`Config::tensors`]'s order.
+/// The network's weights, in [`Config::tensors`]'s order, and the frozen encoder where there
+/// is one.
 #[derive(Debug, Clone)]
 pub struct Net {
     pub params: Vec<Tensor>,
+    pub encoder: Option<Arc<Encoder>>,
 }
 
 impl Net {
@@ -216,10 +276,35 @@ impl Net {
         images: &Tensor,
         state: &Tensor,
     ) -> candle_core::Result<Tensor> {
-        let p = &self.params;
         let b = state.dims()[0];
+        let features = if cfg.cameras.is_empty() {
+            None
+        } else if let Some(enc) = &self.encoder {
+            Some(enc.embed(images)?.reshape((b, ()))?)
+        } else {
+            Some(self.tower(images, b)?)
+        };
+        self.head(features.as_ref(), state)
+    }
+
+    /// The last layers: logits `[B, columns]` from the cameras' features `[B, F]` (if any) and
+    /// the normalised state.
+    pub fn head(&self, features: Option<&Tensor>, state: &Tensor) -> candle_core::Result<Tensor> {
+        let p = &self.params[self.params.len() - 4..];
         let mut parts = Vec::with_capacity(2);
-        if !cfg.cameras.is_empty() {
+        parts.extend(features.cloned());
+        if state.dims()[1] > 0 {
+            parts.push(state.clone());
+        }
+        let x = Tensor::cat(&parts, 1)?;
+        let x = x.matmul(&p[0].t()?)?.broadcast_add(&p[1])?.relu()?;
+        x.matmul(&p[2].t()?)?.broadcast_add(&p[3])
+    }
+
+    /// The convolutions' feature maps, flattened per frame.
+    fn tower(&self, images: &Tensor, b: usize) -> candle_core::Result<Tensor> {
+        let p = &self.params;
+        {
             let mut x = images.clone();
             for k in 0..3 {
                 let (w, bias) = (&p[2 * k], &p[2 * k + 1]);
@@ -229,14 +314,8 @@ impl Net {
                     .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
                     .relu()?;
             }
-            parts.push(x.reshape((b, ()))?);
+            x.reshape((b, ()))
         }
-        if cfg.state_dim > 0 {
-            parts.push(state.clone());
-        }
-        let x = Tensor::cat(&parts, 1)?;
-        let x = x.matmul(&p[6].t()?)?.broadcast_add(&p[7])?.relu()?;
-        x.matmul(&p[8].t()?)?.broadcast_add(&p[9])
     }
 }
 
@@ -259,6 +338,12 @@ impl Detector {
     pub fn new(cfg: Config, net: Net) -> Result<Detector, DetectorError> {
         cfg.validate().map_err(|m| input_err("config", m))?;
         check_tensors(&cfg, &net.params).map_err(|m| input_err("weights", m))?;
+        if net.encoder.as_ref().map(|e| e.config()) != cfg.encoder.as_ref() {
+            return Err(input_err(
+                "encoder",
+                "the network's encoder is not the configuration's",
+            ));
+        }
         Ok(Detector {
             cfg,
             net,
@@ -309,9 +394,22 @@ impl Detector {
             );
         }
         check_tensors(&cfg, &params).map_err(bad)?;
+        let encoder = match &cfg.encoder {
+            None => None,
+            Some(enc) => {
+                let mut own: Vec<(String, Tensor)> = tensors
+                    .into_iter()
+                    .filter_map(|(n, t)| {
+                        Some((n.strip_prefix(super::encoder::PREFIX)?.to_owned(), t))
+                    })
+                    .collect();
+                own.sort_by(|a, b| a.0.cmp(&b.0));
+                Some(Arc::new(Encoder::new(enc.clone(), own).map_err(bad)?))
+            }
+        };
         Ok(Detector {
             cfg,
-            net: Net { params },
+            net: Net { params, encoder },
             path: path.to_owned(),
         })
     }
@@ -321,12 +419,20 @@ impl Detector {
             META_KEY.to_owned(),
             serde_json::to_string(&self.cfg).expect("a config is JSON"),
         )]);
+        let encoder: Vec<(String, &Tensor)> = self
+            .net
+            .encoder
+            .iter()
+            .flat_map(|e| e.tensors())
+            .map(|(n, t)| (format!("{}{n}", super::encoder::PREFIX), t))
+            .collect();
         let named: Vec<(&str, &Tensor)> = self
             .cfg
             .tensors()
             .into_iter()
             .map(|(n, _)| n)
             .zip(&self.net.params)
+            .chain(encoder.iter().map(|(n, t)| (n.as_str(), *t)))
             .collect();
         safetensors::serialize_to_file(named, Some(meta), path).map_err(|e| DetectorError::Load {
             path: path.display().to_string(),
@@ -630,6 +736,7 @@ mod tests {
                     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
                 })
                 .collect(),
+            encoder: None,
         }
     }
 

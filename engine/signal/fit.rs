@@ -10,6 +10,7 @@
 //! generator seeded with `seed`, so a fit is deterministic for a seed.
 
 use std::collections::BTreeSet;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::Optimizer;
@@ -19,10 +20,12 @@ use rand_chacha::ChaCha8Rng;
 use super::detector::{
     Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor, state_tensor,
 };
+use super::encoder::Encoder;
 use crate::head::fit::Metrics;
 use crate::trace::analyze::{entropy, ks_statistic};
 
-/// Labelled frames, downscaled.
+/// Labelled frames, downscaled (or, with a frozen encoder, as the encoder's embeddings: each
+/// frame goes through the encoder once, when it is added).
 pub struct Examples {
     /// Height and width the images are downscaled to.
     pub input: [usize; 2],
@@ -30,8 +33,11 @@ pub struct Examples {
     pub state_dim: usize,
     /// The prompts in order of first appearance.
     pub prompts: Vec<String>,
-    /// `[n, cameras, 3, h, w]`.
+    /// `[n, cameras, 3, h, w]` (no encoder).
     pixels: Vec<u8>,
+    /// The frozen encoder, and `[n, cameras · width]` its embeddings of the frames.
+    encoder: Option<Arc<Encoder>>,
+    features: Vec<f32>,
     /// `[n, state_dim]`.
     state: Vec<f32>,
     /// 1 in progress, 0 done.
@@ -48,11 +54,27 @@ impl Examples {
             state_dim,
             prompts: Vec::new(),
             pixels: Vec::new(),
+            encoder: None,
+            features: Vec::new(),
             state: Vec::new(),
             labels: Vec::new(),
             prompt: Vec::new(),
             episode: Vec::new(),
         }
+    }
+
+    /// Frames for a detector over a frozen encoder: each camera resized to its square input.
+    pub fn with_encoder(encoder: Arc<Encoder>, cameras: Vec<String>, state_dim: usize) -> Examples {
+        let s = encoder.config().image_size;
+        Examples {
+            encoder: Some(encoder),
+            ..Examples::new([s, s], cameras, state_dim)
+        }
+    }
+
+    /// The frozen encoder the frames go through, if any.
+    pub fn encoder(&self) -> Option<&Encoder> {
+        self.encoder.as_deref()
     }
 
     pub fn len(&self) -> usize {
@@ -84,16 +106,26 @@ impl Examples {
             return Err(bad(format!("observation.state[{i}]"), "not finite".into()));
         }
         let [h, w] = self.input;
-        let at = self.pixels.len();
-        self.pixels.resize(at + self.cameras.len() * 3 * h * w, 0);
+        let mut pixels = vec![0u8; self.cameras.len() * 3 * h * w];
         for (k, cam) in self.cameras.iter().enumerate() {
             let img = images
                 .iter()
                 .find(|i| i.name == cam)
                 .ok_or_else(|| bad(format!("observation.images.{cam}"), "missing".into()))?;
             let from = Layout::of(img)?;
-            let o = at + k * 3 * h * w;
-            downscale(img.data, from, [h, w], &mut self.pixels[o..o + 3 * h * w]);
+            let o = k * 3 * h * w;
+            downscale(img.data, from, [h, w], &mut pixels[o..o + 3 * h * w]);
+        }
+        match &self.encoder {
+            None => self.pixels.extend_from_slice(&pixels),
+            Some(enc) if !self.cameras.is_empty() => {
+                // The encoder's normalisation: [0, 255] to [-1, 1].
+                let v: Vec<f32> = pixels.iter().map(|&x| f32::from(x) / 127.5 - 1.0).collect();
+                let x = Tensor::from_vec(v, (self.cameras.len(), 3, h, w), &Device::Cpu)?;
+                let e = enc.embed(&x)?.flatten_all()?.to_vec1::<f32>()?;
+                self.features.extend_from_slice(&e);
+            }
+            Some(_) => {}
         }
         let p = match self.prompts.iter().position(|p| p == prompt) {
             Some(p) => p,
@@ -109,9 +141,42 @@ impl Examples {
         Ok(())
     }
 
+    /// Labels a done frame as still in progress until the label has held for `frames` frames of
+    /// its episode in a row (frames in the order they were added): the detector then says done
+    /// once the work has stayed done for that long, trading that much lateness for a boundary
+    /// that its errors do not cross early. Returns how many frames it relabelled.
+    pub fn settle(&mut self, frames: usize) -> usize {
+        let mut run = 0usize;
+        let mut changed = 0;
+        for i in 0..self.len() {
+            if i == 0 || self.episode[i] != self.episode[i - 1] || self.labels[i] == 1.0 {
+                run = 0;
+            }
+            if self.labels[i] == 0.0 {
+                run += 1;
+                if run <= frames {
+                    self.labels[i] = 1.0;
+                    changed += 1;
+                }
+            }
+        }
+        changed
+    }
+
     fn frame_pixels(&self, i: usize) -> &[u8] {
         let n = self.cameras.len() * 3 * self.input[0] * self.input[1];
         &self.pixels[i * n..(i + 1) * n]
+    }
+
+    fn frame_features(&self, i: usize) -> &[f32] {
+        let n = self.feature_width();
+        &self.features[i * n..(i + 1) * n]
+    }
+
+    fn feature_width(&self) -> usize {
+        self.encoder
+            .as_ref()
+            .map_or(0, |e| self.cameras.len() * e.config().width())
     }
 
     fn frame_state(&self, i: usize) -> &[f32] {
@@ -205,14 +270,33 @@ pub fn fit(
         }
     }
 
-    trainable(ex.input).map_err(bad)?;
-    let mut cfg = Config::new(
-        ex.input,
-        ex.cameras.clone(),
-        ex.state_dim,
-        ex.prompts.clone(),
-        vec![crate::head::P.to_owned()],
-    );
+    let outputs = vec![crate::head::P.to_owned()];
+    let mut cfg = match &ex.encoder {
+        Some(enc) => {
+            if ex.cameras.is_empty() {
+                return Err(bad(
+                    "a detector over an encoder needs at least one camera".into()
+                ));
+            }
+            Config::with_encoder(
+                enc.config().clone(),
+                ex.cameras.clone(),
+                ex.state_dim,
+                ex.prompts.clone(),
+                outputs,
+            )
+        }
+        None => {
+            trainable(ex.input).map_err(bad)?;
+            Config::new(
+                ex.input,
+                ex.cameras.clone(),
+                ex.state_dim,
+                ex.prompts.clone(),
+                outputs,
+            )
+        }
+    };
     // The state's normalisation, from the training frames.
     let d = ex.state_dim;
     let n = train.len() as f64;
@@ -235,6 +319,7 @@ pub fn fit(
     let vars = init(&cfg, &mut rng)?;
     let net = Net {
         params: vars.iter().map(|v| v.as_tensor().clone()).collect(),
+        encoder: ex.encoder.clone(),
     };
     let mut opt = candle_nn::AdamW::new(
         vars.clone(),
@@ -255,7 +340,6 @@ pub fn fit(
             order.swap(i, rng.random_range(0..=i));
         }
         for (b, idx) in order.chunks(batch).enumerate() {
-            let (images, state) = inputs(ex, &cfg, idx)?;
             let mut y = vec![0f32; idx.len() * k];
             let mut m = vec![0f32; idx.len() * k];
             for (r, &i) in idx.iter().enumerate() {
@@ -265,7 +349,7 @@ pub fn fit(
             }
             let y = Tensor::from_vec(y, (idx.len(), k), &Device::Cpu)?;
             let m = Tensor::from_vec(m, (idx.len(), k), &Device::Cpu)?;
-            let logits = net.forward(&cfg, &images, &state)?;
+            let logits = logits(ex, &cfg, &net, idx)?;
             let loss = (masked_bce(&logits, &y, &m)? / idx.len() as f64)?;
             opt.backward_step(&loss)?;
             progress(
@@ -278,6 +362,7 @@ pub fn fit(
     }
     let fitted = Net {
         params: vars.iter().map(|v| v.as_tensor().detach()).collect(),
+        encoder: ex.encoder.clone(),
     };
     let detector = Detector::new(cfg, fitted)?;
     let train_split = split(ex, &detector, &train)?;
@@ -337,18 +422,27 @@ fn init(cfg: &Config, rng: &mut ChaCha8Rng) -> Result<Vec<Var>, DetectorError> {
     Ok(vars)
 }
 
-/// The network's inputs for these frames.
-fn inputs(ex: &Examples, cfg: &Config, idx: &[usize]) -> candle_core::Result<(Tensor, Tensor)> {
-    let mut pixels = Vec::with_capacity(idx.len() * ex.frame_pixels(0).len());
+/// The network's logits for these frames: through the whole network, or with an encoder from
+/// the embeddings computed once (the encoder is frozen).
+fn logits(ex: &Examples, cfg: &Config, net: &Net, idx: &[usize]) -> candle_core::Result<Tensor> {
     let mut state = Vec::with_capacity(idx.len() * ex.state_dim);
     for &i in idx {
-        pixels.extend_from_slice(ex.frame_pixels(i));
         state.extend_from_slice(ex.frame_state(i));
     }
-    Ok((
-        image_tensor(cfg, &pixels, idx.len())?,
-        state_tensor(cfg, &state, idx.len())?,
-    ))
+    let state = state_tensor(cfg, &state, idx.len())?;
+    if ex.encoder.is_some() {
+        let mut f = Vec::with_capacity(idx.len() * ex.feature_width());
+        for &i in idx {
+            f.extend_from_slice(ex.frame_features(i));
+        }
+        let f = Tensor::from_vec(f, (idx.len(), ex.feature_width()), &Device::Cpu)?;
+        return net.head(Some(&f), &state);
+    }
+    let mut pixels = Vec::with_capacity(idx.len() * ex.frame_pixels(0).len());
+    for &i in idx {
+        pixels.extend_from_slice(ex.frame_pixels(i));
+    }
+    net.forward(cfg, &image_tensor(cfg, &pixels, idx.len())?, &state)
 }
 
 /// `Σ m · (max(x, 0) − x·y + log(1 + e^−|x|))`: binary cross-entropy with logits, the
@@ -364,9 +458,9 @@ fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, Det
     let o = cfg.outputs.len();
     let mut out = Vec::with_capacity(idx.len());
     for chunk in idx.chunks(256) {
-        let (images, state) = inputs(ex, cfg, chunk)?;
-        let logits = det.net().forward(cfg, &images, &state)?;
-        let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let rows = logits(ex, cfg, det.net(), chunk)?
+            .to_dtype(DType::F32)?
+            .to_vec2::<f32>()?;
         for (r, &i) in rows.iter().zip(chunk) {
             out.push(crate::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
         }
@@ -546,5 +640,36 @@ mod tests {
             err.contains("`Pick` have 40 frames in progress and 0 done"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn settle_fits_the_first_done_frames_of_each_run_as_in_progress() {
+        let mut ex = Examples::new([1, 1], vec![], 1);
+        // Episode 0: in progress ×2, done ×3, in progress, done ×2; episode 1: done ×2.
+        let labels = [
+            (0, true),
+            (0, true),
+            (0, false),
+            (0, false),
+            (0, false),
+            (0, true),
+            (0, false),
+            (0, false),
+            (1, false),
+            (1, false),
+        ];
+        for (e, going) in labels {
+            ex.push(e, "Pick", &[0.0], &[], going).unwrap();
+        }
+        assert_eq!(ex.settle(2), 6);
+        let done: Vec<bool> = ex.labels.iter().map(|&l| l == 0.0).collect();
+        assert_eq!(
+            done,
+            [
+                false, false, false, false, true, false, false, false, false, false
+            ]
+        );
+        // Nothing to do with no settling.
+        assert_eq!(ex.settle(0), 0);
     }
 }

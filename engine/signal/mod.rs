@@ -13,6 +13,7 @@
 //! gates (it needs nothing from the VLA).
 
 pub mod detector;
+pub mod encoder;
 pub mod fit;
 
 use std::collections::HashMap;

@@ -340,3 +340,122 @@ fn check_reports_detectors_that_cannot_serve_a_stage_at_the_line_naming_them() {
     let o = seqrun(&["run", &path, "-q"]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn a_detector_over_a_frozen_siglip_encoder_loads_fits_and_gates() {
+    use seqrun::signal::encoder;
+    let (dir, _) = fitted();
+    let tmp = tempfile::tempdir().unwrap();
+    // A tiny randomly initialised SigLIP vision tower, as Hugging Face lays a checkpoint out.
+    let ckpt = tmp.path().join("siglip-tiny");
+    encoder::write_random_checkpoint(&ckpt, &encoder::tiny(), 5).unwrap();
+    let det = tmp.path().join("enc.safetensors");
+    let fit = |out: &Path| {
+        let o = seqrun(&[
+            "head",
+            "fit",
+            dir.path().join("ds").to_str().unwrap(),
+            "--detector",
+            "--encoder",
+            ckpt.to_str().unwrap(),
+            "--epochs",
+            "20",
+            "--no-state",
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let report = fit(&det);
+    assert!(report.contains("SigLIP encoder"), "{report}");
+    let held = report
+        .lines()
+        .find(|l| l.contains("held-out") && l.contains("overall"))
+        .expect("a held-out overall row");
+    let cells: Vec<&str> = held.split(['│', '┆']).map(str::trim).collect();
+    let ks: f64 = cells[cells.len() - 2].parse().unwrap();
+    assert!(ks >= 0.9, "held-out KS {ks}: {report}");
+    // Deterministic, the encoder included.
+    let again = tmp.path().join("again.safetensors");
+    fit(&again);
+    assert!(std::fs::read(&det).unwrap() == std::fs::read(&again).unwrap());
+    // The detector file holds its own copy of the encoder: the checkpoint is not needed.
+    std::fs::remove_dir_all(&ckpt).unwrap();
+    let loaded = seqrun::signal::Detector::load(&det).unwrap();
+    assert_eq!(loaded.config().architecture, "siglip-mlp");
+    assert_eq!(loaded.config().encoder.as_ref(), Some(&encoder::tiny()));
+    let task = candy_with(tmp.path(), &format!("  detector: {}", det.display()));
+    let o = seqrun(&["check", &task]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for seed in 0..2 {
+        let trace = tmp.path().join(format!("enc-{seed}.jsonl"));
+        let o = seqrun(&[
+            "run",
+            &task,
+            "--seed",
+            &seed.to_string(),
+            "--sim-image",
+            "8x8",
+            "-q",
+            "--trace",
+            trace.to_str().unwrap(),
+        ]);
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(o.status.code(), Some(0), "seed {seed}: {out}");
+        let ev = events(&trace);
+        assert!(
+            ev.iter()
+                .filter(|e| e["event"] == "inference")
+                .all(|e| e["p_source"] == "detector")
+        );
+        assert!(
+            out.contains("sequence errors (left by completion before done): none"),
+            "seed {seed}: {out}"
+        );
+    }
+    // A file whose encoder lost a tensor is a located error.
+    let bytes = std::fs::read(&det).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "encoder.post_layernorm.weight")
+        .collect();
+    let broken = tmp.path().join("broken.safetensors");
+    safetensors::serialize_to_file(kept, meta.metadata().clone(), &broken).unwrap();
+    let task = candy_with(tmp.path(), &format!("  detector: {}", broken.display()));
+    let (code, out) = check(&task);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(
+        out.contains("candy.yaml:") && out.contains("post_layernorm.weight"),
+        "{out}"
+    );
+}
+
+#[test]
+fn stages_on_a_time_budget_take_replies_without_p() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The naive baseline against an actions-only server: the budget completes each stage, so
+    // no `p` is needed; the trace says where the gate's `p` came from.
+    let task = candy_with(tmp.path(), "  completion: {budget_s: 4}");
+    let (result, ev) = run_actions_only(&task, 11);
+    assert!(!ev.iter().any(|e| e["event"] == "fault"), "a fault");
+    let inferences: Vec<&serde_json::Value> =
+        ev.iter().filter(|e| e["event"] == "inference").collect();
+    assert!(!inferences.is_empty());
+    for e in &inferences {
+        assert_eq!(
+            (e["p_source"].as_str(), e["p"].as_f64()),
+            (Some("budget"), Some(1.0)),
+            "{e}"
+        );
+    }
+    let stops: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "stop" && e["reason"] == "budget")
+        .collect();
+    assert_eq!(stops.len(), 6, "every stage ended by its budget");
+    assert_eq!(result.outcome, seqrun::trace::RunOutcome::Success);
+}
