@@ -30,23 +30,25 @@ fn pattern(cfg: &Config) -> Vec<Tensor> {
         .collect()
 }
 
-fn detector(input: [usize; 2]) -> Detector {
-    let cfg = Config::new(
-        input,
-        CAMERAS.iter().map(|c| c.to_string()).collect(),
-        14,
-        vec!["Pick up the cube".into(), "Hand it over".into()],
-        vec!["p".into()],
-    );
+/// The ALOHA shapes' cameras, 14 state values, two prompts; with an encoder, `input` is its
+/// image size.
+fn aloha_config(input: [usize; 2], enc: Option<&encoder::EncoderConfig>) -> Config {
+    let cameras = CAMERAS.iter().map(|c| c.to_string()).collect();
+    let prompts = vec!["Pick up the cube".into(), "Hand it over".into()];
+    match enc {
+        None => Config::new(input, cameras, 14, prompts, vec!["p".into()]),
+        Some(e) => Config::with_encoder(e.clone(), cameras, 14, prompts, vec!["p".into()]),
+    }
+}
+
+fn built(cfg: Config, encoder: Option<encoder::Encoder>) -> Detector {
     let params = pattern(&cfg);
-    Detector::new(
-        cfg,
-        Net {
-            params,
-            encoder: None,
-        },
-    )
-    .expect("a detector")
+    let encoder = encoder.map(std::sync::Arc::new);
+    Detector::new(cfg, Net { params, encoder }).expect("a detector")
+}
+
+fn detector(input: [usize; 2]) -> Detector {
+    built(aloha_config(input, None), None)
 }
 
 /// A detector over a randomly initialised SigLIP vision tower of these settings, loaded the
@@ -55,22 +57,7 @@ fn encoder_detector(enc: &encoder::EncoderConfig) -> Detector {
     let dir = tempfile::tempdir().expect("a temporary directory");
     encoder::write_random_checkpoint(dir.path(), enc, 1).expect("a checkpoint");
     let tower = encoder::Encoder::from_checkpoint(dir.path()).expect("the checkpoint loads");
-    let cfg = Config::with_encoder(
-        enc.clone(),
-        CAMERAS.iter().map(|c| c.to_string()).collect(),
-        14,
-        vec!["Pick up the cube".into(), "Hand it over".into()],
-        vec!["p".into()],
-    );
-    let params = pattern(&cfg);
-    Detector::new(
-        cfg,
-        Net {
-            params,
-            encoder: Some(std::sync::Arc::new(tower)),
-        },
-    )
-    .expect("a detector")
+    built(aloha_config([enc.image_size; 2], Some(enc)), Some(tower))
 }
 
 /// Times `score` on three cameras of `shape`: `calls` calls after a few to warm up.

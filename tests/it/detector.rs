@@ -99,6 +99,25 @@ fn the_fit_reports_table_i_per_prompt_on_held_out_episodes_and_is_deterministic(
     assert!(a != std::fs::read(&other).unwrap());
 }
 
+/// `seqrun run TASK --seed N` on the simulator at 8×8 pixels, which must succeed: its summary
+/// and its trace's events.
+fn run_sim(task: &str, seed: u64, trace: &Path) -> (String, Vec<serde_json::Value>) {
+    let o = seqrun(&[
+        "run",
+        task,
+        "--seed",
+        &seed.to_string(),
+        "--sim-image",
+        "8x8",
+        "-q",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert_eq!(o.status.code(), Some(0), "{task} seed {seed}: {out}");
+    (out, events(trace))
+}
+
 #[test]
 fn the_detector_gates_candy_on_unseen_seeds_without_a_sequence_error() {
     let tmp = tempfile::tempdir().unwrap();
@@ -111,21 +130,11 @@ fn the_detector_gates_candy_on_unseen_seeds_without_a_sequence_error() {
         let o = seqrun(&["check", &task]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         for seed in 0..4 {
-            let trace = tmp.path().join(format!("{mode}-{seed}.jsonl"));
-            let o = seqrun(&[
-                "run",
+            let (out, ev) = run_sim(
                 &task,
-                "--seed",
-                &seed.to_string(),
-                "--sim-image",
-                "8x8",
-                "-q",
-                "--trace",
-                trace.to_str().unwrap(),
-            ]);
-            let out = String::from_utf8_lossy(&o.stdout);
-            assert_eq!(o.status.code(), Some(0), "{mode} seed {seed}: {out}");
-            let ev = events(&trace);
+                seed,
+                &tmp.path().join(format!("{mode}-{seed}.jsonl")),
+            );
             let inferences: Vec<&serde_json::Value> =
                 ev.iter().filter(|e| e["event"] == "inference").collect();
             // Every reply was gated on the detector's p, and the simulated VLA's own p is kept.
@@ -389,21 +398,7 @@ fn a_detector_over_a_frozen_siglip_encoder_loads_fits_and_gates() {
     let o = seqrun(&["check", &task]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for seed in 0..2 {
-        let trace = tmp.path().join(format!("enc-{seed}.jsonl"));
-        let o = seqrun(&[
-            "run",
-            &task,
-            "--seed",
-            &seed.to_string(),
-            "--sim-image",
-            "8x8",
-            "-q",
-            "--trace",
-            trace.to_str().unwrap(),
-        ]);
-        let out = String::from_utf8_lossy(&o.stdout);
-        assert_eq!(o.status.code(), Some(0), "seed {seed}: {out}");
-        let ev = events(&trace);
+        let (out, ev) = run_sim(&task, seed, &tmp.path().join(format!("enc-{seed}.jsonl")));
         assert!(
             ev.iter()
                 .filter(|e| e["event"] == "inference")
@@ -458,4 +453,32 @@ fn stages_on_a_time_budget_take_replies_without_p() {
         .collect();
     assert_eq!(stops.len(), 6, "every stage ended by its budget");
     assert_eq!(result.outcome, seqrun::trace::RunOutcome::Success);
+}
+
+#[test]
+fn the_shipped_mujoco_detector_serves_the_transfer_task() {
+    // The detector of the README's MuJoCo figures (examples/aloha_sim/train.py wrote it): it
+    // knows both prompts of transfer.yaml and reads its three cameras and 16 state values.
+    let det = std::path::Path::new("examples/aloha_sim/detectors/transfer.safetensors");
+    let loaded = seqrun::signal::Detector::load(det).unwrap();
+    let cfg = loaded.config();
+    assert_eq!(
+        cfg.cameras,
+        ["cam_high", "cam_left_wrist", "cam_right_wrist"]
+    );
+    assert_eq!((cfg.state_dim, cfg.input), (16, [24, 32]));
+    let tmp = tempfile::tempdir().unwrap();
+    let task = std::fs::read_to_string("examples/aloha_sim/transfer.yaml")
+        .unwrap()
+        .replace(
+            "defaults:\n",
+            &format!(
+                "defaults:\n  detector: {}\n",
+                std::fs::canonicalize(det).unwrap().display()
+            ),
+        );
+    let path = tmp.path().join("transfer.yaml");
+    std::fs::write(&path, task).unwrap();
+    let (code, out) = check(path.to_str().unwrap());
+    assert_eq!(code, Some(0), "{out}");
 }
