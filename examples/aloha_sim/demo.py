@@ -29,6 +29,7 @@ Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets
 import argparse
 import json
 import os
+import shutil
 import socket
 import statistics
 import subprocess
@@ -103,7 +104,8 @@ def env_state(dport):
 
 
 def judge(events):
-    """Per completed stage: (stage, early, lateness in ms or None), from the driver's summary
+    """Per completed stage: (stage, early, lateness in ms, or for an early one the highest
+    reward its attempt reached), from the driver's summary
     of each attempt (the `truth` event with `detail` at the homing that ends it)."""
     out = []
     summary = None
@@ -116,7 +118,8 @@ def judge(events):
             reached = (summary or {}).get("reached", {}).get(str(level))
             stopped = (summary or {}).get("stopped")
             if reached is None or stopped is None or reached > stopped:
-                out.append((e["from"], True, None))
+                top = max((int(r) for r in (summary or {}).get("reached", {})), default=0)
+                out.append((e["from"], True, top))
             else:
                 out.append((e["from"], False, (stopped - reached) * STEP_MS))
             summary = None
@@ -176,6 +179,7 @@ def main():
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
+    ap.add_argument("--traces", help="keep each episode's trace as DIR/seed-N.jsonl")
     ap.add_argument("--seqrun", default=os.path.join(ROOT, "target", "release", "seqrun"))
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
@@ -193,9 +197,12 @@ def main():
             successes += success
             early += sum(1 for _, e, _ in stages if e)
             late += [ms for _, e, ms in stages if not e]
+            if args.traces:
+                os.makedirs(args.traces, exist_ok=True)
+                shutil.copy(os.path.join(tmp, f"t{seed}.jsonl"), os.path.join(args.traces, f"seed-{seed}.jsonl"))
             times.append(took)
             outcome = events[-1].get("outcome", "?") if events else "no trace"
-            path = "; ".join(f"{s} {'EARLY' if e else f'+{ms:.0f} ms'}" for s, e, ms in stages)
+            path = "; ".join(f"{s} {f'EARLY at reward {ms}' if e else f'+{ms:.0f} ms'}" for s, e, ms in stages)
             sources = {e.get("p_source", "reply") for e in events if e["event"] == "inference"}
             print(f"seed {seed}: seqrun {outcome} (exit {done.returncode}) in {took:.1f} s, p from "
                   f"{'/'.join(sorted(sources)) or '-'}: {path or 'no stage completed'}; env reward "

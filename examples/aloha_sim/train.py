@@ -2,8 +2,11 @@
 """Fits a completion detector for the transfer-cube task on gym-aloha's MuJoCo ALOHA: records
 seeds with the oracle gate as LeRobot datasets (every executed step, labelled from the env's
 staged reward; the oracle holds on for `--hold` seconds after each step succeeded, so that
-both phases are well represented), then `seqrun head fit ... --detector` on them, written
-where `demo.py --gate detector` looks for it.
+both phases are well represented), then `seqrun head fit ... --detector --settle 1` on them,
+written where `demo.py --gate detector` looks for it. `--settle`: a frame is fitted as done only
+once the reward has held the stage's level for that long, so the detector says done about that
+much later and its errors near the boundary (a gripper closing on the cube looks much like one
+that has lifted it) do not make it leave a stage early.
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
@@ -38,6 +41,8 @@ def main():
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
     ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--settle", type=float, default=1.0,
+                    help="a frame counts as done once the reward has held the stage's level this many seconds")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -60,7 +65,7 @@ def main():
                       f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
         datasets = sorted(glob.glob(os.path.join(data, "seed-*")), key=lambda d: int(d.rsplit("-", 1)[1]))
         fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
-               "--epochs", str(args.epochs), "--seed", str(args.fit_seed), "-o", output]
+               "--epochs", str(args.epochs), "--seed", str(args.fit_seed), "--settle", str(args.settle), "-o", output]
         print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]), flush=True)
         return subprocess.run(fit).returncode
     finally:
