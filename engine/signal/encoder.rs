@@ -151,6 +151,12 @@ impl Encoder {
             path: p.display().to_string(),
             message,
         };
+        if !file.is_file() {
+            return Err(bad(
+                path,
+                "no such checkpoint (a directory with model.safetensors and config.json, or the safetensors file)".into(),
+            ));
+        }
         let config_path: PathBuf = file.with_file_name("config.json");
         let text = std::fs::read_to_string(&config_path).map_err(|e| {
             bad(
@@ -374,6 +380,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("encoder.layers.2"), "{e}");
+        let e = Encoder::from_checkpoint(&dir.path().join("absent"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("absent: no such checkpoint"), "{e}");
         let other = tempfile::tempdir().unwrap();
         let t = Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap();
         safetensors::serialize_to_file(
