@@ -3,9 +3,10 @@
 
     python3 benches/report.py            # cargo benches, the simulator studies, shared memory
     python3 benches/report.py --no-shm   # without the zenoh build with shared memory
+    python3 benches/report.py --only detector   # the completion detector's section alone
 
-The figures come from `cargo bench` (target/seqrun-bench.jsonl, written by benches/common)
-and from `seqrun bench stop|accuracy --json`; each target is checked against them here, so
+The figures come from `cargo bench` (target/seqrun-bench.jsonl, written by benches/common),
+from `seqrun bench stop|accuracy --json` and from `examples/detector_cost --json`; each target is checked against them here, so
 the verdicts in BENCHMARKS.md are those of this run. The paragraphs that explain a miss are
 the findings of profiling it (BENCHMARKS.md says how); they are printed only for a target
 this run missed.
@@ -329,6 +330,45 @@ def parallel_section(rows, z):
     return out
 
 
+DETECTOR_TITLE = "Completion detector, cost per observation"
+DETECTOR_TARGET_MS = 2.0
+
+
+def detector_rows():
+    """`examples/detector_cost --json` on one thread: one row per detector and camera size."""
+    run(["cargo", "build", "--release", "--locked", "--example", "detector_cost"])
+    exe = os.path.join(ROOT, "target", "release", "examples", "detector_cost")
+    out = run([exe, "--json"], capture_output=True, text=True,
+              env={**os.environ, "RAYON_NUM_THREADS": "1"}).stdout
+    return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+
+def detector_target(rows):
+    """The small network's median at the MuJoCo driver's camera size (the target's shape)."""
+    return next((r for r in rows if r["detector"] == "small network" and r["cameras"] == "96×128 CHW"), None)
+
+
+def detector_section(rows, date):
+    t = detector_target(rows)
+    out = [f"## {DETECTOR_TITLE}\n"]
+    out.append(f"`RAYON_NUM_THREADS=1 cargo run --release --example detector_cost` on {date}: "
+               "`Detector::score` on one thread, three cameras downscaled inside the detector, "
+               "then its network, 14 state values; random weights (the cost does not depend on "
+               "them), the SigLIP towers written in Hugging Face's layout and loaded as a "
+               "downloaded checkpoint is. Target: at most "
+               f"{DETECTOR_TARGET_MS:g} ms median for the small network at the MuJoCo driver's "
+               "three 96×128 cameras"
+               + (f": {t['median_ms']:.2f} ms, {verdict(t['median_ms'] <= DETECTOR_TARGET_MS)}." if t else ".")
+               + " At 480×640 reading the images is most of the cost; a full-size SigLIP tower "
+               "on one core costs seconds, which suits gating at a few Hz, not the control loop.\n")
+    out.append("| detector | three cameras at | input | median | p99 | calls |\n|---|---|---|---|---|---|")
+    for r in rows:
+        out.append(f"| {r['detector']} | {r['cameras']} | {r['input']} | {r['median_ms']:,.2f} ms | "
+                   f"{r['p99_ms']:,.2f} ms | {r['calls']} |")
+    out.append("")
+    return out
+
+
 def splice(path, title, lines):
     """Replaces the section `title` of the Markdown file at `path` (or appends it)."""
     with open(path) as f:
@@ -347,7 +387,7 @@ def splice(path, title, lines):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--only", choices=["parallel", "accuracy"],
+    ap.add_argument("--only", choices=["parallel", "accuracy", "detector"],
                     help="run one study and replace its section of the file, keeping the rest")
     ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
     ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
@@ -367,6 +407,11 @@ def main():
         accuracy = json.loads(run([seqrun, "bench", "accuracy", "tasks/candy.yaml", "--seeds", "1000",
                                    "--json"], capture_output=True, text=True).stdout)
         splice(args.out, "Transition accuracy on the simulator", accuracy_section(accuracy))
+        print(f"updated {args.out}", file=sys.stderr)
+        return
+
+    if args.only == "detector":
+        splice(args.out, DETECTOR_TITLE, detector_section(detector_rows(), machine()["date"]))
         print(f"updated {args.out}", file=sys.stderr)
         return
 
@@ -391,6 +436,7 @@ def main():
         run([seqrun, "bench", "parallel", "--seeds", "500", "--json"],
             capture_output=True, text=True).stdout)
     parallel_z = parallel_zenoh(seqrun)
+    detector = detector_rows()
     f = load_figures()
     m = machine()
 
@@ -406,7 +452,8 @@ def main():
     w("```sh\npython3 benches/report.py\n```\n")
     w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
       "transport`, `cargo bench --bench transport --features shm`, `seqrun bench stop "
-      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`, `seqrun bench parallel`. The cargo benchmarks use "
+      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`, `seqrun bench parallel`, "
+      "`RAYON_NUM_THREADS=1 cargo run --release --example detector_cost`. The cargo benchmarks use "
       "criterion for their estimates and then time each iteration on its own for the median "
       "and 99th percentile below.\n")
 
@@ -448,6 +495,12 @@ def main():
                     "pipelined",
                     f"{100 * early_rate(best):.2f}%, {best['late_mean_ms']:.0f} ms "
                     f"({best['name']})" if best else "no row", bool(met), "accuracy"))
+    dt = detector_target(detector)
+    if dt:
+        targets.append((f"completion detector ≤ {DETECTOR_TARGET_MS:g} ms per observation (small network, "
+                        "three 96×128 cameras, one core)",
+                        f"{dt['median_ms']:.2f} ms (p99 {dt['p99_ms']:.2f} ms)",
+                        dt["median_ms"] <= DETECTOR_TARGET_MS, None))
     shm = fig("transport", "engine step, zenoh, shared memory 2.76 MB")
     if shm:
         targets.append(("same host, shared memory: 2.76 MB per step ≤ 0.5 ms",
@@ -521,6 +574,7 @@ def main():
     out.extend(accuracy_section(accuracy))
     out.extend(flow_section(flow, 500))
     out.extend(parallel_section(parallel, parallel_z))
+    out.extend(detector_section(detector, m["date"]))
     with open(args.out, "w") as fh:
         fh.write("\n".join(out))
     print(f"wrote {args.out}", file=sys.stderr)

@@ -6,7 +6,8 @@
 //! a frozen SigLIP encoder (the tests' tiny one, and one of SigLIP base/16's size).
 //!
 //! Run with `RAYON_NUM_THREADS=1 cargo run --release --example detector_cost` (one core: candle's
-//! CPU kernels use rayon's threads otherwise).
+//! CPU kernels use rayon's threads otherwise); `-- --json` prints one JSON object per row, as
+//! `benches/report.py` reads them.
 
 use std::time::Instant;
 
@@ -60,7 +61,8 @@ fn encoder_detector(enc: &encoder::EncoderConfig) -> Detector {
     built(aloha_config([enc.image_size; 2], Some(enc)), Some(tower))
 }
 
-/// Times `score` on three cameras of `shape`: `calls` calls after a few to warm up.
+/// Times `score` on three cameras of `shape`: `calls` calls after a few to warm up. Prints a
+/// line, or with `--json` one JSON object (what `benches/report.py` reads).
 fn time(det: &Detector, shape: &[usize], calls: usize, label: &str) {
     let state: Vec<f32> = (0..14).map(|i| i as f32 / 14.0).collect();
     let n: usize = shape.iter().product();
@@ -85,13 +87,32 @@ fn time(det: &Detector, shape: &[usize], calls: usize, label: &str) {
         .collect();
     times.sort_by(f64::total_cmp);
     let [h, w] = det.config().input;
+    let (median, p99) = (
+        times[times.len() / 2],
+        times[(times.len() * 99 / 100).min(times.len() - 1)],
+    );
+    if std::env::args().any(|a| a == "--json") {
+        println!(
+            "{}",
+            serde_json::json!({
+                "detector": label,
+                "cameras": shape_label(shape),
+                "input": format!("{h}×{w}"),
+                "median_ms": median,
+                "p99_ms": p99,
+                "calls": times.len(),
+            })
+        );
+        return;
+    }
     println!(
         "{label}, 3 cameras at {}, input {h}x{w}: median {:.3} ms, p99 {:.3} ms over {} calls ({sink:.1})",
         shape_label(shape),
-        times[times.len() / 2],
-        times[(times.len() * 99 / 100).min(times.len() - 1)],
+        median,
+        p99,
         times.len()
     );
+    std::hint::black_box(sink);
 }
 
 fn shape_label(shape: &[usize]) -> String {
