@@ -34,9 +34,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
 
 
-# The handover's approach (scene.plan: the left gripper beside the cube by step 80) follows a
-# cube that moves, until this step.
-TRACK_UNTIL = 80
+# The handover's approach (scene.plan: the left gripper beside the cube by step 80, at it by
+# step 140, closed by 170) follows a cube that moves, until the grasp: a pick that stopped as
+# the arm reached the meeting point leaves the cube swinging for longer than the approach.
+TRACK_UNTIL = 140
 
 
 class Expert:
