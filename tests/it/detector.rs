@@ -33,25 +33,38 @@ fn fitted() -> &'static (tempfile::TempDir, String) {
     })
 }
 
+/// The small network at 8×8 pixels, 6 epochs, this seed.
 fn fit(ds: &Path, out: &Path, seed: &str) -> String {
-    let o = seqrun(&[
-        "head",
-        "fit",
-        ds.to_str().unwrap(),
-        "--detector",
-        "--image",
-        "8x8",
-        "--epochs",
-        "6",
-        "--seed",
-        seed,
-        // The simulated arm only drifts: its state says nothing about the work.
-        "--no-state",
-        "-o",
-        out.to_str().unwrap(),
-    ]);
+    fit_with(
+        ds,
+        out,
+        &["--image", "8x8", "--epochs", "6", "--seed", seed],
+    )
+}
+
+/// `seqrun head fit DS --detector OPTIONS --no-state -o OUT`, which must succeed: its report.
+fn fit_with(ds: &Path, out: &Path, options: &[&str]) -> String {
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    // The simulated arm only drifts: its state says nothing about the work.
+    let args: Vec<&str> = ["head", "fit", ds, "--detector"]
+        .into_iter()
+        .chain(options.iter().copied())
+        .chain(["--no-state", "-o", out])
+        .collect();
+    let o = seqrun(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The held-out overall KS of a fit's report (columns: split, prompt, frames, loss,
+/// accuracy, entropy, KS).
+fn held_out_ks(report: &str) -> f64 {
+    let held = report
+        .lines()
+        .find(|l| l.contains("held-out") && l.contains("overall"))
+        .expect("a held-out overall row");
+    let cells: Vec<&str> = held.split(['│', '┆']).map(str::trim).collect();
+    cells[cells.len() - 2].parse().unwrap()
 }
 
 fn detector_path() -> PathBuf {
@@ -77,13 +90,7 @@ fn the_fit_reports_table_i_per_prompt_on_held_out_episodes_and_is_deterministic(
             );
         }
     }
-    let held = report
-        .lines()
-        .find(|l| l.contains("held-out") && l.contains("overall"))
-        .expect("a held-out overall row");
-    // The columns: split, prompt, frames, loss, accuracy, entropy, KS.
-    let cells: Vec<&str> = held.split(['│', '┆']).map(str::trim).collect();
-    let ks: f64 = cells[cells.len() - 2].parse().unwrap();
+    let ks = held_out_ks(report);
     assert!(ks >= 0.9, "held-out KS {ks}: {report}");
     assert!(report.contains("labels: "), "{report}");
     // The same data and seed give the same file, byte for byte; another seed another one.
@@ -359,31 +366,11 @@ fn a_detector_over_a_frozen_siglip_encoder_loads_fits_and_gates() {
     let ckpt = tmp.path().join("siglip-tiny");
     encoder::write_random_checkpoint(&ckpt, &encoder::tiny(), 5).unwrap();
     let det = tmp.path().join("enc.safetensors");
-    let fit = |out: &Path| {
-        let o = seqrun(&[
-            "head",
-            "fit",
-            dir.path().join("ds").to_str().unwrap(),
-            "--detector",
-            "--encoder",
-            ckpt.to_str().unwrap(),
-            "--epochs",
-            "20",
-            "--no-state",
-            "-o",
-            out.to_str().unwrap(),
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        String::from_utf8_lossy(&o.stdout).into_owned()
-    };
+    let options = ["--encoder", ckpt.to_str().unwrap(), "--epochs", "20"];
+    let fit = |out: &Path| fit_with(&dir.path().join("ds"), out, &options);
     let report = fit(&det);
     assert!(report.contains("SigLIP encoder"), "{report}");
-    let held = report
-        .lines()
-        .find(|l| l.contains("held-out") && l.contains("overall"))
-        .expect("a held-out overall row");
-    let cells: Vec<&str> = held.split(['│', '┆']).map(str::trim).collect();
-    let ks: f64 = cells[cells.len() - 2].parse().unwrap();
+    let ks = held_out_ks(&report);
     assert!(ks >= 0.9, "held-out KS {ks}: {report}");
     // Deterministic, the encoder included.
     let again = tmp.path().join("again.safetensors");
