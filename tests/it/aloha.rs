@@ -56,6 +56,24 @@ fn transfer(
     run_on_driver("examples/aloha_sim/transfer.yaml", dport, trace, &vla)
 }
 
+/// Transfer recorded into the LeRobot dataset `ds` (every 5th step), which must complete:
+/// recording does not change the run.
+fn record_transfer(dport: u16, eport: u16, trace: &std::path::Path, ds: &std::path::Path) {
+    let ds = ds.to_str().unwrap();
+    let o = transfer(
+        dport,
+        eport,
+        trace,
+        &["--record", ds, "--record-every", "5"],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+}
+
 /// `seqrun run TASK` against the driver on `dport`, with the VLA (and anything else) `extra`
 /// names.
 fn run_on_driver(
@@ -156,19 +174,8 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
     let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
     let trace = dir.path().join("t.jsonl");
     let ds = dir.path().join("ds");
-    let o = transfer(
-        dport,
-        eport,
-        &trace,
-        &["--record", ds.to_str().unwrap(), "--record-every", "5"],
-    );
     // Recording does not change the run: it completes as unrecorded.
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stdout)
-    );
+    record_transfer(dport, eport, &trace, &ds);
     let ev = events(&trace);
     let steps: Vec<u64> = ["pick", "handover"]
         .iter()
@@ -226,17 +233,11 @@ fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_n
         let _driver = driver_sized(dport, seed, "48x64");
         let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
         let ds = dir.path().join(format!("seed-{seed}"));
-        let o = transfer(
+        record_transfer(
             dport,
             eport,
             &dir.path().join(format!("rec-{seed}.jsonl")),
-            &["--record", ds.to_str().unwrap(), "--record-every", "5"],
-        );
-        assert_eq!(
-            o.status.code(),
-            Some(0),
-            "{}",
-            String::from_utf8_lossy(&o.stdout)
+            &ds,
         );
         fit.push(ds.to_str().unwrap().to_owned());
     }
