@@ -56,6 +56,19 @@ fn transfer(
     run_on_driver("examples/aloha_sim/transfer.yaml", dport, trace, &vla)
 }
 
+/// Both stages of transfer were left by completion, in order.
+fn assert_both_completed(ev: &[serde_json::Value]) {
+    let transitions: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        transitions,
+        [("pick", "completion"), ("handover", "completion")]
+    );
+}
+
 /// Transfer recorded into the LeRobot dataset `ds` (every 5th step), which must complete:
 /// recording does not change the run.
 fn record_transfer(dport: u16, eport: u16, trace: &std::path::Path, ds: &std::path::Path) {
@@ -113,15 +126,7 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         String::from_utf8_lossy(&o.stderr)
     );
     let ev = events(&trace);
-    let transitions: Vec<(&str, &str)> = ev
-        .iter()
-        .filter(|e| e["event"] == "transition")
-        .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
-        .collect();
-    assert_eq!(
-        transitions,
-        [("pick", "completion"), ("handover", "completion")]
-    );
+    assert_both_completed(&ev);
     // Each stage ended on the expert's low p, sent once the env's staged reward said so.
     for stage in ["pick", "handover"] {
         let last = ev
@@ -322,15 +327,7 @@ fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_n
             assert_eq!(e["p_source"], "detector", "{e}");
             assert!(e.get("p_reply").is_none(), "the expert sent a p: {e}");
         }
-        let transitions: Vec<(&str, &str)> = ev
-            .iter()
-            .filter(|e| e["event"] == "transition")
-            .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
-            .collect();
-        assert_eq!(
-            transitions,
-            [("pick", "completion"), ("handover", "completion")]
-        );
+        assert_both_completed(&ev);
         // The env's own signal: the staged reward reached 4, the cube was handed over; and no
         // stage was left before the reward reached its level (the driver's attempt summaries).
         let summaries: Vec<&serde_json::Value> = ev
