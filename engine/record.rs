@@ -15,6 +15,10 @@
 //! `observation.vla_features` holds them (the reply whose chunk the frame executes), which
 //! `seqrun head fit` reads.
 //!
+//! In a parallel region several stage attempts run at once, each its own episode: a control
+//! step's frame goes to every attempt that is running (started and not yet stopped), labelled
+//! for each, so the frame of a merged step appears once per branch, with that branch's prompt.
+//!
 //! Durability: each episode is its own data file, written whole when the attempt ends (its
 //! `transition`, or the end of the run: to a hidden temporary name, then renamed), and the
 //! `meta/` files are rewritten the same way after it. A run stopped by SIGINT or SIGTERM closes
@@ -54,29 +58,35 @@ struct State {
     fps: f64,
     /// Every `every`th executed row of an episode is a frame.
     every: usize,
-    /// Rows the robot executed in the current episode so far.
-    rows: usize,
     robot_type: Option<String>,
     dof: usize,
     tasks: Vec<String>,
     episodes: Vec<EpisodeMeta>,
-    current: Option<Episode>,
+    /// The stage attempts being recorded, in the order they started: one, or in a parallel
+    /// region one per branch.
+    open: Vec<Episode>,
+    /// Numbers the attempts, so a frame finds its episode after others ended.
+    started: u64,
     total_frames: usize,
     /// `[height, width]` per camera, from the first frame.
     cameras: Vec<(String, [usize; 2])>,
     /// Width of `observation.vla_features`, once a reply carried features.
     feature_dim: Option<usize>,
-    /// The features of the reply whose chunk executes.
-    features: Option<Vec<f32>>,
+    /// The features of the latest reply, by prompt (the reply whose chunk executes).
+    features: BTreeMap<String, Vec<f32>>,
     /// Labels come from the simulated robot's ground truth.
     truth: bool,
 }
 
 struct Episode {
-    index: usize,
+    serial: u64,
     stage: String,
     task_index: usize,
     frames: Vec<Frame>,
+    /// Rows the robot executed in this attempt so far.
+    rows: usize,
+    /// The attempt's stop: it takes no more frames (its arm goes home while others work).
+    stopped: bool,
     /// The simulator said the work is done.
     done: bool,
     /// Labelled by ground truth (the robot is simulated).
@@ -137,16 +147,16 @@ impl Recorder {
             dir: dir.to_owned(),
             fps: control_hz / every as f64,
             every,
-            rows: 0,
             robot_type,
             dof,
             tasks: Vec::new(),
             episodes: Vec::new(),
-            current: None,
+            open: Vec::new(),
+            started: 0,
             total_frames: 0,
             cameras: Vec::new(),
             feature_dim: None,
-            features: None,
+            features: BTreeMap::new(),
             truth,
         }))))
     }
@@ -177,30 +187,52 @@ impl Recorder {
         }
     }
 
-    /// The stage id and prompt of the episode being recorded.
-    fn current(&self) -> Option<(String, String)> {
+    /// Which of a chunk's `rows` rows each attempt being recorded takes a frame before (every
+    /// `every`th of its own), and the union of them, ascending.
+    fn plan(&self, rows: usize) -> Plan {
         let s = self.lock();
-        let ep = s.current.as_ref()?;
-        Some((ep.stage.clone(), s.tasks[ep.task_index].clone()))
+        let mut plan = Plan::default();
+        for ep in s.open.iter().filter(|e| !e.stopped) {
+            let wants: Vec<usize> = (0..rows).filter(|i| (ep.rows + i) % s.every == 0).collect();
+            plan.rows.extend(&wants);
+            plan.stages
+                .push((ep.stage.clone(), s.tasks[ep.task_index].clone()));
+            plan.takers.push((ep.serial, wants));
+        }
+        plan.rows.sort_unstable();
+        plan.rows.dedup();
+        plan
     }
 
-    /// The frame of one action row, executed from `obs`: labelled by the robot's own ground
-    /// truth where it gave one (`truth`), else by what is known before it is executed. `None`
-    /// outside an episode.
-    fn frame(
+    /// The frames of one action row, executed from `obs`: one per attempt of `plan` that takes
+    /// it, labelled by the robot's own ground truth where it gave one (`labels`, by the plan's
+    /// stages), else by what is known before it is executed.
+    fn frames(
         &self,
+        plan: &Plan,
+        row: usize,
         obs: &Observation,
         action: &[f32],
-        truth: Option<bool>,
-    ) -> io::Result<Option<Frame>> {
+        labels: &[Option<bool>],
+        out: &mut Vec<(u64, Frame)>,
+    ) -> io::Result<()> {
+        let takers: Vec<(usize, u64)> = plan
+            .takers
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, wants))| wants.contains(&row))
+            .map(|(k, (serial, _))| (k, *serial))
+            .collect();
+        if takers.is_empty() {
+            return Ok(());
+        }
+        let images = obs
+            .images
+            .iter()
+            .map(png_hwc)
+            .collect::<io::Result<Vec<_>>>()?;
         let mut s = self.lock();
         let s = &mut *s;
-        let Some(ep) = s.current.as_mut() else {
-            return Ok(None);
-        };
-        if truth.is_some() {
-            ep.truth = true;
-        }
         if s.cameras.is_empty() {
             s.cameras = obs
                 .images
@@ -208,34 +240,54 @@ impl Recorder {
                 .map(|i| (i.name.clone(), hw(&i.shape)))
                 .collect();
         }
-        let images = obs
-            .images
-            .iter()
-            .map(png_hwc)
-            .collect::<io::Result<Vec<_>>>()?;
-        Ok(Some(Frame {
-            state: obs.state.clone(),
-            images,
-            action: action.to_vec(),
-            in_progress: truth.unwrap_or(!(ep.truth && ep.done)),
-            features: s.features.clone(),
-        }))
-    }
-
-    /// Which of a chunk's `rows` rows are frames: every `every`th of the episode's.
-    fn frame_rows(&self, rows: usize) -> Vec<usize> {
-        let s = self.lock();
-        (0..rows).filter(|i| (s.rows + i) % s.every == 0).collect()
+        for (k, serial) in takers {
+            let Some(ep) = s.open.iter_mut().find(|e| e.serial == serial) else {
+                continue;
+            };
+            let truth = labels.get(k).copied().flatten();
+            if truth.is_some() {
+                ep.truth = true;
+            }
+            let prompt = &s.tasks[ep.task_index];
+            out.push((
+                serial,
+                Frame {
+                    state: obs.state.clone(),
+                    images: images.clone(),
+                    action: action.to_vec(),
+                    in_progress: truth.unwrap_or(!(ep.truth && ep.done)),
+                    features: s.features.get(prompt).cloned(),
+                },
+            ));
+        }
+        Ok(())
     }
 
     /// Adds the frames of a chunk of `rows` rows the robot executed whole.
-    fn commit(&self, frames: Vec<Frame>, rows: usize) {
+    fn commit(&self, plan: &Plan, frames: Vec<(u64, Frame)>, rows: usize) {
         let mut s = self.lock();
-        s.rows += rows;
-        if let Some(ep) = s.current.as_mut() {
-            ep.frames.extend(frames);
+        for ep in s.open.iter_mut() {
+            if plan.takers.iter().any(|(serial, _)| *serial == ep.serial) {
+                ep.rows += rows;
+            }
+        }
+        for (serial, f) in frames {
+            if let Some(ep) = s.open.iter_mut().find(|e| e.serial == serial) {
+                ep.frames.push(f);
+            }
         }
     }
+}
+
+/// What a chunk records: the attempts running as it starts.
+#[derive(Default)]
+struct Plan {
+    /// The rows any attempt takes a frame before.
+    rows: Vec<usize>,
+    /// Each attempt's stage and prompt, as the robot is told them.
+    stages: Vec<(String, String)>,
+    /// Each attempt's serial and the rows it takes, in the order of `stages`.
+    takers: Vec<(u64, Vec<usize>)>,
 }
 
 /// Height and width of a CHW or HWC image.
@@ -285,9 +337,12 @@ impl TraceSink for Recorder {
     fn record(&mut self, event: &Event, _: &str) -> io::Result<()> {
         match event {
             // An attempt is written when it ends (its transition, or the end of the run).
-            Event::Transition { .. } | Event::RunFinished { .. } => self.lock().finish()?,
+            Event::Transition { from, .. } => self.lock().finish(Some(from))?,
+            Event::RunFinished { .. } => self.lock().finish(None)?,
             Event::StageStarted { stage, prompt, .. } => {
                 let mut s = self.lock();
+                // An attempt of the same stage that never saw its transition ends here.
+                s.finish(Some(stage))?;
                 let task_index = match s.tasks.iter().position(|t| t == prompt) {
                     Some(i) => i,
                     None => {
@@ -295,19 +350,25 @@ impl TraceSink for Recorder {
                         s.tasks.len() - 1
                     }
                 };
-                let index = s.episodes.len();
-                let truth = s.truth;
-                s.current = Some(Episode {
-                    index,
+                s.started += 1;
+                let (serial, truth) = (s.started, s.truth);
+                s.open.push(Episode {
+                    serial,
                     stage: stage.clone(),
                     task_index,
                     frames: Vec::new(),
+                    rows: 0,
+                    stopped: false,
                     done: false,
                     truth,
                     operator: false,
                 });
-                s.features = None;
-                s.rows = 0;
+                s.features.remove(prompt);
+            }
+            Event::Stop { stage, .. } => {
+                for ep in self.lock().open.iter_mut().filter(|e| &e.stage == stage) {
+                    ep.stopped = true;
+                }
             }
             Event::Operator {
                 action,
@@ -315,17 +376,13 @@ impl TraceSink for Recorder {
                 accepted: true,
                 ..
             } if matches!(action.as_str(), "done" | "confirm" | "reject") => {
-                if let Some(ep) = self.lock().current.as_mut() {
-                    if &ep.stage == stage {
-                        ep.operator = true;
-                    }
+                for ep in self.lock().open.iter_mut().filter(|e| &e.stage == stage) {
+                    ep.operator = true;
                 }
             }
             Event::Truth { stage, what, .. } if what == "complete" => {
-                if let Some(ep) = self.lock().current.as_mut() {
-                    if &ep.stage == stage {
-                        ep.done = true;
-                    }
+                for ep in self.lock().open.iter_mut().filter(|e| &e.stage == stage) {
+                    ep.done = true;
                 }
             }
             _ => {}
@@ -335,14 +392,25 @@ impl TraceSink for Recorder {
 }
 
 impl State {
-    /// Writes the current episode, if it has frames, and the metadata after it.
-    fn finish(&mut self) -> io::Result<()> {
-        let Some(ep) = self.current.take() else {
-            return Ok(());
-        };
-        if ep.frames.is_empty() {
-            return Ok(());
+    /// Writes the attempts of `stage` (every one, for `None`) that have frames, and the
+    /// metadata after them. Episodes are numbered in the order they are written.
+    fn finish(&mut self, stage: Option<&str>) -> io::Result<()> {
+        let mut k = 0;
+        while k < self.open.len() {
+            if stage.is_some_and(|s| s != self.open[k].stage) {
+                k += 1;
+                continue;
+            }
+            let ep = self.open.remove(k);
+            if !ep.frames.is_empty() {
+                self.write(ep)?;
+            }
         }
+        Ok(())
+    }
+
+    fn write(&mut self, ep: Episode) -> io::Result<()> {
+        let index = self.episodes.len();
         if self.feature_dim.is_none() {
             self.feature_dim = ep
                 .frames
@@ -350,12 +418,12 @@ impl State {
                 .find_map(|f| f.features.as_ref().map(Vec::len));
         }
         let from = self.total_frames;
-        let batch = self.frames_batch(&ep, from).map_err(arrow_err)?;
-        let path = self.dir.join(data_path(ep.index));
+        let batch = self.frames_batch(&ep, index, from).map_err(arrow_err)?;
+        let path = self.dir.join(data_path(index));
         write_parquet(&path, &batch)?;
         self.total_frames += ep.frames.len();
         self.episodes.push(EpisodeMeta {
-            index: ep.index,
+            index,
             task: self.tasks[ep.task_index].clone(),
             length: ep.frames.len(),
             from,
@@ -367,6 +435,7 @@ impl State {
     fn frames_batch(
         &self,
         ep: &Episode,
+        index: usize,
         from: usize,
     ) -> Result<RecordBatch, arrow_schema::ArrowError> {
         let n = ep.frames.len();
@@ -430,7 +499,7 @@ impl State {
             Arc::new(Int64Array::from_iter_values((0..n).map(f)))
         };
         add("frame_index", ints(&|i| i as i64));
-        add("episode_index", ints(&|_| ep.index as i64));
+        add("episode_index", ints(&|_| index as i64));
         add("index", ints(&|i| (from + i) as i64));
         add("task_index", ints(&|_| ep.task_index as i64));
         add(
@@ -620,49 +689,48 @@ impl<R: Robot + Send> Robot for RecordingRobot<R> {
     }
 
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
-        let record = |rec: &Recorder, obs: &Observation, row: &[f32], truth| {
-            rec.frame(obs, row, truth)
-                .map_err(|e| RobotError::new("record", e.to_string()))
-        };
+        let err = |e: io::Error| RobotError::new("record", e.to_string());
         // Kept only when the whole chunk was executed: a chunk cut short (a fault, a stop)
         // is not in the trace's count of executed steps either.
         let rows = actions.len() / dof.max(1);
-        let keep = self.recorder.frame_rows(rows);
+        let plan = self.recorder.plan(rows);
+        let row_of = |i: usize| &actions[i * dof..(i + 1) * dof];
+        let mut frames = Vec::new();
         if self.inner.records_frames() {
             // The driver renders as it steps: the frames come with the execution, and
             // recording costs the run no round trip.
-            let Some((stage, prompt)) = self.recorder.current() else {
+            if plan.stages.is_empty() {
                 return self.inner.execute(actions, dof).await;
-            };
+            }
             self.last = None;
             let recording = crate::exec::Recording {
-                stage: &stage,
-                prompt: &prompt,
-                rows: &keep,
+                stages: &plan.stages,
+                rows: &plan.rows,
             };
             let got = self.inner.execute_recorded(actions, dof, recording).await?;
-            let mut frames = Vec::with_capacity(got.len());
-            for (f, &i) in got.iter().zip(&keep) {
-                let row = &actions[i * dof..(i + 1) * dof];
-                frames.extend(record(&self.recorder, &f.obs, row, f.in_progress)?);
+            for (f, &i) in got.iter().zip(&plan.rows) {
+                self.recorder
+                    .frames(&plan, i, &f.obs, row_of(i), &f.labels, &mut frames)
+                    .map_err(err)?;
             }
-            self.recorder.commit(frames, rows);
+            self.recorder.commit(&plan, frames, rows);
             return Ok(());
         }
-        let mut frames = Vec::new();
         for (i, row) in actions.chunks_exact(dof.max(1)).enumerate() {
-            if keep.contains(&i) {
+            if plan.rows.contains(&i) {
                 let obs = match self.last.take() {
                     Some(o) => o,
                     None => self.inner.observe().await?,
                 };
-                frames.extend(record(&self.recorder, &obs, row, None)?);
+                self.recorder
+                    .frames(&plan, i, &obs, row, &[], &mut frames)
+                    .map_err(err)?;
             } else {
                 self.last = None;
             }
             self.inner.execute(row, dof).await?;
         }
-        self.recorder.commit(frames, rows);
+        self.recorder.commit(&plan, frames, rows);
         Ok(())
     }
 
@@ -674,6 +742,20 @@ impl<R: Robot + Send> Robot for RecordingRobot<R> {
     async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
         self.last = None;
         self.inner.home(pose).await
+    }
+
+    // Recording does not change the run: an arm goes home as it would unrecorded.
+    async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
+        self.last = None;
+        self.inner.home_dims(pose, dims).await
+    }
+
+    fn split(&self) -> Option<Self> {
+        Some(RecordingRobot {
+            inner: self.inner.split()?,
+            recorder: self.recorder.clone(),
+            last: None,
+        })
     }
 }
 
@@ -687,7 +769,10 @@ impl<V: Vla + Send> Vla for RecordingVla<V> {
     async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
         let r = self.inner.infer(obs, prompt).await?;
         if let Some(f) = &r.features {
-            self.recorder.lock().features = Some(f.clone());
+            self.recorder
+                .lock()
+                .features
+                .insert(prompt.to_owned(), f.clone());
         }
         Ok(r)
     }

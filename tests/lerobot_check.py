@@ -18,21 +18,42 @@ import pyarrow.parquet as pq
 
 
 def attempts(trace):
-    """Stage attempts from the trace: prompt, executed steps (their end times), truth time."""
-    out, cur, finished = [], None, []
+    """Stage attempts from the trace: prompt, the control steps recorded for it (their end
+    times), truth time. In sequence, an attempt's steps are the ones it executed; in a parallel
+    region, every control step of the robot while it ran (from its start to its stop), whichever
+    branch's rows moved the robot then."""
+    out, cur, finished = [], {}, []
+    region = any(e["event"] == "fork" for e in trace)
+    # Each action takes one control period (20 ms); the chunk's event comes at its end.
+    times = lambda e: [round(e["t_ms"] - (e["steps"] - 1 - j) * 20.0, 6) for j in range(e["steps"])]  # noqa: E731
+    steps = sorted({t for e in trace if e["event"] == "actions" for t in times(e)})
     for e in trace:
-        ev = e["event"]
+        ev, branch = e["event"], e.get("branch")
+        a = cur.get(branch)
         if ev == "stage_started":
-            cur = {"stage": e["stage"], "prompt": e["prompt"], "steps": [], "done_at": None}
-            out.append(cur)
-        elif ev == "actions" and cur is not None:
-            # Each action takes one control period (20 ms); the chunk's event comes at its end.
-            n, end = e["steps"], e["t_ms"]
-            cur["steps"] += [end - (n - 1 - j) * 20.0 for j in range(n)]
-        elif ev == "truth" and e["what"] == "complete" and cur is not None and e["stage"] == cur["stage"]:
-            cur["done_at"] = e["t_ms"]
-        elif ev == "transition" and cur is not None:
-            finished.append(cur)
+            a = {"stage": e["stage"], "prompt": e["prompt"], "steps": [], "done_at": None,
+                 "from": e["t_ms"], "to": None}
+            cur[branch] = a
+            out.append(a)
+        elif ev == "actions" and a is not None and not region:
+            a["steps"] += times(e)
+        elif ev == "truth" and e["what"] == "complete" and a is not None and e["stage"] == a["stage"]:
+            a["done_at"] = e["t_ms"]
+        elif ev == "stop" and a is not None and a["to"] is None:
+            a["to"] = e["t_ms"]
+        elif ev == "transition" and a is not None:
+            if a["to"] is None:
+                a["to"] = e["t_ms"]
+            finished.append(a)
+            cur.pop(branch, None)
+    end = trace[-1]["t_ms"] if trace else 0.0
+    for a in out:
+        if region:
+            to = end if a["to"] is None else a["to"]
+            a["steps"] = [t for t in steps if a["from"] < t <= to]
+    # Episodes are written as attempts end.
+    order = {id(a): k for k, a in enumerate(finished)}
+    out.sort(key=lambda a: order.get(id(a), len(order)))
     return out, finished
 
 

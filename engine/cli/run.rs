@@ -765,10 +765,6 @@ fn launch(a: Launch) -> u8 {
             );
             return EXIT_INVALID;
         }
-        if !graph.regions.is_empty() {
-            eprintln!("error: {}", RECORD_PARALLEL);
-            return EXIT_INVALID;
-        }
     }
     let trace_path = a
         .trace
@@ -1142,10 +1138,6 @@ pub struct RecordArgs {
     sim: SimArgs,
 }
 
-/// Why `--record` refuses a task with parallel regions.
-const RECORD_PARALLEL: &str = "--record cannot record a task with parallel regions yet: a LeRobot \
-episode has one prompt, and a merged control step serves one prompt per arm";
-
 /// `seqrun sim record`: features and ground-truth labels of simulated episodes.
 pub fn record(a: RecordArgs) -> u8 {
     let Ok((_, graph)) = load_and_compile(&a.task, Format::Full) else {
@@ -1193,10 +1185,6 @@ pub fn record(a: RecordArgs) -> u8 {
 /// `seqrun sim record --lerobot DIR`: simulated episodes (seeds SEED, SEED+1, ...) with
 /// features, every executed step recorded.
 fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::path::Path) -> u8 {
-    if !graph.regions.is_empty() {
-        eprintln!("error: {}", RECORD_PARALLEL);
-        return EXIT_INVALID;
-    }
     let rec = match crate::record::Recorder::create(
         dir,
         cfg.control_hz,

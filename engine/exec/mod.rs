@@ -150,21 +150,22 @@ pub trait Vla: Send {
     }
 }
 
-/// One executed row as a recording saw it: the observation it was executed from, and, where
-/// the robot knows it (its own ground truth, such as a physics simulator's staged reward),
-/// whether the subtask was still in progress then.
+/// One executed row as a recording saw it: the observation it was executed from, and, for each
+/// stage recorded ([`Recording::stages`], in order), whether its subtask was still in progress
+/// then, where the robot knows it (its own ground truth, such as a physics simulator's staged
+/// reward).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     pub obs: Observation,
-    pub in_progress: Option<bool>,
+    pub labels: Vec<Option<bool>>,
 }
 
 /// What a recording asks of a chunk: the rows to take frames before (indices into the chunk,
-/// ascending), and the stage attempt it belongs to, for a robot that labels its frames.
+/// ascending), and the stage attempts the rows belong to (stage id, prompt), for a robot that
+/// labels its frames: one, or in a parallel region every branch's that is running.
 #[derive(Debug, Clone, Copy)]
 pub struct Recording<'a> {
-    pub stage: &'a str,
-    pub prompt: &'a str,
+    pub stages: &'a [(String, String)],
     pub rows: &'a [usize],
 }
 
@@ -225,7 +226,7 @@ pub trait Robot: Send {
                 if recording.rows.contains(&i) {
                     frames.push(Frame {
                         obs: self.observe().await?,
-                        in_progress: None,
+                        labels: vec![None; recording.stages.len()],
                     });
                 }
                 self.execute(row, dof).await?;

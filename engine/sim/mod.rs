@@ -1191,24 +1191,40 @@ impl SimVla {
 pub struct SimRobot(pub World);
 
 impl SimRobot {
-    /// Executes the rows one at a time, with the frame each of `rows` was executed from and
-    /// whether the active item's work was still in progress then (the simulator's ground truth;
-    /// none without an active item): what the served simulator answers to a recorded chunk.
+    /// Executes the rows one at a time, with the frame each of `rows` was executed from and, for
+    /// each of `stages`, whether its work was still in progress then (the simulator's ground
+    /// truth): what the served simulator answers to a recorded chunk. One stage: the active
+    /// item's; several (a parallel region): the item each stage's branch is working on, if it
+    /// is that stage's; none where no item is active.
     pub async fn execute_labelled(
         &mut self,
         actions: &[f32],
         dof: usize,
         rows: &[usize],
+        stages: &[String],
     ) -> Result<Vec<crate::exec::Frame>, RobotError> {
         let mut frames = Vec::new();
         for (i, row) in actions.chunks_exact(dof.max(1)).enumerate() {
             if rows.contains(&i) {
                 let obs = self.observe().await?;
-                let in_progress = {
+                let labels = {
                     let w = self.0.lock();
-                    w.active[0].map(|i| !w.items[i].done)
+                    if stages.len() > 1 {
+                        stages
+                            .iter()
+                            .map(|s| {
+                                w.active
+                                    .iter()
+                                    .flatten()
+                                    .find(|&&i| &w.items[i].stage == s)
+                                    .map(|&i| !w.items[i].done)
+                            })
+                            .collect()
+                    } else {
+                        vec![w.active[0].map(|i| !w.items[i].done)]
+                    }
                 };
-                frames.push(crate::exec::Frame { obs, in_progress });
+                frames.push(crate::exec::Frame { obs, labels });
             }
             self.execute(row, dof).await?;
         }

@@ -482,7 +482,7 @@ impl Robot for ZenohRobot {
     ) -> Result<Vec<Frame>, RobotError> {
         let payload = wire::encode_execute_recorded(actions, dof, recording);
         let b = self.command(&self.execute, payload).await?;
-        let (frames, events) = wire::decode_frames(&b, recording.rows.len())
+        let (frames, events) = wire::decode_frames(&b, recording.rows.len(), recording.stages)
             .map_err(|e| RobotError::new("malformed", e.to_string()))?;
         forward(&self.tracer, events);
         Ok(frames)

@@ -144,7 +144,7 @@ pub async fn serve(
                 Ok(q) = execute.recv_async() => {
                     let r = match wire::decode_execute(&payload(&q)) {
                         Err(e) => Err(bad(e)),
-                        Ok(wire::Command::Execute { actions, dof: d, frames: None }) if d == dof => {
+                        Ok(wire::Command::Execute { actions, dof: d, frames: None, .. }) if d == dof => {
                             match robot.execute(&actions, d).await {
                                 Ok(()) => Ok(wire::encode_ack(&pending.take())),
                                 Err(e) => Err((e.kind, e.message)),
@@ -152,9 +152,9 @@ pub async fn serve(
                         }
                         // Recorded: a frame per row, observed just before it, labelled by the
                         // simulator's ground truth.
-                        Ok(wire::Command::Execute { actions, dof: d, frames: Some(rows) }) if d == dof => {
-                            match robot.execute_labelled(&actions, d, &rows).await {
-                                Ok(frames) => Ok(wire::encode_frames(&pending.take(), &frames)),
+                        Ok(wire::Command::Execute { actions, dof: d, frames: Some(rows), stages }) if d == dof => {
+                            match robot.execute_labelled(&actions, d, &rows, &stages).await {
+                                Ok(frames) => Ok(wire::encode_frames(&pending.take(), &frames, &stages)),
                                 Err(e) => Err((e.kind, e.message)),
                             }
                         }

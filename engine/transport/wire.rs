@@ -767,8 +767,10 @@ pub fn encode_execute(actions: &[f32], dof: usize) -> Vec<u8> {
 /// A recorded chunk: `{"actions": f32[N, dof], "frames": true, "stage": str, "prompt": str,
 /// "frame_rows": [int]}`. The driver answers with a frame per row of `frame_rows` (each taken
 /// just before that row; without the field, every row) ([`decode_frames`]); `stage` and
-/// `prompt` let it label the frames from its own ground truth. Optional fields: a driver that
-/// records nothing never sees them.
+/// `prompt` let it label the frames from its own ground truth. In a parallel region, where
+/// several stages run at once, `stage` and `prompt` name the first and `stages` lists them all
+/// (`[{"stage": str, "prompt": str}, ...]`), and a frame's `in_progress` is a map from stage to
+/// label. Optional fields: a driver that records nothing never sees them.
 pub fn encode_execute_recorded(
     actions: &[f32],
     dof: usize,
@@ -777,16 +779,34 @@ pub fn encode_execute_recorded(
     let n = actions.len() / dof.max(1);
     let every_row =
         recording.rows.len() == n && recording.rows.iter().enumerate().all(|(i, &r)| i == r);
+    let several = recording.stages.len() > 1;
+    let (stage, prompt) = recording
+        .stages
+        .first()
+        .map_or(("", ""), |(s, p)| (s.as_str(), p.as_str()));
     let mut buf = Vec::with_capacity(actions.len() * 4 + 128);
-    write_map_len(&mut buf, if every_row { 4 } else { 5 });
+    write_map_len(&mut buf, 4 + usize::from(!every_row) + usize::from(several));
     write_str(&mut buf, "actions");
     write_f32_array(&mut buf, &[actions.len() / dof.max(1), dof], actions);
     write_str(&mut buf, "frames");
     write_bool(&mut buf, true);
     write_str(&mut buf, "stage");
-    write_str(&mut buf, recording.stage);
+    write_str(&mut buf, stage);
     write_str(&mut buf, "prompt");
-    write_str(&mut buf, recording.prompt);
+    write_str(&mut buf, prompt);
+    if several {
+        write_str(&mut buf, "stages");
+        write_json(
+            &mut buf,
+            &serde_json::Value::Array(
+                recording
+                    .stages
+                    .iter()
+                    .map(|(s, p)| serde_json::json!({"stage": s, "prompt": p}))
+                    .collect(),
+            ),
+        );
+    }
     if !every_row {
         write_str(&mut buf, "frame_rows");
         write_json(
@@ -835,6 +855,9 @@ pub enum Command {
         /// `frames: true`: answer with a frame before each of these rows (every row unless
         /// `frame_rows` names some).
         frames: Option<Vec<usize>>,
+        /// With `frames`: the stages recorded (`stages`, else `stage`), whose labels the
+        /// frames carry.
+        stages: Vec<String>,
     },
     /// `dims`: only these dimensions go home (per-arm homing); `None`: the whole pose.
     Home {
@@ -898,10 +921,46 @@ pub fn decode_execute(payload: &[u8]) -> Result<Command, WireError> {
             ));
         }
     };
+    let stages = match (&frames, get(map, "stages")) {
+        (None, _) => Vec::new(),
+        (Some(_), None | Some(ValueRef::Nil)) => match get(map, "stage") {
+            Some(ValueRef::String(s)) => vec![s.as_str().unwrap_or_default().to_owned()],
+            _ => Vec::new(),
+        },
+        (Some(_), Some(ValueRef::Array(items))) => {
+            let mut out = Vec::with_capacity(items.len());
+            for (i, item) in items.iter().enumerate() {
+                let name = match item {
+                    ValueRef::Map(m) => match get(m, "stage") {
+                        Some(ValueRef::String(s)) => s.as_str().map(str::to_owned),
+                        _ => None,
+                    },
+                    _ => None,
+                };
+                match name {
+                    Some(n) => out.push(n),
+                    None => {
+                        return Err(err(
+                            &format!("stages[{i}].stage"),
+                            format!("expected a stage id, found {}", to_json(item)),
+                        ));
+                    }
+                }
+            }
+            out
+        }
+        (Some(_), Some(other)) => {
+            return Err(err(
+                "stages",
+                format!("expected a list of stages, found {}", type_name(other)),
+            ));
+        }
+    };
     Ok(Command::Execute {
         actions: a.to_f32("actions")?,
         dof: a.shape[1],
         frames,
+        stages,
     })
 }
 
@@ -984,8 +1043,14 @@ fn ack_events(map: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Vec<serde_json::Va
 
 /// A driver's answer to a recorded chunk: `{"ok": true, "frames": [{"state": f32[dof],
 /// "images": {...}, "in_progress": bool}, ...]}` (`in_progress` optional: the driver's own
-/// ground truth), plus optional events.
-pub fn encode_frames(events: &[serde_json::Value], frames: &[crate::exec::Frame]) -> Vec<u8> {
+/// ground truth; with several `stages`, a map from each stage it can label to its label),
+/// plus optional events. `stages`: the stages the chunk recorded, as [`decode_execute`] read
+/// them.
+pub fn encode_frames(
+    events: &[serde_json::Value],
+    frames: &[crate::exec::Frame],
+    stages: &[String],
+) -> Vec<u8> {
     let mut buf = Vec::new();
     write_map_len(&mut buf, if events.is_empty() { 2 } else { 3 });
     write_str(&mut buf, "ok");
@@ -993,13 +1058,26 @@ pub fn encode_frames(events: &[serde_json::Value], frames: &[crate::exec::Frame]
     write_str(&mut buf, "frames");
     write_array_len(&mut buf, frames.len());
     for f in frames {
-        write_map_len(&mut buf, if f.in_progress.is_some() { 3 } else { 2 });
+        let known: Vec<(&String, bool)> = stages
+            .iter()
+            .zip(&f.labels)
+            .filter_map(|(s, l)| l.map(|l| (s, l)))
+            .collect();
+        write_map_len(&mut buf, if known.is_empty() { 2 } else { 3 });
         write_state_images(&f.obs, &mut buf, &mut |buf, data| {
             buf.extend_from_slice(data)
         });
-        if let Some(p) = f.in_progress {
+        if !known.is_empty() {
             write_str(&mut buf, "in_progress");
-            write_bool(&mut buf, p);
+            if stages.len() > 1 {
+                write_map_len(&mut buf, known.len());
+                for (s, l) in known {
+                    write_str(&mut buf, s);
+                    write_bool(&mut buf, l);
+                }
+            } else {
+                write_bool(&mut buf, known[0].1);
+            }
         }
     }
     if !events.is_empty() {
@@ -1014,6 +1092,7 @@ pub fn encode_frames(events: &[serde_json::Value], frames: &[crate::exec::Frame]
 pub fn decode_frames(
     payload: &Bytes,
     rows: usize,
+    stages: &[(String, String)],
 ) -> Result<(Vec<crate::exec::Frame>, Vec<serde_json::Value>), WireError> {
     let v = parse(payload)?;
     let map = entries(&v, "$")?;
@@ -1042,17 +1121,45 @@ pub fn decode_frames(
         let at = format!("frames[{i}].");
         let m = entries(item, &format!("frames[{i}]"))?;
         let obs = observation_of(m, payload, &at)?;
-        let in_progress = match get(m, "in_progress") {
-            None | Some(ValueRef::Nil) => None,
-            Some(ValueRef::Boolean(b)) => Some(*b),
+        let mut labels = vec![None; stages.len()];
+        match get(m, "in_progress") {
+            None | Some(ValueRef::Nil) => {}
+            // One stage recorded: its label. (With several, a driver that knows only the
+            // first stage's field may still answer so.)
+            Some(ValueRef::Boolean(b)) => {
+                if let Some(l) = labels.first_mut() {
+                    *l = Some(*b);
+                }
+            }
+            Some(ValueRef::Map(by_stage)) if stages.len() > 1 => {
+                for (k, v) in by_stage {
+                    let field = format!("{at}in_progress.{}", to_json(k));
+                    let (ValueRef::String(name), ValueRef::Boolean(b)) = (k, v) else {
+                        return Err(err(&field, "expected a stage id and a boolean"));
+                    };
+                    let name = name.as_str().unwrap_or_default();
+                    let Some(i) = stages.iter().position(|(s, _)| s == name) else {
+                        return Err(err(&field, "not a stage this chunk recorded"));
+                    };
+                    labels[i] = Some(*b);
+                }
+            }
             Some(other) => {
                 return Err(err(
                     &format!("{at}in_progress"),
-                    format!("expected a boolean, found {}", type_name(other)),
+                    format!(
+                        "expected {}, found {}",
+                        if stages.len() > 1 {
+                            "a boolean or a map from stage to boolean"
+                        } else {
+                            "a boolean"
+                        },
+                        type_name(other)
+                    ),
                 ));
             }
-        };
-        frames.push(crate::exec::Frame { obs, in_progress });
+        }
+        frames.push(crate::exec::Frame { obs, labels });
     }
     Ok((frames, events))
 }
@@ -1108,11 +1215,8 @@ mod tests {
 
     #[test]
     fn recorded_chunks_ask_for_frames_and_the_answer_carries_one_per_row() {
-        let rec = |rows| crate::exec::Recording {
-            stage: "kinder#1",
-            prompt: "Pick up the kinder",
-            rows,
-        };
+        let one = [("kinder#1".to_owned(), "Pick up the kinder".to_owned())];
+        let rec = |rows| crate::exec::Recording { stages: &one, rows };
         let frames_of = |b: Vec<u8>| match decode_execute(&b).unwrap() {
             Command::Execute { frames, .. } => frames,
             other => panic!("{other:?}"),
@@ -1125,22 +1229,27 @@ mod tests {
         let frames = vec![
             crate::exec::Frame {
                 obs: obs(),
-                in_progress: Some(true),
+                labels: vec![Some(true)],
             },
             crate::exec::Frame {
                 obs: obs(),
-                in_progress: None,
+                labels: vec![None],
             },
         ];
+        let names = ["kinder#1".to_owned()];
         let event = serde_json::json!({"event": "truth", "what": "reached 2"});
-        let bytes = Bytes::from(encode_frames(std::slice::from_ref(&event), &frames));
-        let (back, events) = decode_frames(&bytes, 2).unwrap();
+        let bytes = Bytes::from(encode_frames(std::slice::from_ref(&event), &frames, &names));
+        let (back, events) = decode_frames(&bytes, 2, &one).unwrap();
         assert_eq!(back, frames);
         assert_eq!(events, [event]);
         // An acknowledgement is not enough, and the count must match the rows.
-        let field = |b: Vec<u8>, rows| decode_frames(&Bytes::from(b), rows).unwrap_err().field;
+        let field = |b: Vec<u8>, rows| {
+            decode_frames(&Bytes::from(b), rows, &one)
+                .unwrap_err()
+                .field
+        };
         assert_eq!(field(encode_ack(&[]), 2), "frames");
-        let e = decode_frames(&bytes, 3).unwrap_err();
+        let e = decode_frames(&bytes, 3, &one).unwrap_err();
         assert_eq!(e.message, "2 frames where 3 were asked for");
         let mut bad = obs();
         bad.state.clear();
@@ -1151,10 +1260,57 @@ mod tests {
                     images: vec![],
                     ..bad
                 },
-                in_progress: None,
+                labels: vec![None],
             }],
+            &names,
         );
-        assert!(decode_frames(&Bytes::from(b), 1).is_ok());
+        assert!(decode_frames(&Bytes::from(b), 1, &one).is_ok());
+    }
+
+    #[test]
+    fn a_chunk_recorded_for_several_stages_names_them_and_its_frames_label_each() {
+        let two = [
+            ("gummies".to_owned(), "Pick up the gummies".to_owned()),
+            ("snickers#1".to_owned(), "Pick up the snickers".to_owned()),
+        ];
+        let names: Vec<String> = two.iter().map(|(s, _)| s.clone()).collect();
+        let rec = crate::exec::Recording {
+            stages: &two,
+            rows: &[0],
+        };
+        let b = encode_execute_recorded(&[0.5; 28], 14, rec);
+        let Command::Execute { frames, stages, .. } = decode_execute(&b).unwrap() else {
+            panic!("not an execute")
+        };
+        assert_eq!((frames, &stages), (Some(vec![0]), &names));
+        // Old drivers read the first stage where they always did.
+        let v = parse(&b).unwrap();
+        let map = entries(&v, "$").unwrap();
+        assert!(
+            matches!(get(map, "stage"), Some(ValueRef::String(s)) if s.as_str() == Some("gummies"))
+        );
+        // Each stage's label, by stage; one the driver could not label stays unknown.
+        let frames = vec![
+            crate::exec::Frame {
+                obs: obs(),
+                labels: vec![Some(false), Some(true)],
+            },
+            crate::exec::Frame {
+                obs: obs(),
+                labels: vec![None, Some(true)],
+            },
+        ];
+        let bytes = Bytes::from(encode_frames(&[], &frames, &names));
+        let (back, _) = decode_frames(&bytes, 2, &two).unwrap();
+        assert_eq!(back, frames);
+        // A label for a stage the chunk did not record is refused, naming the frame and stage.
+        let other = [two[0].clone(), ("lollipop".to_owned(), "x".to_owned())];
+        let e = decode_frames(&bytes, 2, &other).unwrap_err();
+        assert_eq!(e.field, "frames[0].in_progress.\"snickers#1\"");
+        // A bare boolean labels the first stage, as a driver that reads only `stage` sends it.
+        let single = Bytes::from(encode_frames(&[], &frames[..1], &names[..1]));
+        let (back, _) = decode_frames(&single, 1, &two).unwrap();
+        assert_eq!(back[0].labels, vec![Some(false), None]);
     }
 
     #[test]

@@ -707,20 +707,45 @@ fn a_run_interrupted_in_a_region_resumes_it_and_completes() {
 }
 
 #[test]
-fn record_refuses_a_task_with_parallel_regions() {
+fn sim_record_writes_a_dataset_of_a_task_with_parallel_regions() {
+    // Each branch's stage attempts are episodes of their own, with the simulator's features
+    // and ground-truth labels (every one of them ends done).
     let dir = tempfile::tempdir().unwrap();
-    let o = seqrun(&[
+    let ds = dir.path().join("ds");
+    let o = crate::common::engine(&[
+        "sim",
+        "record",
         "tasks/candy-dual.yaml",
-        "-q",
-        "--trace",
-        dir.path().join("t.jsonl").to_str().unwrap(),
-        "--record",
-        dir.path().join("rec").to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--sim-image",
+        "24x32",
+        "--lerobot",
+        ds.to_str().unwrap(),
     ]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("parallel regions"));
-    // Refused before anything was written: no empty trace is left behind.
-    assert!(!dir.path().join("t.jsonl").exists());
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("recorded 12 episodes"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let script = format!(
+        "import json, pyarrow.dataset as ds\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
+         eps = sorted(set(t['episode_index']))\n\
+         last = [[l for l, i in zip(t['subtask.in_progress'], t['episode_index']) if i == e][-1] for e in eps]\n\
+         print(json.dumps([len(eps), sorted(set(last)), sorted(set(t['subtask.label_source']))]))",
+        d = ds.display()
+    );
+    assert_eq!(
+        crate::common::python_script(&script).trim(),
+        r#"[12, [0], ["truth"]]"#
+    );
 }
 
 #[test]

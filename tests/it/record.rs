@@ -132,6 +132,37 @@ fn pipelined_runs_record_every_step_too() {
     check(&dataset, &dir.path().join("t.jsonl"), false);
 }
 
+#[test]
+fn a_parallel_region_records_an_episode_per_branch_attempt_with_each_control_step_it_ran_for() {
+    // candy-dual: both arms at once. Each branch's stage attempt is its own episode (its own
+    // prompt), with a frame for every control step of the robot from its start to its stop,
+    // labelled by its own item's ground truth (lerobot_check.py reads that off the trace).
+    let dir = tempfile::tempdir().unwrap();
+    let (o, dataset) = record("tasks/candy-dual.yaml", dir.path(), &["--seed", "2"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let out = check(&dataset, &dir.path().join("t.jsonl"), false);
+    assert!(out.contains("6 episodes"), "{out}");
+    // The two branches' first attempts ran side by side: their frames are the same control
+    // steps, seen for two prompts.
+    let script = format!(
+        "import json, pyarrow.dataset as ds, pyarrow.parquet as pq\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
+         eps = pq.read_table('{d}/meta/episodes/chunk-000/file-000.parquet').to_pydict()\n\
+         first = {{}}\n\
+         for e, task in zip(eps['episode_index'], eps['tasks']):\n\
+         \x20   states = [s for s, i in zip(t['observation.state'], t['episode_index']) if i == e]\n\
+         \x20   first.setdefault(task[0], states[0])\n\
+         print(json.dumps(first['Pick up the gummies'] == first['Pick up the snickers']))",
+        d = dataset.display()
+    );
+    assert_eq!(python_script(&script).trim(), "true");
+}
+
 /// A recorded run against the Python VLA on a paced simulated robot, so that it lasts long
 /// enough to be stopped in the middle; returns it once `episodes` are written.
 fn slow_recording(dir: &Path, episodes: u64) -> (crate::common::Peer, std::process::Child) {

@@ -239,9 +239,9 @@ fn the_wire_schema_describes_the_vectors() {
     // The robot's messages, as the engine encodes them.
     let exec = wire::encode_execute(&[0.5; 28], 14);
     assert!(validator("ExecuteCommand").is_valid(&schema_json(&wire::parse(&exec).unwrap())));
+    let one = [("kinder#1".to_owned(), "Pick up the kinder".to_owned())];
     let rec = seqrun::exec::Recording {
-        stage: "kinder#1",
-        prompt: "Pick up the kinder",
+        stages: &one,
         rows: &[1],
     };
     let exec = wire::encode_execute_recorded(&[0.5; 28], 14, rec);
@@ -273,9 +273,9 @@ fn the_wire_schema_describes_the_vectors() {
                 data: Bytes::from(vec![7u8; 12]),
             }],
         },
-        in_progress: Some(false),
+        labels: vec![Some(false)],
     };
-    let ack = wire::encode_frames(&[], &[frame]);
+    let ack = wire::encode_frames(&[], &[frame], &["kinder#1".to_owned()]);
     assert!(validator("Ack").is_valid(&schema_json(&wire::parse(&ack).unwrap())));
     let stop = wire::encode_empty();
     assert!(validator("StopCommand").is_valid(&schema_json(&wire::parse(&stop).unwrap())));
