@@ -1,12 +1,14 @@
 #!/usr/bin/env python3
-"""Episodes of the transfer-cube task on gym-aloha's MuJoCo ALOHA, end to end: for each seed,
-the driver and the expert as separate processes on loopback and `seqrun run` (the release
-binary) against them; one line per episode, then per gate the figures of the run.
+"""Episodes of gym-aloha's transfer-cube or insertion task (`--task`) on its MuJoCo ALOHA, end
+to end: for each seed, the driver and the expert as separate processes on loopback and `seqrun
+run` (the release binary) against them; one line per episode, then per gate the figures of the
+run.
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --seeds 5                      # the oracle's p
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate budget --first-seed 100 --seeds 20
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --task insertion --seeds 5
 
 Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `detector` (the
 expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
@@ -16,10 +18,11 @@ clock, so that seconds mean what they mean on a robot). `--vla openpi` serves th
 openpi websocket policy server (actions only) instead of a zenoh peer.
 
 Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: the staged reward
-reached 4, the cube handed over), early transitions (a stage completed before the staged reward
-reached that stage's level in that attempt: 2, lifted, for the pick; 4 for the handover), mean
-and p95 lateness (from the reward reaching the level to the robot's stop, in simulated time),
-and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
+reached 4, the cube handed over, the peg inserted), early transitions (a stage completed before
+the scene said its work was done in that attempt: the staged reward at 2, lifted, for the pick;
+at 4 for the handover and the insertion; the arm holding its part off the table for each grasp
+of the insertion), mean and p95 lateness (from the work being done to the arm's stop, in
+simulated time), and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
 from the staged reward (`train.py` uses it).
 
 Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets for
@@ -42,9 +45,10 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, HERE)
 from common import unpackb, zenoh_session  # noqa: E402
 
-TASKS = {"transfer": os.path.join(HERE, "transfer.yaml")}
-# The staged reward at which each stage's work is done (scene.level, by stage id).
-LEVELS = {"pick": 2, "handover": 4}
+TASKS = {"transfer": os.path.join(HERE, "transfer.yaml"), "insertion": os.path.join(HERE, "insertion.yaml")}
+# What says each stage's work is done (scene.goal_of, by stage id): the staged reward's level,
+# or the arm that holds its part.
+GOALS = {"pick": 2, "handover": 4, "socket": "left", "peg": "right", "insert": 4}
 STEP_MS = 20.0
 
 
@@ -105,31 +109,37 @@ def env_state(dport):
 
 def judge(events):
     """Per completed stage: (stage, early, lateness in ms, or for an early one the highest
-    reward its attempt reached), from the driver's summary
-    of each attempt (the `truth` event with `detail` at the homing that ends it)."""
+    reward its attempt reached), from the driver's summary of each attempt (the `truth` event
+    with `detail` at the homing that ends it: of the arm, for a stage of a parallel region whose
+    arm went home alone, else of the robot, `all`)."""
     out = []
-    summary = None
+    summaries = {}
     for e in events:
         if e["event"] == "truth" and isinstance(e.get("detail"), dict):
-            summary = e["detail"]
+            summaries[e["detail"].get("arm", "all")] = e["detail"]
         if e["event"] == "transition" and e["reason"] == "completion":
             stage = e["from"].split("#")[0]
-            level = LEVELS.get(stage, 4)
-            reached = (summary or {}).get("reached", {}).get(str(level))
-            stopped = (summary or {}).get("stopped")
-            if reached is None or stopped is None or reached > stopped:
-                top = max((int(r) for r in (summary or {}).get("reached", {})), default=0)
+            if stage not in GOALS:
+                continue  # a parallel region's join, not a stage
+            goal = GOALS[stage]
+            summary = summaries.pop(goal if isinstance(goal, str) else "all", None) or {}
+            if isinstance(goal, str):
+                done = summary.get("held", {}).get(goal)
+            else:
+                done = summary.get("reached", {}).get(str(goal))
+            stopped = summary.get("stopped")
+            if done is None or stopped is None or done > stopped:
+                top = max((int(r) for r in summary.get("reached", {})), default=0)
                 out.append((e["from"], True, top))
             else:
-                out.append((e["from"], False, (stopped - reached) * STEP_MS))
-            summary = None
+                out.append((e["from"], False, (stopped - done) * STEP_MS))
     return out
 
 
 def episode(args, seed, task, tmp):
     dport, eport = free_port(), free_port()
     driver_cmd = [sys.executable, os.path.join(HERE, "driver.py"), "--listen", f"tcp/127.0.0.1:{dport}",
-                  "--seed", str(seed), "--image", args.image]
+                  "--seed", str(seed), "--image", args.image, "--task", args.task]
     if args.gate == "budget":
         driver_cmd.append("--realtime")
     driver = start(driver_cmd, "aloha driver: answering")
@@ -169,8 +179,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", choices=sorted(TASKS), default="transfer")
     ap.add_argument("--gate", choices=["oracle", "detector", "budget"], default="oracle")
-    ap.add_argument("--detector", default=os.path.join(HERE, "detectors", "transfer.safetensors"),
-                    help="the detector of --gate detector")
+    ap.add_argument("--detector", help="the detector of --gate detector [default: detectors/TASK.safetensors]")
     ap.add_argument("--budget", type=float, default=6.0, help="seconds per stage of --gate budget")
     ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
     ap.add_argument("--seeds", type=int, default=5)
@@ -184,6 +193,7 @@ def main():
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
+    args.detector = args.detector or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     if args.gate == "detector" and not os.path.exists(args.detector):
         sys.exit(f"{args.detector} not found: fit one with examples/aloha_sim/train.py")
     os.environ.setdefault("MUJOCO_GL", "osmesa")

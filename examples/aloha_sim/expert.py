@@ -3,13 +3,18 @@
 reads the simulation's true state from the driver (`<prefix>/aloha/state`) — a privileged
 oracle, not a learned policy.
 
-For "Pick up the cube with the right arm" and "Hand the cube to the left arm" it plans
-waypoints from the scene as each stage attempt starts (a new prompt, or a retry after the robot
-went home) and answers each inference with the next 50 actions of the plan (end-effector space,
-16 values: see scene.py; past its end the plan holds its last pose), and a `p` from the true
-task stage: near 1 while its plan runs or the scene is not there yet, near 0 once the plan is
-done and the staged reward says the step succeeded (lifted; handed over). `--no-p` answers with
-actions only, as openpi's servers do; `--hold S` keeps saying "in progress" S seconds longer.
+For the transfer's prompts ("Pick up the cube with the right arm", "Hand the cube to the left
+arm") and the insertion's ("Pick up the socket with the left arm", "Pick up the peg with the
+right arm", "Insert the peg into the socket") it plans waypoints from the scene as each stage
+attempt starts (a new prompt for that arm, or a retry after the arm went home) and answers each
+inference with the next 50 actions of the plan (end-effector space, 16 values: see scene.py;
+past its end the plan holds its last pose), and a `p` from the true task stage: near 1 while
+its plan runs or the scene is not there yet, near 0 once the plan is done and the scene says
+the step succeeded (lifted; handed over; the part held; inserted). The two grasps of the
+insertion run at once, one per arm (a parallel region): each arm has its own plan. The
+insertion is planned again at every inference, from where the parts are in the grippers.
+`--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
+progress" S seconds longer.
 
 It answers on `<prefix>/vla/infer` over zenoh (`--listen`), or, with `--openpi HOST:PORT`, as an
 openpi websocket policy server (metadata frame first, then one msgpack_numpy frame each way,
@@ -44,13 +49,14 @@ class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
     def __init__(self, session, prefix, horizon, no_p, hold_steps):
-        from scene import chunk, level, plan
+        import scene
 
-        self.chunk, self.level, self.plan = chunk, level, plan
+        self.scene = scene
         self.session, self.prefix = session, prefix
         self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
         self.lock = threading.Lock()
-        self.current = {}  # the plan of the stage attempt in progress
+        # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
+        self.plans = {}
 
     def truth(self):
         for r in self.session.get(f"{self.prefix}/aloha/state", timeout=5.0):
@@ -59,29 +65,42 @@ class Expert:
         raise RuntimeError("the driver does not answer on aloha/state")
 
     def infer(self, obs):
+        sc = self.scene
         with self.lock:
             prompt = obs.get("prompt", "")
             state = self.truth()
-            current = self.current
+            arm = sc.arm_of(prompt)
+            # A stage moving both arms ends the plans of either, and the other way round.
+            for other in [k for k in self.plans if k != arm and "both" in (k, arm)]:
+                del self.plans[other]
+            current = self.plans.setdefault(arm, {})
+            homes = state["homes"] if arm == "both" else state["arm_homes"][arm]
             # A new plan from the scene for each stage attempt: a new prompt, or the same one
-            # again after the robot went home (a retry), or after the oracle said done.
-            if current.get("prompt") != prompt or current.get("homes") != state["homes"] or current.get("done"):
-                left, right, length = self.plan(prompt, state)
+            # again after the arm went home (a retry), or after the oracle said done.
+            if current.get("prompt") != prompt or current.get("homes") != homes or current.get("done"):
+                left, right, length = sc.plan(prompt, state)
+                current.clear()
                 current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
-                               homes=state["homes"], done=False)
+                               homes=homes, done=False)
             t = state["steps"] - current["start"]
-            moved = float(np.linalg.norm(np.subtract(state["cube"], current.get("cube", state["cube"]))))
-            current["cube"] = state["cube"]
-            if "hand" in prompt.lower() and 0 < t < TRACK_UNTIL and moved > 0.005:
+            text = prompt.lower()
+            moved = float(np.linalg.norm(np.subtract(state.get("cube", 0), current.get("cube", state.get("cube", 0)))))
+            current["cube"] = state.get("cube", 0)
+            if "hand" in text and 0 < t < TRACK_UNTIL and moved > 0.005:
                 # While the cube still swings in the right gripper (the homing that ended the
                 # pick may have just carried it to the meeting point), the left gripper's
                 # approach follows it.
-                left, _, _ = self.plan(prompt, state)
+                left, _, _ = sc.plan(prompt, state)
                 current["left"] = [(t, np.asarray(state["command"][:8]))] + [(k, q) for k, q in left if k > t]
-            finished = t >= current["length"] + self.hold_steps and state["reward"] >= self.level(prompt)
-            reply = {"actions": self.chunk(current["left"], current["right"], t, self.horizon),
-                     "oracle": {"plan_step": int(t), "reward": state["reward"],
-                                "cube": [round(c, 4) for c in state["cube"]]}}
+            if "insert" in text and 0 < t < sc.INSERT_END:
+                # The peg's path, corrected from where the parts are now.
+                cmd = np.asarray(state["command"])
+                current["left"], current["right"], _ = sc.insertion(cmd[:8], cmd[8:], state, t)
+            finished = t >= current["length"] + self.hold_steps and sc.done(prompt, state)
+            reply = {"actions": sc.chunk(current["left"], current["right"], t, self.horizon),
+                     "oracle": {"plan_step": int(t), "reward": state["reward"], "held": state["held"]}}
+            if "cube" in state:
+                reply["oracle"]["cube"] = [round(c, 4) for c in state["cube"]]
             if not self.no_p:
                 reply["p"] = 0.05 if finished else 0.95
                 current["done"] = finished

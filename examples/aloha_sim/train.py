@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Fits a completion detector for the transfer-cube task on gym-aloha's MuJoCo ALOHA: records
+"""Fits a completion detector for gym-aloha's transfer-cube or insertion task (`--task`) on its
+MuJoCo ALOHA: records
 seeds with the oracle gate as LeRobot datasets (every executed step, labelled from the env's
 staged reward; the oracle holds on for `--hold` seconds after each step succeeded, so that
 both phases are well represented), then `seqrun head fit ... --detector --settle 1` on them,
@@ -56,7 +57,7 @@ def main():
     data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
     try:
         rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
-                                 image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None)
+                                 image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task)
         with tempfile.TemporaryDirectory() as tmp:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 done, events, state, took = demo.episode(rec, seed, demo.TASKS[args.task], tmp)
