@@ -1,8 +1,9 @@
 //! seqrun on physics it did not write: gym-aloha's MuJoCo ALOHA behind the robot protocol
 //! (`examples/aloha_sim/driver.py`), a scripted expert as the VLA (`expert.py`, a privileged
-//! oracle), the transfer-cube task as two stages; a recording labelled by the env; and a
+//! oracle), the transfer-cube task as two stages; a recording labelled by the env; a
 //! completion detector fitted on recorded episodes gating the task when the expert sends no
-//! `p`, over zenoh and over openpi's websocket protocol.
+//! `p`, over zenoh and over openpi's websocket protocol; and the insertion task, whose two
+//! grasps run as a parallel region, recorded with a label per arm.
 
 use std::process::Command;
 
@@ -13,10 +14,21 @@ fn driver(port: u16, seed: u32) -> Peer {
 }
 
 fn driver_sized(port: u16, seed: u32, image: &str) -> Peer {
+    driver_of("transfer", port, seed, image)
+}
+
+fn driver_of(task: &str, port: u16, seed: u32, image: &str) -> Peer {
     let mut cmd = Command::new(python());
     cmd.args(["examples/aloha_sim/driver.py", "--listen"])
         .arg(format!("tcp/127.0.0.1:{port}"))
-        .args(["--seed", &seed.to_string(), "--image", image]);
+        .args([
+            "--seed",
+            &seed.to_string(),
+            "--image",
+            image,
+            "--task",
+            task,
+        ]);
     start(
         cmd,
         "examples/aloha_sim/driver.py",
@@ -349,4 +361,103 @@ fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_n
             );
         }
     }
+}
+
+#[test]
+fn insertion_grasps_side_by_side_and_a_recording_labels_each_arm_by_its_own_grasp() {
+    // The oracle holds on a second after each step succeeded, so each attempt has done frames.
+    let dir = tempfile::tempdir().unwrap();
+    let (dport, eport) = (free_port(), free_port());
+    let _driver = driver_of("insertion", dport, 3, "48x64");
+    let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
+    let trace = dir.path().join("t.jsonl");
+    let ds = dir.path().join("ds");
+    let e = format!("tcp/127.0.0.1:{eport}");
+    let ds_arg = ds.to_str().unwrap();
+    run_on_driver(
+        "examples/aloha_sim/insertion.yaml",
+        dport,
+        &trace,
+        &[
+            "--vla",
+            "zenoh",
+            "--connect",
+            &e,
+            "--record",
+            ds_arg,
+            "--record-every",
+            "5",
+        ],
+    );
+    let ev = events(&trace);
+    // The grasps ran at once: each started before either stopped.
+    let at = |event: &str, stage: &str| {
+        ev.iter()
+            .position(|e| e["event"] == event && e["stage"] == stage)
+            .unwrap_or_else(|| panic!("no {event} of {stage}"))
+    };
+    assert!(at("stage_started", "peg") < at("stop", "socket"));
+    assert!(at("stage_started", "socket") < at("stop", "peg"));
+    // Each arm went home on its own, and the driver summed up that arm's attempt.
+    let summaries: Vec<&serde_json::Value> = ev
+        .iter()
+        .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
+        .map(|e| &e["detail"])
+        .collect();
+    let of_arm = |arm: &str| -> Vec<&serde_json::Value> {
+        summaries
+            .iter()
+            .copied()
+            .filter(|d| d["arm"] == arm)
+            .collect()
+    };
+    // Each grasp attempt is an episode with its own prompt, every 5th control step of the
+    // robot while it ran, labelled `truth`: in progress until the driver says the arm first
+    // held its part, done from then on (all in progress for an attempt that never did).
+    let script = format!(
+        "import json, pyarrow.dataset as ds, pyarrow.parquet as pq\n\
+         t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
+         eps = pq.read_table('{d}/meta/episodes/chunk-000/file-000.parquet').to_pydict()\n\
+         out = []\n\
+         for e, task in zip(eps['episode_index'], eps['tasks']):\n\
+         \x20   labels = [l for l, i in zip(t['subtask.in_progress'], t['episode_index']) if i == e]\n\
+         \x20   out.append([task[0], labels])\n\
+         print(json.dumps([out, sorted(set(t['subtask.label_source']))]))",
+        d = ds.display()
+    );
+    let got: serde_json::Value =
+        serde_json::from_str(crate::common::python_script(&script).trim()).unwrap();
+    assert_eq!(got[1], serde_json::json!(["truth"]));
+    let episodes = got[0].as_array().unwrap();
+    for (prompt, arm) in [
+        ("Pick up the socket with the left arm", "left"),
+        ("Pick up the peg with the right arm", "right"),
+    ] {
+        let labels: Vec<Vec<u64>> = episodes
+            .iter()
+            .filter(|e| e[0] == prompt)
+            .map(|e| {
+                e[1].as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|l| l.as_u64().unwrap())
+                    .collect()
+            })
+            .collect();
+        let summaries = of_arm(arm);
+        assert!(!labels.is_empty(), "no episode of {prompt}: {episodes:?}");
+        assert_eq!(labels.len(), summaries.len(), "{arm}: {summaries:?}");
+        for (l, d) in labels.iter().zip(&summaries) {
+            let start = d["start"].as_u64().unwrap();
+            let ones = match d["held"][arm].as_u64() {
+                Some(held) => (held - start).div_ceil(5) as usize,
+                None => l.len(),
+            };
+            let want: Vec<u64> = (0..l.len()).map(|i| u64::from(i < ones)).collect();
+            assert_eq!(l, &want, "{arm}: {d}");
+        }
+        // The last attempt held its part: the region went on to the insertion.
+        assert!(labels.last().unwrap().contains(&0), "{arm}: {summaries:?}");
+    }
+    assert!(at("stage_started", "insert") > at("stop", "peg"));
 }
