@@ -43,17 +43,24 @@ fn record(task: &str, dir: &Path, extra: &[&str]) -> (std::process::Output, std:
     (engine(&args), dataset)
 }
 
-#[test]
-fn a_simulated_run_is_a_dataset_with_every_step_and_labels_from_ground_truth() {
-    let dir = tempfile::tempdir().unwrap();
-    let (o, dataset) = record("tasks/candy.yaml", dir.path(), &["--seed", "3"]);
+/// [`record`], which must succeed, and the dataset [`check`]ed against its trace: the dataset
+/// and what the check printed.
+fn record_checked(task: &str, dir: &Path, extra: &[&str]) -> (std::path::PathBuf, String) {
+    let (o, dataset) = record(task, dir, extra);
     assert_eq!(
         o.status.code(),
         Some(0),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let out = check(&dataset, &dir.path().join("t.jsonl"), false);
+    let out = check(&dataset, &dir.join("t.jsonl"), false);
+    (dataset, out)
+}
+
+#[test]
+fn a_simulated_run_is_a_dataset_with_every_step_and_labels_from_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, out) = record_checked("tasks/candy.yaml", dir.path(), &["--seed", "3"]);
     assert!(out.contains("6 episodes"), "{out}");
     // Failed attempts (an item slipped) and recoveries are episodes too, each its own task.
     let dir = tempfile::tempdir().unwrap();
@@ -122,14 +129,7 @@ fn record_every_keeps_every_nth_executed_step_of_each_episode() {
 fn pipelined_runs_record_every_step_too() {
     let dir = tempfile::tempdir().unwrap();
     let task = candy_with(dir.path(), "  inference: pipelined");
-    let (o, dataset) = record(&task, dir.path(), &["--seed", "1"]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    check(&dataset, &dir.path().join("t.jsonl"), false);
+    record_checked(&task, dir.path(), &["--seed", "1"]);
 }
 
 #[test]
@@ -138,14 +138,7 @@ fn a_parallel_region_records_an_episode_per_branch_attempt_with_each_control_ste
     // prompt), with a frame for every control step of the robot from its start to its stop,
     // labelled by its own item's ground truth (lerobot_check.py reads that off the trace).
     let dir = tempfile::tempdir().unwrap();
-    let (o, dataset) = record("tasks/candy-dual.yaml", dir.path(), &["--seed", "2"]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let out = check(&dataset, &dir.path().join("t.jsonl"), false);
+    let (dataset, out) = record_checked("tasks/candy-dual.yaml", dir.path(), &["--seed", "2"]);
     assert!(out.contains("6 episodes"), "{out}");
     // The two branches' first attempts ran side by side: their frames are the same control
     // steps, seen for two prompts.
