@@ -150,6 +150,8 @@ def episode(args, seed, task, tmp):
             expert_cmd.append("--no-p")
         if args.hold:
             expert_cmd += ["--hold", str(args.hold)]
+        if getattr(args, "miss", 0):
+            expert_cmd += ["--miss", str(args.miss), "--miss-seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q"]
         if args.vla == "openpi":
             expert_cmd += ["--openpi", f"127.0.0.1:{eport}"]
@@ -186,6 +188,8 @@ def main():
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
+    ap.add_argument("--miss", type=float, default=0.0, metavar="P",
+                    help="the expert aims a grasp of the insertion beside its part with probability P")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
     ap.add_argument("--traces", help="keep each episode's trace as DIR/seed-N.jsonl")

@@ -13,7 +13,9 @@ its plan runs or the scene is not there yet, near 0 once the plan is done and th
 the step succeeded (lifted; handed over; the part held; inserted). The two grasps of the
 insertion run at once, one per arm (a parallel region): each arm has its own plan. The
 insertion is planned again at every inference, from where the parts are in the grippers.
-`--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
+`--miss P` aims a grasp 4 cm beside its part with probability P (recording: attempts that fail,
+a closed empty gripper among them, labelled in progress throughout, for a detector to learn
+from). `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
 progress" S seconds longer.
 
 It answers on `<prefix>/vla/infer` over zenoh (`--listen`), or, with `--openpi HOST:PORT`, as an
@@ -48,12 +50,13 @@ TRACK_UNTIL = 140
 class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
-    def __init__(self, session, prefix, horizon, no_p, hold_steps):
+    def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0):
         import scene
 
         self.scene = scene
         self.session, self.prefix = session, prefix
         self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
+        self.miss, self.rng = miss, np.random.RandomState(miss_seed)
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
         self.plans = {}
@@ -78,7 +81,12 @@ class Expert:
             # A new plan from the scene for each stage attempt: a new prompt, or the same one
             # again after the arm went home (a retry), or after the oracle said done.
             if current.get("prompt") != prompt or current.get("homes") != homes or current.get("done"):
-                left, right, length = sc.plan(prompt, state)
+                plan_state = state
+                if sc.goal_of(prompt) in sc.ARMS and self.miss and self.rng.uniform() < self.miss:
+                    # A grasp aimed beside its part: it closes on nothing.
+                    part = "socket" if arm == "left" else "peg"
+                    plan_state = {**state, part: list(np.add(state[part], [0, 0.04, 0]))}
+                left, right, length = sc.plan(prompt, plan_state)
                 current.clear()
                 current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
                                homes=homes, done=False)
@@ -179,6 +187,9 @@ def main():
     ap.add_argument("--openpi", metavar="HOST:PORT", help="serve openpi's websocket protocol here instead of zenoh")
     ap.add_argument("--no-p", action="store_true",
                     help="answer with actions only, as openpi's servers do: the engine's detector (or a budget) gates")
+    ap.add_argument("--miss", type=float, default=0.0, metavar="P",
+                    help="aim a grasp of the insertion 4 cm beside its part with probability P (recording failures)")
+    ap.add_argument("--miss-seed", type=int, default=0)
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
                          "(recording: so that done frames are well represented)")
@@ -187,7 +198,7 @@ def main():
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
-    expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)))
+    expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

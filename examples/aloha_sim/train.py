@@ -38,6 +38,9 @@ def main():
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--hold", type=float, default=1.0, help="seconds the oracle holds on after each step succeeded")
+    ap.add_argument("--miss", type=float, default=0.0, metavar="P",
+                    help="the expert aims a grasp of the insertion beside its part with probability P, so that the "
+                         "data holds failed grasps")
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
@@ -57,7 +60,8 @@ def main():
     data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
     try:
         rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
-                                 image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task)
+                                 image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
+                                 miss=args.miss)
         with tempfile.TemporaryDirectory() as tmp:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 done, events, state, took = demo.episode(rec, seed, demo.TASKS[args.task], tmp)
