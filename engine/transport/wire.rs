@@ -1058,25 +1058,36 @@ pub fn encode_frames(
     write_str(&mut buf, "frames");
     write_array_len(&mut buf, frames.len());
     for f in frames {
-        let known: Vec<(&String, bool)> = stages
+        // Several stages: a label by stage; one (or an execute that named none): the bare label.
+        let by_stage: Vec<(&String, bool)> = stages
             .iter()
             .zip(&f.labels)
             .filter_map(|(s, l)| l.map(|l| (s, l)))
             .collect();
-        write_map_len(&mut buf, if known.is_empty() { 2 } else { 3 });
+        let single = f
+            .labels
+            .first()
+            .copied()
+            .flatten()
+            .filter(|_| stages.len() <= 1);
+        let labelled = if stages.len() > 1 {
+            !by_stage.is_empty()
+        } else {
+            single.is_some()
+        };
+        write_map_len(&mut buf, if labelled { 3 } else { 2 });
         write_state_images(&f.obs, &mut buf, &mut |buf, data| {
             buf.extend_from_slice(data)
         });
-        if !known.is_empty() {
+        if let Some(l) = single {
             write_str(&mut buf, "in_progress");
-            if stages.len() > 1 {
-                write_map_len(&mut buf, known.len());
-                for (s, l) in known {
-                    write_str(&mut buf, s);
-                    write_bool(&mut buf, l);
-                }
-            } else {
-                write_bool(&mut buf, known[0].1);
+            write_bool(&mut buf, l);
+        } else if labelled {
+            write_str(&mut buf, "in_progress");
+            write_map_len(&mut buf, by_stage.len());
+            for (s, l) in by_stage {
+                write_str(&mut buf, s);
+                write_bool(&mut buf, l);
             }
         }
     }
@@ -1307,6 +1318,10 @@ mod tests {
         let other = [two[0].clone(), ("lollipop".to_owned(), "x".to_owned())];
         let e = decode_frames(&bytes, 2, &other).unwrap_err();
         assert_eq!(e.field, "frames[0].in_progress.\"snickers#1\"");
+        // An execute that named no stage still gets the robot's one label back.
+        let bare = Bytes::from(encode_frames(&[], &frames[..1], &[]));
+        let (back, _) = decode_frames(&bare, 1, &two[..1]).unwrap();
+        assert_eq!(back[0].labels, vec![Some(false)]);
         // A bare boolean labels the first stage, as a driver that reads only `stage` sends it.
         let single = Bytes::from(encode_frames(&[], &frames[..1], &names[..1]));
         let (back, _) = decode_frames(&single, 1, &two).unwrap();
