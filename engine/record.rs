@@ -365,7 +365,15 @@ impl TraceSink for Recorder {
                 });
                 s.features.remove(prompt);
             }
-            Event::Stop { stage, .. } => {
+            // In a parallel region a branch's stop ends its frames: its arm goes home while the
+            // other works. (In a sequence nothing executes between a stop and the transition,
+            // and a paused attempt goes on when it resumes.)
+            Event::Stop {
+                stage,
+                branch: Some(_),
+                reason,
+                ..
+            } if reason != "pause" => {
                 for ep in self.lock().open.iter_mut().filter(|e| &e.stage == stage) {
                     ep.stopped = true;
                 }
