@@ -71,10 +71,8 @@ def qaxis(axis, degrees):
 PICK_Q = qmul(START_RIGHT[3:7], qaxis([0, 1, 0], -60))  # the right gripper, tilted down
 MEET_LEFT_Q = qaxis([1, 0, 0], 90)  # the left gripper, fingers closing vertically
 PICK_LEFT_Q = qmul(START_LEFT[3:7], qaxis([0, 1, 0], 60))  # the left gripper, tilted down
-# Insertion: where the peg meets the socket, and the right gripper a little higher (the peg
-# is held nearer its top than the socket is).
+# Insertion: where the socket is brought, 5 cm left of it.
 INSERT_AT = np.array([0.0, 0.5, 0.15])
-INSERT_LIFT = 0.00715
 
 
 class _Transfer(TransferCubeEndEffectorTask):
@@ -171,13 +169,8 @@ class Scene:
         return {"left": left and not socket_on_table, "right": right and ("red_peg", "table") not in pairs}
 
     def achieved(self, prompt):
-        """Whether the work of the stage with this prompt is done in the scene now: its arm
-        holds its part, or the staged reward is at its level (for the insertion: has been since
-        the robot last went home, as the peg's touch of the pin comes and goes)."""
-        goal = goal_of(prompt)
-        if goal in ARMS:
-            return self.held[goal]
-        return (self.best if "insert" in prompt.lower() else self.reward) >= goal
+        """Whether the work of the stage with this prompt is done in the scene now (`done`)."""
+        return done(prompt, {"held": self.held, "best_reward": self.best, "reward": self.reward})
 
     def went_home(self, arms):
         """The arms (both: the robot as a whole) went home: a stage attempt starts after it."""
@@ -289,8 +282,6 @@ def pose(xyz, quat, gripper):
 # How far below a part's centre (as it lies on the table) the gripper goes to grasp it.
 GRASP_DEPTH = -0.055
 LEFT_BASE = np.array([-0.469, 0.5])
-# How far beyond a part's centre, seen from the arm's base, the gripper aims.
-GRASP_REACH = 0.0
 
 
 def _grasp(start, part, q, base):
@@ -298,8 +289,6 @@ def _grasp(start, part, q, base):
     closed, lifted; the gripper turned towards the part as seen from the arm's base."""
     yaw = np.degrees(np.arctan2(part[1] - base[1], abs(part[0] - base[0])))
     q = qmul(qaxis([0, 0, 1], yaw if base[0] < 0 else -yaw), q)
-    away = np.concatenate([part[:2] - base, [0]])
-    part = part + GRASP_REACH * away / np.linalg.norm(away)
     return [
         (0, start),
         (90, pose(part + [0, 0, 0.08], q, 1)),
@@ -308,20 +297,6 @@ def _grasp(start, part, q, base):
         (200, pose(part + [0, 0, 0.06], q, 0)),
         (210, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
     ]
-
-
-def _holding(arm, truth, side, part, at, facing):
-    """The arm's command (position, orientation, gripper) that puts the part it holds at `at`,
-    turned as `facing` (a quaternion): the part's pose in the gripper's frame, as it is now,
-    kept."""
-    gripper = np.asarray(truth[f"{side}_gripper"])
-    g, qg = gripper[:3], gripper[3:7]
-    c, qc = np.asarray(truth[part]), np.asarray(truth[f"{part}_quat"])
-    in_hand = qrot(qconj(qg), c - g)
-    q_in_hand = qmul(qconj(qg), qc)
-    q = qmul(facing, qconj(q_in_hand))
-    q = q / np.linalg.norm(q)
-    return pose(at - qrot(q, in_hand), q if q[0] >= 0 else -q, arm[7])
 
 
 # The insertion's schedule, in steps: the peg on the socket's axis by ALIGNED, held there
