@@ -1283,14 +1283,9 @@ pub struct FitArgs {
     /// Detector: a frame counts as done only once its label has said done for this many
     /// seconds of its episode in a row (the first ones are fitted as in progress), so the
     /// detector says done that much later and its errors near the boundary do not make it
-    /// early.
-    #[arg(
-        long,
-        value_name = "SECONDS",
-        default_value_t = 0.0,
-        requires = "detector"
-    )]
-    settle: f64,
+    /// early. `PROMPT=SECONDS` sets it for one prompt (repeatable); a bare value for the rest.
+    #[arg(long, value_name = "[PROMPT=]SECONDS", requires = "detector", value_parser = parse_settle)]
+    settle: Vec<(Option<String>, f64)>,
     /// Detector: only these cameras (repeatable) [default: every camera of the dataset].
     #[arg(long = "camera", value_name = "NAME", requires = "detector")]
     cameras: Vec<String>,
@@ -1307,6 +1302,20 @@ pub struct FitArgs {
     seed: u64,
 }
 
+/// `--settle [PROMPT=]SECONDS`: a prompt may itself hold `=`, so the seconds follow the last.
+fn parse_settle(v: &str) -> Result<(Option<String>, f64), String> {
+    let (prompt, seconds) = match v.rsplit_once('=') {
+        Some((p, s)) => (Some(p.to_owned()), s),
+        None => (None, v),
+    };
+    match seconds.trim().parse::<f64>() {
+        Ok(s) if s.is_finite() && s >= 0.0 => Ok((prompt, s)),
+        _ => Err(format!(
+            "{seconds:?} is not a number of seconds (0 or more); write SECONDS or PROMPT=SECONDS"
+        )),
+    }
+}
+
 /// `seqrun head fit`.
 pub fn fit(a: FitArgs) -> u8 {
     use crate::head::fit;
@@ -1314,10 +1323,9 @@ pub fn fit(a: FitArgs) -> u8 {
         || a.learning_rate.is_some_and(|l| !l.is_finite() || l <= 0.0)
         || a.epochs == Some(0)
         || a.batch == 0
-        || !(a.settle.is_finite() && a.settle >= 0.0)
     {
         eprintln!(
-            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1, --settle not negative"
+            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1"
         );
         return EXIT_INVALID;
     }
@@ -1501,12 +1509,34 @@ fn fit_detector(a: &FitArgs) -> u8 {
         }
     }
     reading.finish_and_clear();
-    let settled = if a.settle > 0.0 {
-        let frames = (a.settle * info.fps).round() as usize;
+    let settled = if a.settle.iter().any(|&(_, s)| s > 0.0) {
+        if let Some((p, _)) = a
+            .settle
+            .iter()
+            .find(|(p, _)| p.as_ref().is_some_and(|p| !ex.prompts.contains(p)))
+        {
+            eprintln!(
+                "error: --settle names the prompt {:?}, which no frame of the data has (prompts: {:?})",
+                p.as_deref().unwrap_or_default(),
+                ex.prompts
+            );
+            return EXIT_INVALID;
+        }
+        let seconds = |prompt: &str| {
+            let named = a.settle.iter().rev().find(|(p, _)| p.as_deref() == Some(prompt));
+            let rest = a.settle.iter().rev().find(|(p, _)| p.is_none());
+            named.or(rest).map_or(0.0, |&(_, s)| s)
+        };
+        let frames = |prompt: &str| (seconds(prompt) * info.fps).round() as usize;
         let n = ex.settle(frames);
+        let each: Vec<String> = ex
+            .prompts
+            .iter()
+            .map(|p| format!("{:?} {} s ({} frames)", p, seconds(p), frames(p)))
+            .collect();
         Some(format!(
-            "; settle {} s: the first {frames} done frames of each run of them fitted as in progress ({n} frames)",
-            a.settle
+            "; settle: the first done frames of each run of them fitted as in progress ({n} frames): {}",
+            each.join(", ")
         ))
     } else {
         None

@@ -141,11 +141,12 @@ impl Examples {
         Ok(())
     }
 
-    /// Labels a done frame as still in progress until the label has held for `frames` frames of
-    /// its episode in a row (frames in the order they were added): the detector then says done
-    /// once the work has stayed done for that long, trading that much lateness for a boundary
-    /// that its errors do not cross early. Returns how many frames it relabelled.
-    pub fn settle(&mut self, frames: usize) -> usize {
+    /// Labels a done frame as still in progress until the label has held for `frames(prompt)`
+    /// frames of its episode in a row (frames in the order they were added): the detector then
+    /// says done once the work has stayed done for that long, trading that much lateness for a
+    /// boundary that its errors do not cross early. Returns how many frames it relabelled.
+    pub fn settle(&mut self, frames: impl Fn(&str) -> usize) -> usize {
+        let frames: Vec<usize> = self.prompts.iter().map(|p| frames(p)).collect();
         let mut run = 0usize;
         let mut changed = 0;
         for i in 0..self.len() {
@@ -154,7 +155,7 @@ impl Examples {
             }
             if self.labels[i] == 0.0 {
                 run += 1;
-                if run <= frames {
+                if run <= frames[self.prompt[i]] {
                     self.labels[i] = 1.0;
                     changed += 1;
                 }
@@ -661,7 +662,7 @@ mod tests {
         for (e, going) in labels {
             ex.push(e, "Pick", &[0.0], &[], going).unwrap();
         }
-        assert_eq!(ex.settle(2), 6);
+        assert_eq!(ex.settle(|_| 2), 6);
         let done: Vec<bool> = ex.labels.iter().map(|&l| l == 0.0).collect();
         assert_eq!(
             done,
@@ -670,6 +671,25 @@ mod tests {
             ]
         );
         // Nothing to do with no settling.
-        assert_eq!(ex.settle(0), 0);
+        assert_eq!(ex.settle(|_| 0), 0);
+    }
+
+    #[test]
+    fn settle_counts_frames_by_the_prompt_of_each_frame() {
+        let mut ex = Examples::new([1, 1], vec![], 1);
+        for (e, prompt, going) in [
+            (0, "Pick", true),
+            (0, "Pick", false),
+            (0, "Pick", false),
+            (1, "Place", true),
+            (1, "Place", false),
+            (1, "Place", false),
+        ] {
+            ex.push(e, prompt, &[0.0], &[], going).unwrap();
+        }
+        // Pick settles for two frames, Place for none.
+        assert_eq!(ex.settle(|p| if p == "Pick" { 2 } else { 0 }), 2);
+        let done: Vec<bool> = ex.labels.iter().map(|&l| l == 0.0).collect();
+        assert_eq!(done, [false, false, false, false, true, true]);
     }
 }
