@@ -8,15 +8,17 @@
 //!
 //! See ARCHITECTURE.md for the flow and the invariants of each module.
 
+pub mod analysis;
 pub mod cli;
 pub mod compile;
 pub mod console;
+pub mod dataset;
 pub mod exec;
-pub mod head;
-pub mod record;
 pub mod scenario;
 pub mod signal;
 pub mod sim;
 pub mod spec;
+pub mod stats;
+pub mod study;
 pub mod trace;
 pub mod transport;

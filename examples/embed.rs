@@ -6,11 +6,12 @@
 
 use std::sync::Arc;
 
+use seqrun::analysis::Summary;
 use seqrun::compile::{Guard, GuardContext, Outcome, compile};
 use seqrun::exec::RunInfo;
 use seqrun::sim::{self, SimConfig};
 use seqrun::spec::load_path;
-use seqrun::trace::{Memory, Summary, Tracer};
+use seqrun::trace::{Memory, Tracer};
 
 /// Fires when `stage` completes: the edge it sits on goes straight to the end.
 #[derive(Debug)]

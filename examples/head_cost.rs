@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use seqrun::head::Head;
+use seqrun::signal::head::Head;
 
 fn main() {
     let weight: Vec<f32> = (0..1024)

@@ -10,10 +10,10 @@ use std::path::PathBuf;
 use comfy_table::Table;
 use serde::Serialize;
 
-use super::report;
+use super::display;
 use super::{EXIT_INVALID, EXIT_OK, Format, load_and_compile};
 use crate::sim::SimConfig;
-use crate::sim::study::{self, Outcome, Strategy};
+use crate::study::{self, Outcome, Strategy};
 
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCmd {
@@ -150,7 +150,7 @@ fn table(rows: &[Outcome], with_stalls: bool) -> Table {
     }
     header.push("episodes ok");
     header.push("truly done");
-    let mut t = report::table(header);
+    let mut t = display::table(header);
     for r in rows {
         let mut row = vec![
             r.name.clone(),
@@ -254,7 +254,7 @@ fn parallel(a: ParallelArgs) -> u8 {
         println!("{}", serde_json::to_string_pretty(&rows).expect("JSON"));
         return EXIT_OK;
     }
-    let mut t = report::table(vec![
+    let mut t = display::table(vec![
         "task",
         "inference",
         "completed",
@@ -405,7 +405,7 @@ fn flow(a: FlowArgs) -> u8 {
 }
 
 fn flow_table(rows: &[study::FlowOutcome]) -> Table {
-    let mut t = report::table(vec![
+    let mut t = display::table(vec![
         "task",
         "completed",
         "truly done",

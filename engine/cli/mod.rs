@@ -6,9 +6,12 @@
 
 mod bench;
 mod ctl;
+mod display;
+mod head;
 mod progress;
-mod report;
+mod resume;
 mod run;
+mod sim;
 mod test;
 
 use std::io::IsTerminal;
@@ -20,7 +23,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use crate::compile::{self, TaskGraph, render};
 use crate::spec::{self, LoadError, LoadedTask, TaskFileErrors};
 
-pub use report::render_diagnostics;
+pub use display::render_diagnostics;
 
 pub const EXIT_OK: u8 = 0;
 pub const EXIT_NOT_SUCCESS: u8 = 1;
@@ -62,7 +65,7 @@ enum Cmd {
     /// faults, operator actions.
     Report(ReportArgs),
     /// Continue a run from the first stage its trace did not complete.
-    Resume(run::ResumeArgs),
+    Resume(resume::ResumeArgs),
     /// The simulator as a separate process, and recording its episodes.
     #[command(subcommand)]
     Sim(SimCmd),
@@ -83,15 +86,15 @@ enum Cmd {
 #[derive(Debug, Subcommand)]
 enum SimCmd {
     /// Serve the simulated VLA and robot as zenoh peers.
-    Serve(run::ServeArgs),
+    Serve(sim::ServeArgs),
     /// Record features and ground-truth labels of simulated episodes.
-    Record(run::RecordArgs),
+    Record(sim::RecordArgs),
 }
 
 #[derive(Debug, Subcommand)]
 enum HeadCmd {
     /// Fit a completion head by binary cross-entropy on recorded features.
-    Fit(run::FitArgs),
+    Fit(head::FitArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -165,10 +168,10 @@ struct SweepArgs {
     #[arg(required = true)]
     traces: Vec<PathBuf>,
     /// Thresholds: START..END:STEP or one value.
-    #[arg(long, default_value = "0.05..0.5:0.05", value_parser = |s: &str| crate::trace::sweep::parse_thresholds(s).map(Thresholds))]
+    #[arg(long, default_value = "0.05..0.5:0.05", value_parser = |s: &str| crate::analysis::sweep::parse_thresholds(s).map(Thresholds))]
     threshold: Thresholds,
     /// Debounce settings: START..END or one value.
-    #[arg(long, default_value = "1", value_parser = |s: &str| crate::trace::sweep::parse_debounce(s).map(Debounces))]
+    #[arg(long, default_value = "1", value_parser = |s: &str| crate::analysis::sweep::parse_debounce(s).map(Debounces))]
     debounce: Debounces,
     /// JSON instead of a table.
     #[arg(long)]
@@ -206,7 +209,7 @@ fn plot(a: PlotArgs) -> u8 {
     let Some(traces) = read_traces(std::slice::from_ref(&a.trace)) else {
         return EXIT_INVALID;
     };
-    match crate::trace::plot::plot(&traces[0], &a.output) {
+    match crate::analysis::plot::plot(&traces[0], &a.output) {
         Ok(()) => {
             println!("wrote {}", a.output.display());
             EXIT_OK
@@ -232,8 +235,8 @@ fn html_report(a: ReportArgs) -> u8 {
         return EXIT_INVALID;
     };
     // A run that never asked the VLA has no p to draw; the rest of the report stands.
-    let plot = crate::trace::plot::plot_svg(&traces[0]).ok();
-    let html = crate::trace::html::report(&traces[0], plot.as_deref());
+    let plot = crate::analysis::plot::plot_svg(&traces[0]).ok();
+    let html = crate::analysis::html::report(&traces[0], plot.as_deref());
     match std::fs::write(&a.output, html) {
         Ok(()) => {
             println!("wrote {}", a.output.display());
@@ -256,15 +259,15 @@ fn sweep(a: SweepArgs) -> u8 {
     let Some(traces) = read_traces(&a.traces) else {
         return EXIT_INVALID;
     };
-    let result = crate::trace::sweep::sweep(&traces, &a.threshold.0, &a.debounce.0);
+    let result = crate::analysis::sweep::sweep(&traces, &a.threshold.0, &a.debounce.0);
     let fitted = if a.fit_gate {
         if a.early.iter().any(|e| !(*e > 0.0 && *e <= 0.5)) {
             eprintln!("error: --early values must be in (0, 0.5]");
             return EXIT_INVALID;
         }
-        match crate::trace::evidence::fit(&traces, a.gate_bins) {
+        match crate::analysis::evidence::fit(&traces, a.gate_bins) {
             Ok(f) => {
-                let rows = crate::trace::evidence::replay(&traces, &f, &a.early, a.onset);
+                let rows = crate::analysis::evidence::replay(&traces, &f, &a.early, a.onset);
                 Some((f, rows))
             }
             Err(e) => {
@@ -276,7 +279,7 @@ fn sweep(a: SweepArgs) -> u8 {
         None
     };
     if let Some(path) = &a.plot {
-        if let Err(e) = crate::trace::plot::plot_sweep(&result, path) {
+        if let Err(e) = crate::analysis::plot::plot_sweep(&result, path) {
             eprintln!("error: {e}");
             return EXIT_INVALID;
         }
@@ -288,9 +291,9 @@ fn sweep(a: SweepArgs) -> u8 {
         }
         println!("{}", serde_json::to_string_pretty(&v).expect("JSON"));
     } else {
-        print!("{}", report::sweep_table(&result));
+        print!("{}", display::sweep_table(&result));
         if let Some((f, rows)) = &fitted {
-            print!("{}", report::evidence_table(rows));
+            print!("{}", display::evidence_table(rows));
             let pick = rows
                 .iter()
                 .find(|r| r.recommended)
@@ -309,18 +312,18 @@ fn analyze(a: AnalyzeArgs) -> u8 {
     let Some(traces) = read_traces(&a.traces) else {
         return EXIT_INVALID;
     };
-    let opts = crate::trace::analyze::Options {
+    let opts = crate::analysis::analyze::Options {
         bins: a.bins,
         base: a.base,
     };
-    let result = crate::trace::analyze::analyze(&traces, opts);
+    let result = crate::analysis::analyze::analyze(&traces, opts);
     if a.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&result).expect("an analysis is JSON")
         );
     } else {
-        print!("{}", report::analysis_table(&result));
+        print!("{}", display::analysis_table(&result));
     }
     EXIT_OK
 }
@@ -368,13 +371,13 @@ pub fn main() -> ExitCode {
     };
     ExitCode::from(match cli.cmd {
         Cmd::Run(a) => run::run(a),
-        Cmd::Sim(SimCmd::Serve(a)) => run::serve(a),
-        Cmd::Resume(a) => run::resume(a),
+        Cmd::Sim(SimCmd::Serve(a)) => sim::serve(a),
+        Cmd::Resume(a) => resume::resume(a),
         Cmd::Analyze(a) => analyze(a),
         Cmd::Sweep(a) => sweep(a),
         Cmd::Plot(a) => plot(a),
-        Cmd::Sim(SimCmd::Record(a)) => run::record(a),
-        Cmd::Head(HeadCmd::Fit(a)) => run::fit(a),
+        Cmd::Sim(SimCmd::Record(a)) => sim::record(a),
+        Cmd::Head(HeadCmd::Fit(a)) => head::fit(a),
         Cmd::Check(a) => check(a),
         Cmd::Bench(c) => bench::bench(c),
         Cmd::Ctl(a) => ctl::ctl(a),

@@ -9,68 +9,68 @@ use tokio::sync::watch;
 
 use super::{
     EXIT_INTERRUPTED, EXIT_INVALID, EXIT_NOT_SUCCESS, EXIT_OK, EXIT_TERMINATED, EXIT_UNREACHABLE,
-    Format, load_and_compile, progress, report,
+    Format, display, load_and_compile, progress,
 };
+use crate::analysis::Summary;
 use crate::compile::TaskGraph;
 use crate::console::Console;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
 use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
 use crate::spec::LoadedTask;
-use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Summary, Tracer};
+use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Tracer};
 use crate::transport::openpi::{OpenpiOptions, OpenpiVla};
 use crate::transport::peer::{self, EventPublisher, PeerError, PeerOptions, ZenohRobot, ZenohVla};
-use crate::transport::serve as sim_serve;
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
     /// Simulator seed: the same seed gives the same trace, byte for byte.
     #[arg(long, default_value_t = 0, value_name = "N")]
-    seed: u64,
+    pub(super) seed: u64,
     /// A simulator model of `p` calibrated to a real head: `seqvla-j`, the paper's Table I
     /// (per-stage entropy and KS of SeqVLA-J's `p`).
     #[arg(long, value_name = "NAME")]
-    sim_preset: Option<String>,
+    pub(super) sim_preset: Option<String>,
     /// Standard deviation of the noise on the simulated p.
     #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().noise)]
-    sim_noise: f64,
+    pub(super) sim_noise: f64,
     /// Probability per inference of a spurious dip of the simulated p.
     #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_dip_rate: f64,
+    pub(super) sim_dip_rate: f64,
     /// Probability per inference that the simulated VLA does not answer.
     #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_fault_rate: f64,
+    pub(super) sim_fault_rate: f64,
     /// Make a stage stall: STAGE (every attempt) or STAGE:N (its first N attempts). Repeatable.
     #[arg(long, value_name = "STAGE[:N]")]
-    sim_stall: Vec<Stall>,
+    pub(super) sim_stall: Vec<Stall>,
     /// Probability per attempt that the item slips from the gripper (the robot reports a
     /// failure; only a recovery stage puts the item back).
     #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_fail_rate: f64,
+    pub(super) sim_fail_rate: f64,
     /// Only items under this subtask or group id slip. Repeatable; none: every item.
     #[arg(long, value_name = "ID")]
-    sim_fail_on: Vec<String>,
+    pub(super) sim_fail_on: Vec<String>,
     /// Probability that an item of an any-order group is blocked at the start, for up to
     /// --sim-block-s seconds (prompting it stalls meanwhile).
     #[arg(long, value_name = "RATE", default_value_t = 0.0)]
-    sim_block_rate: f64,
+    pub(super) sim_block_rate: f64,
     #[arg(long, value_name = "SECONDS", default_value_t = SimConfig::default().block_s)]
-    sim_block_s: f64,
+    pub(super) sim_block_s: f64,
     /// Standard deviation of the noise on named outputs.
     #[arg(long, value_name = "SIGMA", default_value_t = SimConfig::default().output_noise)]
-    sim_output_noise: f64,
+    pub(super) sim_output_noise: f64,
     /// Simulated camera image size.
     #[arg(long, value_name = "HxW", default_value = "224x224", value_parser = crate::sim::parse_image_size)]
-    sim_image: (usize, usize),
+    pub(super) sim_image: (usize, usize),
     /// Simulated camera image layout.
     #[arg(long, value_enum, default_value_t = Layout::Chw)]
-    sim_layout: Layout,
+    pub(super) sim_layout: Layout,
     /// The simulated VLA also sends `features` (for a completion head in the engine).
     #[arg(long)]
-    sim_features: bool,
+    pub(super) sim_features: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum Layout {
+pub(super) enum Layout {
     Chw,
     Hwc,
 }
@@ -79,36 +79,36 @@ enum Layout {
 pub struct PeerArgs {
     /// A zenoh endpoint to connect to, such as tcp/10.0.0.5:7447. Repeatable.
     #[arg(long, value_name = "ENDPOINT")]
-    connect: Vec<String>,
+    pub(super) connect: Vec<String>,
     /// A zenoh endpoint to listen on, such as tcp/127.0.0.1:7447. Repeatable.
     #[arg(long, value_name = "ENDPOINT")]
-    listen: Vec<String>,
+    pub(super) listen: Vec<String>,
     /// A zenoh JSON5 config file, used as given (TLS, access control, routers).
     #[arg(long, value_name = "FILE")]
-    zenoh_config: Option<PathBuf>,
+    pub(super) zenoh_config: Option<PathBuf>,
     /// Key-expression prefix of this robot's peers.
     #[arg(long, default_value = "seqrun")]
-    prefix: String,
+    pub(super) prefix: String,
     /// Seconds to wait for the peers before giving up (exit 3).
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
-    connect_timeout: f64,
+    pub(super) connect_timeout: f64,
     /// Seconds to wait for each reply of a peer.
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
-    request_timeout: f64,
+    pub(super) request_timeout: f64,
     /// With `--vla openpi`: the openpi policy server, such as ws://gpu-box:8000.
     #[arg(long, value_name = "URL")]
-    vla_url: Option<String>,
+    pub(super) vla_url: Option<String>,
     /// With `--vla openpi`: sent as `Authorization: Api-Key KEY`.
     #[arg(long, value_name = "KEY")]
-    vla_api_key: Option<String>,
+    pub(super) vla_api_key: Option<String>,
 }
 
 impl PeerArgs {
-    fn any(&self) -> bool {
+    pub(super) fn any(&self) -> bool {
         !self.connect.is_empty() || !self.listen.is_empty() || self.zenoh_config.is_some()
     }
 
-    fn options(&self) -> Result<PeerOptions, String> {
+    pub(super) fn options(&self) -> Result<PeerOptions, String> {
         let secs = |name: &str, v: f64| {
             if v.is_finite() && v > 0.0 && v < 1e6 {
                 Ok(Duration::from_secs_f64(v))
@@ -134,7 +134,7 @@ impl PeerArgs {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Backend {
+pub(super) enum Backend {
     Sim,
     Zenoh,
     /// An openpi policy server over its websocket protocol (`--vla-url`; VLA only).
@@ -142,7 +142,7 @@ enum Backend {
 }
 
 /// The VLA of a run with peers: over zenoh, or an openpi server.
-enum PeerVla {
+pub(super) enum PeerVla {
     Zenoh(ZenohVla),
     Openpi(Box<OpenpiVla>),
 }
@@ -170,45 +170,45 @@ impl Vla for PeerVla {
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// The task file.
-    task: PathBuf,
+    pub(super) task: PathBuf,
     /// Where to write the trace [default: runs/TASK-TIME.jsonl].
     #[arg(long, value_name = "PATH")]
-    trace: Option<PathBuf>,
+    pub(super) trace: Option<PathBuf>,
     /// The VLA [default: zenoh when a zenoh option is given, else sim].
     #[arg(long, value_enum)]
-    vla: Option<Backend>,
+    pub(super) vla: Option<Backend>,
     /// The robot [default: zenoh when a zenoh option is given, else sim].
     #[arg(long, value_enum)]
-    robot: Option<Backend>,
+    pub(super) robot: Option<Backend>,
     #[command(flatten)]
-    sim: SimArgs,
+    pub(super) sim: SimArgs,
     /// How fast the simulated robot (or VLA) runs beside a real peer: `realtime` (actions at
     /// the control rate on the wall clock, as on a robot), a speed-up such as `10x`, or
     /// `virtual` (at once). A run on the simulator alone always runs on virtual time.
     #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
-    sim_pace: Pace,
+    pub(super) sim_pace: Pace,
     #[command(flatten)]
-    peers: PeerArgs,
+    pub(super) peers: PeerArgs,
     /// `budget`: every stage completes on a time budget, whatever `p` says (the naive
     /// chaining of a VLA without a completion head): its `completion.budget_s`, else its
     /// timeout; `budget=S`: S seconds for every stage.
     #[arg(long, value_name = "budget[=S]")]
-    completion: Option<CompletionArg>,
+    pub(super) completion: Option<CompletionArg>,
     /// Record every executed step as a LeRobot dataset (v3.0) in this directory.
     #[arg(long, value_name = "DIR")]
-    record: Option<PathBuf>,
+    pub(super) record: Option<PathBuf>,
     /// The robot's control rate: one executed row per 1/HZ seconds.
     #[arg(long, value_name = "HZ", default_value_t = 50.0)]
-    record_fps: f64,
+    pub(super) record_fps: f64,
     /// Record every Nth executed row (the dataset's frame rate is then --record-fps / N): for a
     /// robot whose cameras cannot render at the control rate.
     #[arg(long, value_name = "N", default_value_t = 1)]
-    record_every: u32,
+    pub(super) record_every: u32,
     #[command(flatten)]
-    console: ConsoleArgs,
+    pub(super) console: ConsoleArgs,
     /// No progress display.
     #[arg(long, short)]
-    quiet: bool,
+    pub(super) quiet: bool,
 }
 
 /// The operator's console of a run.
@@ -218,21 +218,21 @@ pub struct ConsoleArgs {
     /// buttons and the e-stop) at this address, such as 127.0.0.1:8080. A run on the
     /// simulator alone then runs at `--sim-pace`, so that there is time to watch it.
     #[arg(long, value_name = "ADDR")]
-    console: Option<std::net::SocketAddr>,
+    pub(super) console: Option<std::net::SocketAddr>,
     /// The token the console asks of every request (required off loopback).
     #[arg(long, value_name = "TOKEN", requires = "console")]
-    console_token: Option<String>,
+    pub(super) console_token: Option<String>,
 }
 
 impl ConsoleArgs {
-    fn get(self) -> Option<(std::net::SocketAddr, Option<String>)> {
+    pub(super) fn get(self) -> Option<(std::net::SocketAddr, Option<String>)> {
         self.console.map(|addr| (addr, self.console_token))
     }
 }
 
 /// `--completion budget[=S]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CompletionArg(Option<f64>);
+pub struct CompletionArg(pub(super) Option<f64>);
 
 impl std::str::FromStr for CompletionArg {
     type Err = String;
@@ -259,26 +259,7 @@ impl std::fmt::Display for CompletionArg {
     }
 }
 
-#[derive(Debug, clap::Args)]
-pub struct ServeArgs {
-    /// The task file (the simulator's items are its stages).
-    task: PathBuf,
-    #[command(flatten)]
-    sim: SimArgs,
-    /// How fast the served simulator runs: `realtime` (actions at the control rate, inferences
-    /// and homing as long as configured, on the wall clock), a speed-up such as `10x`, or
-    /// `virtual` (every query answered at once).
-    #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
-    sim_pace: Pace,
-    /// Serve both halves, or only the robot (beside a real VLA server on the same prefix) or
-    /// only the VLA (beside a real robot driver).
-    #[arg(long, value_enum, default_value_t = sim_serve::Serving::Both)]
-    only: sim_serve::Serving,
-    #[command(flatten)]
-    peers: PeerArgs,
-}
-
-fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
+pub(super) fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
     for stall in &a.sim_stall {
         if graph.node_by_id(&stall.stage).is_none() {
             let ids: Vec<&str> = graph.stage_list().map(|s| s.id.as_str()).collect();
@@ -328,9 +309,9 @@ fn sim_config(a: &SimArgs, graph: &TaskGraph) -> Result<SimConfig, String> {
     Ok(cfg)
 }
 
-type Heads = crate::signal::Signals;
+pub(super) type Heads = crate::signal::Signals;
 
-fn default_trace_path(task: &str) -> PathBuf {
+pub(super) fn default_trace_path(task: &str) -> PathBuf {
     let now = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
     let stamp: String = now
         .chars()
@@ -350,7 +331,7 @@ fn default_trace_path(task: &str) -> PathBuf {
 }
 
 /// Sends SIGINT and SIGTERM as interrupts.
-fn watch_signals(tx: watch::Sender<Option<StopRequest>>) {
+pub(super) fn watch_signals(tx: watch::Sender<Option<StopRequest>>) {
     tokio::spawn(async move {
         #[cfg(unix)]
         {
@@ -375,7 +356,7 @@ fn watch_signals(tx: watch::Sender<Option<StopRequest>>) {
 }
 
 /// What the run failed on before or outside the executor.
-enum Failure {
+pub(super) enum Failure {
     Unreachable(String),
     Invalid(String),
     Other(String),
@@ -394,24 +375,24 @@ impl From<PeerError> for Failure {
 }
 
 /// What every executor of a run is wired to, whichever VLA and robot it drives.
-struct Wiring<'a> {
-    graph: &'a TaskGraph,
-    tracer: Tracer,
-    info: RunInfo,
-    stop: watch::Receiver<Option<StopRequest>>,
-    heads: &'a Heads,
-    record: Option<crate::record::Recorder>,
+pub(super) struct Wiring<'a> {
+    pub(super) graph: &'a TaskGraph,
+    pub(super) tracer: Tracer,
+    pub(super) info: RunInfo,
+    pub(super) stop: watch::Receiver<Option<StopRequest>>,
+    pub(super) heads: &'a Heads,
+    pub(super) record: Option<crate::dataset::Recorder>,
     /// The operator's requests, when a console or `<prefix>/operator` can send them.
-    operator: Option<crate::exec::Requests>,
+    pub(super) operator: Option<crate::exec::Requests>,
 }
 
 /// The robot as the console sees it, if there is one.
-fn tap<R: Robot>(console: Option<&Console>, robot: R) -> crate::console::Tap<R> {
+pub(super) fn tap<R: Robot>(console: Option<&Console>, robot: R) -> crate::console::Tap<R> {
     crate::console::Tap::new(robot, console)
 }
 
 /// Runs the executor, recording every executed step when a recorder is given.
-async fn drive<V: Vla + Send, R: Robot + Send, C: Clock>(
+pub(super) async fn drive<V: Vla + Send, R: Robot + Send, C: Clock>(
     w: Wiring<'_>,
     vla: V,
     robot: R,
@@ -423,7 +404,7 @@ async fn drive<V: Vla + Send, R: Robot + Send, C: Clock>(
     }
 }
 
-async fn drive_with<V: Vla, R: Robot, C: Clock>(
+pub(super) async fn drive_with<V: Vla, R: Robot, C: Clock>(
     w: Wiring<'_>,
     vla: V,
     robot: R,
@@ -442,27 +423,27 @@ async fn drive_with<V: Vla, R: Robot, C: Clock>(
 
 /// The openpi server of `--vla openpi`.
 #[derive(Debug, Clone, Default)]
-struct OpenpiTarget {
-    url: String,
-    api_key: Option<String>,
+pub(super) struct OpenpiTarget {
+    pub(super) url: String,
+    pub(super) api_key: Option<String>,
 }
 
 /// What a run is made of, besides its trace.
-struct Plan<'a> {
-    backends: (Backend, Backend),
-    openpi: OpenpiTarget,
-    cfg: SimConfig,
-    pace: Pace,
-    opts: Option<PeerOptions>,
+pub(super) struct Plan<'a> {
+    pub(super) backends: (Backend, Backend),
+    pub(super) openpi: OpenpiTarget,
+    pub(super) cfg: SimConfig,
+    pub(super) pace: Pace,
+    pub(super) opts: Option<PeerOptions>,
     /// Stages an earlier run completed (a resumed run).
-    done: &'a [String],
-    heads: &'a Heads,
-    record: Option<crate::record::Recorder>,
-    console: Option<(std::net::SocketAddr, Option<String>)>,
+    pub(super) done: &'a [String],
+    pub(super) heads: &'a Heads,
+    pub(super) record: Option<crate::dataset::Recorder>,
+    pub(super) console: Option<(std::net::SocketAddr, Option<String>)>,
 }
 
 /// Picks the VLA and the robot and runs the executor over them.
-async fn execute(
+pub(super) async fn execute(
     graph: &TaskGraph,
     plan: Plan<'_>,
     tracer: Tracer,
@@ -633,7 +614,7 @@ async fn execute(
     result
 }
 
-fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str, url: &str) -> String {
+pub(super) fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str, url: &str) -> String {
     match (b, opts) {
         (Backend::Openpi, _) => format!("{what} an openpi server ({url})"),
         (Backend::Zenoh, Some(o)) => format!("{what} over zenoh (`{}/{what}/…`)", o.prefix),
@@ -641,7 +622,7 @@ fn describe(b: Backend, opts: Option<&PeerOptions>, what: &str, url: &str) -> St
     }
 }
 
-fn runtime(multi: bool) -> std::io::Result<tokio::runtime::Runtime> {
+pub(super) fn runtime(multi: bool) -> std::io::Result<tokio::runtime::Runtime> {
     if multi {
         // zenoh needs a multi-threaded runtime.
         tokio::runtime::Builder::new_multi_thread()
@@ -688,28 +669,28 @@ pub fn run(a: RunArgs) -> u8 {
 }
 
 /// Everything a run needs once its task is loaded.
-struct Launch {
-    loaded: LoadedTask,
-    graph: TaskGraph,
-    cfg: SimConfig,
-    pace: Pace,
-    vla: Option<Backend>,
-    robot: Option<Backend>,
-    peers: PeerArgs,
-    trace: Option<PathBuf>,
-    quiet: bool,
-    resume: Option<Resumed>,
+pub(super) struct Launch {
+    pub(super) loaded: LoadedTask,
+    pub(super) graph: TaskGraph,
+    pub(super) cfg: SimConfig,
+    pub(super) pace: Pace,
+    pub(super) vla: Option<Backend>,
+    pub(super) robot: Option<Backend>,
+    pub(super) peers: PeerArgs,
+    pub(super) trace: Option<PathBuf>,
+    pub(super) quiet: bool,
+    pub(super) resume: Option<Resumed>,
     /// Stages an earlier run completed (a resumed run).
-    done: Vec<String>,
+    pub(super) done: Vec<String>,
     /// `--completion`, as given.
-    completion: Option<String>,
+    pub(super) completion: Option<String>,
     /// `--record DIR` and its frame rate.
-    record: Option<(PathBuf, f64, u32)>,
+    pub(super) record: Option<(PathBuf, f64, u32)>,
     /// `--console ADDR` and its token.
-    console: Option<(std::net::SocketAddr, Option<String>)>,
+    pub(super) console: Option<(std::net::SocketAddr, Option<String>)>,
 }
 
-fn launch(a: Launch) -> u8 {
+pub(super) fn launch(a: Launch) -> u8 {
     let Launch {
         loaded, graph, cfg, ..
     } = &a;
@@ -802,7 +783,7 @@ fn launch(a: Launch) -> u8 {
             // Ground truth labels the frames only when the robot is the simulator's (or the
             // driver's frames carry its own).
             let truth = backends.1 == Backend::Sim;
-            match crate::record::Recorder::create(
+            match crate::dataset::Recorder::create(
                 dir,
                 *fps,
                 *every as usize,
@@ -879,7 +860,7 @@ fn launch(a: Launch) -> u8 {
     match result {
         Ok(res) => {
             let summary = Summary::from_events(&memory.events());
-            print!("{}", report::summary_table(&summary, graph));
+            print!("{}", display::summary_table(&summary, graph));
             match res.outcome {
                 RunOutcome::Success => EXIT_OK,
                 RunOutcome::Interrupted if res.reason.as_deref() == Some("SIGTERM") => {
@@ -902,759 +883,4 @@ fn launch(a: Launch) -> u8 {
             EXIT_NOT_SUCCESS
         }
     }
-}
-
-pub fn serve(a: ServeArgs) -> u8 {
-    let Ok((loaded, graph)) = load_and_compile(&a.task, Format::Full) else {
-        return EXIT_INVALID;
-    };
-    let cfg = match sim_config(&a.sim, &graph) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    let mut opts = match a.peers.options() {
-        Ok(o) => o,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    if opts.listen.is_empty() && opts.config_file.is_none() {
-        opts.listen.push("tcp/127.0.0.1:7447".into());
-    }
-    let rt = match runtime(true) {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("error: cannot start the async runtime: {e}");
-            return EXIT_NOT_SUCCESS;
-        }
-    };
-    let seed = cfg.seed;
-    let endpoints = if opts.listen.is_empty() {
-        "the configured endpoints".to_owned()
-    } else {
-        opts.listen.join(", ")
-    };
-    let result = rt.block_on(async {
-        let (tx, mut rx) = watch::channel(None);
-        watch_signals(tx);
-        let shutdown = async move {
-            let _ = rx.wait_for(Option::is_some).await;
-        };
-        let ready = || {
-            let what = match a.only {
-                sim_serve::Serving::Both => "VLA and robot",
-                sim_serve::Serving::Robot => "robot",
-                sim_serve::Serving::Vla => "VLA",
-            };
-            println!(
-                "seqrun {}: serving the simulated {what} for `{}` under `{}/` on {endpoints}, seed {seed}",
-                env!("CARGO_PKG_VERSION"),
-                loaded.task.task,
-                opts.prefix,
-            );
-            use std::io::Write;
-            let _ = std::io::stdout().flush();
-        };
-        sim_serve::serve(&graph, cfg, a.sim_pace, &opts, a.only, ready, shutdown).await
-    });
-    match result {
-        Ok(()) => EXIT_OK,
-        Err(e) => {
-            eprintln!("error: {e}");
-            match Failure::from(e) {
-                Failure::Unreachable(_) => EXIT_UNREACHABLE,
-                Failure::Invalid(_) => EXIT_INVALID,
-                Failure::Other(_) => EXIT_NOT_SUCCESS,
-            }
-        }
-    }
-}
-
-#[derive(Debug, clap::Args)]
-pub struct ResumeArgs {
-    /// The trace of the run to continue.
-    from: PathBuf,
-    /// Where to write the new trace [default: next to the old one, `-resumed-TIME`].
-    #[arg(long, value_name = "PATH")]
-    trace: Option<PathBuf>,
-    /// The VLA [default: as in the earlier run when no zenoh option is given, else zenoh].
-    #[arg(long, value_enum)]
-    vla: Option<Backend>,
-    /// The robot [default: as in the earlier run when no zenoh option is given, else zenoh].
-    #[arg(long, value_enum)]
-    robot: Option<Backend>,
-    /// How fast the simulated half runs beside a real peer (as for `run`).
-    #[arg(long, value_name = "realtime|Nx|virtual", default_value = "realtime")]
-    sim_pace: Pace,
-    #[command(flatten)]
-    peers: PeerArgs,
-    #[command(flatten)]
-    console: ConsoleArgs,
-    #[arg(long, short)]
-    quiet: bool,
-}
-
-/// `seqrun resume`: continues a run from the first stage its trace did not complete.
-pub fn resume(a: ResumeArgs) -> u8 {
-    let invalid = |m: String| {
-        eprintln!("error: {}: {m}", a.from.display());
-        EXIT_INVALID
-    };
-    let bytes = match std::fs::read(&a.from) {
-        Ok(b) => b,
-        Err(e) => return invalid(format!("cannot read the trace: {e}")),
-    };
-    let text = String::from_utf8_lossy(&bytes);
-    let events = match crate::trace::read_jsonl(&text) {
-        Ok(e) => e,
-        Err(e) => return invalid(format!("not a seqrun trace: {e}")),
-    };
-    let Some(crate::trace::Event::RunStarted {
-        file,
-        file_hash,
-        vla,
-        robot,
-        sim,
-        completion,
-        ..
-    }) = events.first().cloned()
-    else {
-        return invalid("the trace does not start with `run_started`".into());
-    };
-    let loaded = match crate::spec::load_path(file.as_ref()) {
-        Ok(l) => l,
-        Err(e) => return invalid(format!("cannot load its task file: {e}")),
-    };
-    if loaded.hash != file_hash {
-        return invalid(format!(
-            "refusing to resume: the task file {file} changed since the trace was written (hash {} then, {} now)",
-            &file_hash[..12.min(file_hash.len())],
-            &loaded.hash[..12]
-        ));
-    }
-    let mut graph = match crate::compile::compile(&loaded.task) {
-        Ok(g) => g,
-        Err(e) => return invalid(e.to_string()),
-    };
-    // A run on time budgets goes on on the same budgets.
-    if let Some(c) = &completion {
-        match c.parse::<CompletionArg>() {
-            Ok(c) => graph.complete_on_budget(c.0.map(Duration::from_secs_f64)),
-            Err(e) => return invalid(format!("its `completion`: {e}")),
-        }
-    }
-    let summary = Summary::from_events(&events);
-    if summary.outcome == Some(RunOutcome::Success) {
-        println!("{}: the run succeeded; nothing to resume", a.from.display());
-        return EXIT_OK;
-    }
-    let completed = summary.completed();
-    // A recovery's stages are not part of the task's own order: a run may never need them.
-    let Some(next) = graph
-        .stage_list()
-        .find(|s| s.recovers.is_none() && !completed.contains(&s.id.as_str()))
-    else {
-        println!(
-            "{}: every stage completed; nothing to resume",
-            a.from.display()
-        );
-        return EXIT_OK;
-    };
-    let stage = next.id.clone();
-    let done: Vec<String> = graph
-        .stage_list()
-        .take_while(|s| s.id != stage)
-        .filter(|s| s.recovers.is_none())
-        .map(|s| s.id.clone())
-        .collect();
-    // The earlier run's simulator, so a resumed simulated run is as reproducible as the first.
-    let cfg = sim
-        .and_then(|v| serde_json::from_value::<SimConfig>(v).ok())
-        .unwrap_or_default();
-    let parse = |s: &str| {
-        if s == "zenoh" {
-            Backend::Zenoh
-        } else {
-            Backend::Sim
-        }
-    };
-    let network = a.peers.any();
-    let trace = a.trace.clone().or_else(|| {
-        let stem = a.from.file_stem()?.to_string_lossy().into_owned();
-        let stamp = default_trace_path("x");
-        let stamp = stamp
-            .file_name()?
-            .to_string_lossy()
-            .trim_start_matches("x-")
-            .to_owned();
-        Some(a.from.with_file_name(format!("{stem}-resumed-{stamp}")))
-    });
-    println!(
-        "resuming {} at stage `{stage}` ({} of {} done before)",
-        a.from.display(),
-        done.len(),
-        graph.stages.len()
-    );
-    launch(Launch {
-        cfg,
-        pace: a.sim_pace,
-        vla: a.vla.or((!network).then(|| parse(&vla))),
-        robot: a.robot.or((!network).then(|| parse(&robot))),
-        peers: a.peers,
-        trace,
-        quiet: a.quiet,
-        resume: Some(Resumed {
-            trace: a.from.display().to_string(),
-            trace_hash: crate::spec::sha256_hex(&bytes),
-            stage,
-        }),
-        done,
-        loaded,
-        graph,
-        completion,
-        record: None,
-        console: a.console.get(),
-    })
-}
-
-#[derive(Debug, clap::Args)]
-pub struct RecordArgs {
-    /// The task file.
-    task: PathBuf,
-    /// Episodes to simulate (seeds SEED, SEED+1, ...).
-    #[arg(long, default_value_t = 20)]
-    episodes: u32,
-    /// Where to write the data (safetensors: `features`, `labels`, `episode`).
-    #[arg(short, long, value_name = "PATH", required_unless_present = "lerobot")]
-    output: Option<PathBuf>,
-    /// Write a LeRobot dataset (v3.0) of every executed step instead, with the features.
-    #[arg(long, value_name = "DIR", conflicts_with = "output")]
-    lerobot: Option<PathBuf>,
-    #[command(flatten)]
-    sim: SimArgs,
-}
-
-/// `seqrun sim record`: features and ground-truth labels of simulated episodes.
-pub fn record(a: RecordArgs) -> u8 {
-    let Ok((_, graph)) = load_and_compile(&a.task, Format::Full) else {
-        return EXIT_INVALID;
-    };
-    let cfg = match sim_config(&a.sim, &graph) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    if let Some(dir) = &a.lerobot {
-        return record_lerobot(&graph, cfg, a.episodes, dir);
-    }
-    let output = a.output.expect("clap requires --output without --lerobot");
-    let data =
-        match runtime(false).map(|rt| rt.block_on(crate::sim::record(&graph, cfg, a.episodes))) {
-            Ok(Ok(d)) => d,
-            Ok(Err(e)) => {
-                eprintln!("error: {e}");
-                return EXIT_NOT_SUCCESS;
-            }
-            Err(e) => {
-                eprintln!("error: cannot start the async runtime: {e}");
-                return EXIT_NOT_SUCCESS;
-            }
-        };
-    if let Err(e) = data.save(&output) {
-        eprintln!("error: cannot write {}: {e}", output.display());
-        return EXIT_INVALID;
-    }
-    let done = data.labels.iter().filter(|&&l| l == 0.0).count();
-    println!(
-        "recorded {} inferences ({} in progress, {done} complete) of {} episodes, {} features each, to {}",
-        data.len(),
-        data.len() - done,
-        a.episodes,
-        data.dim,
-        output.display()
-    );
-    EXIT_OK
-}
-
-/// `seqrun sim record --lerobot DIR`: simulated episodes (seeds SEED, SEED+1, ...) with
-/// features, every executed step recorded.
-fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::path::Path) -> u8 {
-    let rec = match crate::record::Recorder::create(
-        dir,
-        cfg.control_hz,
-        1,
-        graph.robot.dof,
-        graph.robot.name.clone(),
-        true,
-    ) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: cannot record into {}: {e}", dir.display());
-            return EXIT_INVALID;
-        }
-    };
-    let rt = match runtime(false) {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("error: cannot start the async runtime: {e}");
-            return EXIT_NOT_SUCCESS;
-        }
-    };
-    for e in 0..episodes {
-        let cfg = SimConfig {
-            seed: cfg.seed + u64::from(e),
-            features: true,
-            ..cfg.clone()
-        };
-        let tracer = Tracer::new().with(rec.clone());
-        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
-        let mut ex = Executor::new(
-            graph,
-            rec.vla(sim.vla),
-            rec.robot(sim.robot),
-            sim.clock,
-            tracer,
-        );
-        if let Err(err) = rt.block_on(ex.run(RunInfo::default())) {
-            eprintln!("error: {err}");
-            return EXIT_NOT_SUCCESS;
-        }
-    }
-    println!(
-        "recorded {} episodes (stage attempts) of {episodes} simulated runs to {} (LeRobot v3.0)",
-        rec.episodes(),
-        dir.display()
-    );
-    EXIT_OK
-}
-
-#[derive(Debug, clap::Args)]
-pub struct FitArgs {
-    /// Training data (safetensors: `features` [N, D], `labels` [N], `episode` [N]; or `labels`
-    /// [N, K] with `names`, one of them `p`, for a head with named outputs beside `p`), or a
-    /// LeRobot dataset directory (`observation.vla_features`, `subtask.in_progress`; with
-    /// `--detector`, the camera images, `observation.state`, `subtask.in_progress` and the tasks;
-    /// several datasets may be given, whose episodes are pooled, the last ones held out).
-    #[arg(required = true, num_args = 1..)]
-    data: Vec<PathBuf>,
-    /// Where to write the head (safetensors: `weight` [D], `bias` [1]; with several label
-    /// columns `weight` [K, D], `bias` [K] and `names`), or the detector.
-    #[arg(short, long, value_name = "PATH")]
-    output: PathBuf,
-    /// Fit a completion detector over the cameras and the state (DATA is a LeRobot dataset)
-    /// instead of a head over the VLA's features.
-    #[arg(long)]
-    detector: bool,
-    /// Passes over the training data [default: 300 for a head, 15 for a detector].
-    #[arg(long)]
-    epochs: Option<usize>,
-    /// [default: 0.5 for a head (gradient descent), 0.002 for a detector (AdamW)]
-    #[arg(long)]
-    learning_rate: Option<f64>,
-    /// Fraction of the episodes held out for evaluation (the last ones).
-    #[arg(long, default_value_t = 0.2)]
-    holdout: f64,
-    /// Detector: the size each camera is downscaled to inside the detector, HEIGHTxWIDTH.
-    #[arg(
-        long,
-        default_value = "24x32",
-        value_name = "HxW",
-        requires = "detector"
-    )]
-    image: String,
-    /// Detector: a frozen pretrained image encoder instead of the small network, a SigLIP
-    /// vision tower as Hugging Face lays a checkpoint out (a directory with `model.safetensors`
-    /// and `config.json`, or the safetensors file with `config.json` beside it). Each camera is
-    /// resized to the encoder's input; only the layers after it are fitted, and the detector
-    /// file keeps its own copy of the encoder.
-    #[arg(
-        long,
-        value_name = "PATH",
-        requires = "detector",
-        conflicts_with = "image"
-    )]
-    encoder: Option<PathBuf>,
-    /// Detector: a frame counts as done only once its label has said done for this many
-    /// seconds of its episode in a row (the first ones are fitted as in progress), so the
-    /// detector says done that much later and its errors near the boundary do not make it
-    /// early. `PROMPT=SECONDS` sets it for one prompt (repeatable); a bare value for the rest.
-    #[arg(long, value_name = "[PROMPT=]SECONDS", requires = "detector", value_parser = parse_settle)]
-    settle: Vec<(Option<String>, f64)>,
-    /// Detector: only these cameras (repeatable) [default: every camera of the dataset].
-    #[arg(long = "camera", value_name = "NAME", requires = "detector")]
-    cameras: Vec<String>,
-    /// Detector: read the cameras only, not the state (where the state says nothing about the
-    /// work, as on the built-in simulator, where the arm only drifts).
-    #[arg(long, requires = "detector")]
-    no_state: bool,
-    /// Detector: frames per minibatch.
-    #[arg(long, default_value_t = 64, requires = "detector")]
-    batch: usize,
-    /// Detector: the seed of the initial weights and of the minibatches' order; the same seed
-    /// and data give the same detector.
-    #[arg(long, default_value_t = 0, requires = "detector")]
-    seed: u64,
-}
-
-/// `--settle [PROMPT=]SECONDS`: a prompt may itself hold `=`, so the seconds follow the last.
-fn parse_settle(v: &str) -> Result<(Option<String>, f64), String> {
-    let (prompt, seconds) = match v.rsplit_once('=') {
-        Some((p, s)) => (Some(p.to_owned()), s),
-        None => (None, v),
-    };
-    match seconds.trim().parse::<f64>() {
-        Ok(s) if s.is_finite() && s >= 0.0 => Ok((prompt, s)),
-        _ => Err(format!(
-            "{seconds:?} is not a number of seconds (0 or more); write SECONDS or PROMPT=SECONDS"
-        )),
-    }
-}
-
-/// `seqrun head fit`.
-pub fn fit(a: FitArgs) -> u8 {
-    use crate::head::fit;
-    if !(0.0..1.0).contains(&a.holdout)
-        || a.learning_rate.is_some_and(|l| !l.is_finite() || l <= 0.0)
-        || a.epochs == Some(0)
-        || a.batch == 0
-    {
-        eprintln!(
-            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1"
-        );
-        return EXIT_INVALID;
-    }
-    if a.detector {
-        return fit_detector(&a);
-    }
-    let [data] = &a.data[..] else {
-        eprintln!(
-            "error: a head is fitted from one data file or dataset (several datasets: --detector)"
-        );
-        return EXIT_INVALID;
-    };
-    // A directory is a LeRobot dataset (`--record`, `sim record --lerobot`).
-    let loaded = if data.is_dir() {
-        crate::record::read_for_fit(data).map_err(|e| format!("{}: {e}", data.display()))
-    } else {
-        fit::Data::load(data).map_err(|e| e.to_string())
-    };
-    let data = match loaded {
-        Ok(d) => d,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    let defaults = fit::FitOptions::default();
-    let opts = fit::FitOptions {
-        epochs: a.epochs.unwrap_or(defaults.epochs),
-        learning_rate: a.learning_rate.unwrap_or(defaults.learning_rate),
-        holdout: a.holdout,
-        ..defaults
-    };
-    let bar = indicatif::ProgressBar::with_draw_target(
-        Some(opts.epochs as u64),
-        indicatif::ProgressDrawTarget::stderr(),
-    );
-    let result = fit::fit(&data, &opts, |epoch, loss| {
-        bar.set_position(epoch as u64);
-        bar.set_message(format!("loss {loss:.4}"));
-    });
-    bar.finish_and_clear();
-    let (head, report) = match result {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    if let Err(e) = head.save(&a.output) {
-        eprintln!("error: cannot write {}: {e}", a.output.display());
-        return EXIT_INVALID;
-    }
-    let show = |name: &str, rows: usize, eps: usize, m: &fit::Metrics| {
-        println!(
-            "{name:<9} {rows:>6} rows {eps:>4} episodes  loss {:.4}  accuracy {:.4}  entropy {:.4} bits  KS {:.4}",
-            m.loss, m.accuracy, m.entropy_bits, m.ks
-        );
-    };
-    show(
-        "train",
-        report.train_rows,
-        report.train_episodes,
-        &report.train,
-    );
-    match &report.held_out {
-        Some(m) => show(
-            "held-out",
-            report.held_out_rows,
-            report.held_out_episodes,
-            m,
-        ),
-        None => println!("held-out  none (too few episodes)"),
-    }
-    for (name, train, held) in &report.outputs {
-        let held = held.map_or("-".to_owned(), |h| format!("{h:.4}"));
-        println!("output `{name}`: accuracy {train:.4} train, {held} held-out");
-    }
-    println!("head written to {}", a.output.display());
-    EXIT_OK
-}
-
-/// `seqrun head fit DATASET --detector`: reads the dataset's frames, fits, prints the paper's
-/// Table I figures per prompt for the training and the held-out episodes, writes the detector.
-fn fit_detector(a: &FitArgs) -> u8 {
-    use crate::signal::detector::ImageRef;
-    use crate::signal::fit::{self, Examples};
-    let input = match crate::sim::parse_image_size(&a.image) {
-        Ok((h, w)) => [h, w],
-        Err(e) => {
-            eprintln!("error: --image: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    if let Some(d) = a.data.iter().find(|d| !d.is_dir()) {
-        eprintln!(
-            "error: {}: a detector is fitted from LeRobot dataset directories (`seqrun run ... --record DIR`)",
-            d.display()
-        );
-        return EXIT_INVALID;
-    }
-    // The first dataset says which cameras and state there are; the others must have them.
-    let info = match crate::record::dataset_info(&a.data[0]) {
-        Ok(i) => i,
-        Err(e) => {
-            eprintln!("error: {}: {e}", a.data[0].display());
-            return EXIT_INVALID;
-        }
-    };
-    let cameras = if a.cameras.is_empty() {
-        info.cameras.clone()
-    } else {
-        if let Some(c) = a.cameras.iter().find(|c| !info.cameras.contains(c)) {
-            eprintln!(
-                "error: --camera {c}: the dataset has {}",
-                info.cameras.join(", ")
-            );
-            return EXIT_INVALID;
-        }
-        a.cameras.clone()
-    };
-    let state_dim = if a.no_state { 0 } else { info.state_dim };
-    let mut ex = match &a.encoder {
-        None => Examples::new(input, cameras, state_dim),
-        Some(path) => {
-            if cameras.is_empty() {
-                eprintln!("error: --encoder: the dataset has no camera");
-                return EXIT_INVALID;
-            }
-            match crate::signal::encoder::Encoder::from_checkpoint(path) {
-                Ok(enc) => Examples::with_encoder(std::sync::Arc::new(enc), cameras, state_dim),
-                Err(e) => {
-                    eprintln!("error: --encoder: {e}");
-                    return EXIT_INVALID;
-                }
-            }
-        }
-    };
-    let input = ex.input;
-    let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
-    let mut sources: std::collections::BTreeMap<String, usize> = Default::default();
-    for (k, dir) in a.data.iter().enumerate() {
-        // Episodes of different datasets stay apart: the later datasets' are held out first.
-        let offset = u32::try_from(k)
-            .unwrap_or(u32::MAX)
-            .saturating_mul(1_000_000);
-        let read = crate::record::for_each_frame(dir, |f| {
-            let images: Vec<ImageRef<'_>> = f
-                .images
-                .iter()
-                .map(|i| ImageRef {
-                    name: &i.camera,
-                    shape: &i.shape,
-                    data: &i.rgb,
-                })
-                .collect();
-            if ex.len() % 500 == 0 {
-                reading.set_message(format!("reading frames: {}", ex.len()));
-                reading.tick();
-            }
-            let state = if a.no_state { &[][..] } else { f.state };
-            ex.push(
-                offset.saturating_add(f.episode),
-                f.task,
-                state,
-                &images,
-                f.in_progress,
-            )
-            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
-        });
-        match read {
-            Ok(info) => {
-                for (k, n) in info.label_sources {
-                    *sources.entry(k).or_default() += n;
-                }
-            }
-            Err(e) => {
-                reading.finish_and_clear();
-                eprintln!("error: {}: {e}", dir.display());
-                return EXIT_INVALID;
-            }
-        }
-    }
-    reading.finish_and_clear();
-    let settled = if a.settle.iter().any(|&(_, s)| s > 0.0) {
-        if let Some((p, _)) = a
-            .settle
-            .iter()
-            .find(|(p, _)| p.as_ref().is_some_and(|p| !ex.prompts.contains(p)))
-        {
-            eprintln!(
-                "error: --settle names the prompt {:?}, which no frame of the data has (prompts: {:?})",
-                p.as_deref().unwrap_or_default(),
-                ex.prompts
-            );
-            return EXIT_INVALID;
-        }
-        let seconds = |prompt: &str| {
-            let named = a.settle.iter().rev().find(|(p, _)| p.as_deref() == Some(prompt));
-            let rest = a.settle.iter().rev().find(|(p, _)| p.is_none());
-            named.or(rest).map_or(0.0, |&(_, s)| s)
-        };
-        let frames = |prompt: &str| (seconds(prompt) * info.fps).round() as usize;
-        let n = ex.settle(frames);
-        let each: Vec<String> = ex
-            .prompts
-            .iter()
-            .map(|p| format!("{:?} {} s ({} frames)", p, seconds(p), frames(p)))
-            .collect();
-        Some(format!(
-            "; settle: the first done frames of each run of them fitted as in progress ({n} frames): {}",
-            each.join(", ")
-        ))
-    } else {
-        None
-    };
-    let sources: Vec<String> = sources.iter().map(|(k, n)| format!("{n} {k}")).collect();
-    if let Some(path) = &a.encoder
-        && let Some(enc) = ex.encoder()
-    {
-        let c = enc.config();
-        println!(
-            "through the frozen SigLIP encoder of {} ({} layers, width {}, {}x{} pixels in patches of {}); only the layers after it are fitted",
-            path.display(),
-            c.num_hidden_layers,
-            c.hidden_size,
-            c.image_size,
-            c.image_size,
-            c.patch_size
-        );
-    }
-    println!(
-        "{} frames of {} prompts, cameras {} at {}x{}, {} state values; labels: {}",
-        ex.len(),
-        ex.prompts.len(),
-        if ex.cameras.is_empty() {
-            "none".to_owned()
-        } else {
-            ex.cameras.join(", ")
-        },
-        input[0],
-        input[1],
-        ex.state_dim,
-        if sources.is_empty() {
-            "unknown source".to_owned()
-        } else {
-            sources.join(", ")
-        } + settled.as_deref().unwrap_or("")
-    );
-    let defaults = fit::FitOptions::default();
-    let opts = fit::FitOptions {
-        epochs: a.epochs.unwrap_or(defaults.epochs),
-        learning_rate: a.learning_rate.unwrap_or(defaults.learning_rate),
-        holdout: a.holdout,
-        batch: a.batch,
-        seed: a.seed,
-        ..defaults
-    };
-    let bar =
-        indicatif::ProgressBar::with_draw_target(None, indicatif::ProgressDrawTarget::stderr());
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} epoch {msg} {elapsed}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let started = std::time::Instant::now();
-    let result = fit::fit(&ex, &opts, &mut |epoch, batch, batches, loss| {
-        let total = (opts.epochs * batches) as u64;
-        bar.set_length(total);
-        bar.set_position(((epoch - 1) * batches + batch) as u64);
-        bar.set_message(format!("{epoch}/{}, loss {loss:.4}", opts.epochs));
-    });
-    bar.finish_and_clear();
-    let (det, report) = match result {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_INVALID;
-        }
-    };
-    if let Err(e) = det.save(&a.output) {
-        eprintln!("error: cannot write {}: {e}", a.output.display());
-        return EXIT_INVALID;
-    }
-    let mut table = comfy_table::Table::new();
-    table.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
-    table.set_header([
-        "split",
-        "prompt",
-        "frames",
-        "loss",
-        "accuracy",
-        "entropy (bits)",
-        "KS",
-    ]);
-    let mut rows = |name: &str, split: &fit::Split| {
-        let row = |prompt: &str, frames: String, m: &crate::head::fit::Metrics| {
-            vec![
-                name.to_owned(),
-                prompt.to_owned(),
-                frames,
-                format!("{:.4}", m.loss),
-                format!("{:.4}", m.accuracy),
-                format!("{:.4}", m.entropy_bits),
-                format!("{:.4}", m.ks),
-            ]
-        };
-        for (prompt, m) in report.prompts.iter().zip(&split.per_prompt) {
-            if let Some((frames, m)) = m {
-                table.add_row(row(prompt, frames.to_string(), m));
-            }
-        }
-        table.add_row(row(
-            "overall",
-            format!("{} ({} episodes)", split.rows, split.episodes),
-            &split.overall,
-        ));
-    };
-    rows("train", &report.train);
-    if let Some(h) = &report.held_out {
-        rows("held-out", h);
-    }
-    println!("{table}");
-    if report.held_out.is_none() {
-        println!("held-out: none (too few episodes)");
-    }
-    println!(
-        "detector written to {} (fitted in {:.1} s, seed {})",
-        a.output.display(),
-        started.elapsed().as_secs_f64(),
-        a.seed
-    );
-    EXIT_OK
 }

@@ -305,7 +305,7 @@ fn xml(s: &str) -> String {
             }
         })
         .collect();
-    crate::trace::html::esc(&printable)
+    crate::analysis::html::esc(&printable)
 }
 
 /// JUnit XML: a test suite per scenario file, a test case per seed.

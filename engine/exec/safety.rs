@@ -12,32 +12,9 @@
 //! In a branch of a parallel region rule 1 still applies to the chunk but is not counted: the
 //! other dimensions belong to the other branches, and the merger takes them from there.
 
-use serde::{Deserialize, Serialize};
-
 use crate::compile::{RobotModel, Stage};
 
-/// What the rules changed in one chunk.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Interventions {
-    /// Steps in which a joint was clamped to its limits or its step limit.
-    pub clamped_steps: u32,
-    /// Largest change made to any joint by clamping.
-    pub max_clamp: f64,
-    /// Steps in which the arm the stage does not own was held against the VLA's command.
-    pub held_steps: u32,
-}
-
-impl Interventions {
-    pub fn any(&self) -> bool {
-        self.clamped_steps > 0 || self.held_steps > 0
-    }
-
-    pub fn add(&mut self, other: &Interventions) {
-        self.clamped_steps += other.clamped_steps;
-        self.held_steps += other.held_steps;
-        self.max_clamp = self.max_clamp.max(other.max_clamp);
-    }
-}
+pub use crate::trace::Interventions;
 
 /// The rules for one stage.
 #[derive(Debug, Clone)]

@@ -25,6 +25,7 @@ use std::sync::Arc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::analysis::summary::Summary;
 use crate::compile::TaskGraph;
 use crate::exec::{Executor, RunInfo, RunResult};
 use crate::sim::{Sim, SimConfig, Stall, Truth};
@@ -32,7 +33,6 @@ use crate::spec::convert::Cx;
 use crate::spec::diag::{Diagnostic, did_you_mean};
 use crate::spec::yaml::{self, Node};
 use crate::spec::{LoadedTask, Span, TaskFileErrors};
-use crate::trace::summary::Summary;
 use crate::trace::{Event, Memory, Tracer};
 
 /// How scenario files are named: `candy.scenario.yaml` is a scenario, `candy.yaml` a task.

@@ -223,7 +223,7 @@ impl Config {
         if self.prompts.is_empty() {
             return Err("it knows no prompt".into());
         }
-        if self.outputs.first().map(String::as_str) != Some(crate::head::P) {
+        if self.outputs.first().map(String::as_str) != Some(crate::signal::head::P) {
             return Err(format!(
                 "its first output must be `p`, found {:?}",
                 self.outputs
@@ -470,11 +470,11 @@ impl Detector {
         for (k, name) in self.cfg.outputs.iter().enumerate().skip(1) {
             outputs.insert(
                 name.clone(),
-                crate::head::sigmoid(f64::from(logits[row * o + k])),
+                crate::signal::head::sigmoid(f64::from(logits[row * o + k])),
             );
         }
         Ok(Scored {
-            p: crate::head::sigmoid(f64::from(logits[row * o])),
+            p: crate::signal::head::sigmoid(f64::from(logits[row * o])),
             outputs,
         })
     }
@@ -875,7 +875,7 @@ mod tests {
             load(&path)
         );
         // A completion head has no configuration.
-        crate::head::Head::new(&[0.5; 4], 0.0)
+        crate::signal::head::Head::new(&[0.5; 4], 0.0)
             .unwrap()
             .save(&path)
             .unwrap();

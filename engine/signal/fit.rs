@@ -4,7 +4,7 @@
 //! [`Examples`] holds the frames, already downscaled to the detector's input size by
 //! [`super::detector::downscale`] (so fitting sees exactly what inference will); the caller
 //! fills it from a dataset (`seqrun head fit DATASET --detector` reads a LeRobot dataset
-//! through `crate::record`). The last `holdout` fraction of the episodes (by index) is held out.
+//! through `crate::dataset`). The last `holdout` fraction of the episodes (by index) is held out.
 //! Each frame's loss is on its own prompt's column only. Everything that draws a random number
 //! — the weights' initialisation, the order of the minibatches — draws it from one ChaCha8
 //! generator seeded with `seed`, so a fit is deterministic for a seed.
@@ -21,8 +21,8 @@ use super::detector::{
     Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor, state_tensor,
 };
 use super::encoder::Encoder;
-use crate::head::fit::Metrics;
-use crate::trace::analyze::{entropy, ks_statistic};
+use crate::signal::head::fit::Metrics;
+use crate::stats::{entropy, ks_statistic};
 
 /// Labelled frames, downscaled (or, with a frozen encoder, as the encoder's embeddings: each
 /// frame goes through the encoder once, when it is added).
@@ -271,7 +271,7 @@ pub fn fit(
         }
     }
 
-    let outputs = vec![crate::head::P.to_owned()];
+    let outputs = vec![crate::signal::head::P.to_owned()];
     let mut cfg = match &ex.encoder {
         Some(enc) => {
             if ex.cameras.is_empty() {
@@ -463,7 +463,7 @@ fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, Det
             .to_dtype(DType::F32)?
             .to_vec2::<f32>()?;
         for (r, &i) in rows.iter().zip(chunk) {
-            out.push(crate::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
+            out.push(crate::signal::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
         }
     }
     Ok(out)

@@ -1,5 +1,5 @@
 //! Where a stage's `p` comes from besides the VLA's reply: the completion head over the reply's
-//! `features` ([`crate::head`]), or the completion [`detector`] over the observation the
+//! `features` ([`crate::signal::head`]), or the completion [`detector`] over the observation the
 //! engine sent the VLA. [`fit`] fits detectors from LeRobot datasets.
 //!
 //! The executor asks "which signal gates this stage" once, when the stage starts ([`Signals`],
@@ -15,12 +15,13 @@
 pub mod detector;
 pub mod encoder;
 pub mod fit;
+pub mod head;
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
 use crate::compile::TaskGraph;
-use crate::head::{Head, HeadError};
+use crate::signal::head::{Head, HeadError};
 use crate::spec::{Diagnostic, FileRef, LoadedTask, TaskFileErrors};
 pub use detector::{Detector, DetectorError, Scored};
 

@@ -9,13 +9,6 @@
 //! may be added. Time fields end in `_ms`; on the simulator they are virtual, so a seed fixes
 //! the trace byte for byte. Sinks never see a partially serialised event.
 
-pub mod analyze;
-pub mod evidence;
-pub mod html;
-pub mod plot;
-pub mod summary;
-pub mod sweep;
-
 use std::fs::File;
 use std::io::{self, Write};
 use std::path::Path;
@@ -23,8 +16,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-
-pub use summary::Summary;
 
 /// Trace format version, recorded in `run_started`.
 pub const FORMAT: u32 = 1;
@@ -126,7 +117,7 @@ pub enum Event {
         steps: usize,
         /// What the safety rules changed, when they changed anything.
         #[serde(default, skip_serializing_if = "Option::is_none")]
-        safety: Option<crate::exec::safety::Interventions>,
+        safety: Option<Interventions>,
     },
     Stop {
         t_ms: f64,
@@ -543,4 +534,33 @@ pub fn read_jsonl(text: &str) -> Result<Vec<Event>, String> {
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| serde_json::from_str(l).map_err(|e| format!("line {}: {e}", i + 1)))
         .collect()
+}
+
+/// The simulator's ground truth of a reply (`reply.sim.done`): whether the subtask was done
+/// when the reply's observation was taken. `None`: the reply has none (a real VLA's).
+pub fn sim_done(reply: &serde_json::Map<String, serde_json::Value>) -> Option<bool> {
+    reply.get("sim")?.get("done")?.as_bool()
+}
+
+/// What the safety rules changed in one chunk.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Interventions {
+    /// Steps in which a joint was clamped to its limits or its step limit.
+    pub clamped_steps: u32,
+    /// Largest change made to any joint by clamping.
+    pub max_clamp: f64,
+    /// Steps in which the arm the stage does not own was held against the VLA's command.
+    pub held_steps: u32,
+}
+
+impl Interventions {
+    pub fn any(&self) -> bool {
+        self.clamped_steps > 0 || self.held_steps > 0
+    }
+
+    pub fn add(&mut self, other: &Interventions) {
+        self.clamped_steps += other.clamped_steps;
+        self.held_steps += other.held_steps;
+        self.max_clamp = self.max_clamp.max(other.max_clamp);
+    }
 }

@@ -6,5 +6,5 @@
 
 pub mod openpi;
 pub mod peer;
-pub mod serve;
+pub mod sim_peer;
 pub mod wire;

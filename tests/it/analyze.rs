@@ -1,7 +1,7 @@
 //! `seqrun analyze`: the statistics match scipy on fixtures made by
 //! `examples/make_analyze_fixtures.py`, and the output on simulator traces is snapshot-tested.
 
-use seqrun::trace::analyze::{entropy, ks_pvalue, ks_statistic};
+use seqrun::stats::{entropy, ks_pvalue, ks_statistic};
 use std::process::Command;
 
 const BIN: &str = env!("CARGO_BIN_EXE_seqrun");

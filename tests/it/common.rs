@@ -8,11 +8,12 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use seqrun::analysis::Summary;
 use seqrun::compile::compile;
 use seqrun::exec::{RunInfo, RunResult};
 use seqrun::sim::{self, SimConfig, Truth};
 use seqrun::spec::load_path;
-use seqrun::trace::{Event, Memory, Summary, Tracer};
+use seqrun::trace::{Event, Memory, Tracer};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 

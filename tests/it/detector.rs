@@ -271,7 +271,7 @@ fn check_reports_detectors_that_cannot_serve_a_stage_at_the_line_naming_them() {
     // Missing, garbage, and a completion head given as a detector: each at its line.
     write("garbage.safetensors", "not a detector");
     let head = tmp.path().join("head.safetensors");
-    seqrun::head::Head::new(&[0.5; 4], 0.0)
+    seqrun::signal::head::Head::new(&[0.5; 4], 0.0)
         .unwrap()
         .save(&head)
         .unwrap();

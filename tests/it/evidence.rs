@@ -4,12 +4,13 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use seqrun::analysis::evidence::Fit;
 use seqrun::exec::Gate;
 use seqrun::exec::gate::Evidence;
-use seqrun::sim::{SimConfig, study};
+use seqrun::sim::SimConfig;
 use seqrun::spec::{EvidenceGate, Inference, load_path};
+use seqrun::study;
 use seqrun::trace::GateDecision;
-use seqrun::trace::evidence::Fit;
 
 use crate::common::BIN;
 
@@ -153,7 +154,7 @@ fn onset_stream(rng: &mut ChaCha8Rng, gate: &EvidenceGate) -> (Vec<f64>, usize) 
 #[test]
 fn onset_gate_on_streams_of_its_model_is_early_no_more_often_than_early_says() {
     let fit = fitted();
-    assert_eq!(fit.parts.len(), seqrun::trace::evidence::PARTS);
+    assert_eq!(fit.parts.len(), seqrun::analysis::evidence::PARTS);
     for early in [0.05, 0.01] {
         let gate = fit.onset_gate(early);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -345,7 +346,7 @@ fn a_bad_gate_is_located() {
 
 /// Runs a shipped task on the simulator with the `seqvla-j` preset on seeds 1..=n and
 /// analyses the traces as `seqrun analyze` does.
-fn preset_analysis(task: &str, n: u64) -> seqrun::trace::analyze::Analysis {
+fn preset_analysis(task: &str, n: u64) -> seqrun::analysis::analyze::Analysis {
     let graph = seqrun::compile::compile(&load_path(task.as_ref()).unwrap().task).unwrap();
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()
@@ -371,7 +372,7 @@ fn preset_analysis(task: &str, n: u64) -> seqrun::trace::analyze::Analysis {
             memory.events()
         })
         .collect();
-    seqrun::trace::analyze::analyze(&traces, seqrun::trace::analyze::Options::default())
+    seqrun::analysis::analyze::analyze(&traces, seqrun::analysis::analyze::Options::default())
 }
 
 #[test]

@@ -114,7 +114,7 @@ fn a_missing_or_broken_head_is_invalid_input() {
 
 #[test]
 fn a_multi_output_head_gives_the_outputs_that_rules_read() {
-    use seqrun::head::Head;
+    use seqrun::signal::head::Head;
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
     seqrun(&[
@@ -194,8 +194,8 @@ fn a_multi_output_head_gives_the_outputs_that_rules_read() {
 
 #[test]
 fn head_fit_reads_several_label_columns_and_writes_a_multi_output_head() {
-    use seqrun::head::Head;
-    use seqrun::head::fit::Data;
+    use seqrun::signal::head::Head;
+    use seqrun::signal::head::fit::Data;
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
     let mut data = Data {

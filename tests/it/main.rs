@@ -22,6 +22,7 @@ mod executor;
 mod faults;
 mod flow;
 mod head;
+mod layers;
 mod openpi;
 mod operator;
 mod parallel;

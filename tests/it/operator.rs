@@ -7,12 +7,13 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use seqrun::analysis::Summary;
 use seqrun::compile::compile;
 use seqrun::exec::operator::{self, Ack, Action, OperatorHandle, Request};
 use seqrun::exec::{Clock, Executor, RunInfo, RunResult};
 use seqrun::sim::{Sim, SimConfig};
 use seqrun::spec::load_path;
-use seqrun::trace::{Event, Memory, RunOutcome, Summary, TraceSink, Tracer};
+use seqrun::trace::{Event, Memory, RunOutcome, TraceSink, Tracer};
 use tokio::sync::oneshot;
 
 use crate::common::seed;
@@ -1458,4 +1459,116 @@ fn ctl_and_report_refuse_bad_arguments_with_exit_2() {
     ]);
     assert_eq!(code, Some(2));
     assert!(!html.exists());
+}
+
+/// candy-dual's sweets in a group `box` whose `next` rule asks the operator to confirm the
+/// way on to `wrap`; the group's last item is `last` (a region, or a plain stage).
+fn boxed(dir: &std::path::Path, last: &str) -> String {
+    let dual = std::fs::read_to_string("tasks/candy-dual.yaml").unwrap();
+    let head = &dual[..dual.find("subtasks:").unwrap()];
+    let text = format!(
+        "{head}subtasks:
+  - group: box
+    next:
+      - when: {{outcome: completion}}
+        goto: wrap
+        confirm: operator
+        if_no_operator: abort
+    subtasks:
+{last}  - id: wrap
+    prompt: Pick up the lollipop
+    arm: right
+"
+    );
+    let path = dir.join("boxed.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+const REGION: &str = "      - parallel:
+          id: pack
+          join: all
+          on_failure: halt
+          branches:
+            - - id: gummies
+                prompt: Pick up the gummies
+                arm: left
+            - - id: snickers
+                prompt: Pick up the snickers
+                arm: right
+";
+
+#[test]
+fn a_rule_after_a_region_asks_the_operator_as_after_a_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    // The group ending in a plain stage: no operator, so the rule's confirmation aborts.
+    let plain = boxed(
+        dir.path(),
+        "      - id: gummies\n        prompt: Pick up the gummies\n        arm: left\n",
+    );
+    let r = crate::common::run(&plain, seed(1));
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(
+        r.result.reason.as_deref(),
+        Some("no operator confirmed `box/gummies`")
+    );
+    // The same group ending in a region: the rule after its join asks just the same.
+    let region = boxed(dir.path(), REGION);
+    let r = crate::common::run(&region, seed(1));
+    let asked: Vec<(&str, Option<&str>)> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Confirmation { stage, rule, .. } => Some((stage.as_str(), rule.as_deref())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        asked.len(),
+        1,
+        "one confirmation, after the join: {asked:?}"
+    );
+    assert_eq!(asked[0].0, "box/pack");
+    assert!(
+        r.events
+            .iter()
+            .all(|e| !matches!(e, Event::StageStarted { stage, .. } if stage == "wrap")),
+        "`wrap` never starts unconfirmed"
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Aborted);
+    assert_eq!(
+        r.result.reason.as_deref(),
+        Some("no operator confirmed `box/pack`")
+    );
+    // An operator who confirms: on to `wrap`, after both branches' stages.
+    let r = operated(
+        &region,
+        seed(1),
+        vec![(confirmation("box/pack"), Action::Confirm, None)],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(r.result.completed, 3);
+    let started: Vec<&str> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::StageStarted { stage, .. } => Some(stage.as_str()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(started.last(), Some(&"wrap"));
+    // A reject of the region's way out runs the region again, from its fork.
+    let r = operated(
+        &region,
+        seed(1),
+        vec![(confirmation("box/pack"), Action::Reject, None)],
+        no_script,
+    );
+    let forks = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::Fork { .. }))
+        .count();
+    assert_eq!(forks, 2, "the region ran again after the reject");
 }

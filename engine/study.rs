@@ -11,9 +11,9 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use super::SimConfig;
 use crate::compile::{CompileError, compile};
 use crate::exec::{ExecError, RunInfo};
+use crate::sim::SimConfig;
 use crate::spec::{Completion, Inference, TaskFile};
 use crate::trace::{Event, RunOutcome, TraceSink, Tracer};
 
@@ -198,7 +198,8 @@ pub async fn evaluate(
             seed,
             ..cfg.clone()
         };
-        let (result, truth) = super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        let (result, truth) =
+            crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
         let (stages, stalls) = *counts.0.lock().unwrap_or_else(|p| p.into_inner());
         out.episodes += 1;
         out.succeeded += u64::from(result.outcome == RunOutcome::Success);
@@ -234,7 +235,7 @@ pub async fn calibrate(
     inference: Inference,
     seeds: Range<u64>,
     bins: usize,
-) -> Result<crate::trace::evidence::Fit, StudyError> {
+) -> Result<crate::analysis::evidence::Fit, StudyError> {
     // The longest stage's budget, and a quarter more, so that even it runs on once done.
     let longest = accuracy_strategies(task, cfg, 0.2, 1)
         .into_iter()
@@ -257,12 +258,12 @@ pub async fn calibrate(
             seed,
             ..cfg.clone()
         };
-        super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
         traces.push(std::mem::take(
             &mut *events.0.lock().unwrap_or_else(|p| p.into_inner()),
         ));
     }
-    crate::trace::evidence::fit(&traces, bins).map_err(StudyError::Fit)
+    crate::analysis::evidence::fit(&traces, bins).map_err(StudyError::Fit)
 }
 
 /// A task under control-flow stress (`seqrun bench flow`): what ground truth says of its
@@ -397,9 +398,10 @@ pub async fn evaluate_flow(
             seed,
             ..cfg.clone()
         };
-        let (result, truth) = super::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+        let (result, truth) =
+            crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
         let ev = std::mem::take(&mut *events.0.lock().unwrap_or_else(|p| p.into_inner()));
-        let s = crate::trace::Summary::from_events(&ev);
+        let s = crate::analysis::Summary::from_events(&ev);
         out.episodes += 1;
         let ok = result.outcome == RunOutcome::Success;
         out.completed += u64::from(ok);

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use super::Event;
+use crate::trace::Event;
 
 #[derive(Debug, thiserror::Error)]
 #[error("cannot draw the plot: {0}")]

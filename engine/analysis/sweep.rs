@@ -3,14 +3,17 @@
 //!
 //! The reference point of an attempt is the first inference whose ground truth says the work is
 //! done (`reply.sim.done`), or, without ground truth, the inference that completed the stage in
-//! the recording. A setting `(τ, k)` transitions at the first inference that ends a run of `k`
-//! inferences in a row with `p < τ`. Before the reference it is *early* (a sequence error), after
+//! the recording. A setting `(τ, k)` transitions where the executor's own [`Gate`] would have:
+//! at the first inference that ends a run of `k` inferences in a row with `p < τ`. Before the reference it is *early* (a sequence error), after
 //! it *late* by that many inferences, and if the recording ends first, *never* (within what was
 //! recorded: the robot stopped at the recorded transition, so nothing later is known).
 
 use serde::Serialize;
 
-use super::Event;
+use std::time::Duration;
+
+use crate::exec::Gate;
+use crate::trace::{Event, GateDecision};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Setting {
@@ -34,75 +37,35 @@ pub struct Sweep {
     pub settings: Vec<Setting>,
 }
 
+/// An attempt as the sweep replays it: its replies and its reference inference.
 struct Attempt {
-    ps: Vec<f64>,
+    replies: Vec<super::Reply>,
     reference: Option<usize>,
 }
 
-/// An attempt being read: its `p` so far, where ground truth saw it done, whether every reply
-/// had ground truth.
-type Open = (Vec<f64>, Option<usize>, bool);
-
-/// The stage attempts of a trace: their `p` in order and their reference inference.
+/// The stage attempts of a trace that have replies, with their reference inference; and how
+/// many of them have ground truth for every reply.
 fn attempts(events: &[Event]) -> (Vec<Attempt>, usize) {
-    let mut out = Vec::new();
     let mut truth = 0;
-    // Open attempts by stage: the branches of a parallel region interleave their events.
-    let mut current: Vec<(String, Open)> = Vec::new();
-    let mut close = |c: Option<Open>, completed_at: Option<usize>| {
-        if let Some((ps, done_at, has_truth)) = c {
-            if ps.is_empty() {
-                return;
+    let out = super::attempts(events)
+        .into_iter()
+        .filter(|a| !a.replies.is_empty())
+        .map(|a| {
+            let has_truth = a.replies.iter().all(|r| r.done.is_some());
+            truth += usize::from(has_truth);
+            let reference = if has_truth {
+                a.replies.iter().position(|r| r.done == Some(true))
+            } else if a.completed {
+                Some(a.replies.len() - 1)
+            } else {
+                None
+            };
+            Attempt {
+                replies: a.replies,
+                reference,
             }
-            if has_truth {
-                truth += 1;
-            }
-            let reference = if has_truth { done_at } else { completed_at };
-            out.push(Attempt { ps, reference });
-        }
-    };
-    let take = |current: &mut Vec<(String, Open)>, stage: &str| {
-        let k = current.iter().position(|(s, _)| s == stage)?;
-        Some(current.remove(k).1)
-    };
-    for e in events {
-        match e {
-            Event::StageStarted { stage, .. } => {
-                close(take(&mut current, stage), None);
-                current.push((stage.clone(), (Vec::new(), None, true)));
-            }
-            Event::Inference {
-                stage, p, reply, ..
-            } => {
-                if let Some((_, (ps, done_at, has_truth))) =
-                    current.iter_mut().find(|(s, _)| s == stage)
-                {
-                    let done = reply
-                        .get("sim")
-                        .and_then(|s| s.get("done"))
-                        .and_then(|d| d.as_bool());
-                    match done {
-                        Some(true) if done_at.is_none() => *done_at = Some(ps.len()),
-                        Some(_) => {}
-                        None => *has_truth = false,
-                    }
-                    ps.push(*p);
-                }
-            }
-            Event::Transition { from, reason, .. } => {
-                let c = take(&mut current, from);
-                let completed_at = c
-                    .as_ref()
-                    .filter(|_| reason == "completion")
-                    .map(|(ps, _, _)| ps.len().saturating_sub(1));
-                close(c, completed_at);
-            }
-            _ => {}
-        }
-    }
-    for (_, c) in current {
-        close(Some(c), None);
-    }
+        })
+        .collect();
     (out, truth)
 }
 
@@ -143,16 +106,12 @@ impl Judged {
     }
 }
 
-/// Where `(τ, k)` would transition in `ps`.
-fn transition_at(ps: &[f64], threshold: f64, debounce: u32) -> Option<usize> {
-    let mut run = 0;
-    for (i, &p) in ps.iter().enumerate() {
-        run = if p < threshold { run + 1 } else { 0 };
-        if run >= debounce.max(1) {
-            return Some(i);
-        }
-    }
-    None
+/// Where the executor's own gate at `(τ, k)` would have completed the attempt.
+fn transition_at(replies: &[super::Reply], threshold: f64, debounce: u32) -> Option<usize> {
+    let mut gate = Gate::new(threshold, debounce, Duration::ZERO);
+    replies
+        .iter()
+        .position(|r| gate.replay(r.p, r.elapsed, r.worked) == GateDecision::Complete)
 }
 
 pub fn sweep(traces: &[Vec<Event>], thresholds: &[f64], debounces: &[u32]) -> Sweep {
@@ -178,7 +137,7 @@ pub fn sweep(traces: &[Vec<Event>], thresholds: &[f64], debounces: &[u32]) -> Sw
             };
             let mut j = Judged::default();
             for a in &all {
-                j.add(transition_at(&a.ps, tau, k), a.reference);
+                j.add(transition_at(&a.replies, tau, k), a.reference);
             }
             (s.early, s.on_time, s.late, s.never) = (j.early, j.on_time, j.late, j.never);
             s.mean_late = j.mean_late();
@@ -260,7 +219,15 @@ mod tests {
 
     #[test]
     fn replay_finds_the_first_run_of_lows() {
-        let ps = [0.9, 0.15, 0.9, 0.1, 0.05];
+        let ps: Vec<super::super::Reply> = [0.9, 0.15, 0.9, 0.1, 0.05]
+            .iter()
+            .map(|&p| super::super::Reply {
+                p,
+                done: None,
+                worked: true,
+                elapsed: Duration::from_secs(1),
+            })
+            .collect();
         assert_eq!(transition_at(&ps, 0.2, 1), Some(1));
         assert_eq!(transition_at(&ps, 0.2, 2), Some(4));
         assert_eq!(transition_at(&ps, 0.01, 1), None);

@@ -20,9 +20,9 @@
 
 use serde::Serialize;
 
-use super::Event;
 use crate::exec::gate::Evidence;
 use crate::spec::EvidenceGate;
+use crate::trace::Event;
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Fit {
@@ -111,58 +111,24 @@ impl Fit {
 }
 
 /// One stage attempt's replies: `p`, its phase (`Some(true)`: done; `None`: not known) and
-/// whether the robot worked (an `actions` event) between the reply before and this one, so
-/// between their observations: in either inference mode the actions recorded after a reply
-/// ran before the next observation.
+/// whether the robot worked between the reply before and this one (see [`super::Reply`]).
 type Replies = Vec<(f64, Option<bool>, bool)>;
 
-/// The replies of each stage attempt, in order.
+/// The replies of each stage attempt, in order. Without ground truth the reply that completed
+/// an attempt stands for its done phase.
 fn attempts(events: &[Event]) -> Vec<Replies> {
-    let mut out = Vec::new();
-    // Each open attempt: its stage, its replies, whether the robot worked since the last one.
-    let mut open: Vec<(String, Replies, bool)> = Vec::new();
-    for e in events {
-        match e {
-            Event::StageStarted { stage, .. } => {
-                if let Some(k) = open.iter().position(|o| &o.0 == stage) {
-                    out.push(open.remove(k).1);
-                }
-                open.push((stage.clone(), Vec::new(), false));
-            }
-            Event::Inference {
-                stage, p, reply, ..
-            } => {
-                let done = reply
-                    .get("sim")
-                    .and_then(|s| s.get("done"))
-                    .and_then(|d| d.as_bool());
-                if let Some(o) = open.iter_mut().find(|o| &o.0 == stage) {
-                    let worked = std::mem::take(&mut o.2);
-                    o.1.push((*p, done, worked));
+    super::attempts(events)
+        .into_iter()
+        .map(|a| {
+            let mut r: Replies = a.replies.iter().map(|r| (r.p, r.done, r.worked)).collect();
+            if a.completed {
+                if let Some(last) = r.last_mut().filter(|l| l.1.is_none()) {
+                    last.1 = Some(true);
                 }
             }
-            Event::Actions { stage, steps, .. } if *steps > 0 => {
-                if let Some(o) = open.iter_mut().find(|o| &o.0 == stage) {
-                    o.2 = true;
-                }
-            }
-            Event::Transition { from, reason, .. } => {
-                if let Some(k) = open.iter().position(|o| &o.0 == from) {
-                    let mut a = open.remove(k).1;
-                    // Without ground truth the completing reply stands for the done phase.
-                    if reason == "completion" {
-                        if let Some(last) = a.last_mut().filter(|l| l.1.is_none()) {
-                            last.1 = Some(true);
-                        }
-                    }
-                    out.push(a);
-                }
-            }
-            _ => {}
-        }
-    }
-    out.extend(open.into_iter().map(|o| o.1));
-    out
+            r
+        })
+        .collect()
 }
 
 /// Parts of the work the onset model's histograms of `p` are fitted for.

@@ -5,9 +5,9 @@ use std::fmt::Write;
 use comfy_table::{ContentArrangement, Table, presets};
 use miette::{GraphicalReportHandler, GraphicalTheme};
 
+use crate::analysis::Summary;
 use crate::compile::TaskGraph;
 use crate::spec::TaskFileErrors;
-use crate::trace::Summary;
 
 /// Every diagnostic of a file as miette renders it: `[path:line:column]`, snippet, underline,
 /// help. Without color the output is stable, which the diagnostics snapshots rely on.
@@ -31,7 +31,7 @@ pub fn render_diagnostics(errs: &TaskFileErrors, color: bool) -> String {
     out
 }
 
-fn safety_cell(i: &crate::exec::safety::Interventions) -> String {
+fn safety_cell(i: &crate::trace::Interventions) -> String {
     if !i.any() {
         return "-".into();
     }
@@ -65,7 +65,7 @@ fn recommended(yes: bool) -> String {
 }
 
 /// The evidence gate replayed at several error rates (`seqrun sweep --fit-gate`).
-pub fn evidence_table(rows: &[crate::trace::evidence::Replayed]) -> String {
+pub fn evidence_table(rows: &[crate::analysis::evidence::Replayed]) -> String {
     let mut t = table(vec![
         "evidence gate, early",
         "boundary",
@@ -290,7 +290,7 @@ pub fn summary_table(s: &Summary, graph: &TaskGraph) -> String {
 }
 
 /// The table `seqrun analyze` prints.
-pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
+pub fn analysis_table(a: &crate::analysis::analyze::Analysis) -> String {
     let mut t = table(vec![
         "stage",
         "inferences",
@@ -323,7 +323,7 @@ pub fn analysis_table(a: &crate::trace::analyze::Analysis) -> String {
 }
 
 /// The table `seqrun sweep` prints.
-pub fn sweep_table(s: &crate::trace::sweep::Sweep) -> String {
+pub fn sweep_table(s: &crate::analysis::sweep::Sweep) -> String {
     let mut t = table(vec![
         "threshold",
         "debounce",

@@ -16,7 +16,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 
 use super::{Head, HeadError};
-use crate::trace::analyze::{entropy, ks_statistic};
+use crate::stats::{entropy, ks_statistic};
 
 pub struct Data {
     pub features: Vec<f32>,
@@ -357,7 +357,7 @@ pub fn logit(p: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::head::sigmoid;
+    use crate::signal::head::sigmoid;
 
     #[test]
     fn entropy_and_ks_by_hand() {

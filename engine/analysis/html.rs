@@ -5,8 +5,8 @@
 
 use std::fmt::Write;
 
-use super::Event;
 use super::summary::Summary;
+use crate::trace::Event;
 
 fn ms_to_s(ms: f64) -> f64 {
     ms / 1000.0

@@ -3,9 +3,9 @@
 
 use std::collections::BTreeMap;
 
-use super::{Event, RunOutcome};
 use crate::compile::Outcome;
 use crate::compile::guard::cond_holds;
+use crate::trace::{Event, RunOutcome};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageRow {
@@ -19,7 +19,7 @@ pub struct StageRow {
     /// Whether the stage's work was truly done when it was left (simulator ground truth).
     pub truly_done: Option<bool>,
     /// What the safety rules changed in the stage's actions.
-    pub safety: crate::exec::safety::Interventions,
+    pub safety: crate::trace::Interventions,
     /// The branch of a parallel region it ran in.
     pub branch: Option<String>,
 }
@@ -105,11 +105,6 @@ fn judge(
     Some(cond_holds(&cond, outcome, attempt, truth) == held)
 }
 
-/// `reply.sim.done` of an inference, when the simulator put its ground truth there.
-fn truth_done(reply: &serde_json::Map<String, serde_json::Value>) -> Option<bool> {
-    reply.get("sim")?.get("done")?.as_bool()
-}
-
 impl Summary {
     pub fn from_events(events: &[Event]) -> Summary {
         let mut s = Summary::default();
@@ -152,7 +147,7 @@ impl Summary {
                 Event::Inference { stage, reply, .. } => {
                     s.inferences += 1;
                     let last_done = last_dones.entry(stage.clone()).or_default();
-                    *last_done = truth_done(reply).or(*last_done);
+                    *last_done = crate::trace::sim_done(reply).or(*last_done);
                     match truth_outputs(reply) {
                         Some(t) => last_truth.insert(stage.clone(), t),
                         None => last_truth.remove(stage),

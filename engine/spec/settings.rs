@@ -1,0 +1,304 @@
+//! The types of stage settings: `defaults`, policies, faults, confirmations, the gate, the
+//! completion mode and the inference mode.
+
+use super::*;
+
+/// Stage settings. Each can be overridden per subtask.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Defaults {
+    /// Completion threshold τ: the stage is complete when the VLA's `p` falls below it.
+    #[serde(default = "default_threshold")]
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub threshold: f64,
+    /// Inferences in a row with `p < threshold` needed to complete a stage (1: the first one).
+    #[serde(default = "one")]
+    #[schemars(range(min = 1, max = 100))]
+    pub debounce: u32,
+    /// Seconds a stage runs before the completion gate may fire.
+    #[serde(default)]
+    #[schemars(range(min = 0.0))]
+    pub min_stage_time_s: f64,
+    /// Seconds after which a stage times out.
+    #[serde(default = "default_timeout")]
+    #[schemars(range(min = 0.001))]
+    pub timeout_s: f64,
+    /// Actions of each returned chunk that are executed before the next inference.
+    #[serde(default = "default_actions")]
+    #[schemars(range(min = 1, max = 10000))]
+    pub actions_per_chunk: u32,
+    /// How inference is scheduled: `synchronous` (infer, then execute the chunk's first
+    /// `actions_per_chunk` actions) or `pipelined` (the next inference is already asked while
+    /// the chunk executes, so `p` is checked several times per chunk).
+    #[serde(default)]
+    pub inference: Inference,
+    /// What to do when a stage times out.
+    #[serde(default)]
+    pub on_timeout: Policy,
+    /// What to do when a stage fails (the VLA or the robot reports an error, or the VLA's faults
+    /// reached their limit).
+    #[serde(default)]
+    pub on_failure: Policy,
+    /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
+    #[serde(default)]
+    pub faults: Faults,
+    /// A completion head (safetensors, `weight` [1024] and `bias`), relative to the task file:
+    /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head: Option<String>,
+    /// A completion detector (safetensors, `seqrun head fit --detector` writes one), relative
+    /// to the task file: the engine computes `p` from each observation it sends the VLA (the
+    /// cameras and the state), for VLAs whose replies carry no `p`; where a reply has one too,
+    /// the detector gates and the reply's is kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<String>,
+    /// How a stage completes when not by `p`: `{budget_s: S}` completes it after S seconds,
+    /// whatever `p` says (naive chaining, the baseline of a VLA without a completion head).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub completion: Option<Completion>,
+    /// How the completion gate weighs `p`: `{kind: threshold}` (the default: `threshold` and
+    /// `debounce`) or `{kind: evidence, early: 0.001, progress: [...], done: [...]}`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateSpec>,
+    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
+    /// for the operator's `confirm` (go on) or `reject` (the stage again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<ConfirmBy>,
+    /// Seconds a confirmation waits for the operator [default: 60].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub confirm_timeout_s: Option<f64>,
+    /// What a confirmation does when no operator answers in time [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub if_no_operator: Option<IfNoOperator>,
+}
+
+/// How a stage decides that it is complete from `p`: by `threshold` (the default: `p <
+/// threshold` for `debounce` replies in a row) or by the `evidence` the replies accumulate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GateSpec {
+    /// `threshold` and `debounce`, as they are set.
+    Threshold,
+    /// A CUSUM of log-likelihood ratios of `p`: complete once the evidence that the work is
+    /// done outweighs the chance of an early transition (`early`).
+    Evidence(EvidenceGate),
+}
+
+/// Who must confirm a stage's completion (or a rule's choice) before the run goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ConfirmBy {
+    /// The operator: `confirm` goes on, `reject` runs the stage again from home.
+    Operator,
+}
+
+/// What a confirmation does when no operator answered within `confirm_timeout_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum IfNoOperator {
+    /// Go on as if confirmed.
+    Proceed,
+    /// Keep waiting, without a time limit (only where an operator can answer: a run with no
+    /// operator channel ends `aborted` instead).
+    Hold,
+    /// End the run `aborted` (the default: an unattended run never waits for ever, and never
+    /// goes on unchecked).
+    #[default]
+    Abort,
+}
+
+/// The evidence gate. The model: in each phase (work in progress, work done) the replies' `p`
+/// are independent draws from that phase's histogram (`progress`, `done`: weights of equal
+/// bins over [0, 1], as `seqrun sweep --fit-gate` estimates them from traces). Each reply adds
+/// `ln(done[b] / progress[b])` of its bin `b` to a sum that never goes below 0 (CUSUM); the
+/// stage completes when the sum reaches `ln(horizon / early)`, which bounds the probability
+/// of completing within `horizon` replies of work in progress by `early` (Lorden). A reply
+/// whose own evidence says done (a positive term) but leaves the sum below the boundary is a
+/// hold: its chunk is not executed. With `onset` (and `parts`) the decision is a change-point
+/// detector's instead (see `crate::exec::gate::Onset`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EvidenceGate {
+    /// Largest probability that a stage is left while its work is in progress.
+    #[schemars(range(min = 0.0, max = 0.5))]
+    pub early: f64,
+    /// Replies a stage may see while its work is in progress, for the boundary [default: 500].
+    #[serde(default = "default_horizon")]
+    #[schemars(range(min = 1, max = 1000000))]
+    pub horizon: u32,
+    /// Histogram of `p` while the work is in progress: weights of equal bins over [0, 1].
+    #[schemars(length(min = 2, max = 200))]
+    pub progress: Vec<f64>,
+    /// Histogram of `p` once the work is done, over the same bins.
+    #[schemars(length(min = 2, max = 200))]
+    pub done: Vec<f64>,
+    /// When the work gets done: weights of the number of replies of work in progress before
+    /// the first done one (0, 1, 2, ...; the last weight: that many or more). With it the gate
+    /// is a change-point detector (see [`crate::exec::gate::Onset`]): the stage completes when
+    /// the posterior probability that its work is still in progress is at most `early`, and
+    /// `horizon` is not used.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schemars(length(min = 2, max = 100000))]
+    pub onset: Vec<f64>,
+    /// With `onset`: histograms of `p` in equal parts of the work before done (a reply `n`
+    /// of an attempt whose first done reply is `D` is in part `n * parts / D`), over the bins
+    /// of `done`. Without it every reply of work in progress is drawn from `progress`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schemars(length(min = 1, max = 100))]
+    pub parts: Vec<Vec<f64>>,
+}
+
+pub(super) fn default_horizon() -> u32 {
+    500
+}
+
+/// A stage that completes on a fixed time budget instead of `p`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Completion {
+    /// Seconds of the stage after which it completes.
+    #[schemars(range(min = 0.001))]
+    pub budget_s: f64,
+}
+
+/// Handling of VLA faults within a stage. Unset fields fall back to `defaults.faults`, then to
+/// the built-in values. On each fault the robot is stopped at once and the VLA is asked again
+/// after a backoff that doubles from `backoff_s` up to `backoff_max_s`; after
+/// `max_consecutive` faults in a row, `on_limit` applies.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Faults {
+    /// Seconds to wait for a VLA reply [default: 5]; a later reply is ignored and counted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.001))]
+    pub reply_timeout_s: Option<f64>,
+    /// Faults in a row that reach the limit [default: 3].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
+    pub max_consecutive: Option<u32>,
+    /// First wait before asking again, in seconds [default: 0.2].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub backoff_s: Option<f64>,
+    /// Longest wait between two attempts, in seconds [default: 2].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0.0))]
+    pub backoff_max_s: Option<f64>,
+    /// At the limit: `abort` fails the stage (then `on_failure` applies: by default the run
+    /// aborts with the robot sent home); `hold` keeps the robot still where it is and keeps
+    /// asking at the longest backoff until the VLA answers, the stage times out, or the
+    /// operator stops the run [default: abort].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_limit: Option<OnLimit>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OnLimit {
+    #[default]
+    Abort,
+    Hold,
+}
+
+impl Faults {
+    /// `self` where set, else `other`.
+    pub fn or(self, other: Faults) -> Faults {
+        Faults {
+            reply_timeout_s: self.reply_timeout_s.or(other.reply_timeout_s),
+            max_consecutive: self.max_consecutive.or(other.max_consecutive),
+            backoff_s: self.backoff_s.or(other.backoff_s),
+            backoff_max_s: self.backoff_max_s.or(other.backoff_max_s),
+            on_limit: self.on_limit.or(other.on_limit),
+        }
+    }
+}
+
+pub(super) fn default_threshold() -> f64 {
+    0.2
+}
+
+pub(super) fn one() -> u32 {
+    1
+}
+
+pub(super) fn default_timeout() -> f64 {
+    60.0
+}
+
+pub(super) fn default_actions() -> u32 {
+    25
+}
+
+impl Default for Defaults {
+    fn default() -> Self {
+        Defaults {
+            threshold: default_threshold(),
+            debounce: 1,
+            min_stage_time_s: 0.0,
+            timeout_s: default_timeout(),
+            actions_per_chunk: default_actions(),
+            inference: Inference::default(),
+            on_timeout: Policy::default(),
+            on_failure: Policy::default(),
+            faults: Faults::default(),
+            head: None,
+            detector: None,
+            completion: None,
+            gate: None,
+            confirm: None,
+            confirm_timeout_s: None,
+            if_no_operator: None,
+        }
+    }
+}
+
+/// How a stage schedules its inferences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Inference {
+    /// Observe, infer, execute the chunk's first `actions_per_chunk` actions, repeat: the robot
+    /// waits during each inference and `p` is checked once per chunk.
+    #[default]
+    Synchronous,
+    /// One inference is always in flight, asked with a fresh observation while the chunk
+    /// executes: each reply's `p` is checked as it arrives, a low `p` stops the robot in the
+    /// middle of a chunk, and a chunk that passes the gate replaces the one executing (from the
+    /// action that matches the time elapsed since its observation).
+    Pipelined,
+}
+
+/// What happens when a stage times out or fails: `abort`, `skip`, or `{retry: N, then: abort|skip}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Policy {
+    /// `abort` ends the run (robot stopped and sent home); `skip` goes on with the next stage.
+    Final(FinalPolicy),
+    /// Run the stage again from home, up to `retry` more times; then apply `then`.
+    Retry(RetryPolicy),
+}
+
+impl Default for Policy {
+    fn default() -> Self {
+        Policy::Final(FinalPolicy::Abort)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FinalPolicy {
+    #[default]
+    Abort,
+    Skip,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RetryPolicy {
+    /// How many more attempts after the first.
+    #[schemars(range(min = 1, max = 100))]
+    pub retry: u32,
+    /// What to do when the retries are used up.
+    #[serde(default)]
+    pub then: FinalPolicy,
+}
