@@ -185,7 +185,7 @@ struct SweepArgs {
     fit_gate: bool,
     /// With --fit-gate: also fit when the work gets done (the onset model), so that the gate
     /// is a change-point detector that weighs the time into the stage and how `p` falls
-    /// before done (see the README).
+    /// before done (see the book).
     #[arg(long, requires = "fit_gate")]
     onset: bool,
     /// Bins of the evidence gate's histograms.

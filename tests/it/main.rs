@@ -17,6 +17,7 @@ mod build;
 mod cli;
 mod detector;
 mod diagnostics;
+mod docs;
 mod evidence;
 mod executor;
 mod faults;

@@ -6,7 +6,7 @@
 //!
 //! - observation: `{"state": f32[dof], "images": {name: u8[...]}, "prompt": str}`;
 //! - VLA reply: `{"actions": f32|f64[H, dof], "p": float, ...}`, other fields kept;
-//! - robot commands and replies: see `schema/wire.schema.json` and the README.
+//! - robot commands and replies: see `schema/wire.schema.json` and the book (`docs/book/src/zenoh.md`).
 //!
 //! Invariants: decoding never panics and never allocates more than the input's size; every
 //! error names the field (`images.cam_high.dtype`); image bytes are never copied by the decoder
