@@ -46,11 +46,7 @@ impl Strategy {
         if let Strategy::Evidence { gate, inference } = self {
             t.defaults.gate = Some(crate::spec::GateSpec::Evidence(gate.clone()));
             t.defaults.inference = *inference;
-            t.for_each_subtask_mut(|s| {
-                s.gate = None;
-                s.inference = None;
-            });
-            t.for_each_group_defaults_mut(|s| {
+            t.for_each_settings_mut(|s| {
                 s.gate = None;
                 s.inference = None;
             });
@@ -61,8 +57,7 @@ impl Strategy {
                 // Every stage completes on its budget, whatever `p` says (`completion:
                 // {budget_s}`, the path `--completion budget=S` takes too).
                 t.defaults.completion = Some(Completion { budget_s: seconds });
-                t.for_each_subtask_mut(|s| s.completion = None);
-                t.for_each_group_defaults_mut(|s| s.completion = None);
+                t.for_each_settings_mut(|s| s.completion = None);
             }
             Strategy::Evidence { .. } => unreachable!("handled above"),
             Strategy::Gate {
@@ -77,15 +72,7 @@ impl Strategy {
                 if let Some(n) = actions_per_chunk {
                     t.defaults.actions_per_chunk = n;
                 }
-                t.for_each_subtask_mut(|s| {
-                    s.threshold = None;
-                    s.debounce = None;
-                    s.inference = None;
-                    if actions_per_chunk.is_some() {
-                        s.actions_per_chunk = None;
-                    }
-                });
-                t.for_each_group_defaults_mut(|s| {
+                t.for_each_settings_mut(|s| {
                     s.threshold = None;
                     s.debounce = None;
                     s.inference = None;
@@ -247,7 +234,7 @@ pub async fn calibrate(
         * 1.25;
     let mut t = Strategy::FixedBudget { seconds: longest }.apply(task);
     t.defaults.inference = inference;
-    t.for_each_subtask_mut(|s| s.inference = None);
+    t.for_each_subtask_mut(|s| s.settings.inference = None);
     t.for_each_group_defaults_mut(|s| s.inference = None);
     let graph = compile(&t)?;
     let mut traces = Vec::new();

@@ -227,7 +227,7 @@ fn parallel(a: ParallelArgs) -> u8 {
         for (path, task) in [(&a.against, &seq.task), (&a.task, &dual.task)] {
             let mut t = task.clone();
             t.defaults.inference = inference;
-            t.for_each_subtask_mut(|s| s.inference = None);
+            t.for_each_subtask_mut(|s| s.settings.inference = None);
             let name = path.display().to_string();
             let outcome = match rt.block_on(study::evaluate_flow(&name, &t, &cfg, 0..a.seeds, true))
             {

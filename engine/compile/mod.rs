@@ -559,31 +559,29 @@ impl Builder<'_, '_> {
     fn stage(&self, i: usize, sub: &Subtask) -> Stage {
         let d = &self.task.defaults;
         let groups = self.groups(i);
-        let settings: Vec<&Settings> = groups.iter().filter_map(|g| g.defaults.as_ref()).collect();
-        macro_rules! pick {
-            ($f:ident, $default:expr) => {
-                sub.$f
-                    .clone()
-                    .or_else(|| settings.iter().find_map(|s| s.$f.clone()))
-                    .unwrap_or($default)
+        // The stage's own settings, then its groups' `defaults`, innermost first; the task's
+        // `defaults` last.
+        let layers: Vec<&Settings> = std::iter::once(&sub.settings)
+            .chain(groups.iter().filter_map(|g| g.defaults.as_ref()))
+            .collect();
+        macro_rules! first {
+            ($f:ident) => {
+                layers.iter().find_map(|s| s.$f.clone())
             };
         }
-        let faults = settings
+        macro_rules! pick {
+            ($f:ident, $default:expr) => {
+                first!($f).unwrap_or($default)
+            };
+        }
+        let faults = layers[1..]
             .iter()
             .filter_map(|s| s.faults)
-            .fold(sub.faults.unwrap_or_default(), Faults::or)
+            .fold(sub.settings.faults.unwrap_or_default(), Faults::or)
             .or(d.faults);
         let inst = &self.plan.insts[i];
-        let head = sub
-            .head
-            .clone()
-            .or_else(|| settings.iter().find_map(|s| s.head.clone()))
-            .or_else(|| d.head.clone());
-        let detector = sub
-            .detector
-            .clone()
-            .or_else(|| settings.iter().find_map(|s| s.detector.clone()))
-            .or_else(|| d.detector.clone());
+        let head = first!(head).or_else(|| d.head.clone());
+        let detector = first!(detector).or_else(|| d.detector.clone());
         Stage {
             id: inst.path.clone(),
             subtask: sub.id.clone(),
@@ -605,29 +603,16 @@ impl Builder<'_, '_> {
             outputs: sub.outputs.clone(),
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
             branch: self.branch.clone(),
-            evidence: match sub
-                .gate
-                .clone()
-                .or_else(|| settings.iter().find_map(|s| s.gate.clone()))
-                .or_else(|| d.gate.clone())
-            {
+            evidence: match first!(gate).or_else(|| d.gate.clone()) {
                 Some(crate::spec::GateSpec::Evidence(e)) => Some(e),
                 _ => None,
             },
             confirm: Confirmation::resolve(
-                sub.confirm
-                    .or_else(|| settings.iter().find_map(|s| s.confirm))
-                    .or(d.confirm),
-                sub.confirm_timeout_s
-                    .or_else(|| settings.iter().find_map(|s| s.confirm_timeout_s))
-                    .or(d.confirm_timeout_s),
-                sub.if_no_operator
-                    .or_else(|| settings.iter().find_map(|s| s.if_no_operator))
-                    .or(d.if_no_operator),
+                first!(confirm).or(d.confirm),
+                first!(confirm_timeout_s).or(d.confirm_timeout_s),
+                first!(if_no_operator).or(d.if_no_operator),
             ),
-            budget: sub
-                .completion
-                .or_else(|| settings.iter().find_map(|s| s.completion))
+            budget: first!(completion)
                 .or(d.completion)
                 .map(|c| Duration::from_secs_f64(c.budget_s)),
         }

@@ -149,6 +149,13 @@ impl TaskFile {
         }
     }
 
+    /// Every place stage settings are written but the task's `defaults`: each subtask's own,
+    /// and each group's `defaults` (where it has them), recoveries included.
+    pub fn for_each_settings_mut(&mut self, mut f: impl FnMut(&mut Settings)) {
+        self.for_each_subtask_mut(|s| f(&mut s.settings));
+        self.for_each_group_defaults_mut(f);
+    }
+
     /// Every group's `defaults` (where it has them), recoveries included.
     pub fn for_each_group_defaults_mut(&mut self, mut f: impl FnMut(&mut Settings)) {
         fn walk(items: &mut [Item], f: &mut dyn FnMut(&mut Settings)) {
@@ -414,48 +421,9 @@ pub struct Subtask {
     #[serde(default = "one")]
     #[schemars(range(min = 1, max = 1000))]
     pub repeat: u32,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0, max = 1.0))]
-    pub threshold: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 1, max = 100))]
-    pub debounce: Option<u32>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0))]
-    pub min_stage_time_s: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.001))]
-    pub timeout_s: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 1, max = 10000))]
-    pub actions_per_chunk: Option<u32>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub inference: Option<Inference>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub on_timeout: Option<Policy>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub on_failure: Option<Policy>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub faults: Option<Faults>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub head: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub detector: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub completion: Option<Completion>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gate: Option<GateSpec>,
-    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
-    /// for the operator's `confirm` (go on) or `reject` (the stage again).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub confirm: Option<ConfirmBy>,
-    /// Seconds a confirmation waits for the operator [default: 60].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0))]
-    pub confirm_timeout_s: Option<f64>,
-    /// What a confirmation does when no operator answers in time [default: abort].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub if_no_operator: Option<IfNoOperator>,
+    /// The stage's own settings, over its groups' `defaults` and the task's.
+    #[serde(flatten)]
+    pub settings: Settings,
     /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outputs: Vec<String>,
@@ -482,75 +450,43 @@ pub mod fields {
         "robot",
         "subtasks",
     ];
-    pub const DEFAULTS: &[&str] = &[
-        "threshold",
-        "debounce",
-        "min_stage_time_s",
-        "timeout_s",
-        "actions_per_chunk",
-        "inference",
-        "on_timeout",
-        "on_failure",
-        "faults",
-        "head",
-        "detector",
-        "completion",
-        "gate",
-        "confirm",
-        "confirm_timeout_s",
-        "if_no_operator",
-    ];
+    /// The stage settings' names (`Settings`), between a list's own fields before and after.
+    macro_rules! with_settings {
+        ($($before:literal),*; $($after:literal),*) => {
+            &[
+                $($before,)*
+                "threshold",
+                "debounce",
+                "min_stage_time_s",
+                "timeout_s",
+                "actions_per_chunk",
+                "inference",
+                "on_timeout",
+                "on_failure",
+                "faults",
+                "head",
+                "detector",
+                "completion",
+                "gate",
+                "confirm",
+                "confirm_timeout_s",
+                "if_no_operator",
+                $($after,)*
+            ]
+        };
+    }
+    pub const DEFAULTS: &[&str] = SETTINGS;
     pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step", "cameras"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
-    pub const SUBTASK: &[&str] = &[
-        "id",
-        "prompt",
-        "arm",
-        "repeat",
-        "threshold",
-        "debounce",
-        "min_stage_time_s",
-        "timeout_s",
-        "actions_per_chunk",
-        "inference",
-        "on_timeout",
-        "on_failure",
-        "faults",
-        "head",
-        "detector",
-        "completion",
-        "gate",
-        "confirm",
-        "confirm_timeout_s",
-        "if_no_operator",
-        "outputs",
-        "next",
-        "recover",
-    ];
+    pub const SUBTASK: &[&str] =
+        with_settings!("id", "prompt", "arm", "repeat"; "outputs", "next", "recover");
     pub const PARALLEL: &[&str] = &["parallel"];
     pub const REGION: &[&str] = &["id", "branches", "join", "on_failure"];
     pub const JOIN: &[&str] = &["at_least"];
     pub const GROUP: &[&str] = &[
         "group", "defaults", "repeat", "order", "select", "next", "recover", "subtasks",
     ];
-    pub const SETTINGS: &[&str] = &[
-        "threshold",
-        "debounce",
-        "min_stage_time_s",
-        "timeout_s",
-        "actions_per_chunk",
-        "inference",
-        "on_timeout",
-        "on_failure",
-        "faults",
-        "head",
-        "detector",
-        "completion",
-        "gate",
-        "confirm",
-        "confirm_timeout_s",
-        "if_no_operator",
-    ];
+    pub const SETTINGS: &[&str] = with_settings!(;);
     pub const COMPLETION: &[&str] = &["budget_s"];
     pub const GATE: &[&str] = &[
         "kind", "early", "horizon", "progress", "done", "onset", "parts",

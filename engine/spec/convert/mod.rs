@@ -798,22 +798,7 @@ impl Cx<'_> {
             prompt: prompt?,
             arm: arm?,
             repeat: repeat?,
-            threshold: o.threshold?,
-            debounce: o.debounce?,
-            min_stage_time_s: o.min_stage_time_s?,
-            timeout_s: o.timeout_s?,
-            actions_per_chunk: o.actions_per_chunk?,
-            inference: o.inference?,
-            on_timeout: o.on_timeout?,
-            on_failure: o.on_failure?,
-            faults: o.faults?,
-            head: o.head?,
-            detector: o.detector?,
-            completion: o.completion?,
-            gate: o.gate?,
-            confirm: o.confirm.confirm?,
-            confirm_timeout_s: o.confirm.timeout?,
-            if_no_operator: o.confirm.if_no_operator?,
+            settings: o?,
             outputs: outputs?,
             next: next?,
             recover: recover?,
@@ -867,23 +852,6 @@ fn has_key(node: &Node, key: &str) -> bool {
 
 /// Most stages a task may expand to.
 pub const MAX_STAGES: u64 = 100_000;
-
-struct Overrides {
-    threshold: Option<Option<f64>>,
-    debounce: Option<Option<u32>>,
-    min_stage_time_s: Option<Option<f64>>,
-    timeout_s: Option<Option<f64>>,
-    actions_per_chunk: Option<Option<u32>>,
-    inference: Option<Option<Inference>>,
-    on_timeout: Option<Option<Policy>>,
-    on_failure: Option<Option<Policy>>,
-    faults: Option<Option<Faults>>,
-    head: Option<Option<String>>,
-    detector: Option<Option<String>>,
-    completion: Option<Option<Completion>>,
-    gate: Option<Option<GateSpec>>,
-    confirm: Confirmation,
-}
 
 /// `confirm`, `confirm_timeout_s` and `if_no_operator`, each optional; outer `None`: invalid.
 struct Confirmation {

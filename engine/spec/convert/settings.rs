@@ -201,85 +201,85 @@ impl Cx<'_> {
     pub(super) fn defaults(&mut self, node: &Node) -> Option<Defaults> {
         let f = self.fields(node, "`defaults`", fields::DEFAULTS)?;
         let d = Defaults::default();
-        let o = self.overrides(&f);
+        let o = self.overrides(&f)?;
         Some(Defaults {
-            threshold: o.threshold?.unwrap_or(d.threshold),
-            debounce: o.debounce?.unwrap_or(d.debounce),
-            min_stage_time_s: o.min_stage_time_s?.unwrap_or(d.min_stage_time_s),
-            timeout_s: o.timeout_s?.unwrap_or(d.timeout_s),
-            actions_per_chunk: o.actions_per_chunk?.unwrap_or(d.actions_per_chunk),
-            inference: o.inference?.unwrap_or(d.inference),
-            on_timeout: o.on_timeout?.unwrap_or(d.on_timeout),
-            on_failure: o.on_failure?.unwrap_or(d.on_failure),
-            faults: o.faults?.unwrap_or_default(),
-            head: o.head?,
-            detector: o.detector?,
-            completion: o.completion?,
-            gate: o.gate?,
-            confirm: o.confirm.confirm?,
-            confirm_timeout_s: o.confirm.timeout?,
-            if_no_operator: o.confirm.if_no_operator?,
+            threshold: o.threshold.unwrap_or(d.threshold),
+            debounce: o.debounce.unwrap_or(d.debounce),
+            min_stage_time_s: o.min_stage_time_s.unwrap_or(d.min_stage_time_s),
+            timeout_s: o.timeout_s.unwrap_or(d.timeout_s),
+            actions_per_chunk: o.actions_per_chunk.unwrap_or(d.actions_per_chunk),
+            inference: o.inference.unwrap_or(d.inference),
+            on_timeout: o.on_timeout.unwrap_or(d.on_timeout),
+            on_failure: o.on_failure.unwrap_or(d.on_failure),
+            faults: o.faults.unwrap_or_default(),
+            head: o.head,
+            detector: o.detector,
+            completion: o.completion,
+            gate: o.gate,
+            confirm: o.confirm,
+            confirm_timeout_s: o.confirm_timeout_s,
+            if_no_operator: o.if_no_operator,
         })
     }
 
-    /// The stage settings shared by `defaults` and subtasks. Outer `None`: invalid.
-    pub(super) fn overrides(&mut self, f: &Fields<'_>) -> Overrides {
+    /// The stage settings shared by `defaults`, a group's `defaults` and subtasks, each
+    /// optional; `None` when one of them is invalid (every one is read, so that each error is
+    /// reported).
+    pub(super) fn overrides(&mut self, f: &Fields<'_>) -> Option<Settings> {
         fn opt<T>(v: Option<&Node>, read: impl FnOnce(&Node) -> Option<T>) -> Option<Option<T>> {
             match v {
                 None => Some(None),
                 Some(n) => read(n).map(Some),
             }
         }
-        Overrides {
-            threshold: opt(f.get("threshold"), |n| {
-                self.number_in(n, "threshold", 0.0, Some(1.0))
-            }),
-            debounce: opt(f.get("debounce"), |n| {
-                self.integer_in(n, "debounce", 1, 100)
-            }),
-            min_stage_time_s: opt(f.get("min_stage_time_s"), |n| {
-                self.number_in(n, "min_stage_time_s", 0.0, None)
-            }),
-            timeout_s: opt(f.get("timeout_s"), |n| {
-                self.number_in(n, "timeout_s", 0.001, None)
-            }),
-            actions_per_chunk: opt(f.get("actions_per_chunk"), |n| {
-                self.integer_in(n, "actions_per_chunk", 1, 10_000)
-            }),
-            inference: opt(f.get("inference"), |n| self.inference(n)),
-            on_timeout: opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout")),
-            on_failure: opt(f.get("on_failure"), |n| self.policy(n, "on_failure")),
-            faults: opt(f.get("faults"), |n| self.faults(n)),
-            completion: opt(f.get("completion"), |n| self.completion(n)),
-            gate: opt(f.get("gate"), |n| self.gate(n)),
-            confirm: self.confirmation(f),
-            head: opt(f.get("head"), |n| self.file(n, "head")),
-            detector: opt(f.get("detector"), |n| self.file(n, "detector")),
-        }
+        let threshold = opt(f.get("threshold"), |n| {
+            self.number_in(n, "threshold", 0.0, Some(1.0))
+        });
+        let debounce = opt(f.get("debounce"), |n| {
+            self.integer_in(n, "debounce", 1, 100)
+        });
+        let min_stage_time_s = opt(f.get("min_stage_time_s"), |n| {
+            self.number_in(n, "min_stage_time_s", 0.0, None)
+        });
+        let timeout_s = opt(f.get("timeout_s"), |n| {
+            self.number_in(n, "timeout_s", 0.001, None)
+        });
+        let actions_per_chunk = opt(f.get("actions_per_chunk"), |n| {
+            self.integer_in(n, "actions_per_chunk", 1, 10_000)
+        });
+        let inference = opt(f.get("inference"), |n| self.inference(n));
+        let on_timeout = opt(f.get("on_timeout"), |n| self.policy(n, "on_timeout"));
+        let on_failure = opt(f.get("on_failure"), |n| self.policy(n, "on_failure"));
+        let faults = opt(f.get("faults"), |n| self.faults(n));
+        let completion = opt(f.get("completion"), |n| self.completion(n));
+        let gate = opt(f.get("gate"), |n| self.gate(n));
+        let confirm = self.confirmation(f);
+        let head = opt(f.get("head"), |n| self.file(n, "head"));
+        let detector = opt(f.get("detector"), |n| self.file(n, "detector"));
+        Some(Settings {
+            threshold: threshold?,
+            debounce: debounce?,
+            min_stage_time_s: min_stage_time_s?,
+            timeout_s: timeout_s?,
+            actions_per_chunk: actions_per_chunk?,
+            inference: inference?,
+            on_timeout: on_timeout?,
+            on_failure: on_failure?,
+            faults: faults?,
+            head: head?,
+            detector: detector?,
+            completion: completion?,
+            gate: gate?,
+            confirm: confirm.confirm?,
+            confirm_timeout_s: confirm.timeout?,
+            if_no_operator: confirm.if_no_operator?,
+        })
     }
 
     /// A group's `defaults`: the stage settings, each optional.
     pub(super) fn settings(&mut self, node: &Node) -> Option<Settings> {
         let f = self.fields(node, "a group's `defaults`", fields::SETTINGS)?;
-        let o = self.overrides(&f);
-        Some(Settings {
-            threshold: o.threshold?,
-            debounce: o.debounce?,
-            min_stage_time_s: o.min_stage_time_s?,
-            timeout_s: o.timeout_s?,
-            actions_per_chunk: o.actions_per_chunk?,
-            inference: o.inference?,
-            on_timeout: o.on_timeout?,
-            on_failure: o.on_failure?,
-            faults: o.faults?,
-            head: o.head?,
-            detector: o.detector?,
-            completion: o.completion?,
-            gate: o.gate?,
-            confirm: o.confirm.confirm?,
-            confirm_timeout_s: o.confirm.timeout?,
-            if_no_operator: o.confirm.if_no_operator?,
-        })
+        self.overrides(&f)
     }
 
     /// `gate: {kind: threshold}` or `{kind: evidence, early, horizon, progress, done}`.
