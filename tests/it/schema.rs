@@ -10,11 +10,22 @@ fn task_json(path: &str) -> serde_json::Value {
     yaml::parse(&text).unwrap().unwrap().to_json()
 }
 
-const SHIPPED: [&str; 3] = [
-    "tasks/candy.yaml",
-    "tasks/salad.yaml",
-    "tasks/candy-dual.yaml",
-];
+/// Every task file the project ships: `tasks/*.yaml` (not the scenarios) and the examples'.
+fn shipped() -> Vec<String> {
+    let mut out = Vec::new();
+    for dir in ["tasks", "examples/aloha_sim"] {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.to_string_lossy().into_owned();
+            if name.ends_with(".yaml") && !name.ends_with(".scenario.yaml") {
+                out.push(name);
+            }
+        }
+    }
+    out.sort();
+    assert!(out.len() >= 8, "{out:?}");
+    out
+}
 
 #[test]
 fn checked_in_schema_is_current() {
@@ -29,7 +40,7 @@ fn checked_in_schema_is_current() {
 fn shipped_tasks_validate_against_the_schema() {
     let schema = spec::json_schema();
     let validator = jsonschema::validator_for(&schema).unwrap();
-    for path in SHIPPED {
+    for path in &shipped() {
         let errors: Vec<String> = validator
             .iter_errors(&task_json(path))
             .map(|e| format!("{} at {}", e, e.instance_path))
@@ -57,18 +68,18 @@ fn schema_rejects_what_the_converter_rejects() {
 
 #[test]
 fn shipped_tasks_carry_the_schema_modeline() {
-    for path in SHIPPED {
-        let text = std::fs::read_to_string(path).unwrap();
-        assert!(
-            text.starts_with("# yaml-language-server: $schema=../schema/task.schema.json\n"),
-            "{path}"
-        );
+    for path in shipped() {
+        let text = std::fs::read_to_string(&path).unwrap();
+        // The schema's path relative to the file's folder.
+        let up = "../".repeat(path.matches('/').count());
+        let modeline = format!("# yaml-language-server: $schema={up}schema/task.schema.json\n");
+        assert!(text.starts_with(&modeline), "{path}: expected {modeline:?}");
     }
 }
 
 #[test]
 fn serde_and_the_converter_read_the_same_task() {
-    for path in SHIPPED {
+    for path in &shipped() {
         let loaded = spec::load_path(path.as_ref()).unwrap();
         let via_serde: TaskFile = serde_json::from_value(task_json(path)).unwrap();
         assert_eq!(via_serde, loaded.task, "{path}");
@@ -223,4 +234,15 @@ fn the_scenario_schema_is_current_and_agrees_with_the_reader() {
     assert_eq!(props(&schema), set(top));
     assert_eq!(props(&defs["SimSettings"]), set(sim));
     assert_eq!(props(&defs["Expect"]), set(expect));
+}
+
+#[test]
+fn serde_refuses_a_field_a_subtask_does_not_have() {
+    // A subtask's settings are flattened into it: an unknown field must still be refused.
+    let ok = serde_json::json!({"id": "a", "prompt": "Pick", "arm": "left", "threshold": 0.3});
+    let read: spec::Subtask = serde_json::from_value(ok).unwrap();
+    assert_eq!(read.settings.threshold, Some(0.3));
+    let bad = serde_json::json!({"id": "a", "prompt": "Pick", "arm": "left", "treshold": 0.3});
+    let err = serde_json::from_value::<spec::Subtask>(bad).unwrap_err();
+    assert!(err.to_string().contains("treshold"), "{err}");
 }
