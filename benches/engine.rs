@@ -55,6 +55,36 @@ fn compile_task(c: &mut Criterion) {
     }
 }
 
+/// The largest task files, loaded (read and checked) and compiled: 100,000 plain stages (the
+/// limit), and 40,000 stages with a `next` rule each (about as many as the YAML node limit
+/// lets a file hold). Measured only: a few seconds each in the dev profile, so the smoke run
+/// leaves them to `tests/it/large.rs`, which checks that they compile.
+fn compile_large() {
+    if !common::measuring() {
+        println!("compile/large task files: measured by `cargo bench` only");
+        return;
+    }
+    let rules = |n: usize| {
+        let mut text = task_text(0);
+        for i in 0..n {
+            text.push_str(&format!(
+                "  - id: s{i}\n    prompt: Pick up item {i}\n    arm: left\n    outputs: [again]\n    next:\n      - when: {{output: again, above: 0.5}}\n        goto: s{}\n        max: 1\n",
+                i.saturating_sub(1)
+            ));
+        }
+        text
+    };
+    for (name, text) in [
+        ("100000 stages", task_text(100_000)),
+        ("40000 stages, a rule each", rules(40_000)),
+    ] {
+        timed("compile", name, 5, 1, || {
+            let loaded = load_bytes("bench.yaml", text.as_bytes()).expect("a valid task");
+            black_box(compile(&loaded.task).expect("a valid graph"));
+        });
+    }
+}
+
 /// Answers at once with the same chunk and a high `p`, `n` times, then a low one; notes when
 /// each request came.
 struct NullVla {
@@ -217,6 +247,7 @@ fn episodes(c: &mut Criterion) {
 fn main() {
     let mut c = criterion();
     compile_task(&mut c);
+    compile_large();
     executor_overhead(&mut c);
     wire_format(&mut c);
     episodes(&mut c);

@@ -483,6 +483,12 @@ def main():
     if comp:
         targets.append(("10,000 stages compile in ≤ 100 ms", fmt_time(comp["median_ns"]),
                         comp["median_ns"] <= 100e6, None))
+    for name, label in [("100000 stages", "100,000 stages"),
+                        ("40000 stages, a rule each", "40,000 stages with a rule each")]:
+        big = fig("compile", name)
+        if big:
+            targets.append((f"{label} check and compile in ≤ 5 s", fmt_time(big["median_ns"]),
+                            big["median_ns"] <= 5e9, None))
     s, p = stop["strategies"]
     ratio = s["late_median_ms"] / p["late_median_ms"]
     targets.append(("stop latency: ≥ 3× lower median with pipelining", f"{ratio:.2f}×",

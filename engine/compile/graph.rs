@@ -235,7 +235,8 @@ impl TaskGraph {
                 unbounded.add_edge(e.source(), e.target(), e.id());
             }
         }
-        for scc in petgraph::algo::tarjan_scc(&unbounded) {
+        // Kosaraju: iterative, so a graph of any size is searched without deep recursion.
+        for scc in petgraph::algo::kosaraju_scc(&unbounded) {
             let self_loop = scc.len() == 1 && unbounded.contains_edge(scc[0], scc[0]);
             if scc.len() > 1 || self_loop {
                 let mut names: Vec<String> = scc.iter().map(|&m| self.name(m)).collect();

@@ -66,6 +66,9 @@ pub struct Plan<'a> {
     pub insts: Vec<Inst<'a>>,
     /// The top-level instances, in order.
     pub roots: Vec<usize>,
+    /// The instances of each item id, ascending: where a target's last segment can point, so
+    /// that resolving a rule does not scan every instance.
+    by_id: std::collections::HashMap<&'a str, Vec<usize>>,
 }
 
 impl<'a> Plan<'a> {
@@ -73,9 +76,13 @@ impl<'a> Plan<'a> {
         let mut plan = Plan {
             insts: Vec::new(),
             roots: Vec::new(),
+            by_id: Default::default(),
         };
         let mut pos = 0;
         plan.roots = plan.walk(items, None, "", &mut pos, None, None, false, None);
+        for (i, inst) in plan.insts.iter().enumerate() {
+            plan.by_id.entry(inst.item.id()).or_default().push(i);
+        }
         for i in 0..plan.insts.len() {
             let rules = plan.insts[i].item.next();
             let targets = rules.iter().map(|r| plan.resolve(i, &r.goto)).collect();
@@ -254,10 +261,15 @@ impl<'a> Plan<'a> {
             }
             true
         };
+        // Only an instance of the last segment's id can match.
+        let last = want.last().map_or("", |w| w.0);
+        let candidates = self.by_id.get(last).map_or(&[][..], Vec::as_slice);
         // Scopes from the owner's enclosing group outwards; `None` is the task.
         let mut scope = self.insts[owner].parent;
         loop {
-            let found: Vec<usize> = (0..self.insts.len())
+            let found: Vec<usize> = candidates
+                .iter()
+                .copied()
                 .filter(|&i| scope.is_none_or(|s| i != s && self.within(i, s)))
                 .filter(|&i| matches(i))
                 .collect();

@@ -23,6 +23,7 @@ mod executor;
 mod faults;
 mod flow;
 mod head;
+mod large;
 mod layers;
 mod openpi;
 mod operator;
