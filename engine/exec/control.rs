@@ -44,6 +44,20 @@ impl<'g> Ctl<'g> {
         self.stop.as_ref().and_then(|rx| rx.borrow().clone())
     }
 
+    /// At the end of the run (or of a branch): every request still queued is answered and
+    /// recorded, refused with `why` (nothing is left to act on), so that none goes unanswered
+    /// or unrecorded.
+    pub(super) fn close(&mut self, why: &str) {
+        let Some(rx) = self.op.as_mut() else { return };
+        let mut queued = Vec::new();
+        while let Ok(r) = rx.try_recv() {
+            queued.push(r);
+        }
+        for mut r in queued {
+            self.record(&mut r, Err(why.to_owned()));
+        }
+    }
+
     /// Records the answer to a request the lane did not take to a stage loop (the region's
     /// router: refused, or an abort carried out), naming the request's own branch and stage.
     pub(super) fn record(&self, r: &mut Request, result: Result<&str, String>) {

@@ -275,6 +275,16 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             })
             .await;
         }
+        // Copies of requests a branch never read are refused now, so that the router answers
+        // every request it took.
+        for b in &mut branches {
+            b.io.ctl.close("the branch has ended");
+        }
+        std::future::poll_fn(|cx| {
+            router.collect(cx);
+            Poll::Ready(())
+        })
+        .await;
         let mut completed = Vec::new();
         let mut halted = Vec::new();
         let mut failed = Vec::new();

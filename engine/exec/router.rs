@@ -144,7 +144,7 @@ impl Router {
     }
 
     /// Answers each request once every branch it went to has answered.
-    fn collect(&mut self, cx: &mut Context<'_>) {
+    pub(super) fn collect(&mut self, cx: &mut Context<'_>) {
         self.fanouts.retain_mut(|(req, replies)| {
             for (rx, got) in replies.iter_mut() {
                 if got.is_none() {

@@ -70,6 +70,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             Reached::Halted(why) => (RunOutcome::Interrupted, Some(why)),
         };
         let completed = w.completed.len();
+        self.io.ctl.close("the run has ended");
         self.io.emit(Event::RunFinished {
             t_ms: self.io.t(),
             outcome,

@@ -1572,3 +1572,27 @@ fn a_rule_after_a_region_asks_the_operator_as_after_a_stage() {
         .count();
     assert_eq!(forks, 2, "the region ran again after the reject");
 }
+
+#[test]
+fn a_request_still_queued_when_the_run_ends_is_answered_and_recorded_before_run_finished() {
+    // Sent as the last transition is recorded: no stage is left to read it.
+    let last: Trigger = Box::new(|e| matches!(e, Event::Transition { to, .. } if to == "end"));
+    let r = operated(
+        "tasks/candy.yaml",
+        seed(1),
+        vec![(last, Action::Pause, None)],
+        no_script,
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Success);
+    assert_eq!(r.acks.len(), 1, "the request was answered");
+    assert!(!r.acks[0].ok);
+    assert_eq!(r.acks[0].error.as_deref(), Some("the run has ended"));
+    let n = r.events.len();
+    assert!(matches!(&r.events[n - 1], Event::RunFinished { .. }));
+    assert!(
+        matches!(&r.events[n - 2], Event::Operator { action, accepted: false, error: Some(e), .. }
+            if action == "pause" && e == "the run has ended"),
+        "{:?}",
+        r.events[n - 2]
+    );
+}
