@@ -12,6 +12,7 @@ import io
 import json
 import sys
 
+import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
@@ -97,6 +98,13 @@ def main():
 
     tasks = pq.read_table(f"{root}/meta/tasks.parquet").to_pylist()
     task_of = {t["task_index"]: t["task"] for t in tasks}
+    # As LeRobot's loader reads it: a DataFrame indexed by the task string, the task of a frame
+    # being the index entry at its task_index (`meta.tasks.iloc[task_index].name`).
+    frame = pd.read_parquet(f"{root}/meta/tasks.parquet")
+    assert frame.index.name == "task", frame
+    assert list(frame["task_index"]) == list(range(len(frame))), frame
+    lerobot_task = {i: frame.iloc[i].name for i in range(len(frame))}
+    assert lerobot_task == task_of, (lerobot_task, task_of)
     episodes = pq.read_table(f"{root}/meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [e["episode_index"] for e in episodes] == list(range(len(expected)))
     rows = table.to_pydict()
@@ -112,6 +120,7 @@ def main():
         assert rows["frame_index"][sl] == list(range(length))
         assert all(abs(t - i / info["fps"]) < 1e-6 for i, t in enumerate(rows["timestamp"][sl]))
         assert {task_of[t] for t in rows["task_index"][sl]} == {att["prompt"]}
+        assert {lerobot_task[t] for t in rows["task_index"][sl]} == {att["prompt"]}
         labels = rows["subtask.in_progress"][sl]
         assert set(rows["subtask.label_source"][sl]) == {"truth"}
         # 1…1 0…0, switching right after the step that finished the work (ground truth).

@@ -1,7 +1,7 @@
 //! Recording runs as LeRobot datasets (format v3.0), for training.
 //!
 //! Layout, as LeRobot v3.0 has it: `meta/info.json` (features, fps, counts, paths),
-//! `meta/tasks.parquet` (`task`, `task_index`), `meta/episodes/chunk-000/file-000.parquet`
+//! `meta/tasks.parquet` (`task_index`, indexed by `task` as pandas reads it, as LeRobot does), `meta/episodes/chunk-000/file-000.parquet`
 //! (one row per episode: `episode_index`, `tasks`, `length`, where its rows are), and the
 //! frames under `data/chunk-NNN/file-MMM.parquet`. One episode is one stage attempt, its prompt
 //! the task. Each executed step is one frame: `observation.state`, `observation.images.<camera>`
@@ -528,12 +528,29 @@ impl State {
     }
 
     fn write_meta(&self) -> io::Result<()> {
-        // Tasks.
+        // Tasks: a DataFrame indexed by the task string, as LeRobot writes it and reads it
+        // (`pd.read_parquet(...)`, the task of a frame being `tasks.index[task_index]`): the
+        // `pandas` metadata names `task` as the index column.
+        let pandas = serde_json::json!({
+            "index_columns": ["task"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
+                                "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                 "numpy_type": "int64", "metadata": null},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                 "numpy_type": "object", "metadata": null},
+            ],
+            "creator": {"library": "seqrun", "version": env!("CARGO_PKG_VERSION")},
+            "pandas_version": "2.2.3",
+        });
+        let schema = Schema::new(vec![
+            Field::new("task_index", DataType::Int64, false),
+            Field::new("task", DataType::Utf8, false),
+        ])
+        .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
         let tasks = RecordBatch::try_new(
-            Arc::new(Schema::new(vec![
-                Field::new("task_index", DataType::Int64, false),
-                Field::new("task", DataType::Utf8, false),
-            ])),
+            Arc::new(schema),
             vec![
                 Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
                 Arc::new(StringArray::from_iter_values(&self.tasks)),
