@@ -159,6 +159,8 @@ pub fn printable(text: &str) -> String {
 pub fn did_you_mean<'a>(found: &str, candidates: &[&'a str]) -> Option<&'a str> {
     candidates
         .iter()
+        // The very string written is no suggestion (it is wrong where it stands).
+        .filter(|c| **c != found)
         .map(|c| (strsim::jaro_winkler(found, c), *c))
         .filter(|(score, _)| *score > 0.8)
         .max_by(|a, b| a.0.total_cmp(&b.0))
@@ -168,6 +170,16 @@ pub fn did_you_mean<'a>(found: &str, candidates: &[&'a str]) -> Option<&'a str> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_suggestion_is_never_what_was_written() {
+        assert_eq!(did_you_mean("kinder", &["kinder", "kindr"]), Some("kindr"));
+        assert_eq!(did_you_mean("kinder", &["kinder"]), None);
+        assert_eq!(
+            did_you_mean("kindr", &["kinder", "gummies"]),
+            Some("kinder")
+        );
+    }
 
     #[test]
     fn line_col_counts_characters() {
