@@ -1,10 +1,12 @@
-//! `seqrun resume`: a run continued from the first stage its trace did not complete.
+//! `seqrun resume`: a run continued where its trace stopped, with the decisions it had made
+//! (see `exec::replay`).
 
 use std::path::PathBuf;
 use std::time::Duration;
 
 use super::{EXIT_INVALID, EXIT_OK};
 use crate::analysis::Summary;
+use crate::exec::Replay;
 use crate::sim::{Pace, SimConfig};
 use crate::trace::{Resumed, RunOutcome};
 
@@ -34,7 +36,7 @@ pub struct ResumeArgs {
     quiet: bool,
 }
 
-/// `seqrun resume`: continues a run from the first stage its trace did not complete.
+/// `seqrun resume`: continues a run where its trace stopped.
 pub fn resume(a: ResumeArgs) -> u8 {
     let invalid = |m: String| {
         eprintln!("error: {}: {m}", a.from.display());
@@ -88,25 +90,18 @@ pub fn resume(a: ResumeArgs) -> u8 {
         println!("{}: the run succeeded; nothing to resume", a.from.display());
         return EXIT_OK;
     }
-    let completed = summary.completed();
-    // A recovery's stages are not part of the task's own order: a run may never need them.
-    let Some(next) = graph
-        .stage_list()
-        .find(|s| s.recovers.is_none() && !completed.contains(&s.id.as_str()))
-    else {
+    // The resumed run replays the earlier run's decisions up to where it stopped.
+    let replay = Replay::from_events(&events);
+    let Some(stage) = replay.resumes_at().map(str::to_owned) else {
         println!(
-            "{}: every stage completed; nothing to resume",
+            "{}: the run did not start a stage; run it again instead",
             a.from.display()
         );
         return EXIT_OK;
     };
-    let stage = next.id.clone();
-    let done: Vec<String> = graph
-        .stage_list()
-        .take_while(|s| s.id != stage)
-        .filter(|s| s.recovers.is_none())
-        .map(|s| s.id.clone())
-        .collect();
+    let mut done = summary.completed();
+    done.sort_unstable();
+    done.dedup();
     // The earlier run's simulator, so a resumed simulated run is as reproducible as the first.
     let cfg = sim
         .and_then(|v| serde_json::from_value::<SimConfig>(v).ok())
@@ -148,7 +143,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
             trace_hash: crate::spec::sha256_hex(&bytes),
             stage,
         }),
-        done,
+        replay: Some(replay),
         loaded,
         graph,
         completion,

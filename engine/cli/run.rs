@@ -436,7 +436,8 @@ pub(super) struct Plan<'a> {
     pub(super) pace: Pace,
     pub(super) opts: Option<PeerOptions>,
     /// Stages an earlier run completed (a resumed run).
-    pub(super) done: &'a [String],
+    /// The earlier run (a resumed run).
+    pub(super) resumed: Option<&'a crate::exec::Replay>,
     pub(super) heads: &'a Heads,
     pub(super) record: Option<crate::dataset::Recorder>,
     pub(super) console: Option<(std::net::SocketAddr, Option<String>)>,
@@ -455,7 +456,7 @@ pub(super) async fn execute(
         cfg,
         pace,
         opts,
-        done,
+        resumed,
         heads,
         record,
         console,
@@ -509,13 +510,17 @@ pub(super) async fn execute(
             // Watched, the simulator keeps the wall clock's time (at its pace).
             let clock = SimClock::for_pace(pace, WallClock::default().origin());
             let sim = Sim::with_clock(graph, cfg, Some(tracer), clock);
-            sim.world.assume_done(done);
+            if let Some(r) = resumed {
+                sim.world.resume(r);
+            }
             let result = drive(w, sim.vla, tap(Some(c), sim.robot), sim.clock).await;
             c.drain().await;
             return result;
         }
-        let sim = Sim::new(graph, cfg, Some(tracer.clone()));
-        sim.world.assume_done(done);
+        let sim = match resumed {
+            Some(r) => Sim::resumed(graph, cfg, Some(tracer.clone()), r).await,
+            None => Sim::new(graph, cfg, Some(tracer.clone())),
+        };
         return drive(w, sim.vla, sim.robot, sim.clock).await;
     };
     // A run that cannot reach its peers still leaves a complete trace.
@@ -545,7 +550,9 @@ pub(super) async fn execute(
     // Beside a real peer, the simulated half keeps the peer's time: the wall clock.
     let sim_clock = SimClock::for_pace(pace, clock.origin());
     let sim = Sim::with_clock(graph, cfg, Some(sim_tracer), sim_clock);
-    sim.world.assume_done(done);
+    if let Some(r) = resumed {
+        sim.world.resume(r);
+    }
     let vla = match backends.0 {
         Backend::Zenoh => {
             match ZenohVla::connect(&session, &opts, dof, tracer.clone(), clock.clone()).await {
@@ -661,7 +668,7 @@ pub fn run(a: RunArgs) -> u8 {
         trace: a.trace,
         quiet: a.quiet,
         resume: None,
-        done: Vec::new(),
+        replay: None,
         completion: a.completion.map(|c| c.to_string()),
         record: a.record.map(|d| (d, a.record_fps, a.record_every)),
         console: a.console.get(),
@@ -680,8 +687,8 @@ pub(super) struct Launch {
     pub(super) trace: Option<PathBuf>,
     pub(super) quiet: bool,
     pub(super) resume: Option<Resumed>,
-    /// Stages an earlier run completed (a resumed run).
-    pub(super) done: Vec<String>,
+    /// The earlier run's decisions (a resumed run).
+    pub(super) replay: Option<crate::exec::Replay>,
     /// `--completion`, as given.
     pub(super) completion: Option<String>,
     /// `--record DIR` and its frame rate.
@@ -832,6 +839,7 @@ pub(super) fn launch(a: Launch) -> u8 {
         },
         robot: format!("{:?}", backends.1).to_lowercase(),
         resume: a.resume.clone(),
+        replay: a.replay.clone(),
         completion: a.completion.clone(),
         ..RunInfo::default()
     };
@@ -848,7 +856,7 @@ pub(super) fn launch(a: Launch) -> u8 {
         cfg,
         pace: a.pace,
         opts,
-        done: &a.done,
+        resumed: a.replay.as_ref(),
         heads: &heads,
         record,
         console: a.console.clone(),

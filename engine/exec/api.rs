@@ -83,6 +83,9 @@ impl VlaError {
 pub struct RobotError {
     pub kind: String,
     pub message: String,
+    /// The action dimensions the error concerns (an arm's joints, a gripper); `None`: the
+    /// whole robot. In a parallel region only the branches owning one of them fail.
+    pub dims: Option<Vec<usize>>,
 }
 
 impl RobotError {
@@ -90,7 +93,21 @@ impl RobotError {
         RobotError {
             kind: kind.into(),
             message: message.into(),
+            dims: None,
         }
+    }
+
+    /// The same error, about these dimensions only.
+    pub fn on_dims(mut self, dims: Vec<usize>) -> Self {
+        self.dims = Some(dims);
+        self
+    }
+
+    /// Whether it concerns any of `dims`.
+    pub fn concerns(&self, dims: &[usize]) -> bool {
+        self.dims
+            .as_ref()
+            .is_none_or(|own| own.iter().any(|d| dims.contains(d)))
     }
 }
 
@@ -269,8 +286,10 @@ pub struct RunInfo {
     pub robot: String,
     pub seed: Option<u64>,
     pub sim: Option<serde_json::Value>,
-    /// Continue an earlier run: start at this stage instead of the first.
+    /// Continues an earlier run: where it comes from, as `run_started` records it.
     pub resume: Option<trace::Resumed>,
+    /// The earlier run's decisions, replayed up to where it stopped (a resumed run).
+    pub replay: Option<super::Replay>,
     /// What the VLA server said of itself (openpi's metadata frame).
     pub vla_metadata: Option<serde_json::Value>,
     /// `--completion` of the run, when the stages complete on a budget rather than on `p`.
@@ -282,9 +301,6 @@ pub enum ExecError {
     /// The trace could not be written: the run was stopped, since it would go unrecorded.
     #[error(transparent)]
     Trace(#[from] TraceError),
-    /// A resumed run named a stage the task does not have.
-    #[error("no stage `{0}` to resume at")]
-    UnknownStage(String),
 }
 
 /// The result of a run that produced a complete trace.

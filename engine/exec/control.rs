@@ -287,6 +287,10 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         rule: Option<&str>,
     ) -> Result<Answer, TraceError> {
         use crate::spec::IfNoOperator;
+        // A resumed run replays the answers the earlier run was given.
+        if let Some(answer) = self.replay.as_mut().and_then(replay::Record::answer) {
+            return Ok(answer);
+        }
         let policy = match c.if_no_operator {
             IfNoOperator::Proceed => "proceed",
             IfNoOperator::Hold => "hold",

@@ -381,12 +381,40 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                 })
                 .await;
                 self.finish_homes(&mut jobs);
+                // An error about some dimensions (one arm's item slipped) is that arm's: the
+                // step moved the robot, and only the branches owning those dimensions fail.
+                // One that names no moving branch's dimensions is the whole robot's.
+                let owners = |e: &RobotError| -> Vec<usize> {
+                    busy.iter()
+                        .copied()
+                        .filter(|&l| e.concerns(&self.lanes[l].dims))
+                        .collect()
+                };
+                let (res, failed) = match res {
+                    Err(e) if e.dims.is_some() && !owners(&e).is_empty() => {
+                        let failed = owners(&e);
+                        (Ok(()), Some((e, failed)))
+                    }
+                    other => (other, None),
+                };
                 match res {
                     Ok(()) => {
                         // The row just sent is the new command; the old one is the next buffer.
                         self.scratch = std::mem::replace(&mut self.command, row);
                         for &l in &busy {
                             let lane = &mut self.lanes[l];
+                            if let Some((e, owners)) = &failed {
+                                if owners.contains(&l) {
+                                    // Its stage fails; its stop and home follow as its own.
+                                    lane.rows.clear();
+                                    lane.next = 0;
+                                    if let Some(done) = lane.done.take() {
+                                        let _ = done.send(Err(e.clone()));
+                                        (self.touch)();
+                                    }
+                                    continue;
+                                }
+                            }
                             lane.next += 1;
                             if !lane.pending(self.dof) {
                                 if let Some(done) = lane.done.take() {
@@ -398,9 +426,9 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                     }
                     Err(e) => {
                         self.scratch = row;
-                        // A fault of the robot stops every arm at once; the branches whose
-                        // rows were in the step hear of it (their stages fail), the others go
-                        // on with their next chunk.
+                        // A fault of the whole robot stops every arm at once; the branches
+                        // whose rows were in the step hear of it (their stages fail), the
+                        // others go on with their next chunk.
                         let _ = self.robot.stop().await;
                         for &l in &busy {
                             let lane = &mut self.lanes[l];

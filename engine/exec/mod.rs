@@ -31,6 +31,7 @@ mod merger;
 pub mod operator;
 mod pipeline;
 mod region;
+mod replay;
 mod reply;
 mod router;
 pub mod safety;
@@ -49,6 +50,7 @@ use tokio::sync::watch;
 pub use api::*;
 pub use gate::Gate;
 pub use operator::{Ack, Action, OperatorHandle, Request, Requests};
+pub use replay::Replay;
 pub use reply::check_reply;
 
 use control::*;
@@ -86,6 +88,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 clock,
                 tracer,
                 branch: None,
+                replay: None,
             },
             inferences: 0,
             signals: Signals::new(),

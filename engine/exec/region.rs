@@ -47,6 +47,8 @@ pub(super) enum RegionEnd {
     },
     /// A stop request of the run (interrupt, e-stop) ended it; every arm was stopped.
     Stopped(StopRequest),
+    /// A resumed run reached this region where the earlier run went elsewhere (the reason).
+    Refused(String),
 }
 
 /// What a walk does at a region's fork (the type breaks the recursion: a branch's walk is
@@ -112,6 +114,14 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let g = self.graph;
         let region = &g.regions[r];
         let t0 = self.io.clock.now();
+        // A resumed run: each branch's record; the region itself is recorded unless the
+        // earlier run finished it.
+        let mut records = match self.io.replay.as_mut().map(|rec| rec.region(&region.id)) {
+            None | Some(Ok(None)) => std::collections::HashMap::new(),
+            Some(Ok(Some(records))) => records,
+            Some(Err(why)) => return Ok(RegionEnd::Refused(why)),
+        };
+        let quiet = self.io.replaying();
         let names: Vec<String> = region.branches.iter().map(|b| b.name.clone()).collect();
         self.io.emit(Event::Fork {
             t_ms: self.io.t(),
@@ -160,6 +170,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     tracer: io.tracer.clone(),
                     ctl,
                     branch: Some(b.name.clone()),
+                    replay: records.remove(&b.name),
                 },
                 inferences: 0,
                 signals: signals.clone(),
@@ -311,6 +322,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
             };
             w.completed.extend(walkers[k].completed.iter().copied());
+            if quiet {
+                continue;
+            }
             tracer.emit(Event::BranchFinished {
                 t_ms: crate::trace::ms(clock.now()),
                 branch: b.name.clone(),
@@ -325,14 +339,16 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             return Ok(RegionEnd::Stopped(req));
         }
         let outcome = join.outcome();
-        tracer.emit(Event::Join {
-            t_ms: crate::trace::ms(clock.now()),
-            region: region.id.clone(),
-            outcome: outcome.as_str().to_owned(),
-            completed,
-            halted,
-            failed,
-        })?;
+        if !quiet {
+            tracer.emit(Event::Join {
+                t_ms: crate::trace::ms(clock.now()),
+                region: region.id.clone(),
+                outcome: outcome.as_str().to_owned(),
+                completed,
+                halted,
+                failed,
+            })?;
+        }
         Ok(RegionEnd::Done {
             outcome,
             elapsed: clock.now().saturating_sub(t0),

@@ -14,6 +14,8 @@ pub(super) struct Io<'g, R, C> {
     pub(super) ctl: Ctl<'g>,
     /// The branch of a parallel region this stage loop runs, which tags its events.
     pub(super) branch: Option<String>,
+    /// A resumed run's record of this walk: while it lasts, nothing is recorded or moved.
+    pub(super) replay: Option<replay::Record>,
 }
 
 /// How one stage attempt ended.
@@ -165,8 +167,16 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
     }
 
     pub(super) fn emit(&self, mut e: Event) -> Result<(), TraceError> {
+        if self.replaying() {
+            return Ok(());
+        }
         e.set_branch(self.branch.as_deref());
         self.tracer.emit(e)
+    }
+
+    /// Whether this walk is still replaying an earlier run's record.
+    pub(super) fn replaying(&self) -> bool {
+        self.replay.as_ref().is_some_and(|r| !r.live())
     }
 
     pub(super) fn stop_requested(&self) -> Option<StopRequest> {

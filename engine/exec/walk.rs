@@ -31,40 +31,35 @@ pub(super) enum Next {
 }
 
 impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
-    pub(super) async fn run_inner(&mut self, info: RunInfo) -> Result<RunResult, ExecError> {
+    pub(super) async fn run_inner(&mut self, mut info: RunInfo) -> Result<RunResult, ExecError> {
         let g = self.graph;
-        let start = info.resume.clone();
+        let replay = info.replay.take();
         self.io.emit(run_started(g, info))?;
+        // A resumed run walks from the start like any other, replaying the earlier run's
+        // decisions until it reaches where that run stopped.
+        self.io.replay = replay.map(replay::Replay::into_record);
         let flow = std::sync::Mutex::new(Flow::default());
-        let node = match &start {
-            // A task that starts with a junction (an any-order group) decides its first stage
-            // from the start, before any reply.
-            None => {
-                let origin = g.origin();
-                let tally = Tally::default();
-                let at = Ended {
-                    node: g.start,
-                    stage: &origin,
-                    outcome: Outcome::Completed,
-                    attempt: 1,
-                    tally: &tally,
-                    elapsed: Duration::ZERO,
-                };
-                match lock(&flow).follow(g, &self.io, &at)? {
-                    Some(walk) => walk.to,
-                    None => g.entry(),
-                }
-            }
-            Some(r) => {
-                let n = g
-                    .node_by_id(&r.stage)
-                    .ok_or_else(|| ExecError::UnknownStage(r.stage.clone()))?;
-                // A region is resumed as a whole, from its fork.
-                g.region_of(n).map_or(n, |r| g.regions[r].fork)
-            }
+        // A task that starts with a junction (an any-order group) decides its first stage
+        // from the start, before any reply.
+        let origin = g.origin();
+        let tally = Tally::default();
+        let at = Ended {
+            node: g.start,
+            stage: &origin,
+            outcome: Outcome::Completed,
+            attempt: 1,
+            tally: &tally,
+            elapsed: Duration::ZERO,
+        };
+        let node = match lock(&flow).follow(g, &self.io, &at)? {
+            Some(walk) => walk.to,
+            None => g.entry(),
         };
         let mut w = Walker::default();
-        let (outcome, reason) = match self.walk::<region::Regions>(node, 1, &mut w, &flow).await? {
+        let walked = self.walk::<region::Regions>(node, 1, &mut w, &flow).await;
+        // The end is recorded whatever the replay reached.
+        self.io.replay = None;
+        let (outcome, reason) = match walked? {
             Reached::Over(o, why) => (o, why),
             // Only a branch is halted.
             Reached::Halted(why) => (RunOutcome::Interrupted, Some(why)),
@@ -126,6 +121,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     let (outcome, elapsed) = match F::region(self, r, flow, w).await? {
                         region::RegionEnd::Done { outcome, elapsed } => (outcome, elapsed),
                         region::RegionEnd::Stopped(req) => return Ok(stopped_region(req)),
+                        region::RegionEnd::Refused(why) => {
+                            return Ok(Reached::Over(RunOutcome::Aborted, Some(why)));
+                        }
                     };
                     // On from the join, as from a stage that ended so.
                     let stage = g.region_stage(r);
@@ -148,20 +146,20 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 }
             };
             w.attempts.insert(node, attempt);
-            self.io.emit(Event::StageStarted {
-                t_ms: self.io.t(),
-                stage: stage.id.clone(),
-                branch: None,
-                index: stage.index + 1,
-                of: g.stages.len(),
-                prompt: stage.prompt.clone(),
-                arm: stage.arm.clone(),
-                threshold: stage.threshold,
-                attempt,
-            })?;
-            self.io.ctl.phase = Phase::Running(stage.id.clone());
-            let end = self.run_stage(stage).await?;
-            self.io.ctl.phase = Phase::Idle;
+            let replayed = match self.io.replay.as_mut().map(|r| r.stage(&stage.id, attempt)) {
+                None | Some(Ok(None)) => None,
+                Some(Ok(Some(replay::Replayed::Halted(why)))) => return Ok(Reached::Halted(why)),
+                Some(Ok(Some(replay::Replayed::End(end)))) => Some(end),
+                Some(Err(why)) => return Ok(Reached::Over(RunOutcome::Aborted, Some(why))),
+            };
+            let (end, homed) = match replayed {
+                // The earlier run's attempt, which ended with the robot home.
+                Some(end) => (end, true),
+                None => match self.run_stage_live(stage, attempt).await? {
+                    Ok(ended) => ended,
+                    Err(reached) => return Ok(reached),
+                },
+            };
             let none = Tally::default();
             let (outcome, tally, elapsed, way) = match &end {
                 // An abort that reached a branch through its stop channel.
@@ -171,7 +169,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     Duration::ZERO,
                     Way::Operator(op.clone()),
                 ),
-                StageEnd::Stopped(req) => return self.stopped_walk(stage, req.clone(), true).await,
+                StageEnd::Stopped(_) => unreachable!("a live stage's stop ended the walk"),
                 StageEnd::Operated { op, tally, elapsed } => {
                     let way = match op.action {
                         Action::Done => Way::Edges(By::Done),
@@ -186,7 +184,6 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     elapsed,
                 } => (*outcome, tally, *elapsed, Way::Edges(By::Stage)),
             };
-            let homed = self.io.go_home(stage).await?;
             // The operator's redo, goto or abort goes on from wherever the robot got to.
             if !homed && matches!(way, Way::Edges(_)) {
                 return Ok(Reached::Over(
@@ -207,6 +204,41 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 Next::End(reached) => return Ok(reached),
             }
         }
+    }
+
+    /// Runs one stage attempt on the robot and sends it home: how it ended and whether the
+    /// robot got home, or (`Err`) how a stop request ended the walk.
+    async fn run_stage_live(
+        &mut self,
+        stage: &Stage,
+        attempt: u32,
+    ) -> Result<Result<(StageEnd, bool), Reached>, TraceError> {
+        let g = self.graph;
+        self.io.emit(Event::StageStarted {
+            t_ms: self.io.t(),
+            stage: stage.id.clone(),
+            branch: None,
+            index: stage.index + 1,
+            of: g.stages.len(),
+            prompt: stage.prompt.clone(),
+            arm: stage.arm.clone(),
+            threshold: stage.threshold,
+            attempt,
+        })?;
+        self.io.ctl.phase = Phase::Running(stage.id.clone());
+        let end = self.run_stage(stage).await?;
+        self.io.ctl.phase = Phase::Idle;
+        match &end {
+            // An abort that reached a branch through its stop channel leaves as the operator
+            // said, from home.
+            StageEnd::Stopped(StopRequest::Operator(_)) => {}
+            StageEnd::Stopped(req) => {
+                return Ok(Err(self.stopped_walk(stage, req.clone(), true).await?));
+            }
+            _ => {}
+        }
+        let homed = self.io.go_home(stage).await?;
+        Ok(Ok((end, homed)))
     }
 
     /// The one way out of a node, whatever decided it (the node's own end, the operator, a

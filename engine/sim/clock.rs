@@ -112,6 +112,14 @@ impl SimClock {
         }
     }
 
+    /// Sets virtual time back to zero (a scene brought forward, then a run of its own begins).
+    pub fn rebase(&self) {
+        if self.0.paced.is_none() {
+            self.0.nanos.store(0, Ordering::Relaxed);
+            self.0.epoch.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
     /// Whether simulated durations take their time on the wall clock.
     pub fn is_paced(&self) -> bool {
         self.0.paced.is_some()

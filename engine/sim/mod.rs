@@ -133,6 +133,9 @@ pub struct Truth {
 
 struct WorldState {
     cfg: SimConfig,
+    /// The scene's time when this run started: a resumed run's scene goes on from where the
+    /// earlier run left it.
+    scene_from: Duration,
     rng: ChaCha8Rng,
     normal: Normal<f64>,
     items: Vec<Item>,
@@ -151,8 +154,9 @@ struct WorldState {
     images: Vec<(u8, Bytes)>,
     /// `sin` and `cos` of `0.05·step` for each step of a chunk.
     step_table: Vec<(f32, f32)>,
-    /// The active item slipped during the chunk being executed: the robot reports it.
-    slipped: bool,
+    /// An item slipped during the chunk being executed: the robot reports it, on the
+    /// dimensions of the arm that held it.
+    slipped: Option<Vec<usize>>,
 }
 
 /// The simulated world the VLA and the robot share.
@@ -232,8 +236,9 @@ impl World {
             step_table: (0..cfg.horizon.max(1))
                 .map(|k| (k as f32 * 0.05).sin_cos())
                 .collect(),
-            slipped: false,
+            slipped: None,
             cfg,
+            scene_from: Duration::ZERO,
         })))
     }
 
@@ -245,18 +250,31 @@ impl World {
         self.lock().truth.clone()
     }
 
-    /// Marks the items of these stages as done already (a resumed run: an earlier run did
-    /// them).
-    pub fn assume_done(&self, stages: &[String]) {
+    /// The scene as an earlier run left it (a resumed run): the items of the stages it
+    /// completed are done, and the scene's clock goes on from where this run takes that
+    /// run up (the simulated scene waits while the engine is down).
+    pub fn resume(&self, earlier: &crate::exec::Replay) {
         let mut w = self.lock();
+        let stages = earlier.completed();
         for item in w.items.iter_mut().filter(|i| stages.contains(&i.stage)) {
             item.steps_done = item.steps_needed;
             item.done = true;
         }
+        w.scene_from = earlier.from();
+    }
+
+    /// Where the ground truth goes from now on.
+    pub fn trace_to(&self, tracer: Option<Tracer>) {
+        self.lock().tracer = tracer;
     }
 }
 
 impl WorldState {
+    /// What the scene's own clock reads.
+    fn scene_time(&self) -> Duration {
+        self.clock.scene_time() + self.scene_from
+    }
+
     fn truth_event(&self, i: usize, what: &str) {
         if let Some(t) = &self.tracer {
             let item = &self.items[i];
@@ -307,7 +325,7 @@ impl WorldState {
     /// blocked.
     fn progress(&mut self, i: usize, steps: u32) {
         let now = self.clock.now();
-        let scene = self.clock.scene_time();
+        let scene = self.scene_time();
         for _ in 0..steps {
             let item = &mut self.items[i];
             if item.done || item.stalled() || item.dropped || item.blocked(scene) {
@@ -319,7 +337,7 @@ impl WorldState {
                 item.drop_at = None;
                 item.dropped = true;
                 item.steps_done = 0;
-                self.slipped = true;
+                self.slipped = Some(item.dims.clone());
                 let stage = item.stage.clone();
                 self.truth.dropped.push(stage);
                 self.truth_event(i, "dropped");
@@ -361,7 +379,7 @@ impl WorldState {
             return;
         }
         let item = &self.items[i];
-        if item.blocked(self.clock.scene_time()) {
+        if item.blocked(self.scene_time()) {
             let stage = item.stage.clone();
             self.truth.prompted_blocked.push(stage);
             self.truth_event(i, "blocked");
@@ -395,7 +413,7 @@ impl WorldState {
     /// whether the first of them not yet done can be done now; `missing` whether an item
     /// before this one is not done; of any other name the simulator knows nothing (0.5).
     fn outputs(&mut self, i: usize) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
-        let now = self.clock.scene_time();
+        let now = self.scene_time();
         let mut truth = BTreeMap::new();
         let mut seen = BTreeMap::new();
         for name in self.items[i].outputs.clone() {
@@ -581,11 +599,10 @@ impl WorldState {
 impl WorldState {
     /// The robot's answer to a chunk during which the item slipped.
     fn slip_reported(&mut self) -> Result<(), RobotError> {
-        if std::mem::take(&mut self.slipped) {
-            return Err(RobotError::new(
-                "dropped",
-                "the item slipped from the gripper",
-            ));
+        if let Some(dims) = self.slipped.take() {
+            return Err(
+                RobotError::new("dropped", "the item slipped from the gripper").on_dims(dims),
+            );
         }
         Ok(())
     }
@@ -635,6 +652,62 @@ impl Sim {
         Sim::with_clock(graph, cfg, tracer, SimClock::default())
     }
 
+    /// A simulator (virtual time) whose scene is where an `earlier` run left it, for a run
+    /// that resumes it. When the resumed run takes the earlier one up at the start of a stage
+    /// attempt, the earlier run is simulated again, unrecorded, up to that start: the
+    /// simulator is deterministic, so its items, its model's random draws and its scene clock
+    /// are then exactly where the uninterrupted run had them, and a resumed run on the
+    /// simulator gets the replies the uninterrupted one got. Elsewhere (in a region, at a
+    /// confirmation) the items the earlier run completed are marked done and the scene's clock
+    /// goes on from where the run is taken up.
+    pub async fn resumed(
+        graph: &TaskGraph,
+        cfg: SimConfig,
+        tracer: Option<Tracer>,
+        earlier: &crate::exec::Replay,
+    ) -> Self {
+        if let Some(k) = earlier.live_stage() {
+            let sim = Sim::new(graph, cfg.clone(), None);
+            let (tx, rx) = tokio::sync::watch::channel(None);
+            let reached = Arc::new(Mutex::new(None));
+            let sink = StopAtStage {
+                k,
+                seen: 0,
+                tx,
+                reached: reached.clone(),
+            };
+            let clock = sim.clock.clone();
+            let mut ex = crate::exec::Executor::new(
+                graph,
+                sim.vla,
+                sim.robot,
+                clock,
+                Tracer::new().with(sink),
+            )
+            .with_stop(rx);
+            let _ = ex.run(crate::exec::RunInfo::default()).await;
+            let (vla, robot) = ex.into_parts();
+            let at = *reached.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(at) = at {
+                sim.clock.rebase();
+                {
+                    let mut w = sim.world.lock();
+                    w.scene_from = at;
+                    w.tracer = tracer;
+                }
+                return Sim {
+                    world: sim.world,
+                    vla,
+                    robot,
+                    clock: sim.clock,
+                };
+            }
+        }
+        let sim = Sim::new(graph, cfg, tracer);
+        sim.world.resume(earlier);
+        sim
+    }
+
     /// A simulator on the given clock (a [`SimClock::paced`] one beside real peers).
     pub fn with_clock(
         graph: &TaskGraph,
@@ -669,13 +742,43 @@ pub async fn run(
     if info.robot.is_empty() {
         info.robot = "sim".into();
     }
-    let sim = Sim::new(graph, cfg, Some(tracer.clone()));
+    let sim = match &info.replay {
+        Some(r) => Sim::resumed(graph, cfg, Some(tracer.clone()), r).await,
+        None => Sim::new(graph, cfg, Some(tracer.clone())),
+    };
     let mut ex = crate::exec::Executor::new(graph, sim.vla, sim.robot, sim.clock, tracer);
     if let Some(stop) = stop {
         ex = ex.with_stop(stop);
     }
     let result = ex.run(info).await?;
     Ok((result, sim.world.truth()))
+}
+
+/// Stops a run at the start of the `k`-th stage attempt of its own walk, noting its time.
+struct StopAtStage {
+    k: usize,
+    seen: usize,
+    tx: tokio::sync::watch::Sender<Option<crate::exec::StopRequest>>,
+    reached: Arc<Mutex<Option<Duration>>>,
+}
+
+impl crate::trace::TraceSink for StopAtStage {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        if let Event::StageStarted {
+            t_ms, branch: None, ..
+        } = event
+        {
+            self.seen += 1;
+            if self.seen == self.k {
+                *self.reached.lock().unwrap_or_else(|p| p.into_inner()) =
+                    Some(Duration::from_secs_f64(t_ms / 1000.0));
+                let _ = self
+                    .tx
+                    .send(Some(crate::exec::StopRequest::Interrupt("resume".into())));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Taps a VLA's replies: their features, labelled 1 while the simulator says the work is in

@@ -95,7 +95,7 @@ impl Robot for SimRobot {
                 for row in actions.chunks_exact(dof) {
                     w.clock.advance(step);
                     w.apply(row);
-                    if w.slipped {
+                    if w.slipped.is_some() {
                         break;
                     }
                 }
@@ -110,7 +110,7 @@ impl Robot for SimRobot {
             let slipped = {
                 let mut w = self.0.lock();
                 w.apply(row);
-                w.slipped
+                w.slipped.is_some()
             };
             clock.take(start, step * (k as u32 + 1)).await;
             if slipped {

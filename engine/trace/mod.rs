@@ -383,7 +383,8 @@ pub struct Resumed {
     pub trace: String,
     /// SHA-256 of the earlier trace file.
     pub trace_hash: String,
-    /// The first stage it had not completed, where this run starts.
+    /// Where the earlier run stopped and this run takes it up: the stage (or region) it
+    /// was in, or the stage its last transition led to.
     pub stage: String,
 }
 

@@ -419,10 +419,7 @@ impl ZenohRobot {
                     self.timeout.as_secs_f64()
                 ),
             )),
-            Ok(Some(Answer::Err(b))) => {
-                let (kind, message) = wire::decode_error(&b);
-                Err(RobotError::new(&kind, message))
-            }
+            Ok(Some(Answer::Err(b))) => Err(wire::decode_robot_error(&b)),
             Ok(Some(Answer::Ok(b))) => Ok(b),
         }
     }

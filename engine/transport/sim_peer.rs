@@ -44,16 +44,21 @@ fn payload(q: &Query) -> Bytes {
         .unwrap_or_default()
 }
 
-async fn answer<B: Into<zenoh::bytes::ZBytes>>(q: &Query, result: Result<B, (String, String)>) {
+/// Answers a query: its reply, or an error reply already encoded.
+async fn answer<B: Into<zenoh::bytes::ZBytes>>(q: &Query, result: Result<B, Vec<u8>>) {
     // A peer that went away cannot be answered; the next query goes on.
     let _ = match result {
         Ok(bytes) => q.reply(q.key_expr().clone(), bytes).await,
-        Err((kind, message)) => q.reply_err(wire::encode_error(&kind, &message)).await,
+        Err(error) => q.reply_err(error).await,
     };
 }
 
-fn bad(e: wire::WireError) -> (String, String) {
-    ("malformed".into(), e.to_string())
+fn bad(e: wire::WireError) -> Vec<u8> {
+    malformed(&e.to_string())
+}
+
+fn malformed(message: &str) -> Vec<u8> {
+    wire::encode_error("malformed", message)
 }
 
 /// Serves until `shutdown` resolves. `ready` is called once every queryable is declared.
@@ -122,10 +127,10 @@ pub async fn serve(
         while let Ok(q) = infer.recv_async().await {
             let r = match wire::decode_observation(&payload(&q)) {
                 Err(e) => Err(bad(e)),
-                Ok((_, None)) => Err(("malformed".into(), "prompt: missing".into())),
+                Ok((_, None)) => Err(malformed("prompt: missing")),
                 Ok((obs, Some(prompt))) => match vla.infer(&obs, &prompt).await {
                     Ok(reply) => Ok(wire::encode_reply(&reply, &pending.take())),
-                    Err(e) => Err((e.kind, e.message)),
+                    Err(e) => Err(wire::encode_error(&e.kind, &e.message)),
                 },
             };
             answer(&q, r).await;
@@ -137,7 +142,7 @@ pub async fn serve(
                 Ok(q) = observe.recv_async() => {
                     let r = match robot.observe().await {
                         Ok(obs) => Ok(super::peer::observation_payload(&obs, None)),
-                        Err(e) => Err((e.kind, e.message)),
+                        Err(e) => Err(wire::encode_robot_error(&e)),
                     };
                     answer(&q, r).await;
                 }
@@ -147,7 +152,7 @@ pub async fn serve(
                         Ok(wire::Command::Execute { actions, dof: d, frames: None, .. }) if d == dof => {
                             match robot.execute(&actions, d).await {
                                 Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                                Err(e) => Err((e.kind, e.message)),
+                                Err(e) => Err(wire::encode_robot_error(&e)),
                             }
                         }
                         // Recorded: a frame per row, observed just before it, labelled by the
@@ -155,17 +160,17 @@ pub async fn serve(
                         Ok(wire::Command::Execute { actions, dof: d, frames: Some(rows), stages }) if d == dof => {
                             match robot.execute_labelled(&actions, d, &rows, &stages).await {
                                 Ok(frames) => Ok(wire::encode_frames(&pending.take(), &frames, &stages)),
-                                Err(e) => Err((e.kind, e.message)),
+                                Err(e) => Err(wire::encode_robot_error(&e)),
                             }
                         }
-                        Ok(_) => Err(("malformed".into(), format!("actions.shape: expected [N, {dof}]"))),
+                        Ok(_) => Err(malformed(&format!("actions.shape: expected [N, {dof}]"))),
                     };
                     answer(&q, r).await;
                 }
                 Ok(q) = stop.recv_async() => {
                     let r = match robot.stop().await {
                         Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                        Err(e) => Err((e.kind, e.message)),
+                        Err(e) => Err(wire::encode_robot_error(&e)),
                     };
                     answer(&q, r).await;
                 }
@@ -183,10 +188,10 @@ pub async fn serve(
                                 };
                                 match homed {
                                     Ok(()) => Ok(wire::encode_ack(&pending.take())),
-                                    Err(e) => Err((e.kind, e.message)),
+                                    Err(e) => Err(wire::encode_robot_error(&e)),
                                 }
                             }
-                            Ok(_) => Err(("malformed".into(), "pose: missing".into())),
+                            Ok(_) => Err(malformed("pose: missing")),
                         };
                         answer(&q, r).await;
                     });

@@ -790,3 +790,100 @@ fn a_region_inside_a_repeated_group_runs_once_per_repetition() {
     }
     assert!(at("box#1/close") < at("box#2/gummies"));
 }
+
+/// candy-dual with the right arm's snickers slipping from the gripper (seed 2).
+fn right_arm_slips() -> SimConfig {
+    SimConfig {
+        fail_rate: 0.05,
+        fail_on: vec!["snickers".into()],
+        ..seed(2)
+    }
+}
+
+fn faults(r: &Run) -> Vec<(Option<&str>, &str, &str)> {
+    r.events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fault {
+                branch,
+                stage,
+                kind,
+                ..
+            } => Some((branch.as_deref(), stage.as_str(), kind.as_str())),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_slip_of_the_right_arm_fails_only_the_right_branchs_stage() {
+    let r = run("tasks/candy-dual.yaml", right_arm_slips());
+    assert_eq!(r.truth.dropped, ["snickers#1"]);
+    // The fault is the right arm's alone; the left arm's gummies goes on until the join
+    // (`all`, a branch failed) halts it.
+    assert_eq!(faults(&r), [(Some("right"), "snickers#1", "dropped")]);
+    let Event::Join { failed, halted, .. } = events_of(&r, "join")[0] else {
+        unreachable!()
+    };
+    assert_eq!(
+        (failed.as_slice(), halted.as_slice()),
+        (&["right".to_owned()][..], &["left".to_owned()][..])
+    );
+    assert!(
+        !r.events.iter().any(|e| matches!(e, Event::Stop { branch: Some(b), reason, .. } if b == "left" && reason == "fault")),
+        "the left arm was not stopped for the right arm's fault"
+    );
+}
+
+#[test]
+fn with_continue_the_other_arm_packs_everything_despite_the_slip() {
+    // The same slip, in a region that lets the other branch go on and is done with one: the
+    // left arm packs its three sweets undisturbed, each at its first attempt.
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
+        .unwrap()
+        .replace("join: all ", "join: {at_least: 1} ")
+        .replace("on_failure: halt ", "on_failure: continue ");
+    let task = dir.path().join("candy-dual.yaml");
+    std::fs::write(&task, text).unwrap();
+    let r = run(task.to_str().unwrap(), right_arm_slips());
+    assert_eq!(r.result.outcome, RunOutcome::Success, "{:?}", r.result);
+    assert_eq!(r.truth.dropped, ["snickers#1"]);
+    assert_eq!(faults(&r), [(Some("right"), "snickers#1", "dropped")]);
+    let left: Vec<(String, u32)> = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::StageStarted {
+                stage,
+                attempt,
+                branch: Some(b),
+                ..
+            } if b == "left" => Some((stage.clone(), *attempt)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        left,
+        [
+            ("gummies".to_owned(), 1),
+            ("kinder#1".to_owned(), 1),
+            ("kinder#2".to_owned(), 1)
+        ]
+    );
+    assert_eq!(
+        done_in(&r, &["gummies", "kinder#1", "kinder#2"]),
+        ["gummies", "kinder#1", "kinder#2"]
+    );
+    assert!(events_of(&r, "halted").is_empty());
+    let Event::Join {
+        completed, failed, ..
+    } = events_of(&r, "join")[0]
+    else {
+        unreachable!()
+    };
+    assert_eq!(
+        (completed.as_slice(), failed.as_slice()),
+        (&["left".to_owned()][..], &["right".to_owned()][..])
+    );
+}

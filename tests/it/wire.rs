@@ -361,3 +361,36 @@ fn large_images_go_into_the_zenoh_payload_without_a_copy_and_decode_the_same() {
         assert_eq!((&a.name, &a.shape, &a.data), (&b.name, &b.shape, &b.data));
     }
 }
+
+#[test]
+fn a_robot_error_names_the_dimensions_it_concerns_and_the_field_is_optional() {
+    let error = validator("ErrorReply");
+    let slip = seqrun::exec::RobotError::new("dropped", "the item slipped from the gripper")
+        .on_dims(vec![7, 8, 9, 10, 11, 12, 13]);
+    let b = wire::encode_robot_error(&slip);
+    assert!(error.is_valid(&schema_json(&wire::parse(&b).unwrap())));
+    assert_eq!(wire::decode_robot_error(&b), slip);
+    // A driver that does not know the field: the whole robot's error, as before.
+    let whole = wire::encode_error("estop", "the e-stop is pressed");
+    assert!(error.is_valid(&schema_json(&wire::parse(&whole).unwrap())));
+    let e = wire::decode_robot_error(&whole);
+    assert_eq!((e.kind.as_str(), e.dims), ("estop", None));
+    // `dims` that is not a list of dimensions is ignored, and the message says so.
+    let mut bad = Vec::new();
+    rmpv::encode::write_value(
+        &mut bad,
+        &rmpv::Value::Map(vec![
+            ("error".into(), "slipped".into()),
+            ("kind".into(), "dropped".into()),
+            ("dims".into(), "right".into()),
+        ]),
+    )
+    .unwrap();
+    assert!(!error.is_valid(&schema_json(&wire::parse(&bad).unwrap())));
+    let e = wire::decode_robot_error(&bad);
+    assert_eq!(e.dims, None);
+    assert_eq!(
+        e.message,
+        r#"slipped (dims ignored: expected a list of dimensions, found "right")"#
+    );
+}

@@ -489,3 +489,48 @@ fn the_python_vla_sends_named_outputs_that_a_rule_reads() {
     assert_eq!(checks[0]["to"], "right_items/meatball");
     assert_eq!(checks[1]["exhausted"], true);
 }
+
+#[test]
+fn over_zenoh_a_slip_of_the_right_arm_fails_only_the_right_branch() {
+    // The served simulator's robot names the slipping arm's dimensions in its error reply.
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _serve = crate::common::sim_serve_task(
+        "tasks/candy-dual.yaml",
+        port,
+        &[
+            "--seed",
+            "2",
+            "--sim-fail-rate",
+            "0.05",
+            "--sim-fail-on",
+            "snickers",
+        ],
+    );
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        "tasks/candy-dual.yaml",
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let ev = events(&trace);
+    let faults: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["event"] == "fault")
+        .map(|e| (e["branch"].as_str().unwrap(), e["kind"].as_str().unwrap()))
+        .collect();
+    assert_eq!(faults, [("right", "dropped")]);
+    let join = ev.iter().find(|e| e["event"] == "join").unwrap();
+    assert_eq!(join["failed"], serde_json::json!(["right"]));
+    assert_eq!(join["halted"], serde_json::json!(["left"]));
+}

@@ -436,6 +436,64 @@ pub fn encode_error(kind: &str, message: &str) -> Vec<u8> {
     buf
 }
 
+/// A robot's error reply: `{"error": str, "kind": str, "dims": [int, ...]}`, `dims` (the
+/// action dimensions it concerns, e.g. the arm whose item slipped) only when the error is not
+/// the whole robot's.
+pub fn encode_robot_error(e: &crate::exec::RobotError) -> Vec<u8> {
+    let Some(dims) = &e.dims else {
+        return encode_error(&e.kind, &e.message);
+    };
+    let mut buf = Vec::new();
+    write_map_len(&mut buf, 3);
+    write_str(&mut buf, "error");
+    write_str(&mut buf, &e.message);
+    write_str(&mut buf, "kind");
+    write_str(&mut buf, &e.kind);
+    write_str(&mut buf, "dims");
+    write_json(
+        &mut buf,
+        &serde_json::Value::Array(dims.iter().map(|&d| d.into()).collect()),
+    );
+    buf
+}
+
+/// Reads a robot's error reply, with the dimensions it concerns when it names them (an
+/// optional field: a driver that does not send it reports errors of the whole robot). A
+/// `dims` that is not a list of dimensions is ignored, and said so in the message; one that
+/// names no dimension a moving arm owns is the whole robot's (the region's merger decides).
+pub fn decode_robot_error(payload: &[u8]) -> crate::exec::RobotError {
+    let (kind, message) = decode_error(payload);
+    let e = crate::exec::RobotError::new(&kind, message);
+    let Ok(v) = parse(payload) else { return e };
+    let Ok(map) = entries(&v, "$") else { return e };
+    let Some(raw) = get(map, "dims") else {
+        return e;
+    };
+    let dims: Option<Vec<usize>> = match raw {
+        ValueRef::Array(items) => items
+            .iter()
+            .map(|item| match item {
+                ValueRef::Integer(n) => n.as_u64().and_then(|n| usize::try_from(n).ok()),
+                _ => None,
+            })
+            .collect(),
+        _ => None,
+    };
+    match dims {
+        Some(dims) if !dims.is_empty() => e.on_dims(dims),
+        _ => {
+            let note = format!(
+                " (dims ignored: expected a list of dimensions, found {})",
+                to_json(raw)
+            );
+            crate::exec::RobotError {
+                message: e.message.clone() + &note,
+                ..e
+            }
+        }
+    }
+}
+
 /// Reads an error reply as (kind, message); anything else is shown as best it can be.
 pub fn decode_error(payload: &[u8]) -> (String, String) {
     let Ok(v) = parse(payload) else {
