@@ -2,10 +2,16 @@
 """Checks a LeRobot v3.0 dataset that `seqrun run --record DIR` wrote against the run's trace,
 with pyarrow: every file, column, dtype, shape and count, and the labels against ground truth.
 
-    python3 tests/lerobot_check.py DATASET TRACE [--partial]
+    python3 tests/lerobot_check.py DATASET TRACE [--partial | --per-run]
 
 --partial: the run was killed; the dataset holds the episodes finished before (checked as
 above), and nothing of the one that was running.
+--per-run: recorded with `--record-episodes run`: one episode, the task's description its
+task, the stage attempts its subtasks (LeRobot's `meta/subtasks.parquet`, per-frame
+`subtask_index`, per-episode `subtask_names` / `subtask_start_frames` / `subtask_end_frames`
+and their times), checked against the trace's attempts.
+
+Both: `meta/stats.json` holds, for every feature, what numpy computes from the frames.
 """
 
 import io
@@ -33,7 +39,7 @@ def attempts(trace):
         a = cur.get(branch)
         if ev == "stage_started":
             a = {"stage": e["stage"], "prompt": e["prompt"], "steps": [], "done_at": None,
-                 "from": e["t_ms"], "to": None}
+                 "from": e["t_ms"], "to": None, "n": len(out)}
             cur[branch] = a
             out.append(a)
         elif ev == "actions" and a is not None and not region:
@@ -58,10 +64,94 @@ def attempts(trace):
     return out, finished
 
 
+def check_stats(root, table, features):
+    """meta/stats.json against the frames: per feature min, max, mean, std (numpy's, ddof 0)
+    and count; images per channel in [0, 1], shaped [3][1][1]."""
+    import numpy as np
+    from PIL import Image
+
+    stats = json.load(open(f"{root}/meta/stats.json"))
+    n = table.num_rows
+    assert set(stats) == set(table.column_names), (sorted(stats), table.column_names)
+    for name in table.column_names:
+        st = stats[name]
+        assert st["count"] == [n], (name, st["count"])
+        kind = features[name]["dtype"]
+        if kind == "string":
+            assert set(st) == {"count"}, (name, st)
+            continue
+        col = table.column(name).to_pylist()
+        if kind == "image":
+            px = np.stack([np.asarray(Image.open(io.BytesIO(c["bytes"])), dtype=np.float64) / 255.0
+                           for c in col]).reshape(-1, 3)
+            want = {"min": px.min(0), "max": px.max(0), "mean": px.mean(0), "std": px.std(0)}
+            got = {k: np.asarray(st[k], dtype=np.float64).reshape(3) for k in want}
+        else:
+            a = np.asarray(col, dtype=np.float64).reshape(n, -1)
+            want = {"min": a.min(0), "max": a.max(0), "mean": a.mean(0), "std": a.std(0)}
+            got = {k: np.asarray(st[k], dtype=np.float64) for k in want}
+        for k in want:
+            assert got[k].shape == want[k].shape and np.allclose(got[k], want[k], rtol=1e-9, atol=1e-9), \
+                (name, k, got[k], want[k])
+
+
+def check_per_run(root, trace, table, info):
+    """One episode for the run: a frame per control step recorded (in a parallel region the
+    earliest-started running attempt's), each stage attempt a subtask spanning its frames."""
+    all_attempts, _ = attempts(trace)
+    # In the order they started (attempts() returns them as they were written).
+    started = sorted((a for a in all_attempts if a["steps"]), key=lambda a: a["n"])
+    steps = sorted({t for a in started for t in a["steps"]})
+    n = table.num_rows
+    assert n == len(steps) == info["total_frames"], (n, len(steps))
+    at = {t: i for i, t in enumerate(steps)}
+    owner = [None] * n
+    for k, a in enumerate(started):
+        for t in a["steps"]:
+            if owner[at[t]] is None:
+                owner[at[t]] = k
+    subtasks = pd.read_parquet(f"{root}/meta/subtasks.parquet")
+    assert subtasks.index.name == "subtask", subtasks
+    assert list(subtasks["subtask_index"]) == list(range(len(subtasks)))
+    prompts = list(dict.fromkeys(a["prompt"] for a in started))
+    assert list(subtasks.index) == prompts, (list(subtasks.index), prompts)
+    rows = table.to_pydict()
+    # As LeRobot reads it: a frame's subtask is the index entry at its subtask_index.
+    got = [subtasks.iloc[i].name for i in rows["subtask_index"]]
+    assert got == [started[k]["prompt"] for k in owner]
+    tasks = pd.read_parquet(f"{root}/meta/tasks.parquet")
+    assert len(tasks) == 1 and set(rows["task_index"]) == {0}, tasks
+    eps = pd.read_parquet(f"{root}/meta/episodes/chunk-000/file-000.parquet")
+    assert len(eps) == 1, eps
+    ep = eps.iloc[0]
+    assert list(ep["tasks"]) == [tasks.index[0]]
+    assert ep["length"] == n and (ep["dataset_from_index"], ep["dataset_to_index"]) == (0, n)
+    names = list(ep["subtask_names"])
+    starts, ends = list(ep["subtask_start_frames"]), list(ep["subtask_end_frames"])
+    assert names == [a["prompt"] for a in started], names
+    assert starts == [at[min(a["steps"])] for a in started], starts
+    assert ends == [at[max(a["steps"])] for a in started], ends
+    fps = info["fps"]
+    assert list(ep["subtask_start_times"]) == [s / fps for s in starts]
+    assert list(ep["subtask_end_times"]) == [e / fps for e in ends]
+    # In a sequence the subtasks tile the episode: each starts right after the one before.
+    if not any(e["event"] == "fork" for e in trace):
+        assert starts[0] == 0 and ends[-1] == n - 1
+        assert all(s == e + 1 for s, e in zip(starts[1:], ends)), (starts, ends)
+    assert rows["frame_index"] == list(range(n)) and rows["index"] == list(range(n))
+    print(f"lerobot_check: ok, 1 episode of {len(names)} subtasks, {n} frames")
+
+
 def main():
     root, trace_path = sys.argv[1], sys.argv[2]
     partial = "--partial" in sys.argv
     trace = [json.loads(l) for l in open(trace_path) if l.strip()]
+    if "--per-run" in sys.argv:
+        info = json.load(open(f"{root}/meta/info.json"))
+        table = ds.dataset(f"{root}/data", format="parquet").to_table()
+        check_stats(root, table, info["features"])
+        check_per_run(root, trace, table, info)
+        return
     all_attempts, finished = attempts(trace)
     expected = [a for a in (finished if partial else all_attempts) if a["steps"]]
     info = json.load(open(f"{root}/meta/info.json"))
@@ -131,6 +221,7 @@ def main():
             want = [1] * ones + [0] * (length - ones)
         assert labels == want, (att["stage"], labels, want)
         start += length
+    check_stats(root, table, features)
     print(f"lerobot_check: ok, {len(episodes)} episodes, {n} frames")
 
 

@@ -204,6 +204,16 @@ pub struct RunArgs {
     /// robot whose cameras cannot render at the control rate.
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub(super) record_every: u32,
+    /// What one recorded episode is: a stage `attempt`, its prompt the task (for fine-tuning a
+    /// subtask policy, or fitting a detector), or the whole `run`, the task's description its
+    /// task and the stage attempts its subtask annotations (for a stage-aware reward model).
+    #[arg(
+        long,
+        value_enum,
+        value_name = "attempt|run",
+        default_value = "attempt"
+    )]
+    pub(super) record_episodes: RecordEpisodes,
     #[command(flatten)]
     pub(super) console: ConsoleArgs,
     /// No progress display.
@@ -670,9 +680,18 @@ pub fn run(a: RunArgs) -> u8 {
         resume: None,
         replay: None,
         completion: a.completion.map(|c| c.to_string()),
-        record: a.record.map(|d| (d, a.record_fps, a.record_every)),
+        record: a
+            .record
+            .map(|d| (d, a.record_fps, a.record_every, a.record_episodes)),
         console: a.console.get(),
     })
+}
+
+/// What one recorded episode is (`--record-episodes`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RecordEpisodes {
+    Attempt,
+    Run,
 }
 
 /// Everything a run needs once its task is loaded.
@@ -691,8 +710,8 @@ pub(super) struct Launch {
     pub(super) replay: Option<crate::exec::Replay>,
     /// `--completion`, as given.
     pub(super) completion: Option<String>,
-    /// `--record DIR` and its frame rate.
-    pub(super) record: Option<(PathBuf, f64, u32)>,
+    /// `--record DIR`, its frame rate, which rows, and what an episode is.
+    pub(super) record: Option<(PathBuf, f64, u32, RecordEpisodes)>,
     /// `--console ADDR` and its token.
     pub(super) console: Option<(std::net::SocketAddr, Option<String>)>,
 }
@@ -746,7 +765,7 @@ pub(super) fn launch(a: Launch) -> u8 {
         }
     }
     // What `--record` refuses is refused before the trace file exists, so none is left empty.
-    if let Some((_, fps, every)) = &a.record {
+    if let Some((_, fps, every, _)) = &a.record {
         if !(fps.is_finite() && *fps > 0.0) || *every == 0 {
             eprintln!(
                 "error: --record-fps must be a positive number and --record-every at least 1"
@@ -786,7 +805,7 @@ pub(super) fn launch(a: Launch) -> u8 {
     println!("trace: {}", trace_path.display());
     let record = match &a.record {
         None => None,
-        Some((dir, fps, every)) => {
+        Some((dir, fps, every, episodes)) => {
             // Ground truth labels the frames only when the robot is the simulator's (or the
             // driver's frames carry its own).
             let truth = backends.1 == Backend::Sim;
@@ -798,6 +817,10 @@ pub(super) fn launch(a: Launch) -> u8 {
                 graph.robot.name.clone(),
                 truth,
             ) {
+                Ok(r) if *episodes == RecordEpisodes::Run => {
+                    let task = loaded.task.description.clone();
+                    Some(r.per_run(task.unwrap_or_else(|| graph.task.clone())))
+                }
                 Ok(r) => Some(r),
                 Err(e) => {
                     let m = format!("cannot record into {}: {e}", dir.display());

@@ -15,6 +15,11 @@
 //! `observation.vla_features` holds them (the reply whose chunk the frame executes), which
 //! `seqrun head fit` reads.
 //!
+//! `meta/stats.json` holds each feature's normalisation statistics (`stats.rs`). With
+//! [`Recorder::per_run`] the run is one episode instead, its stage attempts LeRobot's subtask
+//! annotations (`meta/subtasks.parquet`, a per-frame `subtask_index`, per-episode
+//! `subtask_names`, `subtask_start_frames`, `subtask_end_frames` and their times).
+//!
 //! In a parallel region several stage attempts run at once, each its own episode: a control
 //! step's frame goes to every attempt that is running (started and not yet stopped), labelled
 //! for each, so the frame of a merged step appears once per branch, with that branch's prompt.
@@ -32,6 +37,7 @@
 
 mod adapters;
 mod read;
+mod stats;
 
 use std::collections::BTreeMap;
 use std::io;
@@ -81,6 +87,16 @@ struct State {
     features: BTreeMap<String, Vec<f32>>,
     /// Labels come from the simulated robot's ground truth.
     truth: bool,
+    /// `meta/stats.json`, over every frame written.
+    stats: stats::Stats,
+    /// One episode per run, with this task (the task file's description); `tasks` are then
+    /// its subtasks. `None`: one episode per stage attempt.
+    per_run: Option<String>,
+    /// The run's frames so far (one episode per run): each attempt's, by its serial and
+    /// prompt, merged into one when the run ends.
+    run_frames: Vec<(u64, usize, &'static str, Frame)>,
+    /// Rows the robot executed in the run so far.
+    run_rows: usize,
 }
 
 struct Episode {
@@ -113,8 +129,13 @@ impl Episode {
 }
 
 struct Frame {
+    /// The run's row it was taken before: one control step, whichever attempts took it.
+    step: usize,
     state: Vec<f32>,
+    /// PNG, per camera.
     images: Vec<Vec<u8>>,
+    /// Each image's pixel statistics, per camera.
+    pixels: Vec<stats::Moments>,
     action: Vec<f32>,
     in_progress: bool,
     features: Option<Vec<f32>>,
@@ -126,6 +147,18 @@ struct EpisodeMeta {
     length: usize,
     from: usize,
     label_source: &'static str,
+    /// One episode per run: each stage attempt's prompt and its first and last frame
+    /// (inclusive), in the order the attempts started.
+    subtasks: Vec<(String, usize, usize)>,
+}
+
+/// What one episode writes: its frames, in order, with each frame's task, label source and
+/// (one episode per run) subtask.
+struct Written<'a> {
+    frames: Vec<&'a Frame>,
+    task_index: usize,
+    sources: Vec<&'static str>,
+    subtasks: Option<Vec<i64>>,
 }
 
 impl Recorder {
@@ -163,7 +196,21 @@ impl Recorder {
             feature_dim: None,
             features: BTreeMap::new(),
             truth,
+            stats: stats::Stats::default(),
+            per_run: None,
+            run_frames: Vec::new(),
+            run_rows: 0,
         }))))
+    }
+
+    /// Records one episode per run instead of one per stage attempt: `task` (the task file's
+    /// description) as its task, the stage attempts as its subtasks (LeRobot's subtask
+    /// annotations: `meta/subtasks.parquet`, a per-frame `subtask_index`, and per episode
+    /// `subtask_names`, `subtask_start_frames`, `subtask_end_frames` and their times). The
+    /// episode is written when the run ends.
+    pub fn per_run(self, task: String) -> Self {
+        self.lock().per_run = Some(task);
+        self
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
@@ -198,7 +245,13 @@ impl Recorder {
         let s = self.lock();
         let mut plan = Plan::default();
         for ep in s.open.iter().filter(|e| !e.stopped) {
-            let wants: Vec<usize> = (0..rows).filter(|i| (ep.rows + i) % s.every == 0).collect();
+            // One episode per run takes every `every`th row of the run, whoever executes it.
+            let done = if s.per_run.is_some() {
+                s.run_rows
+            } else {
+                ep.rows
+            };
+            let wants: Vec<usize> = (0..rows).filter(|i| (done + i) % s.every == 0).collect();
             plan.rows.extend(&wants);
             plan.stages
                 .push((ep.stage.clone(), s.tasks[ep.task_index].clone()));
@@ -231,11 +284,13 @@ impl Recorder {
         if takers.is_empty() {
             return Ok(());
         }
-        let images = obs
+        let (images, pixels): (Vec<_>, Vec<_>) = obs
             .images
             .iter()
             .map(png_hwc)
-            .collect::<io::Result<Vec<_>>>()?;
+            .collect::<io::Result<Vec<_>>>()?
+            .into_iter()
+            .unzip();
         let mut s = self.lock();
         let s = &mut *s;
         if s.cameras.is_empty() {
@@ -257,8 +312,10 @@ impl Recorder {
             out.push((
                 serial,
                 Frame {
+                    step: s.run_rows + row,
                     state: obs.state.clone(),
                     images: images.clone(),
+                    pixels: pixels.clone(),
                     action: action.to_vec(),
                     in_progress: truth.unwrap_or(!(ep.truth && ep.done)),
                     features: s.features.get(prompt).cloned(),
@@ -271,6 +328,7 @@ impl Recorder {
     /// Adds the frames of a chunk of `rows` rows the robot executed whole.
     fn commit(&self, plan: &Plan, frames: Vec<(u64, Frame)>, rows: usize) {
         let mut s = self.lock();
+        s.run_rows += rows;
         for ep in s.open.iter_mut() {
             if plan.takers.iter().any(|(serial, _)| *serial == ep.serial) {
                 ep.rows += rows;
@@ -304,8 +362,8 @@ fn hw(shape: &[usize]) -> [usize; 2] {
     }
 }
 
-/// A camera image as PNG, height × width × RGB.
-fn png_hwc(img: &crate::exec::Image) -> io::Result<Vec<u8>> {
+/// A camera image as PNG, height × width × RGB, and its pixels' statistics.
+fn png_hwc(img: &crate::exec::Image) -> io::Result<(Vec<u8>, stats::Moments)> {
     let bad = |m: String| io::Error::new(io::ErrorKind::InvalidData, m);
     let (h, w, hwc) = match img.shape[..] {
         [3, h, w] => (h, w, false),
@@ -331,7 +389,7 @@ fn png_hwc(img: &crate::exec::Image) -> io::Result<Vec<u8>> {
             .write_image_data(&data)
             .map_err(|e| bad(e.to_string()))?;
     }
-    Ok(out)
+    Ok((out, stats::pixels(&data)))
 }
 
 impl TraceSink for Recorder {
@@ -343,7 +401,13 @@ impl TraceSink for Recorder {
         match event {
             // An attempt is written when it ends (its transition, or the end of the run).
             Event::Transition { from, .. } => self.lock().finish(Some(from))?,
-            Event::RunFinished { .. } => self.lock().finish(None)?,
+            Event::RunFinished { .. } => {
+                let mut s = self.lock();
+                s.finish(None)?;
+                if s.per_run.is_some() {
+                    s.write_run()?;
+                }
+            }
             Event::StageStarted { stage, prompt, .. } => {
                 let mut s = self.lock();
                 // An attempt of the same stage that never saw its transition ends here.
@@ -415,14 +479,80 @@ impl State {
                 continue;
             }
             let ep = self.open.remove(k);
-            if !ep.frames.is_empty() {
+            if ep.frames.is_empty() {
+                continue;
+            }
+            if self.per_run.is_some() {
+                let source = ep.label_source();
+                let (serial, task) = (ep.serial, ep.task_index);
+                self.run_frames
+                    .extend(ep.frames.into_iter().map(|f| (serial, task, source, f)));
+            } else {
                 self.write(ep)?;
             }
         }
         Ok(())
     }
 
+    /// Writes the run's one episode: a frame per control step recorded (in a parallel
+    /// region, the earliest-started attempt's), each attempt's span its subtask.
+    fn write_run(&mut self) -> io::Result<()> {
+        let mut frames = std::mem::take(&mut self.run_frames);
+        if frames.is_empty() {
+            return Ok(());
+        }
+        frames.sort_by_key(|(serial, _, _, f)| (f.step, *serial));
+        // Each attempt's first and last step, in the order the attempts started.
+        let mut spans: Vec<(u64, usize, usize, usize)> = Vec::new();
+        for (serial, task, _, f) in &frames {
+            match spans.iter_mut().find(|s| s.0 == *serial) {
+                Some(s) => {
+                    s.2 = s.2.min(f.step);
+                    s.3 = s.3.max(f.step);
+                }
+                None => spans.push((*serial, *task, f.step, f.step)),
+            }
+        }
+        spans.sort_by_key(|s| s.0);
+        let mut kept: Vec<&(u64, usize, &'static str, Frame)> = Vec::new();
+        for f in &frames {
+            if kept.last().is_none_or(|k| k.3.step != f.3.step) {
+                kept.push(f);
+            }
+        }
+        let at = |step: usize| kept.partition_point(|k| k.3.step < step);
+        let subtasks = spans
+            .iter()
+            .map(|&(_, task, first, last)| (self.tasks[task].clone(), at(first), at(last)))
+            .collect();
+        let written = Written {
+            frames: kept.iter().map(|k| &k.3).collect(),
+            task_index: 0,
+            sources: kept.iter().map(|k| k.2).collect(),
+            subtasks: Some(kept.iter().map(|k| k.1 as i64).collect()),
+        };
+        let task = self.per_run.clone().unwrap_or_default();
+        self.write_episode(&written, task, subtasks)
+    }
+
     fn write(&mut self, ep: Episode) -> io::Result<()> {
+        let source = ep.label_source();
+        let written = Written {
+            frames: ep.frames.iter().collect(),
+            task_index: ep.task_index,
+            sources: vec![source; ep.frames.len()],
+            subtasks: None,
+        };
+        let task = self.tasks[ep.task_index].clone();
+        self.write_episode(&written, task, Vec::new())
+    }
+
+    fn write_episode(
+        &mut self,
+        ep: &Written<'_>,
+        task: String,
+        subtasks: Vec<(String, usize, usize)>,
+    ) -> io::Result<()> {
         let index = self.episodes.len();
         if self.feature_dim.is_none() {
             self.feature_dim = ep
@@ -431,23 +561,65 @@ impl State {
                 .find_map(|f| f.features.as_ref().map(Vec::len));
         }
         let from = self.total_frames;
-        let batch = self.frames_batch(&ep, index, from).map_err(arrow_err)?;
+        let batch = self.frames_batch(ep, index, from).map_err(arrow_err)?;
         let path = self.dir.join(data_path(index));
         write_parquet(&path, &batch)?;
+        self.count(ep, index, from);
         self.total_frames += ep.frames.len();
+        let first = ep.sources.first().copied().unwrap_or("transition");
         self.episodes.push(EpisodeMeta {
             index,
-            task: self.tasks[ep.task_index].clone(),
+            task,
             length: ep.frames.len(),
             from,
-            label_source: ep.label_source(),
+            label_source: if ep.sources.iter().all(|s| *s == first) {
+                first
+            } else {
+                "mixed"
+            },
+            subtasks,
         });
         self.write_meta()
     }
 
+    /// Adds an episode's frames to the dataset's statistics, feature by feature as
+    /// `frames_batch` writes them.
+    fn count(&mut self, ep: &Written<'_>, index: usize, from: usize) {
+        let f64s = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<_>>();
+        let s = &mut self.stats;
+        for (i, f) in ep.frames.iter().enumerate() {
+            let mut state = f64s(&f.state);
+            state.resize(self.dof, f64::NAN);
+            s.add("observation.state", &state);
+            for (k, (cam, _)) in self.cameras.iter().enumerate() {
+                if let Some(px) = f.pixels.get(k) {
+                    s.add_image(&format!("observation.images.{cam}"), px);
+                }
+            }
+            let mut action = f64s(&f.action);
+            action.resize(self.dof, f64::NAN);
+            s.add("action", &action);
+            if let Some(dim) = self.feature_dim {
+                let mut v = f64s(f.features.as_deref().unwrap_or(&[]));
+                v.resize(dim, f64::NAN);
+                s.add("observation.vla_features", &v);
+            }
+            s.add("timestamp", &[f64::from((i as f64 / self.fps) as f32)]);
+            s.add("frame_index", &[i as f64]);
+            s.add("episode_index", &[index as f64]);
+            s.add("index", &[(from + i) as f64]);
+            s.add("task_index", &[ep.task_index as f64]);
+            if let Some(sub) = &ep.subtasks {
+                s.add("subtask_index", &[sub[i] as f64]);
+            }
+            s.add("subtask.in_progress", &[f64::from(u8::from(f.in_progress))]);
+            s.count("subtask.label_source");
+        }
+    }
+
     fn frames_batch(
         &self,
-        ep: &Episode,
+        ep: &Written<'_>,
         index: usize,
         from: usize,
     ) -> Result<RecordBatch, arrow_schema::ArrowError> {
@@ -515,49 +687,36 @@ impl State {
         add("episode_index", ints(&|_| index as i64));
         add("index", ints(&|i| (from + i) as i64));
         add("task_index", ints(&|_| ep.task_index as i64));
+        if let Some(sub) = &ep.subtasks {
+            add("subtask_index", ints(&|i| sub[i]));
+        }
         add(
             "subtask.in_progress",
             ints(&|i| i64::from(ep.frames[i].in_progress)),
         );
-        let source = ep.label_source();
         add(
             "subtask.label_source",
-            Arc::new(StringArray::from(vec![source; n])),
+            Arc::new(StringArray::from(ep.sources.clone())),
         );
         RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
     }
 
     fn write_meta(&self) -> io::Result<()> {
-        // Tasks: a DataFrame indexed by the task string, as LeRobot writes it and reads it
-        // (`pd.read_parquet(...)`, the task of a frame being `tasks.index[task_index]`): the
-        // `pandas` metadata names `task` as the index column.
-        let pandas = serde_json::json!({
-            "index_columns": ["task"],
-            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
-                                "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
-            "columns": [
-                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                 "numpy_type": "int64", "metadata": null},
-                {"name": "task", "field_name": "task", "pandas_type": "unicode",
-                 "numpy_type": "object", "metadata": null},
-            ],
-            "creator": {"library": "seqrun", "version": env!("CARGO_PKG_VERSION")},
-            "pandas_version": "2.2.3",
-        });
-        let schema = Schema::new(vec![
-            Field::new("task_index", DataType::Int64, false),
-            Field::new("task", DataType::Utf8, false),
-        ])
-        .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
-        let tasks = RecordBatch::try_new(
-            Arc::new(schema),
-            vec![
-                Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
-                Arc::new(StringArray::from_iter_values(&self.tasks)),
-            ],
-        )
-        .map_err(arrow_err)?;
-        write_parquet(&self.dir.join("meta/tasks.parquet"), &tasks)?;
+        // One episode per run: the run's task, its stage attempts' prompts the subtasks.
+        let tasks: Vec<String> = match &self.per_run {
+            Some(task) => vec![task.clone()],
+            None => self.tasks.clone(),
+        };
+        write_parquet(
+            &self.dir.join("meta/tasks.parquet"),
+            &indexed("task", &tasks)?,
+        )?;
+        if self.per_run.is_some() {
+            write_parquet(
+                &self.dir.join("meta/subtasks.parquet"),
+                &indexed("subtask", &self.tasks)?,
+            )?;
+        }
         // Episodes.
         let e = &self.episodes;
         let mut task_lists = ListBuilder::new(StringBuilder::new());
@@ -569,7 +728,7 @@ impl State {
             Arc::new(Int64Array::from_iter_values(e.iter().map(f)))
         };
         let tasks_col: ArrayRef = Arc::new(task_lists.finish());
-        let columns: Vec<(&str, ArrayRef)> = vec![
+        let mut columns: Vec<(&str, ArrayRef)> = vec![
             ("episode_index", col(&|m| m.index as i64)),
             ("tasks", tasks_col),
             ("length", col(&|m| m.length as i64)),
@@ -586,6 +745,45 @@ impl State {
                 )),
             ),
         ];
+        if self.per_run.is_some() {
+            // LeRobot's subtask annotations, as its stage-aware reward model (SARM) reads them:
+            // frames relative to the episode, the end frame inclusive; times in seconds.
+            let fps = self.fps;
+            let mut names = ListBuilder::new(StringBuilder::new());
+            let ints = |f: &dyn Fn(&(String, usize, usize)) -> usize| -> ArrayRef {
+                let mut b = ListBuilder::new(arrow_array::builder::Int64Builder::new());
+                for ep in e {
+                    for s in &ep.subtasks {
+                        b.values().append_value(f(s) as i64);
+                    }
+                    b.append(true);
+                }
+                Arc::new(b.finish())
+            };
+            let starts = ints(&|s| s.1);
+            let ends = ints(&|s| s.2);
+            let times = |f: &dyn Fn(&(String, usize, usize)) -> usize| -> ArrayRef {
+                let mut b = ListBuilder::new(arrow_array::builder::Float64Builder::new());
+                for ep in e {
+                    for s in &ep.subtasks {
+                        b.values().append_value(f(s) as f64 / fps);
+                    }
+                    b.append(true);
+                }
+                Arc::new(b.finish())
+            };
+            for ep in e {
+                for (name, _, _) in &ep.subtasks {
+                    names.values().append_value(name);
+                }
+                names.append(true);
+            }
+            columns.push(("subtask_names", Arc::new(names.finish())));
+            columns.push(("subtask_start_frames", starts));
+            columns.push(("subtask_end_frames", ends));
+            columns.push(("subtask_start_times", times(&|s| s.1)));
+            columns.push(("subtask_end_times", times(&|s| s.2)));
+        }
         let schema = Schema::new(
             columns
                 .iter()
@@ -600,6 +798,12 @@ impl State {
         write_parquet(
             &self.dir.join("meta/episodes/chunk-000/file-000.parquet"),
             &episodes,
+        )?;
+        write_atomic(
+            &self.dir.join("meta/stats.json"),
+            serde_json::to_string_pretty(&self.stats.json())
+                .expect("stats are JSON")
+                .as_bytes(),
         )?;
         write_atomic(
             &self.dir.join("meta/info.json"),
@@ -635,6 +839,9 @@ impl State {
         ] {
             features.insert(k.to_owned(), scalar("int64"));
         }
+        if self.per_run.is_some() {
+            features.insert("subtask_index".to_owned(), scalar("int64"));
+        }
         features.insert("subtask.label_source".to_owned(), scalar("string"));
         let n = self.episodes.len();
         json!({
@@ -642,7 +849,7 @@ impl State {
             "robot_type": self.robot_type,
             "total_episodes": n,
             "total_frames": self.total_frames,
-            "total_tasks": self.tasks.len(),
+            "total_tasks": if self.per_run.is_some() { 1 } else { self.tasks.len() },
             "chunks_size": CHUNK,
             "fps": self.fps,
             "splits": {"train": format!("0:{n}")},
@@ -651,6 +858,39 @@ impl State {
             "features": features,
         })
     }
+}
+
+/// A DataFrame indexed by `name` (the strings), with a `{name}_index` column, as LeRobot
+/// writes `meta/tasks.parquet` and `meta/subtasks.parquet` and reads them (`pd.read_parquet`,
+/// the string of index `i` being `df.index[i]`): the `pandas` metadata names the index column.
+fn indexed(name: &str, values: &[String]) -> io::Result<RecordBatch> {
+    let index = format!("{name}_index");
+    let pandas = serde_json::json!({
+        "index_columns": [name],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": index, "field_name": index, "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": null},
+            {"name": name, "field_name": name, "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": null},
+        ],
+        "creator": {"library": "seqrun", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "2.2.3",
+    });
+    let schema = Schema::new(vec![
+        Field::new(&index, DataType::Int64, false),
+        Field::new(name, DataType::Utf8, false),
+    ])
+    .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
+    RecordBatch::try_new(
+        Arc::new(schema),
+        vec![
+            Arc::new(Int64Array::from_iter_values(0..values.len() as i64)),
+            Arc::new(StringArray::from_iter_values(values)),
+        ],
+    )
+    .map_err(arrow_err)
 }
 
 fn data_path(episode: usize) -> String {

@@ -10,11 +10,16 @@ use crate::common::{BIN, PACE, candy_with, engine, python, python_script, wait_e
 
 /// Checks the dataset against the trace with pyarrow; `partial` for a killed run.
 fn check(dataset: &Path, trace: &Path, partial: bool) -> String {
+    check_with(dataset, trace, if partial { &["--partial"] } else { &[] })
+}
+
+/// Checks the dataset against the trace with pyarrow, with these options of the check.
+fn check_with(dataset: &Path, trace: &Path, options: &[&str]) -> String {
     let mut cmd = Command::new(python());
-    cmd.args(["tests/lerobot_check.py"]).arg(dataset).arg(trace);
-    if partial {
-        cmd.arg("--partial");
-    }
+    cmd.args(["tests/lerobot_check.py"])
+        .arg(dataset)
+        .arg(trace)
+        .args(options);
     let o = cmd.output().unwrap();
     assert!(
         o.status.success(),
@@ -446,4 +451,94 @@ fn on_a_robot_the_operators_answers_label_the_attempts_they_end() {
         d = dataset.display()
     );
     python_script(&script);
+}
+
+#[test]
+fn a_run_episode_carries_the_traces_stage_attempts_as_its_subtask_annotations() {
+    // Any order (the order the scene allowed), retries through a recovery, and a parallel
+    // region (two attempts at once): each a run recorded as one episode, its subtasks the
+    // trace's attempts, frame for frame.
+    for (task, sim) in [
+        (
+            "tasks/candy-any-order.yaml",
+            &[
+                "--seed",
+                "4",
+                "--sim-block-rate",
+                "0.5",
+                "--sim-block-s",
+                "8",
+            ][..],
+        ),
+        (
+            "tasks/salad-recovery.yaml",
+            &[
+                "--seed",
+                "5",
+                "--sim-fail-rate",
+                "0.3",
+                "--sim-fail-on",
+                "right_items",
+            ][..],
+        ),
+        ("tasks/candy-dual.yaml", &[][..]),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut extra = vec!["--record-episodes", "run"];
+        extra.extend_from_slice(sim);
+        let (o, dataset) = record(task, dir.path(), &extra);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{task}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let out = check_with(&dataset, &dir.path().join("t.jsonl"), &["--per-run"]);
+        assert!(
+            out.contains("lerobot_check: ok, 1 episode of"),
+            "{task}: {out}"
+        );
+    }
+}
+
+#[test]
+fn lerobot_doctor_finds_nothing_to_warn_about_in_either_kind_of_episode() {
+    // The dataset-quality tool of the LeRobot ecosystem, as a lab would run it before training:
+    // every section passes, `meta/stats.json` found and holding every feature.
+    for mode in ["attempt", "run"] {
+        let dir = tempfile::tempdir().unwrap();
+        let (o, dataset) = record("tasks/candy.yaml", dir.path(), &["--record-episodes", mode]);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let doctor = Command::new("lerobot-doctor")
+            .args(["check", "--json"])
+            .arg(&dataset)
+            .output()
+            .expect("lerobot-doctor (installed by tests/run)");
+        let report: serde_json::Value = serde_json::from_slice(&doctor.stdout)
+            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&doctor.stdout)));
+        let not_passed: Vec<String> = report["checks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|c| c["messages"].as_array().unwrap().iter())
+            .filter(|m| m["severity"] != "PASS")
+            .map(|m| m.to_string())
+            .collect();
+        assert!(not_passed.is_empty(), "{mode}: {not_passed:?}");
+        assert_eq!(report["overall_severity"], "PASS", "{mode}");
+        let messages = report.to_string();
+        assert!(
+            messages.contains("stats.json found and loaded for comparison"),
+            "{mode}"
+        );
+        assert!(
+            messages.contains("Normalization statistics available for actions"),
+            "{mode}"
+        );
+    }
 }
