@@ -424,7 +424,12 @@ fn load_and_compile(path: &Path, format: Format) -> Result<(LoadedTask, TaskGrap
     match compile::compile(&loaded.task) {
         Ok(g) => Ok((loaded, g)),
         Err(e) => {
-            eprintln!("error: {}: {e}", path.display());
+            let errs = spec::diag::TaskFileErrors {
+                path: loaded.path.clone(),
+                text: loaded.text.clone(),
+                diagnostics: vec![e.diagnostic(&loaded.task)],
+            };
+            print_errors(&errs, format);
             Err(())
         }
     }

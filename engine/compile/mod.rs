@@ -250,6 +250,66 @@ pub enum CompileError {
     BadStart(usize),
 }
 
+impl CompileError {
+    /// The error as a diagnostic located where the task file must change: the stage it names
+    /// (for a cycle, the rule without `max` on it, else its first stage); the file's start when
+    /// it names nothing in the file. The checks before compiling catch what they can with
+    /// their own locations; these are what is left.
+    pub fn diagnostic(&self, task: &TaskFile) -> crate::spec::diag::Diagnostic {
+        use crate::spec::diag::{Diagnostic, Span};
+        let plan = Plan::new(&task.subtasks);
+        let inst = |path: &str| plan.insts.iter().position(|i| i.path == path);
+        let item_at = |path: &str| inst(path).map(|i| plan.insts[i].item.at());
+        let message = self.to_string();
+        let (span, label, help) = match self {
+            CompileError::Unreachable(s) => (
+                item_at(s),
+                "never reached",
+                "no edge leads here: a recovery whose `on` outcomes this stage cannot end with, or a rule that always goes elsewhere before it",
+            ),
+            CompileError::NoWayOut(s) => (
+                item_at(s),
+                "no way to the end",
+                "every way from here loops back: give a rule `goto: end`, or a way on",
+            ),
+            CompileError::UnboundedCycle(stages, _) => {
+                // The rule on the cycle that has no bound, where a `max` goes.
+                let rule = stages.iter().find_map(|s| {
+                    let i = inst(s)?;
+                    let rules = plan.insts[i].item.next();
+                    rules
+                        .iter()
+                        .zip(&plan.insts[i].targets)
+                        .find_map(|(r, t)| match t {
+                            Ok(crate::spec::flow::Target::Inst(t))
+                                if r.max.is_none()
+                                    && stages.iter().any(|s| {
+                                        plan.insts[*t].path == *s
+                                            || s.starts_with(&format!("{}/", plan.insts[*t].path))
+                                    }) =>
+                            {
+                                Some(r.goto_at.0)
+                            }
+                            _ => None,
+                        })
+                });
+                (
+                    rule.or_else(|| stages.first().and_then(|s| item_at(s))),
+                    "loops without a bound",
+                    "add `max: N` to a rule on the loop: it is taken at most N times per run, so the run always ends",
+                )
+            }
+            CompileError::UnknownStage(s) => (
+                item_at(s),
+                "unknown stage",
+                "a target is a stage or group id, a path such as `dish#2/spinach`, `end` or `abort`",
+            ),
+            CompileError::BadStart(_) => (None, "here", "the task must start with one subtask"),
+        };
+        Diagnostic::new("graph", message, span.unwrap_or(Span::new(0, 0)), label).with_help(help)
+    }
+}
+
 /// A branch's name: the arms its subtasks use, in order of first use, joined by `+`.
 fn branch_name(plan: &Plan<'_>, list: &[usize]) -> String {
     fn walk(item: &Item, out: &mut Vec<String>) {

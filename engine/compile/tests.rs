@@ -124,3 +124,41 @@ fn unreachable_stages_are_rejected() {
         Err(CompileError::Unreachable("orphan".into()))
     );
 }
+
+#[test]
+fn a_compile_error_is_located_at_what_the_task_file_must_change() {
+    let head = "version: 1\ntask: t\nrobot:\n  dof: 2\n  arms:\n    left: {joints: [0, 1], gripper: 1, limits: [[-1, 1], [0, 1]]}\n  home: [0, 0.5]\n";
+    let text = format!(
+        "{head}subtasks:\n  - {{id: a, prompt: A, arm: left}}\n  - id: b\n    prompt: B\n    arm: left\n    next:\n      - goto: a\n"
+    );
+    let e = load_bytes("t.yaml", text.as_bytes()).expect_err("an unbounded jump back");
+    assert!(e.short().contains("has no `max`"), "{}", e.short());
+    // The same file with the bound: valid; its errors, had the compiler found them, are
+    // located at the stage, or at the rule without a bound.
+    let text = text.replace("goto: a\n", "goto: a\n        max: 2\n");
+    let t = load_bytes("t.yaml", text.as_bytes()).unwrap().task;
+    let at = |e: CompileError| {
+        let d = e.diagnostic(&t);
+        let (line, _) = crate::spec::diag::line_col(&text, d.span.start);
+        (line, d.code)
+    };
+    assert_eq!(at(CompileError::Unreachable("b".into())), (10, "graph"));
+    assert_eq!(at(CompileError::NoWayOut("a".into())), (9, "graph"));
+    // The rule has a bound: the cycle is located at its first stage.
+    assert_eq!(
+        at(CompileError::UnboundedCycle(
+            vec!["a".into(), "b".into()],
+            "always".into()
+        )),
+        (9, "graph")
+    );
+    // Without it (as a file changed after its checks would be), at the rule's target.
+    let mut t = t;
+    if let crate::spec::Item::Subtask(b) = &mut t.subtasks[1] {
+        b.next[0].max = None;
+    }
+    let d =
+        CompileError::UnboundedCycle(vec!["a".into(), "b".into()], "always".into()).diagnostic(&t);
+    assert_eq!(crate::spec::diag::line_col(&text, d.span.start), (14, 15));
+    assert_eq!(d.label, "loops without a bound");
+}

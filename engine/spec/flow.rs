@@ -42,6 +42,9 @@ pub struct Inst<'a> {
     /// Positions of its first and last stage in execution order (recoveries excluded).
     pub first: usize,
     pub last: usize,
+    /// Its first and last position as walked: for a recovery's instances, their order inside
+    /// the recovery (where `first` and `last` give the main part's place).
+    pub own: (usize, usize),
     /// The main part whose recovery this instance is in (the nearest one).
     pub recovery_of: Option<usize>,
     /// The member of an `order: any` group this instance is inside (the nearest one).
@@ -127,6 +130,7 @@ impl<'a> Plan<'a> {
                     recovery: Vec::new(),
                     first: *pos,
                     last: *pos,
+                    own: (*pos, *pos),
                     recovery_of,
                     member: if any { Some(me) } else { member },
                     targets: Vec::new(),
@@ -168,6 +172,7 @@ impl<'a> Plan<'a> {
                     Item::Subtask(_) => *pos += 1,
                 }
                 self.insts[me].last = pos.saturating_sub(1).max(self.insts[me].first);
+                self.insts[me].own = (self.insts[me].first, self.insts[me].last);
                 if let Some(r) = item.recover() {
                     // Recovery stages take no place in the main order.
                     let mut rpos = *pos;
@@ -354,7 +359,12 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                 Ok(Target::Inst(t)) => {
                     let t = *t;
                     let ti = &plan.insts[t];
-                    if r.max.is_none() && ti.first <= inst.last && ti.recovery_of.is_none() {
+                    // Backwards in the main order, or inside one recovery, in its own order.
+                    let back = match ti.recovery_of {
+                        None => ti.first <= inst.last,
+                        Some(m) => inst.recovery_of == Some(m) && ti.own.0 <= inst.own.1,
+                    };
+                    if r.max.is_none() && back {
                         push(
                             Diagnostic::new(
                                 "unbounded-jump",

@@ -103,10 +103,13 @@ pub struct AttemptCond {
 #[serde(deny_unknown_fields)]
 pub struct Compare {
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
     pub at_least: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
     pub at_most: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 1000))]
     pub equals: Option<u32>,
 }
 

@@ -246,3 +246,149 @@ fn serde_refuses_a_field_a_subtask_does_not_have() {
     let err = serde_json::from_value::<spec::Subtask>(bad).unwrap_err();
     assert!(err.to_string().contains("treshold"), "{err}");
 }
+
+/// A small valid task with `defaults`, the first subtask's extra fields, and the robot given.
+fn bounded_task(defaults: &str, subtask: &str, robot: &str) -> String {
+    let robot = if robot.is_empty() {
+        "  dof: 2\n  arms:\n    left: {joints: [0, 1], gripper: 1, limits: [[-3, 3], [0, 1]]}\n  home: [0, 0.5]\n"
+    } else {
+        robot
+    };
+    format!(
+        "version: 1\ntask: t\nrobot:\n{robot}{defaults}subtasks:\n  - id: a\n    prompt: A\n    arm: left\n{subtask}  - {{id: b, prompt: B, arm: left}}\n"
+    )
+}
+
+/// Where each bounded field of the schema goes in a task file, as text with the value `V`.
+fn place(def: &str, prop: &str, v: &str) -> String {
+    let sub = |s: String| bounded_task("", &s, "");
+    let defaults = |s: String| bounded_task(&format!("defaults:\n{s}"), "", "");
+    match (def, prop) {
+        ("<root>", "version") => {
+            bounded_task("", "", "").replace("version: 1", &format!("version: {v}"))
+        }
+        ("RobotSpec", "dof") => {
+            let n: i64 = v.parse().unwrap();
+            let home = vec!["0"; n.max(1) as usize].join(", ");
+            bounded_task(
+                "",
+                "",
+                &format!(
+                    "  dof: {v}\n  arms:\n    left: {{joints: [0], limits: [[-3, 3]]}}\n  home: [{home}]\n"
+                ),
+            )
+        }
+        ("RobotSpec", "max_step") => bounded_task(
+            "",
+            "",
+            &format!(
+                "  dof: 2\n  max_step: {v}\n  arms:\n    left: {{joints: [0, 1], gripper: 1, limits: [[-3, 3], [0, 1]]}}\n  home: [0, 0.5]\n"
+            ),
+        ),
+        ("ArmSpec", "max_step") => bounded_task(
+            "",
+            "",
+            &format!(
+                "  dof: 2\n  arms:\n    left: {{joints: [0, 1], gripper: 1, max_step: {v}, limits: [[-3, 3], [0, 1]]}}\n  home: [0, 0.5]\n"
+            ),
+        ),
+        ("ArmSpec", "gripper") => bounded_task(
+            "",
+            "",
+            &format!(
+                "  dof: 2\n  arms:\n    left: {{joints: [0, 1], gripper: {v}, limits: [[-3, 3], [0, 1]]}}\n  home: [0, 0.5]\n"
+            ),
+        ),
+        ("Compare", k) => sub(format!(
+            "    next:\n      - {{when: {{attempt: {{{k}: {v}}}}}, goto: end}}\n"
+        )),
+        ("Rule", "max") => sub(format!(
+            "    next:\n      - {{when: {{outcome: timeout}}, goto: a, max: {v}}}\n"
+        )),
+        ("Rule", "confirm_timeout_s") => sub(format!(
+            "    next:\n      - {{goto: b, confirm: operator, confirm_timeout_s: {v}}}\n"
+        )),
+        ("Completion", "budget_s") => sub(format!("    completion: {{budget_s: {v}}}\n")),
+        ("RetryPolicy", "retry") => sub(format!("    on_timeout: {{retry: {v}}}\n")),
+        ("Recover", "retries") => sub(format!(
+            "    recover: {{on: [failure], retries: {v}, with: [{{id: r, prompt: R, arm: left}}]}}\n"
+        )),
+        ("Faults", k) => defaults(format!("  faults: {{{k}: {v}}}\n")),
+        ("Defaults", "confirm_timeout_s") => {
+            defaults(format!("  confirm: operator\n  confirm_timeout_s: {v}\n"))
+        }
+        ("Defaults", k) => defaults(format!("  {k}: {v}\n")),
+        ("Settings", k) => {
+            let confirm = if k == "confirm_timeout_s" {
+                "confirm: operator, "
+            } else {
+                ""
+            };
+            format!(
+                "version: 1\ntask: t\nrobot:\n  dof: 2\n  arms:\n    left: {{joints: [0, 1], gripper: 1, limits: [[-3, 3], [0, 1]]}}\n  home: [0, 0.5]\nsubtasks:\n  - group: g\n    defaults: {{{confirm}{k}: {v}}}\n    subtasks:\n      - {{id: a, prompt: A, arm: left}}\n"
+            )
+        }
+        ("Group", "repeat") => format!(
+            "version: 1\ntask: t\nrobot:\n  dof: 2\n  arms:\n    left: {{joints: [0, 1], gripper: 1, limits: [[-3, 3], [0, 1]]}}\n  home: [0, 0.5]\nsubtasks:\n  - group: g\n    repeat: {v}\n    subtasks:\n      - {{id: a, prompt: A, arm: left}}\n"
+        ),
+        ("Subtask", "confirm_timeout_s") => sub(format!(
+            "    confirm: operator\n    confirm_timeout_s: {v}\n"
+        )),
+        ("Subtask", k) => sub(format!("    {k}: {v}\n")),
+        _ => panic!("no place for the schema's bounded `{def}.{prop}`: add one here"),
+    }
+}
+
+#[test]
+fn every_bound_the_schema_states_is_the_checkers() {
+    // For each number the schema bounds: at the bound both the schema and `check` accept the
+    // task, just past it both refuse it. (List lengths are the `empty-list` fixtures'.)
+    let schema = spec::json_schema();
+    let validator = jsonschema::validator_for(&schema).unwrap();
+    let mut bounded = Vec::new();
+    let mut collect = |def: &str, node: &serde_json::Value| {
+        for (prop, v) in node["properties"].as_object().into_iter().flatten() {
+            for (kind, low) in [("minimum", true), ("maximum", false)] {
+                if let Some(b) = v[kind].as_f64() {
+                    let integer = v["type"] == "integer" || v["type"][0] == "integer";
+                    bounded.push((def.to_owned(), prop.clone(), b, low, integer));
+                }
+            }
+        }
+    };
+    collect("<root>", &schema);
+    for (def, node) in schema["$defs"].as_object().unwrap() {
+        collect(def, node);
+    }
+    assert!(bounded.len() >= 40, "{}", bounded.len());
+    let mut disagree = Vec::new();
+    for (def, prop, b, low, integer) in &bounded {
+        let show = |x: f64| {
+            if *integer {
+                format!("{}", x as i64)
+            } else {
+                format!("{x:?}")
+            }
+        };
+        let past = match (integer, low) {
+            (true, true) => b - 1.0,
+            (true, false) => b + 1.0,
+            (false, true) => b - (b.abs() * 0.1).max(1e-4),
+            (false, false) => b + (b.abs() * 0.1).max(1e-4),
+        };
+        for (value, valid) in [(show(*b), true), (show(past), false)] {
+            let text = place(def, prop, &value);
+            let json = yaml::parse(&text).unwrap().unwrap().to_json();
+            let by_schema = validator.is_valid(&json);
+            let checked = spec::load_bytes("t.yaml", text.as_bytes());
+            let by_check = checked.is_ok();
+            if by_schema != valid || by_check != valid {
+                let why = checked.err().map(|e| e.short()).unwrap_or_default();
+                disagree.push(format!(
+                    "{def}.{prop} = {value}: schema {by_schema}, check {by_check} (want {valid}) {why}"
+                ));
+            }
+        }
+    }
+    assert!(disagree.is_empty(), "{disagree:#?}");
+}

@@ -440,26 +440,43 @@ impl Cx<'_> {
         }
         let mut out = Vec::new();
         let mut ok = true;
-        let mut ids: HashMap<String, usize> = HashMap::new();
+        let mut ids: HashMap<String, (usize, &'static str)> = HashMap::new();
         for item in items {
             // Duplicate ids are checked on the id alone, so they are found even when the rest
-            // of the subtask has errors of its own.
+            // of the subtask has errors of its own. A subtask's id, a group's name and a
+            // region's id are all paths in this list (`sweets`, `sweets/kinder`), so they
+            // must all differ.
             if let Some(id) = id_text(item) {
-                if let Some(&first) = ids.get(&id) {
+                let kind = item_kind(item);
+                if let Some(&(first, first_kind)) = ids.get(&id) {
                     // Only located when reported: locating every id would be quadratic.
                     let (line, col) = line_col(self.text, first);
+                    let (message, help) = if (first_kind, kind) == ("subtask", "subtask") {
+                        (
+                            format!("subtask id `{id}` is used twice"),
+                            "to do a subtask several times in a row use `repeat: N`",
+                        )
+                    } else if first_kind == kind {
+                        (
+                            format!("{kind} `{id}` is used twice"),
+                            "its stages would have the same paths; to do it several times in a row use `repeat: N`",
+                        )
+                    } else {
+                        (
+                            format!("{kind} `{id}` has the path of the {first_kind} before it"),
+                            "a subtask's id, a group's name and a region's id are paths (`sweets/kinder`), so they must differ within one list",
+                        )
+                    };
                     self.err_help(
                         "duplicate-id",
-                        format!("subtask id `{id}` is used twice"),
+                        message,
                         id_node(item),
                         "second use",
-                        format!(
-                            "the first is at line {line}, column {col}; to do a subtask several times in a row use `repeat: N`"
-                        ),
+                        format!("the first is at line {line}, column {col}; {help}"),
                     );
                     ok = false;
                 } else {
-                    ids.insert(id, id_node(item).span.start);
+                    ids.insert(id, (id_node(item).span.start, kind));
                 }
             }
             let read = if has_key(item, "parallel") {
@@ -888,13 +905,38 @@ fn id_text(subtask: &Node) -> Option<String> {
     }
 }
 
+/// The node naming an item: a subtask's `id`, a group's `group`, a region's `parallel.id`
+/// (the item itself when it has none).
 fn id_node(subtask: &Node) -> &Node {
     if let NodeKind::Map(entries) = &subtask.kind {
         for (k, v) in entries {
-            if matches!(&k.kind, NodeKind::Scalar(s) if s.text == "id") {
-                return v;
+            match &k.kind {
+                NodeKind::Scalar(s) if s.text == "id" => return v,
+                NodeKind::Scalar(s)
+                    if s.text == "group" && matches!(v.kind, NodeKind::Scalar(_)) =>
+                {
+                    return v;
+                }
+                NodeKind::Scalar(s) if s.text == "parallel" => {
+                    let id = id_node(v);
+                    if !std::ptr::eq(id, v) {
+                        return id;
+                    }
+                }
+                _ => {}
             }
         }
     }
     subtask
+}
+
+/// What an item of a list is, as diagnostics name it.
+fn item_kind(item: &Node) -> &'static str {
+    if has_key(item, "parallel") {
+        "region"
+    } else if has_key(item, "group") {
+        "group"
+    } else {
+        "subtask"
+    }
 }
