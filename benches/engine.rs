@@ -56,9 +56,9 @@ fn compile_task(c: &mut Criterion) {
 }
 
 /// The largest task files, loaded (read and checked) and compiled: 100,000 plain stages (the
-/// limit), and 40,000 stages with a `next` rule each (about as many as the YAML node limit
-/// lets a file hold). Measured only: a few seconds each in the dev profile, so the smoke run
-/// leaves them to `tests/it/large.rs`, which checks that they compile.
+/// limit), and 100,000 stages with a `next` rule each. Measured only: seconds each in the dev
+/// profile, so the smoke run leaves them to `tests/it/large.rs`, which checks that they
+/// compile.
 fn compile_large() {
     if !common::measuring() {
         println!("compile/large task files: measured by `cargo bench` only");
@@ -76,7 +76,7 @@ fn compile_large() {
     };
     for (name, text) in [
         ("100000 stages", task_text(100_000)),
-        ("40000 stages, a rule each", rules(40_000)),
+        ("100000 stages, a rule each", rules(100_000)),
     ] {
         timed("compile", name, 5, 1, || {
             let loaded = load_bytes("bench.yaml", text.as_bytes()).expect("a valid task");

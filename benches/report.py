@@ -484,7 +484,7 @@ def main():
         targets.append(("10,000 stages compile in ≤ 100 ms", fmt_time(comp["median_ns"]),
                         comp["median_ns"] <= 100e6, None))
     for name, label in [("100000 stages", "100,000 stages"),
-                        ("40000 stages, a rule each", "40,000 stages with a rule each")]:
+                        ("100000 stages, a rule each", "100,000 stages with a rule each")]:
         big = fig("compile", name)
         if big:
             targets.append((f"{label} check and compile in ≤ 5 s", fmt_time(big["median_ns"]),

@@ -4,7 +4,8 @@
 //! byte span and the converter can report *all* errors of a file, not just the first.
 //!
 //! Invariants: building never recurses (an explicit stack), never exceeds [`MAX_DEPTH`] levels
-//! of nesting and never creates more than [`MAX_NODES`] nodes, aliases included. Alias bombs,
+//! of nesting and never creates more than [`MAX_NODES`] nodes, aliases included, nor more than
+//! [`MAX_COPIED`] through aliases. Alias bombs,
 //! deep nesting and huge inputs therefore end in a located error, not in a hang or a crash.
 
 use std::collections::HashMap;
@@ -15,8 +16,12 @@ use super::diag::{Diagnostic, Span};
 
 /// Deepest nesting a task file may have. Real task files are 5 levels deep.
 pub const MAX_DEPTH: usize = 64;
-/// Most nodes a task file may expand to, aliases included (a 10,000-stage file is ~60,000).
-pub const MAX_NODES: usize = 1_000_000;
+/// Most nodes a task file may hold, aliases included: a file at the stage limit with a rule
+/// on every stage (100,000 stages of 23 nodes) fits.
+pub const MAX_NODES: usize = 2_500_000;
+/// Most nodes aliases may add: what amplifies a small file into a huge one (an alias bomb),
+/// where written nodes are bounded by the file's length.
+pub const MAX_COPIED: usize = 1_000_000;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Node {
@@ -212,6 +217,15 @@ struct Anchored {
 
 /// Parses one YAML document. `Ok(None)` for a stream with no document (an empty file).
 pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
+    parse_within(text, MAX_NODES, MAX_COPIED)
+}
+
+/// [`parse`] with these limits on all nodes and on the nodes aliases copy.
+fn parse_within(
+    text: &str,
+    max_nodes: usize,
+    max_copied: usize,
+) -> Result<Option<Node>, Diagnostic> {
     // YAML allows no control characters besides tab and line breaks; the parser would read a
     // NUL as the end of the stream, so binary input is caught here with a clear message.
     if let Some((at, c)) = text
@@ -236,6 +250,7 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
     let mut root: Option<Node> = None;
     let mut documents = 0usize;
     let mut nodes = 0usize;
+    let mut copied = 0usize;
     // Height of the finished subtree most recently completed at each stack level, so that an
     // anchored collection knows how deep it is when an alias copies it.
     let mut heights: Vec<usize> = vec![0];
@@ -283,8 +298,12 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
                     ));
                 };
                 nodes += a.count;
-                if nodes > MAX_NODES {
-                    return Err(too_large(span));
+                copied += a.count;
+                if copied > max_copied {
+                    return Err(too_large(span, max_copied));
+                }
+                if nodes > max_nodes {
+                    return Err(too_large(span, max_nodes));
                 }
                 if stack.len() + a.height > MAX_DEPTH {
                     return Err(too_deep(span));
@@ -296,8 +315,8 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
             }
             Event::Scalar(text, style, anchor, _tag) => {
                 nodes += 1;
-                if nodes > MAX_NODES {
-                    return Err(too_large(span));
+                if nodes > max_nodes {
+                    return Err(too_large(span, max_nodes));
                 }
                 let node = Node {
                     kind: NodeKind::Scalar(Scalar {
@@ -310,8 +329,8 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
             }
             Event::SequenceStart(anchor, _) | Event::MappingStart(anchor, _) => {
                 nodes += 1;
-                if nodes > MAX_NODES {
-                    return Err(too_large(span));
+                if nodes > max_nodes {
+                    return Err(too_large(span, max_nodes));
                 }
                 if stack.len() >= MAX_DEPTH {
                     return Err(too_deep(span));
@@ -400,10 +419,10 @@ pub fn parse(text: &str) -> Result<Option<Node>, Diagnostic> {
     Ok(root)
 }
 
-fn too_large(span: Span) -> Diagnostic {
+fn too_large(span: Span, limit: usize) -> Diagnostic {
     Diagnostic::new(
         "too-large",
-        format!("the task file expands to more than {MAX_NODES} YAML nodes"),
+        format!("the task file expands to more than {limit} YAML nodes"),
         span,
         "limit reached here",
     )
@@ -477,6 +496,32 @@ mod tests {
         }
         let err = parse(&bomb).unwrap_err();
         assert_eq!(err.code, "too-large");
+        assert!(
+            err.message.contains(&MAX_COPIED.to_string()),
+            "{}",
+            err.message
+        );
+    }
+
+    #[test]
+    fn written_nodes_may_be_more_than_aliases_may_copy() {
+        // Limits of 100 nodes in all and 50 copied: 80 written nodes are fine, 60 copied
+        // ones are not, and neither are 120 written ones.
+        let list = |n: usize| vec!["1"; n].join(", ");
+        let written = format!("a: [{}]\n", list(78));
+        assert!(parse_within(&written, 100, 50).unwrap().is_some());
+        let copied = format!("a: &x [{}]\nb: *x\nc: *x\n", list(28));
+        let err = parse_within(&copied, 100, 50).unwrap_err();
+        assert_eq!(
+            err.message,
+            "the task file expands to more than 50 YAML nodes"
+        );
+        let too_many = format!("a: [{}]\n", list(120));
+        let err = parse_within(&too_many, 100, 50).unwrap_err();
+        assert_eq!(
+            err.message,
+            "the task file expands to more than 100 YAML nodes"
+        );
     }
 
     #[test]

@@ -39,9 +39,9 @@ fn a_task_at_the_stage_limit_checks_and_compiles() {
 }
 
 #[test]
-fn a_rule_on_every_stage_of_the_largest_such_task_checks_and_compiles() {
-    // 23 YAML nodes a stage: 40,000 of them stay under the 1,000,000-node limit.
-    let n = 40_000;
+fn a_rule_on_every_stage_of_a_task_at_the_stage_limit_checks_and_compiles() {
+    // 23 YAML nodes a stage: 2,300,000 written nodes, under the 2,500,000-node limit.
+    let n = seqrun::spec::convert::MAX_STAGES as usize;
     let loaded = load_bytes("rules.yaml", generated(n, true).as_bytes()).unwrap();
     let graph = compile(&loaded.task).unwrap();
     assert_eq!(graph.stages.len(), n);
