@@ -25,8 +25,21 @@ impl Span {
 /// Where something is written in the task file, kept beside the types for the checks across
 /// items. It takes no part in comparisons: two tasks that mean the same are equal wherever
 /// their text put things.
+///
+/// For a node a YAML alias copied, `.0` is the alias (where the copy is, what a user changes)
+/// and `.1` the node the anchor wrote, shown as a second label.
 #[derive(Debug, Clone, Copy, Default)]
-pub struct At(pub Span);
+pub struct At(pub Span, pub Option<Span>);
+
+impl At {
+    /// Where `node` is, as diagnostics report it.
+    pub fn of(node: &super::yaml::Node) -> At {
+        match node.via {
+            Some(alias) if alias != node.span => At(alias, Some(node.span)),
+            _ => At(node.span, None),
+        }
+    }
+}
 
 impl PartialEq for At {
     fn eq(&self, _: &At) -> bool {
@@ -43,6 +56,8 @@ pub struct Diagnostic {
     pub span: Span,
     pub label: String,
     pub help: Option<String>,
+    /// A second place to show: for what an alias copied, the anchor's node.
+    pub also: Option<Box<(Span, String)>>,
 }
 
 impl Diagnostic {
@@ -53,7 +68,18 @@ impl Diagnostic {
             span,
             label: label.to_owned(),
             help: None,
+            also: None,
         }
+    }
+
+    /// A diagnostic about what is written at `at`: for a node an alias copied, at the alias,
+    /// the anchor's node as a second label.
+    pub fn at(code: &'static str, message: String, at: At, label: &str) -> Self {
+        let mut d = Diagnostic::new(code, message, at.0, label);
+        if let Some(anchor) = at.1 {
+            d.also = Some(Box::new((anchor, "copied by the alias from here".into())));
+        }
+        d
     }
 
     pub fn with_help(mut self, help: impl Into<String>) -> Self {
@@ -82,13 +108,18 @@ impl TaskFileErrors {
         self.diagnostics
             .iter()
             .map(|d| {
-                let len = d.span.end.saturating_sub(d.span.start);
-                let mut m = MietteDiagnostic::new(d.message.clone())
-                    .with_code(format!("seqrun::{}", d.code))
-                    .with_label(LabeledSpan::at(
-                        SourceSpan::new(d.span.start.into(), len),
-                        d.label.clone(),
-                    ));
+                let span =
+                    |at: &Span| SourceSpan::new(at.start.into(), at.end.saturating_sub(at.start));
+                let m = MietteDiagnostic::new(d.message.clone())
+                    .with_code(format!("seqrun::{}", d.code));
+                let mut m = match d.also.as_deref() {
+                    None => m.with_label(LabeledSpan::at(span(&d.span), d.label.clone())),
+                    // Two places: the diagnostic's own heads the snippet.
+                    Some((at, label)) => m.with_labels([
+                        LabeledSpan::new_primary_with_span(Some(d.label.clone()), span(&d.span)),
+                        LabeledSpan::at(span(at), label.clone()),
+                    ]),
+                };
                 if let Some(h) = &d.help {
                     m = m.with_help(h.clone());
                 }

@@ -329,10 +329,10 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
         for (r, target) in rules.iter().zip(&inst.targets) {
             match target {
                 Err(Unresolved::Unknown { suggestion }) => {
-                    let mut d = Diagnostic::new(
+                    let mut d = Diagnostic::at(
                         "unknown-target",
                         format!("no stage or group `{}` to go to", r.goto),
-                        r.goto_at.0,
+                        r.goto_at,
                         "unknown target",
                     );
                     d = match suggestion {
@@ -345,10 +345,10 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                     push(d);
                 }
                 Err(Unresolved::Ambiguous(paths)) => push(
-                    Diagnostic::new(
+                    Diagnostic::at(
                         "ambiguous-target",
                         format!("`{}` names {} stages or groups here", r.goto, paths.len()),
-                        r.goto_at.0,
+                        r.goto_at,
                         "ambiguous target",
                     )
                     .with_help(format!(
@@ -366,13 +366,13 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                     };
                     if r.max.is_none() && back {
                         push(
-                            Diagnostic::new(
+                            Diagnostic::at(
                                 "unbounded-jump",
                                 format!(
                                     "this rule can jump back to `{}` and has no `max`",
                                     ti.path
                                 ),
-                                r.goto_at.0,
+                                r.goto_at,
                                 "jumps back without a bound",
                             )
                             .with_help(
@@ -384,13 +384,13 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                     if let Some(m) = inst.member {
                         if !plan.within(t, m) {
                             push(
-                                Diagnostic::new(
+                                Diagnostic::at(
                                     "not-independent",
                                     format!(
                                         "`{}` is a member of an any-order group, and this rule leaves it for `{}`",
                                         plan.insts[m].path, ti.path
                                     ),
-                                    r.goto_at.0,
+                                    r.goto_at,
                                     "leaves the member",
                                 )
                                 .with_help(
@@ -422,20 +422,20 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
                             ),
                         };
                         push(
-                            Diagnostic::new(code, what, r.goto_at.0, "crosses a branch")
+                            Diagnostic::at(code, what, r.goto_at, "crosses a branch")
                                 .with_help(help),
                         );
                     }
                     if let Some(main) = inst.recovery_of {
                         if plan.within(t, main) && !within_recovery(&plan, t, main) {
                             push(
-                                Diagnostic::new(
+                                Diagnostic::at(
                                     "recovery-contains-main",
                                     format!(
                                         "a rule in the recovery of `{}` goes back into it",
                                         plan.insts[main].path
                                     ),
-                                    r.goto_at.0,
+                                    r.goto_at,
                                     "goes to the main part",
                                 )
                                 .with_help(
@@ -471,10 +471,10 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
         if let Some(k) = rules.iter().position(|r| r.when.is_none()) {
             for r in &rules[k + 1..] {
                 push(
-                    Diagnostic::new(
+                    Diagnostic::at(
                         "unreachable-rule",
                         "this rule is never tried: the rule before it always holds".into(),
-                        r.goto_at.0,
+                        r.goto_at,
                         "never tried",
                     )
                     .with_help("give the earlier rule a `when`, or move this one before it"),
@@ -504,13 +504,13 @@ pub fn check(text: &str, items: &[Item]) -> Vec<Diagnostic> {
         if let Item::Group(g) = inst.item {
             if g.select == Select::State && g.order != Order::Any {
                 push(
-                    Diagnostic::new(
+                    Diagnostic::at(
                         "select-without-any",
                         format!(
                             "group `{}` has `select: state` but runs in listed order",
                             g.group
                         ),
-                        g.at.0,
+                        g.at,
                         "select has no effect",
                     )
                     .with_help("add `order: any`, or remove `select`"),

@@ -27,6 +27,9 @@ pub const MAX_COPIED: usize = 1_000_000;
 pub struct Node {
     pub kind: NodeKind,
     pub span: Span,
+    /// The alias that made this node a copy (the outermost, for a copy of a copy); its
+    /// diagnostics are reported there, the anchor's text as a second label.
+    pub via: Option<Span>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -99,6 +102,25 @@ impl Scalar {
 }
 
 impl Node {
+    /// Marks this node and everything under it as copied by the alias at `alias`. Iterative:
+    /// a copy is as deep as the anchor, which the depth limit bounds, and as wide as it is.
+    fn mark_copied(&mut self, alias: Span) {
+        let mut todo: Vec<&mut Node> = vec![self];
+        while let Some(n) = todo.pop() {
+            n.via = Some(alias);
+            match &mut n.kind {
+                NodeKind::Scalar(_) => {}
+                NodeKind::Seq(items) => todo.extend(items.iter_mut()),
+                NodeKind::Map(entries) => {
+                    for (k, v) in entries.iter_mut() {
+                        todo.push(k);
+                        todo.push(v);
+                    }
+                }
+            }
+        }
+    }
+
     /// A short description of the node's type, for "expected X, found Y" messages.
     pub fn type_name(&self) -> String {
         match &self.kind {
@@ -310,6 +332,7 @@ fn parse_within(
                 }
                 let mut node = a.node.clone();
                 // The copy is reported where the alias stands.
+                node.mark_copied(span);
                 node.span = span;
                 Some((node, 0, a.count, a.height))
             }
@@ -324,6 +347,7 @@ fn parse_within(
                         plain: style == ScalarStyle::Plain,
                     }),
                     span,
+                    via: None,
                 };
                 Some((node, anchor, 1, 1))
             }
@@ -367,6 +391,7 @@ fn parse_within(
                         let node = Node {
                             kind: NodeKind::Seq(items),
                             span: Span::new(start, end.max(start)),
+                            via: None,
                         };
                         Some((node, anchor, count, height))
                     }
@@ -382,6 +407,7 @@ fn parse_within(
                         let node = Node {
                             kind: NodeKind::Map(entries),
                             span: Span::new(start, end.max(start)),
+                            via: None,
                         };
                         Some((node, anchor, count, height))
                     }

@@ -110,7 +110,7 @@ fn short_what(what: &str) -> &str {
 impl Cx<'_> {
     pub(crate) fn err(&mut self, code: &'static str, message: String, node: &Node, label: &str) {
         self.diags
-            .push(Diagnostic::new(code, message, node.span, label));
+            .push(Diagnostic::at(code, message, At::of(node), label));
     }
 
     pub(crate) fn err_help(
@@ -122,7 +122,7 @@ impl Cx<'_> {
         help: String,
     ) {
         self.diags
-            .push(Diagnostic::new(code, message, node.span, label).with_help(help));
+            .push(Diagnostic::at(code, message, At::of(node), label).with_help(help));
     }
 
     pub(crate) fn wrong_type(&mut self, node: &Node, field: &str, expected: &str) {
@@ -496,7 +496,7 @@ impl Cx<'_> {
 
     fn group(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Group> {
         let f = self.fields(node, "a group", fields::GROUP)?;
-        let id_at = f.get("group").map_or(node.span, |n| n.span);
+        let id_at = At::of(f.get("group").unwrap_or(node));
         let id = f
             .require(self, "group")
             .and_then(|n| self.stage_id(n, "group id"));
@@ -538,7 +538,7 @@ impl Cx<'_> {
             next: next?,
             recover: recover?,
             subtasks: subtasks?,
-            at: At(id_at),
+            at: id_at,
         })
     }
 
@@ -549,7 +549,7 @@ impl Cx<'_> {
         let outer = self.fields(node, "a parallel item", fields::PARALLEL)?;
         let body = outer.require(self, "parallel")?;
         let f = self.fields(body, "`parallel`", fields::REGION)?;
-        let id_at = f.get("id").map_or(node.span, |n| n.span);
+        let id_at = At::of(f.get("id").unwrap_or(node));
         let id = match f.get("id") {
             None => Some("parallel".to_owned()),
             Some(n) => self.stage_id(n, "region id"),
@@ -627,7 +627,7 @@ impl Cx<'_> {
                 join,
                 on_failure,
             },
-            at: At(id_at),
+            at: id_at,
         })
     }
 
@@ -678,10 +678,10 @@ impl Cx<'_> {
                 match i {
                     Item::Parallel(p) => {
                         self.diags.push(
-                            Diagnostic::new(
+                            Diagnostic::at(
                                 "nested-parallel",
                                 "a parallel region inside a branch of another".into(),
-                                p.at.0,
+                                p.at,
                                 "nested region",
                             )
                             .with_help(
@@ -704,7 +704,7 @@ impl Cx<'_> {
                                 format!("arm `{}` here, but another branch uses `both`", s.arm)
                             };
                             self.diags.push(
-                                Diagnostic::new("arm-conflict", what, s.arm_at.0, "second use")
+                                Diagnostic::at("arm-conflict", what, s.arm_at, "second use")
                                     .with_help(format!(
                                         "the first use is at line {line}, column {col}; branches                                          of a parallel region run at the same time, so each arm                                          belongs to one branch"
                                     )),
@@ -775,12 +775,12 @@ impl Cx<'_> {
 
     fn subtask(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Subtask> {
         let f = self.fields(node, "a subtask", fields::SUBTASK)?;
-        let id_at = f.get("id").map_or(node.span, |n| n.span);
+        let id_at = At::of(f.get("id").unwrap_or(node));
         let id = f.require(self, "id").and_then(|n| self.stage_id(n, "id"));
         let prompt = f
             .require(self, "prompt")
             .and_then(|n| self.string(n, "prompt"));
-        let arm_at = f.get("arm").map_or(node.span, |n| n.span);
+        let arm_at = At::of(f.get("arm").unwrap_or(node));
         let arm = f.require(self, "arm").and_then(|n| {
             let arm = self.string(n, "arm")?;
             let arms = arms?;
@@ -819,8 +819,8 @@ impl Cx<'_> {
             outputs: outputs?,
             next: next?,
             recover: recover?,
-            at: At(id_at),
-            arm_at: At(arm_at),
+            at: id_at,
+            arm_at,
         })
     }
 }

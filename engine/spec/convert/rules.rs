@@ -71,8 +71,8 @@ impl Cx<'_> {
             confirm: c.confirm?,
             confirm_timeout_s: c.timeout?,
             if_no_operator: c.if_no_operator?,
-            at: At(node.span),
-            goto_at: At(goto_node.map_or(node.span, |n| n.span)),
+            at: At::of(node),
+            goto_at: At::of(goto_node.unwrap_or(node)),
         })
     }
 
@@ -201,7 +201,7 @@ impl Cx<'_> {
                     output: name,
                     above,
                     below,
-                    at: At(n.span),
+                    at: At::of(n),
                 }))
             }
             kind @ ("all" | "any") => {
@@ -297,7 +297,7 @@ impl Cx<'_> {
             on: on?,
             retries: retries?,
             with: with?,
-            at: At(f.get("with").map_or(node.span, |n| n.span)),
+            at: At::of(f.get("with").unwrap_or(node)),
         }))
     }
 
