@@ -12,7 +12,8 @@ use tokio::sync::watch;
 
 const BIN: &str = env!("CARGO_BIN_EXE_seqrun");
 
-/// Sends an interrupt when the `n`-th transition is recorded, like an operator pressing Ctrl-C.
+/// Sends an interrupt when the `n`-th transition (of any branch) is recorded, like an operator
+/// pressing Ctrl-C.
 struct InterruptAfter {
     n: usize,
     seen: usize,
@@ -210,25 +211,6 @@ fn resume_rejects_what_is_not_a_trace() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("line 1"));
 }
 
-/// Sends an interrupt when the `n`-th transition (of any branch) is recorded.
-struct InterruptAt {
-    n: usize,
-    seen: usize,
-    tx: watch::Sender<Option<StopRequest>>,
-}
-
-impl TraceSink for InterruptAt {
-    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
-        if let Event::Transition { .. } = event {
-            self.seen += 1;
-            if self.seen == self.n {
-                let _ = self.tx.send(Some(StopRequest::Interrupt("SIGINT".into())));
-            }
-        }
-        Ok(())
-    }
-}
-
 /// Runs `graph` on the simulator, interrupted at the `n`-th transition if given, resuming
 /// `from` if given.
 fn sim_run(
@@ -242,7 +224,7 @@ fn sim_run(
     let (tx, rx) = watch::channel(None);
     let mut tracer = Tracer::new().with(memory.clone());
     if let Some(n) = interrupt {
-        tracer = tracer.with(InterruptAt { n, seen: 0, tx });
+        tracer = tracer.with(InterruptAfter { n, seen: 0, tx });
     }
     let info = RunInfo {
         file: loaded.path.clone(),

@@ -425,19 +425,16 @@ fn sim_serve_paces_its_robot_and_model_and_keeps_the_replies_of_the_in_process_s
     assert!(home >= 1500.0 / 4.0, "homing took {home} ms");
 }
 
-#[test]
-fn named_outputs_cross_the_wire_and_an_any_order_group_chooses_by_them() {
+/// Runs `task` against `seqrun sim serve` of it (with `sim` options) over zenoh; the exit code
+/// must be `code`. The run's trace.
+fn served_run(task: &str, sim: &[&str], code: i32) -> Vec<serde_json::Value> {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
-    let _serve = crate::common::sim_serve_task(
-        "tasks/candy-any-order.yaml",
-        port,
-        &["--seed", "1", "--sim-block-rate", "0.5"],
-    );
+    let _serve = crate::common::sim_serve_task(task, port, sim);
     let trace = dir.path().join("t.jsonl");
     let o = engine(&[
         "run",
-        "tasks/candy-any-order.yaml",
+        task,
         "--connect",
         &format!("tcp/127.0.0.1:{port}"),
         "-q",
@@ -446,11 +443,20 @@ fn named_outputs_cross_the_wire_and_an_any_order_group_chooses_by_them() {
     ]);
     assert_eq!(
         o.status.code(),
-        Some(0),
+        Some(code),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let ev = events(&trace);
+    events(&trace)
+}
+
+#[test]
+fn named_outputs_cross_the_wire_and_an_any_order_group_chooses_by_them() {
+    let ev = served_run(
+        "tasks/candy-any-order.yaml",
+        &["--seed", "1", "--sim-block-rate", "0.5"],
+        0,
+    );
     let picks: Vec<&serde_json::Value> = ev
         .iter()
         .filter(|e| e["event"] == "decision" && e["rule"] == "sweets.select")
@@ -493,37 +499,15 @@ fn the_python_vla_sends_named_outputs_that_a_rule_reads() {
 #[test]
 fn over_zenoh_a_slip_of_the_right_arm_fails_only_the_right_branch() {
     // The served simulator's robot names the slipping arm's dimensions in its error reply.
-    let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let _serve = crate::common::sim_serve_task(
-        "tasks/candy-dual.yaml",
-        port,
-        &[
-            "--seed",
-            "2",
-            "--sim-fail-rate",
-            "0.05",
-            "--sim-fail-on",
-            "snickers",
-        ],
-    );
-    let trace = dir.path().join("t.jsonl");
-    let o = engine(&[
-        "run",
-        "tasks/candy-dual.yaml",
-        "--connect",
-        &format!("tcp/127.0.0.1:{port}"),
-        "-q",
-        "--trace",
-        s(&trace),
-    ]);
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let ev = events(&trace);
+    let slips = [
+        "--seed",
+        "2",
+        "--sim-fail-rate",
+        "0.05",
+        "--sim-fail-on",
+        "snickers",
+    ];
+    let ev = served_run("tasks/candy-dual.yaml", &slips, 1);
     let faults: Vec<(&str, &str)> = ev
         .iter()
         .filter(|e| e["event"] == "fault")
