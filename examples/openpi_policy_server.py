@@ -6,13 +6,17 @@ It speaks openpi's websocket policy protocol as openpi's `WebsocketPolicyServer`
 it sends its metadata frame, then answers each observation frame with one action frame
 (`actions`, `p`, `policy_timing`, `server_timing`); a request it cannot serve gets the
 traceback as a text frame and the connection is closed with 1011; `GET /healthz` answers 200.
-Several clients may connect at once. The policy is a scripted stand-in: `p` follows a schedule
+Several clients may connect at once. A
+`request_id` in the observation (seqrun sends one) is echoed in the reply, so that the client
+can refuse a reply to another request. The policy is a scripted stand-in: `p` follows a schedule
 (`0.9*5,0.1`: five times 0.9, then 0.1, which ends the stage), the actions hold the state.
 
     python3 examples/openpi_policy_server.py --port 8000 --schedule "0.9*5,0.1"
 
 A real openpi deployment runs `scripts/serve_policy.py` instead; seqrun talks to both alike.
-Misbehaviours for tests: --misbehave no-metadata | garbage | close-mid-reply.
+Misbehaviours for tests: --misbehave no-metadata | garbage | close-mid-reply | wrong-id (the
+server's third reply echoes another request's id, as a server that mixed up the slices of a
+batch would; once).
 
 Needs: pip install openpi-client websockets
 """
@@ -70,12 +74,13 @@ async def main():
     ap.add_argument("--api-key", help="refuse connections without `Authorization: Api-Key KEY`")
     ap.add_argument("--delay", type=float, default=0.0, help="seconds each inference takes")
     ap.add_argument("--fail-on", default="", help="raise on requests whose prompt contains this")
-    ap.add_argument("--misbehave", choices=["no-metadata", "garbage", "close-mid-reply"])
+    ap.add_argument("--misbehave", choices=["no-metadata", "garbage", "close-mid-reply", "wrong-id"])
     args = ap.parse_args()
     schedule = parse_schedule(args.schedule)
     packer = msgpack_numpy.Packer()
     metadata = {"policy": "scripted", "schedule": schedule, "action_horizon": args.horizon}
     connections = 0
+    served = 0
 
     def health_and_auth(connection, request):
         if request.path == "/healthz":
@@ -85,7 +90,7 @@ async def main():
         return None
 
     async def handler(ws):
-        nonlocal connections
+        nonlocal connections, served
         connections += 1
         policy = ScriptedPolicy(schedule, args.horizon)
         if args.misbehave == "no-metadata":
@@ -103,6 +108,11 @@ async def main():
                 if args.delay:
                     await asyncio.sleep(args.delay)
                 action = policy.infer(obs)
+                served += 1
+                if "request_id" in obs:
+                    action["request_id"] = obs["request_id"]
+                    if args.misbehave == "wrong-id" and served == 3:
+                        action["request_id"] = f"{obs['request_id']}-of-another-robot"
                 action["policy_timing"] = {"infer_ms": (time.monotonic() - t0) * 1000}
                 action["server_timing"] = {"infer_ms": (time.monotonic() - t0) * 1000}
                 if prev_total is not None:

@@ -575,6 +575,7 @@ pub(super) async fn execute(
                 url: openpi.url.clone(),
                 api_key: openpi.api_key.clone(),
                 connect_timeout: opts.connect_timeout,
+                client: opts.prefix.clone(),
             };
             match OpenpiVla::connect(o, dof).await {
                 Ok(v) => {

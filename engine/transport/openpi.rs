@@ -3,17 +3,22 @@
 //!
 //! The protocol: the client connects (optionally with `Authorization: Api-Key KEY`), the
 //! server first sends its metadata as one binary msgpack_numpy frame, then each request is one
-//! binary frame (the observation: `state`, `images` CHW uint8, `prompt`, exactly what
-//! [`wire::encode_observation`] writes) answered by one binary frame, in lock-step. A text
+//! binary frame (the observation: `state`, `images` CHW uint8, `prompt` and this engine's
+//! `request_id`, what [`wire::encode_request`] writes) answered by one binary frame, in
+//! lock-step. A text
 //! frame is the server's traceback; it closes the connection (1011) after it. `GET /healthz`
 //! answers 200 once the server is up.
 //!
 //! Invariants: connecting is bounded by the connect timeout (health, handshake and metadata
 //! alike); a request whose reply was not read (the executor gave up on it, or the connection
 //! broke) leaves the connection out of step, so the next request opens a new one rather than
-//! take a stale reply for a fresh one. Faults go back to the executor as [`VlaError`]s; it
+//! take a stale reply for a fresh one; a reply that echoes another request's id (a server
+//! that batches requests and mixed up their slices) is refused, and its connection dropped.
+//! Faults go back to the executor as [`VlaError`]s; it
 //! decides about backoff and limits.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
@@ -51,6 +56,9 @@ pub struct OpenpiOptions {
     pub api_key: Option<String>,
     /// For health, handshake and the metadata frame, at the start and on every reconnect.
     pub connect_timeout: Duration,
+    /// Names this engine in its request ids (`CLIENT:N`): its `--prefix`, so that a server
+    /// shared by a fleet can tell whose request it answers.
+    pub client: String,
 }
 
 /// An openpi policy server as the executor's VLA.
@@ -64,6 +72,8 @@ pub struct OpenpiVla {
     pub metadata: serde_json::Value,
     /// Connections opened, the first included.
     pub connections: u32,
+    /// The number of the next request, shared by every connection of the run ([`Vla::another`]).
+    ids: Arc<AtomicU64>,
 }
 
 impl OpenpiVla {
@@ -88,6 +98,7 @@ impl OpenpiVla {
             socket: None,
             metadata: serde_json::Value::Null,
             connections: 0,
+            ids: Arc::new(AtomicU64::new(1)),
             opts,
         };
         vla.open(deadline)
@@ -167,9 +178,14 @@ impl Vla for OpenpiVla {
             let deadline = tokio::time::Instant::now() + self.opts.connect_timeout;
             self.open(deadline).await?;
         }
+        let id = format!(
+            "{}:{}",
+            self.opts.client,
+            self.ids.fetch_add(1, Ordering::Relaxed)
+        );
         let payload = match to_chw(obs) {
-            Some(chw) => wire::encode_observation(&chw, Some(prompt)),
-            None => wire::encode_observation(obs, Some(prompt)),
+            Some(chw) => wire::encode_request(&chw, Some(prompt), Some(&id)),
+            None => wire::encode_request(obs, Some(prompt), Some(&id)),
         };
         // Taken out while the request is in flight: if this future is dropped before the
         // reply was read, the connection is gone and the next request opens another.
@@ -181,10 +197,16 @@ impl Vla for OpenpiVla {
         loop {
             match socket.next().await {
                 Some(Ok(Message::Binary(b))) => {
-                    self.socket = Some(socket);
-                    return wire::decode_reply(&b, self.dof)
+                    // One frame answered one frame: the connection is in step, whatever the
+                    // frame holds, unless it answers another request.
+                    let reply = wire::decode_reply(&b, self.dof)
                         .map(|(r, _)| r)
                         .map_err(|e| VlaError::malformed(&e.field, e.message));
+                    let reply = reply.and_then(|r| answers(&r, &id).map(|()| r));
+                    if !matches!(&reply, Err(e) if e.kind == "wrong_reply") {
+                        self.socket = Some(socket);
+                    }
+                    return reply;
                 }
                 // The server's traceback; it closes the connection after it.
                 Some(Ok(Message::Text(t))) => {
@@ -220,7 +242,27 @@ impl Vla for OpenpiVla {
             socket: None,
             metadata: self.metadata.clone(),
             connections: 0,
+            ids: self.ids.clone(),
         })
+    }
+}
+
+/// Whether `reply` answers the request `id`: a reply that echoes another request's id is
+/// refused (a fault, never actions), and the connection it came on, out of step, is dropped.
+/// A reply without an id is taken: an unmodified openpi server echoes nothing.
+fn answers(reply: &Reply, id: &str) -> Result<(), VlaError> {
+    match reply.extra.get(wire::REQUEST_ID_KEY) {
+        None => Ok(()),
+        Some(serde_json::Value::String(echoed)) if echoed == id => Ok(()),
+        Some(serde_json::Value::String(echoed)) => Err(VlaError {
+            kind: "wrong_reply".into(),
+            field: Some(wire::REQUEST_ID_KEY.into()),
+            message: format!("the reply answers request {echoed}, not {id}: refused"),
+        }),
+        Some(other) => Err(VlaError::malformed(
+            wire::REQUEST_ID_KEY,
+            format!("expected the request's id as a string, found {other}"),
+        )),
     }
 }
 
@@ -375,5 +417,50 @@ mod tests {
         assert_eq!(chw.images[0].shape, [3, 1, 2]);
         assert_eq!(&chw.images[0].data[..], [1, 4, 2, 5, 3, 6]);
         assert!(to_chw(&chw).is_none());
+    }
+
+    #[test]
+    fn a_request_id_is_sent_and_only_a_reply_to_it_is_taken() {
+        let obs = Observation {
+            state: vec![0.5],
+            images: vec![],
+        };
+        let sent = wire::to_json(
+            &wire::parse(&wire::encode_request(&obs, Some("Pick"), Some("lab/r1:7"))).unwrap(),
+        );
+        assert_eq!(sent["request_id"], "lab/r1:7");
+        assert_eq!(sent["prompt"], "Pick");
+        let reply = |id: Option<serde_json::Value>| {
+            let mut extra = serde_json::Map::new();
+            if let Some(id) = id {
+                extra.insert("request_id".into(), id);
+            }
+            Reply {
+                actions: crate::exec::Actions {
+                    horizon: 1,
+                    dof: 1,
+                    data: vec![0.0],
+                },
+                p: Some(0.5),
+                features: None,
+                outputs: Default::default(),
+                extra,
+            }
+        };
+        assert!(answers(&reply(Some("lab/r1:7".into())), "lab/r1:7").is_ok());
+        // An unmodified openpi server echoes nothing.
+        assert!(answers(&reply(None), "lab/r1:7").is_ok());
+        let e = answers(&reply(Some("lab/r2:7".into())), "lab/r1:7").unwrap_err();
+        assert_eq!(
+            (e.kind.as_str(), e.field.as_deref()),
+            ("wrong_reply", Some("request_id"))
+        );
+        assert!(
+            e.message.contains("lab/r2:7") && e.message.contains("lab/r1:7"),
+            "{}",
+            e.message
+        );
+        let e = answers(&reply(Some(7.into())), "lab/r1:7").unwrap_err();
+        assert_eq!(e.kind, "malformed");
     }
 }

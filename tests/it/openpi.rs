@@ -227,6 +227,54 @@ fn a_connection_closed_in_the_middle_of_a_reply_is_a_fault_not_a_hang() {
 }
 
 #[test]
+fn a_reply_that_echoes_another_requests_id_is_refused_and_the_run_goes_on() {
+    // The server answers its third request with another request's id.
+    let (code, ev, _) = misbehaving("wrong-id", &["--prefix", "lab/r1"]);
+    assert_eq!(code, Some(0), "{:?}", ev.last());
+    let wrong: Vec<_> = ev
+        .iter()
+        .filter(|e| e["event"] == "fault")
+        .inspect(|e| {
+            assert_eq!(e["kind"], "wrong_reply", "{e}");
+            assert_eq!(e["field"], "request_id", "{e}");
+        })
+        .collect();
+    assert_eq!(wrong.len(), 1, "{wrong:?}");
+    // Every reply taken answers the request it was sent for: its id is the engine's own and
+    // none is taken twice; a refused reply's request is not among them.
+    let taken: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "inference")
+        .map(|e| e["reply"]["request_id"].as_str().expect("echoed"))
+        .collect();
+    let unique: std::collections::BTreeSet<_> = taken.iter().collect();
+    assert_eq!(unique.len(), taken.len(), "a request answered twice");
+    assert!(
+        taken.iter().all(|id| id.starts_with("lab/r1:")),
+        "{taken:?}"
+    );
+    for f in &wrong {
+        let m = f["message"].as_str().unwrap();
+        let refused = m
+            .split(", not ")
+            .nth(1)
+            .unwrap()
+            .trim_end_matches(": refused");
+        assert!(!taken.contains(&refused), "{m}");
+    }
+    // Each refusal cost one request: the ids are numbered without a gap.
+    let mut numbers: Vec<u64> = taken
+        .iter()
+        .map(|id| id.rsplit(':').next().unwrap().parse().unwrap())
+        .collect();
+    numbers.sort_unstable();
+    assert_eq!(
+        numbers.len() + wrong.len(),
+        *numbers.last().unwrap() as usize
+    );
+}
+
+#[test]
 fn an_absent_server_exits_3_within_the_connect_timeout() {
     let dir = tempfile::tempdir().unwrap();
     let trace = dir.path().join("t.jsonl");

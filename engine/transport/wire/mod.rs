@@ -497,13 +497,27 @@ pub fn write_value(buf: &mut Vec<u8>, v: &ValueRef<'_>) {
 /// Encodes an observation: `{"state", "images", "prompt"}` (prompt omitted when `None`, as
 /// in the robot's observe reply).
 pub fn encode_observation(obs: &Observation, prompt: Option<&str>) -> Vec<u8> {
+    encode_request(obs, prompt, None)
+}
+
+/// [`encode_observation`] with a `request_id` entry, which a server echoes in its reply so
+/// that the client can tell a reply to another request (openpi's protocol has no id of its
+/// own; an unmodified server ignores the entry and echoes nothing).
+pub fn encode_request(
+    obs: &Observation,
+    prompt: Option<&str>,
+    request_id: Option<&str>,
+) -> Vec<u8> {
     let image_bytes: usize = obs.images.iter().map(|i| i.data.len() + 64).sum();
     let mut buf = Vec::with_capacity(image_bytes + 256);
-    write_observation(obs, prompt, &mut buf, &mut |buf, data| {
+    write_observation(obs, prompt, request_id, &mut buf, &mut |buf, data| {
         buf.extend_from_slice(data)
     });
     buf
 }
+
+/// The key of the request id in an observation and in the reply that echoes it.
+pub const REQUEST_ID_KEY: &str = "request_id";
 
 /// A piece of an encoded message: bytes written for it, or a buffer it shares.
 #[derive(Debug, Clone, PartialEq)]
@@ -531,7 +545,7 @@ pub fn observation_pieces(obs: &Observation, prompt: Option<&str>) -> Vec<Piece>
         }
     };
     let mut shared = shared;
-    write_observation(obs, prompt, &mut buf, &mut shared);
+    write_observation(obs, prompt, None, &mut buf, &mut shared);
     if !buf.is_empty() {
         pieces.push(Piece::Written(buf));
     }
@@ -542,14 +556,22 @@ pub fn observation_pieces(obs: &Observation, prompt: Option<&str>) -> Vec<Piece>
 fn write_observation(
     obs: &Observation,
     prompt: Option<&str>,
+    request_id: Option<&str>,
     buf: &mut Vec<u8>,
     image: &mut dyn FnMut(&mut Vec<u8>, &Bytes),
 ) {
-    write_map_len(buf, if prompt.is_some() { 3 } else { 2 });
+    write_map_len(
+        buf,
+        2 + usize::from(prompt.is_some()) + usize::from(request_id.is_some()),
+    );
     write_state_images(obs, buf, image);
     if let Some(p) = prompt {
         write_str(buf, "prompt");
         write_str(buf, p);
+    }
+    if let Some(id) = request_id {
+        write_str(buf, REQUEST_ID_KEY);
+        write_str(buf, id);
     }
 }
 
