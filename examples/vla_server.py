@@ -185,6 +185,7 @@ def main():
     ap.add_argument("--concurrent", action="store_true",
                     help="answer requests at the same time (parallel branches), each prompt on its own "
                          "schedule; replies say how many requests were in flight (`server.in_flight`)")
+    ap.add_argument("--name", help="sent as `replica` in every reply: which of several servers on one key answered")
     ap.add_argument("--signature", action="store_true",
                     help="the stand-in's actions hold a value that names the prompt (testing)")
     args = ap.parse_args()
@@ -225,6 +226,8 @@ def main():
                 reply = policy.infer(obs)
             if args.concurrent:
                 reply["server"] = {"in_flight": now}
+            if args.name:
+                reply["replica"] = args.name
             if args.malform:
                 mode = MALFORMED[served[0] % len(MALFORMED)] if args.malform == "cycle" else args.malform
                 payload = malform(mode, reply)

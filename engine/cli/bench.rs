@@ -27,6 +27,9 @@ pub enum BenchCmd {
     /// Parallel arms: a task with parallel regions against its sequential counterpart,
     /// synchronous and pipelined: makespan, order and ground truth over many seeds.
     Parallel(ParallelArgs),
+    /// A fleet on a Ray Serve deployment: throughput and latency for 1 to 8 robots against 1
+    /// and 2 replicas, with and without batching, on loopback.
+    Fleet(super::bench_fleet::FleetArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -186,6 +189,7 @@ pub fn bench(cmd: BenchCmd) -> u8 {
         BenchCmd::Accuracy(a) => accuracy(a),
         BenchCmd::Flow(a) => flow(a),
         BenchCmd::Parallel(a) => parallel(a),
+        BenchCmd::Fleet(a) => super::bench_fleet::fleet(a),
     }
 }
 

@@ -36,6 +36,10 @@ pub struct CtlArgs {
     /// Key-expression prefix of the engine.
     #[arg(long, default_value = "seqrun")]
     prefix: String,
+    /// The session's zenoh mode [default: the config's, else peer]; `client` behind a fleet's
+    /// router.
+    #[arg(long, value_enum, value_name = "MODE")]
+    zenoh_mode: Option<peer::Mode>,
     /// Seconds to wait for the engine, then for its answer.
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
     timeout: f64,
@@ -65,6 +69,7 @@ pub fn ctl(a: CtlArgs) -> u8 {
         prefix: a.prefix.trim_end_matches('/').to_owned(),
         connect_timeout: timeout,
         request_timeout: timeout,
+        mode: a.zenoh_mode,
     };
     let who = a.who.clone().or_else(|| std::env::var("USER").ok());
     let mut request = serde_json::json!({ "action": a.action });

@@ -5,8 +5,10 @@
 //! be reached, 130 interrupted by SIGINT, 143 by SIGTERM. Library errors are rendered here and nowhere else.
 
 mod bench;
+mod bench_fleet;
 mod ctl;
 mod display;
+mod fleet;
 mod head;
 mod progress;
 mod resume;
@@ -81,6 +83,11 @@ enum Cmd {
     /// An operator's action for a running engine: pause, resume, skip, redo, goto, done,
     /// abort, confirm, reject (or estop).
     Ctl(ctl::CtlArgs),
+    /// Every engine on a zenoh network.
+    #[command(subcommand)]
+    Fleet(fleet::FleetCmd),
+    /// A zenoh router for a fleet's engines, drivers and VLA servers.
+    Router(fleet::RouterArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -341,15 +348,16 @@ enum GraphFormat {
     Mermaid,
 }
 
-const VERBS: &[&str] = &[
-    "run", "check", "graph", "schema", "sim", "resume", "head", "analyze", "sweep", "plot",
-    "bench", "ctl", "report", "test", "help",
-];
-
-/// `seqrun TASK ...` means `seqrun run TASK ...`.
+/// `seqrun TASK ...` means `seqrun run TASK ...`: anything first that is not a verb (read from
+/// the parser itself, so that a new verb is never taken for a task file).
 fn with_default_verb(mut args: Vec<String>) -> Vec<String> {
+    use clap::CommandFactory;
     if let Some(first) = args.get(1) {
-        if !first.starts_with('-') && !VERBS.contains(&first.as_str()) {
+        let verb = first == "help"
+            || Cli::command()
+                .get_subcommands()
+                .any(|c| c.get_name() == first.as_str());
+        if !first.starts_with('-') && !verb {
             args.insert(1, "run".into());
         }
     }
@@ -381,6 +389,8 @@ pub fn main() -> ExitCode {
         Cmd::Check(a) => check(a),
         Cmd::Bench(c) => bench::bench(c),
         Cmd::Ctl(a) => ctl::ctl(a),
+        Cmd::Fleet(c) => fleet::fleet(c),
+        Cmd::Router(a) => fleet::router(a),
         Cmd::Test(a) => test::test(a),
         Cmd::Report(a) => html_report(a),
         Cmd::Graph(a) => graph(a),

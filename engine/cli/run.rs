@@ -89,6 +89,10 @@ pub struct PeerArgs {
     /// Key-expression prefix of this robot's peers.
     #[arg(long, default_value = "seqrun")]
     pub(super) prefix: String,
+    /// The session's zenoh mode [default: the config's, else peer]; `client` behind a fleet's
+    /// router.
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub(super) zenoh_mode: Option<crate::transport::peer::Mode>,
     /// Seconds to wait for the peers before giving up (exit 3).
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
     pub(super) connect_timeout: f64,
@@ -105,7 +109,10 @@ pub struct PeerArgs {
 
 impl PeerArgs {
     pub(super) fn any(&self) -> bool {
-        !self.connect.is_empty() || !self.listen.is_empty() || self.zenoh_config.is_some()
+        !self.connect.is_empty()
+            || !self.listen.is_empty()
+            || self.zenoh_config.is_some()
+            || self.zenoh_mode.is_some()
     }
 
     pub(super) fn options(&self) -> Result<PeerOptions, String> {
@@ -129,6 +136,7 @@ impl PeerArgs {
             prefix: self.prefix.trim_end_matches('/').to_owned(),
             connect_timeout: secs("connect-timeout", self.connect_timeout)?,
             request_timeout: secs("request-timeout", self.request_timeout)?,
+            mode: self.zenoh_mode,
         })
     }
 }
@@ -551,7 +559,18 @@ pub(super) async fn execute(
         Err(e) => return Err(unreachable(e, &tracer, info)),
     };
     let sim_tracer = tracer.clone();
-    let (publisher, _publishing) = EventPublisher::start(&session, &opts.prefix).await?;
+    let console_url = console.as_ref().map(|c| format!("http://{}/", c.addr));
+    let (publisher, _publishing) =
+        EventPublisher::start(&session, &opts.prefix, console_url).await?;
+    if let Some(c) = &console {
+        // The fleet this engine is part of: its prefix's parent (`lab` for `lab/r1`).
+        let fleet_prefix = opts.fleet_prefix();
+        let wait = std::time::Duration::from_millis(500);
+        match crate::transport::fleet::Fleet::watch(&session, &fleet_prefix, wait).await {
+            Ok(f) => c.watch_fleet(&fleet_prefix, f),
+            Err(e) => eprintln!("warning: the console has no fleet page: {e}"),
+        }
+    }
     let tracer = tracer.with(publisher);
     let _estop = peer::watch_estop(&session, &opts.prefix, tx).await?;
     let serving = peer::serve_operator(&session, &opts.prefix, op_handle.clone()).await?;

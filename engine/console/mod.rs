@@ -11,6 +11,8 @@
 //! | `GET /image/{name}` | that camera's latest image, downscaled, as PNG |
 //! | `POST /api/operator` | an operator request (the JSON of `<prefix>/operator`) → its acknowledgement |
 //! | `POST /api/estop` | the e-stop |
+//! | `GET /fleet` | the fleet page (`fleet.html`): every engine on the zenoh network, each linking to its console |
+//! | `GET /api/fleet` | those engines, as `seqrun fleet status --json` gives them (404 without a zenoh session) |
 //!
 //! The page learns everything from the trace events (the same lines as the trace file), so what
 //! it shows is what is recorded. Camera images come from a [`Tap`] on the robot: the latest
@@ -37,8 +39,10 @@ use tokio::sync::{broadcast, watch};
 use crate::compile::TaskGraph;
 use crate::exec::{Image, Observation, OperatorHandle, Robot, RobotError, StopRequest};
 use crate::trace::{Event, TraceSink};
+use crate::transport::fleet::Fleet;
 
 const PAGE: &str = include_str!("page.html");
+const FLEET_PAGE: &str = include_str!("fleet.html");
 
 /// Longest side of an image on the page, in pixels.
 const IMAGE_SIDE: usize = 240;
@@ -56,6 +60,8 @@ struct Shared {
     estop: watch::Sender<Option<StopRequest>>,
     token: Option<String>,
     task: serde_json::Value,
+    /// Every engine on the network, once the run has a zenoh session ([`Console::watch_fleet`]).
+    fleet: std::sync::OnceLock<(String, Fleet)>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -104,6 +110,7 @@ impl Console {
             estop,
             token,
             task: describe(graph),
+            fleet: std::sync::OnceLock::new(),
         });
         let app = Router::new()
             .route("/", get(page))
@@ -113,6 +120,8 @@ impl Console {
             .route("/image/{name}", get(image))
             .route("/api/operator", post(operate))
             .route("/api/estop", post(estop_now))
+            .route("/fleet", get(fleet_page))
+            .route("/api/fleet", get(fleet))
             .layer(middleware::from_fn_with_state(shared.clone(), authorise))
             .with_state(shared.clone());
         let server = tokio::spawn(async move {
@@ -145,6 +154,11 @@ impl Console {
         }
         // The last write leaves the socket.
         tokio::time::sleep(std::time::Duration::from_millis(250)).await;
+    }
+
+    /// Lists the engines under `prefix` on the fleet page (`/fleet`, `/api/fleet`).
+    pub fn watch_fleet(&self, prefix: &str, fleet: Fleet) {
+        let _ = self.shared.fleet.set((prefix.to_owned(), fleet));
     }
 
     /// The trace sink that feeds the page.
@@ -314,6 +328,26 @@ async fn authorise(
 
 async fn page() -> Html<&'static str> {
     Html(PAGE)
+}
+
+async fn fleet_page() -> Html<&'static str> {
+    Html(FLEET_PAGE)
+}
+
+/// The engines on the network, as `seqrun fleet status --json` gives them; 404 for a run
+/// without a zenoh session.
+async fn fleet(State(s): State<Arc<Shared>>) -> Response {
+    match s.fleet.get() {
+        Some((prefix, fleet)) => {
+            let engines: Vec<_> = fleet.engines().iter().map(|e| e.json()).collect();
+            axum::Json(serde_json::json!({ "prefix": prefix, "engines": engines })).into_response()
+        }
+        None => (
+            StatusCode::NOT_FOUND,
+            "this run is on no zenoh network: no fleet to show\n",
+        )
+            .into_response(),
+    }
 }
 
 async fn task(State(s): State<Arc<Shared>>) -> axum::Json<serde_json::Value> {

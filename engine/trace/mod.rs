@@ -17,6 +17,10 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+mod status;
+
+pub use status::{RunStatus, Running};
+
 /// Trace format version, recorded in `run_started`.
 pub const FORMAT: u32 = 1;
 

@@ -11,6 +11,7 @@
 //! | `<prefix>/robot/stop` | robot driver (queryable) | `{}` → `{ok: true}` once stopped |
 //! | `<prefix>/robot/home` | robot driver (queryable) | `{pose: f32[dof]}` → `{ok: true}` once home |
 //! | `<prefix>/events` | engine (publisher) | every trace line, JSON |
+//! | `<prefix>/status` | engine (queryable) | empty → the run at a glance ([`StatusReply`], JSON) |
 //! | `<prefix>/estop` | anyone (put) | the engine stops at once, no home |
 //! | `<prefix>/operator` | engine (queryable) | `{action, target?, branch?, stage?, who?}` → the [`Ack`], JSON (`reply_err` when refused) |
 //!
@@ -40,7 +41,7 @@ use crate::exec::{
     Clock, Frame, Observation, Recording, Reply, Robot, RobotError, StopRequest, Vla, VlaError,
     WallClock,
 };
-use crate::trace::{Event, TraceSink, Tracer, ms};
+use crate::trace::{Event, RunStatus, TraceSink, Tracer, ms};
 
 /// An observation as a zenoh payload: the message's own bytes, with the large camera images
 /// appended as the observation's buffers rather than copied into one (zenoh copies each into
@@ -67,6 +68,28 @@ pub struct PeerOptions {
     pub prefix: String,
     pub connect_timeout: Duration,
     pub request_timeout: Duration,
+    /// The session's zenoh mode, over what the config says (default: a peer).
+    pub mode: Option<Mode>,
+}
+
+/// A session's zenoh mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    /// Connects to peers and routers, and they to it where it listens; two peers that do not
+    /// reach each other directly exchange nothing.
+    Peer,
+    /// Reaches everything through the one peer or router it connects to: the mode for a
+    /// fleet's engines, drivers and tools behind a router.
+    Client,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+        }
+    }
 }
 
 impl Default for PeerOptions {
@@ -78,6 +101,7 @@ impl Default for PeerOptions {
             prefix: "seqrun".into(),
             connect_timeout: Duration::from_secs(10),
             request_timeout: Duration::from_secs(10),
+            mode: None,
         }
     }
 }
@@ -129,12 +153,50 @@ pub fn config(opts: &PeerOptions) -> Result<zenoh::Config, PeerError> {
             zenoh::Config::from_json5(&text).map_err(cfg_err)?
         }
     };
+    if let Some(mode) = opts.mode {
+        cfg.insert_json5("mode", &format!("{:?}", mode.as_str()))
+            .map_err(cfg_err)?;
+    }
     if !opts.connect.is_empty() {
         cfg.insert_json5("connect/endpoints", &json_list(&opts.connect))
             .map_err(cfg_err)?;
     }
     if !opts.listen.is_empty() {
         cfg.insert_json5("listen/endpoints", &json_list(&opts.listen))
+            .map_err(cfg_err)?;
+    }
+    Ok(cfg)
+}
+
+impl PeerOptions {
+    /// The prefix of the fleet this engine belongs to: its own prefix's parent (`lab` for
+    /// `lab/r1`), or its prefix when it has one part.
+    pub fn fleet_prefix(&self) -> String {
+        let own = self.prefix.trim_end_matches('/');
+        own.rsplit_once('/')
+            .map_or(own, |(parent, _)| parent)
+            .to_owned()
+    }
+}
+
+/// A zenoh router's configuration (`seqrun router`): the file as given (access control,
+/// TLS) in router mode, or a router that listens only on `listen`, with multicast scouting off.
+pub fn router_config(
+    listen: &[String],
+    config_file: Option<&std::path::Path>,
+) -> Result<zenoh::Config, PeerError> {
+    let cfg_err = |e: zenoh::Error| PeerError::Config(e.to_string());
+    let mut cfg = match config_file {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| PeerError::Config(format!("{}: {e}", path.display())))?,
+        None => zenoh::Config::from_json5(
+            r#"{ mode: "router", listen: { endpoints: [] }, scouting: { multicast: { enabled: false } } }"#,
+        )
+        .map_err(cfg_err)?,
+    };
+    cfg.insert_json5("mode", r#""router""#).map_err(cfg_err)?;
+    if !listen.is_empty() {
+        cfg.insert_json5("listen/endpoints", &json_list(listen))
             .map_err(cfg_err)?;
     }
     Ok(cfg)
@@ -487,34 +549,71 @@ impl Robot for ZenohRobot {
 }
 
 /// Publishes every trace line on `<prefix>/events`, off the control loop: the sink only
-/// queues the line, a task sends it.
+/// queues the line, a task sends it. It also keeps the run's [`RunStatus`], folded from the
+/// same events, and answers `<prefix>/status` with it, so that a fleet view started mid-run
+/// finds the engine at once.
 pub struct EventPublisher {
     tx: mpsc::UnboundedSender<String>,
+    status: Arc<std::sync::Mutex<RunStatus>>,
+}
+
+/// What an engine answers on `<prefix>/status`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct StatusReply {
+    pub prefix: String,
+    /// The engine's console, when it serves one (`--console`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub console: Option<String>,
+    pub status: RunStatus,
 }
 
 impl EventPublisher {
     pub async fn start(
         session: &Session,
         prefix: &str,
+        console: Option<String>,
     ) -> Result<(Self, tokio::task::JoinHandle<()>), PeerError> {
         let publisher = session
             .declare_publisher(key(prefix, "events"))
             .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
             .await
             .map_err(|e| PeerError::Zenoh(e.to_string()))?;
+        let status = Arc::new(std::sync::Mutex::new(RunStatus::default()));
+        let queries = session
+            .declare_queryable(key(prefix, "status"))
+            .await
+            .map_err(|e| PeerError::Zenoh(e.to_string()))?;
+        let (me, shared) = (prefix.trim_end_matches('/').to_owned(), status.clone());
+        let status_key = key(prefix, "status");
         let (tx, mut rx) = mpsc::unbounded_channel::<String>();
         let task = tokio::spawn(async move {
-            while let Some(line) = rx.recv().await {
-                // Live events are best effort; the trace file is the record.
-                let _ = publisher.put(line).await;
+            loop {
+                tokio::select! {
+                    line = rx.recv() => match line {
+                        // Live events are best effort; the trace file is the record.
+                        Some(line) => { let _ = publisher.put(line).await; }
+                        None => break,
+                    },
+                    Ok(query) = queries.recv_async() => {
+                        let reply = StatusReply {
+                            prefix: me.clone(),
+                            console: console.clone(),
+                            status: shared.lock().expect("status lock").clone(),
+                        };
+                        let json = serde_json::to_vec(&reply).expect("a status is JSON");
+                        // On its own key: the query's may be a wildcard (`lab/**/status`).
+                        let _ = query.reply(&status_key, json).await;
+                    }
+                }
             }
         });
-        Ok((EventPublisher { tx }, task))
+        Ok((EventPublisher { tx, status }, task))
     }
 }
 
 impl TraceSink for EventPublisher {
-    fn record(&mut self, _: &Event, line: &str) -> std::io::Result<()> {
+    fn record(&mut self, event: &Event, line: &str) -> std::io::Result<()> {
+        self.status.lock().expect("status lock").apply(event);
         let _ = self.tx.send(line.to_owned());
         Ok(())
     }

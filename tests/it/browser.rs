@@ -9,7 +9,7 @@ use std::process::Command;
 
 use crate::common::*;
 
-fn check(args: &[&str]) {
+pub(crate) fn check(args: &[&str]) {
     assert!(
         std::path::Path::new("/usr/bin/chromium").exists()
             || std::env::var_os("CHROMIUM").is_some(),

@@ -21,6 +21,7 @@ mod docs;
 mod evidence;
 mod executor;
 mod faults;
+mod fleet;
 mod flow;
 mod head;
 mod large;

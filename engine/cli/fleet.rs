@@ -1,0 +1,256 @@
+//! `seqrun router` (a zenoh router for a fleet's engines, drivers and VLA servers) and
+//! `seqrun fleet status` (every engine on the network, from its events).
+
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use super::{EXIT_INVALID, EXIT_OK, EXIT_UNREACHABLE};
+use crate::transport::fleet::{Engine, Fleet};
+use crate::transport::peer::{self, PeerError, PeerOptions};
+
+#[derive(Debug, clap::Args)]
+pub struct RouterArgs {
+    /// Where the router listens, such as tcp/0.0.0.0:7447. Repeatable.
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    listen: Vec<String>,
+    /// A zenoh JSON5 config file (access control per robot, TLS), such as
+    /// examples/fleet/router.json5; run in router mode whatever it says.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum FleetCmd {
+    /// Every engine under a prefix: its task, stage, latest p, elapsed time and outcome.
+    Status(StatusArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct StatusArgs {
+    /// The router's (or an engine's) zenoh endpoint, such as tcp/10.0.0.5:7447. Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// A zenoh JSON5 config file (credentials, TLS).
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+    /// The session's zenoh mode: a client of the router it connects to (it only watches), or
+    /// a peer.
+    #[arg(long, value_enum, value_name = "MODE", default_value = "client")]
+    zenoh_mode: peer::Mode,
+    /// The fleet's prefix: `lab` finds the engines on `lab/r1`, `lab/r2`, ...
+    #[arg(long, default_value = "seqrun")]
+    prefix: String,
+    /// Print the engines once, as JSON, and exit.
+    #[arg(long)]
+    json: bool,
+    /// Seconds to wait for the network and the engines' answers.
+    #[arg(long, value_name = "SECS", default_value_t = 2.0)]
+    wait: f64,
+    /// Seconds between refreshes of the table.
+    #[arg(long, value_name = "SECS", default_value_t = 0.5)]
+    every: f64,
+}
+
+fn runtime() -> Option<tokio::runtime::Runtime> {
+    match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => Some(rt),
+        Err(e) => {
+            eprintln!("error: {e}");
+            None
+        }
+    }
+}
+
+pub fn router(a: RouterArgs) -> u8 {
+    let cfg = match peer::router_config(&a.listen, a.config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_INVALID;
+        }
+    };
+    let Some(rt) = runtime() else {
+        return EXIT_UNREACHABLE;
+    };
+    rt.block_on(async {
+        let session = match zenoh::open(cfg).await {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: cannot start the router: {e}");
+                return EXIT_UNREACHABLE;
+            }
+        };
+        println!(
+            "seqrun router: {} listening on {}",
+            session.zid(),
+            a.listen.join(", ")
+        );
+        let _ = std::io::stdout().flush();
+        wait_for_signal().await;
+        let _ = session.close().await;
+        EXIT_OK
+    })
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let (Ok(mut int), Ok(mut term)) = (
+            signal(SignalKind::interrupt()),
+            signal(SignalKind::terminate()),
+        ) {
+            tokio::select! {
+                _ = int.recv() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+pub fn fleet(c: FleetCmd) -> u8 {
+    let FleetCmd::Status(a) = c;
+    for (name, v) in [("--wait", a.wait), ("--every", a.every)] {
+        if !(v.is_finite() && v > 0.0 && v < 1e6) {
+            eprintln!("error: {name} must be a positive number of seconds");
+            return EXIT_INVALID;
+        }
+    }
+    if a.connect.is_empty() && a.zenoh_config.is_none() {
+        eprintln!("error: say where the fleet is: --connect ENDPOINT or --zenoh-config FILE");
+        return EXIT_INVALID;
+    }
+    let wait = Duration::from_secs_f64(a.wait);
+    let opts = PeerOptions {
+        connect: a.connect.clone(),
+        listen: Vec::new(),
+        config_file: a.zenoh_config.clone(),
+        prefix: a.prefix.trim_end_matches('/').to_owned(),
+        connect_timeout: wait,
+        request_timeout: wait,
+        mode: Some(a.zenoh_mode),
+    };
+    let Some(rt) = runtime() else {
+        return EXIT_UNREACHABLE;
+    };
+    rt.block_on(async {
+        let session = match peer::open(&opts).await {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return match e {
+                    PeerError::Config(_) => EXIT_INVALID,
+                    _ => EXIT_UNREACHABLE,
+                };
+            }
+        };
+        let fleet = match Fleet::watch(&session, &opts.prefix, wait).await {
+            Ok(f) => f,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return EXIT_UNREACHABLE;
+            }
+        };
+        if a.json {
+            let engines = fleet.engines();
+            let rows: Vec<_> = engines.iter().map(Engine::json).collect();
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&rows).expect("rows are JSON")
+            );
+        } else {
+            let tty = std::io::stdout().is_terminal();
+            let every = Duration::from_secs_f64(a.every);
+            let stop = wait_for_signal();
+            tokio::pin!(stop);
+            let mut lines = 0;
+            loop {
+                let text = table(&fleet.engines(), &opts.prefix);
+                let mut out = std::io::stdout().lock();
+                if tty && lines > 0 {
+                    // Back to the table's first line, and clear to the end: refreshed in place.
+                    let _ = write!(out, "\x1b[{lines}F\x1b[J");
+                }
+                let _ = write!(out, "{text}");
+                let _ = out.flush();
+                lines = text.lines().count();
+                tokio::select! {
+                    _ = &mut stop => break,
+                    _ = tokio::time::sleep(every) => {}
+                }
+            }
+        }
+        let _ = session.close().await;
+        EXIT_OK
+    })
+}
+
+/// The fleet as a table, one engine a line.
+pub(crate) fn table(engines: &[Engine], prefix: &str) -> String {
+    if engines.is_empty() {
+        return format!("no engine under `{prefix}` yet\n");
+    }
+    let mut rows = vec![[
+        "ENGINE".to_owned(),
+        "TASK".to_owned(),
+        "STAGE".to_owned(),
+        "P / THRESHOLD".to_owned(),
+        "ELAPSED".to_owned(),
+        "OUTCOME".to_owned(),
+    ]];
+    for e in engines {
+        let s = &e.status;
+        let (stage, p) = match &s.stage {
+            Some(r) => (
+                format!("{}/{} {} (attempt {})", r.index, r.of, r.id, r.attempt),
+                format!(
+                    "{} / {:.2}",
+                    r.p.map_or("-".to_owned(), |p| format!("{p:.2}")),
+                    r.threshold
+                ),
+            ),
+            None => (
+                format!("{} of {} done", s.completed, s.stages),
+                "-".to_owned(),
+            ),
+        };
+        let outcome = match (&s.outcome, &s.reason) {
+            (Some(o), Some(r)) => format!("{o} ({r})"),
+            (Some(o), None) => o.clone(),
+            (None, _) => "running".to_owned(),
+        };
+        rows.push([
+            e.prefix.clone(),
+            if s.task.is_empty() {
+                "?".to_owned()
+            } else {
+                s.task.clone()
+            },
+            stage,
+            p,
+            format!("{:.1} s", e.elapsed_ms() / 1e3),
+            outcome,
+        ]);
+    }
+    let widths: Vec<usize> = (0..6)
+        .map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0))
+        .collect();
+    let mut out = String::new();
+    for r in &rows {
+        let line: Vec<String> = r
+            .iter()
+            .zip(&widths)
+            .map(|(cell, w)| format!("{cell:<w$}"))
+            .collect();
+        out.push_str(line.join("  ").trim_end());
+        out.push('\n');
+    }
+    out
+}

@@ -1,0 +1,424 @@
+//! A fleet on loopback, with real processes: engines on their own prefixes behind one zenoh
+//! router (`seqrun router`), the VLA on a Ray Serve deployment of replicas
+//! (`examples/fleet/serve_vla.py`, openpi's protocol), `seqrun fleet status` watching them,
+//! and the router's access-control list keeping each robot to its own keys.
+
+use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use crate::common::*;
+
+/// `seqrun router` on `port`, with `extra` arguments (a config with access control).
+fn router(port: u16, extra: &[&str]) -> Peer {
+    let mut cmd = Command::new(BIN);
+    cmd.args(["router", "--listen", &format!("tcp/127.0.0.1:{port}")])
+        .args(extra);
+    start(cmd, "seqrun router", "seqrun router:")
+}
+
+/// The Ray Serve deployment, in a process group of its own (Ray's processes go with it).
+struct Serve {
+    child: Child,
+    /// The process ids of its model replicas.
+    replicas: Vec<u32>,
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let group = format!("-{}", self.child.id());
+        let _ = Command::new("kill").args(["-TERM", "--", &group]).status();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline && matches!(self.child.try_wait(), Ok(None)) {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = Command::new("kill")
+            .args(["-KILL", "--", &group])
+            .stderr(Stdio::null())
+            .status();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve_vla(port: u16, replicas: usize, extra: &[&str]) -> Serve {
+    let py = python();
+    let ok = Command::new(&py)
+        .args(["-c", "import ray.serve, fastapi, openpi_client"])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "{py} lacks ray[serve]: `bash tests/run` installs it");
+    let mut child = Command::new(py)
+        .args(["examples/fleet/serve_vla.py", "--port", &port.to_string()])
+        .args(["--replicas", &replicas.to_string()])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let mut serve = Serve {
+        child,
+        replicas: Vec::new(),
+    };
+    // Ray starts in a few seconds on an idle machine, slower beside a build.
+    let deadline = Instant::now() + Duration::from_secs(240);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) if line.contains("serving on") => break,
+            Ok(line) => {
+                if let Some(pid) = line.strip_prefix("serve_vla: replica ") {
+                    serve.replicas.push(pid.trim().parse().unwrap());
+                }
+            }
+            Err(_) => panic!("serve_vla.py did not come up"),
+        }
+    }
+    assert_eq!(serve.replicas.len(), replicas, "{:?}", serve.replicas);
+    serve
+}
+
+/// An engine of the fleet: `task` on the simulated robot, the VLA over openpi's protocol.
+fn engine(task: &str, robot: &str, router: u16, vla: u16, trace: &std::path::Path) -> Peer {
+    let child = Command::new(BIN)
+        .args(["run", task, "--vla", "openpi", "--robot", "sim"])
+        .args(["--vla-url", &format!("ws://127.0.0.1:{vla}")])
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args([
+            "--zenoh-mode",
+            "client",
+            "--prefix",
+            &format!("lab/{robot}"),
+        ])
+        .args(["--sim-pace", PACE, "-q", "--trace"])
+        .arg(trace)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    Peer {
+        child,
+        name: format!("engine {robot}"),
+    }
+}
+
+fn fleet_status(router: u16) -> Vec<serde_json::Value> {
+    let out = Command::new(BIN)
+        .args([
+            "fleet", "status", "--json", "--prefix", "lab", "--wait", "2",
+        ])
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn inferences(ev: &[serde_json::Value]) -> usize {
+    ev.iter().filter(|e| e["event"] == "inference").count()
+}
+
+#[test]
+fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rport, vport) = (free_port(), free_port());
+    let _router = router(rport, &[]);
+    let mut serve = serve_vla(vport, 2, &[]);
+    let traces: Vec<_> = (1..=4)
+        .map(|k| dir.path().join(format!("r{k}.jsonl")))
+        .collect();
+    // Pipelined: every engine has a request in flight all the time, so that the replica
+    // killed below holds some. Six faults in a row (backoff doubling from 0.2 s to 2 s: 5 s)
+    // is what a lab sharing a server allows: longer than Serve's router takes to stop sending
+    // to a dead replica.
+    let task = candy_with(
+        dir.path(),
+        "  inference: pipelined\n  faults: {max_consecutive: 6}",
+    );
+    let mut engines: Vec<Peer> = traces
+        .iter()
+        .enumerate()
+        .map(|(k, t)| engine(&task, &format!("r{}", k + 1), rport, vport, t))
+        .collect();
+
+    // Every engine is on the network, found from its status and its events.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let rows = fleet_status(rport);
+        let running = rows
+            .iter()
+            .filter(|r| r["stage"]["index"].as_u64().is_some())
+            .count();
+        if running == 4 {
+            let names: Vec<&str> = rows.iter().map(|r| r["prefix"].as_str().unwrap()).collect();
+            assert_eq!(names, ["lab/r1", "lab/r2", "lab/r3", "lab/r4"]);
+            for r in &rows {
+                assert_eq!(r["task"], "candy");
+                assert_eq!(r["stages"], 6);
+                assert_eq!(r["stage"]["of"], 6);
+                assert!(r["elapsed_ms"].as_f64().unwrap() > 0.0, "{r}");
+            }
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the fleet never showed four running engines: {rows:?}"
+        );
+        std::thread::sleep(Duration::from_millis(300));
+    }
+
+    // Mid-run (every engine has been answered a few times), one replica's process dies.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while traces
+        .iter()
+        .any(|t| std::fs::read_to_string(t).map_or(0, |s| s.matches("\"inference\"").count()) < 3)
+    {
+        assert!(Instant::now() < deadline, "the engines were not answered");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let killed = serve.replicas.remove(0);
+    let _ = Command::new("kill")
+        .args(["-KILL", &killed.to_string()])
+        .status();
+
+    let mut failed_requests = 0;
+    for (e, t) in engines.iter_mut().zip(&traces) {
+        let status = wait_exit(&mut e.child, 240);
+        let ev = events(t);
+        assert_eq!(status.code(), Some(0), "{}: {:?}", e.name, ev.last());
+        assert_eq!(ev.last().unwrap()["outcome"], "success");
+        // No sequence error: the stages in order, each left on its completion, and only on the
+        // reply that said so (the schedule's low `p` ends a stage and nothing else does).
+        let left: Vec<(&str, &str)> = ev
+            .iter()
+            .filter(|e| e["event"] == "transition")
+            .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+            .collect();
+        let stages = [
+            "gummies",
+            "kinder#1",
+            "kinder#2",
+            "snickers#1",
+            "snickers#2",
+            "lollipop",
+        ];
+        assert_eq!(left, stages.map(|s| (s, "completion")), "{}", t.display());
+        for (i, e) in ev
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e["event"] == "inference")
+        {
+            let low = e["p"].as_f64().unwrap() < 0.2;
+            assert_eq!(e["gate"] == "complete", low, "{e}");
+            if low {
+                let next = ev[i + 1..]
+                    .iter()
+                    .find(|n| n["event"] == "inference" || n["event"] == "transition");
+                assert_eq!(next.unwrap()["event"], "transition", "{e}");
+            }
+        }
+        // Every reply taken answers its own request, once: the ids are this engine's and none
+        // repeats.
+        let ids: Vec<&str> = ev
+            .iter()
+            .filter(|e| e["event"] == "inference")
+            .map(|e| e["reply"]["request_id"].as_str().expect("echoed"))
+            .collect();
+        let robot = t.file_stem().unwrap().to_str().unwrap();
+        assert!(
+            ids.iter()
+                .all(|id| id.starts_with(&format!("lab/{robot}:"))),
+            "{ids:?}"
+        );
+        let unique: std::collections::BTreeSet<_> = ids.iter().collect();
+        assert_eq!(unique.len(), ids.len(), "a request answered twice");
+        // The requests that failed are in the trace as faults, each followed by the request
+        // that retried it (the next inference of the same stage).
+        for (i, f) in ev.iter().enumerate().filter(|(_, e)| e["event"] == "fault") {
+            assert_eq!(f["source"], "vla", "{f}");
+            let retried = ev[i..]
+                .iter()
+                .find(|e| e["event"] == "inference")
+                .expect("a retry");
+            assert_eq!(retried["stage"], f["stage"], "{f}");
+            failed_requests += 1;
+        }
+        assert_eq!(inferences(&ev), ids.len());
+    }
+    // The killed replica held requests when it died: at least one engine saw them fail.
+    eprintln!("requests failed and retried across the fleet: {failed_requests}");
+    assert!(
+        failed_requests > 0,
+        "no request failed: the replica was not killed mid-run"
+    );
+}
+
+/// An engine of candy on the simulator, on zenoh as `robot` of the lab, with its console; its
+/// first stage stalls until an operator hands it over.
+fn watched_engine(robot: &str, router: u16, console: u16, trace: &std::path::Path) -> Peer {
+    let child = Command::new(BIN)
+        .args(["run", "tasks/candy.yaml", "--vla", "sim", "--robot", "sim"])
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args([
+            "--zenoh-mode",
+            "client",
+            "--prefix",
+            &format!("lab/{robot}"),
+        ])
+        .args(["--console", &format!("127.0.0.1:{console}")])
+        .args([
+            "--sim-stall",
+            "gummies",
+            "--sim-pace",
+            "2x",
+            "-q",
+            "--trace",
+        ])
+        .arg(trace)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    Peer {
+        child,
+        name: format!("engine {robot}"),
+    }
+}
+
+#[test]
+fn the_console_lists_the_fleet_and_links_each_engine_to_its_console() {
+    let dir = tempfile::tempdir().unwrap();
+    let rport = free_port();
+    let _router = router(rport, &[]);
+    let consoles = [free_port(), free_port()];
+    let traces = [dir.path().join("r1.jsonl"), dir.path().join("r2.jsonl")];
+    let _engines: Vec<Peer> = (0..2)
+        .map(|k| watched_engine(&format!("r{}", k + 1), rport, consoles[k], &traces[k]))
+        .collect();
+    for t in &traces {
+        wait_lines(t, 2);
+    }
+    // The table and --json agree with the page: both engines, running their first stage.
+    let rows = fleet_status(rport);
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    for (r, port) in rows.iter().zip(consoles) {
+        assert_eq!(r["console"], format!("http://127.0.0.1:{port}/"));
+        assert_eq!(r["stage"]["id"], "gummies");
+        assert_eq!(r["stage"]["index"], 1);
+    }
+    let shots = std::path::Path::new("target/screenshots");
+    std::fs::create_dir_all(shots).unwrap();
+    let want = format!(
+        "lab/r1=http://127.0.0.1:{}/,lab/r2=http://127.0.0.1:{}/",
+        consoles[0], consoles[1]
+    );
+    crate::browser::check(&[
+        "fleet",
+        &format!("http://127.0.0.1:{}/", consoles[0]),
+        &want,
+        shots.to_str().unwrap(),
+    ]);
+}
+
+/// `seqrun ctl ACTION` on `lab/ROBOT` with a role's credentials of the fleet: its exit code.
+fn ctl_as(role: &str, robot: &str, router: u16, action: &str) -> (i32, String) {
+    let out = Command::new(BIN)
+        .args(["ctl", action, "--zenoh-config"])
+        .arg(format!("examples/fleet/{role}.json5"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args(["--prefix", &format!("lab/{robot}"), "--timeout", "3"])
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn driver(role: &str, robot: &str, router: u16) -> Peer {
+    let mut c = Command::new(python());
+    c.args(["examples/robot_driver.py", "--zenoh-config"])
+        .arg(format!("examples/fleet/{role}.json5"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args([
+            "--prefix",
+            &format!("lab/{robot}"),
+            "--hz",
+            "0",
+            "--image",
+            "3x8x8",
+        ]);
+    start(c, "robot driver", "robot_driver: answering")
+}
+
+#[test]
+fn a_driver_with_another_robots_credentials_cannot_answer_its_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let rport = free_port();
+    let _router = router(rport, &["--config", "examples/fleet/router.json5"]);
+    let r2 = |trace: &std::path::Path, timeout: &str| {
+        Command::new(BIN)
+            .args([
+                "run",
+                "tasks/candy.yaml",
+                "--vla",
+                "sim",
+                "--robot",
+                "zenoh",
+            ])
+            .args(["--zenoh-config", "examples/fleet/engine-r2.json5"])
+            .args(["--connect", &format!("tcp/127.0.0.1:{rport}")])
+            .args(["--prefix", "lab/r2", "--connect-timeout", timeout])
+            .args(["--sim-stall", "gummies", "-q", "--trace"])
+            .arg(trace)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+
+    // r1's driver, declaring r2's keys: the router does not let its queryables through, so r2's
+    // engine finds no robot.
+    let rogue = driver("robot-r1", "r2", rport);
+    let trace = dir.path().join("rogue.jsonl");
+    let out = r2(&trace, "3").wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(err.contains("lab/r2/robot/"), "{err}");
+    drop(rogue);
+
+    // r2's own driver: the engine runs, and only r2's operator may act on it.
+    let _own = driver("robot-r2", "r2", rport);
+    let trace = dir.path().join("r2.jsonl");
+    let mut engine = Peer {
+        child: r2(&trace, "10"),
+        name: "engine r2".into(),
+    };
+    wait_lines(&trace, 2);
+    let (code, err) = ctl_as("operator-r1", "r2", rport, "done");
+    assert_eq!(code, 3, "r1's operator acted on r2: {err}");
+    let (code, err) = ctl_as("operator-r2", "r2", rport, "done");
+    assert_eq!(code, 0, "{err}");
+    let status = wait_exit(&mut engine.child, 60);
+    let ev = events(&trace);
+    assert_eq!(status.code(), Some(0), "{:?}", ev.last());
+    let ops: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["event"] == "operator")
+        .map(|e| e["action"].as_str().unwrap())
+        .collect();
+    assert_eq!(ops, ["done"]);
+}
