@@ -241,6 +241,25 @@ async fn querier(
         .map_err(|e| PeerError::Zenoh(e.to_string()))
 }
 
+/// The VLA's querier: every server declaring the key is asked, and the first good answer is
+/// taken as it comes. With zenoh's defaults a query goes to one of several servers on a key
+/// (its choice), so a hung one would time out every request routed to it; and replies would
+/// be held until every server asked had answered.
+async fn vla_querier(
+    session: &Session,
+    key: String,
+    timeout: Duration,
+) -> Result<Querier<'static>, PeerError> {
+    session
+        .declare_querier(key)
+        .timeout(timeout)
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .await
+        .map_err(|e| PeerError::Zenoh(e.to_string()))
+}
+
 /// Waits until some queryable matches the querier, up to `deadline`.
 async fn wait_for(
     session: &Session,
@@ -337,7 +356,7 @@ impl ZenohVla {
         tracer: Tracer,
         clock: WallClock,
     ) -> Result<Self, PeerError> {
-        let q = querier(
+        let q = vla_querier(
             session,
             key(&opts.prefix, "vla/infer"),
             opts.request_timeout,
@@ -394,10 +413,20 @@ impl Vla for ZenohVla {
         });
         // If the engine gives up on this request (its reply timeout) the entry stays behind,
         // and a reply that comes later is counted as late.
-        let first = match self.outstanding.back() {
-            Some(o) => o.replies.recv_async().await.ok(),
-            None => None,
-        };
+        // The first good reply; an error reply only when no server answers otherwise (another
+        // replica may still answer after one reported an error).
+        let mut first = None;
+        if let Some(o) = self.outstanding.back() {
+            while let Ok(reply) = o.replies.recv_async().await {
+                let ok = reply.result().is_ok();
+                if ok || first.is_none() {
+                    first = Some(reply);
+                }
+                if ok {
+                    break;
+                }
+            }
+        }
         self.outstanding.pop_back();
         let Some(reply) = first else {
             // zenoh closes the channel when its query timeout passes without a reply.

@@ -422,3 +422,84 @@ fn a_driver_with_another_robots_credentials_cannot_answer_its_keys() {
         .collect();
     assert_eq!(ops, ["done"]);
 }
+
+/// A reference VLA server over zenoh, one of several on `lab/r1`, named in its replies.
+fn zenoh_replica(name: &str, router: u16) -> Peer {
+    let mut c = Command::new(python());
+    c.args(["examples/vla_server.py", "--name", name])
+        .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args([
+            "--prefix",
+            "lab/r1",
+            "--schedule",
+            "0.9*5,0.1",
+            "--delay",
+            "0.05",
+        ]);
+    start(c, "VLA server", "vla_server: answering")
+}
+
+#[test]
+fn replicas_over_zenoh_a_hung_one_or_a_dead_one_costs_the_run_nothing() {
+    for signal in ["STOP", "KILL"] {
+        let dir = tempfile::tempdir().unwrap();
+        let rport = free_port();
+        let _router = router(rport, &[]);
+        let mut a = zenoh_replica("a", rport);
+        let _b = zenoh_replica("b", rport);
+        let trace = dir.path().join("t.jsonl");
+        let mut engine = Command::new(BIN)
+            .args([
+                "run",
+                "tasks/candy.yaml",
+                "--vla",
+                "zenoh",
+                "--robot",
+                "sim",
+            ])
+            .args(["--connect", &format!("tcp/127.0.0.1:{rport}")])
+            .args(["--zenoh-mode", "client", "--prefix", "lab/r1"])
+            .args([
+                "--request-timeout",
+                "2",
+                "--sim-pace",
+                PACE,
+                "-q",
+                "--trace",
+            ])
+            .arg(&trace)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // A third of the way through (candy takes 36 inferences), one replica stops answering.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while std::fs::read_to_string(&trace).map_or(0, |s| s.matches("\"inference\"").count()) < 12
+        {
+            assert!(Instant::now() < deadline, "the run did not get going");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let pid = a.child.id().to_string();
+        let _ = Command::new("kill")
+            .args([&format!("-{signal}"), &pid])
+            .status();
+        let status = wait_exit(&mut engine, 60);
+        let ev = events(&trace);
+        assert_eq!(status.code(), Some(0), "{signal}: {:?}", ev.last());
+        let replicas: String = ev
+            .iter()
+            .filter(|e| e["event"] == "inference")
+            .map(|e| e["reply"]["replica"].as_str().unwrap())
+            .collect();
+        eprintln!("{signal}: replies by replica {replicas}");
+        // Every server on the key is asked and the first answer taken: no request waits for
+        // the one that stopped, none times out.
+        let faults: Vec<_> = ev.iter().filter(|e| e["event"] == "fault").collect();
+        assert!(faults.is_empty(), "{signal}: {faults:?}");
+        assert!(replicas.ends_with("bbbbbbbbbb"), "{signal}: {replicas}");
+        if signal == "STOP" {
+            let _ = Command::new("kill").args(["-CONT", &pid]).status();
+        }
+        let _ = a.child.kill();
+    }
+}
