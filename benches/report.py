@@ -369,6 +369,81 @@ def detector_section(rows, date):
     return out
 
 
+FLEET_TITLE = "A fleet on Ray Serve, on loopback"
+FLEET_SPEEDUP = 1.5
+
+
+def fleet_rows(seqrun):
+    """`seqrun bench fleet --json`: starts examples/fleet/serve_vla.py per configuration."""
+    return json.loads(run([seqrun, "bench", "fleet", "--json"], capture_output=True, text=True).stdout)
+
+
+def fleet_targets(rows):
+    """(target, figure, met) of the fleet: p99 at 8 robots lower with 2 replicas than with 1,
+    and batching raising throughput at 8 robots by at least FLEET_SPEEDUP."""
+    at = {(r["replicas"], r["batching"], r["robots"]): r for r in rows}
+    out = []
+    for batching in (False, True):
+        one, two = at.get((1, batching, 8)), at.get((2, batching, 8))
+        if one and two:
+            out.append((f"fleet: p99 latency at 8 robots lower with 2 replicas than with 1 "
+                        f"({'with' if batching else 'without'} batching)",
+                        f"{two['p99_ms']:.0f} ms vs {one['p99_ms']:.0f} ms", two["p99_ms"] < one["p99_ms"]))
+    for replicas in (1, 2):
+        plain, batched = at.get((replicas, False, 8)), at.get((replicas, True, 8))
+        if plain and batched:
+            r = batched["per_second"] / plain["per_second"]
+            out.append((f"fleet: batching raises throughput at 8 robots ≥ {FLEET_SPEEDUP}× "
+                        f"({replicas} replica{'s' if replicas > 1 else ''})",
+                        f"{r:.2f}× ({plain['per_second']:.1f}/s → {batched['per_second']:.1f}/s)",
+                        r >= FLEET_SPEEDUP))
+    return out
+
+
+def fleet_section(rows, date):
+    out = [f"## {FLEET_TITLE}\n"]
+    out.append(f"`seqrun bench fleet` on {date}: for each configuration it starts "
+               "`examples/fleet/serve_vla.py` (a local Ray, the `Policy` deployment with that many "
+               "replicas, `@serve.batch(max_batch_size=8, batch_wait_timeout_s=0.01)` or batches of "
+               "one, behind the openpi-protocol gateway), then 1, 2, 4 and 8 robots ask it at once "
+               "through the engine's openpi adapter for 6 s after a second of warm-up, each asking "
+               "again as soon as its reply came (the load of pipelined inference). Cost model, "
+               "stated: 60 ms per batch plus 8 ms per observation in it, one batch at a time per "
+               "replica (`asyncio.sleep`, as a GPU's time). Each observation: 14 state values and "
+               "three 48×64 cameras. Latency is the robot's, request to reply: the model's time, "
+               "the queue, the gateway and Ray's two hops.\n")
+    for name, value, ok in fleet_targets(rows):
+        out.append(f"- {name}: {value}, {verdict(ok)}")
+    out.append("")
+    out.append("| replicas | batching | robots | inferences/s | p50 | p99 | mean batch | faults |\n"
+               "|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        out.append(f"| {r['replicas']} | {'yes' if r['batching'] else 'no'} | {r['robots']} | "
+                   f"{r['per_second']:.1f} | {r['p50_ms']:.0f} ms | {r['p99_ms']:.0f} ms | "
+                   f"{r['mean_batch']:.2f} | {r['faults']} |")
+    out.append("")
+    out.append("A replica without batching serves one robot at its cost (68 ms: about 13 inferences/s "
+               "whatever the number of robots), so its latency grows with the queue; a second "
+               "replica halves the queue. With batching a replica answers several robots for little "
+               "more than one, but the robots fall into groups (a group's requests come back while "
+               "another's batch runs), so a replica's batches hold about half its robots, and Serve's router, spreading requests over two replicas, makes them smaller still.\n")
+    return out
+
+
+def splice_targets(path, rows):
+    """Replaces the fleet rows of the Targets table of the Markdown file at `path`."""
+    with open(path) as f:
+        lines = f.read().split("\n")
+    start = lines.index("## Targets")
+    head = next(i for i in range(start, len(lines)) if lines[i].startswith("| target |"))
+    end = next(i for i in range(head, len(lines)) if not lines[i].startswith("|"))
+    kept = [line for line in lines[head:end] if not line.startswith("| fleet:")]
+    new = kept + [f"| {n} | {v} | {verdict(ok)} |" for n, v, ok in rows]
+    lines[head:end] = new
+    with open(path, "w") as f:
+        f.write("\n".join(lines))
+
+
 def splice(path, title, lines):
     """Replaces the section `title` of the Markdown file at `path` (or appends it)."""
     with open(path) as f:
@@ -387,7 +462,7 @@ def splice(path, title, lines):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--only", choices=["parallel", "accuracy", "detector"],
+    ap.add_argument("--only", choices=["parallel", "accuracy", "detector", "fleet"],
                     help="run one study and replace its section of the file, keeping the rest")
     ap.add_argument("--no-shm", action="store_true", help="skip the shared-memory build")
     ap.add_argument("--out", default=os.path.join(ROOT, "BENCHMARKS.md"))
@@ -407,6 +482,14 @@ def main():
         accuracy = json.loads(run([seqrun, "bench", "accuracy", "tasks/candy.yaml", "--seeds", "1000",
                                    "--json"], capture_output=True, text=True).stdout)
         splice(args.out, "Transition accuracy on the simulator", accuracy_section(accuracy))
+        print(f"updated {args.out}", file=sys.stderr)
+        return
+
+    if args.only == "fleet":
+        run(["cargo", "build", "--release", "--locked"])
+        rows = fleet_rows(os.path.join(ROOT, "target", "release", "seqrun"))
+        splice(args.out, FLEET_TITLE, fleet_section(rows, machine()["date"]))
+        splice_targets(args.out, fleet_targets(rows))
         print(f"updated {args.out}", file=sys.stderr)
         return
 
@@ -437,6 +520,7 @@ def main():
             capture_output=True, text=True).stdout)
     parallel_z = parallel_zenoh(seqrun)
     detector = detector_rows()
+    fleet = fleet_rows(seqrun)
     f = load_figures()
     m = machine()
 
@@ -452,7 +536,7 @@ def main():
     w("```sh\npython3 benches/report.py\n```\n")
     w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
       "transport`, `cargo bench --bench transport --features shm`, `seqrun bench stop "
-      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`, `seqrun bench parallel`, "
+      "tasks/candy.yaml`, `seqrun bench accuracy tasks/candy.yaml`, `seqrun bench flow`, `seqrun bench parallel`, `seqrun bench fleet`, "
       "`RAYON_NUM_THREADS=1 cargo run --release --example detector_cost`. The cargo benchmarks use "
       "criterion for their estimates and then time each iteration on its own for the median "
       "and 99th percentile below.\n")
@@ -512,6 +596,7 @@ def main():
         targets.append(("same host, shared memory: 2.76 MB per step ≤ 0.5 ms",
                         fmt_time(shm["median_ns"]), shm["median_ns"] <= 0.5e6, "shm"))
     w("## Targets\n")
+    targets += [(n, v, ok, None) for n, v, ok in fleet_targets(fleet)]
     w("| target | this run | |\n|---|---|---|")
     for name, value, ok, _ in targets:
         w(f"| {name} | {value} | {verdict(ok)} |")
@@ -581,6 +666,7 @@ def main():
     out.extend(flow_section(flow, 500))
     out.extend(parallel_section(parallel, parallel_z))
     out.extend(detector_section(detector, m["date"]))
+    out.extend(fleet_section(fleet, m["date"]))
     with open(args.out, "w") as fh:
         fh.write("\n".join(out))
     print(f"wrote {args.out}", file=sys.stderr)

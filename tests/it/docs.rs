@@ -181,12 +181,13 @@ fn documented_commands() -> Vec<(String, String)> {
 fn verb_and_flags(line: &str) -> (Vec<String>, Vec<String>) {
     const VERBS: &[&str] = &[
         "run", "check", "graph", "schema", "analyze", "sweep", "plot", "report", "resume", "sim",
-        "head", "bench", "test", "ctl",
+        "head", "bench", "test", "ctl", "fleet", "router",
     ];
     const SUBVERBS: &[(&str, &[&str])] = &[
         ("sim", &["serve", "record"]),
         ("head", &["fit"]),
-        ("bench", &["stop", "accuracy", "flow", "parallel"]),
+        ("bench", &["stop", "accuracy", "flow", "parallel", "fleet"]),
+        ("fleet", &["status"]),
     ];
     // The command ends at a pipe, a redirection, a comment or the next command.
     let cut = line

@@ -503,3 +503,44 @@ fn replicas_over_zenoh_a_hung_one_or_a_dead_one_costs_the_run_nothing() {
         let _ = a.child.kill();
     }
 }
+
+#[test]
+fn a_runs_status_follows_its_events_stage_by_stage_to_its_outcome() {
+    use seqrun::trace::{Event, RunStatus};
+    let r = run("tasks/candy.yaml", seed(0));
+    // Midway: the third stage started and was asked once.
+    let third = r
+        .events
+        .iter()
+        .position(|e| matches!(e, Event::StageStarted { index: 3, .. }))
+        .unwrap();
+    let asked = third
+        + r.events[third..]
+            .iter()
+            .position(|e| matches!(e, Event::Inference { .. }))
+            .unwrap();
+    let mid = RunStatus::of(&r.events[..=asked]);
+    assert_eq!(
+        (mid.task.as_str(), mid.stages, mid.completed),
+        ("candy", 6, 2)
+    );
+    assert_eq!(mid.outcome, None);
+    let s = mid.stage.as_ref().unwrap();
+    assert_eq!(
+        (s.id.as_str(), s.index, s.of, s.attempt),
+        ("kinder#2", 3, 6, 1)
+    );
+    assert_eq!(s.prompt, "Pick up the kinder");
+    let Event::Inference { p, t_ms, .. } = &r.events[asked] else {
+        unreachable!()
+    };
+    assert_eq!((s.p, mid.t_ms), (Some(*p), *t_ms));
+    // At the end: the outcome, every stage completed, none running.
+    let end = RunStatus::of(&r.events);
+    assert_eq!(end.outcome.as_deref(), Some("success"));
+    assert_eq!(end.completed, 6);
+    assert!(end.stage.is_none());
+    // It travels as JSON (the engine's `<prefix>/status`) and comes back the same.
+    let back: RunStatus = serde_json::from_str(&serde_json::to_string(&mid).unwrap()).unwrap();
+    assert_eq!(back, mid);
+}
