@@ -7,7 +7,8 @@ both phases are well represented), then `seqrun head fit ... --detector --settle
 written where `demo.py --gate detector` looks for it. `--settle`: a frame is fitted as done only
 once the reward has held the stage's level for that long, so the detector says done about that
 much later and its errors near the boundary (a gripper closing on the cube looks much like one
-that has lifted it) do not make it leave a stage early.
+that has lifted it) do not make it leave a stage early; repeat it with `PROMPT=SECONDS` for a
+prompt of its own (`--settle 1 --settle "Insert the peg into the socket=0.3"`).
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
@@ -45,8 +46,9 @@ def main():
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
     ap.add_argument("--epochs", type=int, default=15)
-    ap.add_argument("--settle", type=float, default=1.0,
-                    help="a frame counts as done once the reward has held the stage's level this many seconds")
+    ap.add_argument("--settle", action="append", metavar="[PROMPT=]SECONDS",
+                    help="a frame counts as done once the reward has held the stage's level this many seconds; "
+                         "repeatable, with PROMPT= for one prompt's (default 1)")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -70,7 +72,8 @@ def main():
                       f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
         datasets = sorted(glob.glob(os.path.join(data, "seed-*")), key=lambda d: int(d.rsplit("-", 1)[1]))
         fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
-               "--epochs", str(args.epochs), "--seed", str(args.fit_seed), "--settle", str(args.settle), "-o", output]
+               "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
+               *[a for s in (args.settle or ["1"]) for a in ("--settle", s)], "-o", output]
         print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]), flush=True)
         return subprocess.run(fit).returncode
     finally:
