@@ -238,16 +238,8 @@ pub fn fleet(a: FleetArgs) -> u8 {
         eprintln!("error: --seconds must be a positive number");
         return EXIT_INVALID;
     }
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_NOT_SUCCESS;
-        }
+    let Some(rt) = super::runtime() else {
+        return EXIT_NOT_SUCCESS;
     };
     if !(a.think_ms.is_finite() && a.think_ms >= 0.0) {
         eprintln!("error: --think-ms must be a number of milliseconds, 0 or more");

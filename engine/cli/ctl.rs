@@ -83,16 +83,8 @@ pub fn ctl(a: CtlArgs) -> u8 {
             request[k] = v.clone().into();
         }
     }
-    let rt = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => rt,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_NOT_SUCCESS;
-        }
+    let Some(rt) = super::runtime() else {
+        return EXIT_NOT_SUCCESS;
     };
     rt.block_on(async {
         let session = match peer::open(&opts).await {

@@ -5,7 +5,7 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Duration;
 
-use super::{EXIT_INVALID, EXIT_OK, EXIT_UNREACHABLE};
+use super::{EXIT_INVALID, EXIT_NOT_SUCCESS, EXIT_OK, EXIT_UNREACHABLE, runtime};
 use crate::transport::fleet::{Engine, Fleet};
 use crate::transport::peer::{self, PeerError, PeerOptions};
 
@@ -52,20 +52,6 @@ pub struct StatusArgs {
     every: f64,
 }
 
-fn runtime() -> Option<tokio::runtime::Runtime> {
-    match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
-        Ok(rt) => Some(rt),
-        Err(e) => {
-            eprintln!("error: {e}");
-            None
-        }
-    }
-}
-
 pub fn router(a: RouterArgs) -> u8 {
     let cfg = match peer::router_config(&a.listen, a.config.as_deref()) {
         Ok(c) => c,
@@ -75,7 +61,7 @@ pub fn router(a: RouterArgs) -> u8 {
         }
     };
     let Some(rt) = runtime() else {
-        return EXIT_UNREACHABLE;
+        return EXIT_NOT_SUCCESS;
     };
     rt.block_on(async {
         let session = match zenoh::open(cfg).await {
@@ -138,7 +124,7 @@ pub fn fleet(c: FleetCmd) -> u8 {
         mode: Some(a.zenoh_mode),
     };
     let Some(rt) = runtime() else {
-        return EXIT_UNREACHABLE;
+        return EXIT_NOT_SUCCESS;
     };
     rt.block_on(async {
         let session = match peer::open(&opts).await {

@@ -348,6 +348,22 @@ enum GraphFormat {
     Mermaid,
 }
 
+/// The runtime of a command that talks to peers (`ctl`, `fleet`, `router`, `bench fleet`);
+/// `None`, with the error printed, when the system gives none.
+fn runtime() -> Option<tokio::runtime::Runtime> {
+    match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => Some(rt),
+        Err(e) => {
+            eprintln!("error: {e}");
+            None
+        }
+    }
+}
+
 /// `seqrun TASK ...` means `seqrun run TASK ...`: anything first that is not a verb (read from
 /// the parser itself, so that a new verb is never taken for a task file).
 fn with_default_verb(mut args: Vec<String>) -> Vec<String> {
