@@ -112,11 +112,16 @@ fn engine(task: &str, robot: &str, router: u16, vla: u16, trace: &std::path::Pat
 }
 
 fn fleet_status(router: u16) -> Vec<serde_json::Value> {
+    fleet_status_with(router, &[])
+}
+
+fn fleet_status_with(router: u16, extra: &[&str]) -> Vec<serde_json::Value> {
     let out = Command::new(BIN)
         .args([
             "fleet", "status", "--json", "--prefix", "lab", "--wait", "2",
         ])
         .args(["--connect", &format!("tcp/127.0.0.1:{router}")])
+        .args(extra)
         .output()
         .unwrap();
     assert!(
@@ -408,6 +413,13 @@ fn a_driver_with_another_robots_credentials_cannot_answer_its_keys() {
         name: "engine r2".into(),
     };
     wait_lines(&trace, 2);
+    // The fleet's watcher sees r2's run; a driver's credentials see nothing of it.
+    let seen = fleet_status_with(rport, &["--zenoh-config", "examples/fleet/fleet.json5"]);
+    assert_eq!(seen.len(), 1, "{seen:?}");
+    assert_eq!(seen[0]["prefix"], "lab/r2");
+    assert_eq!(seen[0]["stage"]["id"], "gummies");
+    let unseen = fleet_status_with(rport, &["--zenoh-config", "examples/fleet/robot-r1.json5"]);
+    assert!(unseen.is_empty(), "{unseen:?}");
     let (code, err) = ctl_as("operator-r1", "r2", rport, "done");
     assert_eq!(code, 3, "r1's operator acted on r2: {err}");
     let (code, err) = ctl_as("operator-r2", "r2", rport, "done");
