@@ -2,9 +2,11 @@
 //! what `seqrun fleet status` and the console's fleet page show.
 //!
 //! A [`Fleet`] subscribes to `<prefix>/**/events` first, then asks `<prefix>/**/status` once,
-//! so that an engine found mid-run is there at once and no event between the two is lost: a
-//! status reply is taken only for an engine none of whose events were seen yet. From then on
-//! each engine's [`RunStatus`] is folded from its live events, as the engine folds its own.
+//! so that an engine already running is there at once and no event between the two is lost:
+//! the events that came before an engine's status reply are applied only if newer than it. An
+//! engine first found by its events later (it started after the watch) is asked for its status
+//! then, for its console's address. From then on each engine's [`RunStatus`] is folded from its
+//! live events, as the engine folds its own.
 //!
 //! Invariants: watching never sends anything to an engine but the one status query; a line
 //! that is not a trace event is skipped, never an error.
@@ -65,6 +67,15 @@ struct Rows {
 pub struct Fleet {
     rows: Arc<Mutex<Rows>>,
     _events: zenoh::pubsub::Subscriber<()>,
+    /// Asks each engine first found by its events for its status (its console, and what it
+    /// did before this watch began).
+    asking: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        self.asking.abort();
+    }
 }
 
 impl Fleet {
@@ -80,6 +91,8 @@ impl Fleet {
             ..Rows::default()
         }));
         let into = rows.clone();
+        let (newcomers, mut asked) = tokio::sync::mpsc::unbounded_channel::<String>();
+        let ask_later = newcomers.clone();
         let events = session
             .declare_subscriber(key(prefix, "**/events"))
             .callback(move |sample| {
@@ -102,7 +115,11 @@ impl Fleet {
                         .entry(engine.to_owned())
                         .or_default()
                         .push((t_ms, event)),
-                    None => rows.apply(engine, &event),
+                    None => {
+                        if rows.apply(engine, &event) {
+                            let _ = newcomers.send(engine.to_owned());
+                        }
+                    }
                 }
             })
             .await
@@ -157,16 +174,44 @@ impl Fleet {
                     }
                 }
             }
-            // Engines that did not answer: what their events say.
+            // Engines that did not answer (yet): what their events say, and asked again.
             for (engine, events) in early {
                 for (_, e) in events {
                     rows.apply(&engine, &e);
                 }
+                let _ = ask_later.send(engine);
             }
         }
+        let (from, into) = (session.clone(), rows.clone());
+        let asking = tokio::spawn(async move {
+            while let Some(engine) = asked.recv().await {
+                let Ok(replies) = from.get(key(&engine, "status")).timeout(wait).await else {
+                    continue;
+                };
+                while let Ok(reply) = replies.recv_async().await {
+                    let Some(r) = reply
+                        .result()
+                        .ok()
+                        .and_then(|s| s.payload().try_to_string().ok().map(|t| t.into_owned()))
+                        .and_then(|t| serde_json::from_str::<StatusReply>(&t).ok())
+                    else {
+                        continue;
+                    };
+                    let mut rows = into.lock().expect("fleet lock");
+                    if let Some(row) = rows.engines.get_mut(&r.prefix) {
+                        row.console = row.console.take().or(r.console);
+                        // Found mid-run: what its events so far could not say (the task).
+                        if row.status.task.is_empty() && r.status.t_ms >= row.status.t_ms {
+                            row.status = r.status;
+                        }
+                    }
+                }
+            }
+        });
         Ok(Fleet {
             rows,
             _events: events,
+            asking,
         })
     }
 
@@ -178,7 +223,9 @@ impl Fleet {
 }
 
 impl Rows {
-    fn apply(&mut self, engine: &str, event: &Event) {
+    /// Folds one event of `engine`; whether the engine is new.
+    fn apply(&mut self, engine: &str, event: &Event) -> bool {
+        let new = !self.engines.contains_key(engine);
         let row = self
             .engines
             .entry(engine.to_owned())
@@ -190,5 +237,6 @@ impl Rows {
             });
         row.status.apply(event);
         row.seen = Instant::now();
+        new
     }
 }

@@ -310,12 +310,13 @@ fn the_console_lists_the_fleet_and_links_each_engine_to_its_console() {
     let _router = router(rport, &[]);
     let consoles = [free_port(), free_port()];
     let traces = [dir.path().join("r1.jsonl"), dir.path().join("r2.jsonl")];
-    let _engines: Vec<Peer> = (0..2)
-        .map(|k| watched_engine(&format!("r{}", k + 1), rport, consoles[k], &traces[k]))
-        .collect();
-    for t in &traces {
-        wait_lines(t, 2);
-    }
+    // r2 starts after r1's console began watching: r1's fleet page finds it by its events,
+    // then asks it for its console.
+    let r1 = watched_engine("r1", rport, consoles[0], &traces[0]);
+    wait_lines(&traces[0], 2);
+    let r2 = watched_engine("r2", rport, consoles[1], &traces[1]);
+    wait_lines(&traces[1], 2);
+    let _engines = [r1, r2];
     // The table and --json agree with the page: both engines, running their first stage.
     let rows = fleet_status(rport);
     assert_eq!(rows.len(), 2, "{rows:?}");
