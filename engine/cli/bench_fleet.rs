@@ -81,7 +81,7 @@ impl Drop for Server {
     fn drop(&mut self) {
         let pid = self.0.id() as i32;
         // SIGTERM to the group (serve_vla.py shuts Ray down), then SIGKILL to what is left.
-        unsafe_kill(-pid, 15);
+        send_signal(-pid, 15);
         let deadline = Instant::now() + Duration::from_secs(15);
         while Instant::now() < deadline {
             if matches!(self.0.try_wait(), Ok(Some(_))) {
@@ -89,12 +89,13 @@ impl Drop for Server {
             }
             std::thread::sleep(Duration::from_millis(100));
         }
-        unsafe_kill(-pid, 9);
+        send_signal(-pid, 9);
         let _ = self.0.wait();
     }
 }
 
-fn unsafe_kill(pid: i32, signal: i32) {
+/// `kill -SIGNAL -- PID` (a negative pid: its process group); a process already gone is no error.
+fn send_signal(pid: i32, signal: i32) {
     let _ = Command::new("kill")
         .args([format!("-{signal}"), "--".into(), pid.to_string()])
         .stderr(Stdio::null())
