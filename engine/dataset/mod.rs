@@ -71,6 +71,10 @@ struct State {
     every: usize,
     robot_type: Option<String>,
     dof: usize,
+    /// Values of `observation.state`: the robot's `dof` positions and whatever it measures
+    /// besides, as its first recorded observation has them (later ones are cut or padded
+    /// with NaN to it); `None` until then.
+    state_dim: Option<usize>,
     tasks: Vec<String>,
     episodes: Vec<EpisodeMeta>,
     /// The stage attempts being recorded, in the order they started: one, or in a parallel
@@ -187,6 +191,7 @@ impl Recorder {
             every,
             robot_type,
             dof,
+            state_dim: None,
             tasks: Vec::new(),
             episodes: Vec::new(),
             open: Vec::new(),
@@ -293,6 +298,8 @@ impl Recorder {
             .unzip();
         let mut s = self.lock();
         let s = &mut *s;
+        let dof = s.dof;
+        s.state_dim.get_or_insert(dof.max(obs.state.len()));
         if s.cameras.is_empty() {
             s.cameras = obs
                 .images
@@ -469,6 +476,10 @@ impl TraceSink for Recorder {
 }
 
 impl State {
+    fn state_dim(&self) -> usize {
+        self.state_dim.unwrap_or(self.dof)
+    }
+
     /// Writes the attempts of `stage` (every one, for `None`) that have frames, and the
     /// metadata after them. Episodes are numbered in the order they are written.
     fn finish(&mut self, stage: Option<&str>) -> io::Result<()> {
@@ -586,10 +597,11 @@ impl State {
     /// `frames_batch` writes them.
     fn count(&mut self, ep: &Written<'_>, index: usize, from: usize) {
         let f64s = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<_>>();
+        let state_dim = self.state_dim();
         let s = &mut self.stats;
         for (i, f) in ep.frames.iter().enumerate() {
             let mut state = f64s(&f.state);
-            state.resize(self.dof, f64::NAN);
+            state.resize(state_dim, f64::NAN);
             s.add("observation.state", &state);
             for (k, (cam, _)) in self.cameras.iter().enumerate() {
                 if let Some(px) = f.pixels.get(k) {
@@ -646,7 +658,10 @@ impl State {
             fields.push(Field::new(name, col.data_type().clone(), false));
             columns.push(col);
         };
-        add("observation.state", floats(&|f| &f.state, dof)?);
+        add(
+            "observation.state",
+            floats(&|f| &f.state, self.state_dim())?,
+        );
         for (k, (cam, _)) in self.cameras.iter().enumerate() {
             let bytes = BinaryArray::from_iter_values(
                 ep.frames
@@ -818,7 +833,7 @@ impl State {
         let vector = |n: usize| json!({"dtype": "float32", "shape": [n], "names": null});
         let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
         let mut features = BTreeMap::new();
-        features.insert("observation.state".to_owned(), vector(self.dof));
+        features.insert("observation.state".to_owned(), vector(self.state_dim()));
         for (cam, [h, w]) in &self.cameras {
             features.insert(
                 format!("observation.images.{cam}"),

@@ -15,8 +15,19 @@ pub struct Image {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
+    /// The robot's `dof` positions, optionally followed by more values it measures (a
+    /// gripper's actual opening, forces): the safety rules read the positions, a detector
+    /// and a recording read them all.
     pub state: Vec<f32>,
     pub images: Vec<Image>,
+}
+
+impl Observation {
+    /// The state's first `dof` values, which the safety rules measure each step from; `None`
+    /// when the state is shorter (the rules then measure from home).
+    pub fn positions(&self, dof: usize) -> Option<&[f32]> {
+        self.state.get(..dof)
+    }
 }
 
 /// An action chunk: `horizon` rows of `dof` values, row-major.

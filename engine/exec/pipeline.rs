@@ -185,7 +185,7 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 Ok(Err(e)) => finish!(io.robot_failed(stage, &e, t0, &tally).await?, false),
             };
             sent = (io.clock.now(), rows);
-            let observed = (obs.state.len() == dof).then(|| obs.state.clone());
+            let observed = obs.positions(dof).map(<[f32]>::to_vec);
             // The detector scores the observation this request answers.
             let scored = detect(signal.as_ref(), &obs, &stage.prompt);
             let deadline = sent.0 + faults.reply_timeout;

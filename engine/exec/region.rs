@@ -188,8 +188,8 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         };
         // The arms hold where they are until their branch moves them.
         let start = match io.robot.observe().await {
-            Ok(o) if o.state.len() == g.robot.dof => o.state,
-            _ => g.robot.home.clone(),
+            Ok(o) => o.positions(g.robot.dof).unwrap_or(&g.robot.home).to_vec(),
+            Err(_) => g.robot.home.clone(),
         };
         let mut global = io.ctl.stop.clone();
         let (tracer, clock) = (io.tracer.clone(), io.clock.clone());

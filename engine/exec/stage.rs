@@ -111,11 +111,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     command.clear();
                     command.extend_from_slice(reply.actions.first(steps));
                     // The rules measure from the observed state; without a usable one, from home.
-                    let current = if obs.state.len() == dof {
-                        &obs.state
-                    } else {
-                        &self.graph.robot.home
-                    };
+                    let current = obs.positions(dof).unwrap_or(&self.graph.robot.home);
                     let interventions = guard.apply(current, &mut command);
                     let executed =
                         race(&mut self.io.ctl, self.io.robot.execute(&command, dof)).await;

@@ -149,19 +149,24 @@ pub fn by_stage(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Signals, Box<T
                     );
                 }
             }
-            let dof = graph.robot.dof;
-            if cfg.state_dim > dof {
+            let robot = &loaded.task.robot;
+            let values = robot.state_dim.map_or(graph.robot.dof, |v| v as usize);
+            if cfg.state_dim > values {
                 say(
                     "state".into(),
                     Diagnostic::new(
                         "detector-state",
                         format!(
-                            "the detector `{name}` reads {} state values, but the robot has {dof}",
+                            "the detector `{name}` reads {} state values, but the robot reports {values}",
                             cfg.state_dim
                         ),
                         at.span,
                         "fitted on another robot",
-                    ),
+                    )
+                    .with_help(format!(
+                        "a robot that reports more than its {} positions says how many values in `robot.state_dim`",
+                        graph.robot.dof
+                    )),
                 );
             }
             signals.insert(s.id.clone(), Signal::Detector(d.clone()));

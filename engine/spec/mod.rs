@@ -385,6 +385,14 @@ pub struct RobotSpec {
     /// says at its line that a detector reads a camera the robot does not have.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub cameras: Vec<String>,
+    /// Values of the state the robot reports, where it sends more than its `dof` positions:
+    /// the positions first (the safety rules measure from them), then what it measures besides
+    /// (a gripper's actual opening, forces), which a detector may read. At least `dof`;
+    /// `check` says at its line that a detector reads more state values than this [default:
+    /// `dof`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 1, max = 4096))]
+    pub state_dim: Option<u32>,
 }
 
 /// One arm: the action dimensions it owns and their limits.
@@ -476,7 +484,15 @@ pub mod fields {
         };
     }
     pub const DEFAULTS: &[&str] = SETTINGS;
-    pub const ROBOT: &[&str] = &["name", "dof", "arms", "home", "max_step", "cameras"];
+    pub const ROBOT: &[&str] = &[
+        "name",
+        "dof",
+        "arms",
+        "home",
+        "max_step",
+        "cameras",
+        "state_dim",
+    ];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
     pub const SUBTASK: &[&str] =
         with_settings!("id", "prompt", "arm", "repeat"; "outputs", "next", "recover");

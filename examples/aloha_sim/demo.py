@@ -81,11 +81,16 @@ def stop(procs):
             p.wait()
 
 
-def task_file(task, detector, tmp):
-    """The task file, or a copy of it that names the detector in its defaults."""
-    if detector is None:
+def task_file(task, detector, tmp, measured=False):
+    """The task file, or a copy of it that names the detector in its defaults (and, with the
+    driver's measured state, says that the robot reports 30 state values)."""
+    if detector is None and not measured:
         return TASKS[task]
-    text = open(TASKS[task]).read().replace("defaults:\n", f"defaults:\n  detector: {os.path.abspath(detector)}\n", 1)
+    text = open(TASKS[task]).read()
+    if detector is not None:
+        text = text.replace("defaults:\n", f"defaults:\n  detector: {os.path.abspath(detector)}\n", 1)
+    if measured:
+        text = text.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n", 1)
     path = os.path.join(tmp, f"{task}-detector.yaml")
     with open(path, "w") as f:
         f.write(text)
@@ -142,6 +147,8 @@ def episode(args, seed, task, tmp):
                   "--seed", str(seed), "--image", args.image, "--task", args.task]
     if args.gate == "budget":
         driver_cmd.append("--realtime")
+    if getattr(args, "measured_state", False):
+        driver_cmd.append("--measured-state")
     driver = start(driver_cmd, "aloha driver: answering")
     procs = [driver]
     try:
@@ -170,6 +177,8 @@ def episode(args, seed, task, tmp):
         t0 = time.time()
         done = subprocess.run(run + ["--trace", trace], capture_output=True, text=True)
         took = time.time() - t0
+        if not os.path.exists(trace):
+            raise RuntimeError(f"seed {seed}: seqrun wrote no trace (exit {done.returncode}): {done.stderr.strip()}")
         events = [json.loads(line) for line in open(trace) if line.strip()]
         state = env_state(dport)
     finally:
@@ -190,6 +199,8 @@ def main():
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="the expert aims a grasp of the insertion beside its part with probability P")
+    ap.add_argument("--measured-state", action="store_true",
+                    help="the driver reports what the robot measures after the 16 commanded values (driver.py)")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
     ap.add_argument("--traces", help="keep each episode's trace as DIR/seed-N.jsonl")
@@ -203,7 +214,7 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     successes, early, late, times = 0, 0, [], []
     with tempfile.TemporaryDirectory() as tmp:
-        task = task_file(args.task, args.detector if args.gate == "detector" else None, tmp)
+        task = task_file(args.task, args.detector if args.gate == "detector" else None, tmp, args.measured_state)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             done, events, state, took = episode(args, seed, task, tmp)
             stages = judge(events)

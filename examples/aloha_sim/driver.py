@@ -60,6 +60,9 @@ def main():
     ap.add_argument("--image", default="96x128", help="camera image size HxW")
     ap.add_argument("--realtime", action="store_true", help="take each action's 20 ms on the wall clock")
     ap.add_argument("--frames", help="save the top camera at every home (one frame per stage) in this directory")
+    ap.add_argument("--measured-state", action="store_true",
+                    help="report the 14 values a real ALOHA measures after the 16 commanded (the task file then says "
+                         "`state_dim: 30`)")
     args = ap.parse_args()
     h, w = (int(x) for x in args.image.split("x"))
     scene = Scene(args.seed, args.task)
@@ -149,7 +152,10 @@ def main():
 
     def observation():
         images = {name: np.ascontiguousarray(scene.render(cam, h, w).transpose(2, 0, 1)) for name, cam in CAMERAS.items()}
-        return {"state": scene.command.astype(np.float32), "images": images}
+        # The command (the positions the engine's rules measure from), and with
+        # --measured-state what the robot measures after it (scene.py).
+        state = np.concatenate([scene.command, scene.qpos()]) if args.measured_state else scene.command
+        return {"state": state.astype(np.float32), "images": images}
 
     def execute(msg):
         actions = np.asarray(msg["actions"], dtype=np.float64)

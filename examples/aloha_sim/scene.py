@@ -5,7 +5,9 @@ Action space (16 values, the one `transfer.yaml` describes): for the left arm th
 the gripper's target position (x, y, z in metres), its orientation (a unit quaternion w, x, y,
 z) and the gripper (0 closed, 1 open) — gym-aloha's end-effector (mocap) scene. The state the
 driver reports is the same 16 values as last commanded, so the engine's safety rules measure
-each step from it.
+each step from it; with `driver.py --measured-state` they are followed by the 14 values a real
+ALOHA reports (`Scene.qpos`: per arm six joint angles and the gripper's measured opening), which
+the rules leave alone (a gripper closed on a part stops short of closed).
 
 The expert's plans are time-indexed waypoints (50 Hz steps) from the state at a stage's start,
 which the expert reads from the driver: a privileged oracle, not a model.
@@ -167,6 +169,11 @@ class Scene:
         socket_on_table = any((g, "table") in pairs for g in SOCKET)
         right = ("red_peg", "vx300s_right/10_right_gripper_finger") in pairs
         return {"left": left and not socket_on_table, "right": right and ("red_peg", "table") not in pairs}
+
+    def qpos(self):
+        """gym-aloha's own observation of the robot (14 values: per arm, six joint angles and
+        the gripper's opening as measured, normalised)."""
+        return self.env.task.get_qpos(self.physics)
 
     def achieved(self, prompt):
         """Whether the work of the stage with this prompt is done in the scene now (`done`)."""

@@ -49,6 +49,9 @@ def main():
     ap.add_argument("--settle", action="append", metavar="[PROMPT=]SECONDS",
                     help="a frame counts as done once the reward has held the stage's level this many seconds; "
                          "repeatable, with PROMPT= for one prompt's (default 1)")
+    ap.add_argument("--measured-state", action="store_true",
+                    help="record the state the robot measures too (driver.py --measured-state): the detector reads 30 "
+                         "values; gate it with demo.py --measured-state")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -63,10 +66,11 @@ def main():
     try:
         rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss)
+                                 miss=args.miss, measured_state=args.measured_state)
         with tempfile.TemporaryDirectory() as tmp:
+            task = demo.task_file(args.task, None, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
-                done, events, state, took = demo.episode(rec, seed, demo.TASKS[args.task], tmp)
+                done, events, state, took = demo.episode(rec, seed, task, tmp)
                 success = bool(state and state["success"])
                 print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
                       f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)

@@ -18,6 +18,10 @@ fn driver_sized(port: u16, seed: u32, image: &str) -> Peer {
 }
 
 fn driver_of(task: &str, port: u16, seed: u32, image: &str) -> Peer {
+    driver_with(task, port, seed, image, &[])
+}
+
+fn driver_with(task: &str, port: u16, seed: u32, image: &str, extra: &[&str]) -> Peer {
     let mut cmd = Command::new(python());
     cmd.args(["examples/aloha_sim/driver.py", "--listen"])
         .arg(format!("tcp/127.0.0.1:{port}"))
@@ -28,7 +32,8 @@ fn driver_of(task: &str, port: u16, seed: u32, image: &str) -> Peer {
             image,
             "--task",
             task,
-        ]);
+        ])
+        .args(extra);
     start(
         cmd,
         "examples/aloha_sim/driver.py",
@@ -184,10 +189,11 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
 #[test]
 fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() {
     // The oracle holds on a second after each step succeeded, so each episode has done frames;
-    // every 5th executed step is a frame, rendered by the driver as it steps.
+    // every 5th executed step is a frame, rendered by the driver as it steps. The driver
+    // reports what the robot measures after its 16 positions, and the recording keeps it.
     let dir = tempfile::tempdir().unwrap();
     let (dport, eport) = (free_port(), free_port());
-    let _driver = driver(dport, 0);
+    let _driver = driver_with("transfer", dport, 0, "96x128", &["--measured-state"]);
     let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
     let trace = dir.path().join("t.jsonl");
     let ds = dir.path().join("ds");
@@ -211,6 +217,7 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
          t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
          info = json.load(open('{d}/meta/info.json'))\n\
          out = {{'fps': info['fps'], 'sources': sorted(set(t['subtask.label_source']))}}\n\
+         out['state'] = [info['features']['observation.state']['shape'], sorted(set(map(len, t['observation.state'])))]\n\
          for e in (0, 1):\n\
          \x20   labels = [l for l, i in zip(t['subtask.in_progress'], t['episode_index']) if i == e]\n\
          \x20   out[e] = [len(labels), labels.index(0), sum(labels)]\n\
@@ -221,6 +228,9 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
         serde_json::from_str(crate::common::python_script(&script).trim()).unwrap();
     assert_eq!(got["fps"], 10.0);
     assert_eq!(got["sources"], serde_json::json!(["truth"]));
+    // The whole state the driver reports, wider than the robot's 16 positions: what it measures
+    // (per arm six joint angles and the gripper's opening) is recorded too.
+    assert_eq!(got["state"], serde_json::json!([[30], [30]]));
     let summaries: Vec<&serde_json::Value> = ev
         .iter()
         .filter(|e| e["event"] == "truth" && e.get("detail").is_some())

@@ -469,3 +469,81 @@ fn the_shipped_mujoco_detector_serves_the_transfer_task() {
     let (code, out) = check(path.to_str().unwrap());
     assert_eq!(code, Some(0), "{out}");
 }
+
+#[test]
+fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_state() {
+    // `driver.py --measured-state` reports the 16 commanded values, then the 14 the robot
+    // measures; a task file says so with `state_dim: 30`. A detector reading all 30 is accepted
+    // there, and refused at the line naming it where the robot reports only its 16 positions.
+    // The shipped detector, fitted on the 16 alone, reads the first 16 and serves either.
+    use candle_core::{Device, Tensor};
+    use seqrun::signal::detector::{Config, Net};
+    let prompts = [
+        "Pick up the socket with the left arm",
+        "Pick up the peg with the right arm",
+        "Insert the peg into the socket",
+    ];
+    let cameras = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
+    let cfg = Config::new(
+        [8, 8],
+        cameras.map(String::from).to_vec(),
+        30,
+        prompts.map(String::from).to_vec(),
+        vec!["p".into()],
+    );
+    let params = cfg
+        .tensors()
+        .into_iter()
+        .map(|(_, shape)| Tensor::zeros(shape, candle_core::DType::F32, &Device::Cpu).unwrap())
+        .collect();
+    let tmp = tempfile::tempdir().unwrap();
+    let wide = tmp.path().join("wide.safetensors");
+    seqrun::signal::Detector::new(
+        cfg,
+        Net {
+            params,
+            encoder: None,
+        },
+    )
+    .unwrap()
+    .save(&wide)
+    .unwrap();
+    let shipped =
+        std::fs::canonicalize("examples/aloha_sim/detectors/insertion.safetensors").unwrap();
+    assert_eq!(
+        seqrun::signal::Detector::load(&shipped)
+            .unwrap()
+            .config()
+            .state_dim,
+        16
+    );
+    let bare = std::fs::read_to_string("examples/aloha_sim/insertion.yaml").unwrap();
+    let yaml = bare.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n");
+    assert!(yaml.contains("  state_dim: 30\n"));
+    let path = tmp.path().join("insertion.yaml");
+    let with = |det: &Path, text: &str| {
+        let task = text.replace(
+            "defaults:\n",
+            &format!("defaults:\n  detector: {}\n", det.display()),
+        );
+        std::fs::write(&path, &task).unwrap();
+        let (code, out) = check(path.to_str().unwrap());
+        (code, out, task)
+    };
+    for (det, text) in [(&wide, &yaml), (&shipped, &yaml), (&shipped, &bare)] {
+        let (code, out, _) = with(det, text);
+        assert_eq!(code, Some(0), "{}: {out}", det.display());
+    }
+    let (code, out, task) = with(&wide, &bare);
+    assert_eq!(code, Some(2), "{out}");
+    let at = format!(
+        "insertion.yaml:{}:",
+        task.lines().position(|l| l.contains("detector:")).unwrap() + 1
+    );
+    assert!(
+        out.lines()
+            .any(|l| l.contains(&at)
+                && l.contains("reads 30 state values, but the robot reports 16")),
+        "{out}"
+    );
+}

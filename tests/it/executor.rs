@@ -97,12 +97,13 @@ struct Recorder {
     log: Arc<Mutex<Vec<String>>>,
     clock: TestClock,
     fail_execute_on: Option<f32>,
+    state: Vec<f32>,
 }
 
 impl Robot for Recorder {
     async fn observe(&mut self) -> Result<Observation, RobotError> {
         Ok(Observation {
-            state: vec![0.0; 2],
+            state: self.state.clone(),
             images: vec![],
         })
     }
@@ -144,6 +145,18 @@ fn run_with(
     extra_sink: Option<Box<dyn FnOnce(Tracer) -> Tracer>>,
     stop: Option<tokio::sync::watch::Receiver<Option<StopRequest>>>,
 ) -> Harness {
+    run_observing(g, replies, fail_execute_on, extra_sink, stop, vec![0.0; 2])
+}
+
+/// `run_with` against a robot whose observed state is `state`.
+fn run_observing(
+    g: &TaskGraph,
+    replies: Vec<Result<Reply, VlaError>>,
+    fail_execute_on: Option<f32>,
+    extra_sink: Option<Box<dyn FnOnce(Tracer) -> Tracer>>,
+    stop: Option<tokio::sync::watch::Receiver<Option<StopRequest>>>,
+    state: Vec<f32>,
+) -> Harness {
     let clock = TestClock::default();
     let log = Arc::new(Mutex::new(Vec::new()));
     let prompts = Arc::new(Mutex::new(Vec::new()));
@@ -156,6 +169,7 @@ fn run_with(
         log: log.clone(),
         clock: clock.clone(),
         fail_execute_on,
+        state,
     };
     let memory = Memory::default();
     let mut tracer = Tracer::new().with(memory.clone());
@@ -529,4 +543,23 @@ fn actions_beyond_the_limits_are_clamped_and_the_other_arm_holds_before_the_robo
         (safety.clamped_steps, safety.max_clamp, safety.held_steps),
         (2, 4.0, 2)
     );
+}
+
+#[test]
+fn the_rules_measure_from_the_states_first_dof_values_when_the_robot_reports_more() {
+    let g = graph(TASK);
+    // Two positions, then a value the robot measures besides (say a gripper's opening): the
+    // right arm holds its observed 0.5, not home's 0, and the left is clamped to 1.0 as before.
+    let h = run_observing(
+        &g,
+        vec![reply(0.9, 5.0)],
+        None,
+        None,
+        None,
+        vec![0.0, 0.5, 7.0],
+    );
+    assert_eq!(log(&h)[0], "execute 2x1.5");
+    // Shorter than the robot's joints: nothing to measure from but home.
+    let h = run_observing(&g, vec![reply(0.9, 5.0)], None, None, None, vec![0.5]);
+    assert_eq!(log(&h)[0], "execute 2x1");
 }

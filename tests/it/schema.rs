@@ -278,6 +278,14 @@ fn place(def: &str, prop: &str, v: &str) -> String {
                 ),
             )
         }
+        // One position, so that any count of state values the schema allows is at least it.
+        ("RobotSpec", "state_dim") => bounded_task(
+            "",
+            "",
+            &format!(
+                "  dof: 1\n  state_dim: {v}\n  arms:\n    left: {{joints: [0], limits: [[-3, 3]]}}\n  home: [0]\n"
+            ),
+        ),
         ("RobotSpec", "max_step") => bounded_task(
             "",
             "",

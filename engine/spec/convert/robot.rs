@@ -18,6 +18,7 @@ impl Cx<'_> {
         let home = home_node.and_then(|n| self.home(n, dof, arms.as_ref()));
         let max_step = self.max_step(&f);
         let cameras = self.cameras(f.get("cameras"));
+        let state_dim = self.state_dim(f.get("state_dim"), dof);
         Some(RobotSpec {
             name: name?,
             dof: dof?,
@@ -25,7 +26,28 @@ impl Cx<'_> {
             home: home?,
             max_step: max_step?,
             cameras: cameras?,
+            state_dim: state_dim?,
         })
+    }
+
+    /// An optional `state_dim`, at least `dof` (the state starts with the positions); outer
+    /// `None`: invalid.
+    fn state_dim(&mut self, node: Option<&Node>, dof: Option<u32>) -> Option<Option<u32>> {
+        let Some(n) = node else {
+            return Some(None);
+        };
+        let v = self.integer_in(n, "state_dim", 1, 4096)?;
+        if let Some(dof) = dof.filter(|&d| v < d) {
+            self.err_help(
+                "out-of-range",
+                format!("`state_dim` must be at least `dof` ({dof}), found {v}"),
+                n,
+                "fewer values than the robot's positions",
+                "the state is the robot's `dof` positions, then whatever else it measures".into(),
+            );
+            return None;
+        }
+        Some(Some(v))
     }
 
     pub(super) fn arms(
