@@ -149,6 +149,8 @@ def episode(args, seed, task, tmp):
         driver_cmd.append("--realtime")
     if getattr(args, "measured_state", False):
         driver_cmd.append("--measured-state")
+    if getattr(args, "label_lift", 0):
+        driver_cmd += ["--label-lift", str(args.label_lift)]
     driver = start(driver_cmd, "aloha driver: answering")
     procs = [driver]
     try:

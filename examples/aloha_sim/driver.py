@@ -21,8 +21,10 @@ physics steps (no round trip per row; rendering three cameras costs about 50 ms 
 every 5th row or so: `--record-every 5`), each labelled from the scene: in progress until the
 stage's work was done in this attempt (`Scene.achieved`: the reward at the stage's level, 2
 for the pick and 4 for the handover and the insertion, or, for a grasp of the insertion, the
-arm holding its part off the table). In a parallel region the engine names every stage
-running (`stages`) and each frame carries a label per stage.
+arm holding its part off the table; with `--label-lift M`, holding it M metres above where it
+lay). In a parallel region the engine names every stage running (`stages`) and each frame
+carries a label per stage. `--measured-state` reports what the robot measures after the 16
+commanded values (scene.py).
 
     MUJOCO_GL=osmesa python3 examples/aloha_sim/driver.py --listen tcp/127.0.0.1:7448 --seed 0
 
@@ -63,6 +65,9 @@ def main():
     ap.add_argument("--measured-state", action="store_true",
                     help="report the 14 values a real ALOHA measures after the 16 commanded (the task file then says "
                          "`state_dim: 30`)")
+    ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
+                    help="recording: label a grasp of the insertion done only once its part is also M metres above "
+                         "where it lay (default: once held off the table)")
     args = ap.parse_args()
     h, w = (int(x) for x in args.image.split("x"))
     scene = Scene(args.seed, args.task)
@@ -113,7 +118,7 @@ def main():
                 if held:
                     slot["held"].setdefault(arm, scene.steps)
         for a in attempts.values():
-            if a["done_at"] is None and scene.achieved(a["prompt"]):
+            if a["done_at"] is None and scene.achieved(a["prompt"], args.label_lift):
                 a["done_at"] = scene.steps
 
     def run(rows, frames=None, stages=(), frame_rows=(), homing_dims=None):

@@ -130,6 +130,8 @@ class Scene:
             self.objects[name] = at
             self.physics.data.qpos[at:at + 7] = np.concatenate([rng.uniform(low, high), [1, 0, 0, 0]])
         self.physics.forward()
+        # Each part's height as it lies on the table.
+        self.rest = {name: self.position(name)[2] for name in self.objects}
         self.command = np.concatenate([START_LEFT, START_RIGHT]).astype(np.float64)
         self.steps = 0
         self.reward = 0
@@ -175,8 +177,14 @@ class Scene:
         the gripper's opening as measured, normalised)."""
         return self.env.task.get_qpos(self.physics)
 
-    def achieved(self, prompt):
-        """Whether the work of the stage with this prompt is done in the scene now (`done`)."""
+    def achieved(self, prompt, lift=0.0):
+        """Whether the work of the stage with this prompt is done in the scene now (`done`); with
+        `lift`, a grasp of the insertion only once its part is also that many metres above where
+        it lay (a stricter label for recordings, `driver.py --label-lift`)."""
+        if lift and goal_of(prompt) in ARMS:
+            arm = goal_of(prompt)
+            part = {"left": "socket", "right": "peg"}[arm]
+            return self.held[arm] and self.position(part)[2] >= self.rest[part] + lift
         return done(prompt, {"held": self.held, "best_reward": self.best, "reward": self.reward})
 
     def went_home(self, arms):

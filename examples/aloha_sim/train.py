@@ -52,6 +52,9 @@ def main():
     ap.add_argument("--measured-state", action="store_true",
                     help="record the state the robot measures too (driver.py --measured-state): the detector reads 30 "
                          "values; gate it with demo.py --measured-state")
+    ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
+                    help="label a grasp of the insertion done only once its part is M metres above where it lay "
+                         "(driver.py --label-lift)")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -66,7 +69,8 @@ def main():
     try:
         rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, measured_state=args.measured_state)
+                                 miss=args.miss, measured_state=args.measured_state,
+                                 label_lift=args.label_lift)
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, None, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
