@@ -159,6 +159,8 @@ def episode(args, seed, task, tmp):
             expert_cmd.append("--no-p")
         if args.hold:
             expert_cmd += ["--hold", str(args.hold)]
+        for spec in getattr(args, "hold_arm", None) or []:
+            expert_cmd += ["--hold-arm", spec]
         if getattr(args, "miss", 0):
             expert_cmd += ["--miss", str(args.miss), "--miss-seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q"]

@@ -16,7 +16,8 @@ insertion is planned again at every inference, from where the parts are in the g
 `--miss P` aims a grasp 4 cm beside its part with probability P (recording: attempts that fail,
 a closed empty gripper among them, labelled in progress throughout, for a detector to learn
 from). `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
-progress" S seconds longer.
+progress" S seconds longer, `--hold-arm ARM=S` as long for the stages of one arm (so that a
+recording has one arm at home while the other still holds its part).
 
 It answers on `<prefix>/vla/infer` over zenoh (`--listen`), or, with `--openpi HOST:PORT`, as an
 openpi websocket policy server (metadata frame first, then one msgpack_numpy frame each way,
@@ -50,12 +51,14 @@ TRACK_UNTIL = 140
 class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
-    def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0):
+    def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None):
         import scene
 
         self.scene = scene
         self.session, self.prefix = session, prefix
         self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
+        # Steps of holding on for the stages of an arm, where they differ from `hold_steps`.
+        self.hold_arm = hold_arm or {}
         self.miss, self.rng = miss, np.random.RandomState(miss_seed)
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
@@ -104,7 +107,8 @@ class Expert:
                 # The peg's path, corrected from where the parts are now.
                 cmd = np.asarray(state["command"])
                 current["left"], current["right"], _ = sc.insertion(cmd[:8], cmd[8:], state, t)
-            finished = t >= current["length"] + self.hold_steps and sc.done(prompt, state)
+            hold = self.hold_arm.get(arm, self.hold_steps)
+            finished = t >= current["length"] + hold and sc.done(prompt, state)
             reply = {"actions": sc.chunk(current["left"], current["right"], t, self.horizon),
                      "oracle": {"plan_step": int(t), "reward": state["reward"], "held": state["held"]}}
             if "cube" in state:
@@ -193,12 +197,21 @@ def main():
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
                          "(recording: so that done frames are well represented)")
+    ap.add_argument("--hold-arm", action="append", default=[], metavar="ARM=SECONDS",
+                    help="--hold for the stages of one arm (left, right, both); repeatable")
     args = ap.parse_args()
+    hold_arm = {}
+    for spec in args.hold_arm:
+        arm, _, secs = spec.partition("=")
+        if arm not in ("left", "right", "both") or not secs:
+            ap.error(f"--hold-arm {spec!r}: write ARM=SECONDS with ARM left, right or both")
+        hold_arm[arm] = int(round(float(secs) * 50))
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
-    expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed)
+    expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
+                    hold_arm)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

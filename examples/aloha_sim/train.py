@@ -55,6 +55,9 @@ def main():
     ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
                     help="label a grasp of the insertion done only once its part is M metres above where it lay "
                          "(driver.py --label-lift)")
+    ap.add_argument("--stagger", type=float, default=0.0, metavar="S",
+                    help="one arm's stages (the left on even seeds, the right on odd) hold on S seconds more than "
+                         "--hold, so the data shows one arm at home while the other still holds its part")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -74,6 +77,8 @@ def main():
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, None, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
+                if args.stagger:
+                    rec.hold_arm = [f"{'left' if seed % 2 == 0 else 'right'}={args.hold + args.stagger}"]
                 done, events, state, took = demo.episode(rec, seed, task, tmp)
                 success = bool(state and state["success"])
                 print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
