@@ -87,7 +87,7 @@ class Expert:
                 plan_state = state
                 if sc.goal_of(prompt) in sc.ARMS and self.miss and self.rng.uniform() < self.miss:
                     # A grasp aimed beside its part: it closes on nothing.
-                    part = "socket" if arm == "left" else "peg"
+                    part = sc.PART[arm]
                     plan_state = {**state, part: list(np.add(state[part], [0, 0.04, 0]))}
                 left, right, length = sc.plan(prompt, plan_state)
                 current.clear()

@@ -107,6 +107,8 @@ REWARDS = {
 SOCKET = ("socket-1", "socket-2", "socket-3", "socket-4")
 HELD_STEPS = 10
 ARMS = ("left", "right")
+# The part each arm picks up in the insertion.
+PART = {"left": "socket", "right": "peg"}
 
 
 class Scene:
@@ -183,7 +185,7 @@ class Scene:
         it lay (a stricter label for recordings, `driver.py --label-lift`)."""
         if lift and goal_of(prompt) in ARMS:
             arm = goal_of(prompt)
-            part = {"left": "socket", "right": "peg"}[arm]
+            part = PART[arm]
             return self.held[arm] and self.position(part)[2] >= self.rest[part] + lift
         return done(prompt, {"held": self.held, "best_reward": self.best, "reward": self.reward})
 
