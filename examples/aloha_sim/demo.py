@@ -162,7 +162,11 @@ def episode(args, seed, task, tmp):
         for spec in getattr(args, "hold_arm", None) or []:
             expert_cmd += ["--hold-arm", spec]
         if getattr(args, "miss", 0):
-            expert_cmd += ["--miss", str(args.miss), "--miss-seed", str(seed)]
+            expert_cmd += ["--miss", str(args.miss)]
+        if getattr(args, "miss_insert", 0):
+            expert_cmd += ["--miss-insert", str(args.miss_insert)]
+        if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0):
+            expert_cmd += ["--miss-seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q"]
         if args.vla == "openpi":
             expert_cmd += ["--openpi", f"127.0.0.1:{eport}"]
@@ -203,6 +207,8 @@ def main():
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="the expert aims a grasp of the insertion beside its part with probability P")
+    ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
+                    help="the expert aims an insertion attempt at the socket's rim with probability P")
     ap.add_argument("--measured-state", action="store_true",
                     help="the driver reports what the robot measures after the 16 commanded values (driver.py)")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")

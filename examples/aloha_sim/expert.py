@@ -15,7 +15,9 @@ insertion run at once, one per arm (a parallel region): each arm has its own pla
 insertion is planned again at every inference, from where the parts are in the grippers.
 `--miss P` aims a grasp 4 cm beside its part with probability P (recording: attempts that fail,
 a closed empty gripper among them, labelled in progress throughout, for a detector to learn
-from). `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
+from); `--miss-insert P` aims an insertion attempt 2.5 cm beside the socket's mouth with
+probability P (the peg meets the rim: insertions that fail, with the peg at the socket).
+`--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
 progress" S seconds longer, `--hold-arm ARM=S` as long for the stages of one arm (so that a
 recording has one arm at home while the other still holds its part).
 
@@ -51,7 +53,8 @@ TRACK_UNTIL = 140
 class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
-    def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None):
+    def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None,
+                 miss_insert=0.0):
         import scene
 
         self.scene = scene
@@ -60,6 +63,7 @@ class Expert:
         # Steps of holding on for the stages of an arm, where they differ from `hold_steps`.
         self.hold_arm = hold_arm or {}
         self.miss, self.rng = miss, np.random.RandomState(miss_seed)
+        self.miss_insert = miss_insert
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
         self.plans = {}
@@ -89,10 +93,15 @@ class Expert:
                     # A grasp aimed beside its part: it closes on nothing.
                     part = sc.PART[arm]
                     plan_state = {**state, part: list(np.add(state[part], [0, 0.04, 0]))}
+                aside = (0.0, 0.0)
+                if "insert" in prompt.lower() and self.miss_insert and self.rng.uniform() < self.miss_insert:
+                    # The peg aimed at the rim, on a side drawn at random.
+                    a = self.rng.uniform(0, 2 * np.pi)
+                    aside = (0.025 * np.cos(a), 0.025 * np.sin(a))
                 left, right, length = sc.plan(prompt, plan_state)
                 current.clear()
                 current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
-                               homes=homes, done=False)
+                               homes=homes, done=False, aside=aside)
             t = state["steps"] - current["start"]
             text = prompt.lower()
             moved = float(np.linalg.norm(np.subtract(state.get("cube", 0), current.get("cube", state.get("cube", 0)))))
@@ -106,7 +115,7 @@ class Expert:
             if "insert" in text and 0 < t < sc.INSERT_END:
                 # The peg's path, corrected from where the parts are now.
                 cmd = np.asarray(state["command"])
-                current["left"], current["right"], _ = sc.insertion(cmd[:8], cmd[8:], state, t)
+                current["left"], current["right"], _ = sc.insertion(cmd[:8], cmd[8:], state, t, current["aside"])
             hold = self.hold_arm.get(arm, self.hold_steps)
             finished = t >= current["length"] + hold and sc.done(prompt, state)
             reply = {"actions": sc.chunk(current["left"], current["right"], t, self.horizon),
@@ -193,6 +202,9 @@ def main():
                     help="answer with actions only, as openpi's servers do: the engine's detector (or a budget) gates")
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="aim a grasp of the insertion 4 cm beside its part with probability P (recording failures)")
+    ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
+                    help="aim an insertion attempt 2.5 cm beside the socket's mouth with probability P (recording "
+                         "failures)")
     ap.add_argument("--miss-seed", type=int, default=0)
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
@@ -211,7 +223,7 @@ def main():
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
     expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
-                    hold_arm)
+                    hold_arm, args.miss_insert)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

@@ -330,11 +330,13 @@ def _tip(truth, part, along):
     return np.asarray(truth[part]) + qrot(np.asarray(truth[f"{part}_quat"]), [along, 0, 0])
 
 
-def insertion(left, right, truth, t):
+def insertion(left, right, truth, t, aside=(0.0, 0.0)):
     """The insertion's waypoints from step `t` of its plan on, from the scene now: the left arm
     brings the socket in front of the meeting point and holds it; the right arm puts the peg's
     end on the socket's axis, 8 cm out of its mouth, however each part hangs in its gripper,
     holds it there, then slides it in until it touches the pin (4 cm from the socket's centre).
+    `aside` (metres across the socket's axis, its y and z) aims the peg beside the mouth
+    instead: a peg 2.5 cm off the axis meets the socket's rim (recording: a failed insertion).
     Only positions are commanded (the grippers keep their orientation: the arms track a turn
     poorly), and each waypoint moves the command by what the peg's end lacks of its target, so
     that planned again at every inference (see the expert) it also takes out what the arm
@@ -343,6 +345,7 @@ def insertion(left, right, truth, t):
     # The socket is moved while the peg approaches, then stays where it is.
     moved = socket_at - np.asarray(truth["socket"]) if t < ALIGNED else np.zeros(3)
     end = _tip(truth, "peg", -0.06)
+    off = qrot(np.asarray(truth["socket_quat"]), [0.0, aside[0], aside[1]])
     # Where along the socket's axis the peg's end is to be, by step.
     depth = [(ALIGNED, 0.14), (SLIDE, 0.14), (INSERTED, 0.04 - INSERT_PUSH), (INSERT_END, 0.04 - INSERT_PUSH)]
     # Until ALIGNED the arms go from where they are to their places by then (still until step
@@ -361,7 +364,7 @@ def insertion(left, right, truth, t):
         d = float(_interp([(j, np.array([x])) for j, x in depth], k)[0])
         # The socket's way to its place: what is left of it, by ALIGNED.
         lw.append((k, np.concatenate([left[:3] + moved, left[3:]])))
-        rw.append((k, np.concatenate([right[:3] + _tip(truth, "socket", d) + moved - end, right[3:]])))
+        rw.append((k, np.concatenate([right[:3] + _tip(truth, "socket", d) + off + moved - end, right[3:]])))
     if len(lw) == 1:
         lw.append((t + 1, left))
         rw.append((t + 1, right))

@@ -10,6 +10,14 @@ much later and its errors near the boundary (a gripper closing on the cube looks
 that has lifted it) do not make it leave a stage early; repeat it with `PROMPT=SECONDS` for a
 prompt of its own (`--settle 1 --settle "Insert the peg into the socket=0.3"`).
 
+A detector fitted on oracle-gated runs sees only the scenes the oracle leads to; gated by
+itself it stops a stage at other moments and meets scenes it was never shown (one arm at home
+while the other still holds its part, a grasp stopped mid-lift). `--gate detector --detector
+FILE` records the same seeds gated by that detector instead (labels still from the env's
+reward, so its mistakes are labelled as such), and `--pool DIR` fits those datasets together
+with the ones recorded before in DIR: one round of learning from the scenes the detector itself
+visits.
+
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
@@ -42,6 +50,9 @@ def main():
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="the expert aims a grasp of the insertion beside its part with probability P, so that the "
                          "data holds failed grasps")
+    ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
+                    help="the expert aims an insertion attempt at the socket's rim with probability P, so that the "
+                         "data holds failed insertions")
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
@@ -58,6 +69,14 @@ def main():
     ap.add_argument("--stagger", type=float, default=0.0, metavar="S",
                     help="one arm's stages (the left on even seeds, the right on odd) hold on S seconds more than "
                          "--hold, so the data shows one arm at home while the other still holds its part")
+    ap.add_argument("--gate", choices=["oracle", "detector"], default="oracle",
+                    help="what gates the recorded runs: the oracle, or a detector fitted before (--detector; the "
+                         "expert then sends no p), so that the data shows the scenes that detector leads to; the "
+                         "labels come from the env's reward either way")
+    ap.add_argument("--detector", help="the detector of --gate detector")
+    ap.add_argument("--pool", action="append", default=[], metavar="DIR",
+                    help="fit the datasets recorded before in DIR (DIR/seed-N) with these; repeatable (this run's "
+                         "episodes come last, so its last seeds are the held-out ones)")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
@@ -65,17 +84,19 @@ def main():
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
+    if (args.gate == "detector") != bool(args.detector):
+        ap.error("--gate detector needs --detector FILE, and --detector needs --gate detector")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
     data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
     try:
-        rec = argparse.Namespace(gate="oracle", hold=args.hold, record=data, record_every=args.record_every,
+        rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, measured_state=args.measured_state,
+                                 miss=args.miss, miss_insert=args.miss_insert, measured_state=args.measured_state,
                                  label_lift=args.label_lift)
         with tempfile.TemporaryDirectory() as tmp:
-            task = demo.task_file(args.task, None, tmp, args.measured_state)
+            task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 if args.stagger:
                     rec.hold_arm = [f"{'left' if seed % 2 == 0 else 'right'}={args.hold + args.stagger}"]
@@ -83,7 +104,9 @@ def main():
                 success = bool(state and state["success"])
                 print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
                       f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
-        datasets = sorted(glob.glob(os.path.join(data, "seed-*")), key=lambda d: int(d.rsplit("-", 1)[1]))
+        by_seed = lambda d: int(d.rsplit("-", 1)[1])  # noqa: E731
+        datasets = [d for pool in [*args.pool, data]
+                    for d in sorted(glob.glob(os.path.join(pool, "seed-*")), key=by_seed)]
         fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
                "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
                *[a for s in (args.settle or ["1"]) for a in ("--settle", s)], "-o", output]
