@@ -86,6 +86,10 @@ def main():
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
     if (args.gate == "detector") != bool(args.detector):
         ap.error("--gate detector needs --detector FILE, and --detector needs --gate detector")
+    for pool in args.pool:
+        # A mistyped pool would otherwise fit without it, silently.
+        if not glob.glob(os.path.join(pool, "seed-*")):
+            ap.error(f"--pool {pool}: no recorded datasets (seed-N) there")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
