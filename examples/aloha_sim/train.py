@@ -16,7 +16,8 @@ while the other still holds its part, a grasp stopped mid-lift). `--gate detecto
 FILE` records the same seeds gated by that detector instead (labels still from the env's
 reward, so its mistakes are labelled as such), and `--pool DIR` fits those datasets together
 with the ones recorded before in DIR: one round of learning from the scenes the detector itself
-visits.
+visits. `--hold-arm ARM=SECONDS` holds on longer in one arm's stages (`both`: the insertion,
+whose done phase is otherwise a second long beside twenty of a failed attempt).
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
@@ -69,6 +70,9 @@ def main():
     ap.add_argument("--stagger", type=float, default=0.0, metavar="S",
                     help="one arm's stages (the left on even seeds, the right on odd) hold on S seconds more than "
                          "--hold, so the data shows one arm at home while the other still holds its part")
+    ap.add_argument("--hold-arm", action="append", default=[], metavar="ARM=SECONDS",
+                    help="--hold for the stages of one arm (left, right, or both: the insertion), so that a stage "
+                         "whose done phase is short has more done frames; repeatable (expert.py --hold-arm)")
     ap.add_argument("--gate", choices=["oracle", "detector"], default="oracle",
                     help="what gates the recorded runs: the oracle, or a detector fitted before (--detector; the "
                          "expert then sends no p), so that the data shows the scenes that detector leads to; the "
@@ -90,6 +94,15 @@ def main():
         # A mistyped pool would otherwise fit without it, silently.
         if not glob.glob(os.path.join(pool, "seed-*")):
             ap.error(f"--pool {pool}: no recorded datasets (seed-N) there")
+    for spec in args.hold_arm:
+        # Checked here: the expert would refuse it in every episode, each a failed recording.
+        arm, _, secs = spec.partition("=")
+        try:
+            float(secs)
+        except ValueError:
+            arm = None
+        if arm not in ("left", "right", "both"):
+            ap.error(f"--hold-arm {spec!r}: write ARM=SECONDS with ARM left, right or both")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
@@ -102,8 +115,9 @@ def main():
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
+                rec.hold_arm = list(args.hold_arm)
                 if args.stagger:
-                    rec.hold_arm = [f"{'left' if seed % 2 == 0 else 'right'}={args.hold + args.stagger}"]
+                    rec.hold_arm.append(f"{'left' if seed % 2 == 0 else 'right'}={args.hold + args.stagger}")
                 done, events, state, took = demo.episode(rec, seed, task, tmp)
                 success = bool(state and state["success"])
                 print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
