@@ -21,8 +21,11 @@ Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: th
 reached 4, the cube handed over, the peg inserted), early transitions (a stage completed before
 the scene said its work was done in that attempt: the staged reward at 2, lifted, for the pick;
 at 4 for the handover and the insertion; the arm holding its part off the table for each grasp
-of the insertion), mean and p95 lateness (from the work being done to the arm's stop, in
-simulated time), and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
+of the insertion), missed stages (one that timed out although its work was done in that
+attempt: the gate never said so; `success` counts the env's signal, so a run whose peg went in
+and whose insertion was missed counts as a success although seqrun retried or aborted it), mean
+and p95 lateness (from the work being done to the arm's stop, in simulated time, of the stages
+that completed), and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
 from the staged reward (`train.py` uses it).
 
 Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets for
@@ -113,16 +116,19 @@ def env_state(dport):
 
 
 def judge(events):
-    """Per completed stage: (stage, early, lateness in ms, or for an early one the highest
-    reward its attempt reached), from the driver's summary of each attempt (the `truth` event
-    with `detail` at the homing that ends it: of the arm, for a stage of a parallel region whose
-    arm went home alone, else of the robot, `all`)."""
+    """Per stage that ended, by completion or by its timeout: (stage, kind, value), from the
+    driver's summary of each attempt (the `truth` event with `detail` at the homing that ends
+    it: of the arm, for a stage of a parallel region whose arm went home alone, else of the
+    robot, `all`). `kind` is "late" (completed after its work was done; value the lateness in
+    ms), "early" (completed before; value the highest reward its attempt reached) or "missed"
+    (timed out although its work was done: the gate never said so; value the ms from the work
+    being done to the stop)."""
     out = []
     summaries = {}
     for e in events:
         if e["event"] == "truth" and isinstance(e.get("detail"), dict):
             summaries[e["detail"].get("arm", "all")] = e["detail"]
-        if e["event"] == "transition" and e["reason"] == "completion":
+        if e["event"] == "transition" and e["reason"] in ("completion", "timeout"):
             stage = e["from"].split("#")[0]
             if stage not in GOALS:
                 continue  # a parallel region's join, not a stage
@@ -133,11 +139,15 @@ def judge(events):
             else:
                 done = summary.get("reached", {}).get(str(goal))
             stopped = summary.get("stopped")
-            if done is None or stopped is None or done > stopped:
-                top = max((int(r) for r in summary.get("reached", {})), default=0)
-                out.append((e["from"], True, top))
+            worked = done is not None and stopped is not None and done <= stopped
+            if e["reason"] == "timeout":
+                if worked:
+                    out.append((e["from"], "missed", (stopped - done) * STEP_MS))
+            elif worked:
+                out.append((e["from"], "late", (stopped - done) * STEP_MS))
             else:
-                out.append((e["from"], False, (stopped - done) * STEP_MS))
+                top = max((int(r) for r in summary.get("reached", {})), default=0)
+                out.append((e["from"], "early", top))
     return out
 
 
@@ -222,7 +232,7 @@ def main():
     if args.gate == "detector" and not os.path.exists(args.detector):
         sys.exit(f"{args.detector} not found: fit one with examples/aloha_sim/train.py")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
-    successes, early, late, times = 0, 0, [], []
+    successes, early, missed, late, times = 0, 0, 0, [], []
     with tempfile.TemporaryDirectory() as tmp:
         task = task_file(args.task, args.detector if args.gate == "detector" else None, tmp, args.measured_state)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -230,14 +240,17 @@ def main():
             stages = judge(events)
             success = bool(state and state["success"])
             successes += success
-            early += sum(1 for _, e, _ in stages if e)
-            late += [ms for _, e, ms in stages if not e]
+            early += sum(1 for _, kind, _ in stages if kind == "early")
+            missed += sum(1 for _, kind, _ in stages if kind == "missed")
+            late += [ms for _, kind, ms in stages if kind == "late"]
             if args.traces:
                 os.makedirs(args.traces, exist_ok=True)
                 shutil.copy(os.path.join(tmp, f"t{seed}.jsonl"), os.path.join(args.traces, f"seed-{seed}.jsonl"))
             times.append(took)
             outcome = events[-1].get("outcome", "?") if events else "no trace"
-            path = "; ".join(f"{s} {f'EARLY at reward {ms}' if e else f'+{ms:.0f} ms'}" for s, e, ms in stages)
+            said = {"early": lambda v: f"EARLY at reward {v}", "late": lambda v: f"+{v:.0f} ms",
+                    "missed": lambda v: f"MISSED (timed out {v:.0f} ms after its work was done)"}
+            path = "; ".join(f"{s} {said[kind](v)}" for s, kind, v in stages)
             sources = {e.get("p_source", "reply") for e in events if e["event"] == "inference"}
             print(f"seed {seed}: seqrun {outcome} (exit {done.returncode}) in {took:.1f} s, p from "
                   f"{'/'.join(sorted(sources)) or '-'}: {path or 'no stage completed'}; env reward "
@@ -245,7 +258,8 @@ def main():
     n = args.seeds
     lateness = (f"mean {statistics.mean(late):.0f} ms, p95 {sorted(late)[int(0.95 * (len(late) - 1))]:.0f} ms"
                 if late else "none")
-    print(f"gate {args.gate}: success {successes}/{n}, early transitions {early}, lateness {lateness}, "
+    print(f"gate {args.gate}: success {successes}/{n}, early transitions {early}, missed stages {missed}, "
+          f"lateness {lateness}, "
           f"run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per episode)")
     return 0
 
