@@ -159,7 +159,7 @@ def main():
         images = {name: np.ascontiguousarray(scene.render(cam, h, w).transpose(2, 0, 1)) for name, cam in CAMERAS.items()}
         # The command (the positions the engine's rules measure from), and with
         # --measured-state what the robot measures after it (scene.py).
-        state = np.concatenate([scene.command, scene.qpos()]) if args.measured_state else scene.command
+        state = np.concatenate([scene.command, scene.measured()]) if args.measured_state else scene.command
         return {"state": state.astype(np.float32), "images": images}
 
     def execute(msg):

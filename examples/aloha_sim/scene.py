@@ -6,8 +6,8 @@ the gripper's target position (x, y, z in metres), its orientation (a unit quate
 z) and the gripper (0 closed, 1 open) — gym-aloha's end-effector (mocap) scene. The state the
 driver reports is the same 16 values as last commanded, so the engine's safety rules measure
 each step from it; with `driver.py --measured-state` they are followed by the 14 values a real
-ALOHA reports (`Scene.qpos`: per arm six joint angles and the gripper's measured opening), which
-the rules leave alone (a gripper closed on a part stops short of closed).
+ALOHA reports (`Scene.measured`: the two grippers' measured openings, then per arm six joint
+angles), which the rules leave alone (a gripper closed on a part stops short of closed).
 
 The expert's plans are time-indexed waypoints (50 Hz steps) from the state at a stage's start,
 which the expert reads from the driver: a privileged oracle, not a model.
@@ -178,6 +178,13 @@ class Scene:
         """gym-aloha's own observation of the robot (14 values: per arm, six joint angles and
         the gripper's opening as measured, normalised)."""
         return self.env.task.get_qpos(self.physics)
+
+    def measured(self):
+        """What the driver's `--measured-state` reports after the command: the two grippers'
+        measured openings first (left, right), then each arm's six joint angles, so that a
+        detector reading the first 18 state values sees what a gripper holds and no joint angle."""
+        q = self.qpos()
+        return np.concatenate([[q[6], q[13]], q[0:6], q[7:13]])
 
     def achieved(self, prompt, lift=0.0):
         """Whether the work of the stage with this prompt is done in the scene now (`done`); with
