@@ -64,6 +64,17 @@ pub struct FitArgs {
     /// work, as on the built-in simulator, where the arm only drifts).
     #[arg(long, requires = "detector")]
     no_state: bool,
+    /// Detector: read only the first N state values of the dataset [default: all of them].
+    /// A detector reads the first values of what the robot reports, so one fitted on the
+    /// commanded positions (and what follows them that generalises, such as the grippers'
+    /// measured openings) still serves a robot that reports more.
+    #[arg(
+        long,
+        value_name = "N",
+        requires = "detector",
+        conflicts_with = "no_state"
+    )]
+    state_dims: Option<usize>,
     /// Detector: frames per minibatch.
     #[arg(long, default_value_t = 64, requires = "detector")]
     batch: usize,
@@ -217,7 +228,18 @@ fn fit_detector(a: &FitArgs) -> u8 {
         }
         a.cameras.clone()
     };
-    let state_dim = if a.no_state { 0 } else { info.state_dim };
+    let state_dim = match a.state_dims {
+        _ if a.no_state => 0,
+        Some(n) if n > info.state_dim => {
+            eprintln!(
+                "error: --state-dims {n}: the dataset's frames have {} state values",
+                info.state_dim
+            );
+            return EXIT_INVALID;
+        }
+        Some(n) => n,
+        None => info.state_dim,
+    };
     let mut ex = match &a.encoder {
         None => Examples::new(input, cameras, state_dim),
         Some(path) => {
@@ -256,7 +278,8 @@ fn fit_detector(a: &FitArgs) -> u8 {
                 reading.set_message(format!("reading frames: {}", ex.len()));
                 reading.tick();
             }
-            let state = if a.no_state { &[][..] } else { f.state };
+            // A shorter state than the first dataset's is refused by `push`, by its field.
+            let state = f.state.get(..state_dim).unwrap_or(f.state);
             ex.push(
                 offset.saturating_add(f.episode),
                 f.task,

@@ -64,6 +64,9 @@ def main():
     ap.add_argument("--measured-state", action="store_true",
                     help="record the state the robot measures too (driver.py --measured-state): the detector reads 30 "
                          "values; gate it with demo.py --measured-state")
+    ap.add_argument("--state-dims", type=int, metavar="N",
+                    help="fit on the first N state values only (seqrun head fit --state-dims): with --measured-state, "
+                         "18 reads the command and the grippers' measured openings, not the joint angles")
     ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
                     help="label a grasp of the insertion done only once its part is M metres above where it lay "
                          "(driver.py --label-lift)")
@@ -127,7 +130,8 @@ def main():
                     for d in sorted(glob.glob(os.path.join(pool, "seed-*")), key=by_seed)]
         fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
                "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
-               *[a for s in (args.settle or ["1"]) for a in ("--settle", s)], "-o", output]
+               *[a for s in (args.settle or ["1"]) for a in ("--settle", s)],
+               *(["--state-dims", str(args.state_dims)] if args.state_dims is not None else []), "-o", output]
         print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]), flush=True)
         return subprocess.run(fit).returncode
     finally:

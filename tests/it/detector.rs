@@ -106,6 +106,43 @@ fn the_fit_reports_table_i_per_prompt_on_held_out_episodes_and_is_deterministic(
     assert!(a != std::fs::read(&other).unwrap());
 }
 
+#[test]
+fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
+    // candy's simulated robot reports 14 state values; a detector fitted on the first 3 reads 3.
+    let (dir, _) = fitted();
+    let ds = dir.path().join("ds");
+    let out = dir.path().join("first3.safetensors");
+    let args = |n: &'static str| {
+        [
+            "head",
+            "fit",
+            ds.to_str().unwrap(),
+            "--detector",
+            "--image",
+            "8x8",
+            "--epochs",
+            "1",
+            "--state-dims",
+            n,
+            "-o",
+            out.to_str().unwrap(),
+        ]
+        .map(str::to_owned)
+    };
+    let o = crate::common::seqrun(&args("3").each_ref().map(String::as_str));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let det = seqrun::signal::Detector::load(&out).unwrap();
+    assert_eq!(det.config().state_dim, 3);
+    // More than the dataset has: refused before fitting, saying how many there are.
+    let o = crate::common::seqrun(&args("15").each_ref().map(String::as_str));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--state-dims 15: the dataset's frames have 14 state values"),
+        "{err}"
+    );
+}
+
 /// `seqrun run TASK --seed N` on the simulator at 8×8 pixels, which must succeed: its summary
 /// and its trace's events.
 fn run_sim(task: &str, seed: u64, trace: &Path) -> (String, Vec<serde_json::Value>) {
