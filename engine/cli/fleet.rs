@@ -47,7 +47,8 @@ pub struct StatusArgs {
     /// Seconds to wait for the network and the engines' answers.
     #[arg(long, value_name = "SECS", default_value_t = 2.0)]
     wait: f64,
-    /// Seconds between refreshes of the table.
+    /// Seconds between refreshes of the table (on a terminal; piped or redirected, the table
+    /// is printed once, as a log or a script wants it).
     #[arg(long, value_name = "SECS", default_value_t = 0.5)]
     every: f64,
 }
@@ -166,6 +167,10 @@ pub fn fleet(c: FleetCmd) -> u8 {
                 }
                 let _ = write!(out, "{text}");
                 let _ = out.flush();
+                if !tty {
+                    // Off a terminal a refresh cannot replace the table; it would repeat it.
+                    break;
+                }
                 lines = text.lines().count();
                 tokio::select! {
                     _ = &mut stop => break,

@@ -557,3 +557,40 @@ fn a_runs_status_follows_its_events_stage_by_stage_to_its_outcome() {
     let back: RunStatus = serde_json::from_str(&serde_json::to_string(&mid).unwrap()).unwrap();
     assert_eq!(back, mid);
 }
+
+#[test]
+fn the_fleet_table_off_a_terminal_is_printed_once() {
+    // Piped (as here, or to a log) a refresh cannot replace the table in place: it is printed
+    // once and the command exits, where on a terminal it refreshes until interrupted.
+    let rport = free_port();
+    let _router = router(rport, &[]);
+    let mut child = Command::new(BIN)
+        .args(["fleet", "status", "--prefix", "lab", "--wait", "1"])
+        .args([
+            "--every",
+            "0.1",
+            "--connect",
+            &format!("tcp/127.0.0.1:{rport}"),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while Instant::now() < deadline && matches!(child.try_wait(), Ok(None)) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let exited = !matches!(child.try_wait(), Ok(None));
+    if !exited {
+        let _ = child.kill();
+    }
+    let out = child.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(exited, "still refreshing after 30 s: {text}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(text, "no engine under `lab` yet\n");
+}
