@@ -66,8 +66,8 @@ pub struct FitArgs {
     no_state: bool,
     /// Detector: read only the first N state values of the dataset [default: all of them].
     /// A detector reads the first values of what the robot reports, so one fitted on the
-    /// commanded positions (and what follows them that generalises, such as the grippers'
-    /// measured openings) still serves a robot that reports more.
+    /// commanded positions alone (or on them and what follows, such as the grippers' measured
+    /// openings, without the rest) still serves a robot that reports more.
     #[arg(
         long,
         value_name = "N",
