@@ -112,11 +112,12 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
     let (dir, _) = fitted();
     let ds = dir.path().join("ds");
     let out = dir.path().join("first3.safetensors");
-    let args = |n: &'static str| {
-        [
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    let fit_first = |n: &str| {
+        crate::common::seqrun(&[
             "head",
             "fit",
-            ds.to_str().unwrap(),
+            ds,
             "--detector",
             "--image",
             "8x8",
@@ -125,16 +126,15 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
             "--state-dims",
             n,
             "-o",
-            out.to_str().unwrap(),
-        ]
-        .map(str::to_owned)
+            out,
+        ])
     };
-    let o = crate::common::seqrun(&args("3").each_ref().map(String::as_str));
+    let o = fit_first("3");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let det = seqrun::signal::Detector::load(&out).unwrap();
+    let det = seqrun::signal::Detector::load(std::path::Path::new(out)).unwrap();
     assert_eq!(det.config().state_dim, 3);
     // More than the dataset has: refused before fitting, saying how many there are.
-    let o = crate::common::seqrun(&args("15").each_ref().map(String::as_str));
+    let o = fit_first("15");
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
