@@ -191,6 +191,18 @@ def serve_openpi(expert, address):
     asyncio.run(main())
 
 
+def parse_hold_arm(spec):
+    """`--hold-arm ARM=SECONDS`: (ARM, the seconds in 20 ms steps); a ValueError says what is wrong."""
+    arm, _, secs = spec.partition("=")
+    try:
+        seconds = float(secs)
+    except ValueError:
+        arm = None
+    if arm not in ("left", "right", "both"):
+        raise ValueError(f"--hold-arm {spec!r}: write ARM=SECONDS with ARM left, right or both")
+    return arm, int(round(seconds * 50))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", action="append", default=[])
@@ -214,10 +226,11 @@ def main():
     args = ap.parse_args()
     hold_arm = {}
     for spec in args.hold_arm:
-        arm, _, secs = spec.partition("=")
-        if arm not in ("left", "right", "both") or not secs:
-            ap.error(f"--hold-arm {spec!r}: write ARM=SECONDS with ARM left, right or both")
-        hold_arm[arm] = int(round(float(secs) * 50))
+        try:
+            arm, steps = parse_hold_arm(spec)
+        except ValueError as e:
+            ap.error(str(e))
+        hold_arm[arm] = steps
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     session = zenoh_session(args.listen, args.connect)

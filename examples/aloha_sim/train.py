@@ -40,6 +40,7 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import demo  # noqa: E402
+import expert  # noqa: E402
 
 
 def main():
@@ -99,13 +100,10 @@ def main():
             ap.error(f"--pool {pool}: no recorded datasets (seed-N) there")
     for spec in args.hold_arm:
         # Checked here: the expert would refuse it in every episode, each a failed recording.
-        arm, _, secs = spec.partition("=")
         try:
-            float(secs)
-        except ValueError:
-            arm = None
-        if arm not in ("left", "right", "both"):
-            ap.error(f"--hold-arm {spec!r}: write ARM=SECONDS with ARM left, right or both")
+            expert.parse_hold_arm(spec)
+        except ValueError as e:
+            ap.error(str(e))
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
