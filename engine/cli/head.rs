@@ -60,6 +60,11 @@ pub struct FitArgs {
     /// Detector: only these cameras (repeatable) [default: every camera of the dataset].
     #[arg(long = "camera", value_name = "NAME", requires = "detector")]
     cameras: Vec<String>,
+    /// Detector: fit only the frames of this prompt (repeatable) [default: every prompt of the
+    /// data]. A task file may name one detector for some stages and another for the rest (each
+    /// reading its own cameras), each fitted on its stages' frames alone.
+    #[arg(long = "prompt", value_name = "PROMPT", requires = "detector")]
+    prompts: Vec<String>,
     /// Detector: read the cameras only, not the state (where the state says nothing about the
     /// work, as on the built-in simulator, where the arm only drifts).
     #[arg(long, requires = "detector")]
@@ -259,6 +264,8 @@ fn fit_detector(a: &FitArgs) -> u8 {
     let input = ex.input;
     let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
     let mut sources: std::collections::BTreeMap<String, usize> = Default::default();
+    // Every prompt of the data, to say which there are when `--prompt` names another.
+    let mut seen = std::collections::BTreeSet::new();
     for (k, dir) in a.data.iter().enumerate() {
         // Episodes of different datasets stay apart: the later datasets' are held out first.
         let offset = u32::try_from(k)
@@ -274,9 +281,21 @@ fn fit_detector(a: &FitArgs) -> u8 {
                     data: &i.rgb,
                 })
                 .collect();
+            if !a.prompts.is_empty() {
+                if !seen.contains(f.task) {
+                    seen.insert(f.task.to_owned());
+                }
+                if !a.prompts.iter().any(|p| p == f.task) {
+                    return Ok(());
+                }
+            }
             if ex.len() % 500 == 0 {
                 reading.set_message(format!("reading frames: {}", ex.len()));
                 reading.tick();
+            }
+            // The labels' sources of the frames fitted.
+            if let Some(s) = f.label_source {
+                *sources.entry(s.to_owned()).or_default() += 1;
             }
             // A shorter state than the first dataset's is refused by `push`, by its field.
             let state = f.state.get(..state_dim).unwrap_or(f.state);
@@ -289,30 +308,31 @@ fn fit_detector(a: &FitArgs) -> u8 {
             )
             .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
         });
-        match read {
-            Ok(info) => {
-                for (k, n) in info.label_sources {
-                    *sources.entry(k).or_default() += n;
-                }
-            }
-            Err(e) => {
-                reading.finish_and_clear();
-                eprintln!("error: {}: {e}", dir.display());
-                return EXIT_INVALID;
-            }
+        if let Err(e) = read {
+            reading.finish_and_clear();
+            eprintln!("error: {}: {e}", dir.display());
+            return EXIT_INVALID;
         }
     }
     reading.finish_and_clear();
+    if let Some(p) = a.prompts.iter().find(|p| !ex.prompts.contains(p)) {
+        eprintln!("error: --prompt {p:?}: no frame of the data has it (prompts: {seen:?})");
+        return EXIT_INVALID;
+    }
     let settled = if a.settle.iter().any(|&(_, s)| s > 0.0) {
-        if let Some((p, _)) = a
-            .settle
-            .iter()
-            .find(|(p, _)| p.as_ref().is_some_and(|p| !ex.prompts.contains(p)))
-        {
+        if let Some((p, _)) = a.settle.iter().find(|(p, _)| {
+            // A prompt left out by `--prompt` is still one of the data's.
+            p.as_ref()
+                .is_some_and(|p| !ex.prompts.contains(p) && !seen.contains(p))
+        }) {
             eprintln!(
                 "error: --settle names the prompt {:?}, which no frame of the data has (prompts: {:?})",
                 p.as_deref().unwrap_or_default(),
-                ex.prompts
+                if seen.is_empty() {
+                    ex.prompts.clone()
+                } else {
+                    seen.iter().cloned().collect()
+                }
             );
             return EXIT_INVALID;
         }

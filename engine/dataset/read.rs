@@ -76,6 +76,8 @@ pub struct FrameView<'a> {
     pub images: &'a [DecodedImage],
     /// `subtask.in_progress`.
     pub in_progress: bool,
+    /// `subtask.label_source` (`truth`, `operator`, …), where the dataset has it.
+    pub label_source: Option<&'a str>,
 }
 
 /// A camera image decoded from a dataset's PNG bytes.
@@ -222,11 +224,9 @@ pub fn for_each_frame(
                         "row {row}: `subtask.in_progress` is {label}, not 0 or 1"
                     )));
                 }
-                if let Some(s) = &sources {
-                    *info
-                        .label_sources
-                        .entry(s.value(row).to_owned())
-                        .or_default() += 1;
+                let label_source = sources.as_ref().map(|s| s.value(row));
+                if let Some(s) = label_source {
+                    *info.label_sources.entry(s.to_owned()).or_default() += 1;
                 }
                 f(&FrameView {
                     episode: episodes.value(row) as u32,
@@ -234,6 +234,7 @@ pub fn for_each_frame(
                     state: &state_values[(state.value_offset(row) as usize)..][..d],
                     images: &images,
                     in_progress: label == 1,
+                    label_source,
                 })?;
                 info.frames += 1;
             }

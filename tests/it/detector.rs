@@ -143,6 +143,58 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
     );
 }
 
+#[test]
+fn a_fit_can_keep_the_frames_of_some_prompts_only() {
+    // A detector for two of candy's stages, fitted on their frames alone.
+    let (dir, _) = fitted();
+    let ds = dir.path().join("ds");
+    let out = dir.path().join("two.safetensors");
+    let report = fit_with(
+        &ds,
+        &out,
+        &[
+            "--image",
+            "8x8",
+            "--epochs",
+            "1",
+            "--prompt",
+            "Pick up the kinder",
+            "--prompt",
+            "Pick up the gummies",
+        ],
+    );
+    let det = seqrun::signal::Detector::load(&out).unwrap();
+    // In order of first appearance in the data, as without `--prompt`.
+    assert_eq!(
+        det.config().prompts,
+        ["Pick up the gummies", "Pick up the kinder"]
+    );
+    assert!(!report.contains("snickers"), "{report}");
+    // A prompt the data does not have: refused, naming those it has.
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    let o = crate::common::seqrun(&[
+        "head",
+        "fit",
+        ds,
+        "--detector",
+        "--image",
+        "8x8",
+        "--prompt",
+        "Pick up the kinder",
+        "--prompt",
+        "Pour",
+        "--no-state",
+        "-o",
+        out,
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(r#"--prompt "Pour": no frame of the data has it (prompts: {"Pick up the gummies", "Pick up the kinder", "Pick up the lollipop", "Pick up the snickers"})"#),
+        "{err}"
+    );
+}
+
 /// `seqrun run TASK --seed N` on the simulator at 8×8 pixels, which must succeed: its summary
 /// and its trace's events.
 fn run_sim(task: &str, seed: u64, trace: &Path) -> (String, Vec<serde_json::Value>) {
