@@ -12,7 +12,8 @@ run.
 
 Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `detector` (the
 expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
-cameras and the state), `budget` (no `p`; each stage completes after `--budget` seconds, the
+cameras and the state; `--stage-detector STAGE=FILE` names one for a stage, and the insertion
+is gated by default by the two `train.py` fits for it, one for the grasps, one for the insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the
 naive chaining the paper compares against; the driver runs at the control rate on the wall
 clock, so that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
 openpi websocket policy server (actions only) instead of a zenoh peer.
@@ -35,6 +36,7 @@ Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets
 import argparse
 import json
 import os
+import re
 import shutil
 import socket
 import statistics
@@ -84,14 +86,33 @@ def stop(procs):
             p.wait()
 
 
-def task_file(task, detector, tmp, measured=False):
-    """The task file, or a copy of it that names the detector in its defaults (and, with the
-    driver's measured state, says that the robot reports 30 state values)."""
-    if detector is None and not measured:
+def stage_detectors(task):
+    """The detectors `train.py` fits for a task's stages of their own (stage id -> file): the
+    insertion's grasps read the wrist cameras alone, which see a held part the same wherever it
+    lay, and its insertion all three cameras and the state."""
+    if task != "insertion":
+        return {}
+    at = lambda name: os.path.join(HERE, "detectors", f"insertion-{name}.safetensors")  # noqa: E731
+    return {"socket": at("grasp"), "peg": at("grasp"), "insert": at("insert")}
+
+
+def task_file(task, detector, tmp, measured=False, stages=None):
+    """The task file, or a copy of it that names the detector in its defaults and each of
+    `stages`' (stage id -> detector) in that stage (and, with the driver's measured state, says
+    that the robot reports 30 state values)."""
+    stages = stages or {}
+    if detector is None and not stages and not measured:
         return TASKS[task]
     text = open(TASKS[task]).read()
     if detector is not None:
         text = text.replace("defaults:\n", f"defaults:\n  detector: {os.path.abspath(detector)}\n", 1)
+    for stage, det in stages.items():
+        # Beside the stage's `id:`, at its indentation.
+        line = re.search(rf"^(.*?)(id: {re.escape(stage)})$", text, re.M)
+        if line is None:
+            raise ValueError(f"{TASKS[task]} has no stage `{stage}`")
+        indent = " " * len(line.group(1))
+        text = text[:line.end()] + f"\n{indent}detector: {os.path.abspath(det)}" + text[line.end():]
     if measured:
         text = text.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n", 1)
     path = os.path.join(tmp, f"{task}-detector.yaml")
@@ -208,7 +229,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", choices=sorted(TASKS), default="transfer")
     ap.add_argument("--gate", choices=["oracle", "detector", "budget"], default="oracle")
-    ap.add_argument("--detector", help="the detector of --gate detector [default: detectors/TASK.safetensors]")
+    ap.add_argument("--detector", help="the detector of --gate detector, named in the task's defaults [default: "
+                                       "detectors/TASK.safetensors where no stage has its own]")
+    ap.add_argument("--stage-detector", action="append", default=[], metavar="STAGE=FILE",
+                    help="the detector of one stage (its id), named in that stage (repeatable) [default for the "
+                         "insertion: detectors/insertion-grasp.safetensors for the grasps and "
+                         "detectors/insertion-insert.safetensors for the insertion, where both exist]")
     ap.add_argument("--budget", type=float, default=6.0, help="seconds per stage of --gate budget")
     ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
     ap.add_argument("--seeds", type=int, default=5)
@@ -228,13 +254,27 @@ def main():
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
-    args.detector = args.detector or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
-    if args.gate == "detector" and not os.path.exists(args.detector):
-        sys.exit(f"{args.detector} not found: fit one with examples/aloha_sim/train.py")
+    stages = {}
+    for spec in args.stage_detector:
+        stage, eq, det = spec.partition("=")
+        if not eq or not stage or not det:
+            ap.error(f"--stage-detector {spec!r}: write STAGE=FILE")
+        stages[stage] = det
+    if args.detector is None and not stages:
+        own = stage_detectors(args.task)
+        if own and all(os.path.exists(path) for path in own.values()):
+            stages = own
+        else:
+            args.detector = os.path.join(HERE, "detectors", f"{args.task}.safetensors")
+    for det in [args.detector, *stages.values()] if args.gate == "detector" else []:
+        if det is not None and not os.path.exists(det):
+            sys.exit(f"{det} not found: fit one with examples/aloha_sim/train.py")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     successes, early, missed, late, times = 0, 0, 0, [], []
     with tempfile.TemporaryDirectory() as tmp:
-        task = task_file(args.task, args.detector if args.gate == "detector" else None, tmp, args.measured_state)
+        gated = args.gate == "detector"
+        task = task_file(args.task, args.detector if gated else None, tmp, args.measured_state,
+                         stages if gated else None)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             done, events, state, took = episode(args, seed, task, tmp)
             stages = judge(events)

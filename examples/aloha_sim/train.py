@@ -17,7 +17,10 @@ FILE` records the same seeds gated by that detector instead (labels still from t
 reward, so its mistakes are labelled as such), and `--pool DIR` fits those datasets together
 with the ones recorded before in DIR: one round of learning from the scenes the detector itself
 visits. `--hold-arm ARM=SECONDS` holds on longer in one arm's stages (`both`: the insertion,
-whose done phase is otherwise a second long beside twenty of a failed attempt).
+whose done phase is otherwise a second long beside twenty of a failed attempt). For the
+insertion, without `--output` or options of the fit's inputs, two detectors are fitted on the
+recording, one for its grasps and one for its insertion (`STAGE_FITS`), where `demo.py` looks
+for them.
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
@@ -41,6 +44,20 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import demo  # noqa: E402
 import expert  # noqa: E402
+
+
+# The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps' reads
+# the wrist cameras alone (they see a held part the same wherever it lay; the top camera and the
+# arm's commanded position do not, and fits on them missed held pegs where seeds 0-29 put few),
+# fitted on every frame (a fit on the grasps' frames alone left stages early on the tuning
+# seeds); the insertion's reads all three cameras and the 16 commanded values, fitted on the
+# insertion's frames. (file's name, the prompts it is fitted on (None: all), the fit's options)
+STAGE_FITS = {
+    "insertion": [
+        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--no-state"]),
+        ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
+    ],
+}
 
 
 def main():
@@ -68,6 +85,11 @@ def main():
     ap.add_argument("--state-dims", type=int, metavar="N",
                     help="fit on the first N state values only (seqrun head fit --state-dims): with --measured-state, "
                          "18 reads the command and the grippers' measured openings, not the joint angles")
+    ap.add_argument("--camera", action="append", default=[], metavar="NAME",
+                    help="fit on this camera only (repeatable; seqrun head fit --camera): the wrist cameras see a "
+                         "held part the same wherever it was picked up")
+    ap.add_argument("--no-state", action="store_true",
+                    help="fit on the cameras alone (seqrun head fit --no-state)")
     ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
                     help="label a grasp of the insertion done only once its part is M metres above where it lay "
                          "(driver.py --label-lift)")
@@ -87,7 +109,10 @@ def main():
                          "episodes come last, so its last seeds are the held-out ones)")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
-    ap.add_argument("-o", "--output", default=None, help="default: examples/aloha_sim/detectors/TASK.safetensors")
+    ap.add_argument("-o", "--output", default=None,
+                    help="one detector for every stage, here [default: examples/aloha_sim/detectors/TASK.safetensors; "
+                         "for the insertion, without --output, --camera, --no-state or --state-dims, two: "
+                         "detectors/insertion-grasp.safetensors and detectors/insertion-insert.safetensors]")
     ap.add_argument("--seqrun", default=os.path.join(demo.ROOT, "target", "release", "seqrun"))
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
@@ -107,6 +132,7 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
+    os.makedirs(os.path.join(HERE, "detectors"), exist_ok=True)
     data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
     try:
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
@@ -126,12 +152,24 @@ def main():
         by_seed = lambda d: int(d.rsplit("-", 1)[1])  # noqa: E731
         datasets = [d for pool in [*args.pool, data]
                     for d in sorted(glob.glob(os.path.join(pool, "seed-*")), key=by_seed)]
-        fit = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
-               "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
-               *[a for s in (args.settle or ["1"]) for a in ("--settle", s)],
-               *(["--state-dims", str(args.state_dims)] if args.state_dims is not None else []), "-o", output]
-        print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]), flush=True)
-        return subprocess.run(fit).returncode
+        common = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
+                  "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
+                  *[a for s in (args.settle or ["1"]) for a in ("--settle", s)]]
+        own = (["--state-dims", str(args.state_dims)] if args.state_dims is not None else []) + \
+            [a for c in args.camera for a in ("--camera", c)] + (["--no-state"] if args.no_state else [])
+        if args.output or own or args.task not in STAGE_FITS:
+            fits = [[*common, *own, "-o", output]]
+        else:
+            fits = [[*common, *[a for p in prompts or [] for a in ("--prompt", p)], *options, "-o",
+                     os.path.join(HERE, "detectors", f"{args.task}-{name}.safetensors")]
+                    for name, prompts, options in STAGE_FITS[args.task]]
+        for fit in fits:
+            print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]),
+                  flush=True)
+            rc = subprocess.run(fit).returncode
+            if rc:
+                return rc
+        return 0
     finally:
         if not args.data:
             shutil.rmtree(data, ignore_errors=True)
