@@ -564,7 +564,8 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
     // `driver.py --measured-state` reports the 16 commanded values, then the 14 the robot
     // measures; a task file says so with `state_dim: 30`. A detector reading all 30 is accepted
     // there, and refused at the line naming it where the robot reports only its 16 positions.
-    // The shipped detector, fitted on the 16 alone, reads the first 16 and serves either.
+    // The shipped detectors serve either: the grasps' reads the wrist cameras alone, the
+    // insertion's the first 16 values (named at its stage, as `demo.py` names them).
     use candle_core::{Device, Tensor};
     use seqrun::signal::detector::{Config, Net};
     let prompts = [
@@ -597,15 +598,18 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
     .unwrap()
     .save(&wide)
     .unwrap();
-    let shipped =
-        std::fs::canonicalize("examples/aloha_sim/detectors/insertion.safetensors").unwrap();
-    assert_eq!(
-        seqrun::signal::Detector::load(&shipped)
-            .unwrap()
-            .config()
-            .state_dim,
-        16
-    );
+    let shipped = |name: &str| {
+        std::fs::canonicalize(format!(
+            "examples/aloha_sim/detectors/insertion-{name}.safetensors"
+        ))
+        .unwrap()
+    };
+    let (grasp, insert) = (shipped("grasp"), shipped("insert"));
+    let reads = |p: &Path| {
+        let det = seqrun::signal::Detector::load(p).unwrap();
+        (det.config().cameras.len(), det.config().state_dim)
+    };
+    assert_eq!((reads(&grasp), reads(&insert)), ((2, 0), (3, 16)));
     let bare = std::fs::read_to_string("examples/aloha_sim/insertion.yaml").unwrap();
     let yaml = bare.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n");
     assert!(yaml.contains("  state_dim: 30\n"));
@@ -619,10 +623,25 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         let (code, out) = check(path.to_str().unwrap());
         (code, out, task)
     };
-    for (det, text) in [(&wide, &yaml), (&shipped, &yaml), (&shipped, &bare)] {
-        let (code, out, _) = with(det, text);
-        assert_eq!(code, Some(0), "{}: {out}", det.display());
+    let (code, out, _) = with(&wide, &yaml);
+    assert_eq!(code, Some(0), "{out}");
+    for text in [&yaml, &bare] {
+        // The grasps' detector in the defaults, the insertion's at its stage.
+        let staged = text.replace(
+            "  - id: insert\n",
+            &format!("  - id: insert\n    detector: {}\n", insert.display()),
+        );
+        assert_ne!(&staged, text);
+        let (code, out, _) = with(&grasp, &staged);
+        assert_eq!(code, Some(0), "{out}");
     }
+    // The insertion's detector knows only its own stage's prompt.
+    let (code, out, _) = with(&insert, &bare);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(
+        out.contains("Pick up the socket with the left arm"),
+        "{out}"
+    );
     let (code, out, task) = with(&wide, &bare);
     assert_eq!(code, Some(2), "{out}");
     let at = format!(
