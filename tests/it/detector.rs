@@ -625,14 +625,31 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
     };
     let (code, out, _) = with(&wide, &yaml);
     assert_eq!(code, Some(0), "{out}");
-    for text in [&yaml, &bare] {
-        // The grasps' detector in the defaults, the insertion's at its stage.
-        let staged = text.replace(
-            "  - id: insert\n",
-            &format!("  - id: insert\n    detector: {}\n", insert.display()),
+    // Each at its stages, as `demo.py` names them by default, with and without the measured
+    // state.
+    for measured in ["False", "True"] {
+        let o = std::process::Command::new(crate::common::python())
+            .args([
+                "-c",
+                &format!(
+                    "import sys; sys.path.insert(0, 'examples/aloha_sim'); import demo; \
+                     print(demo.task_file('insertion', None, sys.argv[1], {measured}, \
+                     demo.stage_detectors('insertion')))"
+                ),
+                tmp.path().to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let task = String::from_utf8_lossy(&o.stdout).trim().to_owned();
+        let text = std::fs::read_to_string(&task).unwrap();
+        assert_eq!(text.matches(&*grasp.to_string_lossy()).count(), 2, "{text}");
+        assert_eq!(
+            text.matches(&*insert.to_string_lossy()).count(),
+            1,
+            "{text}"
         );
-        assert_ne!(&staged, text);
-        let (code, out, _) = with(&grasp, &staged);
+        let (code, out) = check(&task);
         assert_eq!(code, Some(0), "{out}");
     }
     // The insertion's detector knows only its own stage's prompt.
