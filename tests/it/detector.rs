@@ -106,6 +106,25 @@ fn the_fit_reports_table_i_per_prompt_on_held_out_episodes_and_is_deterministic(
     assert!(a != std::fs::read(&other).unwrap());
 }
 
+/// `seqrun head fit DS --detector --image 8x8 --epochs 1 OPTIONS -o OUT`, as it ends.
+fn fit_once(ds: &str, out: &str, options: &[&str]) -> std::process::Output {
+    let args: Vec<&str> = [
+        "head",
+        "fit",
+        ds,
+        "--detector",
+        "--image",
+        "8x8",
+        "--epochs",
+        "1",
+    ]
+    .into_iter()
+    .chain(options.iter().copied())
+    .chain(["-o", out])
+    .collect();
+    crate::common::seqrun(&args)
+}
+
 #[test]
 fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
     // candy's simulated robot reports 14 state values; a detector fitted on the first 3 reads 3.
@@ -113,22 +132,7 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
     let ds = dir.path().join("ds");
     let out = dir.path().join("first3.safetensors");
     let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
-    let fit_first = |n: &str| {
-        crate::common::seqrun(&[
-            "head",
-            "fit",
-            ds,
-            "--detector",
-            "--image",
-            "8x8",
-            "--epochs",
-            "1",
-            "--state-dims",
-            n,
-            "-o",
-            out,
-        ])
-    };
+    let fit_first = |n: &str| fit_once(ds, out, &["--state-dims", n]);
     let o = fit_first("3");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let det = seqrun::signal::Detector::load(std::path::Path::new(out)).unwrap();
@@ -172,21 +176,17 @@ fn a_fit_can_keep_the_frames_of_some_prompts_only() {
     assert!(!report.contains("snickers"), "{report}");
     // A prompt the data does not have: refused, naming those it has.
     let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
-    let o = crate::common::seqrun(&[
-        "head",
-        "fit",
+    let o = fit_once(
         ds,
-        "--detector",
-        "--image",
-        "8x8",
-        "--prompt",
-        "Pick up the kinder",
-        "--prompt",
-        "Pour",
-        "--no-state",
-        "-o",
         out,
-    ]);
+        &[
+            "--prompt",
+            "Pick up the kinder",
+            "--prompt",
+            "Pour",
+            "--no-state",
+        ],
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
