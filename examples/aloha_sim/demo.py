@@ -13,8 +13,8 @@ run.
 Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `detector` (the
 expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
 cameras and the state; `--stage-detector STAGE=FILE` names one for a stage, and the insertion
-is gated by default by the two `train.py` fits for it, one for the grasps, one for the insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the
-naive chaining the paper compares against; the driver runs at the control rate on the wall
+is gated by default by the two `train.py` fits for it, one for the grasps, one for the
+insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive chaining the paper compares against; the driver runs at the control rate on the wall
 clock, so that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
 openpi websocket policy server (actions only) instead of a zenoh peer.
 
@@ -88,8 +88,8 @@ def stop(procs):
 
 def stage_detectors(task):
     """The detectors `train.py` fits for a task's stages of their own (stage id -> file): the
-    insertion's grasps read the wrist cameras alone, which see a held part the same wherever it
-    lay, and its insertion all three cameras and the state."""
+    insertion's grasps read the wrist cameras alone, which see a held part in the same place in
+    their view wherever it lay, and its insertion all three cameras and the state."""
     if task != "insertion":
         return {}
     at = lambda name: os.path.join(HERE, "detectors", f"insertion-{name}.safetensors")  # noqa: E731
@@ -254,19 +254,19 @@ def main():
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
-    stages = {}
+    per_stage = {}
     for spec in args.stage_detector:
         stage, eq, det = spec.partition("=")
         if not eq or not stage or not det:
             ap.error(f"--stage-detector {spec!r}: write STAGE=FILE")
-        stages[stage] = det
-    if args.detector is None and not stages:
+        per_stage[stage] = det
+    if args.detector is None and not per_stage:
         own = stage_detectors(args.task)
         if own and all(os.path.exists(path) for path in own.values()):
-            stages = own
+            per_stage = own
         else:
             args.detector = os.path.join(HERE, "detectors", f"{args.task}.safetensors")
-    for det in [args.detector, *stages.values()] if args.gate == "detector" else []:
+    for det in [args.detector, *per_stage.values()] if args.gate == "detector" else []:
         if det is not None and not os.path.exists(det):
             sys.exit(f"{det} not found: fit one with examples/aloha_sim/train.py")
     os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -274,7 +274,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         gated = args.gate == "detector"
         task = task_file(args.task, args.detector if gated else None, tmp, args.measured_state,
-                         stages if gated else None)
+                         per_stage if gated else None)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             done, events, state, took = episode(args, seed, task, tmp)
             stages = judge(events)

@@ -47,8 +47,8 @@ import expert  # noqa: E402
 
 
 # The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps' reads
-# the wrist cameras alone (they see a held part the same wherever it lay; the top camera and the
-# arm's commanded position do not, and fits on them missed held pegs where seeds 0-29 put few),
+# the wrist cameras alone (they see a held part in the same place in their view wherever it lay;
+# the top camera and the arm's commanded position do not, and fits on them missed held pegs where seeds 0-29 put few),
 # fitted on every frame (a fit on the grasps' frames alone left stages early on the tuning
 # seeds); the insertion's reads all three cameras and the 16 commanded values, fitted on the
 # insertion's frames. (file's name, the prompts it is fitted on (None: all), the fit's options)
@@ -87,7 +87,7 @@ def main():
                          "18 reads the command and the grippers' measured openings, not the joint angles")
     ap.add_argument("--camera", action="append", default=[], metavar="NAME",
                     help="fit on this camera only (repeatable; seqrun head fit --camera): the wrist cameras see a "
-                         "held part the same wherever it was picked up")
+                         "held part in the same place in their view wherever it was picked up")
     ap.add_argument("--no-state", action="store_true",
                     help="fit on the cameras alone (seqrun head fit --no-state)")
     ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
