@@ -16,7 +16,9 @@ Both: `meta/stats.json` holds, for every feature, what numpy computes from the f
 
 import io
 import json
+import os
 import sys
+import traceback
 
 import pandas as pd
 import pyarrow as pa
@@ -226,4 +228,15 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    # pyarrow's thread pools can abort the interpreter's teardown after the check has passed
+    # ("terminate called without an active exception", apache/arrow#34314): the verdict is
+    # printed and flushed, then the process leaves without that teardown.
+    try:
+        main()
+        code = 0
+    except Exception:
+        traceback.print_exc()
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
