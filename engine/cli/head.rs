@@ -80,18 +80,6 @@ pub struct FitArgs {
         conflicts_with = "no_state"
     )]
     state_dims: Option<usize>,
-    /// Detector: move each training image by up to this many pixels each way (at the input
-    /// size, drawn afresh each epoch), so that the network reads what a camera shows rather
-    /// than exactly where: a held part that sits a little elsewhere in a wrist camera's view
-    /// is still seen as held. 0: the images as they are.
-    #[arg(
-        long,
-        value_name = "PIXELS",
-        default_value_t = 0,
-        requires = "detector",
-        conflicts_with = "encoder"
-    )]
-    shift: usize,
     /// Detector: frames per minibatch.
     #[arg(long, default_value_t = 64, requires = "detector")]
     batch: usize,
@@ -411,7 +399,6 @@ fn fit_detector(a: &FitArgs) -> u8 {
         holdout: a.holdout,
         batch: a.batch,
         seed: a.seed,
-        shift: a.shift,
         ..defaults
     };
     let bar =

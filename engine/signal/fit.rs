@@ -192,11 +192,6 @@ pub struct FitOptions {
     pub weight_decay: f64,
     pub holdout: f64,
     pub seed: u64,
-    /// Random shifts of the training images, up to this many pixels each way at the input size
-    /// (each camera of each frame on its own, drawn afresh every epoch; edges repeated), so
-    /// that the network reads what is in a view rather than exactly where. 0: none. The
-    /// held-out figures are on the images as they are.
-    pub shift: usize,
 }
 
 impl Default for FitOptions {
@@ -208,7 +203,6 @@ impl Default for FitOptions {
             weight_decay: 1e-4,
             holdout: 0.2,
             seed: 0,
-            shift: 0,
         }
     }
 }
@@ -340,22 +334,6 @@ pub fn fit(
     let o = cfg.outputs.len();
     let batch = opts.batch.max(1);
     let batches = train.len().div_ceil(batch);
-    if opts.shift > 0 && ex.encoder.is_some() {
-        return Err(bad(
-            "images are shifted before the network, and an encoder's embeddings are computed \
-             once: a fit over an encoder cannot shift them"
-                .into(),
-        ));
-    }
-    if 2 * opts.shift >= ex.input[0].min(ex.input[1]) {
-        return Err(bad(format!(
-            "a shift of {} pixels is half or more of the {}x{} input: at most {}",
-            opts.shift,
-            ex.input[0],
-            ex.input[1],
-            (ex.input[0].min(ex.input[1]) - 1) / 2
-        )));
-    }
     let mut order = train.clone();
     for epoch in 0..opts.epochs {
         // Fisher–Yates with the fit's own generator.
@@ -372,17 +350,7 @@ pub fn fit(
             }
             let y = Tensor::from_vec(y, (idx.len(), k), &Device::Cpu)?;
             let m = Tensor::from_vec(m, (idx.len(), k), &Device::Cpu)?;
-            // Drawn only when asked for, so that a fit without shifts keeps its numbers.
-            let shifts: Vec<[isize; 2]> = if opts.shift > 0 {
-                let s = opts.shift as i64;
-                let mut d = || rng.random_range(-s..=s) as isize;
-                (0..idx.len() * ex.cameras.len())
-                    .map(|_| [d(), d()])
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let logits = logits(ex, &cfg, &net, idx, &shifts)?;
+            let logits = logits(ex, &cfg, &net, idx)?;
             let loss = (masked_bce(&logits, &y, &m)? / idx.len() as f64)?;
             opt.backward_step(&loss)?;
             progress(
@@ -456,15 +424,8 @@ fn init(cfg: &Config, rng: &mut ChaCha8Rng) -> Result<Vec<Var>, DetectorError> {
 }
 
 /// The network's logits for these frames: through the whole network, or with an encoder from
-/// the embeddings computed once (the encoder is frozen). `shifts`, when not empty: per frame
-/// and camera, how far its image is moved (rows, columns).
-fn logits(
-    ex: &Examples,
-    cfg: &Config,
-    net: &Net,
-    idx: &[usize],
-    shifts: &[[isize; 2]],
-) -> candle_core::Result<Tensor> {
+/// the embeddings computed once (the encoder is frozen).
+fn logits(ex: &Examples, cfg: &Config, net: &Net, idx: &[usize]) -> candle_core::Result<Tensor> {
     let mut state = Vec::with_capacity(idx.len() * ex.state_dim);
     for &i in idx {
         state.extend_from_slice(ex.frame_state(i));
@@ -479,36 +440,10 @@ fn logits(
         return net.head(Some(&f), &state);
     }
     let mut pixels = Vec::with_capacity(idx.len() * ex.frame_pixels(0).len());
-    if shifts.is_empty() {
-        for &i in idx {
-            pixels.extend_from_slice(ex.frame_pixels(i));
-        }
-    } else {
-        let plane = 3 * ex.input[0] * ex.input[1];
-        for (r, &i) in idx.iter().enumerate() {
-            for (k, image) in ex.frame_pixels(i).chunks(plane).enumerate() {
-                shift(
-                    image,
-                    ex.input,
-                    shifts[r * ex.cameras.len() + k],
-                    &mut pixels,
-                );
-            }
-        }
+    for &i in idx {
+        pixels.extend_from_slice(ex.frame_pixels(i));
     }
     net.forward(cfg, &image_tensor(cfg, &pixels, idx.len())?, &state)
-}
-
-/// Appends an image (`[3, h, w]`) moved by `[dy, dx]` pixels, the edge pixels repeated into
-/// what it uncovers.
-fn shift(image: &[u8], [h, w]: [usize; 2], [dy, dx]: [isize; 2], out: &mut Vec<u8>) {
-    let from = |x: usize, d: isize, n: usize| (x as isize - d).clamp(0, n as isize - 1) as usize;
-    for c in image.chunks(h * w) {
-        for y in 0..h {
-            let row = &c[from(y, dy, h) * w..][..w];
-            out.extend((0..w).map(|x| row[from(x, dx, w)]));
-        }
-    }
 }
 
 /// `Σ m · (max(x, 0) − x·y + log(1 + e^−|x|))`: binary cross-entropy with logits, the
@@ -524,7 +459,7 @@ fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, Det
     let o = cfg.outputs.len();
     let mut out = Vec::with_capacity(idx.len());
     for chunk in idx.chunks(256) {
-        let rows = logits(ex, cfg, det.net(), chunk, &[])?
+        let rows = logits(ex, cfg, det.net(), chunk)?
             .to_dtype(DType::F32)?
             .to_vec2::<f32>()?;
         for (r, &i) in rows.iter().zip(chunk) {
@@ -679,63 +614,6 @@ mod tests {
         let a = weights(3);
         assert_eq!(a, weights(3));
         assert_ne!(a, weights(4));
-    }
-
-    #[test]
-    fn a_shifted_image_repeats_its_edges_into_what_it_uncovers() {
-        // One channel of 3x4 (the other two zero), values 1..=12 row by row.
-        let mut image = vec![0u8; 3 * 12];
-        for (i, v) in image[..12].iter_mut().enumerate() {
-            *v = i as u8 + 1;
-        }
-        let moved = |d: [isize; 2]| {
-            let mut out = Vec::new();
-            shift(&image, [3, 4], d, &mut out);
-            assert_eq!(out.len(), image.len());
-            assert!(out[12..].iter().all(|&v| v == 0));
-            out[..12].to_vec()
-        };
-        assert_eq!(moved([0, 0]), image[..12]);
-        // Down one row, right one column: the first row and column repeat.
-        assert_eq!(moved([1, 1]), [1, 1, 2, 3, 1, 1, 2, 3, 5, 5, 6, 7]);
-        // Up one row, left two columns: the last row and column repeat.
-        assert_eq!(
-            moved([-1, -2]),
-            [7, 8, 8, 8, 11, 12, 12, 12, 11, 12, 12, 12]
-        );
-    }
-
-    #[test]
-    fn shifted_fits_are_deterministic_differ_from_unshifted_ones_and_still_separate() {
-        let ex = examples(10);
-        let run = |shift: usize| {
-            let (det, report) =
-                fit(&ex, &FitOptions { shift, ..opts() }, &mut |_, _, _, _| {}).unwrap();
-            let w: Vec<f32> = det
-                .net()
-                .params
-                .iter()
-                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
-                .collect();
-            (w, report.held_out.unwrap().overall.ks)
-        };
-        let (a, ks) = run(2);
-        assert_eq!(a, run(2).0);
-        assert_ne!(a, run(0).0);
-        // The phases show in the brightness, wherever the image lies.
-        assert_eq!(ks, 1.0);
-        let err = fit(
-            &ex,
-            &FitOptions { shift: 4, ..opts() },
-            &mut |_, _, _, _| {},
-        )
-        .err()
-        .unwrap()
-        .to_string();
-        assert!(
-            err.contains("a shift of 4 pixels is half or more of the 8x8 input: at most 3"),
-            "{err}"
-        );
     }
 
     #[test]
