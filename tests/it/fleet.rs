@@ -141,7 +141,11 @@ fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
     let dir = tempfile::tempdir().unwrap();
     let (rport, vport) = (free_port(), free_port());
     let _router = router(rport, &[]);
-    let mut serve = serve_vla(vport, 2, &[]);
+    // A replica's batch takes 300 ms (a slow model), so that each replica is nearly always in
+    // the middle of one, which the kill below cuts short, even on a loaded machine whose Ray
+    // router is slow to hand requests on (with 60 ms batches the requests could all be in the
+    // router's queue when the replica died, and none failed).
+    let mut serve = serve_vla(vport, 2, &["--fixed-ms", "300"]);
     let traces: Vec<_> = (1..=4)
         .map(|k| dir.path().join(format!("r{k}.jsonl")))
         .collect();
