@@ -14,8 +14,9 @@ Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `det
 expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
 cameras and the state; `--stage-detector STAGE=FILE` names one for a stage, and the insertion
 is gated by default by the two `train.py` fits for it, one for the grasps, one for the
-insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive chaining the paper compares against; the driver runs at the control rate on the wall
-clock, so that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
+insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive
+chaining the paper compares against; the driver runs at the control rate on the wall clock, so
+that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
 openpi websocket policy server (actions only) instead of a zenoh peer.
 
 Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: the staged reward
