@@ -58,6 +58,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         robot,
         sim,
         completion,
+        clock,
         ..
     }) = events.first().cloned()
     else {
@@ -147,6 +148,11 @@ pub fn resume(a: ResumeArgs) -> u8 {
         loaded,
         graph,
         completion,
+        // On the earlier run's time, as it completed on its budget.
+        clock: match clock.as_deref() {
+            Some("steps") => super::run::RunClock::Steps,
+            _ => super::run::RunClock::Wall,
+        },
         record: None,
         console: a.console.get(),
     })

@@ -15,7 +15,7 @@ use crate::analysis::Summary;
 use crate::compile::TaskGraph;
 use crate::console::Console;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
-use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall};
+use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall, Stepped};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Tracer};
 use crate::transport::openpi::{OpenpiOptions, OpenpiVla};
@@ -197,6 +197,15 @@ pub struct RunArgs {
     pub(super) sim_pace: Pace,
     #[command(flatten)]
     pub(super) peers: PeerArgs,
+    /// What the run's time is beside a robot driver: `wall`, the wall clock (as on a robot), or
+    /// `steps`, the rows the robot executed, one control period (1/--record-fps) each: for a
+    /// simulated robot behind a driver that steps its physics when asked (the MuJoCo ALOHA
+    /// one), so that the run is the same every time. Every request to a peer is then answered
+    /// before anything else happens and takes no time; timeouts and budgets count simulated
+    /// time; an arm of a parallel region going home holds the other still. Needs `--robot
+    /// zenoh`. A pipelined stage still executes as many rows as come before each reply.
+    #[arg(long, value_enum, value_name = "wall|steps", default_value = "wall")]
+    pub(super) clock: RunClock,
     /// `budget`: every stage completes on a time budget, whatever `p` says (the naive
     /// chaining of a VLA without a completion head): its `completion.budget_s`, else its
     /// timeout; `budget=S`: S seconds for every stage.
@@ -246,6 +255,16 @@ impl ConsoleArgs {
     pub(super) fn get(self) -> Option<(std::net::SocketAddr, Option<String>)> {
         self.console.map(|addr| (addr, self.console_token))
     }
+}
+
+/// `--clock`: what a run's time is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum RunClock {
+    /// The wall clock.
+    #[default]
+    Wall,
+    /// The robot's executed rows, each one control period.
+    Steps,
 }
 
 /// `--completion budget[=S]`.
@@ -459,6 +478,8 @@ pub(super) struct Plan<'a> {
     pub(super) heads: &'a Heads,
     pub(super) record: Option<crate::dataset::Recorder>,
     pub(super) console: Option<(std::net::SocketAddr, Option<String>)>,
+    /// `--clock steps`: the control period each executed row moves the run's virtual time by.
+    pub(super) steps: Option<Duration>,
 }
 
 /// Picks the VLA and the robot and runs the executor over them.
@@ -478,6 +499,7 @@ pub(super) async fn execute(
         heads,
         record,
         console,
+        steps,
     } = plan;
     let (tx, rx) = watch::channel(None);
     watch_signals(tx.clone());
@@ -633,13 +655,25 @@ pub(super) async fn execute(
         operator,
     };
     let c = console.as_ref();
-    let result = match (vla, robot) {
-        (None, None) => drive(w, sim.vla, tap(c, sim.robot), sim.clock).await,
-        (Some(vla), None) => drive(w, vla, tap(c, sim.robot), clock).await,
-        (None, Some(robot)) => {
+    let result = match (vla, robot, steps) {
+        // On virtual time: every request holds it, every executed row moves it (sim::Stepped).
+        (vla, Some(robot), Some(period)) => {
+            let time = SimClock::default();
+            let robot = tap(c, Stepped::new(robot, time.clone(), period));
+            match vla {
+                Some(vla) => drive(w, Stepped::new(vla, time.clone(), period), robot, time).await,
+                None => {
+                    let vla = sim.vla.open_loop(horizon_guess);
+                    drive(w, Stepped::new(vla, time.clone(), period), robot, time).await
+                }
+            }
+        }
+        (None, None, _) => drive(w, sim.vla, tap(c, sim.robot), sim.clock).await,
+        (Some(vla), None, _) => drive(w, vla, tap(c, sim.robot), clock).await,
+        (None, Some(robot), None) => {
             drive(w, sim.vla.open_loop(horizon_guess), tap(c, robot), clock).await
         }
-        (Some(vla), Some(robot)) => drive(w, vla, tap(c, robot), clock).await,
+        (Some(vla), Some(robot), None) => drive(w, vla, tap(c, robot), clock).await,
     };
     serving.close().await;
     if let Some(c) = &console {
@@ -700,6 +734,7 @@ pub fn run(a: RunArgs) -> u8 {
         resume: None,
         replay: None,
         completion: a.completion.map(|c| c.to_string()),
+        clock: a.clock,
         record: a
             .record
             .map(|d| (d, a.record_fps, a.record_every, a.record_episodes)),
@@ -730,6 +765,8 @@ pub(super) struct Launch {
     pub(super) replay: Option<crate::exec::Replay>,
     /// `--completion`, as given.
     pub(super) completion: Option<String>,
+    /// `--clock`.
+    pub(super) clock: RunClock,
     /// `--record DIR`, its frame rate, which rows, and what an episode is.
     pub(super) record: Option<(PathBuf, f64, u32, RecordEpisodes)>,
     /// `--console ADDR` and its token.
@@ -783,6 +820,12 @@ pub(super) fn launch(a: Launch) -> u8 {
             eprintln!("error: {}", crate::console::ConsoleError::NeedsToken(*addr));
             return EXIT_INVALID;
         }
+    }
+    if a.clock == RunClock::Steps && backends.1 != Backend::Zenoh {
+        eprintln!(
+            "error: --clock steps counts the rows a robot driver executed: it needs --robot zenoh"
+        );
+        return EXIT_INVALID;
     }
     // What `--record` refuses is refused before the trace file exists, so none is left empty.
     if let Some((_, fps, every, _)) = &a.record {
@@ -884,6 +927,7 @@ pub(super) fn launch(a: Launch) -> u8 {
         resume: a.resume.clone(),
         replay: a.replay.clone(),
         completion: a.completion.clone(),
+        clock: (a.clock == RunClock::Steps).then(|| "steps".to_string()),
         ..RunInfo::default()
     };
     let rt = match runtime(opts.is_some()) {
@@ -903,6 +947,11 @@ pub(super) fn launch(a: Launch) -> u8 {
         heads: &heads,
         record,
         console: a.console.clone(),
+        // Checked above: a positive number.
+        steps: (a.clock == RunClock::Steps).then(|| {
+            let hz = a.record.as_ref().map_or(50.0, |r| r.1);
+            Duration::from_secs_f64(1.0 / hz)
+        }),
     };
     let result = rt.block_on(execute(graph, plan, tracer, info));
     if let Some(p) = &progress {

@@ -305,6 +305,8 @@ pub struct RunInfo {
     pub vla_metadata: Option<serde_json::Value>,
     /// `--completion` of the run, when the stages complete on a budget rather than on `p`.
     pub completion: Option<String>,
+    /// `--clock` of the run, when its time is not the wall clock (`steps`).
+    pub clock: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -155,6 +155,7 @@ fn run_started(g: &TaskGraph, info: RunInfo) -> Event {
         resumed_from: info.resume,
         vla_metadata: info.vla_metadata,
         completion: info.completion,
+        clock: info.clock,
     }
 }
 

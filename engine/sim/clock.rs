@@ -69,6 +69,11 @@ pub(super) struct ClockState {
     pub(super) next_wait: AtomicU64,
     /// Parties waiting for the instant to settle ([`Clock::settle`]): no wait jumps meanwhile.
     pub(super) settling: AtomicU64,
+    /// Requests to real peers in flight ([`SimClock::hold`]): until they are answered no wait
+    /// jumps and no instant settles, whatever the wall clock says.
+    pub(super) holds: AtomicU64,
+    /// The waits and settles parked while a request is in flight, woken when the last ends.
+    pub(super) parked: std::sync::Mutex<Vec<std::task::Waker>>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -151,6 +156,32 @@ impl SimClock {
         self.0.waits.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Holds virtual time where it is until the returned guard is dropped: for a request to a
+    /// real peer (a VLA server, a robot driver), which takes no virtual time but must be
+    /// answered before anything else happens on it ([`Stepped`]). On a paced clock it does
+    /// nothing.
+    pub fn hold(&self) -> Hold {
+        if self.0.paced.is_none() {
+            self.0.holds.fetch_add(1, Ordering::SeqCst);
+        }
+        Hold(self.clone())
+    }
+
+    /// Whether a request is in flight; if so, `cx` is woken when the last one ends (and the
+    /// caller returns `Pending` without waking itself: no busy wait on a peer).
+    fn parked(&self, cx: &std::task::Context<'_>) -> bool {
+        if self.0.holds.load(Ordering::SeqCst) == 0 {
+            return false;
+        }
+        self.0
+            .parked
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(cx.waker().clone());
+        // Checked again: the last hold may have ended before the waker was parked.
+        self.0.holds.load(Ordering::SeqCst) > 0
+    }
+
     /// Lets a simulated duration pass: on virtual time at once (by [`SimClock::advance`]), on a
     /// paced clock by sleeping until `from + d / speed`, `from` being when the simulated
     /// activity started (so that per-action overheads do not add up).
@@ -202,6 +233,25 @@ impl Clock for SimClock {
     }
 }
 
+/// A request in flight on a virtual clock ([`SimClock::hold`]); dropping it ends the hold.
+#[derive(Debug)]
+pub struct Hold(SimClock);
+
+impl Drop for Hold {
+    fn drop(&mut self) {
+        let state = &self.0.0;
+        if state.paced.is_some() || state.holds.fetch_sub(1, Ordering::SeqCst) != 1 {
+            return;
+        }
+        // The answer may lead to more work at this instant: no wait jumps before it is seen.
+        state.epoch.fetch_add(1, Ordering::SeqCst);
+        let parked = std::mem::take(&mut *state.parked.lock().unwrap_or_else(|p| p.into_inner()));
+        for w in parked {
+            w.wake();
+        }
+    }
+}
+
 /// Waits until a poll sees the clock's epoch unchanged since the one before; meanwhile no
 /// wait may jump the clock (the settling party is about to move it).
 pub(super) struct Settle {
@@ -216,6 +266,13 @@ impl std::future::Future for Settle {
         mut self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<()> {
+        if self.clock.parked(cx) {
+            // A request is in flight: its answer may hand over more work at this instant.
+            if self.seen.take().is_some() {
+                self.clock.0.settling.fetch_sub(1, Ordering::Relaxed);
+            }
+            return std::task::Poll::Pending;
+        }
         let epoch = self.clock.0.epoch.load(Ordering::Relaxed);
         match self.seen {
             Some(seen) if seen == epoch => {
@@ -296,6 +353,11 @@ impl std::future::Future for Until {
             let deadline = self.deadline;
             self.clock.waits().push((id, deadline));
             self.id = Some(id);
+        }
+        if self.clock.parked(cx) {
+            // Time passes by waiting only once every request in flight has been answered.
+            self.seen = None;
+            return std::task::Poll::Pending;
         }
         let epoch = self.clock.0.epoch.load(Ordering::Relaxed);
         let settling = self.clock.0.settling.load(Ordering::Relaxed) > 0;

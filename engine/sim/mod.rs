@@ -7,7 +7,8 @@
 //! faults. The [`SimRobot`] advances the active item's progress by one step per executed
 //! action at the control rate; a stalled item stops progressing. Inference, actions and homing
 //! advance the [`SimClock`], never the wall clock — unless the clock is paced (beside a real
-//! peer), when they take their time on the wall clock.
+//! peer), when they take their time on the wall clock. [`Stepped`] puts real peers on the
+//! same virtual time (a simulated robot behind a driver, `seqrun run --clock steps`).
 //!
 //! Invariants: the same [`SimConfig`] (seed included) and the same calls give the same replies
 //! and, on virtual time, the same times, bit for bit. The simulator records ground truth as `truth`
@@ -17,6 +18,7 @@
 mod clock;
 mod config;
 mod robot;
+mod stepped;
 mod vla;
 
 use std::collections::{BTreeMap, HashMap};
@@ -36,6 +38,7 @@ use crate::trace::{Event, Tracer, ms};
 pub use clock::*;
 pub use config::*;
 pub use robot::*;
+pub use stepped::*;
 pub use vla::*;
 
 #[derive(Debug, Clone)]

@@ -68,6 +68,9 @@ pub enum Event {
         /// `--completion budget[=S]`: the stages completed on a time budget, not on `p`.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         completion: Option<String>,
+        /// `--clock steps`: the run's times are the robot's executed rows, not the wall clock.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        clock: Option<String>,
     },
     StageStarted {
         t_ms: f64,

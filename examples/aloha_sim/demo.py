@@ -177,7 +177,8 @@ def episode(args, seed, task, tmp):
     dport, eport = free_port(), free_port()
     driver_cmd = [sys.executable, os.path.join(HERE, "driver.py"), "--listen", f"tcp/127.0.0.1:{dport}",
                   "--seed", str(seed), "--image", args.image, "--task", args.task]
-    if args.gate == "budget":
+    if args.gate == "budget" and getattr(args, "clock", "wall") == "wall":
+        # A budget in seconds of the wall clock means what it means on a robot only at its pace.
         driver_cmd.append("--realtime")
     if getattr(args, "measured_state", False):
         driver_cmd.append("--measured-state")
@@ -199,7 +200,8 @@ def episode(args, seed, task, tmp):
             expert_cmd += ["--miss-insert", str(args.miss_insert)]
         if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0):
             expert_cmd += ["--miss-seed", str(seed)]
-        run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q"]
+        run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q",
+               "--clock", getattr(args, "clock", "wall")]
         if args.vla == "openpi":
             expert_cmd += ["--openpi", f"127.0.0.1:{eport}"]
             procs.append(start(expert_cmd, "aloha expert: answering"))
@@ -238,6 +240,9 @@ def main():
                          "detectors/insertion-insert.safetensors for the insertion, where both exist]")
     ap.add_argument("--budget", type=float, default=6.0, help="seconds per stage of --gate budget")
     ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
+    ap.add_argument("--clock", choices=["steps", "wall"], default="steps",
+                    help="the run's time (seqrun run --clock): `steps`, the rows the driver executed, so that "
+                         "each episode is the same every time; `wall`, the wall clock")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")

@@ -518,3 +518,99 @@ fn over_zenoh_a_slip_of_the_right_arm_fails_only_the_right_branch() {
     assert_eq!(join["failed"], serde_json::json!(["right"]));
     assert_eq!(join["halted"], serde_json::json!(["left"]));
 }
+
+/// Runs `task` with `--clock steps` against a fresh `seqrun sim serve` of it (seed 3): the
+/// trace, without what the peer's own wall clock stamps (the served simulator's `truth` times)
+/// and the measured latencies.
+fn stepped_run(task: &str) -> Vec<serde_json::Value> {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let _serve = crate::common::sim_serve_task(task, port, &["--seed", "3"]);
+    let trace = dir.path().join("t.jsonl");
+    let o = engine(&[
+        "run",
+        task,
+        "--connect",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--clock",
+        "steps",
+        "-q",
+        "--trace",
+        s(&trace),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    events(&trace)
+        .into_iter()
+        .map(|mut e| {
+            let m = e.as_object_mut().unwrap();
+            m.remove("latency_ms");
+            if m["event"] == "truth" {
+                m.remove("t_ms");
+            }
+            e
+        })
+        .collect()
+}
+
+#[test]
+fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() {
+    // On the wall clock what each arm does while the other waits for its reply depends on how
+    // long the replies take; counted in executed rows, it does not.
+    let (a, b) = (
+        stepped_run("tasks/candy-dual.yaml"),
+        stepped_run("tasks/candy-dual.yaml"),
+    );
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x, y);
+    }
+    assert_eq!(a[0]["clock"], "steps");
+    // Every time is a whole number of control periods (20 ms at the default 50 Hz).
+    for e in &a {
+        if let Some(t) = e["t_ms"].as_f64() {
+            assert_eq!(t % 20.0, 0.0, "{e}");
+        }
+    }
+    let both = a
+        .iter()
+        .filter(|e| e["event"] == "stage_started")
+        .filter(|e| e["t_ms"] == 0.0)
+        .count();
+    assert_eq!(both, 2, "both branches start at once");
+}
+
+#[test]
+fn on_the_steps_clock_a_run_lasts_its_executed_rows_and_nothing_else() {
+    let ev = stepped_run("tasks/candy.yaml");
+    let rows: u64 = ev
+        .iter()
+        .filter(|e| e["event"] == "actions")
+        .map(|e| e["steps"].as_u64().unwrap())
+        .sum();
+    let end = ev.last().unwrap();
+    assert_eq!(end["event"], "run_finished");
+    assert_eq!(end["outcome"], "success");
+    // The replies and the homings took no time; each row one period.
+    assert_eq!(end["t_ms"].as_f64().unwrap(), rows as f64 * 20.0);
+    assert!(
+        ev.iter()
+            .filter(|e| e["event"] == "home")
+            .all(|e| e["duration_ms"] == 0.0)
+    );
+}
+
+#[test]
+fn the_steps_clock_needs_a_robot_driver() {
+    let o = engine(&["run", "tasks/candy.yaml", "--clock", "steps", "-q"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--clock steps") && err.contains("--robot zenoh"),
+        "{err}"
+    );
+}
