@@ -80,6 +80,19 @@ pub struct FitArgs {
         conflicts_with = "no_state"
     )]
     state_dims: Option<usize>,
+    /// Detector: read only these state values, by position, such as `7,15,16,17` (the two
+    /// grippers' commands and measured openings of an ALOHA driver with `--measured-state`):
+    /// what the robot holds without where its arms are, which differs from one episode to the
+    /// next as the parts lie.
+    #[arg(
+        long,
+        value_name = "I,J,...",
+        value_delimiter = ',',
+        num_args = 1..,
+        requires = "detector",
+        conflicts_with_all = ["no_state", "state_dims"]
+    )]
+    state_index: Vec<usize>,
     /// Detector: frames per minibatch.
     #[arg(long, default_value_t = 64, requires = "detector")]
     batch: usize,
@@ -233,8 +246,23 @@ fn fit_detector(a: &FitArgs) -> u8 {
         }
         a.cameras.clone()
     };
+    if let Some(&i) = a.state_index.iter().find(|&&i| i >= info.state_dim) {
+        eprintln!(
+            "error: --state-index {i}: the dataset's frames have {} state values (0 to {})",
+            info.state_dim,
+            info.state_dim.saturating_sub(1)
+        );
+        return EXIT_INVALID;
+    }
+    if let Some(k) =
+        (1..a.state_index.len()).find(|&k| a.state_index[..k].contains(&a.state_index[k]))
+    {
+        eprintln!("error: --state-index {}: named twice", a.state_index[k]);
+        return EXIT_INVALID;
+    }
     let state_dim = match a.state_dims {
         _ if a.no_state => 0,
+        _ if !a.state_index.is_empty() => a.state_index.len(),
         Some(n) if n > info.state_dim => {
             eprintln!(
                 "error: --state-dims {n}: the dataset's frames have {} state values",
@@ -261,6 +289,9 @@ fn fit_detector(a: &FitArgs) -> u8 {
             }
         }
     };
+    if !a.state_index.is_empty() {
+        ex.state_index = Some(a.state_index.clone());
+    }
     let input = ex.input;
     let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
     let mut sources: std::collections::BTreeMap<String, usize> = Default::default();
@@ -298,7 +329,15 @@ fn fit_detector(a: &FitArgs) -> u8 {
                 *sources.entry(s.to_owned()).or_default() += 1;
             }
             // A shorter state than the first dataset's is refused by `push`, by its field.
-            let state = f.state.get(..state_dim).unwrap_or(f.state);
+            let picked: Vec<f32>;
+            let state = if a.state_index.is_empty() {
+                f.state.get(..state_dim).unwrap_or(f.state)
+            } else if a.state_index.iter().all(|&i| i < f.state.len()) {
+                picked = a.state_index.iter().map(|&i| f.state[i]).collect();
+                &picked
+            } else {
+                f.state
+            };
             ex.push(
                 offset.saturating_add(f.episode),
                 f.task,

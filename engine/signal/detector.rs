@@ -78,6 +78,10 @@ pub struct Config {
     pub cameras: Vec<String>,
     /// Values of the state it reads.
     pub state_dim: usize,
+    /// Which of the robot's state values those are, by position (a gripper's command and its
+    /// measured opening, not the arm's pose); absent: the first `state_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_index: Option<Vec<usize>>,
     /// The prompts it knows: one set of outputs each.
     pub prompts: Vec<String>,
     /// Its outputs per prompt, `p` first.
@@ -98,6 +102,23 @@ pub struct Config {
 }
 
 impl Config {
+    /// How many values of the robot's state it needs: the first `state_dim`, or up to the
+    /// last one `state_index` names.
+    pub fn state_values(&self) -> usize {
+        match &self.state_index {
+            Some(ix) => ix.iter().map(|&i| i + 1).max().unwrap_or(0),
+            None => self.state_dim,
+        }
+    }
+
+    /// The values it reads of a state that has at least [`Config::state_values`].
+    pub fn read_state(&self, state: &[f32]) -> Vec<f32> {
+        match &self.state_index {
+            Some(ix) => ix.iter().map(|&i| state[i]).collect(),
+            None => state[..self.state_dim].to_vec(),
+        }
+    }
+
     /// A configuration with the default network size, for fitting.
     pub fn new(
         input: [usize; 2],
@@ -112,6 +133,7 @@ impl Config {
             input,
             cameras,
             state_dim,
+            state_index: None,
             prompts,
             outputs,
             channels: [16, 32, 16],
@@ -234,6 +256,18 @@ impl Config {
                 if list[..i].contains(n) {
                     return Err(format!("{what} `{n}` is named twice"));
                 }
+            }
+        }
+        if let Some(ix) = &self.state_index {
+            if ix.len() != self.state_dim {
+                return Err(format!(
+                    "`state_index` must name {} values, found {}",
+                    self.state_dim,
+                    ix.len()
+                ));
+            }
+            if let Some(i) = (1..ix.len()).find(|&i| ix[..i].contains(&ix[i])) {
+                return Err(format!("`state_index` names value {} twice", ix[i]));
             }
         }
         if self.state_mean.len() != self.state_dim || self.state_std.len() != self.state_dim {
@@ -503,21 +537,23 @@ impl Detector {
                 &mut pixels[k * 3 * h * w..(k + 1) * 3 * h * w],
             );
         }
-        if state.len() < cfg.state_dim {
+        if state.len() < cfg.state_values() {
             return Err(input_err(
                 "state",
                 format!(
                     "the detector reads {} values, found {}",
-                    cfg.state_dim,
+                    cfg.state_values(),
                     state.len()
                 ),
             ));
         }
-        if let Some(i) = state[..cfg.state_dim].iter().position(|v| !v.is_finite()) {
+        let read = cfg.read_state(state);
+        if let Some(k) = read.iter().position(|v| !v.is_finite()) {
+            let i = cfg.state_index.as_ref().map_or(k, |ix| ix[k]);
             return Err(input_err(format!("state[{i}]"), "not finite"));
         }
         let images = image_tensor(cfg, &pixels, 1)?;
-        let state = state_tensor(cfg, &state[..cfg.state_dim], 1)?;
+        let state = state_tensor(cfg, &read, 1)?;
         Ok((images, state))
     }
 }

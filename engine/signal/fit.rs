@@ -31,6 +31,9 @@ pub struct Examples {
     pub input: [usize; 2],
     pub cameras: Vec<String>,
     pub state_dim: usize,
+    /// Which values of the robot's state those are (`Config::state_index`); `None`: the first
+    /// `state_dim`. The frames pushed carry the values already picked.
+    pub state_index: Option<Vec<usize>>,
     /// The prompts in order of first appearance.
     pub prompts: Vec<String>,
     /// `[n, cameras, 3, h, w]` (no encoder).
@@ -52,6 +55,7 @@ impl Examples {
             input,
             cameras,
             state_dim,
+            state_index: None,
             prompts: Vec::new(),
             pixels: Vec::new(),
             encoder: None,
@@ -298,6 +302,7 @@ pub fn fit(
             )
         }
     };
+    cfg.state_index = ex.state_index.clone();
     // The state's normalisation, from the training frames.
     let d = ex.state_dim;
     let n = train.len() as f64;

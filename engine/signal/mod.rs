@@ -151,14 +151,14 @@ pub fn by_stage(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Signals, Box<T
             }
             let robot = &loaded.task.robot;
             let values = robot.state_dim.map_or(graph.robot.dof, |v| v as usize);
-            if cfg.state_dim > values {
+            if cfg.state_values() > values {
                 say(
                     "state".into(),
                     Diagnostic::new(
                         "detector-state",
                         format!(
                             "the detector `{name}` reads {} state values, but the robot reports {values}",
-                            cfg.state_dim
+                            cfg.state_values()
                         ),
                         at.span,
                         "fitted on another robot",

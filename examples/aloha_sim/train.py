@@ -108,6 +108,10 @@ def main():
                     help="fit the datasets recorded before in DIR (DIR/seed-N) with these; repeatable (this run's "
                          "episodes come last, so its last seeds are the held-out ones)")
     ap.add_argument("--fit-seed", type=int, default=0)
+    ap.add_argument("--clock", choices=["steps", "wall"], default="steps",
+                    help="the recorded runs' time (seqrun run --clock, as demo.py): `steps`, so that the same seeds "
+                         "record the same episodes every time")
+    ap.add_argument("--no-fit", action="store_true", help="record only (keep the datasets with --data)")
     ap.add_argument("--data", help="keep the recorded datasets here (default: a temporary directory)")
     ap.add_argument("-o", "--output", default=None,
                     help="one detector for every stage, here [default: examples/aloha_sim/detectors/TASK.safetensors; "
@@ -117,6 +121,8 @@ def main():
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
         sys.exit(f"{args.seqrun} not found: build it with `cargo build --release`")
+    if args.no_fit and not args.data:
+        ap.error("--no-fit records for a later fit: name where with --data DIR")
     if (args.gate == "detector") != bool(args.detector):
         ap.error("--gate detector needs --detector FILE, and --detector needs --gate detector")
     for pool in args.pool:
@@ -138,7 +144,7 @@ def main():
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
                                  miss=args.miss, miss_insert=args.miss_insert, measured_state=args.measured_state,
-                                 label_lift=args.label_lift)
+                                 label_lift=args.label_lift, clock=args.clock)
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -149,6 +155,8 @@ def main():
                 success = bool(state and state["success"])
                 print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
                       f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
+        if args.no_fit:
+            return 0
         by_seed = lambda d: int(d.rsplit("-", 1)[1])  # noqa: E731
         datasets = [d for pool in [*args.pool, data]
                     for d in sorted(glob.glob(os.path.join(pool, "seed-*")), key=by_seed)]

@@ -148,6 +148,92 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
 }
 
 #[test]
+fn a_fit_can_read_chosen_state_values_and_reads_those_when_it_gates() {
+    // Values 5 and 2 of candy's 14, in that order: the detector says so in its file, needs a
+    // state of at least 6 values, and scores an observation from those two alone.
+    let (dir, _) = fitted();
+    let ds = dir.path().join("ds");
+    let out = dir.path().join("picked.safetensors");
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    let o = fit_once(ds, out, &["--state-index", "5,2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let det = seqrun::signal::Detector::load(std::path::Path::new(out)).unwrap();
+    let cfg = det.config();
+    assert_eq!(
+        (cfg.state_dim, cfg.state_index.clone()),
+        (2, Some(vec![5, 2]))
+    );
+    assert_eq!(cfg.state_values(), 6);
+    let state: Vec<f32> = (0..14).map(|i| i as f32).collect();
+    assert_eq!(cfg.read_state(&state), [5.0, 2.0]);
+    // Only the values it names count: changing another one leaves `p` as it was.
+    let pixels = vec![128u8; 3 * 8 * 8];
+    let images: Vec<seqrun::signal::detector::ImageRef<'_>> = cfg
+        .cameras
+        .iter()
+        .map(|name| seqrun::signal::detector::ImageRef {
+            name,
+            shape: &[3, 8, 8],
+            data: &pixels,
+        })
+        .collect();
+    let prompt = cfg.prompts[0].clone();
+    let p = |state: &[f32]| det.score(state, &images, &prompt).map(|s| s.p);
+    // At the values' fitted means, where `p` moves (far from them it saturates).
+    let (mean, std) = (&cfg.state_mean, &cfg.state_std);
+    let mut base = vec![0.0f32; 14];
+    (base[5], base[2]) = (mean[0], mean[1]);
+    let mut other = base.clone();
+    other[7] = 100.0;
+    assert_eq!(p(&base).unwrap(), p(&other).unwrap());
+    let moved = [-3.0f32, -1.0, 1.0, 3.0].iter().any(|&k| {
+        let mut s = base.clone();
+        s[5] += k * std[0];
+        p(&s).unwrap() != p(&base).unwrap()
+    });
+    assert!(moved, "value 5 changes nothing");
+    let err = p(&state[..5]).unwrap_err().to_string();
+    assert!(err.contains("reads 6 values, found 5"), "{err}");
+    // `seqrun check`: a task whose robot reports enough values takes it; one that names a
+    // value past what the robot reports (here a copy of the file whose index says 20) is
+    // refused at the line naming it.
+    let (code, said) = check(&crate::common::candy_with(
+        dir.path(),
+        &format!("  detector: {out}"),
+    ));
+    assert_eq!(code, Some(0), "{said}");
+    let mut far = cfg.clone();
+    far.state_index = Some(vec![20, 2]);
+    let net = det.net().clone();
+    let far_path = dir.path().join("far.safetensors");
+    seqrun::signal::Detector::new(far, net)
+        .unwrap()
+        .save(&far_path)
+        .unwrap();
+    let task =
+        crate::common::candy_with(dir.path(), &format!("  detector: {}", far_path.display()));
+    let (code, said) = check(&task);
+    assert_eq!(code, Some(2), "{said}");
+    assert!(said.contains(&format!("{task}:")), "{said}");
+    assert!(
+        said.contains("reads 21 state values, but the robot reports 14"),
+        "{said}"
+    );
+    for (bad, says) in [
+        (
+            "14",
+            "--state-index 14: the dataset's frames have 14 state values (0 to 13)",
+        ),
+        ("3,3", "--state-index 3: named twice"),
+    ] {
+        let o = fit_once(ds, out, &["--state-index", bad]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(says), "{err}");
+    }
+}
+
+#[test]
 fn a_fit_can_keep_the_frames_of_some_prompts_only() {
     // A detector for two of candy's stages, fitted on their frames alone.
     let (dir, _) = fitted();
