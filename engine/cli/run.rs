@@ -15,7 +15,7 @@ use crate::analysis::Summary;
 use crate::compile::TaskGraph;
 use crate::console::Console;
 use crate::exec::{Clock, Executor, Robot, RunInfo, RunResult, StopRequest, Vla, WallClock};
-use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall, Stepped};
+use crate::sim::{ImageLayout, Pace, Sim, SimClock, SimConfig, Stall, Steps};
 use crate::spec::LoadedTask;
 use crate::trace::{JsonlFile, Memory, Resumed, RunOutcome, Tracer};
 use crate::transport::openpi::{OpenpiOptions, OpenpiVla};
@@ -200,10 +200,10 @@ pub struct RunArgs {
     /// What the run's time is beside a robot driver: `wall`, the wall clock (as on a robot), or
     /// `steps`, the rows the robot executed, one control period (1/--record-fps) each: for a
     /// simulated robot behind a driver that steps its physics when asked (the MuJoCo ALOHA
-    /// one), so that the run is the same every time. Every request to a peer is then answered
-    /// before anything else happens and takes no time; timeouts and budgets count simulated
+    /// one), so that the run is the same every time. The requests to the peers then go one at a
+    /// time, in the order they are made, and take no time; timeouts and budgets count simulated
     /// time; an arm of a parallel region going home holds the other still. Needs `--robot
-    /// zenoh`. A pipelined stage still executes as many rows as come before each reply.
+    /// zenoh`. A pipelined stage's reply then comes before its next row, so it asks at every row.
     #[arg(long, value_enum, value_name = "wall|steps", default_value = "wall")]
     pub(super) clock: RunClock,
     /// `budget`: every stage completes on a time budget, whatever `p` says (the naive
@@ -659,13 +659,11 @@ pub(super) async fn execute(
         // On virtual time: every request holds it, every executed row moves it (sim::Stepped).
         (vla, Some(robot), Some(period)) => {
             let time = SimClock::default();
-            let robot = tap(c, Stepped::new(robot, time.clone(), period));
+            let steps = Steps::new(time.clone(), period);
+            let robot = tap(c, steps.wrap(robot));
             match vla {
-                Some(vla) => drive(w, Stepped::new(vla, time.clone(), period), robot, time).await,
-                None => {
-                    let vla = sim.vla.open_loop(horizon_guess);
-                    drive(w, Stepped::new(vla, time.clone(), period), robot, time).await
-                }
+                Some(vla) => drive(w, steps.wrap(vla), robot, time).await,
+                None => drive(w, steps.wrap(sim.vla.open_loop(horizon_guess)), robot, time).await,
             }
         }
         (None, None, _) => drive(w, sim.vla, tap(c, sim.robot), sim.clock).await,

@@ -585,6 +585,32 @@ fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() 
 }
 
 #[test]
+fn on_the_steps_clock_a_pipelined_region_is_the_same_run_every_time() {
+    // The requests share one lane: a pipelined branch's reply comes before its next row, so
+    // it asks at every row, and the rows between replies no longer follow the wall clock.
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
+        .unwrap()
+        .replace(
+            "  on_failure: abort\n",
+            "  on_failure: abort\n  inference: pipelined\n",
+        );
+    assert!(text.contains("inference: pipelined"));
+    let task = dir.path().join("candy-dual-pipelined.yaml");
+    std::fs::write(&task, text).unwrap();
+    let (a, b) = (stepped_run(s(&task)), stepped_run(s(&task)));
+    assert_eq!(a, b);
+    let asked = a.iter().filter(|e| e["event"] == "inference").count();
+    let moved: u64 = a
+        .iter()
+        .filter(|e| e["event"] == "actions")
+        .map(|e| e["steps"].as_u64().unwrap())
+        .sum();
+    // About one reply per executed row (each attempt's last reply moves nothing).
+    assert!(asked as u64 >= moved, "{asked} replies for {moved} rows");
+}
+
+#[test]
 fn on_the_steps_clock_a_run_lasts_its_executed_rows_and_nothing_else() {
     let ev = stepped_run("tasks/candy.yaml");
     let rows: u64 = ev
