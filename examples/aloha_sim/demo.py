@@ -15,9 +15,15 @@ expert sends no `p`; the engine's completion detector, `--detector FILE`, gates 
 cameras and the state; `--stage-detector STAGE=FILE` names one for a stage, and the insertion
 is gated by default by the two `train.py` fits for it, one for the grasps, one for the
 insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive
-chaining the paper compares against; the driver runs at the control rate on the wall clock, so
-that seconds mean what they mean on a robot). `--vla openpi` serves the expert as an
-openpi websocket policy server (actions only) instead of a zenoh peer.
+chaining the paper compares against). `--vla openpi` serves the expert as an openpi websocket
+policy server (actions only) instead of a zenoh peer.
+
+Each episode runs on `seqrun run --clock steps` (`--clock`): the run's time is the rows the
+driver executed, 20 ms of simulated time each, and every request is answered before anything
+else happens, so the same seed gives the same episode every time and the figures are those of
+the detector, not of the machine's load; timeouts and budgets count simulated seconds.
+`--clock wall` runs on the wall clock instead (a budget's driver then keeps the control rate, so
+that its seconds mean what they mean on a robot).
 
 Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: the staged reward
 reached 4, the cube handed over, the peg inserted), early transitions (a stage completed before

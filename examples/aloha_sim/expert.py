@@ -62,7 +62,10 @@ class Expert:
         self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
         # Steps of holding on for the stages of an arm, where they differ from `hold_steps`.
         self.hold_arm = hold_arm or {}
-        self.miss, self.rng = miss, np.random.RandomState(miss_seed)
+        # One stream of draws per arm (left, right, both): the two grasps' requests come at
+        # once, in whichever order the network delivers them, and each arm's draws must not
+        # depend on that order (`seqrun run --clock steps` repeats a recording exactly).
+        self.miss, self.miss_seed, self.rngs = miss, miss_seed, {}
         self.miss_insert = miss_insert
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
@@ -89,14 +92,15 @@ class Expert:
             # again after the arm went home (a retry), or after the oracle said done.
             if current.get("prompt") != prompt or current.get("homes") != homes or current.get("done"):
                 plan_state = state
-                if sc.goal_of(prompt) in sc.ARMS and self.miss and self.rng.uniform() < self.miss:
+                rng = self.rngs.setdefault(arm, np.random.RandomState([self.miss_seed, ["left", "right", "both"].index(arm)]))
+                if sc.goal_of(prompt) in sc.ARMS and self.miss and rng.uniform() < self.miss:
                     # A grasp aimed beside its part: it closes on nothing.
                     part = sc.PART[arm]
                     plan_state = {**state, part: list(np.add(state[part], [0, 0.04, 0]))}
                 aside = (0.0, 0.0)
-                if "insert" in prompt.lower() and self.miss_insert and self.rng.uniform() < self.miss_insert:
+                if "insert" in prompt.lower() and self.miss_insert and rng.uniform() < self.miss_insert:
                     # The peg aimed at the rim, on a side drawn at random.
-                    a = self.rng.uniform(0, 2 * np.pi)
+                    a = rng.uniform(0, 2 * np.pi)
                     aside = (0.025 * np.cos(a), 0.025 * np.sin(a))
                 left, right, length = sc.plan(prompt, plan_state)
                 current.clear()

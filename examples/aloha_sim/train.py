@@ -47,14 +47,17 @@ import expert  # noqa: E402
 
 
 # The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps' reads
-# the wrist cameras alone (they see a held part in the same place in their view wherever it lay;
-# the top camera and the arm's commanded position do not, and fits on them missed held pegs where seeds 0-29 put few),
-# fitted on every frame (a fit on the grasps' frames alone left stages early on the tuning
-# seeds); the insertion's reads all three cameras and the 16 commanded values, fitted on the
-# insertion's frames. (file's name, the prompts it is fitted on (None: all), the fit's options)
+# the wrist cameras and the two grippers' commanded openings (state values 7 and 15), not where
+# the arms are: a wrist camera sees a held part in the same place in its view wherever it lay,
+# the top camera and the arm's pose do not (fits on them missed held pegs where seeds 0-29 put
+# few), and the commanded opening tells a gripper still open around its part, which its camera
+# can take for one that holds it, from a closed one. It is fitted on every frame (a fit on the
+# grasps' frames alone left stages early on the tuning seeds). The insertion's reads all three
+# cameras and the 16 commanded values, fitted on the insertion's frames. (file's name, the
+# prompts it is fitted on (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
-        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--no-state"]),
+        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state-index", "7,15"]),
         ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
     ],
 }

@@ -650,8 +650,8 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
     // `driver.py --measured-state` reports the 16 commanded values, then the 14 the robot
     // measures; a task file says so with `state_dim: 30`. A detector reading all 30 is accepted
     // there, and refused at the line naming it where the robot reports only its 16 positions.
-    // The shipped detectors serve either: the grasps' reads the wrist cameras alone, the
-    // insertion's the first 16 values (named at its stage, as `demo.py` names them).
+    // The shipped detectors serve either: the grasps' reads the wrist cameras and values 7 and
+    // 15 (the grippers' commanded openings), the insertion's the first 16 values (named at its stage, as `demo.py` names them).
     use candle_core::{Device, Tensor};
     use seqrun::signal::detector::{Config, Net};
     let prompts = [
@@ -695,7 +695,14 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         let det = seqrun::signal::Detector::load(p).unwrap();
         (det.config().cameras.len(), det.config().state_dim)
     };
-    assert_eq!((reads(&grasp), reads(&insert)), ((2, 0), (3, 16)));
+    assert_eq!((reads(&grasp), reads(&insert)), ((2, 2), (3, 16)));
+    // The grasps' reads the two grippers' commanded openings, within the 16 positions.
+    let index = seqrun::signal::Detector::load(&grasp)
+        .unwrap()
+        .config()
+        .state_index
+        .clone();
+    assert_eq!(index, Some(vec![7, 15]));
     let bare = std::fs::read_to_string("examples/aloha_sim/insertion.yaml").unwrap();
     let yaml = bare.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n");
     assert!(yaml.contains("  state_dim: 30\n"));
