@@ -200,7 +200,7 @@ pub struct RunArgs {
     /// What the run's time is beside a robot driver: `wall`, the wall clock (as on a robot), or
     /// `steps`, the rows the robot executed, one control period (1/--record-fps) each: for a
     /// simulated robot behind a driver that steps its physics when asked (the MuJoCo ALOHA
-    /// one), so that the run is the same every time. The requests to the peers then go one at a
+    /// one), so that the run repeats. The requests to the peers then go one at a
     /// time, in the order they are made, and take no time; timeouts and budgets count simulated
     /// time; an arm of a parallel region going home holds the other still. Needs `--robot
     /// zenoh`. A pipelined stage's reply then comes before its next row, so it asks at every row.

@@ -1,6 +1,6 @@
 //! Real peers on virtual time (`seqrun run --clock steps`): a simulated robot behind a driver
 //! (the MuJoCo ALOHA one) whose physics steps only when asked, run so that the run is the
-//! same every time.
+//! same again.
 //!
 //! On the wall clock such a run depends on how long each request takes: a timeout counts the
 //! seconds the driver took to step, not the simulated ones, and in a parallel region what one
@@ -17,7 +17,10 @@
 //! Invariants: nothing but an executed row moves the clock, or a wait that nothing in flight
 //! holds back; a request in flight is answered before the clock moves; no two requests to the
 //! peers are in flight at once. A pipelined stage's request is therefore answered before its
-//! next row goes out: it asks again at every row.
+//! next row goes out: it asks again at every row. Not yet: two requests made at the same instant
+//! (an arm's homing through the merger, the other arm's inference) take the lane in the order
+//! they were made, which an extra wake-up of the task by a reply can change, so rarely the two
+//! branches' events at one instant, and what the driver does, come in the other order.
 
 use super::*;
 use crate::exec::{Frame, Recording};
@@ -31,7 +34,7 @@ pub struct Steps {
     /// One request to a peer at a time: two in flight at once (an arm's homing and the other
     /// arm's inference, whose expert reads the scene) would meet in whichever order the network
     /// let them, and the run would depend on it. Taken in the order the requests are made,
-    /// which on one task is the same every time.
+    /// which on one task is nearly always the same (see the module's last paragraph).
     one: Arc<tokio::sync::Mutex<()>>,
 }
 

@@ -20,8 +20,9 @@ policy server (actions only) instead of a zenoh peer.
 
 Each episode runs on `seqrun run --clock steps` (`--clock`): the run's time is the rows the
 driver executed, 20 ms of simulated time each, and every request is answered before anything
-else happens, so the same seed gives the same episode every time and the figures are those of
-the detector, not of the machine's load; timeouts and budgets count simulated seconds.
+else happens, so the same seed gives the same episode again (rarely, two arms' requests made at
+one instant go in the other order) and the figures are those of the detector, not of the
+machine's load; timeouts and budgets count simulated seconds.
 `--clock wall` runs on the wall clock instead (a budget's driver then keeps the control rate, so
 that its seconds mean what they mean on a robot).
 
@@ -248,7 +249,7 @@ def main():
     ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
     ap.add_argument("--clock", choices=["steps", "wall"], default="steps",
                     help="the run's time (seqrun run --clock): `steps`, the rows the driver executed, so that "
-                         "each episode is the same every time; `wall`, the wall clock")
+                         "each episode repeats; `wall`, the wall clock")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")

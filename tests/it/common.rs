@@ -178,6 +178,20 @@ pub fn python_robot(port: u16, extra: &[&str]) -> Peer {
     start(cmd, "examples/robot_driver.py", "robot_driver: answering")
 }
 
+/// `tasks/candy-dual.yaml` with `inference: pipelined` in its defaults, written in `dir`.
+pub fn candy_dual_pipelined(dir: &Path) -> String {
+    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
+        .unwrap()
+        .replace(
+            "  on_failure: abort\n",
+            "  on_failure: abort\n  inference: pipelined\n",
+        );
+    assert!(text.contains("inference: pipelined"));
+    let path = dir.join("candy-dual.yaml");
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
 /// Candy with extra settings in `defaults`, written next to the trace.
 pub fn candy_with(dir: &Path, defaults: &str) -> String {
     let text = std::fs::read_to_string("tasks/candy.yaml")

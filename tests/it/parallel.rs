@@ -25,19 +25,6 @@ fn dual(dir: &std::path::Path, join: &str, on_failure: &str, timeout_s: u32) -> 
     path.to_string_lossy().into_owned()
 }
 
-fn pipelined(dir: &std::path::Path) -> String {
-    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
-        .unwrap()
-        .replace(
-            "  on_failure: abort\n",
-            "  on_failure: abort\n  inference: pipelined\n",
-        );
-    assert!(text.contains("inference: pipelined"));
-    let path = dir.join("candy-dual.yaml");
-    std::fs::write(&path, text).unwrap();
-    path.to_string_lossy().into_owned()
-}
-
 /// Ground truth's order of work done, restricted to `stages`.
 fn done_in(r: &Run, stages: &[&str]) -> Vec<String> {
     r.truth
@@ -68,7 +55,7 @@ fn candy_dual_trace() {
 #[test]
 fn candy_dual_pipelined_trace() {
     let dir = tempfile::tempdir().unwrap();
-    let r = run(&pipelined(dir.path()), seed(2));
+    let r = run(&crate::common::candy_dual_pipelined(dir.path()), seed(2));
     assert_eq!(r.result.outcome, RunOutcome::Success);
     // The file's path is in the trace: keep the snapshot independent of the temporary dir.
     let jsonl = r
@@ -116,7 +103,7 @@ fn every_event_of_a_branch_names_it_and_the_branches_overlap() {
 #[test]
 fn five_hundred_seeds_of_candy_dual_keep_each_branch_in_order() {
     let dir = tempfile::tempdir().unwrap();
-    let piped = pipelined(dir.path());
+    let piped = crate::common::candy_dual_pipelined(dir.path());
     for task in ["tasks/candy-dual.yaml", piped.as_str()] {
         for s in 0..500 {
             let r = run(task, seed(s));

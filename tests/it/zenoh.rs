@@ -432,11 +432,12 @@ fn served_run(task: &str, sim: &[&str], code: i32) -> Vec<serde_json::Value> {
     let port = free_port();
     let _serve = crate::common::sim_serve_task(task, port, sim);
     let trace = dir.path().join("t.jsonl");
+    let endpoint = format!("tcp/127.0.0.1:{port}");
     let o = engine(&[
         "run",
         task,
         "--connect",
-        &format!("tcp/127.0.0.1:{port}"),
+        &endpoint,
         "-q",
         "--trace",
         s(&trace),
@@ -525,13 +526,18 @@ fn over_zenoh_a_slip_of_the_right_arm_fails_only_the_right_branch() {
 fn stepped_run(task: &str) -> Vec<serde_json::Value> {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
-    let _serve = crate::common::sim_serve_task(task, port, &["--seed", "3"]);
+    // The served simulator as fast as it is asked: the engine's clock counts rows anyway.
+    let mut serve = Command::new(BIN);
+    serve.args(["sim", "serve", task, "--sim-pace", "virtual", "--seed", "3"]);
+    serve.args(["--listen", &format!("tcp/127.0.0.1:{port}")]);
+    let _serve = start(serve, "seqrun sim serve", "serving the simulated");
     let trace = dir.path().join("t.jsonl");
+    let endpoint = format!("tcp/127.0.0.1:{port}");
     let o = engine(&[
         "run",
         task,
         "--connect",
-        &format!("tcp/127.0.0.1:{port}"),
+        &endpoint,
         "--clock",
         "steps",
         "-q",
@@ -557,6 +563,21 @@ fn stepped_run(task: &str) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// The events of each branch (and those of no branch) in order: what a run on the steps
+/// clock repeats. Two branches' events at the same instant may come in either order (an arm's
+/// homing and the other arm's request, made in the same instant, go out in the order the
+/// network's wake-ups let the engine make them).
+fn by_branch(
+    ev: &[serde_json::Value],
+) -> std::collections::BTreeMap<String, Vec<&serde_json::Value>> {
+    let mut out = std::collections::BTreeMap::<String, Vec<&serde_json::Value>>::new();
+    for e in ev {
+        let b = e["branch"].as_str().unwrap_or("").to_owned();
+        out.entry(b).or_default().push(e);
+    }
+    out
+}
+
 #[test]
 fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() {
     // On the wall clock what each arm does while the other waits for its reply depends on how
@@ -566,9 +587,7 @@ fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() 
         stepped_run("tasks/candy-dual.yaml"),
     );
     assert_eq!(a.len(), b.len());
-    for (x, y) in a.iter().zip(&b) {
-        assert_eq!(x, y);
-    }
+    assert_eq!(by_branch(&a), by_branch(&b));
     assert_eq!(a[0]["clock"], "steps");
     // Every time is a whole number of control periods (20 ms at the default 50 Hz).
     for e in &a {
@@ -589,17 +608,10 @@ fn on_the_steps_clock_a_pipelined_region_is_the_same_run_every_time() {
     // The requests share one lane: a pipelined branch's reply comes before its next row, so
     // it asks at every row, and the rows between replies no longer follow the wall clock.
     let dir = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string("tasks/candy-dual.yaml")
-        .unwrap()
-        .replace(
-            "  on_failure: abort\n",
-            "  on_failure: abort\n  inference: pipelined\n",
-        );
-    assert!(text.contains("inference: pipelined"));
-    let task = dir.path().join("candy-dual-pipelined.yaml");
-    std::fs::write(&task, text).unwrap();
-    let (a, b) = (stepped_run(s(&task)), stepped_run(s(&task)));
-    assert_eq!(a, b);
+    let task = crate::common::candy_dual_pipelined(dir.path());
+    let (a, b) = (stepped_run(&task), stepped_run(&task));
+    assert_eq!(a.len(), b.len());
+    assert_eq!(by_branch(&a), by_branch(&b));
     let asked = a.iter().filter(|e| e["event"] == "inference").count();
     let moved: u64 = a
         .iter()
