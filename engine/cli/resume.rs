@@ -148,6 +148,8 @@ pub fn resume(a: ResumeArgs) -> u8 {
         loaded,
         graph,
         completion,
+        // The default control rate: a resumed run records nothing.
+        control_hz: 50.0,
         // On the earlier run's time, as it completed on its budget.
         clock: match clock.as_deref() {
             Some("steps") => super::run::RunClock::Steps,

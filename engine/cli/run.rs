@@ -733,6 +733,7 @@ pub fn run(a: RunArgs) -> u8 {
         replay: None,
         completion: a.completion.map(|c| c.to_string()),
         clock: a.clock,
+        control_hz: a.record_fps,
         record: a
             .record
             .map(|d| (d, a.record_fps, a.record_every, a.record_episodes)),
@@ -765,6 +766,8 @@ pub(super) struct Launch {
     pub(super) completion: Option<String>,
     /// `--clock`.
     pub(super) clock: RunClock,
+    /// The robot's control rate (`--record-fps`): on `--clock steps`, a row's time.
+    pub(super) control_hz: f64,
     /// `--record DIR`, its frame rate, which rows, and what an episode is.
     pub(super) record: Option<(PathBuf, f64, u32, RecordEpisodes)>,
     /// `--console ADDR` and its token.
@@ -818,6 +821,10 @@ pub(super) fn launch(a: Launch) -> u8 {
             eprintln!("error: {}", crate::console::ConsoleError::NeedsToken(*addr));
             return EXIT_INVALID;
         }
+    }
+    if a.clock == RunClock::Steps && !(a.control_hz.is_finite() && a.control_hz > 0.0) {
+        eprintln!("error: --record-fps must be a positive number");
+        return EXIT_INVALID;
     }
     if a.clock == RunClock::Steps && backends.1 != Backend::Zenoh {
         eprintln!(
@@ -946,10 +953,7 @@ pub(super) fn launch(a: Launch) -> u8 {
         record,
         console: a.console.clone(),
         // Checked above: a positive number.
-        steps: (a.clock == RunClock::Steps).then(|| {
-            let hz = a.record.as_ref().map_or(50.0, |r| r.1);
-            Duration::from_secs_f64(1.0 / hz)
-        }),
+        steps: (a.clock == RunClock::Steps).then(|| Duration::from_secs_f64(1.0 / a.control_hz)),
     };
     let result = rt.block_on(execute(graph, plan, tracer, info));
     if let Some(p) = &progress {

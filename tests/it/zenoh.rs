@@ -524,6 +524,11 @@ fn over_zenoh_a_slip_of_the_right_arm_fails_only_the_right_branch() {
 /// trace, without what the peer's own wall clock stamps (the served simulator's `truth` times)
 /// and the measured latencies.
 fn stepped_run(task: &str) -> Vec<serde_json::Value> {
+    stepped_run_with(task, &[])
+}
+
+/// [`stepped_run`] with more options for the engine.
+fn stepped_run_with(task: &str, options: &[&str]) -> Vec<serde_json::Value> {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     // The served simulator as fast as it is asked: the engine's clock counts rows anyway.
@@ -533,7 +538,7 @@ fn stepped_run(task: &str) -> Vec<serde_json::Value> {
     let _serve = start(serve, "seqrun sim serve", "serving the simulated");
     let trace = dir.path().join("t.jsonl");
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let o = engine(&[
+    let mut args = vec![
         "run",
         task,
         "--connect",
@@ -543,7 +548,9 @@ fn stepped_run(task: &str) -> Vec<serde_json::Value> {
         "-q",
         "--trace",
         s(&trace),
-    ]);
+    ];
+    args.extend_from_slice(options);
+    let o = engine(&args);
     assert_eq!(
         o.status.code(),
         Some(0),
@@ -624,7 +631,8 @@ fn on_the_steps_clock_a_pipelined_region_is_the_same_run_every_time() {
 
 #[test]
 fn on_the_steps_clock_a_run_lasts_its_executed_rows_and_nothing_else() {
-    let ev = stepped_run("tasks/candy.yaml");
+    // At 25 Hz (`--record-fps`, the robot's control rate) a row takes 40 ms.
+    let ev = stepped_run_with("tasks/candy.yaml", &["--record-fps", "25"]);
     let rows: u64 = ev
         .iter()
         .filter(|e| e["event"] == "actions")
@@ -634,7 +642,7 @@ fn on_the_steps_clock_a_run_lasts_its_executed_rows_and_nothing_else() {
     assert_eq!(end["event"], "run_finished");
     assert_eq!(end["outcome"], "success");
     // The replies and the homings took no time; each row one period.
-    assert_eq!(end["t_ms"].as_f64().unwrap(), rows as f64 * 20.0);
+    assert_eq!(end["t_ms"].as_f64().unwrap(), rows as f64 * 40.0);
     assert!(
         ev.iter()
             .filter(|e| e["event"] == "home")
