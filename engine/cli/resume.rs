@@ -150,7 +150,7 @@ pub fn resume(a: ResumeArgs) -> u8 {
         completion,
         // The default control rate: a resumed run records nothing.
         control_hz: 50.0,
-        // On the earlier run's time, as it completed on its budget.
+        // On the earlier run's clock.
         clock: match clock.as_deref() {
             Some("steps") => super::run::RunClock::Steps,
             _ => super::run::RunClock::Wall,

@@ -173,11 +173,12 @@ impl SimClock {
         if self.0.holds.load(Ordering::SeqCst) == 0 {
             return false;
         }
-        self.0
-            .parked
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .push(cx.waker().clone());
+        let mut parked = self.0.parked.lock().unwrap_or_else(|p| p.into_inner());
+        // Once per waker: a task polled many times while a request is out parks once.
+        if !parked.iter().any(|w| w.will_wake(cx.waker())) {
+            parked.push(cx.waker().clone());
+        }
+        drop(parked);
         // Checked again: the last hold may have ended before the waker was parked.
         self.0.holds.load(Ordering::SeqCst) > 0
     }

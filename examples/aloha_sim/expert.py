@@ -92,7 +92,9 @@ class Expert:
             # again after the arm went home (a retry), or after the oracle said done.
             if current.get("prompt") != prompt or current.get("homes") != homes or current.get("done"):
                 plan_state = state
-                rng = self.rngs.setdefault(arm, np.random.RandomState([self.miss_seed, ["left", "right", "both"].index(arm)]))
+                if arm not in self.rngs:
+                    self.rngs[arm] = np.random.RandomState([self.miss_seed, ["left", "right", "both"].index(arm)])
+                rng = self.rngs[arm]
                 if sc.goal_of(prompt) in sc.ARMS and self.miss and rng.uniform() < self.miss:
                     # A grasp aimed beside its part: it closes on nothing.
                     part = sc.PART[arm]
