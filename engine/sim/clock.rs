@@ -167,6 +167,16 @@ impl SimClock {
         Hold(self.clone())
     }
 
+    /// Waits until a poll sees the clock's epoch unchanged since the one before, whatever is
+    /// held: for an answer that has come, to be handed over only once everything else in the
+    /// task has gone as far as it can without it ([`Steps`]).
+    pub(super) fn quiet(&self) -> Quiet {
+        Quiet {
+            clock: self.clone(),
+            seen: None,
+        }
+    }
+
     /// Whether a request is in flight; if so, `cx` is woken when the last one ends (and the
     /// caller returns `Pending` without waking itself: no busy wait on a peer).
     fn parked(&self, cx: &std::task::Context<'_>) -> bool {
@@ -297,6 +307,29 @@ impl Drop for Settle {
         if self.seen.is_some() {
             self.clock.0.settling.fetch_sub(1, Ordering::Relaxed);
         }
+    }
+}
+
+/// See [`SimClock::quiet`].
+pub(super) struct Quiet {
+    clock: SimClock,
+    seen: Option<u64>,
+}
+
+impl std::future::Future for Quiet {
+    type Output = ();
+
+    fn poll(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<()> {
+        let epoch = self.clock.0.epoch.load(Ordering::SeqCst);
+        if self.seen == Some(epoch) {
+            return std::task::Poll::Ready(());
+        }
+        self.seen = Some(epoch);
+        cx.waker().wake_by_ref();
+        std::task::Poll::Pending
     }
 }
 

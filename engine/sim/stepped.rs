@@ -17,10 +17,11 @@
 //! Invariants: nothing but an executed row moves the clock, or a wait that nothing in flight
 //! holds back; a request in flight is answered before the clock moves; no two requests to the
 //! peers are in flight at once. A pipelined stage's request is therefore answered before its
-//! next row goes out: it asks again at every row. Not yet: two requests made at the same instant
-//! (an arm's homing through the merger, the other arm's inference) take the lane in the order
-//! they were made, which an extra wake-up of the task by a reply can change, so rarely the two
-//! branches' events at one instant, and what the driver does, come in the other order.
+//! next row goes out: it asks again at every row. An answer is handed to its requester only
+//! once the instant has settled ([`SimClock::quiet`]), so that what the rest of the task did
+//! meanwhile (another branch reaching its next request, the merger taking a call) is all it can
+//! do at that instant, not as much as the wall clock let through before the answer came: the
+//! order of the requests, and of the events, is then the same in every run.
 
 use super::*;
 use crate::exec::{Frame, Recording};
@@ -33,8 +34,7 @@ pub struct Steps {
     period: Duration,
     /// One request to a peer at a time: two in flight at once (an arm's homing and the other
     /// arm's inference, whose expert reads the scene) would meet in whichever order the network
-    /// let them, and the run would depend on it. Taken in the order the requests are made,
-    /// which on one task is nearly always the same (see the module's last paragraph).
+    /// let them, and the run would depend on it. Taken in the order the requests are made.
     one: Arc<tokio::sync::Mutex<()>>,
 }
 
@@ -57,12 +57,20 @@ impl Steps {
         }
     }
 
-    /// Holds the clock, then waits for the lane: the hold covers the wait, so no wait jumps
-    /// while a request is queued.
-    async fn request(&self) -> (Hold, tokio::sync::OwnedMutexGuard<()>) {
+    /// Makes the request `req`: holds the clock, waits for the lane (the hold covers the wait,
+    /// so no wait jumps while a request is queued), sends it, and hands its answer over once
+    /// the instant has settled: everything else in the task has then gone as far as it can
+    /// without the answer, whenever the answer came on the wall clock.
+    async fn request<T>(&self, req: impl std::future::Future<Output = T>) -> T {
         let held = self.clock.hold();
+        // Queued is a change at this instant: a settle under way must see it.
+        self.clock.touch();
         let lane = self.one.clone().lock_owned().await;
-        (held, lane)
+        let out = req.await;
+        self.clock.quiet().await;
+        drop(lane);
+        drop(held);
+        out
     }
 }
 
@@ -76,8 +84,7 @@ pub struct Stepped<T> {
 
 impl<V: Vla> Vla for Stepped<V> {
     async fn infer(&mut self, obs: &Observation, prompt: &str) -> Result<Reply, VlaError> {
-        let _held = self.steps.request().await;
-        self.inner.infer(obs, prompt).await
+        self.steps.request(self.inner.infer(obs, prompt)).await
     }
 
     fn another(&self) -> Option<Self> {
@@ -93,13 +100,11 @@ impl<R: Robot> Stepped<R> {
 
 impl<R: Robot> Robot for Stepped<R> {
     async fn observe(&mut self) -> Result<Observation, RobotError> {
-        let _held = self.steps.request().await;
-        self.inner.observe().await
+        self.steps.request(self.inner.observe()).await
     }
 
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
-        let _held = self.steps.request().await;
-        let res = self.inner.execute(actions, dof).await;
+        let res = self.steps.request(self.inner.execute(actions, dof)).await;
         if res.is_ok() {
             self.moved(actions.len() / dof.max(1));
         }
@@ -107,18 +112,15 @@ impl<R: Robot> Robot for Stepped<R> {
     }
 
     async fn stop(&mut self) -> Result<(), RobotError> {
-        let _held = self.steps.request().await;
-        self.inner.stop().await
+        self.steps.request(self.inner.stop()).await
     }
 
     async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
-        let _held = self.steps.request().await;
-        self.inner.home(pose).await
+        self.steps.request(self.inner.home(pose)).await
     }
 
     async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
-        let _held = self.steps.request().await;
-        self.inner.home_dims(pose, dims).await
+        self.steps.request(self.inner.home_dims(pose, dims)).await
     }
 
     fn records_frames(&self) -> bool {
@@ -131,8 +133,10 @@ impl<R: Robot> Robot for Stepped<R> {
         dof: usize,
         recording: Recording<'_>,
     ) -> Result<Vec<Frame>, RobotError> {
-        let _held = self.steps.request().await;
-        let res = self.inner.execute_recorded(actions, dof, recording).await;
+        let res = self
+            .steps
+            .request(self.inner.execute_recorded(actions, dof, recording))
+            .await;
         if res.is_ok() {
             self.moved(actions.len() / dof.max(1));
         }

@@ -570,21 +570,6 @@ fn stepped_run_with(task: &str, options: &[&str]) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// The events of each branch (and those of no branch) in order: what a run on the steps
-/// clock repeats. Two branches' events at the same instant may come in either order (an arm's
-/// homing and the other arm's request, made in the same instant, go out in the order the
-/// network's wake-ups let the engine make them).
-fn by_branch(
-    ev: &[serde_json::Value],
-) -> std::collections::BTreeMap<String, Vec<&serde_json::Value>> {
-    let mut out = std::collections::BTreeMap::<String, Vec<&serde_json::Value>>::new();
-    for e in ev {
-        let b = e["branch"].as_str().unwrap_or("").to_owned();
-        out.entry(b).or_default().push(e);
-    }
-    out
-}
-
 #[test]
 fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() {
     // On the wall clock what each arm does while the other waits for its reply depends on how
@@ -594,7 +579,7 @@ fn on_the_steps_clock_a_parallel_region_over_zenoh_is_the_same_run_every_time() 
         stepped_run("tasks/candy-dual.yaml"),
     );
     assert_eq!(a.len(), b.len());
-    assert_eq!(by_branch(&a), by_branch(&b));
+    assert_eq!(a, b);
     assert_eq!(a[0]["clock"], "steps");
     // Every time is a whole number of control periods (20 ms at the default 50 Hz).
     for e in &a {
@@ -618,7 +603,7 @@ fn on_the_steps_clock_a_pipelined_region_is_the_same_run_every_time() {
     let task = crate::common::candy_dual_pipelined(dir.path());
     let (a, b) = (stepped_run(&task), stepped_run(&task));
     assert_eq!(a.len(), b.len());
-    assert_eq!(by_branch(&a), by_branch(&b));
+    assert_eq!(a, b);
     let asked = a.iter().filter(|e| e["event"] == "inference").count();
     let moved: u64 = a
         .iter()
