@@ -205,6 +205,8 @@ def episode(args, seed, task, tmp):
             expert_cmd += ["--miss", str(args.miss)]
         if getattr(args, "miss_insert", 0):
             expert_cmd += ["--miss-insert", str(args.miss_insert)]
+        if getattr(args, "miss", 0) and getattr(args, "miss_by", None):
+            expert_cmd += ["--miss-by", args.miss_by]
         if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0):
             expert_cmd += ["--miss-seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q",
@@ -256,6 +258,10 @@ def main():
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="the expert aims a grasp of the insertion beside its part with probability P")
+    ap.add_argument("--miss-by", default=None, metavar="M[,M2]",
+                    help="how far beside its part --miss aims a grasp: M metres (default 0.04), or drawn between M "
+                         "and M2 for each missed grasp, so that some touch their part without holding it "
+                         "(expert.py --miss-by)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P")
     ap.add_argument("--measured-state", action="store_true",

@@ -54,7 +54,7 @@ class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
     def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None,
-                 miss_insert=0.0):
+                 miss_insert=0.0, miss_by=(0.04, 0.04)):
         import scene
 
         self.scene = scene
@@ -67,6 +67,7 @@ class Expert:
         # depend on that order (`seqrun run --clock steps` repeats a recording exactly).
         self.miss, self.miss_seed, self.rngs = miss, miss_seed, {}
         self.miss_insert = miss_insert
+        self.miss_by = miss_by
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
         self.plans = {}
@@ -96,9 +97,12 @@ class Expert:
                     self.rngs[arm] = np.random.RandomState([self.miss_seed, ["left", "right", "both"].index(arm)])
                 rng = self.rngs[arm]
                 if sc.goal_of(prompt) in sc.ARMS and self.miss and rng.uniform() < self.miss:
-                    # A grasp aimed beside its part: it closes on nothing.
+                    # A grasp aimed beside its part: it closes on nothing, or near enough to touch
+                    # the part without holding it.
                     part = sc.PART[arm]
-                    plan_state = {**state, part: list(np.add(state[part], [0, 0.04, 0]))}
+                    lo, hi = self.miss_by
+                    by = lo if lo == hi else rng.uniform(lo, hi)
+                    plan_state = {**state, part: list(np.add(state[part], [0, by, 0]))}
                 aside = (0.0, 0.0)
                 if "insert" in prompt.lower() and self.miss_insert and rng.uniform() < self.miss_insert:
                     # The peg aimed at the rim, on a side drawn at random.
@@ -197,6 +201,17 @@ def serve_openpi(expert, address):
     asyncio.run(main())
 
 
+def miss_by(text):
+    """`M` or `M,M2` (metres) as a range."""
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2) or not all(0 <= v <= 0.2 for v in parts) or parts[0] > parts[-1]:
+        sys.exit(f"--miss-by {text!r}: write M or M,M2 metres (0 to 0.2, M <= M2)")
+    return parts[0], parts[-1]
+
+
 def parse_hold_arm(spec):
     """`--hold-arm ARM=SECONDS`: (ARM, the seconds in 20 ms steps); a ValueError says what is wrong."""
     arm, _, secs = spec.partition("=")
@@ -223,6 +238,9 @@ def main():
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="aim an insertion attempt 2.5 cm beside the socket's mouth with probability P (recording "
                          "failures)")
+    ap.add_argument("--miss-by", default="0.04", metavar="M[,M2]",
+                    help="how far beside its part --miss aims a grasp: M metres, or drawn between M and M2 for each "
+                         "missed grasp (near misses touch the part without holding it)")
     ap.add_argument("--miss-seed", type=int, default=0)
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
@@ -242,7 +260,7 @@ def main():
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
     expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
-                    hold_arm, args.miss_insert)
+                    hold_arm, args.miss_insert, miss_by(args.miss_by))
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

@@ -72,6 +72,10 @@ def main():
     ap.add_argument("--miss", type=float, default=0.0, metavar="P",
                     help="the expert aims a grasp of the insertion beside its part with probability P, so that the "
                          "data holds failed grasps")
+    ap.add_argument("--miss-by", default=None, metavar="M[,M2]",
+                    help="how far beside its part --miss aims a grasp: M metres (default 0.04), or drawn between M "
+                         "and M2 for each missed grasp, so that some touch their part without holding it "
+                         "(expert.py --miss-by)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P, so that the "
                          "data holds failed insertions")
@@ -146,7 +150,7 @@ def main():
     try:
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, miss_insert=args.miss_insert, measured_state=args.measured_state,
+                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert, measured_state=args.measured_state,
                                  label_lift=args.label_lift, clock=args.clock)
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
