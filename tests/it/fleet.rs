@@ -87,6 +87,45 @@ fn serve_vla(port: u16, replicas: usize, extra: &[&str]) -> Serve {
     serve
 }
 
+/// The live model replicas of the Serve under `root` (its process): Ray's workers named
+/// `ray::ServeReplica:vla:Policy` that descend from it (they run under its raylet, in process
+/// groups of their own, so neither the name alone nor the group tells another test's apart).
+fn policy_replicas(root: u32) -> Vec<u32> {
+    let parent = |pid: u32| -> Option<u32> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        // `pid (comm) state ppid ...`; comm may hold spaces, so read after its closing paren.
+        stat.rsplit_once(')')?
+            .1
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()
+    };
+    let descends = |mut pid: u32| {
+        for _ in 0..64 {
+            match parent(pid) {
+                Some(p) if p == root => return true,
+                Some(p) if p > 1 => pid = p,
+                _ => return false,
+            }
+        }
+        false
+    };
+    let mut out: Vec<u32> = std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse().ok())
+        .filter(|pid: &u32| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|c| c.starts_with(b"ray::ServeReplica:vla:Policy"))
+        })
+        .filter(|&pid| descends(pid))
+        .collect();
+    out.sort_unstable();
+    out
+}
+
 /// An engine of the fleet: `task` on the simulated robot, the VLA over openpi's protocol.
 fn engine(task: &str, robot: &str, router: u16, vla: u16, trace: &std::path::Path) -> Peer {
     let child = Command::new(BIN)
@@ -198,10 +237,53 @@ fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
         assert!(Instant::now() < deadline, "the engines were not answered");
         std::thread::sleep(Duration::from_millis(100));
     }
-    let killed = serve.replicas.remove(0);
-    let _ = Command::new("kill")
-        .args(["-KILL", &killed.to_string()])
-        .status();
+    // A kill can find the replica holding no request (Serve's router had them all queued, or
+    // sent to the other replica), and then no request fails. Serve's controller starts a
+    // replica in the dead one's place; while no engine has seen a request fail, one replica
+    // is killed again once two are up, at most five times.
+    let faults = || {
+        traces
+            .iter()
+            .map(|t| {
+                std::fs::read_to_string(t).map_or(0, |s| s.matches("\"event\":\"fault\"").count())
+            })
+            .sum::<usize>()
+    };
+    let mut killed = vec![serve.replicas.remove(0)];
+    loop {
+        let pid = *killed.last().unwrap();
+        let _ = Command::new("kill")
+            .args(["-KILL", &pid.to_string()])
+            .status();
+        let waited = Instant::now();
+        while faults() == 0 && waited.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let running = engines
+            .iter_mut()
+            .any(|e| e.child.try_wait().is_ok_and(|s| s.is_none()));
+        if faults() > 0 || killed.len() == 5 || !running {
+            break;
+        }
+        // The next one to kill: a live replica, once Serve has two again (killing the only one
+        // would leave the engines nothing to retry on).
+        let deadline = Instant::now() + Duration::from_secs(30);
+        let next = loop {
+            let live = policy_replicas(serve.child.id())
+                .into_iter()
+                .filter(|p| !killed.contains(p))
+                .collect::<Vec<_>>();
+            if live.len() >= 2 || Instant::now() > deadline {
+                break live.first().copied();
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        match next {
+            Some(p) => killed.push(p),
+            None => break,
+        }
+    }
+    eprintln!("replicas killed: {}", killed.len());
 
     let mut failed_requests = 0;
     for (e, t) in engines.iter_mut().zip(&traces) {
