@@ -207,7 +207,9 @@ def episode(args, seed, task, tmp):
             expert_cmd += ["--miss-insert", str(args.miss_insert)]
         if getattr(args, "miss", 0) and getattr(args, "miss_by", None):
             expert_cmd += ["--miss-by", args.miss_by]
-        if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0):
+        if getattr(args, "linger", 0):
+            expert_cmd += ["--linger", str(args.linger)]
+        if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0) or getattr(args, "linger", 0):
             expert_cmd += ["--miss-seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q",
                "--clock", getattr(args, "clock", "wall")]
@@ -264,6 +266,9 @@ def main():
                          "(expert.py --miss-by)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P")
+    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
+                    help="the expert pauses a grasp's close, its part between the fingers, with probability P "
+                         "(expert.py --linger)")
     ap.add_argument("--measured-state", action="store_true",
                     help="the driver reports what the robot measures after the 16 commanded values (driver.py)")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")

@@ -16,7 +16,10 @@ insertion is planned again at every inference, from where the parts are in the g
 `--miss P` aims a grasp 4 cm beside its part with probability P (recording: attempts that fail,
 a closed empty gripper among them, labelled in progress throughout, for a detector to learn
 from); `--miss-insert P` aims an insertion attempt 2.5 cm beside the socket's mouth with
-probability P (the peg meets the rim: insertions that fail, with the peg at the socket).
+probability P (the peg meets the rim: insertions that fail, with the peg at the socket);
+`--linger P` pauses a grasp's close with probability P, 0.5 to 1.5 s at an opening between
+half closed and open, the part between the fingers (views of a grasp not yet made, labelled in
+progress: an open gripper at its part is not a part held).
 `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
 progress" S seconds longer, `--hold-arm ARM=S` as long for the stages of one arm (so that a
 recording has one arm at home while the other still holds its part).
@@ -54,7 +57,7 @@ class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
     def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None,
-                 miss_insert=0.0, miss_by=(0.04, 0.04)):
+                 miss_insert=0.0, miss_by=(0.04, 0.04), linger=0.0):
         import scene
 
         self.scene = scene
@@ -68,6 +71,8 @@ class Expert:
         self.miss, self.miss_seed, self.rngs = miss, miss_seed, {}
         self.miss_insert = miss_insert
         self.miss_by = miss_by
+        # Its own streams, so that lingering leaves the draws of the misses as they were.
+        self.linger, self.linger_rngs = linger, {}
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
         self.plans = {}
@@ -108,7 +113,15 @@ class Expert:
                     # The peg aimed at the rim, on a side drawn at random.
                     a = rng.uniform(0, 2 * np.pi)
                     aside = (0.025 * np.cos(a), 0.025 * np.sin(a))
-                left, right, length = sc.plan(prompt, plan_state)
+                pause = None
+                if sc.goal_of(prompt) in sc.ARMS and self.linger:
+                    if arm not in self.linger_rngs:
+                        self.linger_rngs[arm] = np.random.RandomState(
+                            [self.miss_seed, ["left", "right", "both"].index(arm), 1])
+                    draw = self.linger_rngs[arm]
+                    if draw.uniform() < self.linger:
+                        pause = (int(draw.uniform(25, 75)), float(draw.uniform(0.5, 1.0)))
+                left, right, length = sc.plan(prompt, plan_state, pause)
                 current.clear()
                 current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
                                homes=homes, done=False, aside=aside)
@@ -241,6 +254,9 @@ def main():
     ap.add_argument("--miss-by", default="0.04", metavar="M[,M2]",
                     help="how far beside its part --miss aims a grasp: M metres, or drawn between M and M2 for each "
                          "missed grasp (near misses touch the part without holding it)")
+    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
+                    help="pause a grasp's close, the part between the fingers, with probability P (recording views "
+                         "of a grasp not yet made)")
     ap.add_argument("--miss-seed", type=int, default=0)
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
@@ -260,7 +276,7 @@ def main():
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
     expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
-                    hold_arm, args.miss_insert, miss_by(args.miss_by))
+                    hold_arm, args.miss_insert, miss_by(args.miss_by), args.linger)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

@@ -308,18 +308,27 @@ GRASP_DEPTH = -0.055
 LEFT_BASE = np.array([-0.469, 0.5])
 
 
-def _grasp(start, part, q, base):
+def _grasp(start, part, q, base, pause=None):
     """An arm's plan to pick `part` up from the table: above it with the gripper open, down,
-    closed, lifted; the gripper turned towards the part as seen from the arm's base."""
+    closed, lifted; the gripper turned towards the part as seen from the arm's base. `pause`
+    (steps, opening) stops the close that long at that opening (1: still open), the part
+    between the fingers (recording: views of a grasp not yet made)."""
     yaw = np.degrees(np.arctan2(part[1] - base[1], abs(part[0] - base[0])))
     q = qmul(qaxis([0, 0, 1], yaw if base[0] < 0 else -yaw), q)
+    down = part + [0, 0, GRASP_DEPTH]
+    close = [(130, pose(down, q, 1)), (170, pose(down, q, 0))]
+    if pause:
+        steps, opening = pause
+        at = 130 + int(round(40 * (1 - opening)))
+        close = [(130, pose(down, q, 1)), (at, pose(down, q, opening)), (at + steps, pose(down, q, opening)),
+                 (170 + steps, pose(down, q, 0))]
+    late = close[-1][0] - 170
     return [
         (0, start),
         (90, pose(part + [0, 0, 0.08], q, 1)),
-        (130, pose(part + [0, 0, GRASP_DEPTH], q, 1)),
-        (170, pose(part + [0, 0, GRASP_DEPTH], q, 0)),
-        (200, pose(part + [0, 0, 0.06], q, 0)),
-        (210, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
+        *close,
+        (200 + late, pose(part + [0, 0, 0.06], q, 0)),
+        (210 + late, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
     ]
 
 
@@ -378,17 +387,19 @@ def insertion(left, right, truth, t, aside=(0.0, 0.0)):
     return lw, rw, INSERT_END
 
 
-def plan(prompt, truth):
+def plan(prompt, truth, pause=None):
     """The expert's plan for a stage, from the scene's state at its start: (waypoints of the
-    left arm, of the right arm, the step at which the plan is done), steps counted from 0."""
+    left arm, of the right arm, the step at which the plan is done), steps counted from 0;
+    `pause` (steps, opening) for a grasp of the insertion, as `_grasp` has it."""
     cmd = np.asarray(truth["command"])
     left, right = cmd[:8], cmd[8:]
     text = prompt.lower()
     hold = lambda arm: [(0, arm), (1, arm)]  # noqa: E731
+    late = pause[0] if pause else 0
     if "socket with the left" in text:
-        return _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE), hold(right), 210
+        return _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE, pause), hold(right), 210 + late
     if "peg with the right" in text:
-        return hold(left), _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE), 210
+        return hold(left), _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE, pause), 210 + late
     if "insert" in text:
         return insertion(left, right, truth, 0)
     cube = np.asarray(truth["cube"])

@@ -79,6 +79,9 @@ def main():
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P, so that the "
                          "data holds failed insertions")
+    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
+                    help="the expert pauses a grasp's close, its part between the fingers, with probability P "
+                         "(expert.py --linger)")
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
@@ -150,7 +153,8 @@ def main():
     try:
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert, measured_state=args.measured_state,
+                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert, linger=args.linger,
+                                 measured_state=args.measured_state,
                                  label_lift=args.label_lift, clock=args.clock)
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
