@@ -395,11 +395,12 @@ def plan(prompt, truth, pause=None):
     left, right = cmd[:8], cmd[8:]
     text = prompt.lower()
     hold = lambda arm: [(0, arm), (1, arm)]  # noqa: E731
-    late = pause[0] if pause else 0
     if "socket with the left" in text:
-        return _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE, pause), hold(right), 210 + late
+        grasp = _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE, pause)
+        return grasp, hold(right), grasp[-1][0]
     if "peg with the right" in text:
-        return hold(left), _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE, pause), 210 + late
+        grasp = _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE, pause)
+        return hold(left), grasp, grasp[-1][0]
     if "insert" in text:
         return insertion(left, right, truth, 0)
     cube = np.asarray(truth["cube"])
