@@ -13,7 +13,7 @@ staged reward reaches (transfer: 1 touched, 2 lifted, 3 both touch, 4 handed ove
 goes back to the engine as a `truth` event, and at every homing a summary of the attempt of
 each arm it sends home (`detail`: `arm`, left, right or all; the step it started at, the step
 the robot stopped at, the step each reward was first reached, `held`: the step each arm first
-held its part, insertion only); `<prefix>/aloha/state` tells the expert the scene's true state.
+held its part, insertion only; both the attempt's first step for what held when it began); `<prefix>/aloha/state` tells the expert the scene's true state.
 
 Recording (`seqrun run ... --record DIR`): an `execute` with `frames: true` is answered with a
 frame per row it names (`frame_rows`; every row without it), rendered just before the row as the
@@ -87,6 +87,17 @@ def main():
 
     def new_slot(arm):
         slots[arm] = {"start": scene.steps, "stopped": None, "reached": {}, "held": {}}
+        # An attempt that starts with its work done (a retry whose part the arm still holds)
+        # has it done from its first step: its first reply may rightly complete it before a
+        # row runs.
+        mark(slots[arm])
+
+    def mark(slot):
+        for r in range(1, scene.reward + 1):
+            slot["reached"].setdefault(r, scene.steps)
+        for arm, held in scene.held.items():
+            if held:
+                slot["held"].setdefault(arm, scene.steps)
 
     for arm in (*ARMS, "all"):
         new_slot(arm)
@@ -112,11 +123,7 @@ def main():
 
     def note_progress():
         for slot in slots.values():
-            for r in range(1, scene.reward + 1):
-                slot["reached"].setdefault(r, scene.steps)
-            for arm, held in scene.held.items():
-                if held:
-                    slot["held"].setdefault(arm, scene.steps)
+            mark(slot)
         for a in attempts.values():
             if a["done_at"] is None and scene.achieved(a["prompt"], args.label_lift):
                 a["done_at"] = scene.steps

@@ -184,6 +184,18 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         .sum();
     assert!(executed >= 500, "{executed}");
     assert_eq!(ev.last().unwrap()["outcome"], "success");
+    // The handover's attempt began with the cube lifted in the right gripper (the pick's homing
+    // carried it): the driver's summary of it has that reward reached at its first step, so a
+    // stage whose work is done when it starts, completed on its first reply, is judged on time
+    // (demo.py), not early.
+    let handover = ev
+        .iter()
+        .rfind(|e| e["event"] == "truth" && e.get("detail").is_some())
+        .map(|e| &e["detail"])
+        .unwrap();
+    assert!(handover["start"].as_u64().unwrap() > 0, "{handover}");
+    assert_eq!(handover["reached"]["2"], handover["start"], "{handover}");
+    assert_ne!(handover["reached"]["4"], handover["start"], "{handover}");
 }
 
 #[test]
