@@ -13,7 +13,8 @@ staged reward reaches (transfer: 1 touched, 2 lifted, 3 both touch, 4 handed ove
 goes back to the engine as a `truth` event, and at every homing a summary of the attempt of
 each arm it sends home (`detail`: `arm`, left, right or all; the step it started at, the step
 the robot stopped at, the step each reward was first reached, `held`: the step each arm first
-held its part, insertion only; both the attempt's first step for what held when it began); `<prefix>/aloha/state` tells the expert the scene's true state.
+held its part, insertion only; both the attempt's first step for what held when it began);
+`<prefix>/aloha/state` tells the expert the scene's true state.
 
 Recording (`seqrun run ... --record DIR`): an `execute` with `frames: true` is answered with a
 frame per row it names (`frame_rows`; every row without it), rendered just before the row as the
