@@ -3,8 +3,9 @@
 fn main() -> std::process::ExitCode {
     // candle asks how many threads to use on every matrix product, and unless RAYON_NUM_THREADS
     // says, counts the physical cores from /proc/cpuinfo each time: about a fifth of a detector
-    // fit's CPU time on a 2-core machine went to reading that file. Counted once here instead
-    // (the cores this process may use); a fit's bytes came out the same with one thread and two.
+    // fit's CPU time on a 2-core machine went to reading that file. Counted once here instead:
+    // the cores this process may use (logical ones, within its affinity and CPU quota, where
+    // candle would count physical ones); a fit's bytes came out the same with one thread and two.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         // SAFETY: nothing else runs yet (no thread reads the environment while it is written).
