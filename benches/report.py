@@ -348,6 +348,16 @@ def detector_target(rows):
     return next((r for r in rows if r["detector"] == "small network" and r["cameras"] == "96×128 CHW"), None)
 
 
+def detector_targets(rows):
+    """The Targets table's row of the detector, (name, this run, met), if its shape was timed."""
+    t = detector_target(rows)
+    if not t:
+        return []
+    return [(f"completion detector ≤ {DETECTOR_TARGET_MS:g} ms per observation (small network, "
+             "three 96×128 cameras, one core)",
+             f"{t['median_ms']:.2f} ms (p99 {t['p99_ms']:.2f} ms)", t["median_ms"] <= DETECTOR_TARGET_MS)]
+
+
 def detector_section(rows, date):
     t = detector_target(rows)
     out = [f"## {DETECTOR_TITLE}\n"]
@@ -430,16 +440,19 @@ def fleet_section(rows, date):
     return out
 
 
-def splice_targets(path, rows):
-    """Replaces the fleet rows of the Targets table of the Markdown file at `path`."""
+def splice_targets(path, rows, prefix="fleet:"):
+    """Replaces the rows of the Targets table of the Markdown file at `path` whose target starts
+    with `prefix`, where the first of them stood (or at the table's end)."""
     with open(path) as f:
         lines = f.read().split("\n")
     start = lines.index("## Targets")
     head = next(i for i in range(start, len(lines)) if lines[i].startswith("| target |"))
     end = next(i for i in range(head, len(lines)) if not lines[i].startswith("|"))
-    kept = [line for line in lines[head:end] if not line.startswith("| fleet:")]
-    new = kept + [f"| {n} | {v} | {verdict(ok)} |" for n, v, ok in rows]
-    lines[head:end] = new
+    old = [i for i in range(head, end) if lines[i].startswith("| " + prefix)]
+    at = old[0] if old else end
+    new = [f"| {n} | {v} | {verdict(ok)} |" for n, v, ok in rows]
+    lines[head:end] = [line for i, line in enumerate(lines[head:at], head) if i not in old] + new + \
+        [line for i, line in enumerate(lines[at:end], at) if i not in old]
     with open(path, "w") as f:
         f.write("\n".join(lines))
 
@@ -494,7 +507,9 @@ def main():
         return
 
     if args.only == "detector":
-        splice(args.out, DETECTOR_TITLE, detector_section(detector_rows(), machine()["date"]))
+        rows = detector_rows()
+        splice(args.out, DETECTOR_TITLE, detector_section(rows, machine()["date"]))
+        splice_targets(args.out, detector_targets(rows), prefix="completion detector")
         print(f"updated {args.out}", file=sys.stderr)
         return
 
@@ -585,12 +600,7 @@ def main():
                     "pipelined",
                     f"{100 * early_rate(best):.2f}%, {best['late_mean_ms']:.0f} ms "
                     f"({best['name']})" if best else "no row", bool(met), "accuracy"))
-    dt = detector_target(detector)
-    if dt:
-        targets.append((f"completion detector ≤ {DETECTOR_TARGET_MS:g} ms per observation (small network, "
-                        "three 96×128 cameras, one core)",
-                        f"{dt['median_ms']:.2f} ms (p99 {dt['p99_ms']:.2f} ms)",
-                        dt["median_ms"] <= DETECTOR_TARGET_MS, None))
+    targets += [(n, v, ok, None) for n, v, ok in detector_targets(detector)]
     shm = fig("transport", "engine step, zenoh, shared memory 2.76 MB")
     if shm:
         targets.append(("same host, shared memory: 2.76 MB per step ≤ 0.5 ms",

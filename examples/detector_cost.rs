@@ -2,8 +2,10 @@
 //! the size the robot sends them and 14 state values, timed over many calls on this thread.
 //! The detector's weights are random (the cost does not depend on their values); each call
 //! downscales the three images inside the detector and runs the network, as the engine does.
-//! Prints the median and the 99th percentile per camera size, for the small network and for
-//! a frozen SigLIP encoder (the tests' tiny one, and one of SigLIP base/16's size).
+//! Prints the median and the 99th percentile per camera size, for the small network, an
+//! ensemble of two of them (`head fit --members 2`, the shape of the MuJoCo insertion's grasps'
+//! file, at three cameras) and a frozen SigLIP encoder (the tests' tiny one, and one of SigLIP
+//! base/16's size).
 //!
 //! Run with `RAYON_NUM_THREADS=1 cargo run --release --example detector_cost` (one core: candle's
 //! CPU kernels use rayon's threads otherwise); `-- --json` prints one JSON object per row, as
@@ -44,12 +46,26 @@ fn aloha_config(input: [usize; 2], enc: Option<&encoder::EncoderConfig>) -> Conf
 
 fn built(cfg: Config, encoder: Option<encoder::Encoder>) -> Detector {
     let params = pattern(&cfg);
+    let per = params.len() / cfg.members;
     let encoder = encoder.map(std::sync::Arc::new);
-    Detector::new(cfg, Net { params, encoder }).expect("a detector")
+    let nets = params
+        .chunks(per)
+        .map(|p| Net {
+            params: p.to_vec(),
+            encoder: encoder.clone(),
+        })
+        .collect();
+    Detector::new(cfg, nets).expect("a detector")
 }
 
-fn detector(input: [usize; 2]) -> Detector {
-    built(aloha_config(input, None), None)
+fn detector(input: [usize; 2], members: usize) -> Detector {
+    built(
+        Config {
+            members,
+            ..aloha_config(input, None)
+        },
+        None,
+    )
 }
 
 /// A detector over a randomly initialised SigLIP vision tower of these settings, loaded the
@@ -130,7 +146,15 @@ fn main() {
         ([24, 32], vec![480, 640, 3]),
         ([48, 64], vec![3, 224, 224]),
     ] {
-        time(&detector(input), &shape, 2000, "small network");
+        time(&detector(input, 1), &shape, 2000, "small network");
+    }
+    for shape in [vec![3, 96, 128], vec![480, 640, 3]] {
+        time(
+            &detector([24, 32], 2),
+            &shape,
+            2000,
+            "ensemble of 2 small networks",
+        );
     }
     let tiny = encoder_detector(&encoder::tiny());
     for shape in [vec![3, 96, 128], vec![3, 224, 224]] {

@@ -100,6 +100,21 @@ pub struct FitArgs {
     /// and data give the same detector.
     #[arg(long, default_value_t = 0, requires = "detector")]
     seed: u64,
+    /// Detector: fit this many networks, from seeds SEED, SEED+1, …, into one file (an
+    /// ensemble: fits of the same frames that differ by their seed err on different scenes,
+    /// those the frames cover thinly). The fit and each observation's cost grow with it.
+    #[arg(long, default_value_t = 1, value_name = "K", requires = "detector")]
+    members: usize,
+    /// Detector ensemble: how the members' `p` are combined. `all`: the largest, so a stage is
+    /// left only when every member says done (a lone early "done" is overruled; the stage
+    /// waits for the slowest member); `median`: the median.
+    #[arg(
+        long,
+        default_value = "all",
+        value_name = "RULE",
+        requires = "detector"
+    )]
+    combine: crate::signal::detector::Combine,
 }
 
 /// `--settle [PROMPT=]SECONDS`: a prompt may itself hold `=`, so the seconds follow the last.
@@ -123,9 +138,11 @@ pub fn fit(a: FitArgs) -> u8 {
         || a.learning_rate.is_some_and(|l| !l.is_finite() || l <= 0.0)
         || a.epochs == Some(0)
         || a.batch == 0
+        || !(1..=crate::signal::detector::MAX_MEMBERS).contains(&a.members)
     {
         eprintln!(
-            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1"
+            "error: --holdout must be in [0, 1), --learning-rate positive, --epochs and --batch at least 1, --members between 1 and {}",
+            crate::signal::detector::MAX_MEMBERS
         );
         return EXIT_INVALID;
     }
@@ -438,6 +455,8 @@ fn fit_detector(a: &FitArgs) -> u8 {
         holdout: a.holdout,
         batch: a.batch,
         seed: a.seed,
+        members: a.members,
+        combine: a.combine,
         ..defaults
     };
     let bar =
@@ -447,11 +466,16 @@ fn fit_detector(a: &FitArgs) -> u8 {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let started = std::time::Instant::now();
-    let result = fit::fit(&ex, &opts, &mut |epoch, batch, batches, loss| {
-        let total = (opts.epochs * batches) as u64;
+    let result = fit::fit(&ex, &opts, &mut |member, epoch, batch, batches, loss| {
+        let total = (opts.members * opts.epochs * batches) as u64;
         bar.set_length(total);
-        bar.set_position(((epoch - 1) * batches + batch) as u64);
-        bar.set_message(format!("{epoch}/{}, loss {loss:.4}", opts.epochs));
+        bar.set_position((((member - 1) * opts.epochs + epoch - 1) * batches + batch) as u64);
+        let of = if opts.members > 1 {
+            format!(" of network {member}/{}", opts.members)
+        } else {
+            String::new()
+        };
+        bar.set_message(format!("{epoch}/{}{of}, loss {loss:.4}", opts.epochs));
     });
     bar.finish_and_clear();
     let (det, report) = match result {
@@ -507,11 +531,24 @@ fn fit_detector(a: &FitArgs) -> u8 {
     if report.held_out.is_none() {
         println!("held-out: none (too few episodes)");
     }
+    let seeds = if a.members > 1 {
+        format!(
+            "{} networks, seeds {}–{}, combined by `{}`",
+            a.members,
+            a.seed,
+            a.seed + a.members as u64 - 1,
+            match a.combine {
+                crate::signal::detector::Combine::All => "all",
+                crate::signal::detector::Combine::Median => "median",
+            }
+        )
+    } else {
+        format!("seed {}", a.seed)
+    };
     println!(
-        "detector written to {} (fitted in {:.1} s, seed {})",
+        "detector written to {} (fitted in {:.1} s, {seeds})",
         a.output.display(),
         started.elapsed().as_secs_f64(),
-        a.seed
     );
     EXIT_OK
 }

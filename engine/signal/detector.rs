@@ -6,6 +6,15 @@
 //! 3×3 convolutions with stride 2 and ReLU; the towers' feature maps of all cameras, flattened
 //! (so where things are in each view is kept), and the normalised state go through a hidden
 //! layer with ReLU to one logit per (prompt, output): column `prompt · |outputs| + output`.
+//! A file may hold several such networks of the same shape (`members`, fitted with different
+//! seeds), combined by the file's `combine` rule. Fits of the same frames with different seeds
+//! disagree on scenes the training frames cover thinly (a gripper open around its part, a part
+//! held at the edge of where it is placed), and each errs there with full confidence: a mean
+//! would carry one network's error. `all` (the default) takes the largest member's `p`, so a
+//! stage is left only when every member says it is done: a member that wrongly says done early
+//! is overruled, at the cost of waiting for the slowest member (an early transition drops a
+//! part; a late one costs time). `median` takes the median, which outvotes a lone error either
+//! way. Other outputs are always the median.
 //! Conditioning by one output per prompt rather than an embedding of the prompt: a task's
 //! prompts are a closed set, each subtask's "done" looks different, no text encoder is needed,
 //! and `seqrun check` can say at the task file's line that a stage's prompt is unknown. A new
@@ -13,7 +22,8 @@
 //! count.
 //!
 //! The file is safetensors: the weights (`conv1.weight` `[c1, 3, 3, 3]`, `conv1.bias`, …,
-//! `fc2.bias`, f32, torch's layout) and, in the file's metadata under `seqrun.detector`, the
+//! `fc2.bias`, f32, torch's layout; member k ≥ 1 of an ensemble under `member{k}.conv1.weight`
+//! and so on, so a file of one network is what it always was) and, in the file's metadata under `seqrun.detector`, the
 //! [`Config`] as JSON: architecture and version, input size, cameras, state dimensions, the
 //! prompts and outputs, the normalisation.
 //!
@@ -99,6 +109,60 @@ pub struct Config {
     /// `siglip-mlp`: the frozen encoder each camera goes through instead of the convolutions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub encoder: Option<EncoderConfig>,
+    /// Networks of this shape in the file (1 when absent).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub members: usize,
+    /// How the members' `p` are combined (absent: `all`; meaningless for one network).
+    #[serde(default, skip_serializing_if = "Combine::is_default")]
+    pub combine: Combine,
+}
+
+/// How an ensemble's `p` is combined from its members'.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Combine {
+    /// The largest: done only when every member says done.
+    #[default]
+    All,
+    /// The median (of an even count, the mean of the middle two).
+    Median,
+}
+
+impl std::str::FromStr for Combine {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Combine, String> {
+        match s {
+            "all" => Ok(Combine::All),
+            "median" => Ok(Combine::Median),
+            _ => Err(format!("`{s}` is not a combination: `all` or `median`")),
+        }
+    }
+}
+
+impl Combine {
+    fn is_default(&self) -> bool {
+        *self == Combine::All
+    }
+
+    /// The ensemble's `p` from its members' (not empty).
+    pub fn p(self, v: &mut [f64]) -> f64 {
+        match self {
+            Combine::All => v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            Combine::Median => median(v),
+        }
+    }
+}
+
+/// Most networks an ensemble may hold: each costs a forward pass per observation.
+pub const MAX_MEMBERS: usize = 16;
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 impl Config {
@@ -143,6 +207,8 @@ impl Config {
             image_mean: 0.5,
             image_std: 0.25,
             encoder: None,
+            members: 1,
+            combine: Combine::All,
         }
     }
 
@@ -176,9 +242,26 @@ impl Config {
         self.prompts.len() * self.outputs.len()
     }
 
-    /// The fitted tensors a detector of this configuration holds, with their shapes (an
-    /// encoder's own tensors come beside them, under [`super::encoder::PREFIX`]).
-    pub fn tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
+    /// The fitted tensors a detector of this configuration holds, with their shapes, member
+    /// by member (an encoder's own tensors come beside them, under
+    /// [`super::encoder::PREFIX`]).
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>)> {
+        (0..self.members)
+            .flat_map(|k| {
+                let prefix = if k == 0 {
+                    String::new()
+                } else {
+                    format!("member{k}.")
+                };
+                self.net_tensors()
+                    .into_iter()
+                    .map(move |(n, s)| (format!("{prefix}{n}"), s))
+            })
+            .collect()
+    }
+
+    /// The tensors of one network, with their shapes.
+    pub fn net_tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
         let fc = |flat: usize| {
             vec![
                 ("fc1.weight", vec![self.hidden, flat]),
@@ -289,12 +372,18 @@ impl Config {
         if self.channels.contains(&0) || self.hidden == 0 {
             return Err("`channels` and `hidden` must be positive".into());
         }
+        if !(1..=MAX_MEMBERS).contains(&self.members) {
+            return Err(format!(
+                "`members` must be between 1 and {MAX_MEMBERS}, found {}",
+                self.members
+            ));
+        }
         Ok(())
     }
 }
 
-/// The network's weights, in [`Config::tensors`]'s order, and the frozen encoder where there
-/// is one.
+/// One network's weights, in [`Config::net_tensors`]'s order, and the frozen encoder where
+/// there is one.
 #[derive(Debug, Clone)]
 pub struct Net {
     pub params: Vec<Tensor>,
@@ -338,26 +427,24 @@ impl Net {
     /// The convolutions' feature maps, flattened per frame.
     fn tower(&self, images: &Tensor, b: usize) -> candle_core::Result<Tensor> {
         let p = &self.params;
-        {
-            let mut x = images.clone();
-            for k in 0..3 {
-                let (w, bias) = (&p[2 * k], &p[2 * k + 1]);
-                let c = bias.dims()[0];
-                x = x
-                    .conv2d(w, 1, 2, 1, 1)?
-                    .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
-                    .relu()?;
-            }
-            x.reshape((b, ()))
+        let mut x = images.clone();
+        for k in 0..3 {
+            let (w, bias) = (&p[2 * k], &p[2 * k + 1]);
+            let c = bias.dims()[0];
+            x = x
+                .conv2d(w, 1, 2, 1, 1)?
+                .broadcast_add(&bias.reshape((1, c, 1, 1))?)?
+                .relu()?;
         }
+        x.reshape((b, ()))
     }
 }
 
-/// A loaded completion detector.
+/// A loaded completion detector: its configuration and its networks (`members` of them).
 #[derive(Debug, Clone)]
 pub struct Detector {
     cfg: Config,
-    net: Net,
+    nets: Vec<Net>,
     pub path: PathBuf,
 }
 
@@ -369,10 +456,25 @@ pub struct Scored {
 }
 
 impl Detector {
-    pub fn new(cfg: Config, net: Net) -> Result<Detector, DetectorError> {
+    /// A detector of these networks, one per member of `cfg`.
+    pub fn new(cfg: Config, nets: Vec<Net>) -> Result<Detector, DetectorError> {
         cfg.validate().map_err(|m| input_err("config", m))?;
-        check_tensors(&cfg, &net.params).map_err(|m| input_err("weights", m))?;
-        if net.encoder.as_ref().map(|e| e.config()) != cfg.encoder.as_ref() {
+        if nets.len() != cfg.members {
+            return Err(input_err(
+                "weights",
+                format!(
+                    "{} networks for a configuration of {} members",
+                    nets.len(),
+                    cfg.members
+                ),
+            ));
+        }
+        let params: Vec<Tensor> = nets.iter().flat_map(|n| n.params.clone()).collect();
+        check_tensors(&cfg, &params).map_err(|m| input_err("weights", m))?;
+        if nets
+            .iter()
+            .any(|n| n.encoder.as_ref().map(|e| e.config()) != cfg.encoder.as_ref())
+        {
             return Err(input_err(
                 "encoder",
                 "the network's encoder is not the configuration's",
@@ -380,7 +482,7 @@ impl Detector {
         }
         Ok(Detector {
             cfg,
-            net,
+            nets,
             path: PathBuf::new(),
         })
     }
@@ -389,8 +491,9 @@ impl Detector {
         &self.cfg
     }
 
-    pub fn net(&self) -> &Net {
-        &self.net
+    /// The networks, one per member.
+    pub fn nets(&self) -> &[Net] {
+        &self.nets
     }
 
     pub fn knows_prompt(&self, prompt: &str) -> bool {
@@ -423,7 +526,7 @@ impl Detector {
         for (name, _) in cfg.tensors() {
             params.push(
                 tensors
-                    .remove(name)
+                    .remove(&name)
                     .ok_or_else(|| bad(format!("no tensor `{name}`")))?,
             );
         }
@@ -441,9 +544,17 @@ impl Detector {
                 Some(Arc::new(Encoder::new(enc.clone(), own).map_err(bad)?))
             }
         };
+        let per = params.len() / cfg.members;
+        let nets = params
+            .chunks(per)
+            .map(|p| Net {
+                params: p.to_vec(),
+                encoder: encoder.clone(),
+            })
+            .collect();
         Ok(Detector {
             cfg,
-            net: Net { params, encoder },
+            nets,
             path: path.to_owned(),
         })
     }
@@ -453,19 +564,18 @@ impl Detector {
             META_KEY.to_owned(),
             serde_json::to_string(&self.cfg).expect("a config is JSON"),
         )]);
-        let encoder: Vec<(String, &Tensor)> = self
-            .net
+        // The members share the frozen encoder: one copy.
+        let encoder: Vec<(String, &Tensor)> = self.nets[0]
             .encoder
             .iter()
             .flat_map(|e| e.tensors())
             .map(|(n, t)| (format!("{}{n}", super::encoder::PREFIX), t))
             .collect();
-        let named: Vec<(&str, &Tensor)> = self
-            .cfg
-            .tensors()
-            .into_iter()
-            .map(|(n, _)| n)
-            .zip(&self.net.params)
+        let names = self.cfg.tensors();
+        let named: Vec<(&str, &Tensor)> = names
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .zip(self.nets.iter().flat_map(|n| &n.params))
             .chain(encoder.iter().map(|(n, t)| (n.as_str(), *t)))
             .collect();
         safetensors::serialize_to_file(named, Some(meta), path).map_err(|e| DetectorError::Load {
@@ -494,21 +604,24 @@ impl Detector {
                 )
             })?;
         let (images, state) = self.inputs(state, images)?;
-        let logits = self
-            .net
-            .forward(&self.cfg, &images, &state)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
         let o = self.cfg.outputs.len();
+        // Per output of this prompt, the members' probabilities.
+        let mut each = vec![Vec::with_capacity(self.nets.len()); o];
+        for net in &self.nets {
+            let logits = net
+                .forward(&self.cfg, &images, &state)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            for (v, &x) in each.iter_mut().zip(&logits[row * o..(row + 1) * o]) {
+                v.push(crate::signal::head::sigmoid(f64::from(x)));
+            }
+        }
         let mut outputs = BTreeMap::new();
         for (k, name) in self.cfg.outputs.iter().enumerate().skip(1) {
-            outputs.insert(
-                name.clone(),
-                crate::signal::head::sigmoid(f64::from(logits[row * o + k])),
-            );
+            outputs.insert(name.clone(), median(&mut each[k]));
         }
         Ok(Scored {
-            p: crate::signal::head::sigmoid(f64::from(logits[row * o])),
+            p: self.cfg.combine.p(&mut each[0]),
             outputs,
         })
     }
@@ -555,6 +668,17 @@ impl Detector {
         let images = image_tensor(cfg, &pixels, 1)?;
         let state = state_tensor(cfg, &read, 1)?;
         Ok((images, state))
+    }
+}
+
+/// The median of an ensemble's probabilities (the mean of the middle two of an even count).
+pub fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
     }
 }
 
@@ -731,6 +855,7 @@ pub fn state_tensor(cfg: &Config, state: &[f32], b: usize) -> candle_core::Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::BTreeSet;
 
     struct Obs {
         state: Vec<f32>,
@@ -758,22 +883,27 @@ mod tests {
         )
     }
 
-    /// Weights with a pattern (not random: the test needs no seed).
-    fn net(cfg: &Config) -> Net {
+    /// One network's weights with a pattern (not random: the test needs no seed); `k` makes
+    /// another pattern.
+    fn member(cfg: &Config, k: usize) -> Net {
         Net {
             params: cfg
-                .tensors()
+                .net_tensors()
                 .into_iter()
                 .map(|(_, shape)| {
                     let n: usize = shape.iter().product();
                     let v: Vec<f32> = (0..n)
-                        .map(|i| ((i * 37 % 101) as f32 - 50.0) / 500.0)
+                        .map(|i| (((i + 13 * k) * 37 % 101) as f32 - 50.0) / 500.0)
                         .collect();
                     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
                 })
                 .collect(),
             encoder: None,
         }
+    }
+
+    fn net(cfg: &Config) -> Vec<Net> {
+        (0..cfg.members).map(|k| member(cfg, k)).collect()
     }
 
     fn obs(level: u8) -> Obs {
@@ -871,6 +1001,92 @@ mod tests {
     }
 
     #[test]
+    fn an_ensemble_scores_the_combination_of_its_members_and_round_trips() {
+        let one = cfg();
+        let mut c = one.clone();
+        c.members = 3;
+        let d = Detector::new(c.clone(), net(&c)).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("det.safetensors");
+        d.save(&path).unwrap();
+        let back = Detector::load(&path).unwrap();
+        assert_eq!(back.config(), &c);
+        assert_eq!(back.nets().len(), 3);
+        // Each member alone, as a detector of one network.
+        let alone: Vec<Scored> = (0..3)
+            .map(|k| {
+                Detector::new(one.clone(), vec![member(&one, k)])
+                    .unwrap()
+                    .score_obs(&obs(120), "Hand it over")
+                    .unwrap()
+            })
+            .collect();
+        assert!(alone[0].p != alone[1].p && alone[1].p != alone[2].p);
+        let sorted = |f: &dyn Fn(&Scored) -> f64| {
+            let mut v: Vec<f64> = alone.iter().map(f).collect();
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        // `all` (the default, not written): p is the largest; other outputs the median.
+        let got = back.score_obs(&obs(120), "Hand it over").unwrap();
+        assert_eq!(got.p, sorted(&|s| s.p)[2], "{alone:?}");
+        assert_eq!(got.outputs["lifted"], sorted(&|s| s.outputs["lifted"])[1]);
+        let bytes = std::fs::read(&path).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        assert!(!meta.metadata().as_ref().unwrap()[META_KEY].contains("combine"));
+        // `median`, written and read back.
+        let mut m = c.clone();
+        m.combine = Combine::Median;
+        Detector::new(m.clone(), back.nets().to_vec())
+            .unwrap()
+            .save(&path)
+            .unwrap();
+        let back = Detector::load(&path).unwrap();
+        assert_eq!(back.config(), &m);
+        let got = back.score_obs(&obs(120), "Hand it over").unwrap();
+        assert_eq!(got.p, sorted(&|s| s.p)[1], "{alone:?}");
+        assert_eq!("median".parse::<Combine>(), Ok(Combine::Median));
+        assert_eq!(
+            "mean".parse::<Combine>().unwrap_err(),
+            "`mean` is not a combination: `all` or `median`"
+        );
+        // Member 0 keeps the names of a file of one network; the others are prefixed.
+        let bytes = std::fs::read(&path).unwrap();
+        let names = safetensors::SafeTensors::deserialize(&bytes)
+            .unwrap()
+            .names()
+            .into_iter()
+            .map(str::to_owned)
+            .collect::<BTreeSet<String>>();
+        assert!(names.contains("conv1.weight") && names.contains("member2.fc2.bias"));
+        assert_eq!(names.len(), 3 * one.net_tensors().len());
+        // A file of one network says nothing of members.
+        Detector::new(one.clone(), net(&one))
+            .unwrap()
+            .save(&path)
+            .unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        assert!(!meta.metadata().as_ref().unwrap()[META_KEY].contains("members"));
+        // Networks that are not the configuration's members, and a member count out of range.
+        let err = Detector::new(c.clone(), net(&one)).unwrap_err().to_string();
+        assert_eq!(err, "weights: 1 networks for a configuration of 3 members");
+        c.members = 0;
+        let err = Detector::new(c, Vec::new()).unwrap_err().to_string();
+        assert!(
+            err.contains("`members` must be between 1 and 16, found 0"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn the_median_of_an_even_count_is_the_mean_of_the_middle_two() {
+        assert_eq!(median(&mut [0.9]), 0.9);
+        assert_eq!(median(&mut [1.0, 0.0, 0.1]), 0.1);
+        assert_eq!(median(&mut [1.0, 0.2, 0.0, 0.4]), 0.30000000000000004);
+    }
+
+    #[test]
     fn observations_that_do_not_fit_name_the_field() {
         let c = cfg();
         let d = Detector::new(c.clone(), net(&c)).unwrap();
@@ -923,7 +1139,7 @@ mod tests {
         other.hidden = 32;
         let wrong = Detector {
             cfg: other,
-            net: d.net.clone(),
+            nets: d.nets.clone(),
             path: PathBuf::new(),
         };
         wrong.save(&path).unwrap();
@@ -937,7 +1153,7 @@ mod tests {
         other.version = 9;
         let wrong = Detector {
             cfg: other,
-            net: d.net.clone(),
+            nets: d.nets.clone(),
             path: PathBuf::new(),
         };
         wrong.save(&path).unwrap();

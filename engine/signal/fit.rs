@@ -7,7 +7,10 @@
 //! through `crate::dataset`). The last `holdout` fraction of the episodes (by index) is held out.
 //! Each frame's loss is on its own prompt's column only. Everything that draws a random number
 //! — the weights' initialisation, the order of the minibatches — draws it from one ChaCha8
-//! generator seeded with `seed`, so a fit is deterministic for a seed.
+//! generator seeded with `seed`, so a fit is deterministic for a seed. An ensemble of
+//! `members` networks fits each in turn on the same frames, member k from `seed + k`: member k
+//! is the network a fit of one with seed `seed + k` gives; the reports are of the ensemble's
+//! `p`, combined by `combine`.
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -18,7 +21,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::detector::{
-    Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor, state_tensor,
+    Combine, Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor,
+    state_tensor,
 };
 use super::encoder::Encoder;
 use crate::signal::head::fit::Metrics;
@@ -196,6 +200,10 @@ pub struct FitOptions {
     pub weight_decay: f64,
     pub holdout: f64,
     pub seed: u64,
+    /// Networks fitted (seeds `seed`, `seed + 1`, …).
+    pub members: usize,
+    /// How the members' `p` are combined.
+    pub combine: Combine,
 }
 
 impl Default for FitOptions {
@@ -207,6 +215,8 @@ impl Default for FitOptions {
             weight_decay: 1e-4,
             holdout: 0.2,
             seed: 0,
+            members: 1,
+            combine: Combine::All,
         }
     }
 }
@@ -227,8 +237,9 @@ pub struct FitReport {
     pub held_out: Option<Split>,
 }
 
-/// Progress: after each minibatch, `(epoch, batch, batches per epoch, the batch's loss)`.
-pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize, f64);
+/// Progress: after each minibatch, `(member, epoch, batch, batches per epoch, the batch's
+/// loss)`, counting from 1.
+pub type Progress<'a> = &'a mut dyn FnMut(usize, usize, usize, usize, f64);
 
 /// Fits a detector on the training split and reports on both splits.
 pub fn fit(
@@ -321,8 +332,38 @@ pub fn fit(
         cfg.state_std[j] = var.sqrt().max(1e-3) as f32;
     }
 
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let vars = init(&cfg, &mut rng)?;
+    cfg.members = opts.members;
+    cfg.combine = opts.combine;
+    cfg.validate().map_err(bad)?;
+    let fitted = (0..cfg.members)
+        .map(|k| fit_member(ex, &cfg, &train, opts, k, &mut *progress))
+        .collect::<Result<Vec<Net>, DetectorError>>()?;
+    let detector = Detector::new(cfg, fitted)?;
+    let train_split = split(ex, &detector, &train)?;
+    let held_split = if test.is_empty() {
+        None
+    } else {
+        Some(split(ex, &detector, &test)?)
+    };
+    let report = FitReport {
+        prompts: ex.prompts.clone(),
+        train: train_split,
+        held_out: held_split,
+    };
+    Ok((detector, report))
+}
+
+/// One network of the ensemble, `member` (from 0), fitted on the training frames `train`.
+fn fit_member(
+    ex: &Examples,
+    cfg: &Config,
+    train: &[usize],
+    opts: &FitOptions,
+    member: usize,
+    progress: Progress<'_>,
+) -> Result<Net, DetectorError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(member as u64));
+    let vars = init(cfg, &mut rng)?;
     let net = Net {
         params: vars.iter().map(|v| v.as_tensor().clone()).collect(),
         encoder: ex.encoder.clone(),
@@ -339,7 +380,7 @@ pub fn fit(
     let o = cfg.outputs.len();
     let batch = opts.batch.max(1);
     let batches = train.len().div_ceil(batch);
-    let mut order = train.clone();
+    let mut order = train.to_vec();
     for epoch in 0..opts.epochs {
         // Fisher–Yates with the fit's own generator.
         for i in (1..order.len()).rev() {
@@ -355,10 +396,11 @@ pub fn fit(
             }
             let y = Tensor::from_vec(y, (idx.len(), k), &Device::Cpu)?;
             let m = Tensor::from_vec(m, (idx.len(), k), &Device::Cpu)?;
-            let logits = logits(ex, &cfg, &net, idx)?;
+            let logits = logits(ex, cfg, &net, idx)?;
             let loss = (masked_bce(&logits, &y, &m)? / idx.len() as f64)?;
             opt.backward_step(&loss)?;
             progress(
+                member + 1,
                 epoch + 1,
                 b + 1,
                 batches,
@@ -366,23 +408,10 @@ pub fn fit(
             );
         }
     }
-    let fitted = Net {
+    Ok(Net {
         params: vars.iter().map(|v| v.as_tensor().detach()).collect(),
         encoder: ex.encoder.clone(),
-    };
-    let detector = Detector::new(cfg, fitted)?;
-    let train_split = split(ex, &detector, &train)?;
-    let held_split = if test.is_empty() {
-        None
-    } else {
-        Some(split(ex, &detector, &test)?)
-    };
-    let report = FitReport {
-        prompts: ex.prompts.clone(),
-        train: train_split,
-        held_out: held_split,
-    };
-    Ok((detector, report))
+    })
 }
 
 /// candle's gradient of a strided convolution recovers its input's width with the padding it
@@ -410,7 +439,7 @@ fn trainable(input: [usize; 2]) -> Result<(), String> {
 /// He-uniform weights (for ReLU), zero biases.
 fn init(cfg: &Config, rng: &mut ChaCha8Rng) -> Result<Vec<Var>, DetectorError> {
     let mut vars = Vec::new();
-    for (name, shape) in cfg.tensors() {
+    for (name, shape) in cfg.net_tensors() {
         let n: usize = shape.iter().product();
         let values: Vec<f32> = if name.ends_with(".bias") {
             vec![0.0; n]
@@ -464,12 +493,17 @@ fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, Det
     let o = cfg.outputs.len();
     let mut out = Vec::with_capacity(idx.len());
     for chunk in idx.chunks(256) {
-        let rows = logits(ex, cfg, det.net(), chunk)?
-            .to_dtype(DType::F32)?
-            .to_vec2::<f32>()?;
-        for (r, &i) in rows.iter().zip(chunk) {
-            out.push(crate::signal::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
+        // Per frame, the members' p.
+        let mut each = vec![Vec::with_capacity(det.nets().len()); chunk.len()];
+        for net in det.nets() {
+            let rows = logits(ex, cfg, net, chunk)?
+                .to_dtype(DType::F32)?
+                .to_vec2::<f32>()?;
+            for ((v, r), &i) in each.iter_mut().zip(&rows).zip(chunk) {
+                v.push(crate::signal::head::sigmoid(f64::from(r[ex.prompt[i] * o])));
+            }
         }
+        out.extend(each.iter_mut().map(|v| cfg.combine.p(v)));
     }
     Ok(out)
 }
@@ -582,7 +616,7 @@ mod tests {
     fn a_fit_separates_the_phases_on_held_out_episodes_and_reports_each_prompt() {
         let ex = examples(10);
         let mut steps = 0;
-        let (det, report) = fit(&ex, &opts(), &mut |_, _, _, _| steps += 1).unwrap();
+        let (det, report) = fit(&ex, &opts(), &mut |_, _, _, _, _| steps += 1).unwrap();
         // 8 training episodes of 40 frames in batches of 32, 8 epochs.
         assert_eq!(steps, 8 * 10);
         assert_eq!(report.prompts, ["Pick", "Place"]);
@@ -599,26 +633,96 @@ mod tests {
     #[test]
     fn a_fit_is_deterministic_for_a_seed_and_another_seed_gives_other_weights() {
         let ex = examples(6);
-        let weights = |seed: u64| {
+        // Each network's weights, flattened.
+        let weights = |seed: u64, members: usize| {
             let (det, _) = fit(
                 &ex,
                 &FitOptions {
                     seed,
                     epochs: 2,
+                    members,
                     ..opts()
                 },
-                &mut |_, _, _, _| {},
+                &mut |_, _, _, _, _| {},
             )
             .unwrap();
-            det.net()
-                .params
+            det.nets()
                 .iter()
-                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
-                .collect::<Vec<f32>>()
+                .map(|net| {
+                    net.params
+                        .iter()
+                        .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                        .collect::<Vec<f32>>()
+                })
+                .collect::<Vec<_>>()
         };
-        let a = weights(3);
-        assert_eq!(a, weights(3));
-        assert_ne!(a, weights(4));
+        let a = weights(3, 1);
+        assert_eq!(a, weights(3, 1));
+        let b = weights(4, 1);
+        assert_ne!(a, b);
+        // An ensemble's member k is the fit of one network with seed + k.
+        assert_eq!(weights(3, 2), [a[0].clone(), b[0].clone()]);
+    }
+
+    #[test]
+    fn an_ensemble_fits_each_member_in_turn_and_reports_their_combination() {
+        let ex = examples(10);
+        let mut seen = Vec::new();
+        let two = FitOptions {
+            members: 2,
+            ..opts()
+        };
+        let (det, report) = fit(&ex, &two, &mut |member, epoch, batch, batches, _| {
+            seen.push((member, epoch, batch, batches))
+        })
+        .unwrap();
+        assert_eq!(det.config().members, 2);
+        assert_eq!(det.config().combine, Combine::All);
+        assert_eq!(seen.len(), 2 * 8 * 10);
+        assert_eq!(seen[8 * 10], (2, 1, 1, 10));
+        assert_eq!(seen.last(), Some(&(2, 8, 10, 10)));
+        let held_idx: Vec<usize> = (320..400).collect();
+        let alone = |k: usize| {
+            let mut one = det.config().clone();
+            one.members = 1;
+            let d = Detector::new(one, vec![det.nets()[k].clone()]).unwrap();
+            predict(&ex, &d, &held_idx).unwrap()
+        };
+        let (p0, p1) = (alone(0), alone(1));
+        assert_ne!(p0, p1);
+        let labels: Vec<f32> = held_idx.iter().map(|&i| ex.labels[i]).collect();
+        // The report is of the ensemble's p: by default the larger of the members'.
+        let larger: Vec<f64> = p0.iter().zip(&p1).map(|(a, b)| a.max(*b)).collect();
+        let held = report.held_out.unwrap();
+        assert_eq!(held.rows, 80);
+        assert!((metrics(&larger, &labels).loss - held.overall.loss).abs() < 1e-12);
+        // With the median (of two, the mean), the same networks and the mean's figures.
+        let (med, report) = fit(
+            &ex,
+            &FitOptions {
+                combine: Combine::Median,
+                ..two
+            },
+            &mut |_, _, _, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(med.config().combine, Combine::Median);
+        let mean: Vec<f64> = p0.iter().zip(&p1).map(|(a, b)| (a + b) / 2.0).collect();
+        let held = report.held_out.unwrap();
+        assert!((metrics(&mean, &labels).loss - held.overall.loss).abs() < 1e-12);
+        assert!((metrics(&larger, &labels).loss - held.overall.loss).abs() > 1e-9);
+        let err = fit(
+            &ex,
+            &FitOptions {
+                members: 17,
+                ..opts()
+            },
+            &mut |_, _, _, _, _| panic!("fitted"),
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(err.contains("`members` must be between 1 and 16"), "{err}");
     }
 
     #[test]
@@ -638,7 +742,7 @@ mod tests {
                 ex.push(e, "Pick", &[f as f32], &[], true).unwrap();
             }
         }
-        let err = fit(&ex, &opts(), &mut |_, _, _, _| {})
+        let err = fit(&ex, &opts(), &mut |_, _, _, _, _| {})
             .err()
             .unwrap()
             .to_string();

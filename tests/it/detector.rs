@@ -148,6 +148,53 @@ fn a_fit_can_read_the_first_state_values_only_and_not_more_than_there_are() {
 }
 
 #[test]
+fn a_fit_of_an_ensemble_writes_its_members_and_their_rule_and_refuses_a_count_out_of_range() {
+    let (dir, _) = fitted();
+    let ds = dir.path().join("ds");
+    let out = dir.path().join("two.safetensors");
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    let o = fit_once(ds, out, &["--members", "2", "--combine", "median"]);
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        said.contains("2 networks, seeds 0–1, combined by `median`"),
+        "{said}"
+    );
+    let det = seqrun::signal::Detector::load(Path::new(out)).unwrap();
+    assert_eq!(det.config().members, 2);
+    assert_eq!(
+        det.config().combine,
+        seqrun::signal::detector::Combine::Median
+    );
+    assert_eq!(det.nets().len(), 2);
+    // Member 1 is the network a fit of one with seed 1 gives.
+    let one = dir.path().join("seed1.safetensors");
+    let o = fit_once(ds, one.to_str().unwrap(), &["--seed", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let alone = seqrun::signal::Detector::load(&one).unwrap();
+    let flat = |n: &seqrun::signal::detector::Net| {
+        n.params
+            .iter()
+            .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect::<Vec<f32>>()
+    };
+    assert_eq!(flat(&det.nets()[1]), flat(&alone.nets()[0]));
+    for (options, says) in [
+        (&["--members", "0"][..], "--members between 1 and 16"),
+        (&["--members", "17"][..], "--members between 1 and 16"),
+        (
+            &["--combine", "mean"][..],
+            "`mean` is not a combination: `all` or `median`",
+        ),
+    ] {
+        let o = fit_once(ds, out, options);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{options:?}: {err}");
+        assert!(err.contains(says), "{options:?}: {err}");
+    }
+}
+
+#[test]
 fn a_fit_can_read_chosen_state_values_and_reads_those_when_it_gates() {
     // Values 5 and 2 of candy's 14, in that order: the detector says so in its file, needs a
     // state of at least 6 values, and scores an observation from those two alone.
@@ -204,9 +251,9 @@ fn a_fit_can_read_chosen_state_values_and_reads_those_when_it_gates() {
     assert_eq!(code, Some(0), "{said}");
     let mut far = cfg.clone();
     far.state_index = Some(vec![20, 2]);
-    let net = det.net().clone();
+    let nets = det.nets().to_vec();
     let far_path = dir.path().join("far.safetensors");
-    seqrun::signal::Detector::new(far, net)
+    seqrun::signal::Detector::new(far, nets)
         .unwrap()
         .save(&far_path)
         .unwrap();
@@ -676,10 +723,10 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
     let wide = tmp.path().join("wide.safetensors");
     seqrun::signal::Detector::new(
         cfg,
-        Net {
+        vec![Net {
             params,
             encoder: None,
-        },
+        }],
     )
     .unwrap()
     .save(&wide)
