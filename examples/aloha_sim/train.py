@@ -52,12 +52,16 @@ import expert  # noqa: E402
 # the top camera and the arm's pose do not (fits on them missed held pegs where seeds 0-29 put
 # few), and the commanded opening tells a gripper still open around its part, which its camera
 # can take for one that holds it, from a closed one. It is fitted on every frame (a fit on the
-# grasps' frames alone left stages early on the tuning seeds). The insertion's reads all three
-# cameras and the 16 commanded values, fitted on the insertion's frames. (file's name, the
-# prompts it is fitted on (None: all), the fit's options)
+# grasps' frames alone left stages early on the tuning seeds), and it is two networks (fit seeds
+# 0 and 1) combined by `all`: a stage ends only when both say done, since a single fit said done
+# with full confidence at about one in a hundred unseen views of a gripper open around its part,
+# and two fits seldom err on the same view. The insertion's reads all three cameras and the 16
+# commanded values, fitted on the insertion's frames. (file's name, the prompts it is fitted on
+# (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
-        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state-index", "7,15"]),
+        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state-index", "7,15",
+                         "--members", "2"]),
         ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
     ],
 }

@@ -743,6 +743,13 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         (det.config().cameras.len(), det.config().state_dim)
     };
     assert_eq!((reads(&grasp), reads(&insert)), ((2, 2), (3, 16)));
+    // The grasps' is two networks, a stage left only when both say done; the insertion's one.
+    let shape = |p: &Path| {
+        let det = seqrun::signal::Detector::load(p).unwrap();
+        (det.config().members, det.config().combine)
+    };
+    let all = seqrun::signal::detector::Combine::All;
+    assert_eq!((shape(&grasp), shape(&insert)), ((2, all), (1, all)));
     // The grasps' reads the two grippers' commanded openings, within the 16 positions.
     let index = seqrun::signal::Detector::load(&grasp)
         .unwrap()
