@@ -45,16 +45,7 @@ fn aloha_config(input: [usize; 2], enc: Option<&encoder::EncoderConfig>) -> Conf
 }
 
 fn built(cfg: Config, encoder: Option<encoder::Encoder>) -> Detector {
-    let params = pattern(&cfg);
-    let per = params.len() / cfg.members;
-    let encoder = encoder.map(std::sync::Arc::new);
-    let nets = params
-        .chunks(per)
-        .map(|p| Net {
-            params: p.to_vec(),
-            encoder: encoder.clone(),
-        })
-        .collect();
+    let nets = Net::members(pattern(&cfg), cfg.members, encoder.map(std::sync::Arc::new));
     Detector::new(cfg, nets).expect("a detector")
 }
 

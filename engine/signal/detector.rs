@@ -391,6 +391,19 @@ pub struct Net {
 }
 
 impl Net {
+    /// The networks of an ensemble of `members` from all their weights, in [`Config::tensors`]'s
+    /// order, sharing one frozen encoder.
+    pub fn members(params: Vec<Tensor>, members: usize, encoder: Option<Arc<Encoder>>) -> Vec<Net> {
+        let per = params.len() / members.max(1);
+        params
+            .chunks(per.max(1))
+            .map(|p| Net {
+                params: p.to_vec(),
+                encoder: encoder.clone(),
+            })
+            .collect()
+    }
+
     /// Logits `[B, columns]` for `images` `[B·cameras, 3, h, w]` and `state` `[B, state_dim]`,
     /// both normalised.
     pub fn forward(
@@ -544,14 +557,7 @@ impl Detector {
                 Some(Arc::new(Encoder::new(enc.clone(), own).map_err(bad)?))
             }
         };
-        let per = params.len() / cfg.members;
-        let nets = params
-            .chunks(per)
-            .map(|p| Net {
-                params: p.to_vec(),
-                encoder: encoder.clone(),
-            })
-            .collect();
+        let nets = Net::members(params, cfg.members, encoder);
         Ok(Detector {
             cfg,
             nets,
