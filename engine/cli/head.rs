@@ -536,7 +536,7 @@ fn fit_detector(a: &FitArgs) -> u8 {
             "{} networks, seeds {}–{}, combined by `{}`",
             a.members,
             a.seed,
-            a.seed + a.members as u64 - 1,
+            a.seed.wrapping_add(a.members as u64 - 1),
             match a.combine {
                 crate::signal::detector::Combine::All => "all",
                 crate::signal::detector::Combine::Median => "median",
