@@ -1074,6 +1074,16 @@ mod tests {
         let bytes = std::fs::read(&path).unwrap();
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         assert!(!meta.metadata().as_ref().unwrap()[META_KEY].contains("members"));
+        // A file whose configuration says more members than it holds networks for.
+        Detector {
+            cfg: c.clone(),
+            nets: net(&one),
+            path: PathBuf::new(),
+        }
+        .save(&path)
+        .unwrap();
+        let err = Detector::load(&path).unwrap_err().to_string();
+        assert!(err.contains("no tensor `member1.conv1.weight`"), "{err}");
         // Networks that are not the configuration's members, and a member count out of range.
         let err = Detector::new(c.clone(), net(&one)).unwrap_err().to_string();
         assert_eq!(err, "weights: 1 networks for a configuration of 3 members");
