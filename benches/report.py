@@ -546,7 +546,8 @@ def main():
     w = out.append
     w("# seqrun benchmarks\n")
     w(f"Measured on {m['date']}: {m['cpu']}, {m['cores']} cores, Linux {m['kernel']}, "
-      f"{m['rustc']}. The machine is shared, so repeated runs move by 10-30 %.\n")
+      f"{m['rustc']}. The machine is shared, so repeated runs move by 10-30 %. A section measured "
+      "again alone since (`--only`) gives its own date, and its Targets rows are of that run.\n")
     w("Regenerate everything (about 5 minutes, 10 more for the shared-memory build):\n")
     w("```sh\npython3 benches/report.py\n```\n")
     w("Each benchmark also runs alone: `cargo bench --bench engine`, `cargo bench --bench "
