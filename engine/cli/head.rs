@@ -537,10 +537,7 @@ fn fit_detector(a: &FitArgs) -> u8 {
             a.members,
             a.seed,
             a.seed.wrapping_add(a.members as u64 - 1),
-            match a.combine {
-                crate::signal::detector::Combine::All => "all",
-                crate::signal::detector::Combine::Median => "median",
-            }
+            a.combine.name()
         )
     } else {
         format!("seed {}", a.seed)

@@ -23,8 +23,8 @@
 //!
 //! The file is safetensors: the weights (`conv1.weight` `[c1, 3, 3, 3]`, `conv1.bias`, …,
 //! `fc2.bias`, f32, torch's layout; member k ≥ 1 of an ensemble under `member{k}.conv1.weight`
-//! and so on, so a file of one network is what it always was) and, in the file's metadata under `seqrun.detector`, the
-//! [`Config`] as JSON: architecture and version, input size, cameras, state dimensions, the
+//! and so on, so a file of one network is what it always was) and, in the file's metadata
+//! under `seqrun.detector`, the [`Config`] as JSON: architecture and version, input size, cameras, state dimensions, the
 //! prompts and outputs, the normalisation.
 //!
 //! Invariants: loading checks the configuration, every tensor's name, dtype and shape, and says
@@ -132,15 +132,22 @@ impl std::str::FromStr for Combine {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Combine, String> {
-        match s {
-            "all" => Ok(Combine::All),
-            "median" => Ok(Combine::Median),
-            _ => Err(format!("`{s}` is not a combination: `all` or `median`")),
-        }
+        [Combine::All, Combine::Median]
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| format!("`{s}` is not a combination: `all` or `median`"))
     }
 }
 
 impl Combine {
+    /// The rule's name, as the file, `--combine` and the fit's report spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Combine::All => "all",
+            Combine::Median => "median",
+        }
+    }
+
     fn is_default(&self) -> bool {
         *self == Combine::All
     }
