@@ -20,6 +20,7 @@ fn at(e: &Event) -> Option<f64> {
         | Event::Actions { t_ms, .. }
         | Event::Stop { t_ms, .. }
         | Event::Home { t_ms, .. }
+        | Event::Finish { t_ms, .. }
         | Event::Transition { t_ms, .. }
         | Event::Operator { t_ms, .. }
         | Event::Fault { t_ms, .. }

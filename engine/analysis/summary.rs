@@ -245,6 +245,7 @@ impl Summary {
                 | Event::Stop { .. }
                 | Event::Dropped { .. }
                 | Event::Home { .. }
+                | Event::Finish { .. }
                 | Event::Fork { .. }
                 | Event::BranchFinished { .. }
                 | Event::Join { .. }

@@ -93,6 +93,18 @@ pub struct FitArgs {
         conflicts_with_all = ["no_state", "state_dims"]
     )]
     state_index: Vec<usize>,
+    /// Detector: read only these state values, by name, such as
+    /// `left_opening,right_opening` (the dataset names them when the task's robot does, in
+    /// `robot.state`); the detector then reads them by name from any robot that reports them.
+    #[arg(
+        long = "state",
+        value_name = "NAME,...",
+        value_delimiter = ',',
+        num_args = 1..,
+        requires = "detector",
+        conflicts_with_all = ["no_state", "state_dims", "state_index"]
+    )]
+    state_names: Vec<String>,
     /// Detector: frames per minibatch.
     #[arg(long, default_value_t = 64, requires = "detector")]
     batch: usize,
@@ -263,7 +275,29 @@ fn fit_detector(a: &FitArgs) -> u8 {
         }
         a.cameras.clone()
     };
-    if let Some(&i) = a.state_index.iter().find(|&&i| i >= info.state_dim) {
+    let mut state_index = a.state_index.clone();
+    if !a.state_names.is_empty() {
+        let Some(names) = &info.state_names else {
+            eprintln!(
+                "error: --state: the dataset does not name its state values (record it with a task whose robot lists them in `robot.state`)"
+            );
+            return EXIT_INVALID;
+        };
+        for n in &a.state_names {
+            match names.iter().position(|m| m == n) {
+                Some(i) if state_index.contains(&i) => {
+                    eprintln!("error: --state {n}: named twice");
+                    return EXIT_INVALID;
+                }
+                Some(i) => state_index.push(i),
+                None => {
+                    eprintln!("error: --state {n}: the dataset's state values are {}", names.join(", "));
+                    return EXIT_INVALID;
+                }
+            }
+        }
+    }
+    if let Some(&i) = state_index.iter().find(|&&i| i >= info.state_dim) {
         eprintln!(
             "error: --state-index {i}: the dataset's frames have {} state values (0 to {})",
             info.state_dim,
@@ -271,15 +305,13 @@ fn fit_detector(a: &FitArgs) -> u8 {
         );
         return EXIT_INVALID;
     }
-    if let Some(k) =
-        (1..a.state_index.len()).find(|&k| a.state_index[..k].contains(&a.state_index[k]))
-    {
-        eprintln!("error: --state-index {}: named twice", a.state_index[k]);
+    if let Some(k) = (1..state_index.len()).find(|&k| state_index[..k].contains(&state_index[k])) {
+        eprintln!("error: --state-index {}: named twice", state_index[k]);
         return EXIT_INVALID;
     }
     let state_dim = match a.state_dims {
         _ if a.no_state => 0,
-        _ if !a.state_index.is_empty() => a.state_index.len(),
+        _ if !state_index.is_empty() => state_index.len(),
         Some(n) if n > info.state_dim => {
             eprintln!(
                 "error: --state-dims {n}: the dataset's frames have {} state values",
@@ -306,8 +338,17 @@ fn fit_detector(a: &FitArgs) -> u8 {
             }
         }
     };
-    if !a.state_index.is_empty() {
-        ex.state_index = Some(a.state_index.clone());
+    // The names of the values read, where the data names its state.
+    ex.state_names = info
+        .state_names
+        .as_ref()
+        .filter(|_| state_dim > 0)
+        .map(|names| match state_index.is_empty() {
+            true => names[..state_dim].to_vec(),
+            false => state_index.iter().map(|&i| names[i].clone()).collect(),
+        });
+    if !state_index.is_empty() {
+        ex.state_index = Some(state_index.clone());
     }
     let input = ex.input;
     let reading = indicatif::ProgressBar::new_spinner().with_message("reading frames");
@@ -347,10 +388,10 @@ fn fit_detector(a: &FitArgs) -> u8 {
             }
             // A shorter state than the first dataset's is refused by `push`, by its field.
             let picked: Vec<f32>;
-            let state = if a.state_index.is_empty() {
+            let state = if state_index.is_empty() {
                 f.state.get(..state_dim).unwrap_or(f.state)
-            } else if a.state_index.iter().all(|&i| i < f.state.len()) {
-                picked = a.state_index.iter().map(|&i| f.state[i]).collect();
+            } else if state_index.iter().all(|&i| i < f.state.len()) {
+                picked = state_index.iter().map(|&i| f.state[i]).collect();
                 &picked
             } else {
                 f.state

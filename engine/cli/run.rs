@@ -884,7 +884,9 @@ pub(super) fn launch(a: Launch) -> u8 {
                 graph.robot.dof,
                 graph.robot.name.clone(),
                 truth,
-            ) {
+            )
+            .map(|r| r.with_state_names(&graph.robot.state_names))
+            {
                 Ok(r) if *episodes == RecordEpisodes::Run => {
                     let task = loaded.task.description.clone();
                     Some(r.per_run(task.unwrap_or_else(|| graph.task.clone())))

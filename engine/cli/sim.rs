@@ -174,7 +174,9 @@ fn record_lerobot(graph: &TaskGraph, cfg: SimConfig, episodes: u32, dir: &std::p
         graph.robot.dof,
         graph.robot.name.clone(),
         true,
-    ) {
+    )
+    .map(|r| r.with_state_names(&graph.robot.state_names))
+    {
         Ok(r) => r,
         Err(e) => {
             eprintln!("error: cannot record into {}: {e}", dir.display());

@@ -25,7 +25,7 @@ use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
 use crate::spec::flow::{Plan, Target};
 use crate::spec::{
-    BOTH, ConfirmBy, Faults, FinalPolicy, Group, IfNoOperator, Inference, Item, OnLimit, Order,
+    BOTH, ConfirmBy, End, EndMotion, Faults, FinalPolicy, Group, IfNoOperator, Inference, Item, OnLimit, Order,
     Policy, Select, Settings, Subtask, TaskFile,
 };
 pub use guard::{EdgeStyle, Guard, GuardContext, OnOutcome, Outcome, Retry, never_left};
@@ -218,6 +218,22 @@ pub struct RobotModel {
     pub dof: usize,
     pub arms: Vec<Arm>,
     pub home: Vec<f32>,
+    /// The names of the state values it reports (`robot.state`), if the file gives them.
+    pub state_names: Vec<String>,
+    /// Where the safety rules measure from (`robot.step_from`).
+    pub step_from: crate::spec::StepFrom,
+}
+
+/// What the robot does after the task's last stage (`end:`), in place of that stage's home.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Finish {
+    /// It goes home, as after every stage.
+    #[default]
+    Home,
+    /// It stops where the last stage left it.
+    Stay,
+    /// It goes to this pose, as it goes home.
+    Pose(Vec<f32>),
 }
 
 #[derive(Debug, Clone)]
@@ -234,6 +250,8 @@ pub struct TaskGraph {
     pub clusters: Vec<Cluster>,
     /// Parallel regions, by the index in their `Fork`/`Join` nodes.
     pub regions: Vec<Region>,
+    /// What the robot does after the last stage: the motion of the walk's last `leave`.
+    pub finish: Finish,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -390,6 +408,11 @@ pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
         by_id,
         clusters,
         regions,
+        finish: match &task.end {
+            None | Some(End::Motion(EndMotion::Home)) => Finish::Home,
+            Some(End::Motion(EndMotion::Stay)) => Finish::Stay,
+            Some(End::Pose(p)) => Finish::Pose(p.pose.iter().map(|&v| v as f32).collect()),
+        },
     };
     g.note_outputs();
     g.validate()?;
@@ -992,6 +1015,8 @@ fn robot_model(task: &TaskFile) -> RobotModel {
             })
             .collect(),
         home: r.home.iter().map(|&v| v as f32).collect(),
+        state_names: r.state.clone(),
+        step_from: r.step_from.unwrap_or_default(),
     }
 }
 

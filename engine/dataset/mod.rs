@@ -75,6 +75,8 @@ struct State {
     /// besides, as its first recorded observation has them (later ones are cut or padded
     /// with NaN to it); `None` until then.
     state_dim: Option<usize>,
+    /// The names of the state's values (`robot.state`), written where they fit its width.
+    state_names: Vec<String>,
     tasks: Vec<String>,
     episodes: Vec<EpisodeMeta>,
     /// The stage attempts being recorded, in the order they started: one, or in a parallel
@@ -192,6 +194,7 @@ impl Recorder {
             robot_type,
             dof,
             state_dim: None,
+            state_names: Vec::new(),
             tasks: Vec::new(),
             episodes: Vec::new(),
             open: Vec::new(),
@@ -206,6 +209,13 @@ impl Recorder {
             run_frames: Vec::new(),
             run_rows: 0,
         }))))
+    }
+
+    /// Names the state's values in `meta/info.json` (`robot.state`), where the recorded state
+    /// has as many, so that a detector fitted on the dataset reads them by name.
+    pub fn with_state_names(self, names: &[String]) -> Recorder {
+        self.lock().state_names = names.to_vec();
+        self
     }
 
     /// Records one episode per run instead of one per stage attempt: `task` (the task file's
@@ -833,7 +843,11 @@ impl State {
         let vector = |n: usize| json!({"dtype": "float32", "shape": [n], "names": null});
         let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
         let mut features = BTreeMap::new();
-        features.insert("observation.state".to_owned(), vector(self.state_dim()));
+        let mut state = vector(self.state_dim());
+        if !self.state_names.is_empty() && self.state_names.len() == self.state_dim() {
+            state["names"] = json!(self.state_names);
+        }
+        features.insert("observation.state".to_owned(), state);
         for (cam, [h, w]) in &self.cameras {
             features.insert(
                 format!("observation.images.{cam}"),

@@ -93,6 +93,8 @@ pub struct DatasetInfo {
     /// The cameras (`observation.images.NAME`), in the data files' column order.
     pub cameras: Vec<String>,
     pub state_dim: usize,
+    /// The names of the state's values (`names` of `observation.state`), if it has them.
+    pub state_names: Option<Vec<String>>,
     /// Frames per second (`fps` of `meta/info.json`).
     pub fps: f64,
     pub frames: usize,
@@ -126,6 +128,17 @@ pub fn dataset_info(dir: &Path) -> io::Result<DatasetInfo> {
                 path.display()
             ))
         })? as usize;
+    // LeRobot writes `names` as a list, or as a map with one list (`{"motors": [...]}`).
+    let names = &features["observation.state"]["names"];
+    let names = names
+        .as_object()
+        .filter(|m| m.len() == 1)
+        .and_then(|m| m.values().next())
+        .unwrap_or(names);
+    let state_names = names
+        .as_array()
+        .and_then(|v| v.iter().map(|n| n.as_str().map(str::to_owned)).collect::<Option<Vec<_>>>())
+        .filter(|v| v.len() == state_dim);
     let fps = info["fps"]
         .as_f64()
         .filter(|f| f.is_finite() && *f > 0.0)
@@ -133,6 +146,7 @@ pub fn dataset_info(dir: &Path) -> io::Result<DatasetInfo> {
     Ok(DatasetInfo {
         cameras,
         state_dim,
+        state_names,
         fps,
         frames: 0,
         label_sources: BTreeMap::new(),

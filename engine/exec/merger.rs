@@ -269,8 +269,11 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
         }
     }
 
-    pub(super) async fn run(mut self) {
+    /// Serves the branches' calls until they are closed: the last commanded position of every
+    /// dimension then, unless a step failed (where the robot got to is not known).
+    pub(super) async fn run(mut self) -> Option<Vec<f32>> {
         let mut jobs: Vec<HomeJob<'r, R>> = Vec::new();
+        let mut known = true;
         loop {
             self.drain();
             if std::mem::take(&mut self.stop_all) {
@@ -426,6 +429,7 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                     }
                     Err(e) => {
                         self.scratch = row;
+                        known = false;
                         // A fault of the whole robot stops every arm at once; the branches
                         // whose rows were in the step hear of it (their stages fail), the
                         // others go on with their next chunk.
@@ -447,7 +451,7 @@ impl<'r, R: Robot + Send + 'r, C: Clock> Merger<'r, R, C> {
                 continue;
             }
             if !self.open && jobs.is_empty() && self.homes.is_empty() {
-                return;
+                return known.then_some(self.command);
             }
             // Nothing to do: wait for a call or for the arm going home.
             let open = self.open;

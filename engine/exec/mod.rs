@@ -59,10 +59,10 @@ use reply::*;
 use stage::*;
 use walk::*;
 
-use crate::compile::{GuardContext, Node, Outcome, Stage, TaskGraph};
+use crate::compile::{Finish, GuardContext, Node, Outcome, Stage, TaskGraph};
 use crate::signal::head::Head;
 use crate::signal::{DetectorError, Scored, Signal, Signals};
-use crate::spec::Inference;
+use crate::spec::{Inference, StepFrom};
 use crate::trace::{self, Event, GateDecision, RunOutcome, TraceError, Tracer, ms};
 
 /// Runs a task: the walk over its graph, with this model, robot and clock.
@@ -89,6 +89,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                 tracer,
                 branch: None,
                 replay: None,
+                commanded: None,
             },
             inferences: 0,
             signals: Signals::new(),

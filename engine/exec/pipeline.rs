@@ -218,6 +218,8 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                 .await;
                 match done {
                     Err(req) => {
+                        // Stopped mid-row: where the robot got to is not known.
+                        io.commanded = None;
                         if !matches!(req, StopRequest::Operator(_)) {
                             seg.close(io, stage)?;
                         }
@@ -225,10 +227,12 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                     }
                     Ok(None) => {}
                     Ok(Some(Err(e))) => {
+                        io.commanded = None;
                         seg.close(io, stage)?;
                         finish!(io.robot_failed(stage, &e, t0, &tally).await?, true)
                     }
                     Ok(Some(Ok(()))) => {
+                        io.sent(row);
                         last_row = Some(row.to_vec());
                         seg.next += 1;
                         rows += 1;
@@ -284,9 +288,9 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                     if skip < steps {
                         seg.rows
                             .extend_from_slice(&reply.actions.first(steps)[skip * dof..]);
-                        let current: &[f32] = match (&last_row, &observed) {
-                            (Some(r), _) | (None, Some(r)) => r,
-                            (None, None) => &graph.robot.home,
+                        let current: &[f32] = match &last_row {
+                            Some(r) => r,
+                            None => io.measured_from(observed.as_deref()),
                         };
                         seg.safety = guard.apply(current, &mut seg.rows);
                     }

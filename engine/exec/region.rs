@@ -171,6 +171,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     ctl,
                     branch: Some(b.name.clone()),
                     replay: records.remove(&b.name),
+                    commanded: io.commanded.clone(),
                 },
                 inferences: 0,
                 signals: signals.clone(),
@@ -188,7 +189,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         };
         // The arms hold where they are until their branch moves them.
         let start = match io.robot.observe().await {
-            Ok(o) => o.positions(g.robot.dof).unwrap_or(&g.robot.home).to_vec(),
+            Ok(o) => io.measured_from(o.positions(g.robot.dof)).to_vec(),
             Err(_) => g.robot.home.clone(),
         };
         let mut global = io.ctl.stop.clone();
@@ -207,6 +208,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         let mut walkers: Vec<Walker> = (0..n).map(|_| Walker::default()).collect();
         let mut results: Vec<Option<Result<Reached, TraceError>>> = (0..n).map(|_| None).collect();
         let mut stopped: Option<StopRequest> = None;
+        let mut last_command = None;
         {
             type BranchFut<'a> = Pin<Box<dyn Future<Output = Result<Reached, TraceError>> + 'a>>;
             let mut futs: Vec<Option<BranchFut<'_>>> = branches
@@ -237,8 +239,11 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     stop_everything(&op);
                     stopped = Some(op);
                 }
-                if !merger_done && merger.as_mut().poll(cx).is_ready() {
-                    merger_done = true;
+                if !merger_done {
+                    if let Poll::Ready(c) = merger.as_mut().poll(cx) {
+                        merger_done = true;
+                        last_command = c;
+                    }
                 }
                 for k in 0..n {
                     let Some(f) = futs[k].as_mut() else { continue };
@@ -276,15 +281,21 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                         closed = true;
                         let _ = stop_calls.send((0, ArmCall::Close));
                     }
-                    if merger.as_mut().poll(cx).is_ready() {
-                        merger_done = true;
-                    } else {
-                        return Poll::Pending;
+                    match merger.as_mut().poll(cx) {
+                        Poll::Ready(c) => {
+                            merger_done = true;
+                            last_command = c;
+                        }
+                        Poll::Pending => return Poll::Pending,
                     }
                 }
                 Poll::Ready(())
             })
             .await;
+        }
+        // What the merger commanded last is where the robot is, for the stages after the region.
+        if g.robot.step_from == crate::spec::StepFrom::Command {
+            io.commanded = last_command;
         }
         // Copies of requests a branch never read are refused now, so that the router answers
         // every request it took.

@@ -321,7 +321,8 @@ impl Replay {
                         i.homed = false;
                     }
                 }
-                Event::Home { .. } => {
+                // The task's `end` motion leaves the robot where the task leaves it.
+                Event::Home { .. } | Event::Finish { .. } => {
                     if let Some(i) = rec.last() {
                         i.homed = true;
                     }

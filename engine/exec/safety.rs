@@ -155,6 +155,8 @@ mod tests {
                     max_step,
                 },
             ],
+            state_names: Vec::new(),
+            step_from: Default::default(),
             home: vec![0.0; 4],
         }
     }

@@ -16,6 +16,9 @@ pub(super) struct Io<'g, R, C> {
     pub(super) branch: Option<String>,
     /// A resumed run's record of this walk: while it lasts, nothing is recorded or moved.
     pub(super) replay: Option<replay::Record>,
+    /// The last row sent to the robot (the home pose after a homing), where it is known: what
+    /// the safety rules measure from with `robot.step_from: command`.
+    pub(super) commanded: Option<Vec<f32>>,
 }
 
 /// How one stage attempt ended.
@@ -110,18 +113,30 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     let steps = stage.actions_per_chunk.min(reply.actions.horizon);
                     command.clear();
                     command.extend_from_slice(reply.actions.first(steps));
-                    // The rules measure from the observed state; without a usable one, from home.
-                    let current = obs.positions(dof).unwrap_or(&self.graph.robot.home);
+                    // The rules measure from the observed state (or the last command); without
+                    // a usable one, from home.
+                    let current = self.io.measured_from(obs.positions(dof));
                     let interventions = guard.apply(current, &mut command);
                     let executed =
                         race(&mut self.io.ctl, self.io.robot.execute(&command, dof)).await;
                     match executed {
-                        Err(req) => match self.io.interrupted(stage, req, &mut t0, &tally).await? {
-                            Some(end) => return Ok(end),
-                            None => continue,
-                        },
-                        Ok(Err(e)) => return self.io.robot_failed(stage, &e, t0, &tally).await,
-                        Ok(Ok(())) => {}
+                        Err(req) => {
+                            // Stopped mid-chunk: where the robot got to is not known.
+                            self.io.commanded = None;
+                            match self.io.interrupted(stage, req, &mut t0, &tally).await? {
+                                Some(end) => return Ok(end),
+                                None => continue,
+                            }
+                        }
+                        Ok(Err(e)) => {
+                            self.io.commanded = None;
+                            return self.io.robot_failed(stage, &e, t0, &tally).await;
+                        }
+                        Ok(Ok(())) => {
+                            if let Some(row) = command.rchunks_exact(dof).next() {
+                                self.io.sent(row);
+                            }
+                        }
                     }
                     self.io.emit(Event::Actions {
                         branch: None,
@@ -179,6 +194,26 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
         self.ctl.stop_requested()
     }
 
+    /// The positions the safety rules measure a chunk from: the last command with
+    /// `robot.step_from: command` where it is known, else the observed ones, else home.
+    pub(super) fn measured_from<'a>(&'a self, observed: Option<&'a [f32]>) -> &'a [f32] {
+        match (&self.commanded, observed) {
+            (Some(c), _) if self.graph.robot.step_from == StepFrom::Command => c,
+            (_, Some(o)) => o,
+            _ => &self.graph.robot.home,
+        }
+    }
+
+    /// The robot executed `row` last (kept only where the rules measure from commands).
+    pub(super) fn sent(&mut self, row: &[f32]) {
+        if self.graph.robot.step_from == StepFrom::Command {
+            match &mut self.commanded {
+                Some(c) => c.copy_from_slice(row),
+                None => self.commanded = Some(row.to_vec()),
+            }
+        }
+    }
+
     pub(super) async fn stop_robot(
         &mut self,
         stage: &Stage,
@@ -205,6 +240,8 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
             .await
         {
             Ok(()) => {
+                let g = self.graph;
+                self.sent(&g.robot.home);
                 let now = self.clock.now();
                 self.emit(Event::Home {
                     branch: None,
@@ -215,10 +252,40 @@ impl<R: Robot, C: Clock> Io<'_, R, C> {
                 Ok(true)
             }
             Err(e) => {
+                self.commanded = None;
                 self.fault_robot(stage, &e)?;
                 Ok(false)
             }
         }
+    }
+
+    /// The task's `end` motion after its last stage, in place of its home (`Finish`); `false`
+    /// if the robot could not get there.
+    pub(super) async fn finish(&mut self, stage: &Stage) -> Result<bool, TraceError> {
+        let g = self.graph;
+        let t0 = self.clock.now();
+        let motion = match &g.finish {
+            Finish::Home => return self.go_home(stage).await,
+            Finish::Stay => "stay",
+            Finish::Pose(pose) => {
+                let homing = Phase::Homing(stage.id.clone());
+                if let Err(e) = self.ctl.serve(homing, self.robot.home(pose)).await {
+                    self.commanded = None;
+                    self.fault_robot(stage, &e)?;
+                    return Ok(false);
+                }
+                self.sent(pose);
+                "pose"
+            }
+        };
+        let now = self.clock.now();
+        self.emit(Event::Finish {
+            t_ms: ms(now),
+            stage: stage.id.clone(),
+            motion: motion.into(),
+            duration_ms: ms(now.saturating_sub(t0)),
+        })?;
+        Ok(true)
     }
 
     pub(super) fn fault_robot(&self, stage: &Stage, e: &RobotError) -> Result<(), TraceError> {

@@ -155,7 +155,7 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             let (end, homed) = match replayed {
                 // The earlier run's attempt, which ended with the robot home.
                 Some(end) => (end, true),
-                None => match self.run_stage_live(stage, attempt).await? {
+                None => match self.run_stage_live(node, stage, attempt, flow).await? {
                     Ok(ended) => ended,
                     Err(reached) => return Ok(reached),
                 },
@@ -206,12 +206,15 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
         }
     }
 
-    /// Runs one stage attempt on the robot and sends it home: how it ended and whether the
-    /// robot got home, or (`Err`) how a stop request ended the walk.
+    /// Runs one stage attempt on the robot and sends it home (or, where it ends the task, as
+    /// the task's `end` says): how it ended and whether the robot got there, or (`Err`) how a
+    /// stop request ended the walk.
     async fn run_stage_live(
         &mut self,
+        node: NodeIndex,
         stage: &Stage,
         attempt: u32,
+        flow: &std::sync::Mutex<Flow>,
     ) -> Result<Result<(StageEnd, bool), Reached>, TraceError> {
         let g = self.graph;
         self.io.emit(Event::StageStarted {
@@ -237,8 +240,57 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
             }
             _ => {}
         }
-        let homed = self.io.go_home(stage).await?;
+        let homed = if self.ends_task(node, stage, attempt, &end, flow) {
+            self.io.finish(stage).await?
+        } else {
+            self.io.go_home(stage).await?
+        };
         Ok(Ok((end, homed)))
+    }
+
+    /// Whether leaving the stage as it ended leads to the task's end, where the task's `end`
+    /// motion replaces its home: a completion (the operator's `done` or `skip` too) outside a
+    /// region, that neither the stage nor the rule taken asks the operator to confirm (a
+    /// confirmation waits with the robot home). The edges are followed as `leave` will follow
+    /// them, without counting or recording anything, so both find the same way.
+    fn ends_task(
+        &self,
+        node: NodeIndex,
+        stage: &Stage,
+        attempt: u32,
+        end: &StageEnd,
+        flow: &std::sync::Mutex<Flow>,
+    ) -> bool {
+        let g = self.graph;
+        if g.finish == Finish::Home || self.io.branch.is_some() || stage.confirm.is_some() {
+            return false;
+        }
+        let (tally, elapsed) = match end {
+            StageEnd::Done {
+                outcome: Outcome::Completed,
+                tally,
+                elapsed,
+            } => (tally, *elapsed),
+            StageEnd::Operated { op, tally, elapsed }
+                if matches!(op.action, Action::Done | Action::Skip) =>
+            {
+                (tally, *elapsed)
+            }
+            _ => return false,
+        };
+        let ended = Ended {
+            node,
+            stage,
+            outcome: Outcome::Completed,
+            attempt,
+            tally,
+            elapsed,
+        };
+        let mut scratch = lock(flow).clone();
+        matches!(
+            scratch.walk_edges(g, &ended, &mut |_| Ok(())),
+            Ok(Some(Walk { to, confirm: None, .. })) if to == g.end
+        )
     }
 
     /// The one way out of a node, whatever decided it (the node's own end, the operator, a
@@ -429,7 +481,7 @@ pub(super) struct Walk {
 }
 
 /// The run's counters the graph's guards depend on.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub(super) struct Flow {
     /// How often each edge was taken (bounded edges stop firing at their bound).
     pub(super) taken: HashMap<EdgeIndex, u32>,
@@ -446,6 +498,21 @@ impl Flow {
         g: &TaskGraph,
         io: &Io<'_, R, C>,
         e: &Ended<'_>,
+    ) -> Result<Option<Walk>, TraceError> {
+        self.walk_edges(g, e, &mut |mut d| {
+            if let Event::Decision { t_ms, .. } = &mut d {
+                *t_ms = io.t();
+            }
+            io.emit(d)
+        })
+    }
+
+    /// [`Flow::follow`], handing each decision to `decided` (which stamps its time).
+    fn walk_edges(
+        &mut self,
+        g: &TaskGraph,
+        e: &Ended<'_>,
+        decided: &mut dyn FnMut(Event) -> Result<(), TraceError>,
     ) -> Result<Option<Walk>, TraceError> {
         let mut at = e.node;
         let mut reason: Option<String> = None;
@@ -473,9 +540,9 @@ impl Flow {
                 if c.to.is_some() && rule.is_none() {
                     rule = Some(c.explained.rule.clone());
                 }
-                io.emit(Event::Decision {
+                decided(Event::Decision {
                     branch: None,
-                    t_ms: io.t(),
+                    t_ms: 0.0,
                     stage: e.stage.id.clone(),
                     rule: c.explained.rule,
                     held: c.held,

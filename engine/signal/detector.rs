@@ -92,6 +92,11 @@ pub struct Config {
     /// measured opening, not the arm's pose); absent: the first `state_dim`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_index: Option<Vec<usize>>,
+    /// The names of the state values it reads, in order, where the data it was fitted on
+    /// named them (`robot.state`): a task binds them to its robot's state by name
+    /// ([`Detector::bind_state`]), and `check` refuses a robot that does not report one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_names: Option<Vec<String>>,
     /// The prompts it knows: one set of outputs each.
     pub prompts: Vec<String>,
     /// Its outputs per prompt, `p` first.
@@ -205,6 +210,7 @@ impl Config {
             cameras,
             state_dim,
             state_index: None,
+            state_names: None,
             prompts,
             outputs,
             channels: [16, 32, 16],
@@ -360,6 +366,18 @@ impl Config {
                 return Err(format!("`state_index` names value {} twice", ix[i]));
             }
         }
+        if let Some(names) = &self.state_names {
+            if names.len() != self.state_dim {
+                return Err(format!(
+                    "`state_names` must name {} values, found {}",
+                    self.state_dim,
+                    names.len()
+                ));
+            }
+            if let Some(i) = (1..names.len()).find(|&i| names[..i].contains(&names[i])) {
+                return Err(format!("`state_names` names `{}` twice", names[i]));
+            }
+        }
         if self.state_mean.len() != self.state_dim || self.state_std.len() != self.state_dim {
             return Err(format!(
                 "`state_mean` and `state_std` must have {} values, found {} and {}",
@@ -505,6 +523,29 @@ impl Detector {
             nets,
             path: PathBuf::new(),
         })
+    }
+
+    /// Reads its state values by name from a robot whose state has these names
+    /// (`robot.state`): the names it reads that the robot does not report, in `Err`. A
+    /// detector that names no state values is left as it is.
+    pub fn bind_state(&mut self, robot: &[String]) -> Result<(), Vec<String>> {
+        let Some(names) = &self.cfg.state_names else {
+            return Ok(());
+        };
+        let found: Vec<Option<usize>> = names
+            .iter()
+            .map(|n| robot.iter().position(|r| r == n))
+            .collect();
+        if found.iter().any(Option::is_none) {
+            return Err(names
+                .iter()
+                .zip(&found)
+                .filter(|(_, f)| f.is_none())
+                .map(|(n, _)| n.clone())
+                .collect());
+        }
+        self.cfg.state_index = Some(found.into_iter().flatten().collect());
+        Ok(())
     }
 
     pub fn config(&self) -> &Config {

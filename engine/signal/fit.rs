@@ -38,6 +38,8 @@ pub struct Examples {
     /// Which values of the robot's state those are (`Config::state_index`); `None`: the first
     /// `state_dim`. The frames pushed carry the values already picked.
     pub state_index: Option<Vec<usize>>,
+    /// The names of those values, where the data names the state's (`Config::state_names`).
+    pub state_names: Option<Vec<String>>,
     /// The prompts in order of first appearance.
     pub prompts: Vec<String>,
     /// `[n, cameras, 3, h, w]` (no encoder).
@@ -60,6 +62,7 @@ impl Examples {
             cameras,
             state_dim,
             state_index: None,
+            state_names: None,
             prompts: Vec::new(),
             pixels: Vec::new(),
             encoder: None,
@@ -314,6 +317,7 @@ pub fn fit(
         }
     };
     cfg.state_index = ex.state_index.clone();
+    cfg.state_names = ex.state_names.clone();
     // The state's normalisation, from the training frames.
     let d = ex.state_dim;
     let n = train.len() as f64;

@@ -59,6 +59,8 @@ pub fn by_stage(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Signals, Box<T
     let mut diagnostics = Vec::new();
     let mut heads: HashMap<&str, Arc<Head>> = HashMap::new();
     let mut detectors: HashMap<&str, Arc<Detector>> = HashMap::new();
+    // The state values a detector reads by name that the task's robot does not report.
+    let mut unbound: HashMap<&str, Vec<String>> = HashMap::new();
     for r in &loaded.files {
         let path = loaded.resolve(&r.value);
         let seen = match r.field {
@@ -82,7 +84,10 @@ pub fn by_stage(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Signals, Box<T
                     other => other.to_string(),
                 }),
             _ => Detector::load(&path)
-                .map(|d| {
+                .map(|mut d| {
+                    if let Err(missing) = d.bind_state(&loaded.task.robot.state) {
+                        unbound.insert(&r.value, missing);
+                    }
                     detectors.insert(&r.value, Arc::new(d));
                 })
                 .map_err(|e| match e {
@@ -150,8 +155,35 @@ pub fn by_stage(loaded: &LoadedTask, graph: &TaskGraph) -> Result<Signals, Box<T
                 }
             }
             let robot = &loaded.task.robot;
-            let values = robot.state_dim.map_or(graph.robot.dof, |v| v as usize);
-            if cfg.state_values() > values {
+            let values = robot
+                .state_dim
+                .map_or(graph.robot.dof.max(robot.state.len()), |v| v as usize);
+            if let Some(missing) = unbound.get(name.as_str()) {
+                let (label, help) = if robot.state.is_empty() {
+                    (
+                        "reads state values by name",
+                        "list the names of what the robot reports in `robot.state`".to_owned(),
+                    )
+                } else {
+                    (
+                        "reads values the robot does not report",
+                        format!("the robot reports {}", quoted(&robot.state)),
+                    )
+                };
+                say(
+                    "state names".into(),
+                    Diagnostic::new(
+                        "detector-state",
+                        format!(
+                            "the detector `{name}` reads state values {}, which the task's robot does not report",
+                            quoted(missing)
+                        ),
+                        at.span,
+                        label,
+                    )
+                    .with_help(help),
+                );
+            } else if cfg.state_values() > values {
                 say(
                     "state".into(),
                     Diagnostic::new(

@@ -51,6 +51,37 @@ pub struct TaskFile {
     /// The subtasks and groups, in execution order.
     #[schemars(length(min = 1))]
     pub subtasks: Vec<Item>,
+    /// What the robot does after the task's last stage, so that finishing does not undo the
+    /// work: `home` (it goes home, as after every stage), `stay` (it stops where the last
+    /// stage left it), or `{pose: [...]}` (it goes to a last pose of its own) [default: `home`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub end: Option<End>,
+}
+
+/// What the robot does after the task's last stage (`end:`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum End {
+    Motion(EndMotion),
+    Pose(EndPose),
+}
+
+/// `end: home` or `end: stay`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EndMotion {
+    /// The robot goes home after the last stage, as after every stage.
+    Home,
+    /// The robot stops where the last stage left it (holding an assembly together, say).
+    Stay,
+}
+
+/// `end: {pose: [...]}`: a last pose of the task's own.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EndPose {
+    /// One value per dimension, within the arms' limits, reached as a home pose is.
+    pub pose: Vec<f64>,
 }
 
 /// An entry of a `subtasks` list: a subtask, or a group of them.
@@ -393,6 +424,30 @@ pub struct RobotSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schemars(range(min = 1, max = 4096))]
     pub state_dim: Option<u32>,
+    /// The names of the state values the robot reports, in order (`left_x`, ...,
+    /// `left_gripper`): as many as `state_dim` says, at least `dof`. A detector that reads state
+    /// values by name finds them here, and `check` says at its line that a detector reads a
+    /// value the robot does not report. A recording names `observation.state`'s values so.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub state: Vec<String>,
+    /// Where the safety rules measure the first step of a chunk and a held arm's position
+    /// from: `state`, the observation's first `dof` values; or `command`, the last row seqrun
+    /// sent (the home pose after a homing), for a robot whose state is measured and lags its
+    /// commands (a gripper closed on a part stops short of closed), falling back to the state
+    /// where seqrun does not know what the robot last did [default: `state`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_from: Option<StepFrom>,
+}
+
+/// Where the safety rules measure from (`robot.step_from`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StepFrom {
+    /// The observation's first `dof` state values.
+    #[default]
+    State,
+    /// The last row seqrun commanded, or the home pose it sent.
+    Command,
 }
 
 /// One arm: the action dimensions it owns and their limits.
@@ -457,6 +512,7 @@ pub mod fields {
         "defaults",
         "robot",
         "subtasks",
+        "end",
     ];
     /// The stage settings' names (`Settings`), between a list's own fields before and after.
     macro_rules! with_settings {
@@ -492,7 +548,10 @@ pub mod fields {
         "max_step",
         "cameras",
         "state_dim",
+        "state",
+        "step_from",
     ];
+    pub const END_POSE: &[&str] = &["pose"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
     pub const SUBTASK: &[&str] =
         with_settings!("id", "prompt", "arm", "repeat"; "outputs", "next", "recover");

@@ -153,6 +153,14 @@ pub enum Event {
         branch: Option<String>,
         duration_ms: f64,
     },
+    /// The task's `end` motion after its last stage, in place of its home: `stay` (the robot
+    /// stays where the stage left it) or `pose` (it went to the task's last pose).
+    Finish {
+        t_ms: f64,
+        stage: String,
+        motion: String,
+        duration_ms: f64,
+    },
     Transition {
         t_ms: f64,
         from: String,

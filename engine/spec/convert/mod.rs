@@ -15,10 +15,10 @@ use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
     AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
-    ConfirmBy, Defaults, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec,
+    ConfirmBy, Defaults, End, EndMotion, EndPose, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec,
     Group, IfNoOperator, Inference, Item, Join, JoinWord, NotCond, OnLimit, Order, OutcomeCond,
     OutcomeName, OutputCond, Parallel, Policy, Recover, Region, RetryPolicy, RobotSpec, Rule,
-    Select, Settings, Subtask, TaskFile, fields,
+    Select, Settings, StepFrom, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
@@ -372,6 +372,22 @@ impl Cx<'_> {
         let subtasks = f
             .require(self, "subtasks")
             .and_then(|n| self.subtasks(n, arms.as_deref()));
+        let mut end = self.end(f.get("end"), robot.as_ref());
+        // A region's branches go home arm by arm as they finish, so a task that ends with one
+        // has no last stage whose home `end` could replace.
+        if let (Some(Some(e)), Some(items), Some(n)) = (&end, &subtasks, f.get("end")) {
+            let moves = !matches!(e, End::Motion(EndMotion::Home));
+            if moves && matches!(items.last(), Some(Item::Parallel(_))) {
+                self.err_help(
+                    "end-after-region",
+                    "a task whose last item is a parallel region cannot set `end`".into(),
+                    n,
+                    "the region's arms go home as their branches finish",
+                    "end the task with a stage (one that moves both arms, say), whose home `end` replaces".into(),
+                );
+                end = None;
+            }
+        }
         Some(TaskFile {
             version: version?,
             task: name?,
@@ -382,6 +398,7 @@ impl Cx<'_> {
             defaults: defaults?,
             robot: robot?,
             subtasks: subtasks?,
+            end: end?,
         })
     }
 

@@ -19,6 +19,17 @@ impl Cx<'_> {
         let max_step = self.max_step(&f);
         let cameras = self.cameras(f.get("cameras"));
         let state_dim = self.state_dim(f.get("state_dim"), dof);
+        let state = self.state_names(f.get("state"), dof, state_dim.flatten(), f.get("state_dim"));
+        let step_from = match f.get("step_from") {
+            None => Some(None),
+            Some(n) => self
+                .keyword(
+                    n,
+                    "step_from",
+                    &[("state", StepFrom::State), ("command", StepFrom::Command)],
+                )
+                .map(Some),
+        };
         Some(RobotSpec {
             name: name?,
             dof: dof?,
@@ -27,7 +38,81 @@ impl Cx<'_> {
             max_step: max_step?,
             cameras: cameras?,
             state_dim: state_dim?,
+            state: state?,
+            step_from: step_from?,
         })
+    }
+
+    /// The optional `state` names: each once, at least `dof` of them, as many as `state_dim`
+    /// when both are given; outer `None`: invalid.
+    fn state_names(
+        &mut self,
+        node: Option<&Node>,
+        dof: Option<u32>,
+        state_dim: Option<u32>,
+        state_dim_node: Option<&Node>,
+    ) -> Option<Vec<String>> {
+        let names = self.unique(
+            node,
+            "state",
+            ("state value", "named", "second naming"),
+            |cx, n| cx.string(n, "state value"),
+        )?;
+        let Some(node) = node else {
+            return Some(names);
+        };
+        let n = names.len();
+        if let Some(d) = dof.filter(|&d| (n as u64) < u64::from(d)) {
+            self.err_help(
+                "length-mismatch",
+                format!("`state` names {n} values, fewer than the robot's {d} positions"),
+                node,
+                &format!("expected at least {d} names"),
+                "the state is the robot's `dof` positions, then whatever else it measures".into(),
+            );
+            return None;
+        }
+        if let (Some(v), Some(at)) = (state_dim, state_dim_node) {
+            if v as usize != n {
+                self.err_help(
+                    "length-mismatch",
+                    format!("`state` names {n} values but `state_dim` says {v}"),
+                    node,
+                    &format!("expected {v} names"),
+                    format!(
+                        "`state_dim` (line {}) and `state` must agree; `state` alone is enough",
+                        line_col(self.text, at.span.start).0
+                    ),
+                );
+                return None;
+            }
+        }
+        Some(names)
+    }
+
+    /// The task's `end`: `home`, `stay`, or `{pose: [...]}` within the arms' limits; outer
+    /// `None`: invalid.
+    pub(super) fn end(
+        &mut self,
+        node: Option<&Node>,
+        robot: Option<&RobotSpec>,
+    ) -> Option<Option<End>> {
+        let Some(node) = node else {
+            return Some(None);
+        };
+        if let NodeKind::Map(_) = &node.kind {
+            let f = self.fields(node, "`end`", fields::END_POSE)?;
+            let pose = f.require(self, "pose")?;
+            let dof = robot.map(|r| r.dof);
+            let values = self.pose(pose, "end.pose", dof, robot.map(|r| &r.arms))?;
+            return Some(Some(End::Pose(EndPose { pose: values })));
+        }
+        self.keyword(
+            node,
+            "end",
+            &[("home", EndMotion::Home), ("stay", EndMotion::Stay)],
+        )
+        .map(|m| Some(End::Motion(m)))
     }
 
     /// An optional `state_dim`, at least `dof` (the state starts with the positions); outer
@@ -253,11 +338,22 @@ impl Cx<'_> {
         dof: Option<u32>,
         arms: Option<&BTreeMap<String, ArmSpec>>,
     ) -> Option<Vec<f64>> {
-        let items = self.seq(node, "home")?;
+        self.pose(node, "home", dof, arms)
+    }
+
+    /// A pose (`home`, `end.pose`): one number per dimension, within the arms' limits.
+    fn pose(
+        &mut self,
+        node: &Node,
+        field: &str,
+        dof: Option<u32>,
+        arms: Option<&BTreeMap<String, ArmSpec>>,
+    ) -> Option<Vec<f64>> {
+        let items = self.seq(node, field)?;
         let mut values = Vec::with_capacity(items.len());
         let mut ok = true;
         for item in items {
-            match self.number(item, "home") {
+            match self.number(item, field) {
                 Some(v) => values.push(v),
                 None => ok = false,
             }
@@ -267,7 +363,7 @@ impl Cx<'_> {
                 self.err(
                     "length-mismatch",
                     format!(
-                        "`home` has {} values but the robot has {d} dimensions",
+                        "`{field}` has {} values but the robot has {d} dimensions",
                         items.len()
                     ),
                     node,
@@ -287,7 +383,8 @@ impl Cx<'_> {
                         self.err(
                             "out-of-range",
                             format!(
-                                "home value {v} of dimension {j} is outside arm `{name}`'s limits [{lo}, {hi}]"
+                                "{} value {v} of dimension {j} is outside arm `{name}`'s limits [{lo}, {hi}]",
+                                field.split('.').next_back().unwrap_or(field)
                             ),
                             &items[*j as usize],
                             "outside the joint limits",
