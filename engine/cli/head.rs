@@ -291,7 +291,10 @@ fn fit_detector(a: &FitArgs) -> u8 {
                 }
                 Some(i) => state_index.push(i),
                 None => {
-                    eprintln!("error: --state {n}: the dataset's state values are {}", names.join(", "));
+                    eprintln!(
+                        "error: --state {n}: the dataset's state values are {}",
+                        names.join(", ")
+                    );
                     return EXIT_INVALID;
                 }
             }

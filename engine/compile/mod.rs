@@ -25,8 +25,8 @@ use petgraph::visit::{Dfs, EdgeRef, Reversed};
 
 use crate::spec::flow::{Plan, Target};
 use crate::spec::{
-    BOTH, ConfirmBy, End, EndMotion, Faults, FinalPolicy, Group, IfNoOperator, Inference, Item, OnLimit, Order,
-    Policy, Select, Settings, Subtask, TaskFile,
+    BOTH, ConfirmBy, End, EndMotion, Faults, FinalPolicy, Group, IfNoOperator, Inference, Item,
+    OnLimit, Order, Policy, Select, Settings, Subtask, TaskFile,
 };
 pub use guard::{EdgeStyle, Guard, GuardContext, OnOutcome, Outcome, Retry, never_left};
 

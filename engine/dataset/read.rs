@@ -137,7 +137,11 @@ pub fn dataset_info(dir: &Path) -> io::Result<DatasetInfo> {
         .unwrap_or(names);
     let state_names = names
         .as_array()
-        .and_then(|v| v.iter().map(|n| n.as_str().map(str::to_owned)).collect::<Option<Vec<_>>>())
+        .and_then(|v| {
+            v.iter()
+                .map(|n| n.as_str().map(str::to_owned))
+                .collect::<Option<Vec<_>>>()
+        })
         .filter(|v| v.len() == state_dim);
     let fps = info["fps"]
         .as_f64()

@@ -973,6 +973,39 @@ mod tests {
     }
 
     #[test]
+    fn a_detector_reading_state_by_name_reads_the_robots_values_of_those_names() {
+        let mut c = cfg();
+        c.state_names = Some(["b", "d", "a", "c"].map(String::from).to_vec());
+        let mut d = Detector::new(c.clone(), net(&c)).unwrap();
+        // The robot reports them in another order, among others.
+        let robot = ["a", "b", "c", "d", "e"].map(String::from);
+        d.bind_state(&robot).unwrap();
+        assert_eq!(d.config().state_index, Some(vec![1, 3, 0, 2]));
+        assert_eq!(
+            d.config().read_state(&[0.0, 1.0, 2.0, 3.0, 4.0]),
+            [1.0, 3.0, 0.0, 2.0]
+        );
+        // The names it misses, in its order.
+        let mut d = Detector::new(c.clone(), net(&c)).unwrap();
+        let short = ["a", "c", "x"].map(String::from);
+        assert_eq!(
+            d.bind_state(&short),
+            Err(vec!["b".to_owned(), "d".to_owned()])
+        );
+        // A detector that names no values is left as it is.
+        let plain = cfg();
+        let mut d = Detector::new(plain.clone(), net(&plain)).unwrap();
+        d.bind_state(&short).unwrap();
+        assert_eq!(d.config().state_index, None);
+        // Names and width must agree, each name once.
+        let mut bad = cfg();
+        bad.state_names = Some(["a", "a", "b", "c"].map(String::from).to_vec());
+        assert!(Detector::new(bad.clone(), net(&bad)).is_err());
+        bad.state_names = Some(["a"].map(String::from).to_vec());
+        assert!(Detector::new(bad.clone(), net(&bad)).is_err());
+    }
+
+    #[test]
     fn downscaling_averages_areas_in_either_layout() {
         // 2×4 → 1×2: each output pixel averages a 2×2 block, per channel.
         let chw: Vec<u8> = (0..24).map(|i| i as u8 * 10).collect();

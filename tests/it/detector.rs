@@ -692,13 +692,9 @@ fn the_shipped_mujoco_detector_serves_the_transfer_task() {
     assert_eq!(code, Some(0), "{out}");
 }
 
-#[test]
-fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_state() {
-    // `driver.py --measured-state` reports the 16 commanded values, then the 14 the robot
-    // measures; a task file says so with `state_dim: 30`. A detector reading all 30 is accepted
-    // there, and refused at the line naming it where the robot reports only its 16 positions.
-    // The shipped detectors serve either: the grasps' reads the wrist cameras and values 7 and
-    // 15 (the grippers' commanded openings), the insertion's the first 16 values (named at its stage, as `demo.py` names them).
+/// A detector of the ALOHA scene's prompts and cameras, zero weights, reading `state_dim`
+/// values, by these names if given.
+fn aloha_detector(path: &Path, state_dim: usize, names: Option<&[&str]>) {
     use candle_core::{Device, Tensor};
     use seqrun::signal::detector::{Config, Net};
     let prompts = [
@@ -707,20 +703,19 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         "Insert the peg into the socket",
     ];
     let cameras = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
-    let cfg = Config::new(
+    let mut cfg = Config::new(
         [8, 8],
         cameras.map(String::from).to_vec(),
-        30,
+        state_dim,
         prompts.map(String::from).to_vec(),
         vec!["p".into()],
     );
+    cfg.state_names = names.map(|n| n.iter().map(|s| s.to_string()).collect());
     let params = cfg
         .tensors()
         .into_iter()
         .map(|(_, shape)| Tensor::zeros(shape, candle_core::DType::F32, &Device::Cpu).unwrap())
         .collect();
-    let tmp = tempfile::tempdir().unwrap();
-    let wide = tmp.path().join("wide.safetensors");
     seqrun::signal::Detector::new(
         cfg,
         vec![Net {
@@ -729,37 +724,25 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         }],
     )
     .unwrap()
-    .save(&wide)
+    .save(path)
     .unwrap();
-    let shipped = |name: &str| {
-        std::fs::canonicalize(format!(
-            "examples/aloha_sim/detectors/insertion-{name}.safetensors"
-        ))
-        .unwrap()
-    };
-    let (grasp, insert) = (shipped("grasp"), shipped("insert"));
-    let reads = |p: &Path| {
-        let det = seqrun::signal::Detector::load(p).unwrap();
-        (det.config().cameras.len(), det.config().state_dim)
-    };
-    assert_eq!((reads(&grasp), reads(&insert)), ((2, 2), (3, 16)));
-    // The grasps' is two networks, a stage left only when both say done; the insertion's one.
-    let shape = |p: &Path| {
-        let det = seqrun::signal::Detector::load(p).unwrap();
-        (det.config().members, det.config().combine)
-    };
-    let all = seqrun::signal::detector::Combine::All;
-    assert_eq!((shape(&grasp), shape(&insert)), ((2, all), (1, all)));
-    // The grasps' reads the two grippers' commanded openings, within the 16 positions.
-    let index = seqrun::signal::Detector::load(&grasp)
-        .unwrap()
-        .config()
-        .state_index
-        .clone();
-    assert_eq!(index, Some(vec![7, 15]));
+}
+
+#[test]
+fn a_detector_reading_state_values_by_name_is_refused_where_the_robot_does_not_report_them() {
+    // The ALOHA driver reports what the robot measures, named in `robot.state` (30 values). A
+    // detector that reads two of them by name is accepted there; where the robot names no state
+    // values, or not those, `check` refuses it at the line naming it, with the names it misses.
+    let tmp = tempfile::tempdir().unwrap();
+    let named = tmp.path().join("named.safetensors");
+    aloha_detector(&named, 2, Some(&["left_opening", "right_opening"]));
+    let wide = tmp.path().join("wide.safetensors");
+    aloha_detector(&wide, 31, None);
     let bare = std::fs::read_to_string("examples/aloha_sim/insertion.yaml").unwrap();
-    let yaml = bare.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n");
-    assert!(yaml.contains("  state_dim: 30\n"));
+    assert!(
+        bare.contains("right_opening,"),
+        "the scene's task names its state"
+    );
     let path = tmp.path().join("insertion.yaml");
     let with = |det: &Path, text: &str| {
         let task = text.replace(
@@ -768,54 +751,49 @@ fn a_detector_reading_what_the_robot_measures_needs_the_task_to_declare_that_sta
         );
         std::fs::write(&path, &task).unwrap();
         let (code, out) = check(path.to_str().unwrap());
-        (code, out, task)
+        let line = task.lines().position(|l| l.contains("detector:")).unwrap() + 1;
+        (code, out, format!("insertion.yaml:{line}:"))
     };
-    let (code, out, _) = with(&wide, &yaml);
+    let (code, out, _) = with(&named, &bare);
     assert_eq!(code, Some(0), "{out}");
-    // Each at its stages, as `demo.py` names them by default, with and without the measured
-    // state.
-    for measured in ["False", "True"] {
-        let o = std::process::Command::new(crate::common::python())
-            .args([
-                "-c",
-                &format!(
-                    "import sys; sys.path.insert(0, 'examples/aloha_sim'); import demo; \
-                     print(demo.task_file('insertion', None, sys.argv[1], {measured}, \
-                     demo.stage_detectors('insertion')))"
-                ),
-                tmp.path().to_str().unwrap(),
-            ])
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let task = String::from_utf8_lossy(&o.stdout).trim().to_owned();
-        let text = std::fs::read_to_string(&task).unwrap();
-        assert_eq!(text.matches(&*grasp.to_string_lossy()).count(), 2, "{text}");
-        assert_eq!(
-            text.matches(&*insert.to_string_lossy()).count(),
-            1,
-            "{text}"
-        );
-        let (code, out) = check(&task);
-        assert_eq!(code, Some(0), "{out}");
-    }
-    // The insertion's detector knows only its own stage's prompt.
-    let (code, out, _) = with(&insert, &bare);
+    // The robot names other values: the one it lacks is named, at the detector's line.
+    let renamed = bare.replace("right_opening,", "right_grip,");
+    let (code, out, at) = with(&named, &renamed);
     assert_eq!(code, Some(2), "{out}");
     assert!(
-        out.contains("Pick up the socket with the left arm"),
+        out.lines().any(|l| l.contains(&at)
+            && l.contains(
+                "reads state values `right_opening`, which the task's robot does not report"
+            )),
         "{out}"
     );
-    let (code, out, task) = with(&wide, &bare);
+    // A robot that names no state values cannot serve it either.
+    let start = bare.find("  state: [").unwrap();
+    let end = start + bare[start..].find("]\n").unwrap() + 2;
+    let unnamed = format!("{}  state_dim: 30\n{}", &bare[..start], &bare[end..]);
+    let (code, out, at) = with(&named, &unnamed);
     assert_eq!(code, Some(2), "{out}");
-    let at = format!(
-        "insertion.yaml:{}:",
-        task.lines().position(|l| l.contains("detector:")).unwrap() + 1
-    );
     assert!(
         out.lines()
             .any(|l| l.contains(&at)
-                && l.contains("reads 30 state values, but the robot reports 16")),
+                && l.contains("reads state values `left_opening`, `right_opening`")),
+        "{out}"
+    );
+    // The full report says what to do.
+    let o = seqrun(&["check", path.to_str().unwrap()]);
+    let full =
+        String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    assert!(
+        full.contains("list the names of what the robot reports in `robot.state`"),
+        "{full}"
+    );
+    // A detector reading values by position still counts them against what the robot reports.
+    let (code, out, at) = with(&wide, &bare);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(
+        out.lines()
+            .any(|l| l.contains(&at)
+                && l.contains("reads 31 state values, but the robot reports 30")),
         "{out}"
     );
 }

@@ -283,3 +283,97 @@ fn a_stage_with_a_time_budget_completes_on_it_and_the_others_on_p() {
     assert_eq!(r.summary.sequence_errors, ["gummies"]);
     assert_eq!(r.result.outcome, RunOutcome::Success);
 }
+
+/// The events of a trace from the first `stage_started` on, as JSON lines.
+fn after_start(jsonl: &str) -> Vec<&str> {
+    jsonl.lines().skip(1).collect()
+}
+
+#[test]
+fn a_task_that_ends_with_stay_does_not_go_home_after_its_last_stage() {
+    // `end: stay` on candy: the run is candy's event for event until the last stage's stop;
+    // then a `finish` (motion `stay`, no time) where candy's last `home` was, and the rest
+    // follows at once.
+    let plain = run("tasks/candy.yaml", seed(1));
+    let stay = run("tests/tasks/candy-stay.yaml", seed(1));
+    assert_eq!(stay.result.outcome, RunOutcome::Success);
+    assert_eq!(stay.summary.completed(), CANDY);
+    let (a, b) = (after_start(&plain.jsonl), after_start(&stay.jsonl));
+    assert_eq!(a.len(), b.len());
+    let home = a.len() - 3;
+    assert_eq!(a[..home], b[..home]);
+    assert!(a[home].starts_with(r#"{"event":"home","#), "{}", a[home]);
+    assert!(
+        b[home].starts_with(r#"{"event":"finish","#)
+            && b[home].contains(r#""motion":"stay","duration_ms":0.0"#),
+        "{}",
+        b[home]
+    );
+    let homes = |r: &crate::common::Run| {
+        r.events
+            .iter()
+            .filter(|e| matches!(e, Event::Home { .. }))
+            .count()
+    };
+    assert_eq!(homes(&stay), homes(&plain) - 1);
+    insta::assert_snapshot!(stay.jsonl);
+}
+
+#[test]
+fn a_task_that_ends_with_a_pose_goes_there_instead_of_home() {
+    let plain = run("tasks/candy.yaml", seed(1));
+    let pose = run("tests/tasks/candy-end-pose.yaml", seed(1));
+    assert_eq!(pose.result.outcome, RunOutcome::Success);
+    let (a, b) = (after_start(&plain.jsonl), after_start(&pose.jsonl));
+    let home = a.len() - 3;
+    assert_eq!(a[..home], b[..home]);
+    // The motion takes the time a homing takes on the simulator.
+    let took = |e: &Event| match e {
+        Event::Home { duration_ms, .. } | Event::Finish { duration_ms, .. } => Some(*duration_ms),
+        _ => None,
+    };
+    let last_home = plain.events.iter().rev().find_map(took).unwrap();
+    let finish = pose
+        .events
+        .iter()
+        .find_map(|e| match e {
+            Event::Finish { motion, stage, .. } => Some((motion.clone(), stage.clone(), took(e))),
+            _ => None,
+        })
+        .unwrap();
+    assert_eq!(finish, ("pose".into(), "lollipop".into(), Some(last_home)));
+    insta::assert_snapshot!(pose.jsonl);
+}
+
+#[test]
+fn a_last_stage_that_does_not_complete_goes_home_whatever_the_end_says() {
+    // The last stage stalls and is skipped (`on_timeout: skip`): the run reaches the end
+    // without completing it, so the robot goes home as after any stage left undone.
+    let text = std::fs::read_to_string("tests/tasks/stress.yaml")
+        .unwrap()
+        .replace("subtasks:\n", "end: stay\n\nsubtasks:\n");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stress.yaml");
+    std::fs::write(&path, text).unwrap();
+    let r = run(
+        path.to_str().unwrap(),
+        SimConfig {
+            stalls: vec!["place".parse::<Stall>().unwrap()],
+            ..seed(5)
+        },
+    );
+    assert_eq!(r.result.outcome, RunOutcome::Failed);
+    assert!(!r.events.iter().any(|e| matches!(e, Event::Finish { .. })));
+    assert!(matches!(
+        r.events
+            .iter()
+            .rev()
+            .find(|e| matches!(e, Event::Home { .. } | Event::Transition { .. })),
+        Some(Event::Transition { .. })
+    ));
+    let last_home = r.events.iter().rev().find_map(|e| match e {
+        Event::Home { stage, .. } => Some(stage.as_str()),
+        _ => None,
+    });
+    assert_eq!(last_home, Some("place"));
+}

@@ -15,10 +15,10 @@ use super::diag::{At, Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
     AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
-    ConfirmBy, Defaults, End, EndMotion, EndPose, EvidenceGate, FORMAT_VERSION, Faults, FileRef, FinalPolicy, GateSpec,
-    Group, IfNoOperator, Inference, Item, Join, JoinWord, NotCond, OnLimit, Order, OutcomeCond,
-    OutcomeName, OutputCond, Parallel, Policy, Recover, Region, RetryPolicy, RobotSpec, Rule,
-    Select, Settings, StepFrom, Subtask, TaskFile, fields,
+    ConfirmBy, Defaults, End, EndMotion, EndPose, EvidenceGate, FORMAT_VERSION, Faults, FileRef,
+    FinalPolicy, GateSpec, Group, IfNoOperator, Inference, Item, Join, JoinWord, NotCond, OnLimit,
+    Order, OutcomeCond, OutcomeName, OutputCond, Parallel, Policy, Recover, Region, RetryPolicy,
+    RobotSpec, Rule, Select, Settings, StepFrom, Subtask, TaskFile, fields,
 };
 
 /// Converts task-file text. Returns the task only when there is no diagnostic, and the files
