@@ -2,40 +2,39 @@
 """Episodes of gym-aloha's transfer-cube or insertion task (`--task`) on its MuJoCo ALOHA, end
 to end: for each seed, the driver and the expert as separate processes on loopback and `seqrun
 run` (the release binary) against them; one line per episode, then per gate the figures of the
-run.
+run, judged by `judge.py`; `--results FILE` writes them as JSON.
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --seeds 5                      # the oracle's p
-    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
-    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate budget --first-seed 100 --seeds 20
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 120 --seeds 20
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate budget --first-seed 120 --seeds 20
     MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --task insertion --seeds 5
 
-Gates: `oracle` (the expert's privileged `p`, from the scene's true state), `detector` (the
-expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
-cameras and the state; `--stage-detector STAGE=FILE` names one for a stage, and the insertion
-is gated by default by the two `train.py` fits for it, one for the grasps, one for the
-insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive
+Gates: `oracle` (the expert's privileged `p`, from the stage's goal in the physics), `detector`
+(the expert sends no `p`; the engine's completion detector, `--detector FILE`, gates from the
+cameras and the measured state; `--stage-detector STAGE=FILE` names one for a stage, and the
+insertion is gated by default by the two `train.py` fits for it, one for the grasps, one for
+the insertion), `budget` (no `p`; each stage completes after `--budget` seconds, the naive
 chaining the paper compares against). `--vla openpi` serves the expert as an openpi websocket
 policy server (actions only) instead of a zenoh peer.
 
-Each episode runs on `seqrun run --clock steps` (`--clock`): the run's time is the rows the
-driver executed, 20 ms of simulated time each, and every request is answered before anything
-else happens, so the same seed gives the same episode again (rarely, two arms' requests made at
-one instant go in the other order) and the figures are those of the detector, not of the
-machine's load; timeouts and budgets count simulated seconds.
-`--clock wall` runs on the wall clock instead (a budget's driver then keeps the control rate, so
-that its seconds mean what they mean on a robot).
+The expert runs its plans with the timing variation of `--timing-seed N` (timing.py; default 3,
+a stream no recording of `train.py`, whose default is 1, uses: the detector is judged on a
+policy it was not fitted on). Each episode runs on `seqrun run --clock steps` (`--clock`): the
+run's time is the rows the driver executed, 20 ms of simulated time each, and every request is
+answered before anything else happens, so the same seed gives the same episode again and the
+figures are those of the detector, not of the machine's load; timeouts and budgets count
+simulated seconds. `--clock wall` runs on the wall clock instead (a budget's driver then keeps
+the control rate, so that its seconds mean what they mean on a robot).
 
-Figures, from the env's own signals: `success K/N` (gym-aloha's `is_success`: the staged reward
-reached 4, the cube handed over, the peg inserted), early transitions (a stage completed before
-the scene said its work was done in that attempt: the staged reward at 2, lifted, for the pick;
-at 4 for the handover and the insertion; the arm holding its part off the table for each grasp
-of the insertion), missed stages (one that timed out although its work was done in that
-attempt: the gate never said so; `success` counts the env's signal, so a run whose peg went in
-and whose insertion was missed counts as a success although seqrun retried or aborted it), mean
-and p95 lateness (from the work being done to the arm's stop, in simulated time, of the stages
-that completed), and the run time. `--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled
-from the staged reward (`train.py` uses it).
+The judge (`judge.py`) reads each stage's goal from the physics once the robot is home again
+after the transition: `early` when it does not stand, `on_time` or `late` (more than 3 s from
+the goal first standing to the stop) when it does, `missed` for a timeout after it stood; a run
+succeeds when seqrun's outcome is success and the task's goal stands at the run's end, after
+the last motion and 2 s of standing still. The env's final and highest staged reward are
+printed beside it (gym-aloha's `is_success` is the highest reaching 4), never as success.
+`--record DIR` records each episode as a LeRobot dataset `DIR/seed-N`, labelled from the
+stages' goals (`train.py` uses it).
 
 Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets for
 `--vla openpi`); libosmesa for headless rendering.
@@ -56,13 +55,12 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, HERE)
-from common import unpackb, zenoh_session  # noqa: E402
+from common import packb, unpackb, zenoh_session  # noqa: E402
+from judge import END_HOLD, LATE_AFTER_MS, judge_run, summarize  # noqa: E402
 
 TASKS = {"transfer": os.path.join(HERE, "transfer.yaml"), "insertion": os.path.join(HERE, "insertion.yaml")}
-# What says each stage's work is done (scene.goal_of, by stage id): the staged reward's level,
-# or the arm that holds its part.
-GOALS = {"pick": 2, "handover": 4, "socket": "left", "peg": "right", "insert": 4}
-STEP_MS = 20.0
+# The timing stream the expert runs with by default: one that no recording uses.
+EVAL_TIMING = 3
 
 
 def free_port():
@@ -104,12 +102,11 @@ def stage_detectors(task):
     return {"socket": at("grasp"), "peg": at("grasp"), "insert": at("insert")}
 
 
-def task_file(task, detector, tmp, measured=False, stages=None):
+def task_file(task, detector, tmp, stages=None):
     """The task file, or a copy of it that names the detector in its defaults and each of
-    `stages`' (stage id -> detector) in that stage (and, with the driver's measured state, says
-    that the robot reports 30 state values)."""
+    `stages`' (stage id -> detector) in that stage."""
     stages = stages or {}
-    if detector is None and not stages and not measured:
+    if detector is None and not stages:
         return TASKS[task]
     text = open(TASKS[task]).read()
     if detector is not None:
@@ -121,20 +118,19 @@ def task_file(task, detector, tmp, measured=False, stages=None):
             raise ValueError(f"{TASKS[task]} has no stage `{stage}`")
         indent = " " * len(line.group(1))
         text = text[:line.end()] + f"\n{indent}detector: {os.path.abspath(det)}" + text[line.end():]
-    if measured:
-        text = text.replace("  dof: 16\n", "  dof: 16\n  state_dim: 30\n", 1)
     path = os.path.join(tmp, f"{task}-detector.yaml")
     with open(path, "w") as f:
         f.write(text)
     return path
 
 
-def env_state(dport):
-    """The env's own signal, asked of the driver after the run."""
+def env_state(dport, settle=END_HOLD):
+    """The scene at the run's end, asked of the driver after the robot held still `settle`
+    steps."""
     session = zenoh_session([], [f"tcp/127.0.0.1:{dport}"])
     state = None
     for _ in range(20):
-        for r in session.get("seqrun/aloha/state", timeout=2.0):
+        for r in session.get("seqrun/aloha/state", payload=packb({"settle": settle}), timeout=10.0):
             if r.ok is not None:
                 state = unpackb(r.ok.payload.to_bytes())
         if state:
@@ -144,42 +140,6 @@ def env_state(dport):
     return state
 
 
-def judge(events):
-    """Per stage that ended, by completion or by its timeout: (stage, kind, value), from the
-    driver's summary of each attempt (the `truth` event with `detail` at the homing that ends
-    it: of the arm, for a stage of a parallel region whose arm went home alone, else of the
-    robot, `all`). `kind` is "late" (completed after its work was done; value the lateness in
-    ms), "early" (completed before; value the highest reward its attempt reached) or "missed"
-    (timed out although its work was done: the gate never said so; value the ms from the work
-    being done to the stop)."""
-    out = []
-    summaries = {}
-    for e in events:
-        if e["event"] == "truth" and isinstance(e.get("detail"), dict):
-            summaries[e["detail"].get("arm", "all")] = e["detail"]
-        if e["event"] == "transition" and e["reason"] in ("completion", "timeout"):
-            stage = e["from"].split("#")[0]
-            if stage not in GOALS:
-                continue  # a parallel region's join, not a stage
-            goal = GOALS[stage]
-            summary = summaries.pop(goal if isinstance(goal, str) else "all", None) or {}
-            if isinstance(goal, str):
-                done = summary.get("held", {}).get(goal)
-            else:
-                done = summary.get("reached", {}).get(str(goal))
-            stopped = summary.get("stopped")
-            worked = done is not None and stopped is not None and done <= stopped
-            if e["reason"] == "timeout":
-                if worked:
-                    out.append((e["from"], "missed", (stopped - done) * STEP_MS))
-            elif worked:
-                out.append((e["from"], "late", (stopped - done) * STEP_MS))
-            else:
-                top = max((int(r) for r in summary.get("reached", {})), default=0)
-                out.append((e["from"], "early", top))
-    return out
-
-
 def episode(args, seed, task, tmp):
     dport, eport = free_port(), free_port()
     driver_cmd = [sys.executable, os.path.join(HERE, "driver.py"), "--listen", f"tcp/127.0.0.1:{dport}",
@@ -187,10 +147,6 @@ def episode(args, seed, task, tmp):
     if args.gate == "budget" and getattr(args, "clock", "wall") == "wall":
         # A budget in seconds of the wall clock means what it means on a robot only at its pace.
         driver_cmd.append("--realtime")
-    if getattr(args, "measured_state", False):
-        driver_cmd.append("--measured-state")
-    if getattr(args, "label_lift", 0):
-        driver_cmd += ["--label-lift", str(args.label_lift)]
     driver = start(driver_cmd, "aloha driver: answering")
     procs = [driver]
     try:
@@ -207,10 +163,9 @@ def episode(args, seed, task, tmp):
             expert_cmd += ["--miss-insert", str(args.miss_insert)]
         if getattr(args, "miss", 0) and getattr(args, "miss_by", None):
             expert_cmd += ["--miss-by", args.miss_by]
-        if getattr(args, "linger", 0):
-            expert_cmd += ["--linger", str(args.linger)]
-        if getattr(args, "miss", 0) or getattr(args, "miss_insert", 0) or getattr(args, "linger", 0):
-            expert_cmd += ["--miss-seed", str(seed)]
+        if getattr(args, "timing_seed", None) is not None:
+            expert_cmd += ["--timing-seed", str(args.timing_seed)]
+        expert_cmd += ["--seed", str(seed)]
         run = [args.seqrun, "run", task, "--robot", "zenoh", "--connect", f"tcp/127.0.0.1:{dport}", "-q",
                "--clock", getattr(args, "clock", "wall")]
         if args.vla == "openpi":
@@ -266,11 +221,14 @@ def main():
                          "(expert.py --miss-by)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P")
-    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
-                    help="the expert pauses a grasp's close, its part between the fingers, with probability P "
-                         "(expert.py --linger)")
-    ap.add_argument("--measured-state", action="store_true",
-                    help="the driver reports what the robot measures after the 16 commanded values (driver.py)")
+    ap.add_argument("--timing-seed", type=int, default=EVAL_TIMING, metavar="N",
+                    help="the expert's timing variation stream (expert.py --timing-seed; -1: the plans as written) "
+                         f"[default: {EVAL_TIMING}, which no recording of train.py uses]")
+    ap.add_argument("--late-after", type=float, default=LATE_AFTER_MS / 1000, metavar="S",
+                    help="a stage said done more than S seconds after its goal first stood is `late`")
+    ap.add_argument("--results", metavar="FILE", help="write the judged runs and their figures as JSON here")
+    ap.add_argument("--held-out", action="store_true",
+                    help="the results file says these are the held-out seeds' one run with these detectors")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
     ap.add_argument("--traces", help="keep each episode's trace as DIR/seed-N.jsonl")
@@ -293,39 +251,87 @@ def main():
     for det in [args.detector, *per_stage.values()] if args.gate == "detector" else []:
         if det is not None and not os.path.exists(det):
             sys.exit(f"{det} not found: fit one with examples/aloha_sim/train.py")
+    if args.timing_seed is not None and args.timing_seed < 0:
+        args.timing_seed = None
     os.environ.setdefault("MUJOCO_GL", "osmesa")
-    successes, early, missed, late, times = 0, 0, 0, [], []
+    runs, times = [], []
+    gated = args.gate == "detector"
     with tempfile.TemporaryDirectory() as tmp:
-        gated = args.gate == "detector"
-        task = task_file(args.task, args.detector if gated else None, tmp, args.measured_state,
-                         per_stage if gated else None)
+        task = task_file(args.task, args.detector if gated else None, tmp, per_stage if gated else None)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             done, events, state, took = episode(args, seed, task, tmp)
-            stages = judge(events)
-            success = bool(state and state["success"])
-            successes += success
-            early += sum(1 for _, kind, _ in stages if kind == "early")
-            missed += sum(1 for _, kind, _ in stages if kind == "missed")
-            late += [ms for _, kind, ms in stages if kind == "late"]
+            run = {"seed": seed, **judge_run(args.task, events, state, args.late_after * 1000)}
+            runs.append(run)
             if args.traces:
                 os.makedirs(args.traces, exist_ok=True)
                 shutil.copy(os.path.join(tmp, f"t{seed}.jsonl"), os.path.join(args.traces, f"seed-{seed}.jsonl"))
             times.append(took)
-            outcome = events[-1].get("outcome", "?") if events else "no trace"
-            said = {"early": lambda v: f"EARLY at reward {v}", "late": lambda v: f"+{v:.0f} ms",
-                    "missed": lambda v: f"MISSED (timed out {v:.0f} ms after its work was done)"}
-            path = "; ".join(f"{s} {said[kind](v)}" for s, kind, v in stages)
-            sources = {e.get("p_source", "reply") for e in events if e["event"] == "inference"}
-            print(f"seed {seed}: seqrun {outcome} (exit {done.returncode}) in {took:.1f} s, p from "
-                  f"{'/'.join(sorted(sources)) or '-'}: {path or 'no stage completed'}; env reward "
-                  f"{state['reward'] if state else '?'}, {'success' if success else 'failure'}", flush=True)
-    n = args.seeds
-    lateness = (f"mean {statistics.mean(late):.0f} ms, p95 {sorted(late)[int(0.95 * (len(late) - 1))]:.0f} ms"
-                if late else "none")
-    print(f"gate {args.gate}: success {successes}/{n}, early transitions {early}, missed stages {missed}, "
-          f"lateness {lateness}, "
-          f"run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per episode)")
+            print(f"seed {seed}: {line(run, events, done.returncode, took)}", flush=True)
+    summary = summarize(runs)
+    print(f"gate {args.gate}: {figures(summary)}, run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per "
+          "episode)")
+    if args.results:
+        write_results(args, per_stage if gated else {}, runs, summary)
     return 0
+
+
+def line(run, events, code, took):
+    """One episode as the demo prints it."""
+    said = {"early": "EARLY (its goal did not stand after the home)", "missed": "MISSED (timed out after its goal stood)"}
+    path = "; ".join(f"{s['stage']} " + (said.get(s["verdict"]) or f"{s['verdict']} +{s['late_ms']:.0f} ms")
+                     for s in run["stages"])
+    sources = {e.get("p_source", "reply") for e in events if e["event"] == "inference"}
+    return (f"seqrun {run['outcome']} (exit {code}) in {took:.1f} s, p from {'/'.join(sorted(sources)) or '-'}: "
+            f"{path or 'no stage said done'}; at the end the goal {'stands' if run['goal_at_end'] else 'does not stand'}"
+            f" (reward {run['final_reward']}, highest {run['max_reward']}): "
+            f"{'success' if run['success'] else 'failure'}")
+
+
+def figures(s):
+    lateness = (f"mean {s['lateness_mean_ms']:.0f} ms, p95 {s['lateness_p95_ms']:.0f} ms"
+                if s["lateness_mean_ms"] is not None else "none")
+    return (f"success {s['success']}/{s['runs']}, early transitions {s['early']}, missed stages {s['missed']}, "
+            f"late {s['late']}, lateness {lateness} (highest reward 4 in {s['max_reward_4']}/{s['runs']})")
+
+
+def sha256(path):
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def write_results(args, per_stage, runs, summary):
+    """The results file (the README's and the book's tables are made from these)."""
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    if args.gate != "detector":
+        detector = None
+    elif per_stage:
+        detector = {stage: sha256(path) for stage, path in sorted(per_stage.items())}
+    else:
+        detector = sha256(args.detector)
+    out = {
+        "task": args.task,
+        "gate": args.gate if args.gate != "budget" else f"budget {args.budget:g} s",
+        "vla": args.vla,
+        "clock": args.clock,
+        "commit": commit + ("-dirty" if dirty else ""),
+        "detector_sha256": detector,
+        "timing_seed": args.timing_seed,
+        "held_out": args.held_out,
+        "image": args.image,
+        "late_after_ms": args.late_after * 1000,
+        "seeds": [r["seed"] for r in runs],
+        "runs": runs,
+        "summary": summary,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.results)), exist_ok=True)
+    with open(args.results, "w") as f:
+        json.dump(out, f, indent=1)
+        f.write("\n")
+    print(f"results: {args.results}")
 
 
 if __name__ == "__main__":

@@ -5,27 +5,29 @@ home}`) on physics seqrun did not write.
 
 `execute` steps the simulation once per action (50 Hz of simulated time; `--realtime` also
 takes the time on the wall clock), `observe` renders the three cameras (small by default:
-rendering is the slow part on a CPU), `home` moves the grippers to the pose in 50 steps (only
-the arm whose dimensions it names, `dims`, when a parallel region sends one arm home: the
-other arm's rows meanwhile move only the other arm), `stop` holds. Each stage the scene's
-staged reward reaches (transfer: 1 touched, 2 lifted, 3 both touch, 4 handed over; insertion:
-1 both touch, 2 both lifted, 3 peg touches socket, 4 inserted; 4 is gym-aloha's `is_success`)
-goes back to the engine as a `truth` event, and at every homing a summary of the attempt of
-each arm it sends home (`detail`: `arm`, left, right or all; the step it started at, the step
-the robot stopped at, the step each reward was first reached, `held`: the step each arm first
-held its part, insertion only; both the attempt's first step for what held when it began);
-`<prefix>/aloha/state` tells the expert the scene's true state.
+rendering is the slow part on a CPU) and reports the state the robot measures (scene.py,
+`STATE_NAMES`: each gripper's pose and opening as measured, then `agent_pos`; never the last
+command), `home` moves the grippers to the pose in 50 steps (only the arm whose dimensions it
+names, `dims`, when a parallel region sends one arm home: the other arm's rows meanwhile move
+only the other arm), `stop` holds.
+
+Each stage's goal (scene.py, `GOALS`: a physics predicate, computed at every step) is what
+the driver reports: a `truth` event each time one starts or stops standing, and at every
+homing a summary of the attempt of each arm it sends home (`detail`: `arm`, left, right or
+all; `start`, the step the attempt started at; `stopped`, the step the robot stopped at;
+`stood`, the step each goal first stood in the attempt, the attempt's first step for one that
+stood when it began; `at_stop`, each goal when the robot stopped; `after`, each goal once the
+home is done). `<prefix>/aloha/state` tells
+the expert and the demo the scene's true state (with `{"settle": N}`, after holding the last
+command N more steps: the end of a run, read after the robot stood still), with the attempts
+still open (`open`, as the summaries).
 
 Recording (`seqrun run ... --record DIR`): an `execute` with `frames: true` is answered with a
 frame per row it names (`frame_rows`; every row without it), rendered just before the row as the
 physics steps (no round trip per row; rendering three cameras costs about 50 ms here, so record
-every 5th row or so: `--record-every 5`), each labelled from the scene: in progress until the
-stage's work was done in this attempt (`Scene.achieved`: the reward at the stage's level, 2
-for the pick and 4 for the handover and the insertion, or, for a grasp of the insertion, the
-arm holding its part off the table; with `--label-lift M`, holding it M metres above where it
-lay). In a parallel region the engine names every stage running (`stages`) and each frame
-carries a label per stage. `--measured-state` reports what the robot measures after the 16
-commanded values (scene.py).
+every 5th row or so: `--record-every 5`), each labelled from the scene: in progress unless the
+goal of the stage it was taken in stands then. In a parallel region the engine names every
+stage running (`stages`) and each frame carries a label per stage.
 
     MUJOCO_GL=osmesa python3 examples/aloha_sim/driver.py --listen tcp/127.0.0.1:7448 --seed 0
 
@@ -47,7 +49,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
-from scene import ARMS, CAMERAS, DOF, REWARDS, Scene, arm_of  # noqa: E402
+from scene import ARMS, CAMERAS, DOF, REWARDS, TASK_GOAL, Scene, arm_of, goal_of  # noqa: E402
 
 # Each arm's dimensions of the 16 (scene.py's action space).
 DIMS = {"left": set(range(8)), "right": set(range(8, 16))}
@@ -63,12 +65,6 @@ def main():
     ap.add_argument("--image", default="96x128", help="camera image size HxW")
     ap.add_argument("--realtime", action="store_true", help="take each action's 20 ms on the wall clock")
     ap.add_argument("--frames", help="save the top camera at every home (one frame per stage) in this directory")
-    ap.add_argument("--measured-state", action="store_true",
-                    help="report the 14 values a real ALOHA measures after the 16 commanded (the task file then says "
-                         "`state_dim: 30`)")
-    ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
-                    help="recording: label a grasp of the insertion done only once its part is also M metres above "
-                         "where it lay (default: once held off the table)")
     args = ap.parse_args()
     h, w = (int(x) for x in args.image.split("x"))
     scene = Scene(args.seed, args.task)
@@ -78,27 +74,31 @@ def main():
     homes = [0]
     # What each arm has done since it last went home (`all`: the robot as a whole, as a stage
     # that moves both arms sees it): where that started, where the robot stopped, the step at
-    # which each staged reward was first reached and each arm first held its part.
+    # which each goal first stood.
     slots = {}
-    # The stage attempts a recording engine named, by stage: their prompt, arm and the step at
-    # which their work was first done.
+    # The stage attempts a recording engine named, by stage: their prompt and arm.
     attempts = {}
     # The dimensions of an arm going home beside the other's rows: those rows leave it alone.
     homing = set()
 
     def new_slot(arm):
-        slots[arm] = {"start": scene.steps, "stopped": None, "reached": {}, "held": {}}
-        # An attempt that starts with its work done (a retry whose part the arm still holds)
-        # has it done from its first step: its first reply may rightly complete it before a
+        slots[arm] = {"start": scene.steps, "stopped": None, "stood": {}, "at_stop": None}
+        # An attempt that starts with its goal standing (a retry whose part the arm still
+        # holds) has it from its first step: its first reply may rightly complete it before a
         # row runs.
         mark(slots[arm])
 
     def mark(slot):
-        for r in range(1, scene.reward + 1):
-            slot["reached"].setdefault(r, scene.steps)
-        for arm, held in scene.held.items():
-            if held:
-                slot["held"].setdefault(arm, scene.steps)
+        for goal, stands in scene.goals.items():
+            if stands:
+                slot["stood"].setdefault(goal, scene.steps)
+
+    def summary(arm):
+        slot = slots[arm]
+        stopped = scene.steps if slot["stopped"] is None else slot["stopped"]
+        at_stop = dict(scene.goals) if slot["at_stop"] is None else slot["at_stop"]
+        return {"arm": arm, "start": slot["start"], "stopped": stopped, "stood": dict(slot["stood"]),
+                "at_stop": at_stop}
 
     for arm in (*ARMS, "all"):
         new_slot(arm)
@@ -109,11 +109,18 @@ def main():
         return {"event": "truth", "t_ms": scene.steps * 20.0, "stage": "aloha", "what": what,
                 "progress": scene.reward / 4}
 
-    def truth_events(before):
-        # The staged reward as it first reaches each stage (contacts flicker from step to step).
-        if scene.max_reward <= before:
-            return []
-        return [truth(f"reached {scene.max_reward}: {rewards[scene.max_reward]}")]
+    def step(row, events):
+        """One physics step; a `truth` event for each goal that starts or stops standing, and
+        for each staged reward first reached (shown beside, never a verdict)."""
+        before, goals = scene.max_reward, dict(scene.goals)
+        scene.step(row)
+        for goal, stands in scene.goals.items():
+            if stands != goals[goal]:
+                events.append(truth(f"{goal}: {'stands' if stands else 'no longer stands'}"))
+        if scene.max_reward > before:
+            events.append(truth(f"reward {scene.max_reward}: {rewards[scene.max_reward]}"))
+        for slot in slots.values():
+            mark(slot)
 
     def ack(events):
         return packb({"ok": True, "seqrun_events": events} if events else {"ok": True})
@@ -121,13 +128,6 @@ def main():
     def observe(_):
         with lock:
             return packb(observation())
-
-    def note_progress():
-        for slot in slots.values():
-            mark(slot)
-        for a in attempts.values():
-            if a["done_at"] is None and scene.achieved(a["prompt"], args.label_lift):
-                a["done_at"] = scene.steps
 
     def run(rows, frames=None, stages=(), frame_rows=(), homing_dims=None):
         events = []
@@ -137,9 +137,10 @@ def main():
                 break
             with lock:
                 if frames is not None and i in frame_rows:
-                    # The observation this row is executed from, labelled by the scene.
-                    # (An attempt whose arm went home meanwhile has no label.)
-                    labels = {s: attempts[s]["done_at"] is None for s in stages if s in attempts}
+                    # The observation this row is executed from, labelled by the scene: in
+                    # progress unless the stage's goal stands now. (An attempt whose arm went
+                    # home meanwhile has no label.)
+                    labels = {s: not scene.goals[goal_of(attempts[s]["prompt"])] for s in stages if s in attempts}
                     frame = observation()
                     if len(stages) > 1:
                         frame["in_progress"] = labels
@@ -155,20 +156,20 @@ def main():
                 elif homing:
                     dims = sorted(homing)
                     row[dims] = scene.command[dims]
-                before = scene.max_reward
-                scene.step(row)
-                events += truth_events(before)
-                note_progress()
+                step(row, events)
+                if homing_dims is None:
+                    # A stage's row: an arm not going home executed it.
+                    for arm in ARMS:
+                        if not DIMS[arm] <= homing:
+                            scene.arm_steps[arm] += 1
             if args.realtime:
                 time.sleep(0.02)
         return events
 
     def observation():
         images = {name: np.ascontiguousarray(scene.render(cam, h, w).transpose(2, 0, 1)) for name, cam in CAMERAS.items()}
-        # The command (the positions the engine's rules measure from), and with
-        # --measured-state what the robot measures after it (scene.py).
-        state = np.concatenate([scene.command, scene.measured()]) if args.measured_state else scene.command
-        return {"state": state.astype(np.float32), "images": images}
+        # What the robot measures (scene.py), not the command.
+        return {"state": scene.measured().astype(np.float32), "images": images}
 
     def execute(msg):
         actions = np.asarray(msg["actions"], dtype=np.float64)
@@ -180,8 +181,7 @@ def main():
         named = msg.get("stages") or [{"stage": msg.get("stage"), "prompt": msg.get("prompt", "")}]
         with lock:
             for st in named:
-                if st["stage"] not in attempts:
-                    attempts[st["stage"]] = {"prompt": st["prompt"], "arm": arm_of(st["prompt"]), "done_at": None}
+                attempts.setdefault(st["stage"], {"prompt": st["prompt"], "arm": arm_of(st["prompt"])})
         stages = [st["stage"] for st in named]
         frames = []
         events = run(actions, frames, stages, set(msg.get("frame_rows", range(len(actions)))))
@@ -195,6 +195,7 @@ def main():
         with lock:
             for slot in slots.values():
                 slot["stopped"] = scene.steps
+                slot["at_stop"] = dict(scene.goals)
         return ack([])
 
     def home(msg):
@@ -208,13 +209,7 @@ def main():
         ending = ["all"] if whole else arms
         with lock:
             start = scene.command.copy()
-            summaries = []
-            for arm in ending:
-                slot = slots[arm]
-                stopped = scene.steps if slot["stopped"] is None else slot["stopped"]
-                summaries.append({"arm": arm, "start": slot["start"], "stopped": stopped,
-                                  "reached": {str(r): k for r, k in sorted(slot["reached"].items())},
-                                  "held": dict(slot["held"])})
+            summaries = [summary(arm) for arm in ending]
             if not whole:
                 homing.update(dims)
         target = start.copy()
@@ -223,11 +218,12 @@ def main():
         events = run(rows) if whole else run(rows, homing_dims=sorted(dims))
         with lock:
             homing.difference_update(dims)
-            done = {"transfer": "handed over", "insertion": "inserted"}[args.task]
-            ok = done if scene.max_reward == 4 else f"not {done}"
-            for summary in summaries:
-                who = "" if summary["arm"] == "all" else f"{summary['arm']} arm "
-                events.append({**truth(f"{who}at home: reward {scene.reward}, {ok}"), "detail": summary})
+            for s in summaries:
+                # What stands once the home is done: the judge's reading of the attempt.
+                s["after"] = dict(scene.goals)
+                who = "" if s["arm"] == "all" else f"{s['arm']} arm "
+                standing = ", ".join(g for g, v in scene.goals.items() if v) or "no goal"
+                events.append({**truth(f"{who}at home: {standing} stands; reward {scene.reward}"), "detail": s})
             scene.went_home(arms)
             for arm in (*arms, "all") if whole else arms:
                 new_slot(arm)
@@ -243,9 +239,12 @@ def main():
             homes[0] += 1
         return ack(events)
 
-    def state(_):
+    def state(msg):
         with lock:
-            return packb(scene.truth())
+            # The end of a run: the robot holds its last command this many steps first.
+            for _ in range(int(msg.get("settle", 0)) if isinstance(msg, dict) else 0):
+                step(scene.command, [])
+            return packb({**scene.truth(), "open": {arm: summary(arm) for arm in slots}})
 
     def guarded(handler):
         def on_query(query):
@@ -269,7 +268,9 @@ def main():
     for q in queryables:
         q.undeclare()
     session.close()
-    print(f"aloha driver: final reward {scene.reward}, success {scene.max_reward == 4}", flush=True)
+    goal = TASK_GOAL[args.task]
+    print(f"aloha driver: {goal} {'stands' if scene.goals[goal] else 'does not stand'}, reward {scene.reward} "
+          f"(max {scene.max_reward})", flush=True)
     return 0
 
 

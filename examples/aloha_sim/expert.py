@@ -8,18 +8,18 @@ arm") and the insertion's ("Pick up the socket with the left arm", "Pick up the 
 right arm", "Insert the peg into the socket") it plans waypoints from the scene as each stage
 attempt starts (a new prompt for that arm, or a retry after the arm went home) and answers each
 inference with the next 50 actions of the plan (end-effector space, 16 values: see scene.py;
-past its end the plan holds its last pose), and a `p` from the true task stage: near 1 while
-its plan runs or the scene is not there yet, near 0 once the plan is done and the scene says
-the step succeeded (lifted; handed over; the part held; inserted). The two grasps of the
+past its end the plan holds its last pose), and a `p` from the stage's goal (scene.py,
+`GOALS`): near 1 while its plan runs or the goal does not stand, near 0 once the plan is done
+and the goal stands. The two grasps of the
 insertion run at once, one per arm (a parallel region): each arm has its own plan. The
 insertion is planned again at every inference, from where the parts are in the grippers.
 `--miss P` aims a grasp 4 cm beside its part with probability P (recording: attempts that fail,
 a closed empty gripper among them, labelled in progress throughout, for a detector to learn
 from); `--miss-insert P` aims an insertion attempt 2.5 cm beside the socket's mouth with
 probability P (the peg meets the rim: insertions that fail, with the peg at the socket);
-`--linger P` pauses a grasp's close with probability P, 0.5 to 1.5 s at an opening between
-half closed and open, the part between the fingers (views of a grasp not yet made, labelled in
-progress: an open gripper at its part is not a part held).
+`--timing-seed N` runs each plan with timing variation drawn from a random stream of its own
+(timing.py: a speed per stretch, pauses, a hesitation before a grasp, a grasp retried), the
+stream chosen by N and the episode (`--seed`); without it, the plans run as written.
 `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
 progress" S seconds longer, `--hold-arm ARM=S` as long for the stages of one arm (so that a
 recording has one arm at home while the other still holds its part).
@@ -57,10 +57,11 @@ class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
     def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None,
-                 miss_insert=0.0, miss_by=(0.04, 0.04), linger=0.0):
+                 miss_insert=0.0, miss_by=(0.04, 0.04), timing_seed=None):
         import scene
+        import timing
 
-        self.scene = scene
+        self.scene, self.timing = scene, timing
         self.session, self.prefix = session, prefix
         self.horizon, self.no_p, self.hold_steps = horizon, no_p, hold_steps
         # Steps of holding on for the stages of an arm, where they differ from `hold_steps`.
@@ -71,8 +72,8 @@ class Expert:
         self.miss, self.miss_seed, self.rngs = miss, miss_seed, {}
         self.miss_insert = miss_insert
         self.miss_by = miss_by
-        # Its own streams, so that lingering leaves the draws of the misses as they were.
-        self.linger, self.linger_rngs = linger, {}
+        # Its own streams, so that the timing leaves the draws of the misses as they were.
+        self.timing_seed, self.timing_rngs = timing_seed, {}
         self.lock = threading.Lock()
         # The plan of the stage attempt in progress, by the arm it moves (left, right, both).
         self.plans = {}
@@ -82,6 +83,25 @@ class Expert:
             if r.ok is not None:
                 return unpackb(r.ok.payload.to_bytes())
         raise RuntimeError("the driver does not answer on aloha/state")
+
+    def timemap(self, prompt, arm, left, right, length):
+        """The timing of a stage attempt's plan (timing.py): as written without a timing seed,
+        else drawn from this arm's stream."""
+        tm = self.timing
+        if self.timing_seed is None:
+            return tm.TimeMap.identity()
+        if arm not in self.timing_rngs:
+            self.timing_rngs[arm] = tm.stream(self.timing_seed, self.miss_seed, arm)
+        rng = self.timing_rngs[arm]
+        goal = self.scene.goal_of(prompt)
+        if goal == "insert":
+            return tm.draw(rng, [*tm.INSERT_STRETCHES, self.scene.INSERT_END], hesitate_at=self.scene.SLIDE)
+        grasp = self.scene.GRASPS.get(goal)
+        bounds = [k for k, _ in left] + [k for k, _ in right] + [length]
+        if grasp is None:
+            return tm.draw(rng, bounds)
+        who, closing, closed = grasp
+        return tm.draw(rng, bounds, hesitate_at=closing, retry=(who, closed))
 
     def infer(self, obs):
         sc = self.scene
@@ -101,7 +121,7 @@ class Expert:
                 if arm not in self.rngs:
                     self.rngs[arm] = np.random.RandomState([self.miss_seed, ["left", "right", "both"].index(arm)])
                 rng = self.rngs[arm]
-                if sc.goal_of(prompt) in sc.ARMS and self.miss and rng.uniform() < self.miss:
+                if sc.goal_of(prompt) in sc.PART.values() and self.miss and rng.uniform() < self.miss:
                     # A grasp aimed beside its part: it closes on nothing, or near enough to touch
                     # the part without holding it.
                     part = sc.PART[arm]
@@ -113,42 +133,47 @@ class Expert:
                     # The peg aimed at the rim, on a side drawn at random.
                     a = rng.uniform(0, 2 * np.pi)
                     aside = (0.025 * np.cos(a), 0.025 * np.sin(a))
-                pause = None
-                if sc.goal_of(prompt) in sc.ARMS and self.linger:
-                    if arm not in self.linger_rngs:
-                        self.linger_rngs[arm] = np.random.RandomState(
-                            [self.miss_seed, ["left", "right", "both"].index(arm), 1])
-                    draw = self.linger_rngs[arm]
-                    if draw.uniform() < self.linger:
-                        pause = (int(draw.uniform(25, 75)), float(draw.uniform(0.5, 1.0)))
-                left, right, length = sc.plan(prompt, plan_state, pause)
+                left, right, length = sc.plan(prompt, plan_state)
+                timemap = self.timemap(prompt, arm, left, right, length)
                 current.clear()
-                current.update(prompt=prompt, left=left, right=right, length=length, start=state["steps"],
-                               homes=homes, done=False, aside=aside)
-            t = state["steps"] - current["start"]
+                current.update(prompt=prompt, left=timemap.apply(left, 0), right=timemap.apply(right, 1),
+                               length=timemap.forward(length), start=clock(state, arm), homes=homes, done=False,
+                               aside=aside, timemap=timemap)
+            t = clock(state, arm) - current["start"]
+            timemap = current["timemap"]
+            u = timemap.inverse(t)  # the plan step executed now
             text = prompt.lower()
             moved = float(np.linalg.norm(np.subtract(state.get("cube", 0), current.get("cube", state.get("cube", 0)))))
             current["cube"] = state.get("cube", 0)
-            if "hand" in text and 0 < t < TRACK_UNTIL and moved > 0.005:
+            if "hand" in text and 0 < u < TRACK_UNTIL and moved > 0.005:
                 # While the cube still swings in the right gripper (the homing that ended the
                 # pick may have just carried it to the meeting point), the left gripper's
                 # approach follows it.
                 left, _, _ = sc.plan(prompt, state)
-                current["left"] = [(t, np.asarray(state["command"][:8]))] + [(k, q) for k, q in left if k > t]
-            if "insert" in text and 0 < t < sc.INSERT_END:
+                current["left"] = [(t, np.asarray(state["command"][:8]))] + [
+                    w for w in timemap.apply(left, 0) if w[0] > t]
+            if "insert" in text and 0 < u < sc.INSERT_END:
                 # The peg's path, corrected from where the parts are now.
                 cmd = np.asarray(state["command"])
-                current["left"], current["right"], _ = sc.insertion(cmd[:8], cmd[8:], state, t, current["aside"])
+                left, right, _ = sc.insertion(cmd[:8], cmd[8:], state, u, current["aside"])
+                current["left"], current["right"] = timemap.apply(left, 0), timemap.apply(right, 1)
             hold = self.hold_arm.get(arm, self.hold_steps)
-            finished = t >= current["length"] + hold and sc.done(prompt, state)
+            finished = t >= current["length"] + hold and state["goals"][sc.goal_of(prompt)]
             reply = {"actions": sc.chunk(current["left"], current["right"], t, self.horizon),
-                     "oracle": {"plan_step": int(t), "reward": state["reward"], "held": state["held"]}}
+                     "oracle": {"step": int(t), "plan_step": round(float(u), 1), "reward": state["reward"],
+                                "goals": state["goals"]}}
             if "cube" in state:
                 reply["oracle"]["cube"] = [round(c, 4) for c in state["cube"]]
             if not self.no_p:
                 reply["p"] = 0.05 if finished else 0.95
                 current["done"] = finished
             return reply
+
+
+def clock(state, arm):
+    """The steps of an arm's plan: those in which it executed a stage's rows (a grasp does not
+    skip ahead while the other arm's homing holds it still); both arms' together, the scene's."""
+    return state["steps"] if arm == "both" else state["arm_steps"][arm]
 
 
 def serve_zenoh(expert, session, prefix):
@@ -254,10 +279,11 @@ def main():
     ap.add_argument("--miss-by", default="0.04", metavar="M[,M2]",
                     help="how far beside its part --miss aims a grasp: M metres, or drawn between M and M2 for each "
                          "missed grasp (near misses touch the part without holding it)")
-    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
-                    help="pause a grasp's close, the part between the fingers, with probability P (recording views "
-                         "of a grasp not yet made)")
-    ap.add_argument("--miss-seed", type=int, default=0)
+    ap.add_argument("--timing-seed", type=int, default=None, metavar="N",
+                    help="run the plans with timing variation drawn from stream N (timing.py): speeds, pauses, a "
+                         "hesitation before a grasp, a grasp retried [default: the plans as written]")
+    ap.add_argument("--seed", "--miss-seed", dest="miss_seed", type=int, default=0,
+                    help="the episode's seed: with it, the misses' and the timing's draws differ between episodes")
     ap.add_argument("--hold", type=float, default=0.0,
                     help="seconds of simulated time the oracle keeps saying 'in progress' after the step succeeded "
                          "(recording: so that done frames are well represented)")
@@ -276,7 +302,7 @@ def main():
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
     expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
-                    hold_arm, args.miss_insert, miss_by(args.miss_by), args.linger)
+                    hold_arm, args.miss_insert, miss_by(args.miss_by), args.timing_seed)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

@@ -18,6 +18,17 @@ robot:
   name: aloha-sim-ee
   dof: 16
   max_step: 0.05        # metres (or quaternion units) per 20 ms step
+  # What the driver reports (scene.py, STATE_NAMES): each gripper's pose and opening as
+  # measured, in the action space's quantities, then gym-aloha's `agent_pos` (per arm six joint
+  # angles and the gripper's opening). The measured opening of a gripper closed on a part stops
+  # short of 0, so the step limit measures from the commands seqrun sent.
+  state: [left_x, left_y, left_z, left_qw, left_qx, left_qy, left_qz, left_opening,
+          right_x, right_y, right_z, right_qw, right_qx, right_qy, right_qz, right_opening,
+          left_waist, left_shoulder, left_elbow, left_forearm_roll, left_wrist_angle,
+          left_wrist_rotate, left_gripper,
+          right_waist, right_shoulder, right_elbow, right_forearm_roll, right_wrist_angle,
+          right_wrist_rotate, right_gripper]
+  step_from: command
   arms:
     left:
       joints: [0, 1, 2, 3, 4, 5, 6, 7]
@@ -41,6 +52,10 @@ robot:
   home: [-0.17, 0.5, 0.15, 0.8660254, 0.0, 0.5, 0.0, 0.0,
          0.17, 0.5, 0.15715, 0.8660254, 0.0, -0.5, 0.0, 0.0]
 
+# After the insertion the robot stays where it is, both grippers holding the assembly: homing
+# would pull the arms apart and the peg out of the socket.
+end: stay
+
 subtasks:
   - parallel:
       id: grasp
@@ -62,5 +77,5 @@ subtasks:
     arm: both
     # The expert corrects the peg's path from the scene at every inference: 10 a second.
     actions_per_chunk: 5
-    timeout_s: 20       # the expert's insertion takes 5 s of simulated time
+    timeout_s: 20       # the expert's insertion takes about 9 s of simulated time
     on_timeout: {retry: 1}

@@ -3,21 +3,25 @@ as the driver and the expert share them.
 
 Action space (16 values, the one `transfer.yaml` describes): for the left arm then the right,
 the gripper's target position (x, y, z in metres), its orientation (a unit quaternion w, x, y,
-z) and the gripper (0 closed, 1 open) — gym-aloha's end-effector (mocap) scene. The state the
-driver reports is the same 16 values as last commanded, so the engine's safety rules measure
-each step from it; with `driver.py --measured-state` they are followed by the 14 values a real
-ALOHA reports (`Scene.measured`: the two grippers' measured openings, then per arm six joint
-angles), which the rules leave alone (a gripper closed on a part stops short of closed).
+z) and the gripper (0 closed, 1 open) — gym-aloha's end-effector (mocap) scene.
 
-The expert's plans are time-indexed waypoints (50 Hz steps) from the state at a stage's start,
+The state the driver reports is what the robot measures, never the last command
+(`Scene.measured`, 30 values, named in `STATE_NAMES`): each gripper's pose as read from its
+simulated link (the action space's position and orientation) and its measured opening (the
+action space's gripper value, measured: a gripper closed on a part stops short of 0), left then
+right, followed by gym-aloha's `agent_pos` (per arm six joint angles and the gripper's opening).
+
+The expert's plans are time-indexed waypoints (50 Hz steps) from the scene at a stage's start,
 which the expert reads from the driver: a privileged oracle, not a model.
 
-Each stage's work is done when the scene says so (`Scene.achieved`): for transfer, gym-aloha's
-staged reward at the stage's level (2 lifted, 4 handed over); for insertion, whose stages run
-in parallel (each arm grasps its part), each arm's part of the env's own contact test — the
-socket held by the left gripper off the table, the peg held by the right gripper off the table
-(together: the env's reward 2) — and the env's reward 4 (the peg touches the pin) for the
-insertion itself.
+**Each stage's goal is a physics predicate** (`GOALS`, computed at every step by `Scene.step`):
+it is what a recording labels as done, what the oracle's `p` follows, and what the judge
+(`judge.py`) reads after the robot went home. A stage's work is done when stopping the robot
+there and sending it home leaves the goal standing, so each predicate asks for what the home
+needs: a part held by both fingers of its gripper and off the table, and for the handover the
+giving gripper clear of the cube (a gripper that still touches it pulls it away on its way
+home). Contacts flicker from one physics step to the next, so a contact counts for `HELD_STEPS`
+steps after it was last seen.
 """
 
 import collections
@@ -105,14 +109,60 @@ REWARDS = {
                   3: "peg touches the socket in the air", 4: "peg inserted (touches the pin)"},
 }
 SOCKET = ("socket-1", "socket-2", "socket-3", "socket-4")
+# Each object's geoms, as the contacts name them.
+GEOMS = {"cube": ("red_box",), "peg": ("red_peg",), "socket": SOCKET}
+# How high each object's centre is as it lies on the table (its half-height; the socket's walls
+# are 2 mm thick around its 36 mm bore).
+REST = {"cube": 0.02, "peg": 0.01, "socket": 0.022}
+# Off the table: no contact with it, and the centre at least this far above where it lies.
+CLEAR = 0.01
+# Lifted (a grasp of the insertion): the centre at least this far above where it lay.
+LIFT = 0.03
+# A contact counts for this many steps after it was last seen (contacts flicker).
 HELD_STEPS = 10
 ARMS = ("left", "right")
 # The part each arm picks up in the insertion.
 PART = {"left": "socket", "right": "peg"}
+# The socket's bore along its x axis: its mouths at x = ±0.06, the pin filling its middle
+# to x = ±0.04; the peg's end is in when it lies between the mouth and the pin, at least
+# INSERT_DEPTH past the mouth, within the bore and along its axis.
+MOUTH, PIN, BORE = 0.06, 0.04, 0.018
+INSERT_DEPTH = 0.008
+INSERT_ANGLE = 15.0
+# The insertion is done when the peg stays in after the robot stops: held still this many steps
+# (2 s), simulated on a copy of the physics every STOP_EVERY steps. A peg just pushed in does
+# not: the arms' soft grip and slow tracking pull it out within a second or two of a stop,
+# until they have settled, about 2 s later. (Over 1 s the test is not monotone: a stop just
+# after the peg went in keeps it for a second, then loses it.) The end of a run is read after
+# as long a hold.
+STOP_STEPS = 100
+STOP_EVERY = 5
+
+# Each stage's goal, by stage id (the task files' ids), as `Scene.goals` computes it.
+GOALS = {
+    "transfer": {
+        "pick": "the cube held by both fingers of the right gripper, off the table",
+        "handover": "the cube held by both fingers of the left gripper, off the table, and no part of the right "
+                    "gripper touching it",
+    },
+    "insertion": {
+        "socket": "the socket held by both fingers of the left gripper, off the table and lifted 3 cm",
+        "peg": "the peg held by both fingers of the right gripper, off the table and lifted 3 cm",
+        "insert": "the peg's end in the socket's bore, at least 8 mm past its mouth, along its axis, and still so after "
+                  "the robot holds still for 2 s from here",
+    },
+}
+# The goal that says a run succeeded, read at its end after the last motion.
+TASK_GOAL = {"transfer": "handover", "insertion": "insert"}
+# The 30 values of the measured state (`Scene.measured`), as the task files name them.
+_EE = ("x", "y", "z", "qw", "qx", "qy", "qz", "opening")
+_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+STATE_NAMES = [f"{arm}_{v}" for arm in ARMS for v in _EE] + [f"{arm}_{j}" for arm in ARMS for j in _JOINTS]
 
 
 class Scene:
-    """The physics, the last command, the objects, the staged reward (0 to 4)."""
+    """The physics, the last command, the objects, the staged reward (0 to 4) and each stage's
+    goal."""
 
     def __init__(self, seed, task="transfer"):
         xml, cls, objects = TASKS[task]
@@ -132,20 +182,22 @@ class Scene:
             self.objects[name] = at
             self.physics.data.qpos[at:at + 7] = np.concatenate([rng.uniform(low, high), [1, 0, 0, 0]])
         self.physics.forward()
-        # Each part's height as it lies on the table.
-        self.rest = {name: self.position(name)[2] for name in self.objects}
         self.command = np.concatenate([START_LEFT, START_RIGHT]).astype(np.float64)
         self.steps = 0
         self.reward = 0
         self.max_reward = 0
         self.homes = 0
-        # The highest staged reward since the robot last went home as a whole.
-        self.best = 0
         # Times each arm went home (a whole-robot homing counts for both).
         self.arm_homes = {arm: 0 for arm in ARMS}
-        self.held = {arm: False for arm in ARMS}
-        # The last step at which each arm's gripper held its part.
-        self.held_at = {arm: None for arm in ARMS}
+        # Steps each arm executed a stage's rows in (not held still while the other arm went
+        # home): the time of an arm's own plan.
+        self.arm_steps = {arm: 0 for arm in ARMS}
+        # The last step each (geom, geom) contact was seen, both ways round.
+        self.seen = {}
+        # Each goal of the task's stages, now.
+        self.goals = {name: False for name in GOALS[task]}
+        # Whether the peg's end was in the socket at the last step.
+        self._inside = False
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -154,47 +206,98 @@ class Scene:
         self.steps += 1
         self.reward = int(ts.reward or 0)
         self.max_reward = max(self.max_reward, self.reward)
-        self.best = max(self.best, self.reward)
-        if self.task == "insertion":
-            # Held: at one of the last HELD_STEPS steps (a grasp's contacts come and go).
-            for arm, now in self._held().items():
-                if now:
-                    self.held_at[arm] = self.steps
-            self.held = {arm: k is not None and self.steps - k < HELD_STEPS for arm, k in self.held_at.items()}
+        d, m = self.physics.data, self.physics.model
+        for c in d.contact[: d.ncon]:
+            g1, g2 = m.id2name(c.geom1, "geom"), m.id2name(c.geom2, "geom")
+            self.seen[(g1, g2)] = self.seen[(g2, g1)] = self.steps
+        self.goals = self._goals()
         return self.reward
 
-    def _held(self):
-        """Each arm's part of gym-aloha's insertion reward 2: its gripper touches its part and
-        the part does not touch the table (the same contact pairs the env's reward reads)."""
-        pairs = set()
-        for c in self.physics.data.contact[: self.physics.data.ncon]:
-            pairs.add((self.physics.model.id2name(c.geom1, "geom"), self.physics.model.id2name(c.geom2, "geom")))
-        left = any((g, "vx300s_left/10_left_gripper_finger") in pairs for g in SOCKET)
-        socket_on_table = any((g, "table") in pairs for g in SOCKET)
-        right = ("red_peg", "vx300s_right/10_right_gripper_finger") in pairs
-        return {"left": left and not socket_on_table, "right": right and ("red_peg", "table") not in pairs}
+    def _touch(self, a, b):
+        """Geoms `a` and `b` touched within the last HELD_STEPS steps."""
+        k = self.seen.get((a, b))
+        return k is not None and self.steps - k < HELD_STEPS
+
+    def touches(self, geoms, obj):
+        return any(self._touch(g, o) for g in geoms for o in GEOMS[obj])
+
+    def held(self, arm, obj):
+        """Both fingers of `arm`'s gripper touch `obj`."""
+        fingers = [f"vx300s_{arm}/10_{side}_gripper_finger" for side in ("left", "right")]
+        return all(self.touches([f], obj) for f in fingers)
+
+    def gripper_touches(self, arm, obj):
+        """Any part of `arm`'s gripper (its fingers, their carriage, the bar) touches `obj`."""
+        parts = [f"vx300s_{arm}/{p}" for p in ("7_gripper", "8_gripper_prop", "9_gripper_bar",
+                                                 "10_left_gripper_finger", "10_right_gripper_finger")]
+        return self.touches(parts, obj)
+
+    def off_table(self, obj):
+        return not self.touches(["table"], obj) and self.position(obj)[2] >= REST[obj] + CLEAR
+
+    def _peg_in(self, physics):
+        """The peg's end nearer the socket lies in the socket's bore (see INSERT_DEPTH), in
+        `physics` (the scene's, or a copy of it)."""
+        qpos = physics.data.qpos
+        s_at, p_at = self.objects["socket"], self.objects["peg"]
+        s, sq = qpos[s_at:s_at + 3], qpos[s_at + 3:s_at + 7]
+        p, pq = qpos[p_at:p_at + 3], qpos[p_at + 3:p_at + 7]
+        axis = qrot(pq, [1.0, 0, 0])
+        end = min((p + axis * k for k in (0.06, -0.06)), key=lambda e: np.linalg.norm(e - s))
+        local = qrot(qconj(sq), end - s)
+        angle = np.degrees(np.arccos(min(1.0, abs(float(np.dot(axis, qrot(sq, [1.0, 0, 0])))))))
+        return (PIN - 0.002 <= abs(local[0]) <= MOUTH - INSERT_DEPTH and abs(local[1]) < BORE
+                and abs(local[2]) < BORE and angle <= INSERT_ANGLE)
+
+    def _survives_stop(self, test, steps=STOP_STEPS):
+        """`test(physics)` still holds after the robot holds its last command `steps` steps
+        from now: the stop, simulated on a copy of the physics (the scene is left as it is)."""
+        p = self.physics.copy(share_model=True)
+        for _ in range(steps):
+            self.env.task.before_step(self.command, p)
+            p.step(self.env._n_sub_steps)
+        return test(p)
+
+    def _goals(self):
+        if self.task == "transfer":
+            up = self.off_table("cube")
+            return {"pick": up and self.held("right", "cube"),
+                    "handover": up and self.held("left", "cube") and not self.gripper_touches("right", "cube")}
+        lifted = {p: self.off_table(p) and self.position(p)[2] >= REST[p] + LIFT for p in ("socket", "peg")}
+        # The insertion's stop is simulated every STOP_EVERY steps (it costs about 30 ms), and
+        # at once where the peg's end just came in or left.
+        inside = self._peg_in(self.physics)
+        insert = False
+        if inside:
+            was = self.goals.get("insert", False)
+            fresh = not self._inside or self.steps % STOP_EVERY == 0
+            insert = self._survives_stop(self._peg_in) if fresh else was
+        self._inside = inside
+        return {"socket": lifted["socket"] and self.held("left", "socket"),
+                "peg": lifted["peg"] and self.held("right", "peg"),
+                "insert": insert}
 
     def qpos(self):
-        """gym-aloha's own observation of the robot (14 values: per arm, six joint angles and
-        the gripper's opening as measured, normalised)."""
+        """gym-aloha's own observation of the robot, its `agent_pos` (14 values: per arm, six
+        joint angles and the gripper's opening as measured, normalised)."""
         return self.env.task.get_qpos(self.physics)
 
-    def measured(self):
-        """What the driver's `--measured-state` reports after the command: the two grippers'
-        measured openings first (left, right), then each arm's six joint angles, so that a
-        detector reading the first 18 state values sees what a gripper holds and no joint angle."""
-        q = self.qpos()
-        return np.concatenate([[q[6], q[13]], q[0:6], q[7:13]])
+    def gripper_pose(self, k):
+        """Gripper `k`'s (0 left, 1 right) pose as a command would put it: its link's pose, less
+        the weld's offset from the mocap body the command moves (tracking lags a moving command),
+        the quaternion with w >= 0."""
+        link = f"vx300s_{ARMS[k]}/gripper_link"
+        pos, quat = self.physics.named.data.xpos[link], self.physics.named.data.xquat[link]
+        rel = self.physics.model.eq_data[k]
+        q = qmul(quat, qconj(rel[6:10]))
+        q = q if q[0] >= 0 else -q
+        return np.concatenate([pos - qrot(q, rel[3:6]), q])
 
-    def achieved(self, prompt, lift=0.0):
-        """Whether the work of the stage with this prompt is done in the scene now (`done`); with
-        `lift`, a grasp of the insertion only once its part is also that many metres above where
-        it lay (a stricter label for recordings, `driver.py --label-lift`)."""
-        if lift and goal_of(prompt) in ARMS:
-            arm = goal_of(prompt)
-            part = PART[arm]
-            return self.held[arm] and self.position(part)[2] >= self.rest[part] + lift
-        return done(prompt, {"held": self.held, "best_reward": self.best, "reward": self.reward})
+    def measured(self):
+        """The state as the robot measures it (STATE_NAMES): each gripper's pose from its link
+        and its measured opening, left then right, then `agent_pos`."""
+        q = self.qpos()
+        return np.concatenate([self.gripper_pose(0), [q[6]], self.gripper_pose(1), [q[13]], q])
 
     def went_home(self, arms):
         """The arms (both: the robot as a whole) went home: a stage attempt starts after it."""
@@ -202,7 +305,6 @@ class Scene:
             self.arm_homes[arm] += 1
         if len(arms) == len(ARMS):
             self.homes += 1
-            self.best = 0
 
     def position(self, name):
         at = self.objects[name]
@@ -228,28 +330,20 @@ class Scene:
         return self.physics.render(height=height, width=width, camera_id=camera)
 
     def truth(self):
+        """The scene's true state, for the expert (which plans from it) and the demo."""
         out = {
             "steps": self.steps,
             "command": self.command.tolist(),
             "reward": self.reward,
             "max_reward": self.max_reward,
-            # gym-aloha's `is_success`: the staged reward reached its maximum (handed over;
-            # inserted).
-            "success": self.max_reward == 4,
             # Times the robot went home: a stage attempt starts after each.
             "homes": self.homes,
-            "best_reward": self.best,
             "arm_homes": dict(self.arm_homes),
-            "held": dict(self.held),
+            "arm_steps": dict(self.arm_steps),
+            "goals": dict(self.goals),
         }
-        # Where each gripper is, as a command would put it (the gripper link's pose, less the
-        # weld's offset from the mocap body the command moves): tracking lags a moving command.
         for k, arm in enumerate(ARMS):
-            link = f"vx300s_{arm}/gripper_link"
-            pos, quat = self.physics.named.data.xpos[link], self.physics.named.data.xquat[link]
-            rel = self.physics.model.eq_data[k]
-            q = qmul(quat, qconj(rel[6:10]))
-            out[f"{arm}_gripper"] = np.concatenate([pos - qrot(q, rel[3:6]), q]).tolist()
+            out[f"{arm}_gripper"] = self.gripper_pose(k).tolist()
         for name, at in self.objects.items():
             out[name] = self.position(name).tolist()
             out[f"{name}_quat"] = self.physics.data.qpos[at + 3:at + 7].tolist()
@@ -257,28 +351,17 @@ class Scene:
 
 
 def goal_of(prompt):
-    """What says a stage's work is done: an arm (`left`, `right`: it holds its part off the
-    table) or the staged reward's level (transfer: the cube lifted, 2, for the pick, handed
-    over, 4, for the handover; insertion: 4, inserted)."""
+    """The goal (a key of GOALS) of the stage with this prompt."""
     text = prompt.lower()
     if "socket with the left" in text:
-        return "left"
+        return "socket"
     if "peg with the right" in text:
-        return "right"
+        return "peg"
+    if "insert" in text:
+        return "insert"
     if "pick" in text:
-        return 2
-    return 4
-
-
-def done(prompt, truth):
-    """Whether the scene, as the driver reports it (`Scene.truth`), says the stage's work is
-    done (see `Scene.achieved`)."""
-    goal = goal_of(prompt)
-    if goal in ARMS:
-        return truth["held"][goal]
-    if "insert" in prompt.lower():
-        return truth["best_reward"] >= goal
-    return truth["reward"] >= goal
+        return "pick"
+    return "handover"
 
 
 def arm_of(prompt):
@@ -292,6 +375,8 @@ def arm_of(prompt):
 
 
 def _interp(waypoints, t):
+    if t <= waypoints[0][0]:
+        return waypoints[0][1]
     for (t0, p0), (t1, p1) in zip(waypoints, waypoints[1:]):
         if t0 <= t <= t1:
             f = (t - t0) / (t1 - t0)
@@ -308,35 +393,33 @@ GRASP_DEPTH = -0.055
 LEFT_BASE = np.array([-0.469, 0.5])
 
 
-def _grasp(start, part, q, base, pause=None):
+def _grasp(start, part, q, base):
     """An arm's plan to pick `part` up from the table: above it with the gripper open, down,
-    closed, lifted; the gripper turned towards the part as seen from the arm's base. `pause`
-    (steps, opening) stops the close that long at that opening (1: still open), the part
-    between the fingers (recording: views of a grasp not yet made)."""
+    closed, lifted; the gripper turned towards the part as seen from the arm's base."""
     yaw = np.degrees(np.arctan2(part[1] - base[1], abs(part[0] - base[0])))
     q = qmul(qaxis([0, 0, 1], yaw if base[0] < 0 else -yaw), q)
     down = part + [0, 0, GRASP_DEPTH]
-    close = [(130, pose(down, q, 1)), (170, pose(down, q, 0))]
-    if pause:
-        steps, opening = pause
-        at = 130 + int(round(40 * (1 - opening)))
-        close = [(130, pose(down, q, 1)), (at, pose(down, q, opening)), (at + steps, pose(down, q, opening)),
-                 (170 + steps, pose(down, q, 0))]
-    late = close[-1][0] - 170
     return [
         (0, start),
         (90, pose(part + [0, 0, 0.08], q, 1)),
-        *close,
-        (200 + late, pose(part + [0, 0, 0.06], q, 0)),
-        (210 + late, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
+        (130, pose(down, q, 1)),
+        (170, pose(down, q, 0)),
+        (200, pose(part + [0, 0, 0.06], q, 0)),
+        (210, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
     ]
 
 
+# Per goal: the arm that grasps (0 left, 1 right), the plan step at which its gripper, open at
+# the part, starts to close, and the step by which it is closed (timing.py varies around them).
+GRASPS = {"pick": (1, 130, 170), "handover": (0, 140, 170), "socket": (0, 130, 170), "peg": (1, 130, 170)}
+
+
 # The insertion's schedule, in steps: the peg on the socket's axis by ALIGNED, held there
-# until SLIDE, in by INSERTED.
-ALIGNED, SLIDE, INSERTED, INSERT_END = 70, 120, 220, 230
-# How far past touching the pin the peg is pushed (the grasps give a little).
-INSERT_PUSH = 0.01
+# until SLIDE, in by INSERTED, then held in, its path still corrected, until INSERT_END: the
+# arms settle meanwhile, so that a stop leaves the peg in (see STOP_STEPS).
+ALIGNED, SLIDE, INSERTED, INSERT_END = 70, 120, 220, 430
+# How far past touching the pin the peg is pushed: a push makes the peg slip in its gripper.
+INSERT_PUSH = 0.0
 # Steps in which the insertion makes up what the peg's end lacks of its place.
 CORRECT = 10
 
@@ -387,19 +470,18 @@ def insertion(left, right, truth, t, aside=(0.0, 0.0)):
     return lw, rw, INSERT_END
 
 
-def plan(prompt, truth, pause=None):
+def plan(prompt, truth):
     """The expert's plan for a stage, from the scene's state at its start: (waypoints of the
-    left arm, of the right arm, the step at which the plan is done), steps counted from 0;
-    `pause` (steps, opening) for a grasp of the insertion, as `_grasp` has it."""
+    left arm, of the right arm, the step at which the plan is done), steps counted from 0."""
     cmd = np.asarray(truth["command"])
     left, right = cmd[:8], cmd[8:]
     text = prompt.lower()
     hold = lambda arm: [(0, arm), (1, arm)]  # noqa: E731
     if "socket with the left" in text:
-        grasp = _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE, pause)
+        grasp = _grasp(left, np.asarray(truth["socket"]), PICK_LEFT_Q, LEFT_BASE)
         return grasp, hold(right), grasp[-1][0]
     if "peg with the right" in text:
-        grasp = _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE, pause)
+        grasp = _grasp(right, np.asarray(truth["peg"]), PICK_Q, RIGHT_BASE)
         return hold(left), grasp, grasp[-1][0]
     if "insert" in text:
         return insertion(left, right, truth, 0)

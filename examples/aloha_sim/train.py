@@ -1,30 +1,28 @@
 #!/usr/bin/env python3
 """Fits a completion detector for gym-aloha's transfer-cube or insertion task (`--task`) on its
-MuJoCo ALOHA: records
-seeds with the oracle gate as LeRobot datasets (every executed step, labelled from the env's
-staged reward; the oracle holds on for `--hold` seconds after each step succeeded, so that
-both phases are well represented), then `seqrun head fit ... --detector --settle 1` on them,
-written where `demo.py --gate detector` looks for it. `--settle`: a frame is fitted as done only
-once the reward has held the stage's level for that long, so the detector says done about that
-much later and its errors near the boundary (a gripper closing on the cube looks much like one
-that has lifted it) do not make it leave a stage early; repeat it with `PROMPT=SECONDS` for a
-prompt of its own (`--settle 1 --settle "Insert the peg into the socket=0.3"`).
+MuJoCo ALOHA: records seeds with the oracle gate as LeRobot datasets (every executed step,
+labelled from the stage's goal in the physics, scene.py `GOALS`; the oracle holds on for
+`--hold` seconds after each goal stood, so that both phases are well represented), then
+`seqrun head fit ... --detector --settle 1` on them, written where `demo.py --gate detector`
+looks for it. The state the detector reads is what the driver measures (each gripper's pose
+and opening, `agent_pos`), named in the file by the task file's `robot.state`.
 
-A detector fitted on oracle-gated runs sees only the scenes the oracle leads to; gated by
-itself it stops a stage at other moments and meets scenes it was never shown (one arm at home
-while the other still holds its part, a grasp stopped mid-lift). `--gate detector --detector
-FILE` records the same seeds gated by that detector instead (labels still from the env's
-reward, so its mistakes are labelled as such), and `--pool DIR` fits those datasets together
-with the ones recorded before in DIR: one round of learning from the scenes the detector itself
-visits. `--hold-arm ARM=SECONDS` holds on longer in one arm's stages (`both`: the insertion,
-whose done phase is otherwise a second long beside twenty of a failed attempt). For the
+The expert runs its plans with the timing variation of `--timing-seed N` (timing.py; default
+1): recordings use timing streams of their own, and `demo.py` judges on another (its default
+is 3), so that the detector is judged on a policy it was not fitted on.
+
+`--settle`: a frame is fitted as done only once the goal has stood for that long, so the
+detector says done about that much later and its errors near the boundary (a gripper closing
+on the cube looks much like one that has lifted it) do not make it leave a stage early; repeat
+it with `PROMPT=SECONDS` for a prompt of its own (`--settle 1 --settle "Insert the peg into the
+socket=0.3"`). `--hold-arm ARM=SECONDS` holds on longer in one arm's stages. For the
 insertion, without `--output` or options of the fit's inputs, two detectors are fitted on the
 recording, one for its grasps and one for its insertion (`STAGE_FITS`), where `demo.py` looks
 for them.
 
     cargo build --release
     MUJOCO_GL=osmesa python3 examples/aloha_sim/train.py --seeds 30
-    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 100 --seeds 20
+    MUJOCO_GL=osmesa python3 examples/aloha_sim/demo.py --gate detector --first-seed 120 --seeds 20
 
 The fit holds out the last episodes (by seed) and prints the paper's Table I figures for the
 training and the held-out ones; the demo then gates seeds the detector never saw.
@@ -46,22 +44,17 @@ import demo  # noqa: E402
 import expert  # noqa: E402
 
 
-# The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps' reads
-# the wrist cameras and the two grippers' commanded openings (state values 7 and 15), not where
-# the arms are: a wrist camera sees a held part in the same place in its view wherever it lay,
-# the top camera and the arm's pose do not (fits on them missed held pegs where seeds 0-29 put
-# few), and the commanded opening tells a gripper still open around its part, which its camera
-# can take for one that holds it, from a closed one. It is fitted on every frame (a fit on the
-# grasps' frames alone left stages early on the tuning seeds), and it is two networks (fit seeds
-# 0 and 1) combined by `all`: a stage ends only when both say done, since a single fit said done
-# with full confidence at about one in a hundred unseen views of a gripper open around its part,
-# and two fits seldom err on the same view. The insertion's reads all three cameras and the 16
-# commanded values, fitted on the insertion's frames. (file's name, the prompts it is fitted on
-# (None: all), the fit's options)
+# The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps'
+# reads the wrist cameras and the two grippers' measured openings, not where the arms are: a
+# wrist camera sees a held part in the same place in its view wherever it lay, the top camera
+# and the arm's pose do not, and the opening tells a gripper still open around its part, which
+# its camera can take for one that holds it, from a closed one. The insertion's reads all three
+# cameras and the grippers' measured poses and openings, fitted on the insertion's frames.
+# (file's name, the prompts it is fitted on (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
-        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state-index", "7,15",
-                         "--members", "2"]),
+        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state",
+                         "left_opening,right_opening"]),
         ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
     ],
 }
@@ -83,9 +76,9 @@ def main():
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P, so that the "
                          "data holds failed insertions")
-    ap.add_argument("--linger", type=float, default=0.0, metavar="P",
-                    help="the expert pauses a grasp's close, its part between the fingers, with probability P "
-                         "(expert.py --linger)")
+    ap.add_argument("--timing-seed", type=int, default=1, metavar="N",
+                    help="the expert's timing variation stream (expert.py --timing-seed; -1: the plans as written) "
+                         "[default: 1; demo.py judges on 3]")
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
@@ -93,20 +86,17 @@ def main():
     ap.add_argument("--settle", action="append", metavar="[PROMPT=]SECONDS",
                     help="a frame counts as done once the reward has held the stage's level this many seconds; "
                          "repeatable, with PROMPT= for one prompt's (default 1)")
-    ap.add_argument("--measured-state", action="store_true",
-                    help="record the state the robot measures too (driver.py --measured-state): the detector reads 30 "
-                         "values; gate it with demo.py --measured-state")
     ap.add_argument("--state-dims", type=int, metavar="N",
-                    help="fit on the first N state values only (seqrun head fit --state-dims): with --measured-state, "
-                         "18 reads the command and the grippers' measured openings, not the joint angles")
+                    help="fit on the first N state values only (seqrun head fit --state-dims): 16 reads the grippers' "
+                         "measured poses and openings, not the joint angles")
+    ap.add_argument("--state", metavar="NAME,...",
+                    help="fit on these state values only, by name (seqrun head fit --state; the task file's "
+                         "robot.state names them)")
     ap.add_argument("--camera", action="append", default=[], metavar="NAME",
                     help="fit on this camera only (repeatable; seqrun head fit --camera): the wrist cameras see a "
                          "held part in the same place in their view wherever it was picked up")
     ap.add_argument("--no-state", action="store_true",
                     help="fit on the cameras alone (seqrun head fit --no-state)")
-    ap.add_argument("--label-lift", type=float, default=0.0, metavar="M",
-                    help="label a grasp of the insertion done only once its part is M metres above where it lay "
-                         "(driver.py --label-lift)")
     ap.add_argument("--stagger", type=float, default=0.0, metavar="S",
                     help="one arm's stages (the left on even seeds, the right on odd) hold on S seconds more than "
                          "--hold, so the data shows one arm at home while the other still holds its part")
@@ -157,19 +147,18 @@ def main():
     try:
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert, linger=args.linger,
-                                 measured_state=args.measured_state,
-                                 label_lift=args.label_lift, clock=args.clock)
+                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert,
+                                 timing_seed=None if args.timing_seed < 0 else args.timing_seed, clock=args.clock)
         with tempfile.TemporaryDirectory() as tmp:
-            task = demo.task_file(args.task, args.detector, tmp, args.measured_state)
+            task = demo.task_file(args.task, args.detector, tmp)
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 rec.hold_arm = list(args.hold_arm)
                 if args.stagger:
                     rec.hold_arm.append(f"{'left' if seed % 2 == 0 else 'right'}={args.hold + args.stagger}")
                 done, events, state, took = demo.episode(rec, seed, task, tmp)
-                success = bool(state and state["success"])
-                print(f"recorded seed {seed}: seqrun {events[-1].get('outcome', '?') if events else '?'} in "
-                      f"{took:.1f} s, {'success' if success else 'failure'}", flush=True)
+                run = demo.judge_run(args.task, events, state)
+                print(f"recorded seed {seed}: seqrun {run['outcome']} in {took:.1f} s, "
+                      f"{'success' if run['success'] else 'failure'}", flush=True)
         if args.no_fit:
             return 0
         by_seed = lambda d: int(d.rsplit("-", 1)[1])  # noqa: E731
@@ -179,6 +168,7 @@ def main():
                   "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
                   *[a for s in (args.settle or ["1"]) for a in ("--settle", s)]]
         own = (["--state-dims", str(args.state_dims)] if args.state_dims is not None else []) + \
+            (["--state", args.state] if args.state else []) + \
             [a for c in args.camera for a in ("--camera", c)] + (["--no-state"] if args.no_state else [])
         if args.output or own or args.task not in STAGE_FITS:
             fits = [[*common, *own, "-o", output]]
