@@ -504,10 +504,13 @@ def plan(prompt, truth):
         return [(0, left), (300, left)], r, 300
     if "hand" in text:
         # The left arm takes the cube where it hangs in the right gripper; the right lets go.
-        at = cube + [0.05, 0, 0.01]
+        # The left gripper comes in 2 cm above the cube's centre: its arm sags under its own
+        # weight, and aimed lower its lower finger knocks a cube that has sagged in the right
+        # gripper out of it.
+        at = cube + [0.05, 0, 0.02]
         lw = [
             (0, left),
-            (80, pose(cube + [-0.12, 0, 0.01], MEET_LEFT_Q, 1)),
+            (80, pose(cube + [-0.12, 0, 0.02], MEET_LEFT_Q, 1)),
             (140, pose(at, MEET_LEFT_Q, 1)),
             (170, pose(at, MEET_LEFT_Q, 0)),
             (220, pose(at, MEET_LEFT_Q, 0)),

@@ -50,6 +50,10 @@ robot:
   home: [-0.31718881, 0.5, 0.29525084, 1.0, 0.0, 0.0, 0.0, 0.0,
          0.0, 0.5, 0.25, 0.8660254, 0.0, -0.5, 0.0, 0.0]
 
+# After the handover the robot stays where it is, the left gripper holding the cube: homing
+# would bring the right gripper, closing, back to the meeting point, where the cube is.
+end: stay
+
 subtasks:
   - id: pick
     prompt: Pick up the cube with the right arm

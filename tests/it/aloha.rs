@@ -1,27 +1,18 @@
 //! seqrun on physics it did not write: gym-aloha's MuJoCo ALOHA behind the robot protocol
-//! (`examples/aloha_sim/driver.py`), a scripted expert as the VLA (`expert.py`, a privileged
-//! oracle), the transfer-cube task as two stages; a recording labelled by the env; a
-//! completion detector fitted on recorded episodes gating the task when the expert sends no
-//! `p`, over zenoh and over openpi's websocket protocol; and the insertion task, whose two
-//! grasps run as a parallel region, recorded with a label per arm.
+//! (`examples/aloha_sim/driver.py`, reporting what the robot measures), a scripted expert as
+//! the VLA (`expert.py`, a privileged oracle), the transfer-cube task as two stages; a
+//! recording labelled by each stage's goal in the physics; a completion detector fitted on
+//! recorded episodes, on the measured state, gating the task when the expert sends no `p`,
+//! over zenoh and over openpi's websocket protocol, judged by `judge.py` as `demo.py` judges
+//! (the goal read after the home, success at the run's end); the insertion task, whose two
+//! grasps run as a parallel region, recorded with a label per arm and ending with the
+//! assembly intact (`end: stay`); and the judge itself on crafted traces.
 
 use std::process::Command;
 
-use crate::common::{Peer, engine, events, free_port, python, start};
+use crate::common::{BIN, Peer, engine, events, free_port, python, python_script, start};
 
-fn driver(port: u16, seed: u32) -> Peer {
-    driver_sized(port, seed, "96x128")
-}
-
-fn driver_sized(port: u16, seed: u32, image: &str) -> Peer {
-    driver_of("transfer", port, seed, image)
-}
-
-fn driver_of(task: &str, port: u16, seed: u32, image: &str) -> Peer {
-    driver_with(task, port, seed, image, &[])
-}
-
-fn driver_with(task: &str, port: u16, seed: u32, image: &str, extra: &[&str]) -> Peer {
+fn driver(task: &str, port: u16, seed: u32, image: &str) -> Peer {
     let mut cmd = Command::new(python());
     cmd.args(["examples/aloha_sim/driver.py", "--listen"])
         .arg(format!("tcp/127.0.0.1:{port}"))
@@ -32,8 +23,7 @@ fn driver_with(task: &str, port: u16, seed: u32, image: &str, extra: &[&str]) ->
             image,
             "--task",
             task,
-        ])
-        .args(extra);
+        ]);
     start(
         cmd,
         "examples/aloha_sim/driver.py",
@@ -41,11 +31,7 @@ fn driver_with(task: &str, port: u16, seed: u32, image: &str, extra: &[&str]) ->
     )
 }
 
-fn expert(port: u16, driver: u16) -> Peer {
-    expert_with(port, driver, &[])
-}
-
-fn expert_with(port: u16, driver: u16, extra: &[&str]) -> Peer {
+fn expert(port: u16, driver: u16, extra: &[&str]) -> Peer {
     let mut cmd = Command::new(python());
     cmd.args(["examples/aloha_sim/expert.py"])
         .args(extra)
@@ -60,59 +46,19 @@ fn expert_with(port: u16, driver: u16, extra: &[&str]) -> Peer {
     )
 }
 
-/// `seqrun run` of the transfer task against the driver and the expert on these ports.
-fn transfer(
+/// `seqrun run TASK` against the driver on `dport` and the expert (zenoh) on `eport`, on the
+/// steps clock as `demo.py` runs it, with `extra` arguments.
+fn run_on(
+    task: &str,
     dport: u16,
     eport: u16,
     trace: &std::path::Path,
     extra: &[&str],
 ) -> std::process::Output {
-    let e = format!("tcp/127.0.0.1:{eport}");
-    let mut vla = vec!["--vla", "zenoh", "--connect", &e];
-    vla.extend_from_slice(extra);
-    run_on_driver("examples/aloha_sim/transfer.yaml", dport, trace, &vla)
-}
-
-/// Both stages of transfer were left by completion, in order.
-fn assert_both_completed(ev: &[serde_json::Value]) {
-    let transitions: Vec<(&str, &str)> = ev
-        .iter()
-        .filter(|e| e["event"] == "transition")
-        .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
-        .collect();
-    assert_eq!(
-        transitions,
-        [("pick", "completion"), ("handover", "completion")]
+    let (d, e) = (
+        format!("tcp/127.0.0.1:{dport}"),
+        format!("tcp/127.0.0.1:{eport}"),
     );
-}
-
-/// Transfer recorded into the LeRobot dataset `ds` (every 5th step), which must complete:
-/// recording does not change the run.
-fn record_transfer(dport: u16, eport: u16, trace: &std::path::Path, ds: &std::path::Path) {
-    let ds = ds.to_str().unwrap();
-    let o = transfer(
-        dport,
-        eport,
-        trace,
-        &["--record", ds, "--record-every", "5"],
-    );
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stdout)
-    );
-}
-
-/// `seqrun run TASK` against the driver on `dport`, with the VLA (and anything else) `extra`
-/// names.
-fn run_on_driver(
-    task: &str,
-    dport: u16,
-    trace: &std::path::Path,
-    extra: &[&str],
-) -> std::process::Output {
-    let d = format!("tcp/127.0.0.1:{dport}");
     let mut args = vec![
         "run",
         task,
@@ -120,22 +66,73 @@ fn run_on_driver(
         "zenoh",
         "--connect",
         &d,
+        "--vla",
+        "zenoh",
+        "--connect",
+        &e,
         "-q",
+        "--clock",
+        "steps",
         "--trace",
-        trace.to_str().unwrap(),
     ];
+    let t = trace.to_str().unwrap();
+    args.push(t);
     args.extend_from_slice(extra);
     engine(&args)
 }
 
+/// The scene at the run's end, asked of the driver after it held still (`demo.env_state`).
+fn end_state(dport: u16) -> serde_json::Value {
+    let out = python_script(&format!(
+        "import json, sys; sys.path.insert(0, 'examples/aloha_sim'); import demo\n\
+         print(json.dumps(demo.env_state({dport})))"
+    ));
+    serde_json::from_str(out.trim()).unwrap()
+}
+
+/// `judge.judge_run` over a trace and the end state: the run's results as the demo writes them.
+fn judged(task: &str, trace: &std::path::Path, end: &serde_json::Value) -> serde_json::Value {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("end.json");
+    std::fs::write(&state, end.to_string()).unwrap();
+    let out = python_script(&format!(
+        "import json, sys; sys.path.insert(0, 'examples/aloha_sim'); import judge\n\
+         ev = [json.loads(l) for l in open('{}') if l.strip()]\n\
+         print(json.dumps(judge.judge_run('{task}', ev, json.load(open('{}')))))",
+        trace.display(),
+        state.display()
+    ));
+    serde_json::from_str(out.trim()).unwrap()
+}
+
+fn transitions(ev: &[serde_json::Value]) -> Vec<(&str, &str)> {
+    ev.iter()
+        .filter(|e| e["event"] == "transition")
+        .map(|e| (e["from"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+        .collect()
+}
+
+fn summaries(ev: &[serde_json::Value]) -> Vec<&serde_json::Value> {
+    ev.iter()
+        .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
+        .map(|e| &e["detail"])
+        .collect()
+}
+
 #[test]
-fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over() {
+fn transfer_cube_completes_on_mujoco_and_the_handover_stands_at_the_end() {
     let dir = tempfile::tempdir().unwrap();
     let (dport, eport) = (free_port(), free_port());
-    let _driver = driver(dport, 0);
-    let _expert = expert(eport, dport);
+    let _driver = driver("transfer", dport, 0, "96x128");
+    let _expert = expert(eport, dport, &[]);
     let trace = dir.path().join("t.jsonl");
-    let o = transfer(dport, eport, &trace, &[]);
+    let o = run_on(
+        "examples/aloha_sim/transfer.yaml",
+        dport,
+        eport,
+        &trace,
+        &[],
+    );
     assert_eq!(
         o.status.code(),
         Some(0),
@@ -143,40 +140,30 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         String::from_utf8_lossy(&o.stderr)
     );
     let ev = events(&trace);
-    assert_both_completed(&ev);
-    // Each stage ended on the expert's low p, sent once the env's staged reward said so.
+    assert_eq!(
+        transitions(&ev),
+        [("pick", "completion"), ("handover", "completion")]
+    );
+    // Each stage ended on the expert's low p, sent once its goal stood in the physics.
     for stage in ["pick", "handover"] {
         let last = ev
             .iter()
             .rfind(|e| e["event"] == "inference" && e["stage"] == stage)
             .unwrap();
         assert_eq!(last["gate"], "complete", "{last}");
-        assert!(last["p"].as_f64().unwrap() < 0.2);
-        let reward = last["reply"]["oracle"]["reward"].as_i64().unwrap();
-        assert!(reward >= if stage == "pick" { 2 } else { 4 }, "{last}");
+        assert_eq!(last["reply"]["oracle"]["goals"][stage], true, "{last}");
     }
-    // The env's own signal, reported by the driver as ground truth: the staged reward reached
-    // 4 (gym-aloha's `is_success`: handed over), and the left arm still holds the cube after
-    // the last homing.
+    // The state is what the robot measures, named by the task file, 30 values: never the
+    // command (the first observation's right gripper opening is measured, not the 0 sent).
     let truths: Vec<&str> = ev
         .iter()
         .filter(|e| e["event"] == "truth")
         .map(|e| e["what"].as_str().unwrap())
         .collect();
-    assert!(
-        truths.iter().any(|t| t.starts_with("reached 2")),
-        "{truths:?}"
-    );
-    assert!(
-        truths.iter().any(|t| t.starts_with("reached 4")),
-        "{truths:?}"
-    );
-    assert_eq!(
-        truths.last(),
-        Some(&"at home: reward 4, handed over"),
-        "{truths:?}"
-    );
-    // Every executed step went through the safety rules; what they changed, the trace says.
+    for t in ["pick: stands", "handover: stands"] {
+        assert!(truths.contains(&t), "{truths:?}");
+    }
+    // Every executed step went through the safety rules, measured from the commands sent.
     let executed: u64 = ev
         .iter()
         .filter(|e| e["event"] == "actions")
@@ -184,33 +171,60 @@ fn transfer_cube_completes_on_mujoco_and_the_env_says_the_cube_was_handed_over()
         .sum();
     assert!(executed >= 500, "{executed}");
     assert_eq!(ev.last().unwrap()["outcome"], "success");
-    // The handover's attempt began with the cube lifted in the right gripper (the pick's homing
-    // carried it): the driver's summary of it has that reward reached at its first step, so a
-    // stage whose work is done when it starts, completed on its first reply, is judged on time
-    // (demo.py), not early.
-    let handover = ev
+    // The judge: both stages on time (their goals stood after the home), and the run a
+    // success: the cube still in the left gripper, off the table, at the end.
+    let end = end_state(dport);
+    assert_eq!(end["goals"]["handover"], true, "{end}");
+    let run = judged("transfer", &trace, &end);
+    assert_eq!(run["success"], true, "{run}");
+    let verdicts: Vec<&str> = run["stages"]
+        .as_array()
+        .unwrap()
         .iter()
-        .rfind(|e| e["event"] == "truth" && e.get("detail").is_some())
-        .map(|e| &e["detail"])
-        .unwrap();
-    assert!(handover["start"].as_u64().unwrap() > 0, "{handover}");
-    assert_eq!(handover["reached"]["2"], handover["start"], "{handover}");
-    assert_ne!(handover["reached"]["4"], handover["start"], "{handover}");
+        .map(|s| s["verdict"].as_str().unwrap())
+        .collect();
+    assert_eq!(verdicts.len(), 2, "{run}");
+    assert!(
+        verdicts.iter().all(|v| *v == "on_time" || *v == "late"),
+        "{run}"
+    );
+    // The handover's attempt began with the cube held by the right gripper (the pick's homing
+    // carried it): the driver's summary of it has the pick's goal standing at its first step.
+    let s = summaries(&ev);
+    let handover = s.last().unwrap();
+    assert_eq!(handover["stood"]["pick"], handover["start"], "{handover}");
+    assert_ne!(
+        handover["stood"]["handover"], handover["start"],
+        "{handover}"
+    );
+    assert_eq!(handover["after"]["handover"], true, "{handover}");
 }
 
 #[test]
-fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() {
-    // The oracle holds on a second after each step succeeded, so each episode has done frames;
-    // every 5th executed step is a frame, rendered by the driver as it steps. The driver
-    // reports what the robot measures after its 16 positions, and the recording keeps it.
+fn a_recording_takes_its_frames_from_the_driver_labelled_by_each_stages_goal() {
+    // The oracle holds on a second after each goal stood, so each episode has done frames;
+    // every 5th executed step is a frame, rendered by the driver as it steps.
     let dir = tempfile::tempdir().unwrap();
     let (dport, eport) = (free_port(), free_port());
-    let _driver = driver_with("transfer", dport, 0, "96x128", &["--measured-state"]);
-    let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
+    let _driver = driver("transfer", dport, 0, "96x128");
+    let _expert = expert(eport, dport, &["--hold", "1.0"]);
     let trace = dir.path().join("t.jsonl");
     let ds = dir.path().join("ds");
+    let ds_arg = ds.to_str().unwrap();
+    let o = run_on(
+        "examples/aloha_sim/transfer.yaml",
+        dport,
+        eport,
+        &trace,
+        &["--record", ds_arg, "--record-every", "5"],
+    );
     // Recording does not change the run: it completes as unrecorded.
-    record_transfer(dport, eport, &trace, &ds);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let ev = events(&trace);
     let steps: Vec<u64> = ["pick", "handover"]
         .iter()
@@ -221,71 +235,119 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_the_staged_reward() 
                 .sum()
         })
         .collect();
-    // Each episode: the frames of every 5th step, labelled `truth`, in progress until the env's
-    // staged reward reached the stage's level, done from then on; the stage attempt's summary
-    // (the steps where each reward was reached) agrees.
     let script = format!(
         "import json, pyarrow.dataset as ds\n\
          t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
          info = json.load(open('{d}/meta/info.json'))\n\
          out = {{'fps': info['fps'], 'sources': sorted(set(t['subtask.label_source']))}}\n\
-         out['state'] = [info['features']['observation.state']['shape'], sorted(set(map(len, t['observation.state'])))]\n\
+         out['state'] = info['features']['observation.state']\n\
+         out['widths'] = sorted(set(map(len, t['observation.state'])))\n\
          for e in (0, 1):\n\
          \x20   labels = [l for l, i in zip(t['subtask.in_progress'], t['episode_index']) if i == e]\n\
-         \x20   out[e] = [len(labels), labels.index(0), sum(labels)]\n\
+         \x20   out[e] = [len(labels), labels.index(0)]\n\
          print(json.dumps(out))",
         d = ds.display()
     );
-    let got: serde_json::Value =
-        serde_json::from_str(crate::common::python_script(&script).trim()).unwrap();
+    let got: serde_json::Value = serde_json::from_str(python_script(&script).trim()).unwrap();
     assert_eq!(got["fps"], 10.0);
     assert_eq!(got["sources"], serde_json::json!(["truth"]));
-    // The whole state the driver reports, wider than the robot's 16 positions: what it measures
-    // (per arm six joint angles and the gripper's opening) is recorded too.
-    assert_eq!(got["state"], serde_json::json!([[30], [30]]));
-    let summaries: Vec<&serde_json::Value> = ev
-        .iter()
-        .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
-        .map(|e| &e["detail"])
-        .collect();
-    assert_eq!(summaries.len(), 2, "{summaries:?}");
-    for (e, level) in [(0usize, "2"), (1, "4")] {
-        let [frames, first_done, in_progress] =
-            [0, 1, 2].map(|k| got[e.to_string()][k].as_u64().unwrap());
+    // The state the driver reports, named as the task file's `robot.state` names it.
+    let names = python_script(
+        "import json, sys; sys.path.insert(0, 'examples/aloha_sim'); import scene\n\
+         print(json.dumps(scene.STATE_NAMES))",
+    );
+    let names: serde_json::Value = serde_json::from_str(names.trim()).unwrap();
+    assert_eq!(got["state"]["shape"], serde_json::json!([30]));
+    assert_eq!(got["state"]["names"], names);
+    assert_eq!(got["widths"], serde_json::json!([30]));
+    let s = summaries(&ev);
+    assert_eq!(s.len(), 2, "{s:?}");
+    for (e, goal) in [(0usize, "pick"), (1, "handover")] {
+        let [frames, first_done] = [0, 1].map(|k| got[e.to_string()][k].as_u64().unwrap());
         assert_eq!(frames, steps[e].div_ceil(5), "episode {e}: {got}");
-        // The labels switch once, where the driver says the level was reached.
-        assert_eq!(in_progress, first_done, "episode {e}: {got}");
-        let d = summaries[e];
-        let reached = d["reached"][level].as_u64().unwrap() - d["start"].as_u64().unwrap();
-        assert_eq!(first_done, reached.div_ceil(5), "episode {e}: {d}");
+        // The first frame labelled done is the first taken once the goal stood, as the
+        // driver's summary of the attempt says.
+        let d = s[e];
+        let stood = d["stood"][goal].as_u64().unwrap() - d["start"].as_u64().unwrap();
+        assert_eq!(first_done, stood.div_ceil(5), "episode {e}: {d}");
     }
 }
 
+/// `demo.py` on one seed with the dev binary; the results file it wrote.
+fn demo(dir: &std::path::Path, name: &str, args: &[&str]) -> serde_json::Value {
+    let results = dir.join(format!("{name}.json"));
+    let o = Command::new(python())
+        .args(["examples/aloha_sim/demo.py", "--seqrun", BIN, "--results"])
+        .arg(&results)
+        .args(args)
+        .env("MUJOCO_GL", "osmesa")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(&results).unwrap()).unwrap()
+}
+
 #[test]
-fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_no_p() {
+fn a_detector_fitted_on_recorded_episodes_gates_transfer_to_success_when_the_expert_sends_no_p() {
     let dir = tempfile::tempdir().unwrap();
-    // Seeds 1-3 recorded with the oracle gate (holding on a second after each step succeeded),
-    // every 5th step, at a small image size, labelled by the env's staged reward.
+    // Seeds 1-3 recorded with the oracle gate (holding on a second after the handover),
+    // every 5th step, at a small image size, labelled by the stages' goals, the expert on a
+    // timing stream of its own (1); then a detector fitted on them, on the measured state.
+    let data = dir.path().join("data");
+    let o = Command::new(python())
+        .args([
+            "examples/aloha_sim/train.py",
+            "--seqrun",
+            BIN,
+            "--no-fit",
+            "--data",
+        ])
+        .arg(&data)
+        .args([
+            "--first-seed",
+            "1",
+            "--seeds",
+            "3",
+            "--image",
+            "48x64",
+            "--hold",
+            "0",
+            "--hold-arm",
+            "both=1",
+            "--timing-seed",
+            "1",
+        ])
+        .env("MUJOCO_GL", "osmesa")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let det = dir.path().join("transfer.safetensors");
     let mut fit: Vec<String> = vec!["head".into(), "fit".into()];
     for seed in [1, 2, 3] {
-        let (dport, eport) = (free_port(), free_port());
-        let _driver = driver_sized(dport, seed, "48x64");
-        let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
-        let ds = dir.path().join(format!("seed-{seed}"));
-        record_transfer(
-            dport,
-            eport,
-            &dir.path().join(format!("rec-{seed}.jsonl")),
-            &ds,
+        fit.push(
+            data.join(format!("seed-{seed}"))
+                .to_str()
+                .unwrap()
+                .to_owned(),
         );
-        fit.push(ds.to_str().unwrap().to_owned());
     }
-    let det = dir.path().join("transfer.safetensors");
     fit.extend(
         [
             "--detector",
             "--image",
             "24x32",
+            "--settle",
+            "1",
             "-o",
             det.to_str().unwrap(),
         ]
@@ -303,115 +365,78 @@ fn a_detector_fitted_on_recorded_episodes_gates_transfer_when_the_expert_sends_n
         report.contains(" truth") && !report.contains(" transition"),
         "{report}"
     );
-    let task = dir.path().join("transfer-detector.yaml");
-    std::fs::write(
-        &task,
-        std::fs::read_to_string("examples/aloha_sim/transfer.yaml")
-            .unwrap()
-            .replace(
-                "defaults:\n",
-                &format!("defaults:\n  detector: {}\n", det.display()),
-            ),
-    )
-    .unwrap();
-    // Seed 0, which the detector never saw; the expert sends actions only, over zenoh and as
-    // an openpi websocket policy server.
-    for openpi in [false, true] {
-        let (dport, port) = (free_port(), free_port());
-        let _driver = driver_sized(dport, 0, "48x64");
-        let mut cmd = Command::new(python());
-        cmd.args(["examples/aloha_sim/expert.py", "--no-p", "--connect"])
-            .arg(format!("tcp/127.0.0.1:{dport}"));
-        let vla = if openpi {
-            cmd.arg("--openpi").arg(format!("127.0.0.1:{port}"));
-            vec![
-                "--vla".to_owned(),
-                "openpi".into(),
-                "--vla-url".into(),
-                format!("ws://127.0.0.1:{port}"),
-            ]
-        } else {
-            cmd.arg("--listen").arg(format!("tcp/127.0.0.1:{port}"));
-            vec![
-                "--vla".to_owned(),
-                "zenoh".into(),
-                "--connect".into(),
-                format!("tcp/127.0.0.1:{port}"),
-            ]
-        };
-        let _expert = start(
-            cmd,
-            "examples/aloha_sim/expert.py",
-            "aloha expert: answering",
+    // The detector reads the measured state, by the names the task file gives it.
+    let d = seqrun::signal::Detector::load(&det).unwrap();
+    let names = d.config().state_names.clone().unwrap();
+    assert_eq!(names.len(), 30);
+    assert_eq!(names[7], "left_opening");
+    // Seed 0, which no recording used, on another timing stream (3): the expert sends actions
+    // only, over zenoh and as an openpi websocket policy server. Success as the demo reads it:
+    // seqrun's outcome and the handover standing at the end; no stage left early.
+    for vla in ["zenoh", "openpi"] {
+        let det_arg = det.to_str().unwrap();
+        let r = demo(
+            dir.path(),
+            vla,
+            &[
+                "--gate",
+                "detector",
+                "--detector",
+                det_arg,
+                "--vla",
+                vla,
+                "--first-seed",
+                "0",
+                "--seeds",
+                "1",
+                "--image",
+                "48x64",
+                "--timing-seed",
+                "3",
+            ],
         );
-        let trace = dir.path().join(format!("gated-{openpi}.jsonl"));
-        let vla: Vec<&str> = vla.iter().map(String::as_str).collect();
-        let o = run_on_driver(task.to_str().unwrap(), dport, &trace, &vla);
-        assert_eq!(
-            o.status.code(),
-            Some(0),
-            "openpi {openpi}: {}",
-            String::from_utf8_lossy(&o.stdout)
-        );
-        let ev = events(&trace);
-        let inferences: Vec<&serde_json::Value> =
-            ev.iter().filter(|e| e["event"] == "inference").collect();
-        assert!(!inferences.is_empty());
-        for e in &inferences {
-            assert_eq!(e["p_source"], "detector", "{e}");
-            assert!(e.get("p_reply").is_none(), "the expert sent a p: {e}");
-        }
-        assert_both_completed(&ev);
-        // The env's own signal: the staged reward reached 4, the cube was handed over; and no
-        // stage was left before the reward reached its level (the driver's attempt summaries).
-        let summaries: Vec<&serde_json::Value> = ev
-            .iter()
-            .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
-            .map(|e| &e["detail"])
-            .collect();
+        assert_eq!(r["gate"], "detector");
+        assert_eq!(r["timing_seed"], 3);
+        let run = &r["runs"][0];
+        assert_eq!(run["outcome"], "success", "{vla}: {run}");
+        assert_eq!(run["goal_at_end"], true, "{vla}: {run}");
+        assert_eq!(run["success"], true, "{vla}: {run}");
+        let stages = run["stages"].as_array().unwrap();
+        assert_eq!(stages.len(), 2, "{vla}: {run}");
         assert!(
-            ev.iter()
-                .any(|e| e["event"] == "truth"
-                    && e["what"].as_str().unwrap().starts_with("reached 4")),
-            "openpi {openpi}: {summaries:?}"
+            stages.iter().all(|s| s["verdict"] != "early"),
+            "{vla}: {run}"
         );
-        for (d, level) in summaries.iter().zip(["2", "4"]) {
-            let reached = d["reached"][level].as_u64();
-            assert!(
-                reached.is_some_and(|r| r <= d["stopped"].as_u64().unwrap()),
-                "openpi {openpi}: left early: {d}"
-            );
-        }
+        assert_eq!(r["summary"]["success"], 1);
+        assert_eq!(r["detector_sha256"].as_str().map(str::len), Some(64), "{r}");
     }
 }
 
 #[test]
-fn insertion_grasps_side_by_side_and_a_recording_labels_each_arm_by_its_own_grasp() {
-    // The oracle holds on a second after each step succeeded, so each attempt has done frames.
+fn insertion_grasps_side_by_side_labels_each_arm_by_its_own_goal_and_ends_assembled() {
+    // The oracle holds on a second after each goal stood, so each attempt has done frames.
     let dir = tempfile::tempdir().unwrap();
     let (dport, eport) = (free_port(), free_port());
-    let _driver = driver_of("insertion", dport, 3, "48x64");
-    let _expert = expert_with(eport, dport, &["--hold", "1.0"]);
+    let _driver = driver("insertion", dport, 3, "48x64");
+    let _expert = expert(eport, dport, &["--hold", "1.0"]);
     let trace = dir.path().join("t.jsonl");
     let ds = dir.path().join("ds");
-    let e = format!("tcp/127.0.0.1:{eport}");
     let ds_arg = ds.to_str().unwrap();
-    run_on_driver(
+    let o = run_on(
         "examples/aloha_sim/insertion.yaml",
         dport,
+        eport,
         &trace,
-        &[
-            "--vla",
-            "zenoh",
-            "--connect",
-            &e,
-            "--record",
-            ds_arg,
-            "--record-every",
-            "5",
-        ],
+        &["--record", ds_arg, "--record-every", "5"],
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
     );
     let ev = events(&trace);
+    assert_eq!(ev.last().unwrap()["outcome"], "success");
     // The grasps ran at once: each started before either stopped.
     let at = |event: &str, stage: &str| {
         ev.iter()
@@ -420,22 +445,28 @@ fn insertion_grasps_side_by_side_and_a_recording_labels_each_arm_by_its_own_gras
     };
     assert!(at("stage_started", "peg") < at("stop", "socket"));
     assert!(at("stage_started", "socket") < at("stop", "peg"));
+    assert!(at("stage_started", "insert") > at("stop", "peg"));
+    // The insertion is the last stage and the task says `end: stay`: the robot stays where
+    // it stopped, holding the assembly, and the peg is still in the socket at the end.
+    let finish = ev.iter().find(|e| e["event"] == "finish").unwrap();
+    assert_eq!(finish["stage"], "insert");
+    assert_eq!(finish["motion"], "stay");
+    assert!(
+        !ev.iter()
+            .any(|e| e["event"] == "home" && e["stage"] == "insert"),
+        "the insertion went home"
+    );
+    let end = end_state(dport);
+    assert_eq!(end["goals"]["insert"], true, "{end}");
+    let run = judged("insertion", &trace, &end);
+    assert_eq!(run["success"], true, "{run}");
     // Each arm went home on its own, and the driver summed up that arm's attempt.
-    let summaries: Vec<&serde_json::Value> = ev
-        .iter()
-        .filter(|e| e["event"] == "truth" && e.get("detail").is_some())
-        .map(|e| &e["detail"])
-        .collect();
+    let s = summaries(&ev);
     let of_arm = |arm: &str| -> Vec<&serde_json::Value> {
-        summaries
-            .iter()
-            .copied()
-            .filter(|d| d["arm"] == arm)
-            .collect()
+        s.iter().copied().filter(|d| d["arm"] == arm).collect()
     };
     // Each grasp attempt is an episode with its own prompt, every 5th control step of the
-    // robot while it ran, labelled `truth`: in progress until the driver says the arm first
-    // held its part, done from then on (all in progress for an attempt that never did).
+    // robot while it ran, labelled `truth`: in progress until its goal first stood.
     let script = format!(
         "import json, pyarrow.dataset as ds, pyarrow.parquet as pq\n\
          t = ds.dataset('{d}/data', format='parquet').to_table().to_pydict()\n\
@@ -447,13 +478,12 @@ fn insertion_grasps_side_by_side_and_a_recording_labels_each_arm_by_its_own_gras
          print(json.dumps([out, sorted(set(t['subtask.label_source']))]))",
         d = ds.display()
     );
-    let got: serde_json::Value =
-        serde_json::from_str(crate::common::python_script(&script).trim()).unwrap();
+    let got: serde_json::Value = serde_json::from_str(python_script(&script).trim()).unwrap();
     assert_eq!(got[1], serde_json::json!(["truth"]));
     let episodes = got[0].as_array().unwrap();
-    for (prompt, arm) in [
-        ("Pick up the socket with the left arm", "left"),
-        ("Pick up the peg with the right arm", "right"),
+    for (prompt, arm, goal) in [
+        ("Pick up the socket with the left arm", "left", "socket"),
+        ("Pick up the peg with the right arm", "right", "peg"),
     ] {
         let labels: Vec<Vec<u64>> = episodes
             .iter()
@@ -471,15 +501,134 @@ fn insertion_grasps_side_by_side_and_a_recording_labels_each_arm_by_its_own_gras
         assert_eq!(labels.len(), summaries.len(), "{arm}: {summaries:?}");
         for (l, d) in labels.iter().zip(&summaries) {
             let start = d["start"].as_u64().unwrap();
-            let ones = match d["held"][arm].as_u64() {
-                Some(held) => (held - start).div_ceil(5) as usize,
+            let first = match d["stood"][goal].as_u64() {
+                Some(stood) => (stood - start).div_ceil(5) as usize,
                 None => l.len(),
             };
-            let want: Vec<u64> = (0..l.len()).map(|i| u64::from(i < ones)).collect();
-            assert_eq!(l, &want, "{arm}: {d}");
+            assert!(
+                l[..first.min(l.len())].iter().all(|&x| x == 1),
+                "{arm}: {d}"
+            );
+            if first < l.len() {
+                assert_eq!(l[first], 0, "{arm}: {d}");
+            }
         }
-        // The last attempt held its part: the region went on to the insertion.
+        // The last attempt's goal stood: the region went on to the insertion.
         assert!(labels.last().unwrap().contains(&0), "{arm}: {summaries:?}");
     }
-    assert!(at("stage_started", "insert") > at("stop", "peg"));
+}
+
+#[test]
+fn the_judge_reads_each_stage_after_its_home_and_the_run_at_its_end() {
+    // Crafted traces of the transfer task: the driver's summaries say what stood when.
+    let summary = |arm: &str,
+                   start: u64,
+                   stopped: u64,
+                   stood: serde_json::Value,
+                   at_stop: bool,
+                   after: bool,
+                   goal: &str| {
+        serde_json::json!({"event": "truth", "t_ms": 0.0, "stage": "aloha", "what": "at home",
+            "detail": {"arm": arm, "start": start, "stopped": stopped, "stood": stood,
+                       "at_stop": {goal: at_stop}, "after": {goal: after}}})
+    };
+    let started = |stage: &str| serde_json::json!({"event": "stage_started", "stage": stage, "arm": "both", "attempt": 1});
+    let transition = |from: &str, reason: &str| serde_json::json!({"event": "transition", "from": from, "to": "x", "reason": reason});
+    let finished = serde_json::json!({"event": "run_finished", "outcome": "success"});
+    let judge = |ev: Vec<serde_json::Value>, end_goal: bool| -> serde_json::Value {
+        let dir = tempfile::tempdir().unwrap();
+        let trace = dir.path().join("t.jsonl");
+        let lines: Vec<String> = ev.iter().map(|e| e.to_string()).collect();
+        std::fs::write(&trace, lines.join("\n")).unwrap();
+        let end = serde_json::json!({"goals": {"handover": end_goal}, "reward": 4, "max_reward": 4, "open": {}});
+        judged("transfer", &trace, &end)
+    };
+    // The pick said done at step 300 with its goal standing from 200 and after the home (2 s
+    // late); the handover said done while the right gripper still held the cube: its goal did
+    // not stand after the home, early, whatever the reward said.
+    let run = judge(
+        vec![
+            started("pick"),
+            summary(
+                "all",
+                0,
+                300,
+                serde_json::json!({"pick": 200}),
+                true,
+                true,
+                "pick",
+            ),
+            transition("pick", "completion"),
+            started("handover"),
+            summary(
+                "all",
+                350,
+                500,
+                serde_json::json!({"handover": 480}),
+                true,
+                false,
+                "handover",
+            ),
+            transition("handover", "completion"),
+            finished.clone(),
+        ],
+        false,
+    );
+    let stages = run["stages"].as_array().unwrap();
+    assert_eq!(stages[0]["verdict"], "on_time", "{run}");
+    assert_eq!(stages[0]["late_ms"], 2000.0, "{run}");
+    assert_eq!(stages[1]["verdict"], "early", "{run}");
+    // seqrun's outcome was success, the goal did not stand at the end: not a success.
+    assert_eq!(run["outcome"], "success");
+    assert_eq!(run["success"], false, "{run}");
+    // A timeout with the goal standing at the stop is missed; one whose goal stood and fell
+    // again before the stop is a failed attempt, not the gate's miss; lateness over 3 s is late.
+    let run = judge(
+        vec![
+            started("pick"),
+            summary(
+                "all",
+                0,
+                1000,
+                serde_json::json!({"pick": 200}),
+                true,
+                true,
+                "pick",
+            ),
+            transition("pick", "timeout"),
+            started("pick"),
+            summary(
+                "all",
+                1050,
+                2000,
+                serde_json::json!({"pick": 1100}),
+                false,
+                false,
+                "pick",
+            ),
+            transition("pick", "timeout"),
+            started("pick"),
+            summary(
+                "all",
+                2050,
+                2400,
+                serde_json::json!({"pick": 2100}),
+                true,
+                true,
+                "pick",
+            ),
+            transition("pick", "completion"),
+            finished,
+        ],
+        true,
+    );
+    let verdicts: Vec<&str> = run["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["verdict"].as_str().unwrap())
+        .collect();
+    assert_eq!(verdicts, ["missed", "late"], "{run}");
+    assert_eq!(run["failed_attempts"], 1, "{run}");
+    assert_eq!(run["success"], true, "{run}");
 }
