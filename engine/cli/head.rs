@@ -18,6 +18,10 @@ pub struct FitArgs {
     /// columns `weight` [K, D], `bias` [K] and `names`), or the detector.
     #[arg(short, long, value_name = "PATH")]
     output: PathBuf,
+    /// Detector: also write the fit's figures (the table it prints) as JSON here, with the
+    /// detector file's SHA-256, so that a document's figures come from a file the fit wrote.
+    #[arg(long, value_name = "FILE", requires = "detector")]
+    report: Option<PathBuf>,
     /// Fit a completion detector over the cameras and the state (DATA is a LeRobot dataset)
     /// instead of a head over the VLA's features.
     #[arg(long)]
@@ -586,10 +590,53 @@ fn fit_detector(a: &FitArgs) -> u8 {
     } else {
         format!("seed {}", a.seed)
     };
+    let took = started.elapsed().as_secs_f64();
     println!(
-        "detector written to {} (fitted in {:.1} s, {seeds})",
+        "detector written to {} (fitted in {took:.1} s, {seeds})",
         a.output.display(),
-        started.elapsed().as_secs_f64(),
     );
+    if let Some(path) = &a.report {
+        if let Err(e) = write_report(path, &a.output, &report, took, &seeds) {
+            eprintln!("error: cannot write {}: {e}", path.display());
+            return EXIT_INVALID;
+        }
+    }
     EXIT_OK
+}
+
+/// `--report`: the fit's figures as JSON, per split and prompt, and the file they describe.
+fn write_report(
+    path: &std::path::Path,
+    detector: &std::path::Path,
+    report: &crate::signal::fit::FitReport,
+    seconds: f64,
+    seeds: &str,
+) -> std::io::Result<()> {
+    use serde_json::json;
+    use sha2::Digest;
+    let metrics = |m: &crate::signal::head::fit::Metrics| json!({"loss": m.loss, "accuracy": m.accuracy, "entropy_bits": m.entropy_bits, "ks": m.ks});
+    let split = |s: &crate::signal::fit::Split| {
+        let prompts: serde_json::Map<String, serde_json::Value> = report
+            .prompts
+            .iter()
+            .zip(&s.per_prompt)
+            .filter_map(|(p, m)| {
+                m.as_ref().map(|(frames, m)| {
+                    (p.clone(), json!({"frames": frames, "figures": metrics(m)}))
+                })
+            })
+            .collect();
+        json!({"frames": s.rows, "episodes": s.episodes, "overall": metrics(&s.overall), "prompts": prompts})
+    };
+    let bytes = std::fs::read(detector)?;
+    let out = json!({
+        "detector": detector.file_name().map(|n| n.to_string_lossy().into_owned()),
+        "detector_sha256": format!("{:x}", sha2::Sha256::digest(&bytes)),
+        "seeds": seeds,
+        "seconds": (seconds * 10.0).round() / 10.0,
+        "train": split(&report.train),
+        "held_out": report.held_out.as_ref().map(split),
+    });
+    let text = serde_json::to_string_pretty(&out).map_err(std::io::Error::other)?;
+    std::fs::write(path, text + "\n")
 }

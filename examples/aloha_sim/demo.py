@@ -161,6 +161,8 @@ def episode(args, seed, task, tmp):
             expert_cmd += ["--miss", str(args.miss)]
         if getattr(args, "miss_insert", 0):
             expert_cmd += ["--miss-insert", str(args.miss_insert)]
+        if getattr(args, "drop", 0):
+            expert_cmd += ["--drop", str(args.drop)]
         if getattr(args, "miss", 0) and getattr(args, "miss_by", None):
             expert_cmd += ["--miss-by", args.miss_by]
         if getattr(args, "timing_seed", None) is not None:
@@ -219,6 +221,9 @@ def main():
                     help="how far beside its part --miss aims a grasp: M metres (default 0.04), or drawn between M "
                          "and M2 for each missed grasp, so that some touch their part without holding it "
                          "(expert.py --miss-by)")
+    ap.add_argument("--drop", type=float, default=0.0, metavar="P",
+                    help="the expert's right gripper lets go of the cube early in a handover with probability P "
+                         "(expert.py --drop)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P")
     ap.add_argument("--timing-seed", type=int, default=EVAL_TIMING, metavar="N",

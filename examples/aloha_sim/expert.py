@@ -20,6 +20,8 @@ probability P (the peg meets the rim: insertions that fail, with the peg at the 
 `--timing-seed N` runs each plan with timing variation drawn from a random stream of its own
 (timing.py: a speed per stretch, pauses, a hesitation before a grasp, a grasp retried), the
 stream chosen by N and the episode (`--seed`); without it, the plans run as written.
+`--drop P` makes the right gripper let go of the cube early in a handover with probability
+P (recording: failed handovers, the cube on the table, labelled in progress).
 `--no-p` answers with actions only, as openpi's servers do; `--hold S` keeps saying "in
 progress" S seconds longer, `--hold-arm ARM=S` as long for the stages of one arm (so that a
 recording has one arm at home while the other still holds its part).
@@ -47,17 +49,22 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import packb, unpackb, zenoh_session  # noqa: E402
 
 
-# The handover's approach (scene.plan: the left gripper beside the cube by step 80, at it by
-# step 140, closed by 170) follows a cube that moves, until the grasp: a pick that stopped as
-# the arm reached the meeting point leaves the cube swinging for longer than the approach.
-TRACK_UNTIL = 140
+# The handover's approach (scene.plan: the left gripper 12 cm beside the cube by step 80, at it
+# by step 140, closed by 170) is aimed again at a cube that moved more than TRACK_MOVE since it
+# was last aimed, until step 80: a pick that stopped soon after the lift leaves the cube
+# swinging at the meeting point for longer than the approach. (Aimed again once the fingers are
+# near, it chases a cube they push.)
+TRACK_UNTIL, TRACK_MOVE = 80, 0.003
+# Before it, the handover waits for the cube to move less than SETTLE_MOVE between two
+# inferences, at most SETTLE_MAX steps.
+SETTLE_MOVE, SETTLE_MAX = 0.002, 150
 
 
 class Expert:
     """The scripted policy: `infer(obs)` as openpi's policies have it."""
 
     def __init__(self, session, prefix, horizon, no_p, hold_steps, miss=0.0, miss_seed=0, hold_arm=None,
-                 miss_insert=0.0, miss_by=(0.04, 0.04), timing_seed=None):
+                 miss_insert=0.0, miss_by=(0.04, 0.04), timing_seed=None, drop=0.0):
         import scene
         import timing
 
@@ -71,6 +78,7 @@ class Expert:
         # depend on that order (`seqrun run --clock steps` repeats a recording exactly).
         self.miss, self.miss_seed, self.rngs = miss, miss_seed, {}
         self.miss_insert = miss_insert
+        self.drop = drop
         self.miss_by = miss_by
         # Its own streams, so that the timing leaves the draws of the misses as they were.
         self.timing_seed, self.timing_rngs = timing_seed, {}
@@ -134,21 +142,49 @@ class Expert:
                     a = rng.uniform(0, 2 * np.pi)
                     aside = (0.025 * np.cos(a), 0.025 * np.sin(a))
                 left, right, length = sc.plan(prompt, plan_state)
+                if "hand" in prompt.lower() and self.drop and rng.uniform() < self.drop:
+                    # The right gripper lets go before the left has the cube: it falls.
+                    opened = np.concatenate([right[0][1][:7], [1.0]])
+                    right = [right[0], (100, right[0][1]), (120, opened), (length, opened)]
                 timemap = self.timemap(prompt, arm, left, right, length)
                 current.clear()
                 current.update(prompt=prompt, left=timemap.apply(left, 0), right=timemap.apply(right, 1),
                                length=timemap.forward(length), start=clock(state, arm), homes=homes, done=False,
                                aside=aside, timemap=timemap)
+                if "hand" in prompt.lower():
+                    current["settling"] = state["cube"]
+            if current.get("settling") is not None:
+                # The handover waits, both arms still, until the cube hangs still in the right
+                # gripper (a pick said done soon after the lift leaves it swinging), at most
+                # SETTLE_MAX steps; then its plan starts from the scene as it is.
+                moved = float(np.linalg.norm(np.subtract(state["cube"], current["settling"])))
+                waited = clock(state, arm) - current["start"]
+                if waited == 0 or (moved > SETTLE_MOVE and waited < SETTLE_MAX):
+                    current["settling"] = state["cube"]
+                    hold = np.asarray(state["command"], dtype=np.float32)
+                    reply = {"actions": np.tile(hold, (self.horizon, 1)),
+                             "oracle": {"step": int(waited), "plan_step": 0.0, "reward": state["reward"],
+                                        "goals": state["goals"], "settling": True}}
+                    if not self.no_p:
+                        reply["p"] = 0.95
+                    return reply
+                current["settling"] = None
+                left, right, length = sc.plan(prompt, state)
+                timemap = current["timemap"]
+                current.update(left=timemap.apply(left, 0), right=timemap.apply(right, 1),
+                               length=timemap.forward(length), start=clock(state, arm), cube=state["cube"])
             t = clock(state, arm) - current["start"]
             timemap = current["timemap"]
             u = timemap.inverse(t)  # the plan step executed now
             text = prompt.lower()
-            moved = float(np.linalg.norm(np.subtract(state.get("cube", 0), current.get("cube", state.get("cube", 0)))))
-            current["cube"] = state.get("cube", 0)
-            if "hand" in text and 0 < u < TRACK_UNTIL and moved > 0.005:
-                # While the cube still swings in the right gripper (the homing that ended the
-                # pick may have just carried it to the meeting point), the left gripper's
-                # approach follows it.
+            # How far the cube moved since the left gripper's approach was last aimed.
+            current.setdefault("cube", state.get("cube", 0))
+            moved = float(np.linalg.norm(np.subtract(state.get("cube", 0), current["cube"])))
+            if "hand" in text and 0 < u < TRACK_UNTIL and moved > TRACK_MOVE:
+                # While the cube still swings or sags in the right gripper (a pick said done
+                # soon after the lift leaves it swinging at the meeting point), the left
+                # gripper's approach is aimed at it again, until it comes near the cube.
+                current["cube"] = state["cube"]
                 left, _, _ = sc.plan(prompt, state)
                 current["left"] = [(t, np.asarray(state["command"][:8]))] + [
                     w for w in timemap.apply(left, 0) if w[0] > t]
@@ -276,6 +312,9 @@ def main():
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="aim an insertion attempt 2.5 cm beside the socket's mouth with probability P (recording "
                          "failures)")
+    ap.add_argument("--drop", type=float, default=0.0, metavar="P",
+                    help="the right gripper lets go of the cube early in a handover with probability P, so that it "
+                         "falls (recording failed handovers, the cube on the table)")
     ap.add_argument("--miss-by", default="0.04", metavar="M[,M2]",
                     help="how far beside its part --miss aims a grasp: M metres, or drawn between M and M2 for each "
                          "missed grasp (near misses touch the part without holding it)")
@@ -302,7 +341,7 @@ def main():
     session = zenoh_session(args.listen, args.connect)
     prefix = args.prefix.rstrip("/")
     expert = Expert(session, prefix, args.horizon, args.no_p, int(round(args.hold * 50)), args.miss, args.miss_seed,
-                    hold_arm, args.miss_insert, miss_by(args.miss_by), args.timing_seed)
+                    hold_arm, args.miss_insert, miss_by(args.miss_by), args.timing_seed, args.drop)
     try:
         if args.openpi:
             serve_openpi(expert, args.openpi)

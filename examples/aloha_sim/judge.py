@@ -25,7 +25,7 @@ env's final and highest staged reward are reported beside it, never as success.
 
 import statistics
 
-from scene import GOALS, TASK_GOAL
+from scene import GOALS, TASK_GOAL, goal_of
 
 STEP_MS = 20.0
 LATE_AFTER_MS = 3000.0
@@ -36,11 +36,13 @@ END_HOLD = 100
 SAID_DONE = ("completion", "operator")
 
 
-def stage_goal(task, stage):
-    """The goal of a stage by its id (`pick`, `kinder#2`, `dish/spinach`: the last part, less
-    the repeat), or None for what is not a stage of the task (a region's join)."""
-    base = stage.split("/")[-1].split("#")[0]
-    return base if base in GOALS[task] else None
+def stage_goal(task, prompt):
+    """The goal of the stage with this prompt (scene.goal_of; a recovery's re-pick has the
+    pick's), or None for what is not a stage of the task (a region's join)."""
+    if prompt is None:
+        return None
+    goal = goal_of(prompt)
+    return goal if goal in GOALS[task] else None
 
 
 def judge_run(task, events, final, late_after_ms=LATE_AFTER_MS):
@@ -51,6 +53,7 @@ def judge_run(task, events, final, late_after_ms=LATE_AFTER_MS):
     summaries = {}
     arm_of = {}
     attempt = {}
+    prompt = {}
     stages, failed = [], 0
     for e in events:
         kind = e.get("event")
@@ -58,10 +61,11 @@ def judge_run(task, events, final, late_after_ms=LATE_AFTER_MS):
             # A stage of a parallel region goes home with its arm alone; the others as a whole.
             arm_of[e["stage"]] = e["arm"] if e.get("branch") else "all"
             attempt[e["stage"]] = e.get("attempt", 1)
+            prompt[e["stage"]] = e.get("prompt")
         elif kind == "truth" and isinstance(e.get("detail"), dict):
             summaries[e["detail"].get("arm", "all")] = e["detail"]
         elif kind == "transition":
-            goal = stage_goal(task, e["from"])
+            goal = stage_goal(task, prompt.get(e["from"]))
             if goal is None:
                 continue
             arm = arm_of.get(e["from"], "all")

@@ -73,6 +73,9 @@ def main():
                     help="how far beside its part --miss aims a grasp: M metres (default 0.04), or drawn between M "
                          "and M2 for each missed grasp, so that some touch their part without holding it "
                          "(expert.py --miss-by)")
+    ap.add_argument("--drop", type=float, default=0.0, metavar="P",
+                    help="the expert's right gripper lets go of the cube early in a handover with probability P "
+                         "(expert.py --drop)")
     ap.add_argument("--miss-insert", type=float, default=0.0, metavar="P",
                     help="the expert aims an insertion attempt at the socket's rim with probability P, so that the "
                          "data holds failed insertions")
@@ -143,11 +146,12 @@ def main():
     output = args.output or os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
     os.makedirs(os.path.join(HERE, "detectors"), exist_ok=True)
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     data = args.data or tempfile.mkdtemp(prefix="aloha-data-")
     try:
         rec = argparse.Namespace(gate=args.gate, hold=args.hold, record=data, record_every=args.record_every,
                                  image=args.image, vla="zenoh", seqrun=args.seqrun, budget=None, task=args.task,
-                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert,
+                                 miss=args.miss, miss_by=args.miss_by, miss_insert=args.miss_insert, drop=args.drop,
                                  timing_seed=None if args.timing_seed < 0 else args.timing_seed, clock=args.clock)
         with tempfile.TemporaryDirectory() as tmp:
             task = demo.task_file(args.task, args.detector, tmp)
@@ -170,12 +174,17 @@ def main():
         own = (["--state-dims", str(args.state_dims)] if args.state_dims is not None else []) + \
             (["--state", args.state] if args.state else []) + \
             [a for c in args.camera for a in ("--camera", c)] + (["--no-state"] if args.no_state else [])
+        # The fit's figures, as JSON, beside the demo's results (the README's come from them).
+        report = lambda path: ["--report", os.path.join(  # noqa: E731
+            HERE, "results", "fit-" + os.path.basename(path).replace(".safetensors", ".json"))]
         if args.output or own or args.task not in STAGE_FITS:
-            fits = [[*common, *own, "-o", output]]
+            fits = [[*common, *own, "-o", output, *report(output)]]
         else:
-            fits = [[*common, *[a for p in prompts or [] for a in ("--prompt", p)], *options, "-o",
-                     os.path.join(HERE, "detectors", f"{args.task}-{name}.safetensors")]
-                    for name, prompts, options in STAGE_FITS[args.task]]
+            fits = []
+            for name, prompts, options in STAGE_FITS[args.task]:
+                out = os.path.join(HERE, "detectors", f"{args.task}-{name}.safetensors")
+                fits.append([*common, *[a for p in prompts or [] for a in ("--prompt", p)], *options, "-o", out,
+                             *report(out)])
         for fit in fits:
             print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]),
                   flush=True)

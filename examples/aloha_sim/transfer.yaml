@@ -63,3 +63,14 @@ subtasks:
   - id: handover
     prompt: Hand the cube to the left arm
     arm: both
+    timeout_s: 20       # the expert's handover takes 5 to 9 s
+    # A cube knocked out of the right gripper is picked up again from the table (a recovery),
+    # then handed over again.
+    recover:
+      on: [timeout]
+      retries: 1
+      with:
+        - id: repick
+          prompt: Pick up the cube with the right arm
+          arm: right
+          timeout_s: 20

@@ -532,7 +532,13 @@ fn the_judge_reads_each_stage_after_its_home_and_the_run_at_its_end() {
             "detail": {"arm": arm, "start": start, "stopped": stopped, "stood": stood,
                        "at_stop": {goal: at_stop}, "after": {goal: after}}})
     };
-    let started = |stage: &str| serde_json::json!({"event": "stage_started", "stage": stage, "arm": "both", "attempt": 1});
+    let started = |stage: &str| {
+        let prompt = match stage {
+            "pick" => "Pick up the cube with the right arm",
+            _ => "Hand the cube to the left arm",
+        };
+        serde_json::json!({"event": "stage_started", "stage": stage, "prompt": prompt, "arm": "both", "attempt": 1})
+    };
     let transition = |from: &str, reason: &str| serde_json::json!({"event": "transition", "from": from, "to": "x", "reason": reason});
     let finished = serde_json::json!({"event": "run_finished", "outcome": "success"});
     let judge = |ev: Vec<serde_json::Value>, end_goal: bool| -> serde_json::Value {

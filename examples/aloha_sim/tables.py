@@ -1,0 +1,96 @@
+#!/usr/bin/env python3
+"""The README's and the book's ALOHA tables, made from the results files `demo.py --results`
+wrote (`examples/aloha_sim/results/`), never typed by hand.
+
+A table's place in a Markdown file is marked by a comment naming the files it shows:
+
+    <!-- results: transfer-*-100-119.json -->
+    ...the table, rewritten...
+    <!-- /results -->
+
+    python3 examples/aloha_sim/tables.py           # rewrites the tables of README.md and the book
+    python3 examples/aloha_sim/tables.py --check   # exits 1 where a table differs from its files
+
+One row per file (sorted by name): the gate, the seeds, the timing stream, success (seqrun's
+outcome and the task's goal at the run's end), the judge's verdicts, the lateness of the stages
+said done, and, beside them, how many runs saw the env's highest staged reward (gym-aloha's
+`is_success`, which is not success here).
+"""
+
+import argparse
+import glob
+import json
+import os
+import re
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+RESULTS = os.path.join(HERE, "results")
+FILES = [os.path.join(ROOT, "README.md"), os.path.join(ROOT, "docs", "book", "src", "aloha.md")]
+MARK = re.compile(r"(<!-- results: (?P<glob>\S+) -->\n)(?P<body>.*?)(<!-- /results -->)", re.S)
+
+
+def gate_name(r):
+    gate = r["gate"]
+    if gate == "detector":
+        gate = f"detector over {'openpi' if r.get('vla') == 'openpi' else 'zenoh'}"
+    return gate
+
+
+def seeds(r):
+    s = r["seeds"]
+    return f"{s[0]}–{s[-1]}" if len(s) > 1 else str(s[0])
+
+
+def ms(v):
+    return "–" if v is None else f"{v:,.0f} ms"
+
+
+def table(pattern):
+    paths = sorted(glob.glob(os.path.join(RESULTS, pattern)))
+    if not paths:
+        raise SystemExit(f"tables.py: no results file matches {pattern}")
+    rows = ["| gate | seeds | timing | success | early | late | missed | lateness mean | p95 | highest reward 4 | file |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for path in paths:
+        with open(path) as f:
+            r = json.load(f)
+        s = r["summary"]
+        name = os.path.relpath(path, HERE)
+        rows.append(f"| {gate_name(r)} | {seeds(r)}{' (held out)' if r.get('held_out') else ''} | {r['timing_seed']} "
+                    f"| {s['success']}/{s['runs']} | {s['early']} | {s['late']} | {s['missed']} "
+                    f"| {ms(s['lateness_mean_ms'])} | {ms(s['lateness_p95_ms'])} | {s['max_reward_4']}/{s['runs']} "
+                    f"| `{name}` |")
+    return "\n".join(rows) + "\n"
+
+
+def render(text):
+    return MARK.sub(lambda m: m.group(1) + table(m.group("glob")) + m.group(4), text)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="exit 1 where a table differs from its results files")
+    args = ap.parse_args()
+    stale = []
+    for path in FILES:
+        with open(path) as f:
+            text = f.read()
+        new = render(text)
+        if new != text:
+            stale.append(os.path.relpath(path, ROOT))
+            if not args.check:
+                with open(path, "w") as f:
+                    f.write(new)
+    if args.check and stale:
+        print(f"tables.py: the ALOHA tables of {', '.join(stale)} differ from their results files: run "
+              "`python3 examples/aloha_sim/tables.py`", file=sys.stderr)
+        return 1
+    if not args.check:
+        print(f"tables.py: rewrote {', '.join(stale) or 'nothing'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
