@@ -8,6 +8,8 @@ A table's place in a Markdown file is marked by a comment naming the files it sh
     ...the table, rewritten...
     <!-- /results -->
 
+(`<!-- fits: fit-*.json -->` ... `<!-- /fits -->` for the fits' held-out figures.)
+
     python3 examples/aloha_sim/tables.py           # rewrites the tables of README.md and the book
     python3 examples/aloha_sim/tables.py --check   # exits 1 where a table differs from its files
 
@@ -28,7 +30,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 RESULTS = os.path.join(HERE, "results")
 FILES = [os.path.join(ROOT, "README.md"), os.path.join(ROOT, "docs", "book", "src", "aloha.md")]
-MARK = re.compile(r"(<!-- results: (?P<glob>\S+) -->\n)(?P<body>.*?)(<!-- /results -->)", re.S)
+MARK = re.compile(r"(<!-- (?P<kind>results|fits): (?P<glob>\S+) -->\n)(?P<body>.*?)(<!-- /(?P=kind) -->)", re.S)
 
 
 def gate_name(r):
@@ -65,8 +67,29 @@ def table(pattern):
     return "\n".join(rows) + "\n"
 
 
+def fits(pattern):
+    """The held-out figures of the fits `train.py` reported (`seqrun head fit --report`), per
+    prompt, beside the paper's Table I."""
+    paths = sorted(glob.glob(os.path.join(RESULTS, pattern)))
+    if not paths:
+        raise SystemExit(f"tables.py: no fit report matches {pattern}")
+    rows = ["| detector | prompt | held-out frames | accuracy | entropy (bits) | KS | fitted in |",
+            "|---|---|---|---|---|---|---|"]
+    for path in paths:
+        with open(path) as f:
+            r = json.load(f)
+        held = r["held_out"] or {"prompts": {}, "overall": None}
+        for prompt, p in held["prompts"].items():
+            m = p["figures"]
+            rows.append(f"| `{r['detector']}` | {prompt} | {p['frames']:,} | {m['accuracy']:.4f} | "
+                        f"{m['entropy_bits']:.2f} | {m['ks']:.4f} | {r['seconds']:.0f} s |")
+    rows.append("| the paper's Table I (SeqVLA-J, candy) | | | | 0.79 overall | 0.52–0.85 per subtask, 0.72 overall | |")
+    return "\n".join(rows) + "\n"
+
+
 def render(text):
-    return MARK.sub(lambda m: m.group(1) + table(m.group("glob")) + m.group(4), text)
+    make = {"results": table, "fits": fits}
+    return MARK.sub(lambda m: m.group(1) + make[m.group("kind")](m.group("glob")) + m.group(5), text)
 
 
 def main():
