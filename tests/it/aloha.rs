@@ -189,15 +189,19 @@ fn transfer_cube_completes_on_mujoco_and_the_handover_stands_at_the_end() {
         "{run}"
     );
     // The handover's attempt began with the cube held by the right gripper (the pick's homing
-    // carried it): the driver's summary of it has the pick's goal standing at its first step.
+    // carried it): the driver's account of it has the pick's goal standing at its first step.
+    // The task ends with `end: stay`, so no homing summed that attempt up in the trace: it is
+    // still open in the end state, with the pick's the only summary.
     let s = summaries(&ev);
-    let handover = s.last().unwrap();
+    assert_eq!(s.len(), 1, "{s:?}");
+    assert_eq!(s[0]["after"]["pick"], true, "{}", s[0]);
+    let handover = &end["open"]["all"];
     assert_eq!(handover["stood"]["pick"], handover["start"], "{handover}");
+    assert!(handover["stood"]["handover"].is_u64(), "{handover}");
     assert_ne!(
         handover["stood"]["handover"], handover["start"],
         "{handover}"
     );
-    assert_eq!(handover["after"]["handover"], true, "{handover}");
 }
 
 #[test]
@@ -260,8 +264,12 @@ fn a_recording_takes_its_frames_from_the_driver_labelled_by_each_stages_goal() {
     assert_eq!(got["state"]["shape"], serde_json::json!([30]));
     assert_eq!(got["state"]["names"], names);
     assert_eq!(got["widths"], serde_json::json!([30]));
-    let s = summaries(&ev);
-    assert_eq!(s.len(), 2, "{s:?}");
+    // The pick's attempt summed up at its homing, the handover's (the task ends with `end:
+    // stay`) still open at the end.
+    let mut s = summaries(&ev);
+    assert_eq!(s.len(), 1, "{s:?}");
+    let end = end_state(dport);
+    s.push(&end["open"]["all"]);
     for (e, goal) in [(0usize, "pick"), (1, "handover")] {
         let [frames, first_done] = [0, 1].map(|k| got[e.to_string()][k].as_u64().unwrap());
         assert_eq!(frames, steps[e].div_ceil(5), "episode {e}: {got}");
@@ -637,4 +645,34 @@ fn the_judge_reads_each_stage_after_its_home_and_the_run_at_its_end() {
     assert_eq!(verdicts, ["missed", "late"], "{run}");
     assert_eq!(run["failed_attempts"], 1, "{run}");
     assert_eq!(run["success"], true, "{run}");
+}
+
+#[test]
+fn the_readme_and_book_aloha_tables_match_their_results_files() {
+    // Every table between `<!-- results: GLOB -->` and `<!-- /results -->` (and the fits')
+    // is what `tables.py` makes of the committed results files.
+    let o = Command::new(python())
+        .args(["examples/aloha_sim/tables.py", "--check"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A figure typed over is caught.
+    let dir = tempfile::tempdir().unwrap();
+    let readme = std::fs::read_to_string("README.md").unwrap();
+    let start = readme
+        .find("<!-- results: transfer-")
+        .expect("the README has a transfer table");
+    let row = start + readme[start..].find("| detector over zenoh |").unwrap();
+    let cell = row + readme[row..].find("/20 |").unwrap();
+    let mut typed = readme.clone();
+    typed.replace_range(cell - 2..cell, "99");
+    let path = dir.path().join("README.md");
+    std::fs::write(&path, typed).unwrap();
+    let o = Command::new(python())
+        .args(["examples/aloha_sim/tables.py", "--check"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("differ from their results files"));
 }
