@@ -95,9 +95,10 @@ def render(text):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--check", action="store_true", help="exit 1 where a table differs from its results files")
+    ap.add_argument("files", nargs="*", help="the Markdown files [default: README.md and the book's aloha.md]")
     args = ap.parse_args()
     stale = []
-    for path in FILES:
+    for path in args.files or FILES:
         with open(path) as f:
             text = f.read()
         new = render(text)

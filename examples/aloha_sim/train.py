@@ -45,16 +45,15 @@ import expert  # noqa: E402
 
 
 # The insertion's stages are gated by two detectors (`demo.stage_detectors`): the grasps'
-# reads the wrist cameras and the two grippers' measured openings, not where the arms are: a
-# wrist camera sees a held part in the same place in its view wherever it lay, the top camera
-# and the arm's pose do not, and the opening tells a gripper still open around its part, which
-# its camera can take for one that holds it, from a closed one. The insertion's reads all three
+# reads the three cameras and the two grippers' measured openings, not where the arms are (the
+# opening tells a gripper still open around its part, which its camera can take for one that
+# holds it, from a closed one; fitted on the wrist cameras alone, the socket's held-out KS was
+# 0.77 and 0.68 for two fit seeds, 0.90 with the top camera); the insertion's reads the three
 # cameras and the grippers' measured poses and openings, fitted on the insertion's frames.
 # (file's name, the prompts it is fitted on (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
-        ("grasp", None, ["--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--state",
-                         "left_opening,right_opening"]),
+        ("grasp", None, ["--state", "left_opening,right_opening"]),
         ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
     ],
 }
@@ -124,6 +123,9 @@ def main():
                     help="one detector for every stage, here [default: examples/aloha_sim/detectors/TASK.safetensors; "
                          "for the insertion, without --output, --camera, --no-state or --state-dims, two: "
                          "detectors/insertion-grasp.safetensors and detectors/insertion-insert.safetensors]")
+    ap.add_argument("--stage", action="append", default=[], metavar="NAME",
+                    help="of a task fitted as several detectors (the insertion: grasp, insert), fit this one only "
+                         "(repeatable), so that one detector is refitted without the others changing")
     ap.add_argument("--seqrun", default=os.path.join(demo.ROOT, "target", "release", "seqrun"))
     args = ap.parse_args()
     if not os.path.exists(args.seqrun):
@@ -132,6 +134,13 @@ def main():
         ap.error("--no-fit records for a later fit: name where with --data DIR")
     if (args.gate == "detector") != bool(args.detector):
         ap.error("--gate detector needs --detector FILE, and --detector needs --gate detector")
+    stages = [name for name, _, _ in STAGE_FITS.get(args.task, [])]
+    for name in args.stage:
+        if name not in stages:
+            ap.error(f"--stage {name}: the {args.task} task's detectors are {', '.join(stages) or 'one, not by stage'}")
+    if args.stage and (args.output or args.state_dims is not None or args.state or args.camera or args.no_state):
+        ap.error("--stage fits a stage's detector with its own options: not with --output, --state-dims, --state, "
+                 "--camera or --no-state")
     for pool in args.pool:
         # A mistyped pool would otherwise fit without it, silently.
         if not glob.glob(os.path.join(pool, "seed-*")):
@@ -182,6 +191,8 @@ def main():
         else:
             fits = []
             for name, prompts, options in STAGE_FITS[args.task]:
+                if args.stage and name not in args.stage:
+                    continue
                 out = os.path.join(HERE, "detectors", f"{args.task}-{name}.safetensors")
                 fits.append([*common, *[a for p in prompts or [] for a in ("--prompt", p)], *options, "-o", out,
                              *report(out)])
