@@ -1,5 +1,6 @@
 //! Studies on the simulator: one task under several strategies, over many seeds, judged by
-//! ground truth. `seqrun bench stop` and `seqrun bench accuracy` print them.
+//! ground truth. `seqrun bench stop` and `seqrun bench accuracy` print them; [`record`] taps
+//! simulated runs for fitting a completion head (`seqrun sim record`).
 //!
 //! A strategy rewrites the task file's stage settings (threshold, debounce, inference,
 //! timeouts) and nothing else, so every strategy meets the same items, noise and dips for a
@@ -139,6 +140,28 @@ impl TraceSink for Counts {
     }
 }
 
+/// One simulated run of `graph` per seed of `seeds` (`cfg` otherwise), each traced into a
+/// sink of its own, which `each` gets with the run's result and its ground truth: the loop
+/// every study runs.
+async fn per_seed<S: TraceSink + Clone + Default + 'static>(
+    graph: &crate::compile::TaskGraph,
+    cfg: &SimConfig,
+    seeds: Range<u64>,
+    mut each: impl FnMut(crate::exec::RunResult, crate::sim::Truth, S),
+) -> Result<(), ExecError> {
+    for seed in seeds {
+        let sink = S::default();
+        let tracer = Tracer::new().with(sink.clone());
+        let cfg = SimConfig {
+            seed,
+            ..cfg.clone()
+        };
+        let (result, truth) = crate::sim::run(graph, cfg, tracer, RunInfo::default(), None).await?;
+        each(result, truth, sink);
+    }
+    Ok(())
+}
+
 /// Nearest-rank percentile of sorted values; 0 for none.
 pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -178,15 +201,7 @@ pub async fn evaluate(
         .filter(|s| s.recovers.is_none())
         .map(|s| s.id.clone())
         .collect();
-    for seed in seeds {
-        let counts = Counts::default();
-        let tracer = Tracer::new().with(counts.clone());
-        let cfg = SimConfig {
-            seed,
-            ..cfg.clone()
-        };
-        let (result, truth) =
-            crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
+    per_seed(&graph, cfg, seeds, |result, truth, counts: Counts| {
         let (stages, stalls) = *counts.0.lock().unwrap_or_else(|p| p.into_inner());
         out.episodes += 1;
         out.succeeded += u64::from(result.outcome == RunOutcome::Success);
@@ -200,7 +215,8 @@ pub async fn evaluate(
                 .iter()
                 .map(|(_, d)| d.as_secs_f64() * 1000.0),
         );
-    }
+    })
+    .await?;
     let l = &mut latencies;
     l.sort_by(f64::total_cmp);
     if !l.is_empty() {
@@ -238,18 +254,10 @@ pub async fn calibrate(
     t.for_each_group_defaults_mut(|s| s.inference = None);
     let graph = compile(&t)?;
     let mut traces = Vec::new();
-    for seed in seeds {
-        let events = Events::default();
-        let tracer = Tracer::new().with(events.clone());
-        let cfg = SimConfig {
-            seed,
-            ..cfg.clone()
-        };
-        crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
-        traces.push(std::mem::take(
-            &mut *events.0.lock().unwrap_or_else(|p| p.into_inner()),
-        ));
-    }
+    per_seed(&graph, cfg, seeds, |_, _, events: Events| {
+        traces.push(events.take())
+    })
+    .await?;
     crate::analysis::evidence::fit(&traces, bins).map_err(StudyError::Fit)
 }
 
@@ -328,6 +336,12 @@ pub fn keeps_orders(packed: &[String], orders: &[Vec<String>]) -> bool {
 #[derive(Clone, Default)]
 struct Events(Arc<Mutex<Vec<Event>>>);
 
+impl Events {
+    fn take(&self) -> Vec<Event> {
+        std::mem::take(&mut *self.0.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+}
+
 impl TraceSink for Events {
     fn needs_line(&self) -> bool {
         false
@@ -378,16 +392,8 @@ pub async fn evaluate_flow(
         unowned_moves: 0,
     };
     let (mut all, mut done) = (Vec::new(), Vec::new());
-    for seed in seeds {
-        let events = Events::default();
-        let tracer = Tracer::new().with(events.clone());
-        let cfg = SimConfig {
-            seed,
-            ..cfg.clone()
-        };
-        let (result, truth) =
-            crate::sim::run(&graph, cfg, tracer, RunInfo::default(), None).await?;
-        let ev = std::mem::take(&mut *events.0.lock().unwrap_or_else(|p| p.into_inner()));
+    per_seed(&graph, cfg, seeds, |result, truth, events: Events| {
+        let ev = events.take();
         let s = crate::analysis::Summary::from_events(&ev);
         out.episodes += 1;
         let ok = result.outcome == RunOutcome::Success;
@@ -419,7 +425,8 @@ pub async fn evaluate_flow(
         if ok {
             done.push(t);
         }
-    }
+    })
+    .await?;
     all.sort_by(f64::total_cmp);
     done.sort_by(f64::total_cmp);
     out.makespan_median_s = percentile(&all, 0.5);
@@ -519,6 +526,75 @@ pub fn accuracy_strategies(
             gate(debounce, Inference::Pipelined),
         ),
     ]
+}
+
+/// Taps a VLA's replies: their features, labelled 1 while the simulator says the work is in
+/// progress and 0 once it is done, for fitting a completion head.
+struct Recording<V> {
+    inner: V,
+    rows: Arc<Mutex<crate::signal::head::fit::Data>>,
+    episode: u32,
+}
+
+impl<V: crate::exec::Vla + Send> crate::exec::Vla for Recording<V> {
+    async fn infer(
+        &mut self,
+        obs: &crate::exec::Observation,
+        prompt: &str,
+    ) -> Result<crate::exec::Reply, crate::exec::VlaError> {
+        let r = self.inner.infer(obs, prompt).await?;
+        let done = crate::trace::sim_done(&r.extra);
+        if let (Some(f), Some(done)) = (&r.features, done) {
+            let mut rows = self.rows.lock().unwrap_or_else(|p| p.into_inner());
+            rows.dim = f.len();
+            rows.features.extend_from_slice(f);
+            rows.labels.push(if done { 0.0 } else { 1.0 });
+            rows.episodes.push(self.episode);
+        }
+        Ok(r)
+    }
+}
+
+/// `seqrun sim record`: runs `episodes` simulated episodes (seeds `cfg.seed`, `cfg.seed + 1`, ...) with features on
+/// and records every inference's features and ground-truth label.
+pub async fn record(
+    graph: &crate::compile::TaskGraph,
+    cfg: SimConfig,
+    episodes: u32,
+) -> Result<crate::signal::head::fit::Data, crate::exec::ExecError> {
+    let rows = Arc::new(Mutex::new(crate::signal::head::fit::Data {
+        features: Vec::new(),
+        dim: cfg.feature_dim,
+        labels: Vec::new(),
+        episodes: Vec::new(),
+        outputs: Vec::new(),
+    }));
+    for e in 0..episodes {
+        let cfg = SimConfig {
+            seed: cfg.seed + u64::from(e),
+            features: true,
+            ..cfg.clone()
+        };
+        let sim = crate::sim::Sim::new(graph, cfg, None);
+        let vla = Recording {
+            inner: sim.vla,
+            rows: rows.clone(),
+            episode: e,
+        };
+        let mut ex = crate::exec::Executor::new(graph, vla, sim.robot, sim.clock, Tracer::new());
+        ex.run(crate::exec::RunInfo::default()).await?;
+    }
+    let data = std::mem::replace(
+        &mut *rows.lock().unwrap_or_else(|p| p.into_inner()),
+        crate::signal::head::fit::Data {
+            features: Vec::new(),
+            dim: 0,
+            labels: Vec::new(),
+            episodes: Vec::new(),
+            outputs: Vec::new(),
+        },
+    );
+    Ok(data)
 }
 
 #[cfg(test)]

@@ -14,8 +14,8 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use seqrun::signal::detector::encoder;
 use seqrun::signal::detector::{Config, Detector, ImageRef, Net};
-use seqrun::signal::encoder;
 
 const CAMERAS: [&str; 3] = ["cam_high", "cam_left_wrist", "cam_right_wrist"];
 

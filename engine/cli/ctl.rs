@@ -4,9 +4,10 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::args::Session;
 use super::{EXIT_INVALID, EXIT_NOT_SUCCESS, EXIT_OK, EXIT_UNREACHABLE};
 use crate::exec::Action;
-use crate::transport::peer::{self, OperatorAnswer, PeerOptions};
+use crate::transport::peer::{self, OperatorAnswer};
 
 #[derive(Debug, clap::Args)]
 pub struct CtlArgs {
@@ -53,24 +54,18 @@ pub fn ctl(a: CtlArgs) -> u8 {
             return EXIT_INVALID;
         }
     }
-    if !(a.timeout.is_finite() && a.timeout > 0.0 && a.timeout < 1e6) {
-        eprintln!("error: --timeout must be a positive number of seconds");
-        return EXIT_INVALID;
-    }
     if a.connect.is_empty() && a.zenoh_config.is_none() {
         eprintln!("error: say where the engine is: --connect ENDPOINT or --zenoh-config FILE");
         return EXIT_INVALID;
     }
-    let timeout = Duration::from_secs_f64(a.timeout);
-    let opts = PeerOptions {
-        connect: a.connect.clone(),
-        listen: Vec::new(),
-        config_file: a.zenoh_config.clone(),
-        prefix: a.prefix.trim_end_matches('/').to_owned(),
-        connect_timeout: timeout,
-        request_timeout: timeout,
+    let engine = Session {
+        connect: &a.connect,
+        listen: &[],
+        config: a.zenoh_config.as_ref(),
+        prefix: &a.prefix,
         mode: a.zenoh_mode,
     };
+
     let who = a.who.clone().or_else(|| std::env::var("USER").ok());
     let mut request = serde_json::json!({ "action": a.action });
     for (k, v) in [
@@ -87,16 +82,14 @@ pub fn ctl(a: CtlArgs) -> u8 {
         return EXIT_NOT_SUCCESS;
     };
     rt.block_on(async {
-        let session = match peer::open(&opts).await {
+        let (session, opts) = match engine
+            .open(("timeout", a.timeout), ("timeout", a.timeout))
+            .await
+        {
             Ok(s) => s,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return match e {
-                    peer::PeerError::Config(_) => EXIT_INVALID,
-                    _ => EXIT_UNREACHABLE,
-                };
-            }
+            Err(code) => return code,
         };
+        let timeout = opts.request_timeout;
         let code = if estop {
             send_estop(&session, &opts.prefix, who.as_deref().unwrap_or("ctl")).await
         } else {

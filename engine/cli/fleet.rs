@@ -5,9 +5,10 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Duration;
 
+use super::args::Session;
 use super::{EXIT_INVALID, EXIT_NOT_SUCCESS, EXIT_OK, EXIT_UNREACHABLE, runtime};
 use crate::transport::fleet::{Engine, Fleet};
-use crate::transport::peer::{self, PeerError, PeerOptions};
+use crate::transport::peer::{self};
 
 #[derive(Debug, clap::Args)]
 pub struct RouterArgs {
@@ -115,28 +116,21 @@ pub fn fleet(c: FleetCmd) -> u8 {
         return EXIT_INVALID;
     }
     let wait = Duration::from_secs_f64(a.wait);
-    let opts = PeerOptions {
-        connect: a.connect.clone(),
-        listen: Vec::new(),
-        config_file: a.zenoh_config.clone(),
-        prefix: a.prefix.trim_end_matches('/').to_owned(),
-        connect_timeout: wait,
-        request_timeout: wait,
+    let fleet = Session {
+        connect: &a.connect,
+        listen: &[],
+        config: a.zenoh_config.as_ref(),
+        prefix: &a.prefix,
         mode: Some(a.zenoh_mode),
     };
+
     let Some(rt) = runtime() else {
         return EXIT_NOT_SUCCESS;
     };
     rt.block_on(async {
-        let session = match peer::open(&opts).await {
+        let (session, opts) = match fleet.open(("wait", a.wait), ("wait", a.wait)).await {
             Ok(s) => s,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return match e {
-                    PeerError::Config(_) => EXIT_INVALID,
-                    _ => EXIT_UNREACHABLE,
-                };
-            }
+            Err(code) => return code,
         };
         let fleet = match Fleet::watch(&session, &opts.prefix, wait).await {
             Ok(f) => f,

@@ -336,7 +336,7 @@ fn fit_detector(a: &FitArgs) -> u8 {
                 eprintln!("error: --encoder: the dataset has no camera");
                 return EXIT_INVALID;
             }
-            match crate::signal::encoder::Encoder::from_checkpoint(path) {
+            match crate::signal::detector::Encoder::from_checkpoint(path) {
                 Ok(enc) => Examples::with_encoder(std::sync::Arc::new(enc), cameras, state_dim),
                 Err(e) => {
                     eprintln!("error: --encoder: {e}");

@@ -4,12 +4,14 @@
 //! README: 0 success, 1 the task ran but did not succeed, 2 invalid input, 3 a peer could not
 //! be reached, 130 interrupted by SIGINT, 143 by SIGTERM. Library errors are rendered here and nowhere else.
 
+mod args;
 mod bench;
 mod bench_fleet;
 mod ctl;
 mod display;
 mod fleet;
 mod head;
+mod launch;
 mod progress;
 mod resume;
 mod run;

@@ -10,7 +10,8 @@ use crate::exec::Replay;
 use crate::sim::{Pace, SimConfig};
 use crate::trace::{Resumed, RunOutcome};
 
-use super::run::*;
+use super::args::*;
+use super::launch::*;
 
 #[derive(Debug, clap::Args)]
 pub struct ResumeArgs {
@@ -152,8 +153,8 @@ pub fn resume(a: ResumeArgs) -> u8 {
         control_hz: 50.0,
         // On the earlier run's clock.
         clock: match clock.as_deref() {
-            Some("steps") => super::run::RunClock::Steps,
-            _ => super::run::RunClock::Wall,
+            Some("steps") => super::args::RunClock::Steps,
+            _ => super::args::RunClock::Wall,
         },
         record: None,
         console: a.console.get(),

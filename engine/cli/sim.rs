@@ -12,7 +12,8 @@ use crate::sim::{Pace, Sim, SimConfig};
 use crate::trace::Tracer;
 use crate::transport::sim_peer as sim_serve;
 
-use super::run::*;
+use super::args::*;
+use super::launch::*;
 
 #[derive(Debug, clap::Args)]
 pub struct ServeArgs {
@@ -137,7 +138,7 @@ pub fn record(a: RecordArgs) -> u8 {
     }
     let output = a.output.expect("clap requires --output without --lerobot");
     let data =
-        match runtime(false).map(|rt| rt.block_on(crate::sim::record(&graph, cfg, a.episodes))) {
+        match runtime(false).map(|rt| rt.block_on(crate::study::record(&graph, cfg, a.episodes))) {
             Ok(Ok(d)) => d,
             Ok(Err(e)) => {
                 eprintln!("error: {e}");

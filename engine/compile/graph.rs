@@ -1,7 +1,147 @@
-//! What the executor and the renderers ask of a compiled graph: stages by id, edges in the
-//! order they are tried, the next node for an ended stage, names.
+//! The compiled graph: its nodes, edges, regions and clusters, the robot model, and
+//! what the executor and the renderers ask of it (stages by id, edges in the order they are
+//! tried, the next node for an ended stage, names), and [`TaskGraph::validate`].
 
-use super::*;
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use petgraph::Direction;
+use petgraph::graph::{DiGraph, EdgeIndex, NodeIndex};
+use petgraph::visit::{Dfs, EdgeRef, Reversed};
+
+use super::error::CompileError;
+use super::guard::{self, Guard, GuardContext};
+use super::stage::Stage;
+
+#[derive(Debug, Clone)]
+pub enum Node {
+    Start,
+    Stage(Box<Stage>),
+    /// A point the run passes through without running anything (a group's entry, exit or
+    /// selection, a recovery's way in): its edges are tried at once, on the context of the
+    /// stage that ended last.
+    Junction(Junction),
+    End,
+    /// Reached by a `goto: abort` rule: the run ends aborted.
+    Abort,
+    /// A parallel region starts here: every branch at once ([`TaskGraph::regions`]).
+    Fork(usize),
+    /// Where a region's branches end; its edges are tried once the region is done, on the
+    /// region's outcome.
+    Join(usize),
+}
+
+/// A parallel region: its fork and join nodes and its branches.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// The region's path (`parallel`, `pack/parallel`).
+    pub id: String,
+    pub fork: NodeIndex,
+    pub join: NodeIndex,
+    pub branches: Vec<Branch>,
+    /// Branches that must complete for the region to succeed.
+    pub needed: usize,
+    pub join_rule: crate::spec::Join,
+    pub on_failure: crate::spec::BranchFailure,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Branch {
+    /// Named after the arms its stages use, in order of first use: `left`, `right+wrist`.
+    pub name: String,
+    pub entry: NodeIndex,
+    /// The action dimensions its stages own, ascending: no other branch's stages touch them.
+    pub dims: Vec<usize>,
+    /// Its stages, in order.
+    pub stages: Vec<NodeIndex>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Junction {
+    /// `sweets:select`: the instance path and the junction's role.
+    pub id: String,
+}
+
+/// A decision consulted when choosing an edge.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Consulted {
+    pub explained: guard::Explained,
+    pub held: bool,
+    /// Held, but its bound was used up.
+    pub exhausted: bool,
+    /// Where it leads, when taken.
+    pub to: Option<String>,
+}
+
+/// A group or a recovery, for drawing: the nodes inside it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cluster {
+    pub path: String,
+    pub label: String,
+    pub recovery: bool,
+    pub nodes: Vec<NodeIndex>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Edge {
+    pub guard: Arc<dyn Guard>,
+    /// Lower fires first.
+    pub priority: i32,
+}
+
+/// An arm of the robot model, with limits as `f32` like the actions it bounds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Arm {
+    pub name: String,
+    pub joints: Vec<usize>,
+    pub gripper: Option<usize>,
+    pub limits: Vec<[f32; 2]>,
+    /// Largest change per control step of each joint, if limited.
+    pub max_step: Option<f32>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotModel {
+    pub name: Option<String>,
+    pub dof: usize,
+    pub arms: Vec<Arm>,
+    pub home: Vec<f32>,
+    /// The names of the state values it reports (`robot.state`), if the file gives them.
+    pub state_names: Vec<String>,
+    /// Where the safety rules measure from (`robot.step_from`).
+    pub step_from: crate::spec::StepFrom,
+}
+
+/// What the robot does after the task's last stage (`end:`), in place of that stage's home.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Finish {
+    /// It goes home, as after every stage.
+    #[default]
+    Home,
+    /// It stops where the last stage left it.
+    Stay,
+    /// It goes to this pose, as it goes home.
+    Pose(Vec<f32>),
+}
+
+#[derive(Debug, Clone)]
+pub struct TaskGraph {
+    pub task: String,
+    pub robot: RobotModel,
+    pub graph: DiGraph<Node, Edge>,
+    pub start: NodeIndex,
+    pub end: NodeIndex,
+    /// Stage nodes in execution order (a recovery's after its main part).
+    pub stages: Vec<NodeIndex>,
+    pub(super) by_id: HashMap<String, NodeIndex>,
+    /// Groups and recoveries, innermost first.
+    pub clusters: Vec<Cluster>,
+    /// Parallel regions, by the index in their `Fork`/`Join` nodes.
+    pub regions: Vec<Region>,
+    /// What the robot does after the last stage: the motion of the walk's last `leave`.
+    pub finish: Finish,
+}
 
 impl TaskGraph {
     pub fn stage(&self, n: NodeIndex) -> Option<&Stage> {

@@ -11,7 +11,7 @@ use std::time::Duration;
 use petgraph::graph::NodeIndex;
 use serde_json::{Value, json};
 
-use super::Stage;
+use super::stage::Stage;
 use crate::spec::{Cond, OutcomeName};
 
 /// How a stage ended.

@@ -8,7 +8,8 @@
 use petgraph::graph::NodeIndex;
 use petgraph::visit::EdgeRef;
 
-use super::{Cluster, EdgeStyle, Node, TaskGraph};
+use super::graph::{Cluster, Node, TaskGraph};
+use super::guard::EdgeStyle;
 
 fn dot_escape(s: &str) -> String {
     s.replace('\\', "\\\\").replace('"', "\\\"")
@@ -68,6 +69,54 @@ fn cluster_tree(g: &TaskGraph) -> (Vec<Vec<usize>>, Vec<usize>, Vec<Option<usize
     (kids, roots, home)
 }
 
+/// How a format draws a node's line and opens and closes a cluster.
+struct Style<'a> {
+    node: &'a dyn Fn(NodeIndex) -> String,
+    /// The cluster's opening lines, from the cluster, its index and its indent.
+    open: &'a dyn Fn(&Cluster, usize, &str) -> String,
+    close: &'a str,
+}
+
+/// The nodes, each in its innermost cluster, the clusters nested as in the task file: first
+/// the nodes in no cluster, then each cluster opened, its own nodes, the clusters inside it,
+/// and its close. Both formats draw so.
+fn nodes_and_clusters(g: &TaskGraph, out: &mut String, style: &Style<'_>) {
+    let (kids, roots, home) = cluster_tree(g);
+    for n in g.graph.node_indices() {
+        if home[n.index()].is_none() {
+            out.push_str("  ");
+            out.push_str(&(style.node)(n));
+        }
+    }
+    for &c in &roots {
+        cluster(g, style, (&kids, &home), c, 1, out);
+    }
+}
+
+/// Cluster `c` at `depth`, with the clusters inside it.
+fn cluster(
+    g: &TaskGraph,
+    style: &Style<'_>,
+    tree: (&[Vec<usize>], &[Option<usize>]),
+    c: usize,
+    depth: usize,
+    out: &mut String,
+) {
+    let (kids, home) = tree;
+    let pad = "  ".repeat(depth);
+    let cl = &g.clusters[c];
+    out.push_str(&(style.open)(cl, c, &pad));
+    for n in &cl.nodes {
+        if home[n.index()] == Some(c) {
+            out.push_str(&format!("{pad}  {}", (style.node)(*n)));
+        }
+    }
+    for &k in &kids[c] {
+        cluster(g, style, tree, k, depth + 1, out);
+    }
+    out.push_str(&format!("{pad}{}\n", style.close));
+}
+
 fn dot_node(g: &TaskGraph, n: NodeIndex) -> String {
     let (id, label) = node_label(&g.graph[n]);
     let shape = match g.graph[n] {
@@ -97,43 +146,23 @@ pub fn dot(g: &TaskGraph) -> String {
     let mut out = format!("digraph \"{}\" {{\n", dot_escape(&g.task));
     out.push_str("  rankdir=LR;\n  node [shape=box, style=rounded, fontname=\"Helvetica\"];\n");
     out.push_str("  edge [fontname=\"Helvetica\", fontsize=10];\n");
-    let (kids, roots, home) = cluster_tree(g);
-    for n in g.graph.node_indices() {
-        if home[n.index()].is_none() {
-            out.push_str("  ");
-            out.push_str(&dot_node(g, n));
-        }
-    }
-    fn cluster(
-        g: &TaskGraph,
-        c: usize,
-        kids: &[Vec<usize>],
-        home: &[Option<usize>],
-        depth: usize,
-        out: &mut String,
-    ) {
-        let pad = "  ".repeat(depth);
-        let cl: &Cluster = &g.clusters[c];
-        out.push_str(&format!(
-            "{pad}subgraph \"cluster_{}\" {{\n{pad}  label=\"{}\"; style={}; color=\"{}\";\n",
-            dot_escape(&cl.path),
-            dot_escape(&cl.label),
-            if cl.recovery { "dashed" } else { "rounded" },
-            if cl.recovery { "darkorange" } else { "gray50" },
-        ));
-        for n in &cl.nodes {
-            if home[n.index()] == Some(c) {
-                out.push_str(&format!("{pad}  {}", dot_node(g, *n)));
-            }
-        }
-        for &k in &kids[c] {
-            cluster(g, k, kids, home, depth + 1, out);
-        }
-        out.push_str(&format!("{pad}}}\n"));
-    }
-    for &c in &roots {
-        cluster(g, c, &kids, &home, 1, &mut out);
-    }
+    nodes_and_clusters(
+        g,
+        &mut out,
+        &Style {
+            node: &|n| dot_node(g, n),
+            open: &|cl, _, pad| {
+                format!(
+                    "{pad}subgraph \"cluster_{}\" {{\n{pad}  label=\"{}\"; style={}; color=\"{}\";\n",
+                    dot_escape(&cl.path),
+                    dot_escape(&cl.label),
+                    if cl.recovery { "dashed" } else { "rounded" },
+                    if cl.recovery { "darkorange" } else { "gray50" },
+                )
+            },
+            close: "}",
+        },
+    );
     for n in g.graph.node_indices() {
         for (_, to, e) in g.edges_in_order(n) {
             let style = match e.guard.style() {
@@ -184,39 +213,15 @@ fn mermaid_node(g: &TaskGraph, n: NodeIndex) -> String {
 
 pub fn mermaid(g: &TaskGraph) -> String {
     let mut out = String::from("flowchart LR\n");
-    let (kids, roots, home) = cluster_tree(g);
-    for n in g.graph.node_indices() {
-        if home[n.index()].is_none() {
-            out.push_str(&format!("  {}\n", mermaid_node(g, n)));
-        }
-    }
-    fn cluster(
-        g: &TaskGraph,
-        c: usize,
-        kids: &[Vec<usize>],
-        home: &[Option<usize>],
-        depth: usize,
-        out: &mut String,
-    ) {
-        let pad = "  ".repeat(depth);
-        let cl = &g.clusters[c];
-        out.push_str(&format!(
-            "{pad}subgraph c{c}[\"{}\"]\n",
-            mermaid_escape(&cl.label)
-        ));
-        for n in &cl.nodes {
-            if home[n.index()] == Some(c) {
-                out.push_str(&format!("{pad}  {}\n", mermaid_node(g, *n)));
-            }
-        }
-        for &k in &kids[c] {
-            cluster(g, k, kids, home, depth + 1, out);
-        }
-        out.push_str(&format!("{pad}end\n"));
-    }
-    for &c in &roots {
-        cluster(g, c, &kids, &home, 1, &mut out);
-    }
+    nodes_and_clusters(
+        g,
+        &mut out,
+        &Style {
+            node: &|n| format!("{}\n", mermaid_node(g, n)),
+            open: &|cl, c, pad| format!("{pad}subgraph c{c}[\"{}\"]\n", mermaid_escape(&cl.label)),
+            close: "end",
+        },
+    );
     for e in g.graph.edge_references() {
         let label = e.weight().guard.label();
         let line = match e.weight().guard.style() {

@@ -1,5 +1,8 @@
 //! The compiler's unit tests: graphs of small task files.
 
+use std::sync::Arc;
+use std::time::Duration;
+
 use super::*;
 use crate::spec::load_bytes;
 

@@ -239,21 +239,7 @@ impl<R: Robot> Robot for Tap<R> {
         Ok(obs)
     }
 
-    async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
-        self.inner.execute(actions, dof).await
-    }
-
-    async fn stop(&mut self) -> Result<(), RobotError> {
-        self.inner.stop().await
-    }
-
-    async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
-        self.inner.home(pose).await
-    }
-
-    async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
-        self.inner.home_dims(pose, dims).await
-    }
+    crate::exec::forward_robot!(inner: execute, stop, home, home_dims);
 
     fn split(&self) -> Option<Self> {
         Some(Tap {
@@ -262,18 +248,7 @@ impl<R: Robot> Robot for Tap<R> {
         })
     }
 
-    fn records_frames(&self) -> bool {
-        self.inner.records_frames()
-    }
-
-    async fn execute_recorded(
-        &mut self,
-        actions: &[f32],
-        dof: usize,
-        recording: crate::exec::Recording<'_>,
-    ) -> Result<Vec<crate::exec::Frame>, RobotError> {
-        self.inner.execute_recorded(actions, dof, recording).await
-    }
+    crate::exec::forward_robot!(inner: records_frames, execute_recorded);
 }
 
 /// With a token, every request must carry it.

@@ -324,3 +324,59 @@ pub struct RunResult {
     pub completed: usize,
     pub inferences: u64,
 }
+
+/// The [`Robot`] methods an adapter hands on to the robot in its field `inner` unchanged, one
+/// line in its `impl Robot` instead of a method each: `forward_robot!(inner: stop, home)`.
+/// With `through via.f`, each call goes through `self.via.f(future)` (virtual-time steps) and
+/// `records_frames`, which makes no request, is named apart.
+macro_rules! forward_robot {
+    ($inner:ident through $via:ident . $f:ident: $($method:ident),+ $(,)?) => {
+        $($crate::exec::forward_robot!(@one $inner [$via $f] $method);)+
+    };
+    ($inner:ident: $($method:ident),+ $(,)?) => {
+        $($crate::exec::forward_robot!(@one $inner [] $method);)+
+    };
+    (@call [$via:ident $f:ident] $self:ident $call:expr) => { $self.$via.$f($call).await };
+    (@call [] $self:ident $call:expr) => { $call.await };
+    (@one $inner:ident $via:tt observe) => {
+        async fn observe(&mut self) -> Result<$crate::exec::Observation, $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.observe())
+        }
+    };
+    (@one $inner:ident $via:tt execute) => {
+        async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.execute(actions, dof))
+        }
+    };
+    (@one $inner:ident $via:tt stop) => {
+        async fn stop(&mut self) -> Result<(), $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.stop())
+        }
+    };
+    (@one $inner:ident $via:tt home) => {
+        async fn home(&mut self, pose: &[f32]) -> Result<(), $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.home(pose))
+        }
+    };
+    (@one $inner:ident $via:tt home_dims) => {
+        async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.home_dims(pose, dims))
+        }
+    };
+    (@one $inner:ident [] records_frames) => {
+        fn records_frames(&self) -> bool {
+            self.$inner.records_frames()
+        }
+    };
+    (@one $inner:ident $via:tt execute_recorded) => {
+        async fn execute_recorded(
+            &mut self,
+            actions: &[f32],
+            dof: usize,
+            recording: $crate::exec::Recording<'_>,
+        ) -> Result<Vec<$crate::exec::Frame>, $crate::exec::RobotError> {
+            $crate::exec::forward_robot!(@call $via self self.$inner.execute_recorded(actions, dof, recording))
+        }
+    };
+}
+pub(crate) use forward_robot;

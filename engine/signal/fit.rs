@@ -21,10 +21,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::detector::{
-    Combine, Config, Detector, DetectorError, ImageRef, Layout, Net, downscale, image_tensor,
-    state_tensor,
+    Combine, Config, Detector, DetectorError, Encoder, ImageRef, Layout, Net, downscale,
+    image_tensor, state_tensor,
 };
-use super::encoder::Encoder;
 use crate::signal::head::fit::Metrics;
 use crate::stats::{entropy, ks_statistic};
 

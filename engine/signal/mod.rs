@@ -13,7 +13,6 @@
 //! gates (it needs nothing from the VLA).
 
 pub mod detector;
-pub mod encoder;
 pub mod fit;
 pub mod head;
 

@@ -1,7 +1,11 @@
 //! The simulator's clock: virtual time that jumps only when nothing else can happen at this
 //! instant, or paced by the wall clock beside a real peer (see the module docs above).
 
-use super::*;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use crate::exec::Clock;
 
 /// How fast the simulator runs beside a real peer (a VLA server, a robot driver, an engine).
 #[derive(Debug, Clone, Copy, PartialEq)]

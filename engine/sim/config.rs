@@ -1,7 +1,9 @@
 //! The simulator's settings (`SimConfig`, the `--sim-*` flags), its `p` presets, image
 //! sizes and layouts.
 
-use super::*;
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
 
 /// The three ALOHA cameras, in openpi's names.
 pub const CAMERAS: [&str; 3] = ["cam_high", "cam_left_wrist", "cam_right_wrist"];

@@ -1,7 +1,13 @@
 //! The simulated robot: actions advance the world and its clock; homing releases the items
 //! of the arms it covers.
 
-use super::*;
+use std::time::Duration;
+
+use crate::exec::{Image, Observation, Robot, RobotError};
+
+use super::clock::*;
+use super::config::*;
+use super::world::*;
 
 /// The simulated robot.
 #[derive(Clone)]

@@ -23,7 +23,12 @@
 //! do at that instant, not as much as the wall clock let through before the answer came: the
 //! order of the requests, and of the events, is then the same in every run.
 
-use super::*;
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::exec::{Clock, Observation, Reply, Robot, RobotError, Vla, VlaError};
+
+use super::clock::*;
 use crate::exec::{Frame, Recording};
 
 /// The virtual time of one run on `--clock steps` and its one lane to the peers: every
@@ -99,9 +104,8 @@ impl<R: Robot> Stepped<R> {
 }
 
 impl<R: Robot> Robot for Stepped<R> {
-    async fn observe(&mut self) -> Result<Observation, RobotError> {
-        self.steps.request(self.inner.observe()).await
-    }
+    crate::exec::forward_robot!(inner through steps.request: observe, stop, home, home_dims);
+    crate::exec::forward_robot!(inner: records_frames);
 
     async fn execute(&mut self, actions: &[f32], dof: usize) -> Result<(), RobotError> {
         let res = self.steps.request(self.inner.execute(actions, dof)).await;
@@ -109,22 +113,6 @@ impl<R: Robot> Robot for Stepped<R> {
             self.moved(actions.len() / dof.max(1));
         }
         res
-    }
-
-    async fn stop(&mut self) -> Result<(), RobotError> {
-        self.steps.request(self.inner.stop()).await
-    }
-
-    async fn home(&mut self, pose: &[f32]) -> Result<(), RobotError> {
-        self.steps.request(self.inner.home(pose)).await
-    }
-
-    async fn home_dims(&mut self, pose: &[f32], dims: &[usize]) -> Result<(), RobotError> {
-        self.steps.request(self.inner.home_dims(pose, dims)).await
-    }
-
-    fn records_frames(&self) -> bool {
-        self.inner.records_frames()
     }
 
     async fn execute_recorded(

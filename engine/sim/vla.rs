@@ -1,7 +1,13 @@
 //! The simulated VLA: `p` from each item's progress and the configured model of it, chunks
 //! towards the item, ground truth in `reply.sim`.
 
-use super::*;
+use std::time::Duration;
+
+use rand::Rng;
+
+use crate::exec::{Clock, Observation, Reply, Vla, VlaError};
+
+use super::world::*;
 
 /// The simulated VLA.
 #[derive(Clone)]

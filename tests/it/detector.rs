@@ -581,7 +581,7 @@ fn check_reports_detectors_that_cannot_serve_a_stage_at_the_line_naming_them() {
 
 #[test]
 fn a_detector_over_a_frozen_siglip_encoder_loads_fits_and_gates() {
-    use seqrun::signal::encoder;
+    use seqrun::signal::detector::encoder;
     let (dir, _) = fitted();
     let tmp = tempfile::tempdir().unwrap();
     // A tiny randomly initialised SigLIP vision tower, as Hugging Face lays a checkpoint out.

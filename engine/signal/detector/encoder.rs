@@ -22,7 +22,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_transformers::models::siglip;
 use serde::{Deserialize, Serialize};
 
-use super::detector::DetectorError;
+use super::error::DetectorError;
 
 /// The encoder kinds a detector may hold.
 pub const SIGLIP: &str = "siglip";
