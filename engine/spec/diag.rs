@@ -31,16 +31,6 @@ impl Span {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct At(pub Span, pub Option<Span>);
 
-impl At {
-    /// Where `node` is, as diagnostics report it.
-    pub fn of(node: &super::yaml::Node) -> At {
-        match node.via {
-            Some(alias) if alias != node.span => At(alias, Some(node.span)),
-            _ => At(node.span, None),
-        }
-    }
-}
-
 impl PartialEq for At {
     fn eq(&self, _: &At) -> bool {
         true

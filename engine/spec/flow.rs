@@ -77,12 +77,14 @@ pub struct Plan<'a> {
 impl<'a> Plan<'a> {
     pub fn new(items: &'a [Item]) -> Plan<'a> {
         let mut plan = Plan {
-            insts: Vec::new(),
+            // At least one instance per item (more for repeats and what is nested).
+            insts: Vec::with_capacity(items.len()),
             roots: Vec::new(),
             by_id: Default::default(),
         };
         let mut pos = 0;
         plan.roots = plan.walk(items, None, "", &mut pos, None, None, false, None);
+        plan.insts.shrink_to_fit();
         for (i, inst) in plan.insts.iter().enumerate() {
             plan.by_id.entry(inst.item.id()).or_default().push(i);
         }
@@ -603,6 +605,10 @@ fn same_id(items: &[Item], id: &str) -> Vec<Span> {
             for b in &p.parallel.branches {
                 out.extend(same_id(b, id));
             }
+        }
+        // A recovery inside the recovery runs in its place too.
+        if let Some(r) = i.recover() {
+            out.extend(same_id(&r.with, id));
         }
     }
     out

@@ -341,54 +341,6 @@ pub enum BranchFailure {
     Continue,
 }
 
-/// The stage settings a group's `defaults` may set; each one falls back outwards.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Settings {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0, max = 1.0))]
-    pub threshold: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 1, max = 100))]
-    pub debounce: Option<u32>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0))]
-    pub min_stage_time_s: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.001))]
-    pub timeout_s: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 1, max = 10000))]
-    pub actions_per_chunk: Option<u32>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub inference: Option<Inference>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub on_timeout: Option<Policy>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub on_failure: Option<Policy>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub faults: Option<Faults>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub head: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub detector: Option<String>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub completion: Option<Completion>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gate: Option<GateSpec>,
-    /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
-    /// for the operator's `confirm` (go on) or `reject` (the stage again).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub confirm: Option<ConfirmBy>,
-    /// Seconds a confirmation waits for the operator [default: 60].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schemars(range(min = 0.0))]
-    pub confirm_timeout_s: Option<f64>,
-    /// What a confirmation does when no operator answers in time [default: abort].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub if_no_operator: Option<IfNoOperator>,
-}
-
 fn default_version() -> u32 {
     FORMAT_VERSION
 }
@@ -514,30 +466,22 @@ pub mod fields {
         "subtasks",
         "end",
     ];
-    /// The stage settings' names (`Settings`), between a list's own fields before and after.
-    macro_rules! with_settings {
-        ($($before:literal),*; $($after:literal),*) => {
-            &[
-                $($before,)*
-                "threshold",
-                "debounce",
-                "min_stage_time_s",
-                "timeout_s",
-                "actions_per_chunk",
-                "inference",
-                "on_timeout",
-                "on_failure",
-                "faults",
-                "head",
-                "detector",
-                "completion",
-                "gate",
-                "confirm",
-                "confirm_timeout_s",
-                "if_no_operator",
-                $($after,)*
-            ]
-        };
+    /// `parts`, one after the other (a const: the lists below are read where the converter
+    /// checks a mapping's fields).
+    const fn concat<const N: usize>(parts: &[&[&'static str]]) -> [&'static str; N] {
+        let mut out = [""; N];
+        let (mut k, mut p) = (0, 0);
+        while p < parts.len() {
+            let mut i = 0;
+            while i < parts[p].len() {
+                out[k] = parts[p][i];
+                k += 1;
+                i += 1;
+            }
+            p += 1;
+        }
+        assert!(k == N, "the parts fill the list");
+        out
     }
     pub const DEFAULTS: &[&str] = SETTINGS;
     pub const ROBOT: &[&str] = &[
@@ -553,15 +497,20 @@ pub mod fields {
     ];
     pub const END_POSE: &[&str] = &["pose"];
     pub const ARM: &[&str] = &["joints", "gripper", "limits", "max_step"];
+    const SUBTASK_OWN: [&[&str]; 2] = [
+        &["id", "prompt", "arm", "repeat"],
+        &["outputs", "next", "recover"],
+    ];
+    /// A subtask's own fields around the stage settings.
     pub const SUBTASK: &[&str] =
-        with_settings!("id", "prompt", "arm", "repeat"; "outputs", "next", "recover");
+        &concat::<{ 7 + SETTINGS.len() }>(&[SUBTASK_OWN[0], SETTINGS, SUBTASK_OWN[1]]);
     pub const PARALLEL: &[&str] = &["parallel"];
     pub const REGION: &[&str] = &["id", "branches", "join", "on_failure"];
     pub const JOIN: &[&str] = &["at_least"];
     pub const GROUP: &[&str] = &[
         "group", "defaults", "repeat", "order", "select", "next", "recover", "subtasks",
     ];
-    pub const SETTINGS: &[&str] = with_settings!(;);
+    pub const SETTINGS: &[&str] = super::Settings::NAMES;
     pub const COMPLETION: &[&str] = &["budget_s"];
     pub const GATE: &[&str] = &[
         "kind", "early", "horizon", "progress", "done", "onset", "parts",
@@ -663,6 +612,7 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
     let (text, diagnostics, task, files) = match std::str::from_utf8(bytes) {
         Ok(text) => {
             let (task, diags, files) = convert::convert(text);
+            release_freed(text.len());
             (Arc::<str>::from(text), diags, task, files)
         }
         Err(e) => {
@@ -693,6 +643,21 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
             diagnostics,
         })),
     }
+}
+
+/// Hands the memory of a large file's YAML tree, just dropped, back to the system, so that
+/// what is built next (the graph) does not stack on top of it: glibc keeps the freed small
+/// blocks of the tree otherwise (a 100,000-stage file's check then holds about a tenth more).
+fn release_freed(text_len: usize) {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if text_len > 1 << 20 {
+        // SAFETY: malloc_trim only gives free memory back; no live allocation is touched.
+        unsafe {
+            libc::malloc_trim(0);
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = text_len;
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {

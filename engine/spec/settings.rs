@@ -3,74 +3,135 @@
 
 use super::*;
 
-/// Stage settings. Each can be overridden per subtask.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Defaults {
+/// The stage settings, declared once (`stage_settings!` below): the list makes [`Defaults`]
+/// (the task's `defaults`, each setting with its value where the file leaves it unset, or
+/// none), [`Settings`] (a group's `defaults` and a subtask's own, each optional, falling back
+/// outwards), [`Settings::NAMES`] (the field names the converter accepts) and
+/// [`Defaults::with`]. A setting written `name: T = value` is a `T` in [`Defaults`]; one
+/// written `name: T` an `Option<T>` there.
+macro_rules! stage_settings {
+    // Each setting in turn, its fields added to both structs' and the functions' lists.
+    (@next [$($d:tt)*] [$($s:tt)*] [$($def:tt)*] [$($with:tt)*] [$($names:tt)*]
+        $(#[doc = $doc:literal])*
+        $(#[schemars($($schema:tt)*)])?
+        $name:ident: $ty:ty = $default:expr;
+        $($rest:tt)*
+    ) => {
+        stage_settings!(@next
+            [$($d)* $(#[doc = $doc])* $(#[schemars($($schema)*)])? pub $name: $ty,]
+            [$($s)* $(#[doc = $doc])* $(#[schemars($($schema)*)])?
+                #[serde(default, skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>,]
+            [$($def)* $name: $default,]
+            [$($with)* ($name unwrap_or)]
+            [$($names)* stringify!($name),]
+            $($rest)*
+        );
+    };
+    (@next [$($d:tt)*] [$($s:tt)*] [$($def:tt)*] [$($with:tt)*] [$($names:tt)*]
+        $(#[doc = $doc:literal])*
+        $(#[schemars($($schema:tt)*)])?
+        $name:ident: $ty:ty;
+        $($rest:tt)*
+    ) => {
+        stage_settings!(@next
+            [$($d)* $(#[doc = $doc])* $(#[schemars($($schema)*)])?
+                #[serde(skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>,]
+            [$($s)* $(#[doc = $doc])* $(#[schemars($($schema)*)])?
+                #[serde(default, skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>,]
+            [$($def)* $name: None,]
+            [$($with)* ($name or)]
+            [$($names)* stringify!($name),]
+            $($rest)*
+        );
+    };
+    (@next [$($d:tt)*] [$($s:tt)*] [$($def:tt)*] [$(($with:ident $how:ident))*] [$($names:tt)*]) => {
+        /// Stage settings. Each can be overridden per subtask.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+        // A setting the file leaves out has its value of `Defaults::default()`.
+        #[serde(default, deny_unknown_fields)]
+        pub struct Defaults {
+            $($d)*
+        }
+
+        /// The stage settings a group's `defaults` may set; each one falls back outwards.
+        #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+        #[serde(deny_unknown_fields)]
+        pub struct Settings {
+            $($s)*
+        }
+
+        impl Settings {
+            /// The settings' field names, in order.
+            pub const NAMES: &[&str] = &[$($names)*];
+        }
+
+        impl Default for Defaults {
+            fn default() -> Self {
+                Defaults { $($def)* }
+            }
+        }
+
+        impl Defaults {
+            /// These defaults with each setting `over` sets in its place.
+            pub fn with(self, over: Settings) -> Defaults {
+                Defaults { $($with: over.$with.$how(self.$with),)* }
+            }
+        }
+    };
+    ($($settings:tt)*) => {
+        stage_settings!(@next [] [] [] [] [] $($settings)*);
+    };
+}
+
+stage_settings! {
     /// Completion threshold τ: the stage is complete when the VLA's `p` falls below it.
-    #[serde(default = "default_threshold")]
     #[schemars(range(min = 0.0, max = 1.0))]
-    pub threshold: f64,
+    threshold: f64 = 0.2;
     /// Inferences in a row with `p < threshold` needed to complete a stage (1: the first one).
-    #[serde(default = "one")]
     #[schemars(range(min = 1, max = 100))]
-    pub debounce: u32,
+    debounce: u32 = 1;
     /// Seconds a stage runs before the completion gate may fire.
-    #[serde(default)]
     #[schemars(range(min = 0.0))]
-    pub min_stage_time_s: f64,
+    min_stage_time_s: f64 = 0.0;
     /// Seconds after which a stage times out.
-    #[serde(default = "default_timeout")]
     #[schemars(range(min = 0.001))]
-    pub timeout_s: f64,
+    timeout_s: f64 = 60.0;
     /// Actions of each returned chunk that are executed before the next inference.
-    #[serde(default = "default_actions")]
     #[schemars(range(min = 1, max = 10000))]
-    pub actions_per_chunk: u32,
+    actions_per_chunk: u32 = 25;
     /// How inference is scheduled: `synchronous` (infer, then execute the chunk's first
     /// `actions_per_chunk` actions) or `pipelined` (the next inference is already asked while
     /// the chunk executes, so `p` is checked several times per chunk).
-    #[serde(default)]
-    pub inference: Inference,
+    inference: Inference = Inference::default();
     /// What to do when a stage times out.
-    #[serde(default)]
-    pub on_timeout: Policy,
+    on_timeout: Policy = Policy::default();
     /// What to do when a stage fails (the VLA or the robot reports an error, or the VLA's faults
     /// reached their limit).
-    #[serde(default)]
-    pub on_failure: Policy,
+    on_failure: Policy = Policy::default();
     /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
-    #[serde(default)]
-    pub faults: Faults,
+    faults: Faults = Faults::default();
     /// A completion head (safetensors, `weight` [1024] and `bias`), relative to the task file:
     /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub head: Option<String>,
+    head: String;
     /// A completion detector (safetensors, `seqrun head fit --detector` writes one), relative
     /// to the task file: the engine computes `p` from each observation it sends the VLA (the
     /// cameras and the state), for VLAs whose replies carry no `p`; where a reply has one too,
     /// the detector gates and the reply's is kept.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub detector: Option<String>,
+    detector: String;
     /// How a stage completes when not by `p`: `{budget_s: S}` completes it after S seconds,
     /// whatever `p` says (naive chaining, the baseline of a VLA without a completion head).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub completion: Option<Completion>,
+    completion: Completion;
     /// How the completion gate weighs `p`: `{kind: threshold}` (the default: `threshold` and
     /// `debounce`) or `{kind: evidence, early: 0.001, progress: [...], done: [...]}`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gate: Option<GateSpec>,
+    gate: GateSpec;
     /// `confirm: operator`: at completion the robot stops and goes home, and the run waits
     /// for the operator's `confirm` (go on) or `reject` (the stage again).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub confirm: Option<ConfirmBy>,
+    confirm: ConfirmBy;
     /// Seconds a confirmation waits for the operator [default: 60].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schemars(range(min = 0.0))]
-    pub confirm_timeout_s: Option<f64>,
+    confirm_timeout_s: f64;
     /// What a confirmation does when no operator answers in time [default: abort].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub if_no_operator: Option<IfNoOperator>,
+    if_no_operator: IfNoOperator;
 }
 
 /// How a stage decides that it is complete from `p`: by `threshold` (the default: `p <
@@ -149,6 +210,10 @@ pub struct EvidenceGate {
     pub parts: Vec<Vec<f64>>,
 }
 
+pub(super) fn one() -> u32 {
+    1
+}
+
 pub(super) fn default_horizon() -> u32 {
     500
 }
@@ -210,45 +275,6 @@ impl Faults {
             backoff_s: self.backoff_s.or(other.backoff_s),
             backoff_max_s: self.backoff_max_s.or(other.backoff_max_s),
             on_limit: self.on_limit.or(other.on_limit),
-        }
-    }
-}
-
-pub(super) fn default_threshold() -> f64 {
-    0.2
-}
-
-pub(super) fn one() -> u32 {
-    1
-}
-
-pub(super) fn default_timeout() -> f64 {
-    60.0
-}
-
-pub(super) fn default_actions() -> u32 {
-    25
-}
-
-impl Default for Defaults {
-    fn default() -> Self {
-        Defaults {
-            threshold: default_threshold(),
-            debounce: 1,
-            min_stage_time_s: 0.0,
-            timeout_s: default_timeout(),
-            actions_per_chunk: default_actions(),
-            inference: Inference::default(),
-            on_timeout: Policy::default(),
-            on_failure: Policy::default(),
-            faults: Faults::default(),
-            head: None,
-            detector: None,
-            completion: None,
-            gate: None,
-            confirm: None,
-            confirm_timeout_s: None,
-            if_no_operator: None,
         }
     }
 }

@@ -9,10 +9,11 @@
 //! deep nesting and huge inputs therefore end in a located error, not in a hang or a crash.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use saphyr_parser::{Event, Parser, ScalarStyle};
 
-use super::diag::{Diagnostic, Span};
+use super::diag::{At, Diagnostic, Span};
 
 /// Deepest nesting a task file may have. Real task files are 5 levels deep.
 pub const MAX_DEPTH: usize = 64;
@@ -29,19 +30,35 @@ pub struct Node {
     pub span: Span,
     /// The alias that made this node a copy (the outermost, for a copy of a copy); its
     /// diagnostics are reported there, the anchor's text as a second label.
-    pub via: Option<Span>,
+    /// Boxed: nearly every node has none, and a box costs one word where a span costs two.
+    pub via: Option<Box<Span>>,
+}
+
+impl Node {
+    /// Where it is, as diagnostics report it: for a copy an alias made, the alias, and the
+    /// anchor's text beside it.
+    pub fn at(&self) -> At {
+        match self.via.as_deref() {
+            Some(&alias) if alias != self.span => At(alias, Some(self.span)),
+            _ => At(self.span, None),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum NodeKind {
     Scalar(Scalar),
-    Seq(Vec<Node>),
-    Map(Vec<(Node, Node)>),
+    // Boxed slices, not vectors: a large file's tree holds millions of nodes, and a box is
+    // two words and holds no spare room.
+    Seq(Box<[Node]>),
+    Map(Box<[(Node, Node)]>),
 }
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scalar {
-    pub text: String,
+    /// Shared: the same short text (a key such as `id`, a value such as `left`) is one
+    /// allocation however often the file writes it.
+    pub text: Arc<str>,
     /// Plain (unquoted, not a block scalar): only plain scalars resolve to numbers, booleans, null.
     pub plain: bool,
 }
@@ -61,7 +78,7 @@ impl Scalar {
         if !self.plain {
             return Value::Str(&self.text);
         }
-        let t = self.text.as_str();
+        let t = &*self.text;
         match t {
             "" | "~" | "null" | "Null" | "NULL" => return Value::Null,
             "true" | "True" | "TRUE" => return Value::Bool(true),
@@ -107,7 +124,7 @@ impl Node {
     fn mark_copied(&mut self, alias: Span) {
         let mut todo: Vec<&mut Node> = vec![self];
         while let Some(n) = todo.pop() {
-            n.via = Some(alias);
+            n.via = Some(Box::new(alias));
             match &mut n.kind {
                 NodeKind::Scalar(_) => {}
                 NodeKind::Seq(items) => todo.extend(items.iter_mut()),
@@ -179,7 +196,7 @@ impl Node {
 
 fn key_text(k: &Node) -> String {
     match &k.kind {
-        NodeKind::Scalar(s) => s.text.clone(),
+        NodeKind::Scalar(s) => s.text.to_string(),
         _ => String::from("<complex key>"),
     }
 }
@@ -217,15 +234,17 @@ impl<'a> LineIndex<'a> {
     }
 }
 
+/// A collection being read: its children are on the parser's one stack of nodes from `base`
+/// (a mapping's as key, value, key, value, ...), each collection allocated once, at its size,
+/// when it ends.
 enum Frame {
     Seq {
-        items: Vec<Node>,
+        base: usize,
         start: usize,
         anchor: usize,
     },
     Map {
-        entries: Vec<(Node, Node)>,
-        key: Option<Node>,
+        base: usize,
         start: usize,
         anchor: usize,
     },
@@ -268,6 +287,9 @@ fn parse_within(
     let index = LineIndex::new(text);
     let mut parser = Parser::new_from_str(text);
     let mut stack: Vec<Frame> = Vec::new();
+    // The children of the collections being read, innermost last.
+    let mut children: Vec<Node> = Vec::new();
+    let mut interned: std::collections::HashSet<Arc<str>> = std::collections::HashSet::new();
     let mut anchors: HashMap<usize, Anchored> = HashMap::new();
     let mut root: Option<Node> = None;
     let mut documents = 0usize;
@@ -341,9 +363,23 @@ fn parse_within(
                 if nodes > max_nodes {
                     return Err(too_large(span, max_nodes));
                 }
+                // A large file writes the same keys and short values thousands of times: one
+                // allocation each (a small allocation costs more than its bytes).
+                let text: Arc<str> = if text.len() <= 32 {
+                    match interned.get(&*text) {
+                        Some(t) => t.clone(),
+                        None => {
+                            let t: Arc<str> = Arc::from(&*text);
+                            interned.insert(t.clone());
+                            t
+                        }
+                    }
+                } else {
+                    Arc::from(&*text)
+                };
                 let node = Node {
                     kind: NodeKind::Scalar(Scalar {
-                        text: text.into_owned(),
+                        text,
                         plain: style == ScalarStyle::Plain,
                     }),
                     span,
@@ -361,14 +397,13 @@ fn parse_within(
                 }
                 stack.push(if matches!(event, Event::SequenceStart(..)) {
                     Frame::Seq {
-                        items: Vec::new(),
+                        base: children.len(),
                         start: span.start,
                         anchor,
                     }
                 } else {
                     Frame::Map {
-                        entries: Vec::new(),
-                        key: None,
+                        base: children.len(),
                         start: span.start,
                         anchor,
                     }
@@ -383,10 +418,11 @@ fn parse_within(
                 let count = counts.pop().unwrap_or(1);
                 match frame {
                     Frame::Seq {
-                        items,
+                        base,
                         start,
                         anchor,
                     } => {
+                        let items: Box<[Node]> = children.drain(base..).collect();
                         let end = items.last().map_or(span.end, |n| n.span.end.max(span.end));
                         let node = Node {
                             kind: NodeKind::Seq(items),
@@ -396,11 +432,17 @@ fn parse_within(
                         Some((node, anchor, count, height))
                     }
                     Frame::Map {
-                        entries,
+                        base,
                         start,
                         anchor,
-                        ..
                     } => {
+                        let mut kv = children.drain(base..);
+                        let mut entries = Vec::with_capacity(kv.len() / 2);
+                        while let (Some(k), Some(v)) = (kv.next(), kv.next()) {
+                            entries.push((k, v));
+                        }
+                        drop(kv);
+                        let entries = entries.into_boxed_slice();
                         let end = entries
                             .last()
                             .map_or(span.end, |(_, v)| v.span.end.max(span.end));
@@ -433,13 +475,9 @@ fn parse_within(
         if let Some(c) = counts.last_mut() {
             *c += count;
         }
-        match stack.last_mut() {
+        match stack.last() {
             None => root = Some(node),
-            Some(Frame::Seq { items, .. }) => items.push(node),
-            Some(Frame::Map { entries, key, .. }) => match key.take() {
-                None => *key = Some(node),
-                Some(k) => entries.push((k, node)),
-            },
+            Some(_) => children.push(node),
         }
     }
     Ok(root)

@@ -11,7 +11,7 @@ mod settings;
 
 use std::collections::{BTreeMap, HashMap};
 
-use super::diag::{At, Diagnostic, did_you_mean, line_col};
+use super::diag::{Diagnostic, did_you_mean, line_col};
 use super::yaml::{self, Node, NodeKind, Value};
 use super::{
     AllCond, AnyCond, ArmSpec, AttemptCond, BOTH, BranchFailure, Compare, Completion, Cond,
@@ -110,7 +110,7 @@ fn short_what(what: &str) -> &str {
 impl Cx<'_> {
     pub(crate) fn err(&mut self, code: &'static str, message: String, node: &Node, label: &str) {
         self.diags
-            .push(Diagnostic::at(code, message, At::of(node), label));
+            .push(Diagnostic::at(code, message, node.at(), label));
     }
 
     pub(crate) fn err_help(
@@ -122,7 +122,7 @@ impl Cx<'_> {
         help: String,
     ) {
         self.diags
-            .push(Diagnostic::at(code, message, At::of(node), label).with_help(help));
+            .push(Diagnostic::at(code, message, node.at(), label).with_help(help));
     }
 
     pub(crate) fn wrong_type(&mut self, node: &Node, field: &str, expected: &str) {
@@ -166,7 +166,7 @@ impl Cx<'_> {
                 );
                 continue;
             };
-            let name = s.text.as_str();
+            let name = &*s.text;
             if !allowed.contains(&name) {
                 let mut d = Diagnostic::new(
                     "unknown-field",
@@ -455,7 +455,7 @@ impl Cx<'_> {
             );
             return None;
         }
-        let mut out = Vec::new();
+        let mut out = Vec::with_capacity(items.len());
         let mut ok = true;
         let mut ids: HashMap<String, (usize, &'static str)> = HashMap::new();
         for item in items {
@@ -513,7 +513,7 @@ impl Cx<'_> {
 
     fn group(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Group> {
         let f = self.fields(node, "a group", fields::GROUP)?;
-        let id_at = At::of(f.get("group").unwrap_or(node));
+        let id_at = f.get("group").unwrap_or(node).at();
         let id = f
             .require(self, "group")
             .and_then(|n| self.stage_id(n, "group id"));
@@ -566,7 +566,7 @@ impl Cx<'_> {
         let outer = self.fields(node, "a parallel item", fields::PARALLEL)?;
         let body = outer.require(self, "parallel")?;
         let f = self.fields(body, "`parallel`", fields::REGION)?;
-        let id_at = At::of(f.get("id").unwrap_or(node));
+        let id_at = f.get("id").unwrap_or(node).at();
         let id = match f.get("id") {
             None => Some("parallel".to_owned()),
             Some(n) => self.stage_id(n, "region id"),
@@ -792,12 +792,12 @@ impl Cx<'_> {
 
     fn subtask(&mut self, node: &Node, arms: Option<&[String]>) -> Option<Subtask> {
         let f = self.fields(node, "a subtask", fields::SUBTASK)?;
-        let id_at = At::of(f.get("id").unwrap_or(node));
+        let id_at = f.get("id").unwrap_or(node).at();
         let id = f.require(self, "id").and_then(|n| self.stage_id(n, "id"));
         let prompt = f
             .require(self, "prompt")
             .and_then(|n| self.string(n, "prompt"));
-        let arm_at = At::of(f.get("arm").unwrap_or(node));
+        let arm_at = f.get("arm").unwrap_or(node).at();
         let arm = f.require(self, "arm").and_then(|n| {
             let arm = self.string(n, "arm")?;
             let arms = arms?;
@@ -881,7 +881,7 @@ fn or_list(words: &[&str]) -> String {
 
 fn has_key(node: &Node, key: &str) -> bool {
     matches!(&node.kind, NodeKind::Map(entries)
-        if entries.iter().any(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if s.text == key)))
+        if entries.iter().any(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if &*s.text == key)))
 }
 
 /// Most stages a task may expand to.
@@ -901,14 +901,14 @@ fn arm_names(robot: &Node) -> Option<Vec<String>> {
     };
     let (_, arms) = entries
         .iter()
-        .find(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if s.text == "arms"))?;
+        .find(|(k, _)| matches!(&k.kind, NodeKind::Scalar(s) if &*s.text == "arms"))?;
     let NodeKind::Map(arms) = &arms.kind else {
         return None;
     };
     Some(
         arms.iter()
             .filter_map(|(k, _)| match &k.kind {
-                NodeKind::Scalar(s) => Some(s.text.clone()),
+                NodeKind::Scalar(s) => Some(s.text.to_string()),
                 _ => None,
             })
             .collect(),
@@ -917,7 +917,7 @@ fn arm_names(robot: &Node) -> Option<Vec<String>> {
 
 fn id_text(subtask: &Node) -> Option<String> {
     match &id_node(subtask).kind {
-        NodeKind::Scalar(s) if !std::ptr::eq(id_node(subtask), subtask) => Some(s.text.clone()),
+        NodeKind::Scalar(s) if !std::ptr::eq(id_node(subtask), subtask) => Some(s.text.to_string()),
         _ => None,
     }
 }
@@ -928,13 +928,13 @@ fn id_node(subtask: &Node) -> &Node {
     if let NodeKind::Map(entries) = &subtask.kind {
         for (k, v) in entries {
             match &k.kind {
-                NodeKind::Scalar(s) if s.text == "id" => return v,
+                NodeKind::Scalar(s) if &*s.text == "id" => return v,
                 NodeKind::Scalar(s)
-                    if s.text == "group" && matches!(v.kind, NodeKind::Scalar(_)) =>
+                    if &*s.text == "group" && matches!(v.kind, NodeKind::Scalar(_)) =>
                 {
                     return v;
                 }
-                NodeKind::Scalar(s) if s.text == "parallel" => {
+                NodeKind::Scalar(s) if &*s.text == "parallel" => {
                     let id = id_node(v);
                     if !std::ptr::eq(id, v) {
                         return id;

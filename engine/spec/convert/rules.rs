@@ -11,7 +11,7 @@ impl Cx<'_> {
         words: &[(&str, T)],
     ) -> Option<T> {
         if let NodeKind::Scalar(s) = &node.kind {
-            if let Some((_, v)) = words.iter().find(|(w, _)| *w == s.text) {
+            if let Some((_, v)) = words.iter().find(|(w, _)| *w == &*s.text) {
                 return Some(*v);
             }
         }
@@ -40,7 +40,7 @@ impl Cx<'_> {
             return Some(Vec::new());
         };
         let items = self.seq(node, "next")?;
-        let mut out = Vec::new();
+        let mut out = Vec::with_capacity(items.len());
         let mut ok = true;
         for item in items {
             match self.rule(item) {
@@ -71,8 +71,8 @@ impl Cx<'_> {
             confirm: c.confirm?,
             confirm_timeout_s: c.timeout?,
             if_no_operator: c.if_no_operator?,
-            at: At::of(node),
-            goto_at: At::of(goto_node.unwrap_or(node)),
+            at: node.at(),
+            goto_at: goto_node.unwrap_or(node).at(),
         })
     }
 
@@ -201,7 +201,7 @@ impl Cx<'_> {
                     output: name,
                     above,
                     below,
-                    at: At::of(n),
+                    at: n.at(),
                 }))
             }
             kind @ ("all" | "any") => {
@@ -297,7 +297,7 @@ impl Cx<'_> {
             on: on?,
             retries: retries?,
             with: with?,
-            at: At::of(f.get("with").unwrap_or(node)),
+            at: f.get("with").unwrap_or(node).at(),
         }))
     }
 

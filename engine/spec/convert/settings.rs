@@ -22,7 +22,7 @@ impl Cx<'_> {
                     None
                 }
                 _ => {
-                    let found = s.text.as_str();
+                    let found = &*s.text;
                     let mut d = Diagnostic::new(
                         "unknown-policy",
                         format!(
@@ -69,8 +69,8 @@ impl Cx<'_> {
         let on_limit = match f.get("on_limit") {
             None => Some(None),
             Some(n) => match &n.kind {
-                NodeKind::Scalar(s) if s.text == "abort" => Some(Some(OnLimit::Abort)),
-                NodeKind::Scalar(s) if s.text == "hold" => Some(Some(OnLimit::Hold)),
+                NodeKind::Scalar(s) if &*s.text == "abort" => Some(Some(OnLimit::Abort)),
+                NodeKind::Scalar(s) if &*s.text == "hold" => Some(Some(OnLimit::Hold)),
                 _ => {
                     self.err_help(
                         "unknown-policy",
@@ -97,7 +97,7 @@ impl Cx<'_> {
         let confirm = match f.get("confirm") {
             None => Some(None),
             Some(n) => match &n.kind {
-                NodeKind::Scalar(s) if s.text == "operator" => Some(Some(ConfirmBy::Operator)),
+                NodeKind::Scalar(s) if &*s.text == "operator" => Some(Some(ConfirmBy::Operator)),
                 _ => {
                     let found = n.type_name();
                     self.err_help(
@@ -122,7 +122,7 @@ impl Cx<'_> {
             Some(n) => {
                 let words = ["proceed", "hold", "abort"];
                 let text = match &n.kind {
-                    NodeKind::Scalar(s) => Some(s.text.as_str()),
+                    NodeKind::Scalar(s) => Some(&*s.text),
                     _ => None,
                 };
                 match text {
@@ -158,8 +158,8 @@ impl Cx<'_> {
 
     pub(super) fn inference(&mut self, n: &Node) -> Option<Inference> {
         match &n.kind {
-            NodeKind::Scalar(s) if s.text == "synchronous" => Some(Inference::Synchronous),
-            NodeKind::Scalar(s) if s.text == "pipelined" => Some(Inference::Pipelined),
+            NodeKind::Scalar(s) if &*s.text == "synchronous" => Some(Inference::Synchronous),
+            NodeKind::Scalar(s) if &*s.text == "pipelined" => Some(Inference::Pipelined),
             _ => {
                 let found = n.type_name();
                 self.err_help(
@@ -176,7 +176,7 @@ impl Cx<'_> {
 
     pub(super) fn final_policy(&mut self, node: &Node) -> Option<FinalPolicy> {
         let text = match &node.kind {
-            NodeKind::Scalar(s) => Some(s.text.as_str()),
+            NodeKind::Scalar(s) => Some(&*s.text),
             _ => None,
         };
         match text {
@@ -200,26 +200,7 @@ impl Cx<'_> {
 
     pub(super) fn defaults(&mut self, node: &Node) -> Option<Defaults> {
         let f = self.fields(node, "`defaults`", fields::DEFAULTS)?;
-        let d = Defaults::default();
-        let o = self.overrides(&f)?;
-        Some(Defaults {
-            threshold: o.threshold.unwrap_or(d.threshold),
-            debounce: o.debounce.unwrap_or(d.debounce),
-            min_stage_time_s: o.min_stage_time_s.unwrap_or(d.min_stage_time_s),
-            timeout_s: o.timeout_s.unwrap_or(d.timeout_s),
-            actions_per_chunk: o.actions_per_chunk.unwrap_or(d.actions_per_chunk),
-            inference: o.inference.unwrap_or(d.inference),
-            on_timeout: o.on_timeout.unwrap_or(d.on_timeout),
-            on_failure: o.on_failure.unwrap_or(d.on_failure),
-            faults: o.faults.unwrap_or_default(),
-            head: o.head,
-            detector: o.detector,
-            completion: o.completion,
-            gate: o.gate,
-            confirm: o.confirm,
-            confirm_timeout_s: o.confirm_timeout_s,
-            if_no_operator: o.if_no_operator,
-        })
+        Some(Defaults::default().with(self.overrides(&f)?))
     }
 
     /// The stage settings shared by `defaults`, a group's `defaults` and subtasks, each
