@@ -26,15 +26,26 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 
-def attempts(trace):
+class CheckFailed(Exception):
+    """A property of the dataset that does not hold."""
+
+
+def check(ok, why=None):
+    """The dataset's property `ok` holds, else `CheckFailed` with `why`: never `assert`, which
+    `python -O` removes."""
+    if not ok:
+        raise CheckFailed(why)
+
+
+def attempts(trace, period_ms):
     """Stage attempts from the trace: prompt, the control steps recorded for it (their end
     times), truth time. In sequence, an attempt's steps are the ones it executed; in a parallel
     region, every control step of the robot while it ran (from its start to its stop), whichever
     branch's rows moved the robot then."""
     out, cur, finished = [], {}, []
     region = any(e["event"] == "fork" for e in trace)
-    # Each action takes one control period (20 ms); the chunk's event comes at its end.
-    times = lambda e: [round(e["t_ms"] - (e["steps"] - 1 - j) * 20.0, 6) for j in range(e["steps"])]  # noqa: E731
+    # Each action takes one control period; the chunk's event comes at its end.
+    times = lambda e: [round(e["t_ms"] - (e["steps"] - 1 - j) * period_ms, 6) for j in range(e["steps"])]  # noqa: E731
     steps = sorted({t for e in trace if e["event"] == "actions" for t in times(e)})
     for e in trace:
         ev, branch = e["event"], e.get("branch")
@@ -66,6 +77,12 @@ def attempts(trace):
     return out, finished
 
 
+def period_ms(info):
+    """The control period, read from the dataset: every executed row is a frame here, so the
+    frame rate is the control rate."""
+    return 1000.0 / info["fps"]
+
+
 def check_stats(root, table, features):
     """meta/stats.json against the frames: per feature min, max, mean, std (numpy's, ddof 0)
     and count; images per channel in [0, 1], shaped [3][1][1]."""
@@ -74,13 +91,13 @@ def check_stats(root, table, features):
 
     stats = json.load(open(f"{root}/meta/stats.json"))
     n = table.num_rows
-    assert set(stats) == set(table.column_names), (sorted(stats), table.column_names)
+    check(set(stats) == set(table.column_names), (sorted(stats), table.column_names))
     for name in table.column_names:
         st = stats[name]
-        assert st["count"] == [n], (name, st["count"])
+        check(st["count"] == [n], (name, st["count"]))
         kind = features[name]["dtype"]
         if kind == "string":
-            assert set(st) == {"count"}, (name, st)
+            check(set(st) == {"count"}, (name, st))
             continue
         col = table.column(name).to_pylist()
         if kind == "image":
@@ -93,19 +110,19 @@ def check_stats(root, table, features):
             want = {"min": a.min(0), "max": a.max(0), "mean": a.mean(0), "std": a.std(0)}
             got = {k: np.asarray(st[k], dtype=np.float64) for k in want}
         for k in want:
-            assert got[k].shape == want[k].shape and np.allclose(got[k], want[k], rtol=1e-9, atol=1e-9), \
-                (name, k, got[k], want[k])
+            same = got[k].shape == want[k].shape and np.allclose(got[k], want[k], rtol=1e-9, atol=1e-9)
+            check(same, (name, k, got[k], want[k]))
 
 
 def check_per_run(root, trace, table, info):
     """One episode for the run: a frame per control step recorded (in a parallel region the
     earliest-started running attempt's), each stage attempt a subtask spanning its frames."""
-    all_attempts, _ = attempts(trace)
+    all_attempts, _ = attempts(trace, period_ms(info))
     # In the order they started (attempts() returns them as they were written).
     started = sorted((a for a in all_attempts if a["steps"]), key=lambda a: a["n"])
     steps = sorted({t for a in started for t in a["steps"]})
     n = table.num_rows
-    assert n == len(steps) == info["total_frames"], (n, len(steps))
+    check(n == len(steps) == info["total_frames"], (n, len(steps)))
     at = {t: i for i, t in enumerate(steps)}
     owner = [None] * n
     for k, a in enumerate(started):
@@ -113,34 +130,34 @@ def check_per_run(root, trace, table, info):
             if owner[at[t]] is None:
                 owner[at[t]] = k
     subtasks = pd.read_parquet(f"{root}/meta/subtasks.parquet")
-    assert subtasks.index.name == "subtask", subtasks
-    assert list(subtasks["subtask_index"]) == list(range(len(subtasks)))
+    check(subtasks.index.name == "subtask", subtasks)
+    check(list(subtasks["subtask_index"]) == list(range(len(subtasks))))
     prompts = list(dict.fromkeys(a["prompt"] for a in started))
-    assert list(subtasks.index) == prompts, (list(subtasks.index), prompts)
+    check(list(subtasks.index) == prompts, (list(subtasks.index), prompts))
     rows = table.to_pydict()
     # As LeRobot reads it: a frame's subtask is the index entry at its subtask_index.
     got = [subtasks.iloc[i].name for i in rows["subtask_index"]]
-    assert got == [started[k]["prompt"] for k in owner]
+    check(got == [started[k]["prompt"] for k in owner])
     tasks = pd.read_parquet(f"{root}/meta/tasks.parquet")
-    assert len(tasks) == 1 and set(rows["task_index"]) == {0}, tasks
+    check(len(tasks) == 1 and set(rows["task_index"]) == {0}, tasks)
     eps = pd.read_parquet(f"{root}/meta/episodes/chunk-000/file-000.parquet")
-    assert len(eps) == 1, eps
+    check(len(eps) == 1, eps)
     ep = eps.iloc[0]
-    assert list(ep["tasks"]) == [tasks.index[0]]
-    assert ep["length"] == n and (ep["dataset_from_index"], ep["dataset_to_index"]) == (0, n)
+    check(list(ep["tasks"]) == [tasks.index[0]])
+    check(ep["length"] == n and (ep["dataset_from_index"], ep["dataset_to_index"]) == (0, n))
     names = list(ep["subtask_names"])
     starts, ends = list(ep["subtask_start_frames"]), list(ep["subtask_end_frames"])
-    assert names == [a["prompt"] for a in started], names
-    assert starts == [at[min(a["steps"])] for a in started], starts
-    assert ends == [at[max(a["steps"])] for a in started], ends
+    check(names == [a["prompt"] for a in started], names)
+    check(starts == [at[min(a["steps"])] for a in started], starts)
+    check(ends == [at[max(a["steps"])] for a in started], ends)
     fps = info["fps"]
-    assert list(ep["subtask_start_times"]) == [s / fps for s in starts]
-    assert list(ep["subtask_end_times"]) == [e / fps for e in ends]
+    check(list(ep["subtask_start_times"]) == [s / fps for s in starts])
+    check(list(ep["subtask_end_times"]) == [e / fps for e in ends])
     # In a sequence the subtasks tile the episode: each starts right after the one before.
     if not any(e["event"] == "fork" for e in trace):
-        assert starts[0] == 0 and ends[-1] == n - 1
-        assert all(s == e + 1 for s, e in zip(starts[1:], ends)), (starts, ends)
-    assert rows["frame_index"] == list(range(n)) and rows["index"] == list(range(n))
+        check(starts[0] == 0 and ends[-1] == n - 1)
+        check(all(s == e + 1 for s, e in zip(starts[1:], ends)), (starts, ends))
+    check(rows["frame_index"] == list(range(n)) and rows["index"] == list(range(n)))
     print(f"lerobot_check: ok, 1 episode of {len(names)} subtasks, {n} frames")
 
 
@@ -154,74 +171,74 @@ def main():
         check_stats(root, table, info["features"])
         check_per_run(root, trace, table, info)
         return
-    all_attempts, finished = attempts(trace)
-    expected = [a for a in (finished if partial else all_attempts) if a["steps"]]
     info = json.load(open(f"{root}/meta/info.json"))
-    assert info["codebase_version"] == "v3.0", info
+    all_attempts, finished = attempts(trace, period_ms(info))
+    expected = [a for a in (finished if partial else all_attempts) if a["steps"]]
+    check(info["codebase_version"] == "v3.0", info)
     if partial and info["total_episodes"] == len(expected) - 1:
         # Killed between the trace's last transition and the write of its episode.
         expected = expected[:-1]
-    assert info["total_episodes"] == len(expected), (info["total_episodes"], len(expected))
+    check(info["total_episodes"] == len(expected), (info["total_episodes"], len(expected)))
     features = info["features"]
     cams = [k for k in features if k.startswith("observation.images.")]
-    assert len(cams) == 3, cams
+    check(len(cams) == 3, cams)
 
     table = ds.dataset(f"{root}/data", format="parquet").to_table()
     n = table.num_rows
-    assert n == info["total_frames"] == sum(len(a["steps"]) for a in expected), (n, info["total_frames"])
+    check(n == info["total_frames"] == sum(len(a["steps"]) for a in expected), (n, info["total_frames"]))
     dof = features["observation.state"]["shape"][0]
     schema = table.schema
     for col in ["observation.state", "action"]:
         t = schema.field(col).type
-        assert pa.types.is_fixed_size_list(t) and t.list_size == dof and t.value_type == pa.float32(), (col, t)
+        check(pa.types.is_fixed_size_list(t) and t.list_size == dof and t.value_type == pa.float32(), (col, t))
     for col in ["frame_index", "episode_index", "index", "task_index", "subtask.in_progress"]:
-        assert schema.field(col).type == pa.int64(), col
-    assert schema.field("timestamp").type == pa.float32()
-    assert schema.field("subtask.label_source").type == pa.string()
+        check(schema.field(col).type == pa.int64(), col)
+    check(schema.field("timestamp").type == pa.float32())
+    check(schema.field("subtask.label_source").type == pa.string())
     from PIL import Image  # installed with openpi-client
 
     for cam in cams:
         t = schema.field(cam).type
-        assert pa.types.is_struct(t) and t.field("bytes").type == pa.binary(), (cam, t)
+        check(pa.types.is_struct(t) and t.field("bytes").type == pa.binary(), (cam, t))
         h, w, c = features[cam]["shape"]
         first = table.column(cam)[0].as_py()
         img = Image.open(io.BytesIO(first["bytes"]))
-        assert img.format == "PNG" and img.size == (w, h) and img.mode == "RGB", (cam, img)
+        check(img.format == "PNG" and img.size == (w, h) and img.mode == "RGB", (cam, img))
 
     tasks = pq.read_table(f"{root}/meta/tasks.parquet").to_pylist()
     task_of = {t["task_index"]: t["task"] for t in tasks}
     # As LeRobot's loader reads it: a DataFrame indexed by the task string, the task of a frame
     # being the index entry at its task_index (`meta.tasks.iloc[task_index].name`).
     frame = pd.read_parquet(f"{root}/meta/tasks.parquet")
-    assert frame.index.name == "task", frame
-    assert list(frame["task_index"]) == list(range(len(frame))), frame
+    check(frame.index.name == "task", frame)
+    check(list(frame["task_index"]) == list(range(len(frame))), frame)
     lerobot_task = {i: frame.iloc[i].name for i in range(len(frame))}
-    assert lerobot_task == task_of, (lerobot_task, task_of)
+    check(lerobot_task == task_of, (lerobot_task, task_of))
     episodes = pq.read_table(f"{root}/meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    assert [e["episode_index"] for e in episodes] == list(range(len(expected)))
+    check([e["episode_index"] for e in episodes] == list(range(len(expected))))
     rows = table.to_pydict()
-    assert rows["index"] == list(range(n))
+    check(rows["index"] == list(range(n)))
     start = 0
     for ep, att in zip(episodes, expected):
         k = ep["episode_index"]
         length = len(att["steps"])
-        assert ep["length"] == length and ep["tasks"] == [att["prompt"]], (ep, att["prompt"])
-        assert (ep["dataset_from_index"], ep["dataset_to_index"]) == (start, start + length)
+        check(ep["length"] == length and ep["tasks"] == [att["prompt"]], (ep, att["prompt"]))
+        check((ep["dataset_from_index"], ep["dataset_to_index"]) == (start, start + length))
         sl = slice(start, start + length)
-        assert set(rows["episode_index"][sl]) == {k}
-        assert rows["frame_index"][sl] == list(range(length))
-        assert all(abs(t - i / info["fps"]) < 1e-6 for i, t in enumerate(rows["timestamp"][sl]))
-        assert {task_of[t] for t in rows["task_index"][sl]} == {att["prompt"]}
-        assert {lerobot_task[t] for t in rows["task_index"][sl]} == {att["prompt"]}
+        check(set(rows["episode_index"][sl]) == {k})
+        check(rows["frame_index"][sl] == list(range(length)))
+        check(all(abs(t - i / info["fps"]) < 1e-6 for i, t in enumerate(rows["timestamp"][sl])))
+        check({task_of[t] for t in rows["task_index"][sl]} == {att["prompt"]})
+        check({lerobot_task[t] for t in rows["task_index"][sl]} == {att["prompt"]})
         labels = rows["subtask.in_progress"][sl]
-        assert set(rows["subtask.label_source"][sl]) == {"truth"}
+        check(set(rows["subtask.label_source"][sl]) == {"truth"})
         # 1…1 0…0, switching right after the step that finished the work (ground truth).
         if att["done_at"] is None:
             want = [1] * length
         else:
             ones = sum(1 for t in att["steps"] if t <= att["done_at"] + 1e-6)
             want = [1] * ones + [0] * (length - ones)
-        assert labels == want, (att["stage"], labels, want)
+        check(labels == want, (att["stage"], labels, want))
         start += length
     check_stats(root, table, features)
     print(f"lerobot_check: ok, {len(episodes)} episodes, {n} frames")

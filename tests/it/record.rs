@@ -91,6 +91,42 @@ fn a_simulated_run_is_a_dataset_with_every_step_and_labels_from_ground_truth() {
 }
 
 #[test]
+fn the_dataset_check_fails_a_dataset_that_does_not_match_its_trace_even_under_python_o() {
+    // The check is what the recording tests stand on: it must fail where the labels and the
+    // trace disagree, also with `python -O` (which strips `assert`).
+    let dir = tempfile::tempdir().unwrap();
+    let (dataset, _) = record_checked("tasks/candy.yaml", dir.path(), &["--seed", "3"]);
+    let trace = dir.path().join("t.jsonl");
+    // The trace without its first `complete` truth: that attempt's frames would all be "in
+    // progress", and the dataset says otherwise.
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let k = text
+        .lines()
+        .position(|l| l.contains("\"event\":\"truth\"") && l.contains("\"what\":\"complete\""))
+        .expect("a complete truth in the trace");
+    let tampered: String = text
+        .lines()
+        .enumerate()
+        .filter(|&(i, _)| i != k)
+        .map(|(_, l)| format!("{l}\n"))
+        .collect();
+    let bad = dir.path().join("bad.jsonl");
+    std::fs::write(&bad, tampered).unwrap();
+    for flags in [&[][..], &["-O"][..]] {
+        let o = Command::new(python())
+            .args(flags)
+            .arg("tests/lerobot_check.py")
+            .arg(&dataset)
+            .arg(&bad)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{flags:?}: {err}");
+        assert!(err.contains("CheckFailed"), "{flags:?}: {err}");
+    }
+}
+
+#[test]
 fn record_every_keeps_every_nth_executed_step_of_each_episode() {
     let dir = tempfile::tempdir().unwrap();
     let (o, dataset) = record(
