@@ -664,34 +664,6 @@ fn stages_on_a_time_budget_take_replies_without_p() {
     assert_eq!(result.outcome, seqrun::trace::RunOutcome::Success);
 }
 
-#[test]
-fn the_shipped_mujoco_detector_serves_the_transfer_task() {
-    // The detector of the README's MuJoCo figures (examples/aloha_sim/train.py wrote it): it
-    // knows both prompts of transfer.yaml and reads its three cameras and 16 state values.
-    let det = std::path::Path::new("examples/aloha_sim/detectors/transfer.safetensors");
-    let loaded = seqrun::signal::Detector::load(det).unwrap();
-    let cfg = loaded.config();
-    assert_eq!(
-        cfg.cameras,
-        ["cam_high", "cam_left_wrist", "cam_right_wrist"]
-    );
-    assert_eq!((cfg.state_dim, cfg.input), (16, [24, 32]));
-    let tmp = tempfile::tempdir().unwrap();
-    let task = std::fs::read_to_string("examples/aloha_sim/transfer.yaml")
-        .unwrap()
-        .replace(
-            "defaults:\n",
-            &format!(
-                "defaults:\n  detector: {}\n",
-                std::fs::canonicalize(det).unwrap().display()
-            ),
-        );
-    let path = tmp.path().join("transfer.yaml");
-    std::fs::write(&path, task).unwrap();
-    let (code, out) = check(path.to_str().unwrap());
-    assert_eq!(code, Some(0), "{out}");
-}
-
 /// A detector of the ALOHA scene's prompts and cameras, zero weights, reading `state_dim`
 /// values, by these names if given.
 fn aloha_detector(path: &Path, state_dim: usize, names: Option<&[&str]>) {
@@ -796,4 +768,60 @@ fn a_detector_reading_state_values_by_name_is_refused_where_the_robot_does_not_r
                 && l.contains("reads 31 state values, but the robot reports 30")),
         "{out}"
     );
+}
+
+#[test]
+fn the_shipped_aloha_detectors_read_the_measured_state_by_name_and_serve_their_tasks() {
+    // Each shipped detector reads cameras and measured state only, named as the task files'
+    // `robot.state` names them; `check` accepts each task as `demo.py` writes it.
+    let load = |name: &str| {
+        seqrun::signal::Detector::load(Path::new(&format!(
+            "examples/aloha_sim/detectors/{name}.safetensors"
+        )))
+        .unwrap()
+    };
+    let openings = vec!["left_opening".to_owned(), "right_opening".to_owned()];
+    for name in ["transfer", "insertion-grasp"] {
+        let d = load(name);
+        assert_eq!(d.config().state_names.as_ref(), Some(&openings), "{name}");
+        assert_eq!(d.config().cameras.len(), 3, "{name}");
+    }
+    let insert = load("insertion-insert");
+    let names = insert.config().state_names.clone().unwrap();
+    assert_eq!(names.len(), 16);
+    assert_eq!(
+        (names[0].as_str(), names[15].as_str()),
+        ("left_x", "right_opening")
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    for (task, stages) in [
+        ("transfer", "None"),
+        ("insertion", "demo.stage_detectors('insertion')"),
+    ] {
+        let det = if task == "transfer" {
+            "'examples/aloha_sim/detectors/transfer.safetensors'"
+        } else {
+            "None"
+        };
+        let o = std::process::Command::new(crate::common::python())
+            .args([
+                "-c",
+                &format!(
+                    "import sys; sys.path.insert(0, 'examples/aloha_sim'); import demo; \
+                     print(demo.task_file('{task}', {det}, sys.argv[1], {stages}))"
+                ),
+                tmp.path().to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let path = String::from_utf8_lossy(&o.stdout).trim().to_owned();
+        assert!(
+            std::fs::read_to_string(&path)
+                .unwrap()
+                .contains("detector:")
+        );
+        let (code, out) = check(&path);
+        assert_eq!(code, Some(0), "{task}: {out}");
+    }
 }
