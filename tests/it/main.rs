@@ -12,6 +12,7 @@ mod common;
 mod acl;
 mod aloha;
 mod analyze;
+mod architecture;
 mod browser;
 mod build;
 mod cli;
