@@ -515,3 +515,161 @@ fn a_trace_whose_decisions_this_task_does_not_make_is_refused_before_anything_mo
     // Nothing ran: the trace holds its start and its end.
     assert_eq!(second.len(), 2, "{second:?}");
 }
+
+/// Sends the operator's `done`, naming no branch, at the `n`-th inference of `stage` (in a
+/// region where that stage's branch is the only one running), and interrupts the run when the
+/// next stage starts.
+struct DoneThenInterrupt {
+    stage: String,
+    n: u32,
+    handle: seqrun::exec::OperatorHandle,
+    sent: bool,
+    tx: watch::Sender<Option<StopRequest>>,
+    interrupted: bool,
+}
+
+impl TraceSink for DoneThenInterrupt {
+    fn record(&mut self, event: &Event, _: &str) -> std::io::Result<()> {
+        match event {
+            Event::Inference { stage, n, .. }
+                if *stage == self.stage && *n == self.n && !self.sent =>
+            {
+                self.sent = true;
+                let (req, _) = seqrun::exec::Request::new(seqrun::exec::Action::Done, "test");
+                let _ = self.handle.send(req);
+            }
+            Event::StageStarted { .. } if self.sent && !self.interrupted => {
+                self.interrupted = true;
+                let _ = self.tx.send(Some(StopRequest::Interrupt("SIGINT".into())));
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// A region of uneven branches on the simulator with an operator channel; with `done_at` (a stage and its
+/// inference), the operator's branch-less `done` there and an interrupt at the next stage
+/// start; resuming `from`.
+fn dual_run(seed: u64, done_at: Option<(&str, u32)>, from: Option<&[Event]>) -> Vec<Event> {
+    // candy-dual's robot, with a region whose left branch runs on alone for three stages
+    // after its right one's single stage.
+    let dual = std::fs::read_to_string("tasks/candy-dual.yaml").unwrap();
+    let text = format!(
+        "{}subtasks:\n  - parallel:\n      id: pack\n      branches:\n        - - {{id: gummies, prompt: Pick up the gummies, arm: left}}\n          - {{id: kinder, prompt: Pick up the kinder, arm: left, repeat: 3}}\n        - - {{id: snickers, prompt: Pick up the snickers, arm: right}}\n",
+        &dual[..dual.find("subtasks:").unwrap()]
+    );
+    let loaded = seqrun::spec::load_bytes("uneven.yaml", text.as_bytes()).unwrap();
+    let graph = compile(&loaded.task).unwrap();
+    let memory = seqrun::trace::Memory::default();
+    let (tx, rx) = watch::channel(None);
+    let (handle, requests) = seqrun::exec::operator::channel();
+    let mut tracer = Tracer::new().with(memory.clone());
+    if let Some((stage, n)) = done_at {
+        tracer = tracer.with(DoneThenInterrupt {
+            stage: stage.to_owned(),
+            n,
+            handle,
+            sent: false,
+            tx,
+            interrupted: false,
+        });
+    }
+    let replay = from.map(seqrun::exec::Replay::from_events);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let cfg = SimConfig {
+            seed,
+            ..SimConfig::default()
+        };
+        let sim = match &replay {
+            Some(r) => sim::Sim::resumed(&graph, cfg, Some(tracer.clone()), r).await,
+            None => sim::Sim::new(&graph, cfg, Some(tracer.clone())),
+        };
+        let mut ex = seqrun::exec::Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer)
+            .with_operator(requests)
+            .with_stop(rx);
+        ex.run(RunInfo {
+            file: loaded.path.clone(),
+            file_hash: loaded.hash.clone(),
+            replay,
+            ..RunInfo::default()
+        })
+        .await
+        .unwrap();
+    });
+    memory.events()
+}
+
+#[test]
+fn a_done_naming_no_branch_in_a_region_is_the_running_branchs_and_a_resume_keeps_it() {
+    // A seed whose run has one branch running alone with a stage still to come: the first
+    // inference of that branch after the other branch's last transition.
+    let alone_at = |whole: &[Event]| {
+        let last_of = |b: &str| {
+            whole
+                .iter()
+                .rposition(|e| matches!(e, Event::Transition { branch: Some(x), .. } if x == b))
+        };
+        let (left, right) = (last_of("left")?, last_of("right")?);
+        let (first_done, alone) = if left < right {
+            (left, "right")
+        } else {
+            (right, "left")
+        };
+        let (at, stage, n) =
+            whole
+                .iter()
+                .enumerate()
+                .skip(first_done)
+                .find_map(|(i, e)| match e {
+                    Event::Inference {
+                        stage,
+                        n,
+                        branch: Some(b),
+                        ..
+                    } if b == alone => Some((i, stage.clone(), *n)),
+                    _ => None,
+                })?;
+        let more = whole[at..]
+            .iter()
+            .any(|e| matches!(e, Event::StageStarted { branch: Some(b), .. } if b == alone));
+        more.then_some((alone, stage, n))
+    };
+    let (seed, (alone, stage, n)) = (1..=40)
+        .find_map(|seed| Some((seed, alone_at(&dual_run(seed, None, None))?)))
+        .expect("a seed where one branch runs alone before its last stage");
+    let first = dual_run(seed, Some((&stage, n)), None);
+    assert_eq!(outcome(&first), "interrupted");
+    // The done was the running branch's: recorded on it, and it ended the stage.
+    let done: Vec<Option<String>> = first
+        .iter()
+        .filter_map(|e| match e {
+            Event::Operator {
+                action,
+                branch,
+                accepted: true,
+                ..
+            } if action == "done" => Some(branch.clone()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(done, [Some(alone.to_owned())]);
+    assert!(first.iter().any(|e| matches!(e,
+        Event::Transition { from, reason, branch: Some(b), .. }
+            if *from == stage && reason == "operator" && b == alone)));
+    // The resumed run takes the branch up after that stage: it never starts it again.
+    let second = dual_run(seed, None, Some(&first));
+    assert_eq!(outcome(&second), "success");
+    let again: Vec<&Event> = second
+        .iter()
+        .filter(|e| matches!(e, Event::StageStarted { stage: s, .. } if *s == stage))
+        .collect();
+    assert!(
+        again.is_empty(),
+        "`{stage}` ran again after the resume: {again:?}"
+    );
+}
