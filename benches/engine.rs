@@ -83,6 +83,47 @@ fn compile_large() {
             black_box(compile(&loaded.task).expect("a valid graph"));
         });
     }
+    check_large(&rules(100_000));
+}
+
+/// `seqrun check` of the 100,000-stage file with a rule on each stage, as a user runs it: its
+/// wall time and its peak resident memory (the child's `ru_maxrss`), each run in a process of
+/// its own so that nothing else this benchmark did counts. Targets: at most 5 s and 300 MB.
+fn check_large(text: &str) {
+    let dir = std::env::temp_dir().join(format!("seqrun-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temporary directory");
+    let file = dir.join("large-rules.yaml");
+    std::fs::write(&file, text).expect("the task file written");
+    let mut times = Vec::new();
+    let mut peak_kb = 0i64;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let status = std::process::Command::new(env!("CARGO_BIN_EXE_seqrun"))
+            .arg("check")
+            .arg(&file)
+            .stdout(std::process::Stdio::null())
+            .status()
+            .expect("seqrun runs");
+        times.push(t.elapsed());
+        assert!(status.success(), "seqrun check refused the large file");
+        // The largest resident set of any child waited for: each run is one child.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        // SAFETY: getrusage writes into the struct it is given.
+        unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut usage) };
+        peak_kb = peak_kb.max(usage.ru_maxrss);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let f = record(
+        "check",
+        "100000 stages, a rule each (seqrun check)",
+        figures(times),
+    );
+    let mb = peak_kb as f64 / 1024.0;
+    println!(
+        "check/100000 stages, a rule each: median {:.2} s, peak resident {mb:.0} MB (targets: 5 s, 300 MB)",
+        f.median.as_secs_f64()
+    );
+    common::record_value("check", "100000 stages, a rule each: peak resident MB", mb);
 }
 
 /// Answers at once with the same chunk and a high `p`, `n` times, then a low one; notes when

@@ -97,6 +97,15 @@ pub fn record_rate(group: &str, name: &str, per_second: f64) {
 }
 
 /// Appends one line to the figures file.
+/// Records a figure that is not a time (a size, a count) beside the timings.
+pub fn record_value(group: &str, name: &str, value: f64) {
+    if measuring() {
+        append(&format!(
+            "{{\"group\":\"{group}\",\"name\":\"{name}\",\"value\":{value}}}\n"
+        ));
+    }
+}
+
 fn append(line: &str) {
     let path = std::env::var("SEQRUN_BENCH_OUT").unwrap_or_else(|_| {
         concat!(env!("CARGO_MANIFEST_DIR"), "/target/seqrun-bench.jsonl").into()
