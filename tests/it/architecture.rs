@@ -184,9 +184,12 @@ fn every_path_and_symbol_architecture_md_names_exists() {
     for q in quoted(&text) {
         if is_path(&q) {
             let q = q.trim_end_matches('/');
-            let found = Path::new(q).exists()
-                || Path::new("engine").join(q).exists()
-                || (!q.contains('/') && names.contains(q));
+            // A clone holds the repository only: nothing beside it may be named.
+            let inside = !q.starts_with("../") && !Path::new(q).is_absolute();
+            let found = inside
+                && (Path::new(q).exists()
+                    || Path::new("engine").join(q).exists()
+                    || (!q.contains('/') && names.contains(q)));
             if !found {
                 missing.push(format!("path `{q}`"));
             }
