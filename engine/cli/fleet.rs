@@ -48,8 +48,9 @@ pub struct StatusArgs {
     /// Seconds to wait for the network and the engines' answers.
     #[arg(long, value_name = "SECS", default_value_t = 2.0)]
     wait: f64,
-    /// Seconds between refreshes of the table (on a terminal; piped or redirected, the table
-    /// is printed once, as a log or a script wants it).
+    /// Seconds between refreshes of the table. On a terminal it is redrawn in place; piped or
+    /// redirected (a log), it is printed once and then only the rows that change, until every
+    /// engine has ended (or none is there).
     #[arg(long, value_name = "SECS", default_value_t = 0.5)]
     every: f64,
 }
@@ -152,20 +153,31 @@ pub fn fleet(c: FleetCmd) -> u8 {
             let stop = wait_for_signal();
             tokio::pin!(stop);
             let mut lines = 0;
+            let mut log = Log::default();
             loop {
-                let text = table(&fleet.engines(), &opts.prefix);
+                let engines = fleet.engines();
                 let mut out = std::io::stdout().lock();
-                if tty && lines > 0 {
-                    // Back to the table's first line, and clear to the end: refreshed in place.
-                    let _ = write!(out, "\x1b[{lines}F\x1b[J");
+                if tty {
+                    let text = table(&engines, &opts.prefix);
+                    if lines > 0 {
+                        // Back to the table's first line, and clear to the end: refreshed in
+                        // place.
+                        let _ = write!(out, "\x1b[{lines}F\x1b[J");
+                    }
+                    let _ = write!(out, "{text}");
+                    lines = text.lines().count();
+                } else {
+                    // A refresh cannot replace what a log or a pipe holds: the table once, then
+                    // a row whenever an engine's changes (its elapsed time aside), until every
+                    // engine has ended.
+                    let _ = write!(out, "{}", log.next(&engines, &opts.prefix));
                 }
-                let _ = write!(out, "{text}");
                 let _ = out.flush();
-                if !tty {
-                    // Off a terminal a refresh cannot replace the table; it would repeat it.
+                drop(out);
+                let ended = engines.iter().all(|e| e.status.outcome.is_some());
+                if !tty && ended {
                     break;
                 }
-                lines = text.lines().count();
                 tokio::select! {
                     _ = &mut stop => break,
                     _ = tokio::time::sleep(every) => {}
@@ -182,14 +194,103 @@ pub(crate) fn table(engines: &[Engine], prefix: &str) -> String {
     if engines.is_empty() {
         return format!("no engine under `{prefix}` yet\n");
     }
-    let mut rows = vec![[
-        "ENGINE".to_owned(),
-        "TASK".to_owned(),
-        "STAGE".to_owned(),
-        "P / THRESHOLD".to_owned(),
-        "ELAPSED".to_owned(),
-        "OUTCOME".to_owned(),
-    ]];
+    render(
+        &[header()]
+            .into_iter()
+            .chain(rows(engines))
+            .collect::<Vec<_>>(),
+    )
+}
+
+/// The column of the elapsed time, which changes at every refresh.
+const ELAPSED: usize = 4;
+
+/// The fleet printed off a terminal, as a log: the whole table the first time there is one
+/// (or, once, the line saying there is none yet), then only the rows of engines that are new
+/// or whose row changed, its elapsed time aside.
+#[derive(Default)]
+pub(crate) struct Log {
+    /// What was printed of each engine, by its prefix.
+    printed: std::collections::BTreeMap<String, [String; 6]>,
+    said_none: bool,
+}
+
+impl Log {
+    /// What to print now.
+    pub(crate) fn next(&mut self, engines: &[Engine], prefix: &str) -> String {
+        if engines.is_empty() {
+            if self.printed.is_empty() && !self.said_none {
+                self.said_none = true;
+                return format!("no engine under `{prefix}` yet\n");
+            }
+            return String::new();
+        }
+        let first = self.printed.is_empty();
+        let all = rows(engines);
+        let same = |a: &[String; 6], b: &[String; 6]| {
+            (0..6).filter(|&c| c != ELAPSED).all(|c| a[c] == b[c])
+        };
+        let changed: Vec<&[String; 6]> = all
+            .iter()
+            .filter(|r| self.printed.get(&r[0]).is_none_or(|p| !same(p, r)))
+            .collect();
+        if changed.is_empty() {
+            return String::new();
+        }
+        // The rows line up with the header printed first.
+        let widths = widths(
+            &[header()]
+                .into_iter()
+                .chain(all.iter().cloned())
+                .collect::<Vec<_>>(),
+        );
+        let mut out = String::new();
+        if first {
+            out.push_str(&line(&header(), &widths));
+        }
+        for r in changed {
+            out.push_str(&line(r, &widths));
+            self.printed.insert(r[0].clone(), r.clone());
+        }
+        out
+    }
+}
+
+fn header() -> [String; 6] {
+    [
+        "ENGINE",
+        "TASK",
+        "STAGE",
+        "P / THRESHOLD",
+        "ELAPSED",
+        "OUTCOME",
+    ]
+    .map(str::to_owned)
+}
+
+fn widths(rows: &[[String; 6]]) -> Vec<usize> {
+    (0..6)
+        .map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0))
+        .collect()
+}
+
+fn line(r: &[String; 6], widths: &[usize]) -> String {
+    let cells: Vec<String> = r
+        .iter()
+        .zip(widths)
+        .map(|(cell, w)| format!("{cell:<w$}"))
+        .collect();
+    format!("{}\n", cells.join("  ").trim_end())
+}
+
+fn render(rows: &[[String; 6]]) -> String {
+    let widths = widths(rows);
+    rows.iter().map(|r| line(r, &widths)).collect()
+}
+
+/// One row per engine.
+fn rows(engines: &[Engine]) -> Vec<[String; 6]> {
+    let mut rows = Vec::new();
     for e in engines {
         let s = &e.status;
         let (stage, p) = match &s.stage {
@@ -224,18 +325,51 @@ pub(crate) fn table(engines: &[Engine], prefix: &str) -> String {
             outcome,
         ]);
     }
-    let widths: Vec<usize> = (0..6)
-        .map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0))
-        .collect();
-    let mut out = String::new();
-    for r in &rows {
-        let line: Vec<String> = r
-            .iter()
-            .zip(&widths)
-            .map(|(cell, w)| format!("{cell:<w$}"))
-            .collect();
-        out.push_str(line.join("  ").trim_end());
-        out.push('\n');
+    rows
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::trace::RunStatus;
+
+    fn engine(prefix: &str, completed: usize, t_ms: f64, outcome: Option<&str>) -> Engine {
+        Engine {
+            prefix: prefix.into(),
+            console: None,
+            status: RunStatus {
+                task: "candy".into(),
+                stages: 6,
+                completed,
+                t_ms,
+                outcome: outcome.map(str::to_owned),
+                ..RunStatus::default()
+            },
+            seen: std::time::Instant::now(),
+        }
     }
-    out
+
+    #[test]
+    fn off_a_terminal_the_table_comes_once_then_only_the_rows_that_change() {
+        let mut log = Log::default();
+        assert_eq!(log.next(&[], "lab"), "no engine under `lab` yet\n");
+        // Nothing new: nothing printed, however often it refreshes.
+        assert_eq!(log.next(&[], "lab"), "");
+        let a = engine("lab/r1", 1, 1000.0, Some("success"));
+        let b = engine("lab/r2", 2, 1000.0, Some("success"));
+        let first = log.next(&[a.clone(), b.clone()], "lab");
+        assert_eq!(first.lines().count(), 3, "{first}");
+        assert!(first.starts_with("ENGINE"), "{first}");
+        // The elapsed time alone changing prints nothing.
+        let later = engine("lab/r1", 1, 2000.0, Some("success"));
+        assert_eq!(log.next(&[later.clone(), b.clone()], "lab"), "");
+        // A row that changes is printed, alone and without the header.
+        let moved = engine("lab/r2", 3, 2000.0, Some("success"));
+        let out = log.next(&[later, moved], "lab");
+        assert_eq!(out.lines().count(), 1, "{out}");
+        assert!(
+            out.starts_with("lab/r2") && out.contains("3 of 6 done"),
+            "{out}"
+        );
+    }
 }

@@ -647,7 +647,8 @@ fn a_runs_status_follows_its_events_stage_by_stage_to_its_outcome() {
 #[test]
 fn the_fleet_table_off_a_terminal_is_printed_once() {
     // Piped (as here, or to a log) a refresh cannot replace the table in place: it is printed
-    // once and the command exits, where on a terminal it refreshes until interrupted.
+    // once, then only rows that change, and the command exits once every engine has ended
+    // (here none is there), where on a terminal it refreshes until interrupted.
     let rport = free_port();
     let _router = router(rport, &[]);
     let mut child = Command::new(BIN)
