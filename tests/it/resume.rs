@@ -409,31 +409,41 @@ fn confirmed_run(task: &str, interrupt: Option<usize>, from: Option<&[Event]>) -
         acks: Vec::new(),
         tx,
     });
-    let replay = from.map(seqrun::exec::Replay::from_events);
+    let cfg = SimConfig {
+        seed: 4,
+        ..SimConfig::default()
+    };
+    let info = RunInfo {
+        replay: from.map(seqrun::exec::Replay::from_events),
+        ..RunInfo::default()
+    };
+    operated(&graph, cfg, tracer, (requests, rx), info);
+    memory.events()
+}
+
+/// Runs `graph` on the simulator (resumed where `info` holds a replay) with an operator's
+/// requests and a stop channel.
+fn operated(
+    graph: &seqrun::compile::TaskGraph,
+    cfg: SimConfig,
+    tracer: Tracer,
+    (requests, rx): (seqrun::exec::Requests, watch::Receiver<Option<StopRequest>>),
+    info: RunInfo,
+) {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap();
     rt.block_on(async {
-        let cfg = SimConfig {
-            seed: 4,
-            ..SimConfig::default()
+        let sim = match &info.replay {
+            Some(r) => sim::Sim::resumed(graph, cfg, Some(tracer.clone()), r).await,
+            None => sim::Sim::new(graph, cfg, Some(tracer.clone())),
         };
-        let sim = match &replay {
-            Some(r) => sim::Sim::resumed(&graph, cfg, Some(tracer.clone()), r).await,
-            None => sim::Sim::new(&graph, cfg, Some(tracer.clone())),
-        };
-        let mut ex = seqrun::exec::Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer)
+        let mut ex = seqrun::exec::Executor::new(graph, sim.vla, sim.robot, sim.clock, tracer)
             .with_operator(requests)
             .with_stop(rx);
-        ex.run(RunInfo {
-            replay,
-            ..RunInfo::default()
-        })
-        .await
-        .unwrap();
+        ex.run(info).await.unwrap();
     });
-    memory.events()
 }
 
 #[test]
@@ -575,32 +585,17 @@ fn dual_run(seed: u64, done_at: Option<(&str, u32)>, from: Option<&[Event]>) -> 
             interrupted: false,
         });
     }
-    let replay = from.map(seqrun::exec::Replay::from_events);
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let cfg = SimConfig {
-            seed,
-            ..SimConfig::default()
-        };
-        let sim = match &replay {
-            Some(r) => sim::Sim::resumed(&graph, cfg, Some(tracer.clone()), r).await,
-            None => sim::Sim::new(&graph, cfg, Some(tracer.clone())),
-        };
-        let mut ex = seqrun::exec::Executor::new(&graph, sim.vla, sim.robot, sim.clock, tracer)
-            .with_operator(requests)
-            .with_stop(rx);
-        ex.run(RunInfo {
-            file: loaded.path.clone(),
-            file_hash: loaded.hash.clone(),
-            replay,
-            ..RunInfo::default()
-        })
-        .await
-        .unwrap();
-    });
+    let cfg = SimConfig {
+        seed,
+        ..SimConfig::default()
+    };
+    let info = RunInfo {
+        file: loaded.path.clone(),
+        file_hash: loaded.hash.clone(),
+        replay: from.map(seqrun::exec::Replay::from_events),
+        ..RunInfo::default()
+    };
+    operated(&graph, cfg, tracer, (requests, rx), info);
     memory.events()
 }
 
