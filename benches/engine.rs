@@ -64,16 +64,6 @@ fn compile_large() {
         println!("compile/large task files: measured by `cargo bench` only");
         return;
     }
-    let rules = |n: usize| {
-        let mut text = task_text(0);
-        for i in 0..n {
-            text.push_str(&format!(
-                "  - id: s{i}\n    prompt: Pick up item {i}\n    arm: left\n    outputs: [again]\n    next:\n      - when: {{output: again, above: 0.5}}\n        goto: s{}\n        max: 1\n",
-                i.saturating_sub(1)
-            ));
-        }
-        text
-    };
     for (name, text) in [
         ("100000 stages", task_text(100_000)),
         ("100000 stages, a rule each", rules(100_000)),
@@ -83,17 +73,36 @@ fn compile_large() {
             black_box(compile(&loaded.task).expect("a valid graph"));
         });
     }
-    check_large(&rules(100_000));
+}
+
+/// A task file of `n` stages with a `next` rule each.
+fn rules(n: usize) -> String {
+    let mut text = task_text(0);
+    for i in 0..n {
+        text.push_str(&format!(
+            "  - id: s{i}\n    prompt: Pick up item {i}\n    arm: left\n    outputs: [again]\n    next:\n      - when: {{output: again, above: 0.5}}\n        goto: s{}\n        max: 1\n",
+            i.saturating_sub(1)
+        ));
+    }
+    text
 }
 
 /// `seqrun check` of the 100,000-stage file with a rule on each stage, as a user runs it: its
-/// wall time and its peak resident memory (the child's `ru_maxrss`), each run in a process of
-/// its own so that nothing else this benchmark did counts. Targets: at most 5 s and 300 MB.
-fn check_large(text: &str) {
+/// wall time and its peak resident memory (the children's `ru_maxrss`), each run in a process
+/// of its own. Measured first, while this process is small: a child shares its parent's pages
+/// until it runs the new program, and `ru_maxrss` would count those. Targets: at most 5 s and
+/// 300 MB.
+fn check_large() {
+    if !common::measuring() {
+        println!("check/large task file: measured by `cargo bench` only");
+        return;
+    }
+    let text = rules(100_000);
     let dir = std::env::temp_dir().join(format!("seqrun-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a temporary directory");
     let file = dir.join("large-rules.yaml");
-    std::fs::write(&file, text).expect("the task file written");
+    std::fs::write(&file, &text).expect("the task file written");
+    drop(text);
     let mut times = Vec::new();
     let mut peak_kb = 0i64;
     for _ in 0..3 {
@@ -120,10 +129,10 @@ fn check_large(text: &str) {
     );
     let mb = peak_kb as f64 / 1024.0;
     println!(
-        "check/100000 stages, a rule each: median {:.2} s, peak resident {mb:.0} MB (targets: 5 s, 300 MB)",
+        "check/100000 stages, a rule each: median {:.2} s, peak resident {mb:.0} MiB (targets: 5 s, 300 MB)",
         f.median.as_secs_f64()
     );
-    common::record_value("check", "100000 stages, a rule each: peak resident MB", mb);
+    common::record_value("check", "100000 stages, a rule each: peak resident MiB", mb);
 }
 
 /// Answers at once with the same chunk and a high `p`, `n` times, then a low one; notes when
@@ -286,6 +295,7 @@ fn episodes(c: &mut Criterion) {
 }
 
 fn main() {
+    check_large();
     let mut c = criterion();
     compile_task(&mut c);
     compile_large();
