@@ -589,6 +589,16 @@ def main():
         if big:
             targets.append((f"{label} check and compile in ≤ 5 s", fmt_time(big["median_ns"]),
                             big["median_ns"] <= 5e9, None))
+    # `seqrun check` of the largest file in a process of its own: its time and its memory.
+    check = fig("check", "100000 stages, a rule each (seqrun check)")
+    rss = fig("check", "100000 stages, a rule each: peak resident MiB")
+    if check:
+        targets.append(("`seqrun check` of 100,000 stages with a rule each in ≤ 5 s",
+                        fmt_time(check["median_ns"]), check["median_ns"] <= 5e9, None))
+    if rss:
+        mb = rss["value"] * 1.048576
+        targets.append(("`seqrun check` of 100,000 stages with a rule each in ≤ 300 MB resident",
+                        f"{mb:,.0f} MB", mb <= 300, None))
     s, p = stop["strategies"]
     ratio = s["late_median_ms"] / p["late_median_ms"]
     targets.append(("stop latency: ≥ 3× lower median with pipelining", f"{ratio:.2f}×",
