@@ -106,17 +106,15 @@ async fn wait_for_signal() {
 
 pub fn fleet(c: FleetCmd) -> u8 {
     let FleetCmd::Status(a) = c;
-    for (name, v) in [("--wait", a.wait), ("--every", a.every)] {
-        if !(v.is_finite() && v > 0.0 && v < 1e6) {
-            eprintln!("error: {name} must be a positive number of seconds");
-            return EXIT_INVALID;
-        }
+    // `--wait` is checked with the peer options (`Session`).
+    if !(a.every.is_finite() && a.every > 0.0 && a.every < 1e6) {
+        eprintln!("error: --every must be a positive number of seconds");
+        return EXIT_INVALID;
     }
     if a.connect.is_empty() && a.zenoh_config.is_none() {
         eprintln!("error: say where the fleet is: --connect ENDPOINT or --zenoh-config FILE");
         return EXIT_INVALID;
     }
-    let wait = Duration::from_secs_f64(a.wait);
     let fleet = Session {
         connect: &a.connect,
         listen: &[],
@@ -133,6 +131,7 @@ pub fn fleet(c: FleetCmd) -> u8 {
             Ok(s) => s,
             Err(code) => return code,
         };
+        let wait = opts.request_timeout;
         let fleet = match Fleet::watch(&session, &opts.prefix, wait).await {
             Ok(f) => f,
             Err(e) => {

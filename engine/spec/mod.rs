@@ -647,7 +647,7 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
 
 /// Hands the memory of a large file's YAML tree, just dropped, back to the system, so that
 /// what is built next (the graph) does not stack on top of it: glibc keeps the freed small
-/// blocks of the tree otherwise (a 100,000-stage file's check then holds about a tenth more).
+/// blocks of the tree otherwise (a 100,000-stage file's check then holds about 25 MB more).
 fn release_freed(text_len: usize) {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if text_len > 1 << 20 {

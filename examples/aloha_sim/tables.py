@@ -49,15 +49,20 @@ def ms(v):
     return "–" if v is None else f"{v:,.0f} ms"
 
 
-def table(pattern):
+def load(pattern, what):
+    """The files of RESULTS matching `pattern`, sorted by name, each (path, its JSON)."""
     paths = sorted(glob.glob(os.path.join(RESULTS, pattern)))
     if not paths:
-        raise SystemExit(f"tables.py: no results file matches {pattern}")
-    rows = ["| gate | seeds | timing | success | early | late | missed | lateness mean | p95 | highest reward 4 | file |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+        raise SystemExit(f"tables.py: no {what} matches {pattern}")
     for path in paths:
         with open(path) as f:
-            r = json.load(f)
+            yield path, json.load(f)
+
+
+def table(pattern):
+    rows = ["| gate | seeds | timing | success | early | late | missed | lateness mean | p95 | highest reward 4 | file |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for path, r in load(pattern, "results file"):
         s = r["summary"]
         name = os.path.relpath(path, HERE)
         rows.append(f"| {gate_name(r)} | {seeds(r)}{' (held out)' if r.get('held_out') else ''} | {r['timing_seed']} "
@@ -70,14 +75,9 @@ def table(pattern):
 def fits(pattern):
     """The held-out figures of the fits `train.py` reported (`seqrun head fit --report`), per
     prompt, beside the paper's Table I."""
-    paths = sorted(glob.glob(os.path.join(RESULTS, pattern)))
-    if not paths:
-        raise SystemExit(f"tables.py: no fit report matches {pattern}")
     rows = ["| detector | prompt | held-out frames | accuracy | entropy (bits) | KS | fitted in |",
             "|---|---|---|---|---|---|---|"]
-    for path in paths:
-        with open(path) as f:
-            r = json.load(f)
+    for _, r in load(pattern, "fit report"):
         held = r["held_out"] or {"prompts": {}, "overall": None}
         for prompt, p in held["prompts"].items():
             m = p["figures"]
