@@ -237,17 +237,11 @@ impl<'a> LineIndex<'a> {
 /// A collection being read: its children are on the parser's one stack of nodes from `base`
 /// (a mapping's as key, value, key, value, ...), each collection allocated once, at its size,
 /// when it ends.
-enum Frame {
-    Seq {
-        base: usize,
-        start: usize,
-        anchor: usize,
-    },
-    Map {
-        base: usize,
-        start: usize,
-        anchor: usize,
-    },
+struct Frame {
+    map: bool,
+    base: usize,
+    start: usize,
+    anchor: usize,
 }
 
 struct Anchored {
@@ -395,18 +389,11 @@ fn parse_within(
                 if stack.len() >= MAX_DEPTH {
                     return Err(too_deep(span));
                 }
-                stack.push(if matches!(event, Event::SequenceStart(..)) {
-                    Frame::Seq {
-                        base: children.len(),
-                        start: span.start,
-                        anchor,
-                    }
-                } else {
-                    Frame::Map {
-                        base: children.len(),
-                        start: span.start,
-                        anchor,
-                    }
+                stack.push(Frame {
+                    map: matches!(event, Event::MappingStart(..)),
+                    base: children.len(),
+                    start: span.start,
+                    anchor,
                 });
                 heights.push(0);
                 counts.push(1);
@@ -416,44 +403,33 @@ fn parse_within(
                 let frame = stack.pop().expect("parser balances collections");
                 let height = heights.pop().unwrap_or(0) + 1;
                 let count = counts.pop().unwrap_or(1);
-                match frame {
-                    Frame::Seq {
-                        base,
-                        start,
-                        anchor,
-                    } => {
-                        let items: Box<[Node]> = children.drain(base..).collect();
-                        let end = items.last().map_or(span.end, |n| n.span.end.max(span.end));
-                        let node = Node {
-                            kind: NodeKind::Seq(items),
-                            span: Span::new(start, end.max(start)),
-                            via: None,
-                        };
-                        Some((node, anchor, count, height))
+                let Frame {
+                    map,
+                    base,
+                    start,
+                    anchor,
+                } = frame;
+                let mut kids = children.drain(base..);
+                let (kind, last) = if map {
+                    let mut entries = Vec::with_capacity(kids.len() / 2);
+                    while let (Some(k), Some(v)) = (kids.next(), kids.next()) {
+                        entries.push((k, v));
                     }
-                    Frame::Map {
-                        base,
-                        start,
-                        anchor,
-                    } => {
-                        let mut kv = children.drain(base..);
-                        let mut entries = Vec::with_capacity(kv.len() / 2);
-                        while let (Some(k), Some(v)) = (kv.next(), kv.next()) {
-                            entries.push((k, v));
-                        }
-                        drop(kv);
-                        let entries = entries.into_boxed_slice();
-                        let end = entries
-                            .last()
-                            .map_or(span.end, |(_, v)| v.span.end.max(span.end));
-                        let node = Node {
-                            kind: NodeKind::Map(entries),
-                            span: Span::new(start, end.max(start)),
-                            via: None,
-                        };
-                        Some((node, anchor, count, height))
-                    }
-                }
+                    let last = entries.last().map(|(_, v)| v.span.end);
+                    (NodeKind::Map(entries.into_boxed_slice()), last)
+                } else {
+                    let items: Box<[Node]> = kids.by_ref().collect();
+                    let last = items.last().map(|n| n.span.end);
+                    (NodeKind::Seq(items), last)
+                };
+                drop(kids);
+                let end = last.map_or(span.end, |e| e.max(span.end));
+                let node = Node {
+                    kind,
+                    span: Span::new(start, end.max(start)),
+                    via: None,
+                };
+                Some((node, anchor, count, height))
             }
         };
         let Some((node, anchor, count, height)) = finished else {
