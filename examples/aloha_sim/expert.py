@@ -193,6 +193,9 @@ class Expert:
                 cmd = np.asarray(state["command"])
                 left, right, _ = sc.insertion(cmd[:8], cmd[8:], state, u, current["aside"])
                 current["left"], current["right"] = timemap.apply(left, 0), timemap.apply(right, 1)
+            part = sc.PART.get(arm)
+            if part is not None and sc.goal_of(prompt) == part and "peg" in state:
+                self.check_hold(current, state, arm, part, t)
             hold = self.hold_arm.get(arm, self.hold_steps)
             finished = t >= current["length"] + hold and state["goals"][sc.goal_of(prompt)]
             reply = {"actions": sc.chunk(current["left"], current["right"], t, self.horizon),
@@ -204,6 +207,38 @@ class Expert:
                 reply["p"] = 0.05 if finished else 0.95
                 current["done"] = finished
             return reply
+
+
+    def check_hold(self, current, state, arm, part, t):
+        """The grasp's check of its hold (scene.py, HOLD_CHECK): where the part sits in the
+        gripper at the first inference after the fingers closed, and once it is lifted whether
+        it slid down them since; if so, a new plan that puts it down and grasps it again."""
+        sc = self.scene
+        k = sc.ARMS.index(arm)
+        sits = float(state[part][2] - state[f"{arm}_gripper"][2])
+        if "check_step" not in current:
+            timemap = current["timemap"]
+            current["close_step"] = timemap.forward(sc.GRASPS[part][2])
+            current["check_step"] = timemap.forward(sc.HOLD_CHECK)
+        if current.get("sits") is None and t >= current["close_step"]:
+            current["sits"] = sits
+        if current.get("sits") is None or t < current["check_step"]:
+            return
+        slid = current["sits"] - sits
+        current["sits"], current["close_step"], current["check_step"] = None, float("inf"), float("inf")
+        if slid <= sc.SLIPPED or current.get("regrasps", 0) >= sc.REGRASPS:
+            return
+        cmd = np.asarray(state["command"], dtype=float)
+        own, length = sc.regrasp(arm, cmd, state)
+        still = cmd[8 * (1 - k):8 * (1 - k) + 8]
+        other = [(t, still), (t + 1, still)]
+        mine = [(t + w, p) for w, p in own]
+        current["left"], current["right"] = (mine, other) if k == 0 else (other, mine)
+        current["length"] = t + length
+        current["regrasps"] = current.get("regrasps", 0) + 1
+        # The new grasp closes and lifts at its own plan steps (scene.regrasp: 45 steps on).
+        current["close_step"] = t + 45 + sc.GRASPS[part][2]
+        current["check_step"] = t + 45 + sc.HOLD_CHECK
 
 
 def clock(state, arm):

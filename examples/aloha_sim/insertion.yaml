@@ -65,7 +65,7 @@ subtasks:
         - - id: socket
             prompt: Pick up the socket with the left arm
             arm: left
-            timeout_s: 15    # the expert's grasp takes 4 s of simulated time
+            timeout_s: 15    # the expert's grasp takes about 5 s of simulated time
             on_timeout: {retry: 2}
         - - id: peg
             prompt: Pick up the peg with the right arm
@@ -77,5 +77,5 @@ subtasks:
     arm: both
     # The expert corrects the peg's path from the scene at every inference: 10 a second.
     actions_per_chunk: 5
-    timeout_s: 20       # the expert's insertion takes about 9 s of simulated time
+    timeout_s: 20       # the expert's insertion takes about 10 s of simulated time
     on_timeout: {retry: 1}

@@ -148,8 +148,8 @@ GOALS = {
     "insertion": {
         "socket": "the socket held by both fingers of the left gripper, off the table and lifted 3 cm",
         "peg": "the peg held by both fingers of the right gripper, off the table and lifted 3 cm",
-        "insert": "the peg's end in the socket's bore, at least 8 mm past its mouth, along its axis, and still so after "
-                  "the robot holds still for 2 s from here",
+        "insert": "the peg's end in the socket's bore, at least 8 mm past its mouth, along its axis, both parts off the "
+                  "table, and still so after the robot holds still for 2 s from here",
     },
 }
 # The goal that says a run succeeded, read at its end after the last motion.
@@ -249,6 +249,20 @@ class Scene:
         return (PIN - 0.002 <= abs(local[0]) <= MOUTH - INSERT_DEPTH and abs(local[1]) < BORE
                 and abs(local[2]) < BORE and angle <= INSERT_ANGLE)
 
+    def _inserted(self, physics):
+        """The peg's end in the socket (`_peg_in`) with both parts off the table, in `physics`:
+        an assembly that sagged until the peg rests on the table is not one the arms hold."""
+        if not self._peg_in(physics):
+            return False
+        d, m = physics.data, physics.model
+        parts = set(GEOMS["peg"] + GEOMS["socket"])
+        for c in d.contact[: d.ncon]:
+            pair = {m.id2name(c.geom1, "geom"), m.id2name(c.geom2, "geom")}
+            if "table" in pair and pair & parts:
+                return False
+        qpos = d.qpos
+        return all(qpos[self.objects[p] + 2] >= REST[p] + CLEAR for p in ("peg", "socket"))
+
     def _survives_stop(self, test, steps=STOP_STEPS):
         """`test(physics)` still holds after the robot holds its last command `steps` steps
         from now: the stop, simulated on a copy of the physics (the scene is left as it is)."""
@@ -271,7 +285,7 @@ class Scene:
         if inside:
             was = self.goals.get("insert", False)
             fresh = not self._inside or self.steps % STOP_EVERY == 0
-            insert = self._survives_stop(self._peg_in) if fresh else was
+            insert = (self._inserted(self.physics) and self._survives_stop(self._inserted)) if fresh else was
         self._inside = inside
         return {"socket": lifted["socket"] and self.held("left", "socket"),
                 "peg": lifted["peg"] and self.held("right", "peg"),
@@ -404,9 +418,36 @@ def _grasp(start, part, q, base):
         (90, pose(part + [0, 0, 0.08], q, 1)),
         (130, pose(down, q, 1)),
         (170, pose(down, q, 0)),
-        (200, pose(part + [0, 0, 0.06], q, 0)),
-        (210, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
+        # Lifted slowly: lifted in 30 steps, a part held low in the fingers slides down them
+        # and falls when the arm next moves fast (4 of 20 pegs here); in 80, none.
+        (250, pose(part + [0, 0, 0.06], q, 0)),
+        (260, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
     ]
+
+
+# A grasp's hold, checked once the part is lifted (plan step HOLD_CHECK): a part that slid
+# down its fingers while they lifted it (its centre more than SLIPPED lower, relative to the
+# gripper, than where they closed on it) is held by the fingertips and falls when the arm
+# moves fast (the insertion's approach, the way home); the expert puts it down and grasps it
+# again, at most REGRASPS times.
+HOLD_CHECK, SLIPPED, REGRASPS = 255, 0.012, 2
+
+
+def regrasp(arm, cmd, truth):
+    """An arm's plan to grasp its part again from where it hangs now in the gripper: down until
+    the part is where it lay, open, up and then the grasp of `_grasp` from there."""
+    k = ARMS.index(arm)
+    part = PART[arm]
+    own = np.asarray(cmd[8 * k:8 * k + 8], dtype=float)
+    at = np.asarray(truth[part], dtype=float)
+    down = own.copy()
+    down[2] -= at[2] - REST[part]
+    opened = np.concatenate([down[:7], [1.0]])
+    lying = np.array([at[0], at[1], REST[part] + 0.03])
+    q, base = (PICK_LEFT_Q, LEFT_BASE) if arm == "left" else (PICK_Q, RIGHT_BASE)
+    again = _grasp(opened, lying, q, base)
+    waypoints = [(0, own), (30, down), (45, opened)] + [(45 + u, p) for u, p in again[1:]]
+    return waypoints, 45 + again[-1][0]
 
 
 # Per goal: the arm that grasps (0 left, 1 right), the plan step at which its gripper, open at
@@ -415,11 +456,22 @@ GRASPS = {"pick": (1, 130, 170), "handover": (0, 140, 170), "socket": (0, 130, 1
 
 
 # The insertion's schedule, in steps: the peg on the socket's axis by ALIGNED, held there
-# until SLIDE, in by INSERTED, then held in, its path still corrected, until INSERT_END: the
+# until SLIDE, in by INSERTED (10 cm in 4 s: slid faster, the grippers turn away from their
+# commanded orientation under the load, up to 15 degrees, and turn back for seconds after a
+# stop, pulling the peg out), then held in, its path still corrected, until INSERT_END: the
 # arms settle meanwhile, so that a stop leaves the peg in (see STOP_STEPS).
-ALIGNED, SLIDE, INSERTED, INSERT_END = 70, 120, 220, 430
-# How far past touching the pin the peg is pushed: a push makes the peg slip in its gripper.
-INSERT_PUSH = 0.0
+ALIGNED, SLIDE, INSERTED, INSERT_END = 70, 120, 320, 430
+# Where along the socket's axis the peg's end is brought (from the socket's centre): the pin.
+SEAT = 0.04
+# Once in (from INSERTED), what the peg's end lacks along the socket's axis is left alone
+# within SEATED: the pin stops it about 2 mm short of SEAT, and made up at every inference that
+# gap would push the gripper along the peg until the peg slipped out of it.
+SEATED = 0.003
+# Once in, each inference turns each gripper's commanded orientation this fraction of the way
+# to the one it has: with a command it cannot reach, a gripper turns back towards it for
+# seconds after the robot stops, and the peg's end 10 cm away moves by several millimetres;
+# at once, the orientation jumps, and the jolt can shake the peg loose.
+SETTLE_TURN = 0.3
 # Steps in which the insertion makes up what the peg's end lacks of its place.
 CORRECT = 10
 
@@ -427,6 +479,14 @@ CORRECT = 10
 def _tip(truth, part, along):
     """A point on a part's axis: its centre plus `along` metres along its length (x)."""
     return np.asarray(truth[part]) + qrot(np.asarray(truth[f"{part}_quat"]), [along, 0, 0])
+
+
+def _turned(commanded, measured):
+    """A commanded orientation turned SETTLE_TURN of the way to the measured one."""
+    measured = np.asarray(measured, dtype=float)
+    measured = measured if np.dot(measured, commanded) >= 0 else -measured
+    q = commanded + SETTLE_TURN * (measured - commanded)
+    return q / np.linalg.norm(q)
 
 
 def insertion(left, right, truth, t, aside=(0.0, 0.0)):
@@ -446,7 +506,7 @@ def insertion(left, right, truth, t, aside=(0.0, 0.0)):
     end = _tip(truth, "peg", -0.06)
     off = qrot(np.asarray(truth["socket_quat"]), [0.0, aside[0], aside[1]])
     # Where along the socket's axis the peg's end is to be, by step.
-    depth = [(ALIGNED, 0.14), (SLIDE, 0.14), (INSERTED, 0.04 - INSERT_PUSH), (INSERT_END, 0.04 - INSERT_PUSH)]
+    depth = [(ALIGNED, 0.14), (SLIDE, 0.14), (INSERTED, SEAT), (INSERT_END, SEAT)]
     # Until ALIGNED the arms go from where they are to their places by then (still until step
     # 20, so that the parts settle after the homing); from then on what the peg's end lacks
     # is made up within CORRECT steps, not over the rest of the plan.
@@ -463,7 +523,18 @@ def insertion(left, right, truth, t, aside=(0.0, 0.0)):
         d = float(_interp([(j, np.array([x])) for j, x in depth], k)[0])
         # The socket's way to its place: what is left of it, by ALIGNED.
         lw.append((k, np.concatenate([left[:3] + moved, left[3:]])))
-        rw.append((k, np.concatenate([right[:3] + _tip(truth, "socket", d) + off + moved - end, right[3:]])))
+        err = _tip(truth, "socket", d) + off + moved - end
+        if t >= INSERTED:
+            axis = qrot(np.asarray(truth["socket_quat"]), [1.0, 0, 0])
+            along = float(np.dot(err, axis))
+            if abs(along) < SEATED:
+                err = err - along * axis
+        rq = right[3:7]
+        if t >= INSERTED:
+            rq = _turned(right[3:7], truth["right_gripper"][3:7])
+            lw[-1] = (lw[-1][0], np.concatenate([lw[-1][1][:3], _turned(left[3:7], truth["left_gripper"][3:7]),
+                                                 lw[-1][1][7:]]))
+        rw.append((k, np.concatenate([right[:3] + err, rq, right[7:]])))
     if len(lw) == 1:
         lw.append((t + 1, left))
         rw.append((t + 1, right))

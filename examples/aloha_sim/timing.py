@@ -24,7 +24,7 @@ HESITATE_P, HESITATE = 0.5, (15, 50)
 RETRY_P, REOPEN, REOPENED, RECLOSE = 0.25, 15, 10, 30
 # The insertion, planned again at every inference, varies in the speeds of its approach and
 # slide and in a hesitation before the slide (its phases' boundaries, scene.py).
-INSERT_STRETCHES = (0, 70, 120, 220)
+INSERT_STRETCHES = (0, 70, 120, 320)
 
 
 class TimeMap:
