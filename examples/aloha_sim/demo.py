@@ -25,7 +25,8 @@ run's time is the rows the driver executed, 20 ms of simulated time each, and ev
 answered before anything else happens, so the same seed gives the same episode again and the
 figures are those of the detector, not of the machine's load; timeouts and budgets count
 simulated seconds. `--clock wall` runs on the wall clock instead (a budget's driver then keeps
-the control rate, so that its seconds mean what they mean on a robot).
+the control rate, so that its seconds mean what they mean on a robot). `--jobs N` runs N
+episodes at once (steps clock only: the figures do not change, the wall time does).
 
 The judge (`judge.py`) reads each stage's goal from the physics once the robot is home again
 after the transition: `early` when it does not stand, `on_time` or `late` (more than 3 s from
@@ -41,6 +42,7 @@ Needs: pip install gym-aloha eclipse-zenoh msgpack (and openpi-client websockets
 """
 
 import argparse
+import concurrent.futures
 import json
 import os
 import re
@@ -50,6 +52,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -63,10 +66,19 @@ TASKS = {"transfer": os.path.join(HERE, "transfer.yaml"), "insertion": os.path.j
 EVAL_TIMING = 3
 
 
+# Ports handed out in this process: episodes run at once (`--jobs`) must not share one.
+_PORTS, _PORTS_LOCK = set(), threading.Lock()
+
+
 def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    with _PORTS_LOCK:
+        while True:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            if port not in _PORTS:
+                _PORTS.add(port)
+                return port
 
 
 def start(cmd, ready):
@@ -212,6 +224,9 @@ def main():
                     help="the run's time (seqrun run --clock): `steps`, the rows the driver executed, so that "
                          "each episode repeats; `wall`, the wall clock")
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="run N episodes at once (each a driver, an expert and seqrun of its own; on the steps clock "
+                         "the figures are the same as one at a time)")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
     ap.add_argument("--hold", type=float, default=0.0, help="the oracle says done this many seconds later")
@@ -256,6 +271,11 @@ def main():
     for det in [args.detector, *per_stage.values()] if args.gate == "detector" else []:
         if det is not None and not os.path.exists(det):
             sys.exit(f"{det} not found: fit one with examples/aloha_sim/train.py")
+    if args.jobs < 1:
+        ap.error("--jobs: at least 1")
+    if args.jobs > 1 and args.clock == "wall":
+        ap.error("--jobs runs episodes at once: on the wall clock they would share the machine's time (use --clock "
+                 "steps)")
     if args.timing_seed is not None and args.timing_seed < 0:
         args.timing_seed = None
     os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -263,15 +283,23 @@ def main():
     gated = args.gate == "detector"
     with tempfile.TemporaryDirectory() as tmp:
         task = task_file(args.task, args.detector if gated else None, tmp, per_stage if gated else None)
-        for seed in range(args.first_seed, args.first_seed + args.seeds):
+
+        def one(seed):
             done, events, state, took = episode(args, seed, task, tmp)
             run = {"seed": seed, **judge_run(args.task, events, state, args.late_after * 1000)}
-            runs.append(run)
             if args.traces:
                 os.makedirs(args.traces, exist_ok=True)
                 shutil.copy(os.path.join(tmp, f"t{seed}.jsonl"), os.path.join(args.traces, f"seed-{seed}.jsonl"))
-            times.append(took)
             print(f"seed {seed}: {line(run, events, done.returncode, took)}", flush=True)
+            return run, took
+
+        # Episodes are independent (each its own driver, expert and engine on ports of its own,
+        # on the steps clock): `--jobs` runs that many at once, with the same figures.
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            for run, took in pool.map(one, seeds):
+                runs.append(run)
+                times.append(took)
     summary = summarize(runs)
     print(f"gate {args.gate}: {figures(summary)}, run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per "
           "episode)")

@@ -443,7 +443,7 @@ def regrasp(arm, cmd, truth):
     down = own.copy()
     down[2] -= at[2] - REST[part]
     opened = np.concatenate([down[:7], [1.0]])
-    lying = np.array([at[0], at[1], REST[part] + 0.03])
+    lying = np.array([at[0], at[1], REST[part]])
     q, base = (PICK_LEFT_Q, LEFT_BASE) if arm == "left" else (PICK_Q, RIGHT_BASE)
     again = _grasp(opened, lying, q, base)
     waypoints = [(0, own), (30, down), (45, opened)] + [(45 + u, p) for u, p in again[1:]]

@@ -526,6 +526,71 @@ fn insertion_grasps_side_by_side_labels_each_arm_by_its_own_goal_and_ends_assemb
     }
 }
 
+/// The expert's check of a grasp's hold and the insertion goal's table clause, on states set by
+/// hand (no episode): a part that slid down the fingers while they lifted it is put down and
+/// grasped again, at most twice, one that held is left alone; a peg in the socket's bore counts
+/// as inserted only with both parts off the table.
+#[test]
+fn a_grasp_that_slid_is_grasped_again_and_an_insertion_resting_on_the_table_is_not_one() {
+    let script = r#"import json, os, sys
+os.environ.setdefault('MUJOCO_GL', 'osmesa')
+sys.path.insert(0, 'examples/aloha_sim')
+import numpy as np
+import scene as sc
+import timing as tm
+from expert import Expert
+
+out = {}
+ex = Expert(None, 'seqrun', 50, False, 0)
+def state(sits):
+    peg = [0.15, 0.5, 0.10]
+    return {'command': list(np.concatenate([sc.START_LEFT, sc.START_RIGHT])), 'peg': peg,
+            'right_gripper': [0.15, 0.5, 0.10 - sits, 1.0, 0.0, 0.0, 0.0]}
+for name, lifted in (('slid', -0.03), ('held', -0.012)):
+    plan = [(0, sc.START_RIGHT), (260, sc.START_RIGHT)]
+    current = {'timemap': tm.TimeMap.identity(), 'left': [(0, sc.START_LEFT)], 'right': list(plan), 'length': 260}
+    ex.check_hold(current, state(-0.007), 'right', 'peg', 175)
+    ex.check_hold(current, state(lifted), 'right', 'peg', 262)
+    out[name] = {'regrasps': current.get('regrasps', 0), 'length': current['length'],
+                 'right_from': current['right'][0][0], 'opens': bool(any(p[7] == 1.0 for _, p in current['right']))}
+# Two slides at most are grasped again.
+current = {'timemap': tm.TimeMap.identity(), 'left': [(0, sc.START_LEFT)], 'right': [(0, sc.START_RIGHT)], 'length': 260}
+t = 175
+for _ in range(4):
+    ex.check_hold(current, state(-0.007), 'right', 'peg', t)
+    ex.check_hold(current, state(-0.03), 'right', 'peg', t + 100)
+    t = current['length'] - 85 if current.get('regrasps') else t + 400
+out['regrasps_at_most'] = current['regrasps']
+
+s = sc.Scene(0, 'insertion')
+q = s.physics.data.qpos
+def place(z):
+    so, pe = s.objects['socket'], s.objects['peg']
+    q[so:so + 7] = [-0.1, 0.5, z, 1, 0, 0, 0]
+    q[pe:pe + 7] = [-0.1 + 0.105, 0.5, z, 1, 0, 0, 0]
+    s.physics.forward()
+    return {'in': bool(s._peg_in(s.physics)), 'inserted': bool(s._inserted(s.physics))}
+out['on_table'] = place(sc.REST['socket'])
+out['in_air'] = place(0.15)
+print(json.dumps(out))
+"#;
+    let got: serde_json::Value =
+        serde_json::from_str(python_script(script).lines().last().unwrap()).unwrap();
+    // Slid 23 mm: a new plan from this step, down, open and grasped again (45 + 260 steps).
+    assert_eq!(got["slid"]["regrasps"], 1, "{got}");
+    assert_eq!(got["slid"]["right_from"], 262, "{got}");
+    assert_eq!(got["slid"]["length"], 262 + 45 + 260, "{got}");
+    assert_eq!(got["slid"]["opens"], true, "{got}");
+    // Slid 5 mm (within SLIPPED): the plan is left as it was.
+    assert_eq!(got["held"]["regrasps"], 0, "{got}");
+    assert_eq!(got["held"]["length"], 260, "{got}");
+    assert_eq!(got["held"]["opens"], false, "{got}");
+    assert_eq!(got["regrasps_at_most"], 2, "{got}");
+    // The same peg in the same bore: lying on the table, not inserted; held up, inserted.
+    assert_eq!(got["on_table"], serde_json::json!({"in": true, "inserted": false}));
+    assert_eq!(got["in_air"], serde_json::json!({"in": true, "inserted": true}));
+}
+
 #[test]
 fn the_judge_reads_each_stage_after_its_home_and_the_run_at_its_end() {
     // Crafted traces of the transfer task: the driver's summaries say what stood when.
