@@ -356,6 +356,10 @@ class Scene:
             "arm_steps": dict(self.arm_steps),
             "goals": dict(self.goals),
         }
+        # The geoms in contact now (each pair once, by name), to check a verdict against.
+        d, m = self.physics.data, self.physics.model
+        out["contacts"] = sorted({tuple(sorted((m.id2name(c.geom1, "geom"), m.id2name(c.geom2, "geom"))))
+                                  for c in d.contact[: d.ncon]})
         for k, arm in enumerate(ARMS):
             out[f"{arm}_gripper"] = self.gripper_pose(k).tolist()
         for name, at in self.objects.items():
@@ -467,10 +471,11 @@ SEAT = 0.04
 # within SEATED: the pin stops it about 2 mm short of SEAT, and made up at every inference that
 # gap would push the gripper along the peg until the peg slipped out of it.
 SEATED = 0.003
-# Once in, each inference turns each gripper's commanded orientation this fraction of the way
-# to the one it has: with a command it cannot reach, a gripper turns back towards it for
-# seconds after the robot stops, and the peg's end 10 cm away moves by several millimetres;
-# at once, the orientation jumps, and the jolt can shake the peg loose.
+# From the slide on, each inference turns each gripper's commanded orientation this fraction
+# of the way to the one it has: with a command it cannot reach, a gripper turns back towards it
+# for seconds after the robot stops, and the peg's end 10 cm away moves by several millimetres
+# (turned from the peg's arrival on, the goal stood about 1 s after it; from the slide on, as
+# it arrives); turned at once, the orientation jumps, and the jolt can shake the peg loose.
 SETTLE_TURN = 0.3
 # Steps in which the insertion makes up what the peg's end lacks of its place.
 CORRECT = 10
@@ -530,7 +535,7 @@ def insertion(left, right, truth, t, aside=(0.0, 0.0)):
             if abs(along) < SEATED:
                 err = err - along * axis
         rq = right[3:7]
-        if t >= INSERTED:
+        if t >= SLIDE:
             rq = _turned(right[3:7], truth["right_gripper"][3:7])
             lw[-1] = (lw[-1][0], np.concatenate([lw[-1][1][:3], _turned(left[3:7], truth["left_gripper"][3:7]),
                                                  lw[-1][1][7:]]))
