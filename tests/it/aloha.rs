@@ -587,8 +587,14 @@ print(json.dumps(out))
     assert_eq!(got["held"]["opens"], false, "{got}");
     assert_eq!(got["regrasps_at_most"], 2, "{got}");
     // The same peg in the same bore: lying on the table, not inserted; held up, inserted.
-    assert_eq!(got["on_table"], serde_json::json!({"in": true, "inserted": false}));
-    assert_eq!(got["in_air"], serde_json::json!({"in": true, "inserted": true}));
+    assert_eq!(
+        got["on_table"],
+        serde_json::json!({"in": true, "inserted": false})
+    );
+    assert_eq!(
+        got["in_air"],
+        serde_json::json!({"in": true, "inserted": true})
+    );
 }
 
 #[test]
