@@ -296,13 +296,14 @@ def main():
         # Episodes are independent (each its own driver, expert and engine on ports of its own,
         # on the steps clock): `--jobs` runs that many at once, with the same figures.
         seeds = range(args.first_seed, args.first_seed + args.seeds)
+        began = time.time()
         with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
             for run, took in pool.map(one, seeds):
                 runs.append(run)
                 times.append(took)
     summary = summarize(runs)
-    print(f"gate {args.gate}: {figures(summary)}, run time {sum(times):.0f} s ({statistics.mean(times):.1f} s per "
-          "episode)")
+    print(f"gate {args.gate}: {figures(summary)}, run time {time.time() - began:.0f} s ({statistics.mean(times):.1f} s "
+          "per episode)")
     if args.results:
         write_results(args, per_stage if gated else {}, runs, summary)
     return 0

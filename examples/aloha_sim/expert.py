@@ -103,7 +103,10 @@ class Expert:
         rng = self.timing_rngs[arm]
         goal = self.scene.goal_of(prompt)
         if goal == "insert":
-            return tm.draw(rng, [*tm.INSERT_STRETCHES, self.scene.INSERT_END], hesitate_at=self.scene.SLIDE)
+            # The insertion, planned again at every inference, varies in the speeds of its phases
+            # (scene.py's schedule) and in a hesitation before the slide.
+            sc = self.scene
+            return tm.draw(rng, [0, sc.ALIGNED, sc.SLIDE, sc.INSERTED, sc.INSERT_END], hesitate_at=sc.SLIDE)
         grasp = self.scene.GRASPS.get(goal)
         bounds = [k for k, _ in left] + [k for k, _ in right] + [length]
         if grasp is None:
@@ -194,7 +197,7 @@ class Expert:
                 left, right, _ = sc.insertion(cmd[:8], cmd[8:], state, u, current["aside"])
                 current["left"], current["right"] = timemap.apply(left, 0), timemap.apply(right, 1)
             part = sc.PART.get(arm)
-            if part is not None and sc.goal_of(prompt) == part and "peg" in state:
+            if part is not None and sc.goal_of(prompt) == part:
                 self.check_hold(current, state, arm, part, t)
             hold = self.hold_arm.get(arm, self.hold_steps)
             finished = t >= current["length"] + hold and state["goals"][sc.goal_of(prompt)]
@@ -236,9 +239,9 @@ class Expert:
         current["left"], current["right"] = (mine, other) if k == 0 else (other, mine)
         current["length"] = t + length
         current["regrasps"] = current.get("regrasps", 0) + 1
-        # The new grasp closes and lifts at its own plan steps (scene.regrasp: 45 steps on).
-        current["close_step"] = t + 45 + sc.GRASPS[part][2]
-        current["check_step"] = t + 45 + sc.HOLD_CHECK
+        # The new grasp closes and lifts at its own plan steps, PUT_DOWN steps on.
+        current["close_step"] = t + sc.PUT_DOWN + sc.GRASPS[part][2]
+        current["check_step"] = t + sc.PUT_DOWN + sc.HOLD_CHECK
 
 
 def clock(state, arm):

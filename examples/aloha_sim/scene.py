@@ -423,7 +423,7 @@ def _grasp(start, part, q, base):
         (130, pose(down, q, 1)),
         (170, pose(down, q, 0)),
         # Lifted slowly: lifted in 30 steps, a part held low in the fingers slides down them
-        # and falls when the arm next moves fast (4 of 20 pegs here); in 80, none.
+        # and falls when the arm next moves fast.
         (250, pose(part + [0, 0, 0.06], q, 0)),
         (260, pose(part + [0, 0, 0.06], q, 0)),  # let the part settle in the gripper
     ]
@@ -435,6 +435,8 @@ def _grasp(start, part, q, base):
 # moves fast (the insertion's approach, the way home); the expert puts it down and grasps it
 # again, at most REGRASPS times.
 HOLD_CHECK, SLIPPED, REGRASPS = 255, 0.012, 2
+# Steps a grasp done again takes to put its part down and open before its `_grasp` starts.
+PUT_DOWN = 45
 
 
 def regrasp(arm, cmd, truth):
@@ -450,8 +452,8 @@ def regrasp(arm, cmd, truth):
     lying = np.array([at[0], at[1], REST[part]])
     q, base = (PICK_LEFT_Q, LEFT_BASE) if arm == "left" else (PICK_Q, RIGHT_BASE)
     again = _grasp(opened, lying, q, base)
-    waypoints = [(0, own), (30, down), (45, opened)] + [(45 + u, p) for u, p in again[1:]]
-    return waypoints, 45 + again[-1][0]
+    waypoints = [(0, own), (30, down), (PUT_DOWN, opened)] + [(PUT_DOWN + u, p) for u, p in again[1:]]
+    return waypoints, PUT_DOWN + again[-1][0]
 
 
 # Per goal: the arm that grasps (0 left, 1 right), the plan step at which its gripper, open at

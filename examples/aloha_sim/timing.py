@@ -22,9 +22,6 @@ PAUSE_P, PAUSE = 0.2, (10, 40)
 HESITATE_P, HESITATE = 0.5, (15, 50)
 # A grasp retried once closed: how likely; it opens over REOPEN steps, waits, closes over RECLOSE.
 RETRY_P, REOPEN, REOPENED, RECLOSE = 0.25, 15, 10, 30
-# The insertion, planned again at every inference, varies in the speeds of its approach and
-# slide and in a hesitation before the slide (its phases' boundaries, scene.py).
-INSERT_STRETCHES = (0, 70, 120, 320)
 
 
 class TimeMap:
