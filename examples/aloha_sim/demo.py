@@ -106,8 +106,8 @@ def stop(procs):
 
 def stage_detectors(task):
     """The detectors `train.py` fits for a task's stages of their own (stage id -> file): the
-    insertion's grasps read the wrist cameras alone, which see a held part in the same place in
-    their view wherever it lay, and its insertion all three cameras and the state."""
+    insertion's grasps read the three cameras and the grippers' openings, its insertion the
+    three cameras and the grippers' poses and openings (train.py `STAGE_FITS`)."""
     if task != "insertion":
         return {}
     at = lambda name: os.path.join(HERE, "detectors", f"insertion-{name}.safetensors")  # noqa: E731
@@ -215,8 +215,9 @@ def main():
     ap.add_argument("--detector", help="the detector of --gate detector, named in the task's defaults [default: "
                                        "detectors/TASK.safetensors where no stage has its own]")
     ap.add_argument("--stage-detector", action="append", default=[], metavar="STAGE=FILE",
-                    help="the detector of one stage (its id), named in that stage (repeatable) [default for the "
-                         "insertion: detectors/insertion-grasp.safetensors for the grasps and "
+                    help="the detector of one stage (its id), named in that stage (repeatable); without --detector "
+                         "the other stages keep their default [for the insertion: "
+                         "detectors/insertion-grasp.safetensors for the grasps and "
                          "detectors/insertion-insert.safetensors for the insertion, where both exist]")
     ap.add_argument("--budget", type=float, default=6.0, help="seconds per stage of --gate budget")
     ap.add_argument("--vla", choices=["zenoh", "openpi"], default="zenoh")
@@ -262,11 +263,12 @@ def main():
         if not eq or not stage or not det:
             ap.error(f"--stage-detector {spec!r}: write STAGE=FILE")
         per_stage[stage] = det
-    if args.detector is None and not per_stage:
+    if args.detector is None:
+        # The shipped stage detectors, where the task has them, for the stages not named.
         own = stage_detectors(args.task)
         if own and all(os.path.exists(path) for path in own.values()):
-            per_stage = own
-        else:
+            per_stage = {**own, **per_stage}
+        elif not per_stage:
             args.detector = os.path.join(HERE, "detectors", f"{args.task}.safetensors")
     for det in [args.detector, *per_stage.values()] if args.gate == "detector" else []:
         if det is not None and not os.path.exists(det):
