@@ -48,13 +48,18 @@ import expert  # noqa: E402
 # reads the three cameras and the two grippers' measured openings, not where the arms are (the
 # opening tells a gripper still open around its part, which its camera can take for one that
 # holds it, from a closed one; fitted on the wrist cameras alone, the socket's held-out KS was
-# 0.77 and 0.68 for two fit seeds, 0.90 with the top camera); the insertion's reads the three
-# cameras and the grippers' measured poses and openings, fitted on the insertion's frames.
+# 0.77 and 0.68 for two fit seeds, 0.90 with the top camera); the insertion's reads the two
+# wrist cameras at 48x64 and the grippers' measured poses and openings, fitted on the
+# insertion's frames: how far the socket has come over the peg shows in the right wrist's view
+# by a few pixels at 48x64, about one at 24x32 (fitted at 24x32 on the three cameras, on the
+# same 80 episodes, its held-out KS was 0.909 against 0.933), and the top camera sees the
+# assembly a few pixels wide.
 # (file's name, the prompts it is fitted on (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
         ("grasp", None, ["--state", "left_opening,right_opening"]),
-        ("insert", ["Insert the peg into the socket"], ["--state-dims", "16"]),
+        ("insert", ["Insert the peg into the socket"],
+         ["--state-dims", "16", "--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--image", "48x64"]),
     ],
 }
 
@@ -82,7 +87,8 @@ def main():
                     help="the expert's timing variation stream (expert.py --timing-seed; -1: the plans as written) "
                          "[default: 1; demo.py judges on 3]")
     ap.add_argument("--image", default="96x128", help="camera image size HxW the driver renders")
-    ap.add_argument("--input", default="24x32", help="the detector's input size HxW")
+    ap.add_argument("--input", default="24x32",
+                    help="the detector's input size HxW (where a fit of STAGE_FITS sets none of its own)")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step")
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--settle", action="append", metavar="[PROMPT=]SECONDS",
@@ -177,9 +183,11 @@ def main():
         by_seed = lambda d: int(d.rsplit("-", 1)[1])  # noqa: E731
         datasets = [d for pool in [*args.pool, data]
                     for d in sorted(glob.glob(os.path.join(pool, "seed-*")), key=by_seed)]
-        common = [args.seqrun, "head", "fit", *datasets, "--detector", "--image", args.input,
+        common = [args.seqrun, "head", "fit", *datasets, "--detector",
                   "--epochs", str(args.epochs), "--seed", str(args.fit_seed),
                   *[a for s in (args.settle or ["1"]) for a in ("--settle", s)]]
+        # The input size: --input, where a stage's fit does not set its own.
+        size = lambda options: [] if "--image" in options else ["--image", args.input]  # noqa: E731
         own = (["--state-dims", str(args.state_dims)] if args.state_dims is not None else []) + \
             (["--state", args.state] if args.state else []) + \
             [a for c in args.camera for a in ("--camera", c)] + (["--no-state"] if args.no_state else [])
@@ -187,15 +195,15 @@ def main():
         report = lambda path: ["--report", os.path.join(  # noqa: E731
             HERE, "results", "fit-" + os.path.basename(path).replace(".safetensors", ".json"))]
         if args.output or own or args.task not in STAGE_FITS:
-            fits = [[*common, *own, "-o", output, *report(output)]]
+            fits = [[*common, *size(own), *own, "-o", output, *report(output)]]
         else:
             fits = []
             for name, prompts, options in STAGE_FITS[args.task]:
                 if args.stage and name not in args.stage:
                     continue
                 out = os.path.join(HERE, "detectors", f"{args.task}-{name}.safetensors")
-                fits.append([*common, *[a for p in prompts or [] for a in ("--prompt", p)], *options, "-o", out,
-                             *report(out)])
+                fits.append([*common, *[a for p in prompts or [] for a in ("--prompt", p)], *size(options), *options,
+                             "-o", out, *report(out)])
         for fit in fits:
             print(" ".join(fit[:3]) + f" <{len(datasets)} datasets> " + " ".join(fit[3 + len(datasets):]),
                   flush=True)
