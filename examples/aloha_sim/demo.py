@@ -106,8 +106,8 @@ def stop(procs):
 
 def stage_detectors(task):
     """The detectors `train.py` fits for a task's stages of their own (stage id -> file): the
-    insertion's grasps read the three cameras and the grippers' openings, its insertion the
-    three cameras and the grippers' poses and openings (train.py `STAGE_FITS`)."""
+    insertion's grasps read the three cameras and the grippers' openings, its insertion the two
+    wrist cameras and the grippers' poses and openings (train.py `STAGE_FITS`)."""
     if task != "insertion":
         return {}
     at = lambda name: os.path.join(HERE, "detectors", f"insertion-{name}.safetensors")  # noqa: E731
