@@ -24,6 +24,11 @@ Ray Serve's router spreads the requests over the replicas; a replica that dies i
 Serve's controller, and the requests it held fail (the engine sees a traceback, reconnects and
 asks again). `--no-batch` sets `max_batch_size` to 1.
 
+`--stall-file PATH`, for a test that kills a replica while it holds a batch: once PATH exists,
+the first replica to start a batch writes its process id to `PATH.held` and never finishes that
+batch, so that a kill of that process is known to cut a batch short; every other batch (the
+other replica's, and those of the replica Serve starts in the dead one's place) runs as usual.
+
     python3 examples/fleet/serve_vla.py --port 8000 --replicas 2
     seqrun run tasks/candy.yaml --vla openpi --vla-url ws://127.0.0.1:8000 --robot sim --prefix lab/r1
 
@@ -80,6 +85,16 @@ def build(args):
             max_concurrent_batches=1,
         )
         async def infer(self, items):
+            if args.stall_file and os.path.exists(args.stall_file):
+                try:
+                    # "x": only one replica ever takes the stall.
+                    with open(args.stall_file + ".held", "x") as f:
+                        f.write(f"{os.getpid()} {len(items)}\n")
+                except FileExistsError:
+                    pass
+                else:
+                    while True:
+                        await asyncio.sleep(3600)
             # The modelled cost: a fixed cost per batch plus a cost per observation in it.
             await asyncio.sleep((args.fixed_ms + args.per_item_ms * len(items)) / 1000.0)
             out = []
@@ -163,6 +178,8 @@ def main():
     ap.add_argument("--per-item-ms", type=float, default=8.0, help="the modelled cost of each observation in it")
     ap.add_argument("--schedule", default="0.9*5,0.1", help="p per inference of a stage, as openpi_policy_server.py")
     ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--stall-file", metavar="PATH",
+                    help="once PATH exists, one replica holds the next batch it starts for ever (see above)")
     args = ap.parse_args()
     parse_schedule(args.schedule)
 

@@ -87,45 +87,6 @@ fn serve_vla(port: u16, replicas: usize, extra: &[&str]) -> Serve {
     serve
 }
 
-/// The live model replicas of the Serve under `root` (its process): Ray's workers named
-/// `ray::ServeReplica:vla:Policy` that descend from it (they run under its raylet, in process
-/// groups of their own, so neither the name alone nor the group tells another test's apart).
-fn policy_replicas(root: u32) -> Vec<u32> {
-    let parent = |pid: u32| -> Option<u32> {
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-        // `pid (comm) state ppid ...`; comm may hold spaces, so read after its closing paren.
-        stat.rsplit_once(')')?
-            .1
-            .split_whitespace()
-            .nth(1)?
-            .parse()
-            .ok()
-    };
-    let descends = |mut pid: u32| {
-        for _ in 0..64 {
-            match parent(pid) {
-                Some(p) if p == root => return true,
-                Some(p) if p > 1 => pid = p,
-                _ => return false,
-            }
-        }
-        false
-    };
-    let mut out: Vec<u32> = std::fs::read_dir("/proc")
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter_map(|e| e.file_name().to_str()?.parse().ok())
-        .filter(|pid: &u32| {
-            std::fs::read(format!("/proc/{pid}/cmdline"))
-                .is_ok_and(|c| c.starts_with(b"ray::ServeReplica:vla:Policy"))
-        })
-        .filter(|&pid| descends(pid))
-        .collect();
-    out.sort_unstable();
-    out
-}
-
 /// An engine of the fleet: `task` on the simulated robot, the VLA over openpi's protocol.
 fn engine(task: &str, robot: &str, router: u16, vla: u16, trace: &std::path::Path) -> Peer {
     let child = Command::new(BIN)
@@ -150,8 +111,27 @@ fn engine(task: &str, robot: &str, router: u16, vla: u16, trace: &std::path::Pat
     }
 }
 
-fn fleet_status(router: u16) -> Vec<serde_json::Value> {
-    fleet_status_with(router, &[])
+/// `fleet status --json` asked again until its rows satisfy `ready`, for at most a minute: an
+/// engine's status reaches a watcher that has just joined within its 2 s wait on an idle
+/// machine, not always on a loaded one.
+fn fleet_rows_until(
+    router: u16,
+    extra: &[&str],
+    what: &str,
+    ready: impl Fn(&[serde_json::Value]) -> bool,
+) -> Vec<serde_json::Value> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let rows = fleet_status_with(router, extra);
+        if ready(&rows) {
+            return rows;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the fleet never showed {what}: {rows:?}"
+        );
+        std::thread::sleep(Duration::from_millis(300));
+    }
 }
 
 fn fleet_status_with(router: u16, extra: &[&str]) -> Vec<serde_json::Value> {
@@ -171,20 +151,16 @@ fn fleet_status_with(router: u16, extra: &[&str]) -> Vec<serde_json::Value> {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn inferences(ev: &[serde_json::Value]) -> usize {
-    ev.iter().filter(|e| e["event"] == "inference").count()
-}
-
 #[test]
 fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
     let dir = tempfile::tempdir().unwrap();
     let (rport, vport) = (free_port(), free_port());
     let _router = router(rport, &[]);
-    // A replica's batch takes 300 ms (a slow model), so that each replica is nearly always in
-    // the middle of one, which the kill below cuts short, even on a loaded machine whose Ray
-    // router is slow to hand requests on (with 60 ms batches the requests could all be in the
-    // router's queue when the replica died, and none failed).
-    let mut serve = serve_vla(vport, 2, &["--fixed-ms", "300"]);
+    // The kill below lands while a replica holds a batch, at a moment the test controls: once
+    // `stall` exists, the first replica to start a batch writes its process id to `stall.held`
+    // and never finishes that batch (serve_vla.py --stall-file).
+    let stall = dir.path().join("stall");
+    let serve = serve_vla(vport, 2, &["--stall-file", stall.to_str().unwrap()]);
     let traces: Vec<_> = (1..=4)
         .map(|k| dir.path().join(format!("r{k}.jsonl")))
         .collect();
@@ -203,29 +179,19 @@ fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
         .collect();
 
     // Every engine is on the network, found from its status and its events.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let rows = fleet_status(rport);
-        let running = rows
-            .iter()
+    let rows = fleet_rows_until(rport, &[], "four running engines", |rows| {
+        rows.iter()
             .filter(|r| r["stage"]["index"].as_u64().is_some())
-            .count();
-        if running == 4 {
-            let names: Vec<&str> = rows.iter().map(|r| r["prefix"].as_str().unwrap()).collect();
-            assert_eq!(names, ["lab/r1", "lab/r2", "lab/r3", "lab/r4"]);
-            for r in &rows {
-                assert_eq!(r["task"], "candy");
-                assert_eq!(r["stages"], 6);
-                assert_eq!(r["stage"]["of"], 6);
-                assert!(r["elapsed_ms"].as_f64().unwrap() > 0.0, "{r}");
-            }
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the fleet never showed four running engines: {rows:?}"
-        );
-        std::thread::sleep(Duration::from_millis(300));
+            .count()
+            == 4
+    });
+    let names: Vec<&str> = rows.iter().map(|r| r["prefix"].as_str().unwrap()).collect();
+    assert_eq!(names, ["lab/r1", "lab/r2", "lab/r3", "lab/r4"]);
+    for r in &rows {
+        assert_eq!(r["task"], "candy");
+        assert_eq!(r["stages"], 6);
+        assert_eq!(r["stage"]["of"], 6);
+        assert!(r["elapsed_ms"].as_f64().unwrap() > 0.0, "{r}");
     }
 
     // Mid-run (every engine has been answered a few times), one replica's process dies.
@@ -237,53 +203,36 @@ fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
         assert!(Instant::now() < deadline, "the engines were not answered");
         std::thread::sleep(Duration::from_millis(100));
     }
-    // A kill can find the replica holding no request (Serve's router had them all queued, or
-    // sent to the other replica), and then no request fails. Serve's controller starts a
-    // replica in the dead one's place; while no engine has seen a request fail, one replica
-    // is killed again once two are up, at most five times.
-    let faults = || {
-        traces
-            .iter()
-            .map(|t| {
-                std::fs::read_to_string(t).map_or(0, |s| s.matches("\"event\":\"fault\"").count())
-            })
-            .sum::<usize>()
+    std::fs::write(&stall, "").unwrap();
+    let held = stall.with_extension("held");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let (pid, batch) = loop {
+        // `PID BATCH`, once the replica has written it whole.
+        let read = std::fs::read_to_string(&held).ok().and_then(|s| {
+            let mut w = s.split_whitespace();
+            Some((
+                w.next()?.parse::<u32>().ok()?,
+                w.next()?.parse::<usize>().ok()?,
+            ))
+        });
+        if let Some(v) = read {
+            break v;
+        }
+        assert!(Instant::now() < deadline, "no replica started a batch");
+        std::thread::sleep(Duration::from_millis(20));
     };
-    let mut killed = vec![serve.replicas.remove(0)];
-    loop {
-        let pid = *killed.last().unwrap();
-        let _ = Command::new("kill")
-            .args(["-KILL", &pid.to_string()])
-            .status();
-        let waited = Instant::now();
-        while faults() == 0 && waited.elapsed() < Duration::from_secs(10) {
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        let running = engines
-            .iter_mut()
-            .any(|e| e.child.try_wait().is_ok_and(|s| s.is_none()));
-        if faults() > 0 || killed.len() == 5 || !running {
-            break;
-        }
-        // The next one to kill: a live replica, once Serve has two again (killing the only one
-        // would leave the engines nothing to retry on).
-        let deadline = Instant::now() + Duration::from_secs(30);
-        let next = loop {
-            let live = policy_replicas(serve.child.id())
-                .into_iter()
-                .filter(|p| !killed.contains(p))
-                .collect::<Vec<_>>();
-            if live.len() >= 2 || Instant::now() > deadline {
-                break live.first().copied();
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        };
-        match next {
-            Some(p) => killed.push(p),
-            None => break,
-        }
-    }
-    eprintln!("replicas killed: {}", killed.len());
+    assert!(
+        serve.replicas.contains(&pid),
+        "{pid} is not one of {:?}",
+        serve.replicas
+    );
+    assert!(batch >= 1);
+    let killed = Command::new("kill")
+        .args(["-KILL", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success(), "replica {pid} could not be killed");
+    eprintln!("replica {pid} killed holding a batch of {batch}");
 
     let mut failed_requests = 0;
     for (e, t) in engines.iter_mut().zip(&traces) {
@@ -347,13 +296,19 @@ fn four_engines_on_two_ray_serve_replicas_finish_when_one_replica_is_killed() {
             assert_eq!(retried["stage"], f["stage"], "{f}");
             failed_requests += 1;
         }
-        assert_eq!(inferences(&ev), ids.len());
+        // Each reply taken answers a newer request than the one before it: none taken late, out
+        // of its turn, after the request that retried it.
+        let seq: Vec<u64> = ids
+            .iter()
+            .map(|id| id.rsplit_once(':').unwrap().1.parse().unwrap())
+            .collect();
+        assert!(seq.windows(2).all(|w| w[0] < w[1]), "{ids:?}");
     }
-    // The killed replica held requests when it died: at least one engine saw them fail.
+    // Every request the killed replica held failed, and each was asked again.
     eprintln!("requests failed and retried across the fleet: {failed_requests}");
     assert!(
-        failed_requests > 0,
-        "no request failed: the replica was not killed mid-run"
+        failed_requests >= batch,
+        "{failed_requests} requests failed; the killed replica held {batch}"
     );
 }
 
@@ -404,8 +359,9 @@ fn the_console_lists_the_fleet_and_links_each_engine_to_its_console() {
     wait_lines(&traces[1], 2);
     let _engines = [r1, r2];
     // The table and --json agree with the page: both engines, running their first stage.
-    let rows = fleet_status(rport);
-    assert_eq!(rows.len(), 2, "{rows:?}");
+    let rows = fleet_rows_until(rport, &[], "both engines' rows", |rows| {
+        rows.len() == 2 && rows.iter().all(|r| r["stage"]["index"].as_u64().is_some())
+    });
     for (r, port) in rows.iter().zip(consoles) {
         assert_eq!(r["console"], format!("http://127.0.0.1:{port}/"));
         assert_eq!(r["stage"]["id"], "gummies");
@@ -501,7 +457,12 @@ fn a_driver_with_another_robots_credentials_cannot_answer_its_keys() {
     };
     wait_lines(&trace, 2);
     // The fleet's watcher sees r2's run; a driver's credentials see nothing of it.
-    let seen = fleet_status_with(rport, &["--zenoh-config", "examples/fleet/fleet.json5"]);
+    let seen = fleet_rows_until(
+        rport,
+        &["--zenoh-config", "examples/fleet/fleet.json5"],
+        "r2's row",
+        |rows| !rows.is_empty() && rows.iter().all(|r| r["stage"]["index"].as_u64().is_some()),
+    );
     assert_eq!(seen.len(), 1, "{seen:?}");
     assert_eq!(seen[0]["prefix"], "lab/r2");
     assert_eq!(seen[0]["stage"]["id"], "gummies");
