@@ -46,13 +46,21 @@ fn branch_name(plan: &Plan<'_>, list: &[usize]) -> String {
 pub fn compile(task: &TaskFile) -> Result<TaskGraph, CompileError> {
     let plan = Plan::new(&task.subtasks);
     let robot = robot_model(task);
+    // Room for a node per instance and an edge per instance and per rule, as most files need:
+    // a large file's graph then does not grow by doubling (each growth holds both copies).
+    let edges: usize = plan.insts.iter().map(|i| 1 + i.item.next().len()).sum();
+    let stages = plan
+        .insts
+        .iter()
+        .filter(|i| matches!(i.item, Item::Subtask(_)))
+        .count();
     let mut b = Builder {
         task,
         plan: &plan,
         robot: &robot,
-        graph: DiGraph::new(),
-        stages: Vec::new(),
-        by_id: HashMap::new(),
+        graph: DiGraph::with_capacity(plan.insts.len() + 3, edges + 2),
+        stages: Vec::with_capacity(stages),
+        by_id: HashMap::with_capacity(stages),
         node: vec![None; plan.insts.len()],
         junctions: HashMap::new(),
         clusters: Vec::new(),
@@ -336,8 +344,8 @@ impl Builder<'_, '_> {
         let groups = self.groups(i);
         // The stage's own settings, then its groups' `defaults`, innermost first; the task's
         // `defaults` last.
-        let layers: Vec<&Settings> = std::iter::once(&sub.settings)
-            .chain(groups.iter().filter_map(|g| g.defaults.as_ref()))
+        let layers: Vec<&Settings> = std::iter::once(&*sub.settings)
+            .chain(groups.iter().filter_map(|g| g.defaults.as_deref()))
             .collect();
         macro_rules! first {
             ($f:ident) => {
@@ -379,7 +387,7 @@ impl Builder<'_, '_> {
             recovers: inst.recovery_of.map(|m| self.plan.insts[m].path.clone()),
             branch: self.branch.clone(),
             evidence: match first!(gate).or_else(|| d.gate.clone()) {
-                Some(crate::spec::GateSpec::Evidence(e)) => Some(e),
+                Some(crate::spec::GateSpec::Evidence(e)) => Some(Box::new(e)),
                 _ => None,
             },
             confirm: Confirmation::resolve(

@@ -65,8 +65,9 @@ pub struct Stage {
     pub confirm: Option<Confirmation>,
     /// The branch of a parallel region the stage runs in (named after its arms).
     pub branch: Option<String>,
-    /// `gate: {kind: evidence, ...}`: the evidence gate instead of threshold and debounce.
-    pub evidence: Option<crate::spec::EvidenceGate>,
+    /// `gate: {kind: evidence, ...}`: the evidence gate instead of threshold and debounce
+    /// (boxed: it is rare, and its size would be in each of up to 100,000 stages).
+    pub evidence: Option<Box<crate::spec::EvidenceGate>>,
 }
 
 /// How VLA faults are handled in a stage, resolved from the task file.

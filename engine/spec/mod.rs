@@ -228,7 +228,7 @@ pub struct Group {
     pub group: String,
     /// Stage settings the items inside inherit (over the task's `defaults`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub defaults: Option<Settings>,
+    pub defaults: Option<Box<Settings>>,
     /// How many times the whole group is done in a row: `dish#1`, `dish#2`, ...
     #[serde(default = "one")]
     #[schemars(range(min = 1, max = 1000))]
@@ -438,7 +438,7 @@ pub struct Subtask {
     pub repeat: u32,
     /// The stage's own settings, over its groups' `defaults` and the task's.
     #[serde(flatten)]
-    pub settings: Settings,
+    pub settings: OwnSettings,
     /// Named outputs the stage's replies carry and its rules read (`outputs: [bowl_full]`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outputs: Vec<String>,
@@ -603,18 +603,23 @@ pub fn load_path(path: &std::path::Path) -> Result<LoadedTask, LoadError> {
         path: path.display().to_string(),
         source,
     })?;
-    load_bytes(&path.display().to_string(), &bytes).map_err(LoadError::Invalid)
+    let name = path.display().to_string();
+    match String::from_utf8(bytes) {
+        // The text is kept once, as the task's (a large file's bytes and its copy would
+        // both be held while it is converted).
+        Ok(text) => {
+            let hash = sha256_hex(text.as_bytes());
+            load_text(&name, Arc::from(text), hash).map_err(LoadError::Invalid)
+        }
+        Err(e) => load_bytes(&name, e.as_bytes()).map_err(LoadError::Invalid),
+    }
 }
 
 /// Checks a task file's bytes; `path` is only used in diagnostics.
 pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileErrors>> {
     let hash = sha256_hex(bytes);
-    let (text, diagnostics, task, files) = match std::str::from_utf8(bytes) {
-        Ok(text) => {
-            let (task, diags, files) = convert::convert(text);
-            release_freed(text.len());
-            (Arc::<str>::from(text), diags, task, files)
-        }
+    match std::str::from_utf8(bytes) {
+        Ok(text) => load_text(path, Arc::from(text), hash),
         Err(e) => {
             let at = e.valid_up_to();
             let text: Arc<str> = String::from_utf8_lossy(bytes).into();
@@ -625,9 +630,20 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
                 "invalid byte here",
             )
             .with_help("task files are UTF-8 text; was a binary file passed by mistake?");
-            (text, vec![d], None, Vec::new())
+            Err(Box::new(TaskFileErrors {
+                path: path.to_owned(),
+                // Snippets of a binary file must not send its control bytes to the terminal.
+                text: diag::printable(&text).into(),
+                diagnostics: vec![d],
+            }))
         }
-    };
+    }
+}
+
+/// Checks a task file's text, whose SHA-256 is `hash`.
+fn load_text(path: &str, text: Arc<str>, hash: String) -> Result<LoadedTask, Box<TaskFileErrors>> {
+    let (task, diagnostics, files) = convert::convert(&text);
+    release_freed(text.len());
     match task {
         Some(task) if diagnostics.is_empty() => Ok(LoadedTask {
             path: path.to_owned(),
@@ -638,7 +654,6 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
         }),
         _ => Err(Box::new(TaskFileErrors {
             path: path.to_owned(),
-            // Snippets of a binary file must not send its control bytes to the terminal.
             text: diag::printable(&text).into(),
             diagnostics,
         })),

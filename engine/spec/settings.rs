@@ -63,6 +63,8 @@ macro_rules! stage_settings {
         impl Settings {
             /// The settings' field names, in order.
             pub const NAMES: &[&str] = &[$($names)*];
+            /// No setting set.
+            pub const EMPTY: Settings = Settings { $($with: None,)* };
         }
 
         impl Default for Defaults {
@@ -132,6 +134,59 @@ stage_settings! {
     confirm_timeout_s: f64;
     /// What a confirmation does when no operator answers in time [default: abort].
     if_no_operator: IfNoOperator;
+}
+
+/// A subtask's own settings, kept only where it sets one: most stages of a large file set none,
+/// and an empty [`Settings`] takes 344 bytes. It reads as the [`Settings`] it holds (or
+/// [`Settings::EMPTY`]); a write makes room for them first. Its serialized form and schema are
+/// those of [`Settings`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct OwnSettings(Option<Box<Settings>>);
+
+impl From<Settings> for OwnSettings {
+    fn from(s: Settings) -> Self {
+        OwnSettings((s != Settings::EMPTY).then(|| Box::new(s)))
+    }
+}
+
+impl std::ops::Deref for OwnSettings {
+    type Target = Settings;
+    fn deref(&self) -> &Settings {
+        self.0.as_deref().unwrap_or(&Settings::EMPTY)
+    }
+}
+
+impl std::ops::DerefMut for OwnSettings {
+    fn deref_mut(&mut self) -> &mut Settings {
+        self.0.get_or_insert_with(|| Box::new(Settings::EMPTY))
+    }
+}
+
+impl Serialize for OwnSettings {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        Settings::serialize(self, s)
+    }
+}
+
+impl<'de> Deserialize<'de> for OwnSettings {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Settings::deserialize(d).map(OwnSettings::from)
+    }
+}
+
+impl JsonSchema for OwnSettings {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        Settings::schema_name()
+    }
+    fn schema_id() -> std::borrow::Cow<'static, str> {
+        Settings::schema_id()
+    }
+    fn json_schema(g: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        Settings::json_schema(g)
+    }
+    fn inline_schema() -> bool {
+        Settings::inline_schema()
+    }
 }
 
 /// How a stage decides that it is complete from `p`: by `threshold` (the default: `p <

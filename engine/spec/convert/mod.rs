@@ -548,7 +548,7 @@ impl Cx<'_> {
             .and_then(|n| self.items(n, arms, "subtasks", "a group"));
         Some(Group {
             group: id?,
-            defaults: defaults?,
+            defaults: defaults?.map(Box::new),
             repeat: repeat?,
             order: order?,
             select: select?,
@@ -832,7 +832,7 @@ impl Cx<'_> {
             prompt: prompt?,
             arm: arm?,
             repeat: repeat?,
-            settings: o?,
+            settings: o?.into(),
             outputs: outputs?,
             next: next?,
             recover: recover?,
