@@ -129,8 +129,9 @@ fn check_large() {
     );
     let mb = peak_kb as f64 / 1024.0;
     println!(
-        "check/100000 stages, a rule each: median {:.2} s, peak resident {mb:.0} MiB (targets: 5 s, 300 MB)",
-        f.median.as_secs_f64()
+        "check/100000 stages, a rule each: median {:.2} s, peak resident {mb:.0} MiB ({:.0} MB; targets: 5 s, 300 MB)",
+        f.median.as_secs_f64(),
+        peak_kb as f64 * 1024.0 / 1e6
     );
     common::record_value("check", "100000 stages, a rule each: peak resident MiB", mb);
 }
