@@ -603,23 +603,18 @@ pub fn load_path(path: &std::path::Path) -> Result<LoadedTask, LoadError> {
         path: path.display().to_string(),
         source,
     })?;
-    let name = path.display().to_string();
-    match String::from_utf8(bytes) {
-        // The text is kept once, as the task's (a large file's bytes and its copy would
-        // both be held while it is converted).
-        Ok(text) => {
-            let hash = sha256_hex(text.as_bytes());
-            load_text(&name, Arc::from(text), hash).map_err(LoadError::Invalid)
-        }
-        Err(e) => load_bytes(&name, e.as_bytes()).map_err(LoadError::Invalid),
-    }
+    load_bytes(&path.display().to_string(), &bytes).map_err(LoadError::Invalid)
 }
 
 /// Checks a task file's bytes; `path` is only used in diagnostics.
 pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileErrors>> {
     let hash = sha256_hex(bytes);
-    match std::str::from_utf8(bytes) {
-        Ok(text) => load_text(path, Arc::from(text), hash),
+    let (text, diagnostics, task, files) = match std::str::from_utf8(bytes) {
+        Ok(text) => {
+            let (task, diags, files) = convert::convert(text);
+            release_freed(text.len());
+            (Arc::<str>::from(text), diags, task, files)
+        }
         Err(e) => {
             let at = e.valid_up_to();
             let text: Arc<str> = String::from_utf8_lossy(bytes).into();
@@ -630,20 +625,9 @@ pub fn load_bytes(path: &str, bytes: &[u8]) -> Result<LoadedTask, Box<TaskFileEr
                 "invalid byte here",
             )
             .with_help("task files are UTF-8 text; was a binary file passed by mistake?");
-            Err(Box::new(TaskFileErrors {
-                path: path.to_owned(),
-                // Snippets of a binary file must not send its control bytes to the terminal.
-                text: diag::printable(&text).into(),
-                diagnostics: vec![d],
-            }))
+            (text, vec![d], None, Vec::new())
         }
-    }
-}
-
-/// Checks a task file's text, whose SHA-256 is `hash`.
-fn load_text(path: &str, text: Arc<str>, hash: String) -> Result<LoadedTask, Box<TaskFileErrors>> {
-    let (task, diagnostics, files) = convert::convert(&text);
-    release_freed(text.len());
+    };
     match task {
         Some(task) if diagnostics.is_empty() => Ok(LoadedTask {
             path: path.to_owned(),
@@ -654,6 +638,7 @@ fn load_text(path: &str, text: Arc<str>, hash: String) -> Result<LoadedTask, Box
         }),
         _ => Err(Box::new(TaskFileErrors {
             path: path.to_owned(),
+            // Snippets of a binary file must not send its control bytes to the terminal.
             text: diag::printable(&text).into(),
             diagnostics,
         })),

@@ -140,8 +140,15 @@ stage_settings! {
 /// and an empty [`Settings`] takes 344 bytes. It reads as the [`Settings`] it holds (or
 /// [`Settings::EMPTY`]); a write makes room for them first. Its serialized form and schema are
 /// those of [`Settings`].
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default)]
 pub struct OwnSettings(Option<Box<Settings>>);
+
+/// By the settings they read as: none kept equals an empty one kept.
+impl PartialEq for OwnSettings {
+    fn eq(&self, other: &Self) -> bool {
+        **self == **other
+    }
+}
 
 impl From<Settings> for OwnSettings {
     fn from(s: Settings) -> Self {
