@@ -18,6 +18,9 @@ it (driver.py: the `truth` event with `detail` at the homing that ended it):
   to end it, whether the goal never stood or stood and fell again, a part slipping): it is
   counted as `failed_attempts`.
 
+An attempt whose timeout ended the run (no retry left) has no transition after its stop; it is
+judged as a timeout all the same.
+
 A run succeeds when seqrun's outcome is `success` and the task's goal (`TASK_GOAL`) stands at
 its end, after the last motion and the hold (`demo.py` asks the driver with `settle`); the
 env's final and highest staged reward are reported beside it, never as success.
@@ -54,7 +57,42 @@ def judge_run(task, events, final, late_after_ms=LATE_AFTER_MS):
     arm_of = {}
     attempt = {}
     prompt = {}
+    # The stage attempts that timed out and were not yet closed by a transition: one whose
+    # timeout ended the run (no retry left, `abort`) has no transition after it.
+    timed_out = set()
     stages, failed = [], 0
+
+    def close(stage, reason):
+        nonlocal failed
+        goal = stage_goal(task, prompt.get(stage))
+        if goal is None:
+            return
+        arm = arm_of.get(stage, "all")
+        summary = summaries.pop(arm, None)
+        if summary is None:
+            # No home after it (the task's `end: stay`, or a run cut short): the attempt
+            # still open at the end, with what stands then.
+            summary = dict((final or {}).get("open", {}).get(arm, {}))
+            summary["after"] = (final or {}).get("goals", {})
+        stood = summary.get("stood", {}).get(goal)
+        stopped = summary.get("stopped")
+        after = bool(summary.get("after", {}).get(goal))
+        late = (stopped - stood) * STEP_MS if stood is not None and stopped is not None else None
+        if reason in SAID_DONE:
+            if not after:
+                verdict = "early"
+            elif late is not None and late > late_after_ms:
+                verdict = "late"
+            else:
+                verdict = "on_time"
+            late = max(late or 0.0, 0.0) if verdict != "early" else None
+        elif summary.get("at_stop", {}).get(goal):
+            verdict = "missed"
+        else:
+            failed += 1
+            return
+        stages.append({"stage": stage, "attempt": attempt.get(stage, 1), "verdict": verdict, "late_ms": late})
+
     for e in events:
         kind = e.get("event")
         if kind == "stage_started":
@@ -62,38 +100,19 @@ def judge_run(task, events, final, late_after_ms=LATE_AFTER_MS):
             arm_of[e["stage"]] = e["arm"] if e.get("branch") else "all"
             attempt[e["stage"]] = e.get("attempt", 1)
             prompt[e["stage"]] = e.get("prompt")
+            timed_out.discard(e["stage"])
         elif kind == "truth" and isinstance(e.get("detail"), dict):
             summaries[e["detail"].get("arm", "all")] = e["detail"]
+        elif kind == "stop" and e.get("reason") == "timeout" and e.get("stage") in prompt:
+            timed_out.add(e["stage"])
         elif kind == "transition":
-            goal = stage_goal(task, prompt.get(e["from"]))
-            if goal is None:
-                continue
-            arm = arm_of.get(e["from"], "all")
-            summary = summaries.pop(arm, None)
-            if summary is None:
-                # No home after it (the task's `end: stay`, or a run cut short): the attempt
-                # still open at the end, with what stands then.
-                summary = dict((final or {}).get("open", {}).get(arm, {}))
-                summary["after"] = (final or {}).get("goals", {})
-            stood = summary.get("stood", {}).get(goal)
-            stopped = summary.get("stopped")
-            after = bool(summary.get("after", {}).get(goal))
-            late = (stopped - stood) * STEP_MS if stood is not None and stopped is not None else None
-            if e["reason"] in SAID_DONE:
-                if not after:
-                    verdict = "early"
-                elif late is not None and late > late_after_ms:
-                    verdict = "late"
-                else:
-                    verdict = "on_time"
-                late = max(late or 0.0, 0.0) if verdict != "early" else None
-            elif summary.get("at_stop", {}).get(goal):
-                verdict = "missed"
-            else:
-                failed += 1
-                continue
-            stages.append({"stage": e["from"], "attempt": attempt.get(e["from"], 1), "verdict": verdict,
-                           "late_ms": late})
+            timed_out.discard(e["from"])
+            close(e["from"], e["reason"])
+        elif kind == "run_finished":
+            # The attempts whose timeout ended the run: judged as a timeout's transition.
+            for stage in sorted(timed_out):
+                close(stage, "timeout")
+            timed_out.clear()
     outcome = next((e.get("outcome") for e in reversed(events) if e.get("event") == "run_finished"), "no trace")
     goal = TASK_GOAL[task]
     at_end = bool(final and final.get("goals", {}).get(goal))

@@ -716,6 +716,43 @@ fn the_judge_reads_each_stage_after_its_home_and_the_run_at_its_end() {
     assert_eq!(verdicts, ["missed", "late"], "{run}");
     assert_eq!(run["failed_attempts"], 1, "{run}");
     assert_eq!(run["success"], true, "{run}");
+    // The last attempt's timeout ends the run (no retry left): no transition follows its stop,
+    // and it is judged as a timeout all the same, a failed attempt here (its goal stood, then
+    // fell before the stop).
+    let stop = |stage: &str, reason: &str| serde_json::json!({"event": "stop", "stage": stage, "reason": reason});
+    let run = judge(
+        vec![
+            started("pick"),
+            summary(
+                "all",
+                0,
+                1000,
+                serde_json::json!({"pick": 200}),
+                true,
+                true,
+                "pick",
+            ),
+            transition("pick", "timeout"),
+            started("pick"),
+            stop("pick", "timeout"),
+            summary(
+                "all",
+                1050,
+                2000,
+                serde_json::json!({"pick": 1100}),
+                false,
+                false,
+                "pick",
+            ),
+            serde_json::json!({"event": "run_finished", "outcome": "aborted"}),
+        ],
+        false,
+    );
+    let stages = run["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 1, "{run}");
+    assert_eq!(stages[0]["verdict"], "missed", "{run}");
+    assert_eq!(run["failed_attempts"], 1, "{run}");
+    assert_eq!(run["success"], false, "{run}");
 }
 
 #[test]
