@@ -1,5 +1,5 @@
 //! A frozen pretrained image encoder for the completion detector: a SigLIP vision tower (pi0's
-//! own image encoder), run by candle-transformers' implementation, for labs with few labelled
+//! own image encoder, [`super::siglip`]), for labs with few labelled
 //! episodes. Each camera becomes one embedding (the mean of the tower's output tokens, so a
 //! checkpoint without SigLIP's pooling head, such as PaliGemma's tower, serves as well); only
 //! the detector's layers after it are fitted.
@@ -19,10 +19,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_transformers::models::siglip;
 use serde::{Deserialize, Serialize};
 
 use super::error::DetectorError;
+use super::siglip;
 
 /// The encoder kinds a detector may hold.
 pub const SIGLIP: &str = "siglip";
@@ -83,22 +83,27 @@ impl EncoderConfig {
         if !(self.layer_norm_eps.is_finite() && self.layer_norm_eps > 0.0) {
             return Err("the encoder's `layer_norm_eps` must be positive".into());
         }
-        self.vision().map(|_| ())
+        self.shape().map(|_| ())
     }
 
-    fn vision(&self) -> Result<siglip::VisionConfig, String> {
-        serde_json::from_value(serde_json::json!({
-            "hidden_size": self.hidden_size,
-            "intermediate_size": self.intermediate_size,
-            "num_hidden_layers": self.num_hidden_layers,
-            "num_attention_heads": self.num_attention_heads,
-            "num_channels": 3,
-            "image_size": self.image_size,
-            "patch_size": self.patch_size,
-            "hidden_act": self.hidden_act,
-            "layer_norm_eps": self.layer_norm_eps,
-        }))
-        .map_err(|e| format!("the encoder's settings: {e}"))
+    fn shape(&self) -> Result<siglip::Shape, String> {
+        let act = serde_json::from_value(serde_json::Value::from(self.hidden_act.as_str()))
+            .map_err(|_| {
+                format!(
+                    "the encoder's `hidden_act` `{}` is not an activation this seqrun knows (SigLIP's is `gelu_pytorch_tanh`)",
+                    self.hidden_act
+                )
+            })?;
+        Ok(siglip::Shape {
+            hidden: self.hidden_size,
+            intermediate: self.intermediate_size,
+            layers: self.num_hidden_layers,
+            heads: self.num_attention_heads,
+            image: self.image_size,
+            patch: self.patch_size,
+            act,
+            eps: self.layer_norm_eps,
+        })
     }
 
     /// Each camera's embedding width.
@@ -112,7 +117,7 @@ impl EncoderConfig {
 pub struct Encoder {
     cfg: EncoderConfig,
     tensors: Vec<(String, Tensor)>,
-    model: siglip::VisionModel,
+    model: siglip::Tower,
 }
 
 impl std::fmt::Debug for Encoder {
@@ -128,10 +133,10 @@ impl Encoder {
     /// Builds the tower from its settings and tensors (named as under `vision_model.`).
     pub fn new(cfg: EncoderConfig, tensors: Vec<(String, Tensor)>) -> Result<Encoder, String> {
         cfg.validate()?;
-        let vision = cfg.vision()?;
+        let shape = cfg.shape()?;
         let map: HashMap<String, Tensor> = tensors.iter().cloned().collect();
         let vb = candle_nn::VarBuilder::from_tensors(map, DType::F32, &Device::Cpu);
-        let model = siglip::VisionModel::new(&vision, false, vb)
+        let model = siglip::Tower::new(shape, vb)
             .map_err(|e| format!("the encoder's tensors do not fit its settings: {e}"))?;
         Ok(Encoder {
             cfg,
@@ -355,6 +360,46 @@ pub fn tiny() -> EncoderConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tower_embeds_as_candle_transformers_siglip_did() {
+        // The embeddings of two fixed images by a seeded three-layer tower, as candle-
+        // transformers' `siglip::VisionModel` (0.11.1, without its head) computed them before
+        // this implementation replaced it (the two agreed exactly on random images then).
+        const THEIRS: [[f32; 6]; 2] = [
+            [
+                -0.01993775,
+                0.03942837,
+                1.0591415,
+                -0.47923994,
+                -0.07989923,
+                -0.023012847,
+            ],
+            [
+                0.07086396,
+                -0.14913267,
+                1.0633719,
+                -0.3386969,
+                -0.274179,
+                -0.03932032,
+            ],
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = tiny();
+        cfg.num_hidden_layers = 3;
+        write_random_checkpoint(dir.path(), &cfg, 5).unwrap();
+        let enc = Encoder::from_checkpoint(dir.path()).unwrap();
+        let wave: Vec<f32> = (0..2 * 3 * 32 * 32)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect();
+        let images = Tensor::from_vec(wave, (2, 3, 32, 32), &Device::Cpu).unwrap();
+        let ours: Vec<Vec<f32>> = enc.embed(&images).unwrap().to_vec2().unwrap();
+        for (row, want) in ours.iter().zip(THEIRS) {
+            for (got, want) in row.iter().zip(want) {
+                assert!((got - want).abs() < 1e-5, "{row:?} against {THEIRS:?}");
+            }
+        }
+    }
 
     #[test]
     fn a_written_checkpoint_loads_and_embeds_each_image() {

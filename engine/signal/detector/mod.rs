@@ -34,7 +34,7 @@
 //!
 //! The layout: [`config`] (what a file says about itself, and the ensemble's combination),
 //! [`net`] (one network's forward pass), [`encoder`] (the frozen pretrained tower of
-//! `siglip-mlp`), [`preprocess`] (an image's layout, its downscaling and the normalised input
+//! `siglip-mlp`, read from a checkpoint) and [`siglip`] (that tower's layers), [`preprocess`] (an image's layout, its downscaling and the normalised input
 //! tensors, shared with fitting), [`error`]; loading, saving and scoring here.
 
 mod config;
@@ -42,6 +42,7 @@ pub mod encoder;
 mod error;
 mod net;
 mod preprocess;
+mod siglip;
 #[cfg(test)]
 mod tests;
 
