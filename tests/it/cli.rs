@@ -425,12 +425,15 @@ fn bench_flow_shows_recovery_completing_runs_and_state_selection_saving_time() {
 
 #[test]
 fn a_budget_run_reproduces_the_fixed_budget_row_of_bench_accuracy() {
+    // The evidence gate's calibration does not touch the budget rows: ten runs, not 500.
     let o = seqrun(&[
         "bench",
         "accuracy",
         "tasks/candy.yaml",
         "--seeds",
         "4",
+        "--calibration-runs",
+        "10",
         "--json",
     ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
