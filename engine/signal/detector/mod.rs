@@ -34,8 +34,9 @@
 //!
 //! The layout: [`config`] (what a file says about itself, and the ensemble's combination),
 //! [`net`] (one network's forward pass), [`encoder`] (the frozen pretrained tower of
-//! `siglip-mlp`, read from a checkpoint) and [`siglip`] (that tower's layers), [`preprocess`] (an image's layout, its downscaling and the normalised input
-//! tensors, shared with fitting), [`error`]; loading, saving and scoring here.
+//! `siglip-mlp`, read from a checkpoint) and [`siglip`] (that tower's layers), [`preprocess`]
+//! (an image's layout, its downscaling and the normalised input tensors, shared with fitting),
+//! [`error`]; loading, saving and scoring here.
 
 mod config;
 pub mod encoder;
