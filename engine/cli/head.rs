@@ -131,6 +131,18 @@ pub struct FitArgs {
         requires = "detector"
     )]
     combine: crate::signal::detector::Combine,
+    /// Detector: move each training image by up to this many pixels of the input size (up,
+    /// down, left, right; drawn afresh per camera, frame and epoch, the border repeated), so
+    /// that the network does not learn where things lie to the pixel: a camera that sits a
+    /// little differently, a part that hangs a little differently. Fitting only; 0: as recorded.
+    #[arg(
+        long,
+        default_value_t = 0,
+        value_name = "PIXELS",
+        requires = "detector",
+        conflicts_with = "encoder"
+    )]
+    shift: usize,
 }
 
 /// `--settle [PROMPT=]SECONDS`: a prompt may itself hold `=`, so the seconds follow the last.
@@ -505,6 +517,7 @@ fn fit_detector(a: &FitArgs) -> u8 {
         seed: a.seed,
         members: a.members,
         combine: a.combine,
+        shift: a.shift,
         ..defaults
     };
     let bar =
@@ -591,12 +604,17 @@ fn fit_detector(a: &FitArgs) -> u8 {
         format!("seed {}", a.seed)
     };
     let took = started.elapsed().as_secs_f64();
+    let shifted = if a.shift > 0 {
+        format!(", images shifted by up to {} pixels", a.shift)
+    } else {
+        String::new()
+    };
     println!(
-        "detector written to {} (fitted in {took:.1} s, {seeds})",
+        "detector written to {} (fitted in {took:.1} s, {seeds}{shifted})",
         a.output.display(),
     );
     if let Some(path) = &a.report {
-        if let Err(e) = write_report(path, &a.output, &report, took, &seeds) {
+        if let Err(e) = write_report(path, &a.output, &report, took, &seeds, a.shift) {
             eprintln!("error: cannot write {}: {e}", path.display());
             return EXIT_INVALID;
         }
@@ -611,6 +629,7 @@ fn write_report(
     report: &crate::signal::fit::FitReport,
     seconds: f64,
     seeds: &str,
+    shift: usize,
 ) -> std::io::Result<()> {
     use serde_json::json;
     use sha2::Digest;
@@ -633,6 +652,7 @@ fn write_report(
         "detector": detector.file_name().map(|n| n.to_string_lossy().into_owned()),
         "detector_sha256": format!("{:x}", sha2::Sha256::digest(&bytes)),
         "seeds": seeds,
+        "shift_px": shift,
         "seconds": (seconds * 10.0).round() / 10.0,
         "train": split(&report.train),
         "held_out": report.held_out.as_ref().map(split),

@@ -206,6 +206,12 @@ pub struct FitOptions {
     pub members: usize,
     /// How the members' `p` are combined.
     pub combine: Combine,
+    /// Each training image moved by up to this many pixels of the input size, up or down and
+    /// left or right, drawn afresh per camera, frame and epoch (the border repeated); 0: as
+    /// recorded. A small network learns where things lie in its few pixels; a camera that sits
+    /// a little differently, or a part that hangs a little differently in its gripper, is then
+    /// a scene it has not seen. Fitting only: the detector computes the same at inference.
+    pub shift: usize,
 }
 
 impl Default for FitOptions {
@@ -219,6 +225,7 @@ impl Default for FitOptions {
             seed: 0,
             members: 1,
             combine: Combine::All,
+            shift: 0,
         }
     }
 }
@@ -335,6 +342,18 @@ pub fn fit(
         cfg.state_std[j] = var.sqrt().max(1e-3) as f32;
     }
 
+    if opts.shift > 0 && ex.encoder.is_some() {
+        return Err(bad(
+            "a shift of the images needs the small network: a frozen encoder's embeddings are computed once per frame"
+                .into(),
+        ));
+    }
+    if opts.shift >= ex.input[0].min(ex.input[1]) {
+        return Err(bad(format!(
+            "a shift of {} pixels does not fit in an input of {}x{}",
+            opts.shift, ex.input[0], ex.input[1]
+        )));
+    }
     cfg.members = opts.members;
     cfg.combine = opts.combine;
     cfg.validate().map_err(bad)?;
@@ -399,7 +418,14 @@ fn fit_member(
             }
             let y = Tensor::from_vec(y, (idx.len(), k), &Device::Cpu)?;
             let m = Tensor::from_vec(m, (idx.len(), k), &Device::Cpu)?;
-            let logits = logits(ex, cfg, &net, idx)?;
+            let shifts = (opts.shift > 0).then(|| {
+                let s = opts.shift as i64;
+                let mut draw = || rng.random_range(-s..=s) as isize;
+                (0..idx.len() * ex.cameras.len())
+                    .map(|_| [draw(), draw()])
+                    .collect::<Vec<_>>()
+            });
+            let logits = logits(ex, cfg, &net, idx, shifts.as_deref())?;
             let loss = (masked_bce(&logits, &y, &m)? / idx.len() as f64)?;
             opt.backward_step(&loss)?;
             progress(
@@ -462,7 +488,15 @@ fn init(cfg: &Config, rng: &mut ChaCha8Rng) -> Result<Vec<Var>, DetectorError> {
 
 /// The network's logits for these frames: through the whole network, or with an encoder from
 /// the embeddings computed once (the encoder is frozen).
-fn logits(ex: &Examples, cfg: &Config, net: &Net, idx: &[usize]) -> candle_core::Result<Tensor> {
+/// `shifts`: for fitting, how far each camera's image of each frame is moved (`[dy, dx]`, per
+/// frame and camera in order).
+fn logits(
+    ex: &Examples,
+    cfg: &Config,
+    net: &Net,
+    idx: &[usize],
+    shifts: Option<&[[isize; 2]]>,
+) -> candle_core::Result<Tensor> {
     let mut state = Vec::with_capacity(idx.len() * ex.state_dim);
     for &i in idx {
         state.extend_from_slice(ex.frame_state(i));
@@ -477,10 +511,31 @@ fn logits(ex: &Examples, cfg: &Config, net: &Net, idx: &[usize]) -> candle_core:
         return net.head(Some(&f), &state);
     }
     let mut pixels = Vec::with_capacity(idx.len() * ex.frame_pixels(0).len());
-    for &i in idx {
-        pixels.extend_from_slice(ex.frame_pixels(i));
+    for (r, &i) in idx.iter().enumerate() {
+        match shifts {
+            None => pixels.extend_from_slice(ex.frame_pixels(i)),
+            Some(s) => {
+                let cams = ex.cameras.len();
+                let image = 3 * ex.input[0] * ex.input[1];
+                for (c, camera) in ex.frame_pixels(i).chunks(image).enumerate() {
+                    shift(camera, ex.input, s[r * cams + c], &mut pixels);
+                }
+            }
+        }
     }
     net.forward(cfg, &image_tensor(cfg, &pixels, idx.len())?, &state)
+}
+
+/// Appends `image` (`[3, h, w]`) moved by `[dy, dx]` pixels (down and right when positive) to
+/// `out`, each pixel moved out of the image replaced by the nearest one of its border.
+fn shift(image: &[u8], [h, w]: [usize; 2], [dy, dx]: [isize; 2], out: &mut Vec<u8>) {
+    let from = |v: usize, d: isize, n: usize| (v as isize - d).clamp(0, n as isize - 1) as usize;
+    for plane in image.chunks(h * w) {
+        for y in 0..h {
+            let row = &plane[from(y, dy, h) * w..][..w];
+            out.extend((0..w).map(|x| row[from(x, dx, w)]));
+        }
+    }
 }
 
 /// `Σ m · (max(x, 0) − x·y + log(1 + e^−|x|))`: binary cross-entropy with logits, the
@@ -499,7 +554,7 @@ fn predict(ex: &Examples, det: &Detector, idx: &[usize]) -> Result<Vec<f64>, Det
         // Per frame, the members' p.
         let mut each = vec![Vec::with_capacity(det.nets().len()); chunk.len()];
         for net in det.nets() {
-            let rows = logits(ex, cfg, net, chunk)?
+            let rows = logits(ex, cfg, net, chunk, None)?
                 .to_dtype(DType::F32)?
                 .to_vec2::<f32>()?;
             for ((v, r), &i) in each.iter_mut().zip(&rows).zip(chunk) {
@@ -665,6 +720,67 @@ mod tests {
         assert_ne!(a, b);
         // An ensemble's member k is the fit of one network with seed + k.
         assert_eq!(weights(3, 2), [a[0].clone(), b[0].clone()]);
+    }
+
+    #[test]
+    fn a_shift_moves_each_plane_and_repeats_the_border() {
+        // One image of 3 planes, 2x3 each, every pixel its own value.
+        let image: Vec<u8> = (0..18).collect();
+        let moved = |d: [isize; 2]| {
+            let mut out = Vec::new();
+            shift(&image, [2, 3], d, &mut out);
+            out
+        };
+        assert_eq!(moved([0, 0]), image);
+        // Right by one: each row's first pixel repeated, its last one gone.
+        assert_eq!(
+            moved([0, 1]),
+            [0, 0, 1, 3, 3, 4, 6, 6, 7, 9, 9, 10, 12, 12, 13, 15, 15, 16]
+        );
+        // Up by one: the bottom row repeated.
+        assert_eq!(
+            moved([-1, 0]),
+            [
+                3, 4, 5, 3, 4, 5, 9, 10, 11, 9, 10, 11, 15, 16, 17, 15, 16, 17
+            ]
+        );
+        // Further than the image: its border everywhere.
+        assert_eq!(&moved([5, -5])[..6], [2, 2, 2, 2, 2, 2]);
+    }
+
+    #[test]
+    fn a_shifted_fit_is_deterministic_differs_from_an_unshifted_one_and_still_separates() {
+        let ex = examples(10);
+        let weights = |shift: usize| {
+            let (det, report) = fit(
+                &ex,
+                &FitOptions { shift, ..opts() },
+                &mut |_, _, _, _, _| {},
+            )
+            .unwrap();
+            let w: Vec<f32> = det.nets()[0]
+                .params
+                .iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect();
+            (w, report.held_out.unwrap().overall.ks)
+        };
+        let (plain, _) = weights(0);
+        let (a, ks) = weights(2);
+        assert_eq!(a, weights(2).0);
+        assert_ne!(a, plain);
+        // The brightness that tells done does not move with the image.
+        assert_eq!(ks, 1.0);
+        // A shift as large as the input is refused, naming the sizes.
+        let err = fit(
+            &ex,
+            &FitOptions { shift: 8, ..opts() },
+            &mut |_, _, _, _, _| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(err.contains("8 pixels") && err.contains("8x8"), "{err}");
     }
 
     #[test]

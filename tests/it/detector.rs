@@ -195,6 +195,39 @@ fn a_fit_of_an_ensemble_writes_its_members_and_their_rule_and_refuses_a_count_ou
 }
 
 #[test]
+fn a_fit_with_shifted_images_says_so_and_refuses_a_shift_it_cannot_make() {
+    let (dir, _) = fitted();
+    let ds = dir.path().join("ds");
+    let out = dir.path().join("shifted.safetensors");
+    let report = dir.path().join("shifted.json");
+    let (ds, out) = (ds.to_str().unwrap(), out.to_str().unwrap());
+    let o = fit_once(
+        ds,
+        out,
+        &["--shift", "2", "--report", report.to_str().unwrap()],
+    );
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        said.contains("seed 0, images shifted by up to 2 pixels"),
+        "{said}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(json["shift_px"], 2);
+    // What it computes is an ordinary detector's: it loads and reads the same cameras.
+    let det = seqrun::signal::Detector::load(Path::new(out)).unwrap();
+    assert_eq!(det.config().input, [8, 8]);
+    let o = fit_once(ds, out, &["--shift", "8"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("a shift of 8 pixels does not fit in an input of 8x8"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_fit_can_read_chosen_state_values_and_reads_those_when_it_gates() {
     // Values 5 and 2 of candy's 14, in that order: the detector says so in its file, needs a
     // state of at least 6 values, and scores an observation from those two alone.
