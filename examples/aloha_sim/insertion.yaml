@@ -77,9 +77,9 @@ subtasks:
     arm: both
     # The expert corrects the peg's path from the scene at every inference: 10 a second.
     actions_per_chunk: 5
-    # Chosen on the tuning seeds (30-49, timing stream 2) over the default 0.2: 20 of 20 and
-    # none early there, against 19 and one early (a retry said done far from the pin), for
-    # 17 ms more lateness on average.
-    threshold: 0.1
+    # The default threshold, 0.2: chosen for the insertion's detector (fitted with shifted
+    # images, whose `p` once done lies about 0.1-0.3) on the tuning seeds 30-49 over timing
+    # streams 2, 8 and 9, from 0.2 and 0.3: as many succeed at either, and 0.3 leaves one more
+    # insertion early.
     timeout_s: 20       # the expert's insertion takes about 10 s of simulated time
     on_timeout: {retry: 1}

@@ -53,13 +53,16 @@ import expert  # noqa: E402
 # insertion's frames: how far the socket has come over the peg shows in the right wrist's view
 # by a few pixels at 48x64, about one at 24x32 (fitted at 24x32 on the three cameras, on the
 # same 80 episodes, its held-out KS was 0.909 against 0.933), and the top camera sees the
-# assembly a few pixels wide.
+# assembly a few pixels wide. Its training images are moved by up to 5 pixels (`--shift`): fitted
+# without, it learnt its training episodes frame for frame and missed insertions whose parts hung
+# otherwise in the grippers (held-out KS 0.933 without, 0.958 with).
 # (file's name, the prompts it is fitted on (None: all), the fit's options)
 STAGE_FITS = {
     "insertion": [
         ("grasp", None, ["--state", "left_opening,right_opening"]),
         ("insert", ["Insert the peg into the socket"],
-         ["--state-dims", "16", "--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--image", "48x64"]),
+         ["--state-dims", "16", "--camera", "cam_left_wrist", "--camera", "cam_right_wrist", "--image", "48x64",
+          "--shift", "5"]),
     ],
 }
 
