@@ -79,7 +79,9 @@ pub fn start(mut cmd: Command, name: &str, ready: &str) -> Peer {
         child,
         name: name.into(),
     };
-    let deadline = Instant::now() + Duration::from_secs(30);
+    // A Python peer imports MuJoCo, zenoh and numpy before it is ready: 30 s was once too
+    // short with three tests at a time on two busy cores. This bounds a start, not a speed.
+    let deadline = Instant::now() + Duration::from_secs(90);
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         match rx.recv_timeout(left) {
