@@ -124,12 +124,13 @@ def task_file(task, detector, tmp, stages=None):
     if detector is not None:
         text = text.replace("defaults:\n", f"defaults:\n  detector: {os.path.abspath(detector)}\n", 1)
     for stage, det in stages.items():
-        # Beside the stage's `id:`, at its indentation.
-        line = re.search(rf"^(.*?)(id: {re.escape(stage)})$", text, re.M)
-        if line is None:
+        # Beside each `id:` of the stage, at its indentation: a recovery's stage of the same id
+        # (the insertion's re-picks) reads the same detector.
+        def beside(line, det=det):
+            return f"{line.group(0)}\n{' ' * len(line.group(1))}detector: {os.path.abspath(det)}"
+        text, n = re.subn(rf"^(.*?)(id: {re.escape(stage)})$", beside, text, flags=re.M)
+        if n == 0:
             raise ValueError(f"{TASKS[task]} has no stage `{stage}`")
-        indent = " " * len(line.group(1))
-        text = text[:line.end()] + f"\n{indent}detector: {os.path.abspath(det)}" + text[line.end():]
     path = os.path.join(tmp, f"{task}-detector.yaml")
     with open(path, "w") as f:
         f.write(text)

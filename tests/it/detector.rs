@@ -849,11 +849,35 @@ fn the_shipped_aloha_detectors_read_the_measured_state_by_name_and_serve_their_t
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let path = String::from_utf8_lossy(&o.stdout).trim().to_owned();
-        assert!(
-            std::fs::read_to_string(&path)
-                .unwrap()
-                .contains("detector:")
-        );
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("detector:"));
+        if task == "insertion" {
+            // Every stage of a named id reads its detector, the line after its `id:` at its
+            // indentation: a recovery's re-pick too.
+            let lines: Vec<&str> = text.lines().collect();
+            for (id, file) in [
+                ("socket", "insertion-grasp"),
+                ("peg", "insertion-grasp"),
+                ("insert", "insertion-insert"),
+            ] {
+                let ids: Vec<usize> = (0..lines.len())
+                    .filter(|&i| {
+                        lines[i].trim_start().trim_start_matches("- ") == format!("id: {id}")
+                    })
+                    .collect();
+                assert!(!ids.is_empty(), "{id}: {text}");
+                for i in ids {
+                    let at = lines[i].len() - lines[i].trim_start_matches([' ', '-']).len();
+                    let next = lines[i + 1];
+                    assert_eq!(next.len() - next.trim_start().len(), at, "{id}: {next}");
+                    assert!(
+                        next.trim_start().starts_with("detector: ")
+                            && next.ends_with(&format!("{file}.safetensors")),
+                        "{id}: {next}"
+                    );
+                }
+            }
+        }
         let (code, out) = check(&path);
         assert_eq!(code, Some(0), "{task}: {out}");
     }
