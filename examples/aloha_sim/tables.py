@@ -82,7 +82,7 @@ def fits(pattern):
         for prompt, p in held["prompts"].items():
             m = p["figures"]
             rows.append(f"| `{r['detector']}` | {prompt} | {p['frames']:,} | {m['accuracy']:.4f} | "
-                        f"{m['entropy_bits']:.2f} | {m['ks']:.4f} | {r['seconds']:.0f} s |")
+                        f"{m['entropy_bits']:.2f} | {m['ks']:.4f} | {r['seconds']:,.0f} s |")
     rows.append("| the paper's Table I (SeqVLA-J, candy) | | | | 0.79 overall | 0.52–0.85 per subtask, 0.72 overall | |")
     return "\n".join(rows) + "\n"
 
