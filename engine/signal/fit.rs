@@ -342,14 +342,19 @@ pub fn fit(
         cfg.state_std[j] = var.sqrt().max(1e-3) as f32;
     }
 
+    // The shift's refusals name the option, not the data.
+    let refuse = |m: String| DetectorError::Input {
+        field: "--shift".into(),
+        message: m,
+    };
     if opts.shift > 0 && ex.encoder.is_some() {
-        return Err(bad(
+        return Err(refuse(
             "a shift of the images needs the small network: a frozen encoder's embeddings are computed once per frame"
                 .into(),
         ));
     }
     if opts.shift >= ex.input[0].min(ex.input[1]) {
-        return Err(bad(format!(
+        return Err(refuse(format!(
             "a shift of {} pixels does not fit in an input of {}x{}",
             opts.shift, ex.input[0], ex.input[1]
         )));

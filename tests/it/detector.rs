@@ -222,7 +222,7 @@ fn a_fit_with_shifted_images_says_so_and_refuses_a_shift_it_cannot_make() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("a shift of 8 pixels does not fit in an input of 8x8"),
+        err.contains("--shift: a shift of 8 pixels does not fit in an input of 8x8"),
         "{err}"
     );
 }
