@@ -8,6 +8,10 @@
 //!
 //! See ARCHITECTURE.md for the flow and the invariants of each module.
 
+// Each module's `//!` layout names its private submodules for whoever reads the code;
+// `cargo doc --document-private-items` renders those links.
+#![allow(rustdoc::private_intra_doc_links)]
+
 pub mod analysis;
 pub mod cli;
 pub mod compile;

@@ -162,7 +162,7 @@ impl SimClock {
 
     /// Holds virtual time where it is until the returned guard is dropped: for a request to a
     /// real peer (a VLA server, a robot driver), which takes no virtual time but must be
-    /// answered before anything else happens on it ([`Stepped`]). On a paced clock it does
+    /// answered before anything else happens on it ([`Stepped`](super::Stepped)). On a paced clock it does
     /// nothing.
     pub fn hold(&self) -> Hold {
         if self.0.paced.is_none() {

@@ -3,9 +3,9 @@
 //! Layout: [`yaml`] turns text into a spanned tree, [`convert`] turns the tree into a
 //! [`TaskFile`] while collecting every error it can find, [`diag`] holds the diagnostics.
 //!
-//! Invariants: [`load`] never panics and never hangs on any input; a `TaskFile` it returns has
-//! passed every check (ranges, references, arm geometry), so the compiler only has to check the
-//! graph. The types here derive `JsonSchema` and `Deserialize` so that the schema in `schema/`
+//! Invariants: [`load_path`] and [`load_bytes`] never panic and never hang on any input; a
+//! `TaskFile` they return has passed every check (ranges, references, arm geometry), so the
+//! compiler only has to check the graph. The types here derive `JsonSchema` and `Deserialize` so that the schema in `schema/`
 //! describes exactly these types; a test checks that serde and the converter agree.
 
 pub mod convert;

@@ -112,7 +112,7 @@ stage_settings! {
     on_failure: Policy = Policy::default();
     /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
     faults: Faults = Faults::default();
-    /// A completion head (safetensors, `weight` [1024] and `bias`), relative to the task file:
+    /// A completion head (safetensors, `weight` of shape `[1024]` and `bias`), relative to the task file:
     /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
     head: String;
     /// A completion detector (safetensors, `seqrun head fit --detector` writes one), relative

@@ -13,7 +13,7 @@
 //! | `<prefix>/events` | engine (publisher) | every trace line, JSON |
 //! | `<prefix>/status` | engine (queryable) | empty → the run at a glance ([`StatusReply`], JSON) |
 //! | `<prefix>/estop` | anyone (put) | the engine stops at once, no home |
-//! | `<prefix>/operator` | engine (queryable) | `{action, target?, branch?, stage?, who?}` → the [`Ack`], JSON (`reply_err` when refused) |
+//! | `<prefix>/operator` | engine (queryable) | `{action, target?, branch?, stage?, who?}` → the [`Ack`](crate::exec::operator::Ack), JSON (`reply_err` when refused) |
 //!
 //! A peer answers an error with `reply_err({"error": str, "kind": str})`.
 //!
