@@ -827,20 +827,53 @@ fn the_shipped_aloha_detectors_read_the_measured_state_by_name_and_serve_their_t
         ("left_x", "right_opening")
     );
     let tmp = tempfile::tempdir().unwrap();
-    for (task, stages) in [
-        ("transfer", "None"),
-        ("insertion", "demo.stage_detectors('insertion')"),
+    // The insertion once more with a recovery that picks both parts up again: its stages
+    // `socket` and `peg` then appear twice.
+    let shipped = std::fs::read_to_string("examples/aloha_sim/insertion.yaml").unwrap();
+    let retry = "    on_timeout: {retry: 1}";
+    assert!(
+        shipped.trim_end().ends_with(retry),
+        "the insertion ends with its retry"
+    );
+    let recovery = tmp.path().join("insertion-recover.yaml");
+    std::fs::write(
+        &recovery,
+        shipped.trim_end().replace(
+            retry,
+            "    recover:\n      on: [timeout]\n      with:\n        - parallel:\n            id: regrasp\n\
+             \x20           branches:\n\
+             \x20             - - id: socket\n\
+             \x20                 prompt: Pick up the socket with the left arm\n\
+             \x20                 arm: left\n\
+             \x20             - - id: peg\n\
+             \x20                 prompt: Pick up the peg with the right arm\n\
+             \x20                 arm: right\n",
+        ),
+    )
+    .unwrap();
+    for (task, stages, file, repeats) in [
+        ("transfer", "None", None, 1),
+        ("insertion", "demo.stage_detectors('insertion')", None, 1),
+        (
+            "insertion",
+            "demo.stage_detectors('insertion')",
+            Some(&recovery),
+            2,
+        ),
     ] {
         let det = if task == "transfer" {
             "'examples/aloha_sim/detectors/transfer.safetensors'"
         } else {
             "None"
         };
+        let own = file.map_or(String::new(), |f| {
+            format!("demo.TASKS['{task}'] = {:?}; ", f.display().to_string())
+        });
         let o = std::process::Command::new(crate::common::python())
             .args([
                 "-c",
                 &format!(
-                    "import sys; sys.path.insert(0, 'examples/aloha_sim'); import demo; \
+                    "import sys; sys.path.insert(0, 'examples/aloha_sim'); import demo; {own}\
                      print(demo.task_file('{task}', {det}, sys.argv[1], {stages}))"
                 ),
                 tmp.path().to_str().unwrap(),
@@ -865,7 +898,8 @@ fn the_shipped_aloha_detectors_read_the_measured_state_by_name_and_serve_their_t
                         lines[i].trim_start().trim_start_matches("- ") == format!("id: {id}")
                     })
                     .collect();
-                assert!(!ids.is_empty(), "{id}: {text}");
+                let want = if id == "insert" { 1 } else { repeats };
+                assert_eq!(ids.len(), want, "{id}: {text}");
                 for i in ids {
                     let at = lines[i].len() - lines[i].trim_start_matches([' ', '-']).len();
                     let next = lines[i + 1];
