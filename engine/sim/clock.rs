@@ -162,8 +162,8 @@ impl SimClock {
 
     /// Holds virtual time where it is until the returned guard is dropped: for a request to a
     /// real peer (a VLA server, a robot driver), which takes no virtual time but must be
-    /// answered before anything else happens on it ([`Stepped`](super::Stepped)). On a paced clock it does
-    /// nothing.
+    /// answered before anything else happens on it ([`Stepped`](super::Stepped)). On a paced
+    /// clock it does nothing.
     pub fn hold(&self) -> Hold {
         if self.0.paced.is_none() {
             self.0.holds.fetch_add(1, Ordering::SeqCst);

@@ -5,8 +5,9 @@
 //!
 //! Invariants: [`load_path`] and [`load_bytes`] never panic and never hang on any input; a
 //! `TaskFile` they return has passed every check (ranges, references, arm geometry), so the
-//! compiler only has to check the graph. The types here derive `JsonSchema` and `Deserialize` so that the schema in `schema/`
-//! describes exactly these types; a test checks that serde and the converter agree.
+//! compiler only has to check the graph. The types here derive `JsonSchema` and `Deserialize`
+//! so that the schema in `schema/` describes exactly these types; a test checks that serde and
+//! the converter agree.
 
 pub mod convert;
 pub mod diag;

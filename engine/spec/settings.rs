@@ -112,8 +112,9 @@ stage_settings! {
     on_failure: Policy = Policy::default();
     /// How VLA faults (no reply, late or malformed replies) are handled within a stage.
     faults: Faults = Faults::default();
-    /// A completion head (safetensors, `weight` of shape `[1024]` and `bias`), relative to the task file:
-    /// when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)` with it.
+    /// A completion head (safetensors, `weight` of shape `[1024]` and `bias`), relative to the
+    /// task file: when a reply carries `features`, the engine computes `p = sigmoid(W·F + b)`
+    /// with it.
     head: String;
     /// A completion detector (safetensors, `seqrun head fit --detector` writes one), relative
     /// to the task file: the engine computes `p` from each observation it sends the VLA (the

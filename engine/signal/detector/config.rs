@@ -33,7 +33,8 @@ pub struct Config {
     pub state_index: Option<Vec<usize>>,
     /// The names of the state values it reads, in order, where the data it was fitted on
     /// named them (`robot.state`): a task binds them to its robot's state by name
-    /// ([`Detector::bind_state`](super::Detector::bind_state)), and `check` refuses a robot that does not report one.
+    /// ([`Detector::bind_state`](super::Detector::bind_state)), and `check` refuses a robot
+    /// that does not report one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_names: Option<Vec<String>>,
     /// The prompts it knows: one set of outputs each.
