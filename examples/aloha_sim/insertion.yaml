@@ -65,21 +65,29 @@ subtasks:
         - - id: socket
             prompt: Pick up the socket with the left arm
             arm: left
-            timeout_s: 15    # the expert's grasp takes about 5 s of simulated time
+            # The expert's grasp takes about 5 s of simulated time, and up to 12.5 s on the
+            # tuning seeds when it hesitates and grasps again; the detector says done up to 3 s
+            # after the goal first stands. At 15 s such a grasp timed out with the part in hand
+            # (seeds 34 and 41, timing stream 2), and the retry's way home left the part
+            # hanging otherwise in the gripper for the insertion.
+            timeout_s: 20
             on_timeout: {retry: 2}
         - - id: peg
             prompt: Pick up the peg with the right arm
             arm: right
-            timeout_s: 15
+            timeout_s: 20
             on_timeout: {retry: 2}
   - id: insert
     prompt: Insert the peg into the socket
     arm: both
     # The expert corrects the peg's path from the scene at every inference: 10 a second.
     actions_per_chunk: 5
-    # The default threshold, 0.2: chosen for the insertion's detector (fitted with shifted
-    # images, whose `p` once done lies about 0.1-0.3) on the tuning seeds 30-49 over timing
-    # streams 2, 8 and 9, from 0.2 and 0.3: as many succeed at either, and 0.3 leaves one more
-    # insertion early.
+    # The threshold, 0.25: chosen for the insertion's detector (fitted with shifted images,
+    # whose `p` once done lies about 0.1-0.5) on the tuning seeds 30-49 over timing streams 2,
+    # 8 and 9, from 0.2, 0.25 and 0.3. Of the 60 runs, 59 succeed at 0.25, none early but
+    # seed 48 on stream 2 (early at each threshold); 58 at 0.2, which misses an insertion whose
+    # `p` hovered at 0.21-0.31 (seed 34, stream 8); 58 at 0.3 (measured with the grasps' earlier
+    # 15 s timeouts), which leaves one more early.
+    threshold: 0.25
     timeout_s: 20       # the expert's insertion takes about 10 s of simulated time
     on_timeout: {retry: 1}
