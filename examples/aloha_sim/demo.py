@@ -82,7 +82,9 @@ def free_port():
 
 
 def start(cmd, ready):
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    # Its stderr goes to a file, so that a peer that exits before it is ready says why.
+    err = tempfile.TemporaryFile(mode="w+")
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
     deadline = time.time() + 60
     while time.time() < deadline:
         line = p.stdout.readline()
@@ -91,7 +93,10 @@ def start(cmd, ready):
         if not line and p.poll() is not None:
             break
     p.kill()
-    raise RuntimeError(f"{cmd[1]} did not start")
+    p.wait()
+    err.seek(0)
+    tail = "".join(err.readlines()[-5:]).strip()
+    raise RuntimeError(f"{cmd[1]} did not start" + (f": {tail}" if tail else ""))
 
 
 def stop(procs):
