@@ -255,7 +255,7 @@ def main():
                     help="a stage said done more than S seconds after its goal first stood is `late`")
     ap.add_argument("--results", metavar="FILE", help="write the judged runs and their figures as JSON here")
     ap.add_argument("--held-out", action="store_true",
-                    help="the results file says these are the held-out seeds' one run with these detectors")
+                    help="the results file says these are runs of the held-out seeds (run once per shipped detector)")
     ap.add_argument("--record", help="record each episode as a LeRobot dataset DIR/seed-N")
     ap.add_argument("--record-every", type=int, default=5, help="record every Nth executed step (rendering is slow)")
     ap.add_argument("--traces", help="keep each episode's trace as DIR/seed-N.jsonl")
