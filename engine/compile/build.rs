@@ -374,6 +374,7 @@ impl Builder<'_, '_> {
             dims: arm_dims(self.robot, &sub.arm),
             threshold: pick!(threshold, d.threshold),
             debounce: pick!(debounce, d.debounce),
+            hold: first!(hold).or(d.hold).unwrap_or_default(),
             min_stage_time: Duration::from_secs_f64(pick!(min_stage_time_s, d.min_stage_time_s)),
             timeout: Duration::from_secs_f64(pick!(timeout_s, d.timeout_s)),
             actions_per_chunk: pick!(actions_per_chunk, d.actions_per_chunk) as usize,

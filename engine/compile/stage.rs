@@ -43,6 +43,8 @@ pub struct Stage {
     pub dims: Vec<usize>,
     pub threshold: f64,
     pub debounce: u32,
+    /// `hold: work`: a hold's chunk is executed (see [`crate::spec::Hold`]).
+    pub hold: crate::spec::Hold,
     pub min_stage_time: Duration,
     pub timeout: Duration,
     pub actions_per_chunk: usize,

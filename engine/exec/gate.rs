@@ -45,6 +45,8 @@ pub struct Evidence {
     sum: f64,
     /// With an `onset` model the decision is the change-point posterior's instead of the CUSUM.
     onset: Option<Onset>,
+    /// `hold: work`: a hold's chunk is executed, so the work goes on after it too.
+    holds_work: bool,
 }
 
 /// The evidence gate with an `onset` model: a change-point detector. The model: the first done
@@ -177,6 +179,7 @@ impl Evidence {
             boundary: (f64::from(spec.horizon.max(1)) / spec.early).ln().max(0.0),
             sum: 0.0,
             onset,
+            holds_work: false,
         }
     }
 
@@ -294,8 +297,9 @@ impl Evidence {
         if let Some(o) = &mut self.onset {
             let complete = o.add(b, worked) && counts;
             self.sum = o.log_odds();
-            // Only a reply whose chunk is executed moves the work on (not a hold).
-            o.went_on(!complete && (l <= 0.0 || !counts));
+            // Only a reply whose chunk is executed moves the work on (not a hold, unless
+            // holds work).
+            o.went_on(!complete && (self.holds_work || l <= 0.0 || !counts));
             return (l, complete);
         }
         if !counts {
@@ -346,12 +350,22 @@ impl Gate {
         self
     }
 
+    /// `hold: work`: the robot works on a hold's chunk (the executor executes it), which an
+    /// onset model counts as work.
+    pub fn holds_work(mut self, yes: bool) -> Self {
+        if let Rule::Evidence(e) = &mut self.rule {
+            e.holds_work = yes;
+        }
+        self
+    }
+
     /// The gate of a stage: on a time budget (`completion: {budget_s}`) `p` never completes
     /// it, since the budget does.
     pub fn for_stage(stage: &crate::compile::Stage) -> Self {
         match (&stage.evidence, stage.budget) {
             (Some(e), None) => Gate::evidence(e, stage.min_stage_time)
-                .pipelined(stage.inference == crate::spec::Inference::Pipelined),
+                .pipelined(stage.inference == crate::spec::Inference::Pipelined)
+                .holds_work(stage.hold == crate::spec::Hold::Work),
             (_, Some(_)) => Gate::new(0.0, stage.debounce, stage.min_stage_time),
             (None, None) => Gate::new(stage.threshold, stage.debounce, stage.min_stage_time),
         }
@@ -567,6 +581,14 @@ mod tests {
             counts.push(worked(&g));
         }
         assert_eq!(counts, [0, 0, 1, 2, 2, 3]);
+        // With `hold: work` a hold's chunk is executed: the reply after it is of work done.
+        let mut g = Gate::evidence(&onset_spec(), Duration::ZERO).holds_work(true);
+        let mut counts = Vec::new();
+        for p in [0.97, 0.97, 0.02, 0.97, 0.97] {
+            assert_ne!(g.observe(p, t), Complete);
+            counts.push(worked(&g));
+        }
+        assert_eq!(counts, [0, 1, 2, 3, 4]);
         // Replayed on a recording, the recording says.
         let mut g = Gate::evidence(&onset_spec(), Duration::ZERO);
         g.replay(0.97, t, false);

@@ -2,7 +2,8 @@
 //!
 //! Per inference: observe → infer with the stage's prompt → the completion [`Gate`] decides:
 //! *complete* (stop, home, follow the graph's edge), *hold* (a low `p` not yet confirmed by
-//! debounce: the chunk is not executed), or *continue* (execute the chunk's first N actions).
+//! debounce: the chunk is not executed, or with `hold: work` it is, as on *continue*), or
+//! *continue* (execute the chunk's first N actions).
 //! That is `inference: synchronous`; with `inference: pipelined` the stage runs in
 //! `pipeline.rs` instead, the next inference in flight while the chunk executes. A stage past
 //! its timeout, or whose VLA or robot reports an error, ends with that outcome and the graph's
@@ -12,8 +13,9 @@
 //! confirmation.
 //!
 //! Invariants: the executor is generic over [`Vla`], [`Robot`] and [`Clock`] and does no I/O of
-//! its own; every step is a trace event; a chunk that came with a low `p` or with a fault is
-//! never executed; on every way out (success, abort, interrupt, trace failure) the robot has
+//! its own; every step is a trace event; a chunk that came with a fault is never executed, nor
+//! one that came with a low `p` unless the stage says `hold: work` (a hold's, never a completing
+//! one's); on every way out (success, abort, interrupt, trace failure) the robot has
 //! been sent `stop` and, when it is safe, `home`, and `run_finished` is the last event.
 //!
 //! Layout: `api.rs` holds the public types and traits (re-exported here); `walk.rs` the

@@ -11,7 +11,8 @@
 //! Invariants: at most one request is in flight; a reply is only ever executed in the stage
 //! attempt that asked for it: a request still in flight when the stage ends is dropped (a
 //! `dropped` event) and its reply, if it comes, is never executed; a chunk is executed only
-//! after its reply passed the gate, so a low `p` never moves the robot.
+//! after its reply passed the gate (or was held with `hold: work`), so a low `p` moves the
+//! robot only while `debounce` confirms it.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -279,8 +280,11 @@ impl<V: Vla, R: Robot, C: Clock> Executor<'_, V, R, C> {
                     io.stop_robot(stage, "completion").await?;
                     finish!(tally.end(Outcome::Completed, now.saturating_sub(t0)), false);
                 }
-                GateDecision::Hold => seg.close(io, stage)?,
-                GateDecision::Continue => {
+                GateDecision::Hold if stage.hold == crate::spec::Hold::Still => {
+                    seg.close(io, stage)?
+                }
+                // `hold: work`: a hold's chunk replaces the executing one like a passing one's.
+                GateDecision::Hold | GateDecision::Continue => {
                     seg.close(io, stage)?;
                     // Its first rows were meant for the time its inference took.
                     let skip = rows - sent.1;

@@ -171,6 +171,7 @@ mod tests {
             dims,
             threshold: 0.2,
             debounce: 1,
+            hold: crate::spec::Hold::Still,
             min_stage_time: Duration::ZERO,
             timeout: Duration::from_secs(1),
             actions_per_chunk: 2,

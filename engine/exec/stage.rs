@@ -108,8 +108,9 @@ impl<'g, V: Vla, R: Robot, C: Clock> Executor<'g, V, R, C> {
                     self.io.stop_robot(stage, "completion").await?;
                     return Ok(tally.end(Outcome::Completed, now.saturating_sub(t0)));
                 }
-                GateDecision::Hold => {}
-                GateDecision::Continue => {
+                GateDecision::Hold if stage.hold == crate::spec::Hold::Still => {}
+                // `hold: work`: a hold's chunk is executed like a passing one's.
+                GateDecision::Hold | GateDecision::Continue => {
                     let steps = stage.actions_per_chunk.min(reply.actions.horizon);
                     command.clear();
                     command.extend_from_slice(reply.actions.first(steps));

@@ -92,6 +92,11 @@ stage_settings! {
     /// Inferences in a row with `p < threshold` needed to complete a stage (1: the first one).
     #[schemars(range(min = 1, max = 100))]
     debounce: u32 = 1;
+    /// What the robot does on a *hold*, a reply whose low `p` does not complete the stage yet
+    /// (`debounce`, or an evidence gate short of its boundary): `still` (the default: its chunk
+    /// is not executed) or `work` (it is, so that the replies that confirm the low `p` see the
+    /// work go on; a detector's `p` of a scene that stands still does not change).
+    hold: Hold;
     /// Seconds a stage runs before the completion gate may fire.
     #[schemars(range(min = 0.0))]
     min_stage_time_s: f64 = 0.0;
@@ -340,6 +345,20 @@ impl Faults {
             on_limit: self.on_limit.or(other.on_limit),
         }
     }
+}
+
+/// What the robot does on a hold (`hold`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Hold {
+    /// The chunk is not executed: the robot stands still while the low `p` is confirmed, since
+    /// the model believes the subtask is done (the paper's behaviour).
+    #[default]
+    Still,
+    /// The chunk is executed as on a reply that passes the gate: the work goes on while the
+    /// low `p` is confirmed, and the confirming replies see it (what a detector needs, whose
+    /// `p` of a scene that stands still is the same).
+    Work,
 }
 
 /// How a stage schedules its inferences.

@@ -158,6 +158,93 @@ fn stressed_spurious_dip_is_held_by_debounce() {
     insta::assert_snapshot!(with.jsonl);
 }
 
+/// For each held reply followed by another reply of its stage attempt: its stage, and whether
+/// the robot executed actions between the two. Synchronous, an `actions` event comes between
+/// them; pipelined, the rows executed since the hold are counted when the next reply closes
+/// the segment, in the `actions` event right after that reply's `inference`.
+fn worked_after_holds(events: &[Event], pipelined: bool) -> Vec<(String, bool)> {
+    let inference = |e: &Event| match e {
+        Event::Inference { stage, gate, .. } => Some((stage.clone(), *gate)),
+        _ => None,
+    };
+    let mut out = Vec::new();
+    for (i, e) in events.iter().enumerate() {
+        let Some((stage, GateDecision::Hold)) = inference(e) else {
+            continue;
+        };
+        let Some(j) = (i + 1..events.len()).find(|&j| inference(&events[j]).is_some()) else {
+            continue;
+        };
+        if inference(&events[j]).unwrap().0 != stage {
+            continue;
+        }
+        let actions = |e: &Event| matches!(e, Event::Actions { stage: s, steps, .. } if *s == stage && *steps > 0);
+        let worked = if pipelined {
+            events.get(j + 1).is_some_and(actions)
+        } else {
+            events[i + 1..j].iter().any(actions)
+        };
+        out.push((stage, worked));
+    }
+    out
+}
+
+#[test]
+fn with_hold_work_a_held_replys_chunk_is_executed_and_with_hold_still_it_is_not() {
+    // The dips of the debounce test: with `hold: work` (the defaults') the robot works on
+    // through every hold of `reach` and `grasp`, and stands still through those of `place`,
+    // which says `hold: still`; without `hold` it stands still through all of them.
+    // Synchronous and pipelined; the runs still pack everything in order.
+    let cfg = SimConfig {
+        dip_rate: 0.15,
+        ..seed(4)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let work_file = std::fs::read_to_string("tests/tasks/debounce-work.yaml").unwrap();
+    let still_file = std::fs::read_to_string("tests/tasks/debounce.yaml").unwrap();
+    let pipelined = |text: &str, name: &str| {
+        let path = dir.path().join(name);
+        // Pipelined, `p` is asked about five times as often: a longer debounce for the dips.
+        let text = text.replacen(
+            "  debounce: 2\n",
+            "  debounce: 4\n  inference: pipelined\n",
+            1,
+        );
+        assert!(text.contains("inference: pipelined"));
+        std::fs::write(&path, text).unwrap();
+        path.to_str().unwrap().to_owned()
+    };
+    let runs = [
+        ("tests/tasks/debounce-work.yaml".to_owned(), true, false),
+        ("tests/tasks/debounce.yaml".to_owned(), false, false),
+        (pipelined(&work_file, "work.yaml"), true, true),
+        (pipelined(&still_file, "still.yaml"), false, true),
+    ];
+    for (file, work, piped) in runs {
+        let r = run(&file, cfg.clone());
+        assert_eq!(r.result.outcome, RunOutcome::Success, "{file}");
+        assert!(
+            r.summary.sequence_errors.is_empty(),
+            "{file}: {:?}",
+            r.summary.sequence_errors
+        );
+        let holds = worked_after_holds(&r.events, piped);
+        for stage in ["reach", "grasp", "place"] {
+            let of: Vec<bool> = holds
+                .iter()
+                .filter(|(s, _)| s == stage)
+                .map(|h| h.1)
+                .collect();
+            assert!(!of.is_empty(), "{file}: no hold in {stage}");
+            let expect = work && stage != "place";
+            assert!(of.iter().all(|&w| w == expect), "{file}: {stage}: {of:?}");
+        }
+        if file.ends_with("debounce-work.yaml") {
+            insta::assert_snapshot!(r.jsonl);
+        }
+    }
+}
+
 #[test]
 fn stressed_stall_times_out_and_is_skipped() {
     let r = run(

@@ -219,6 +219,16 @@ impl Cx<'_> {
         let debounce = opt(f.get("debounce"), |n| {
             self.integer_in(n, "debounce", 1, 100)
         });
+        let hold = opt(f.get("hold"), |n| {
+            self.keyword(
+                n,
+                "hold",
+                &[
+                    ("still", crate::spec::Hold::Still),
+                    ("work", crate::spec::Hold::Work),
+                ],
+            )
+        });
         let min_stage_time_s = opt(f.get("min_stage_time_s"), |n| {
             self.number_in(n, "min_stage_time_s", 0.0, None)
         });
@@ -240,6 +250,7 @@ impl Cx<'_> {
         Some(Settings {
             threshold: threshold?,
             debounce: debounce?,
+            hold: hold?,
             min_stage_time_s: min_stage_time_s?,
             timeout_s: timeout_s?,
             actions_per_chunk: actions_per_chunk?,
