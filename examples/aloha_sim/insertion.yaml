@@ -66,8 +66,8 @@ subtasks:
             prompt: Pick up the socket with the left arm
             arm: left
             # The expert's grasp takes about 5 s of simulated time, and up to 12.5 s on the
-            # tuning seeds when it hesitates and grasps again; the detector says done up to 3 s
-            # after the goal first stands. At 15 s such a grasp timed out with the part in hand
+            # tuning seeds when it hesitates and grasps again; the detector says done up to
+            # 3.4 s after the goal first stands. At 15 s such a grasp timed out with the part in hand
             # (seeds 34 and 41, timing stream 2), and the retry's way home left the part
             # hanging otherwise in the gripper for the insertion.
             timeout_s: 20
